@@ -17,7 +17,8 @@ Two forward kernels compute the same thing with the same arithmetic (bit-identic
   inside: no clamping or zeroing, which would change nothing there); flat 1-D arrays (Warp then specialises them to
   unit strides; int32 offsets, so fewer than 2^31 elements); uint8 → float by table look-up; ``C == 3`` unrolled. It
   covers rows ``row_start … row_start + launch_dim − 1`` of the flattened ``B × H_out`` rows so that the caller can
-  run disjoint row ranges concurrently (one launch per core).
+  run disjoint row ranges concurrently (one launch per core). For uint8/float32 sources and outputs in float32 the
+  caller uses ``homography_warp_cpu``'s native C++ version of this kernel instead (same results, ~3× faster).
 
 Both read the source in its own dtype (uint8, float16, float32, float64; no float copy of the input) and handle all
 ``C`` channels per pixel. The coordinate/weight arithmetic runs in ``hinv``'s dtype; each homogeneous coordinate is

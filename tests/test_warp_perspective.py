@@ -70,6 +70,7 @@ PAIRS = [  # (image dtype, out dtype)
     (torch.float16, torch.float32),
     (torch.float32, torch.float32),
     (torch.float32, torch.float16),
+    (torch.float32, torch.uint8),
     (torch.float64, torch.float64),
     (torch.float64, torch.uint8),
 ]
@@ -292,6 +293,22 @@ def test_cpu_row_path_identical_to_per_pixel_kernel(monkeypatch, in_dtype, out_d
                 launch_rows(imgs, hinv, border, split, parts)
                 assert torch.equal(split, rows), f"C={C} border={border} parts={parts}"
     assert len(calls) == 6  # the op really took the row path
+
+
+@pytest.mark.parametrize("in_dtype,out_dtype", PAIRS, ids=lambda d: str(d).replace("torch.", ""))
+def test_cpu_row_path_kernel_choice(monkeypatch, in_dtype, out_dtype):
+    """uint8/float32 → uint8/float32 in float32 take the native C++ row kernel; every other pair the Warp one."""
+    from dgbev_warp.kernels import homography_warp as k, homography_warp_cpu as kcpu
+
+    used = []
+    launch = _op.launch
+    monkeypatch.setattr(_op, "launch", lambda kernel, **kw: used.append(kernel) or launch(kernel, **kw))
+    imgs = to_bchw(smooth_images(2, 3, 40, 50, seed=17), in_dtype)
+    hom = torch.from_numpy(random_homographies(2, (40, 50), (64, 30), seed=18)).to(torch.float64)
+    warp_perspective(imgs, hom, (64, 30), out_dtype=out_dtype)
+    native = kcpu.ROW_KERNELS.get((str(in_dtype)[6:], str(out_dtype)[6:]))
+    fast = native is not None and compute_dtype(in_dtype, out_dtype) == torch.float32
+    assert used and all(u is (native if fast else k.warp_perspective_fwd_rows) for u in used), used
 
 
 def test_cpu_row_path_public_function(monkeypatch):

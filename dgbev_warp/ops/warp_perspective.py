@@ -5,7 +5,8 @@ Three layers:
 * ``dgbev_warp.kernels.homography_warp`` — Warp kernels: forward (CUDA: one thread per output pixel; CPU: one thread
   per output row, the rows split into ``torch.get_num_threads()`` concurrent launches; bit-identical results; all
   channels, reads uint8/float16/float32/float64 directly) and the image gradient (scatter of the bilinear weights,
-  atomics);
+  atomics); ``dgbev_warp.kernels.homography_warp_cpu`` — the CPU row kernel of the hot dtypes (uint8/float32 in and
+  out, float32 arithmetic) as native C++ inside a Warp kernel (vectorised, software prefetch), bit-identical too;
 * ``torch.ops.dgbev_warp.warp_perspective_fwd`` / ``warp_perspective_bwd`` — custom ops with fake (meta) kernels; the
   backward is its own custom op so AOT autograd / ``torch.compile`` can trace through it;
 * :func:`warp_perspective` — the public function: validates, inverts the homographies (float64) and calls the op.
@@ -18,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from dgbev_warp.kernels import homography_warp as _k
+from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.warp_runtime import init, launch, to_warp
@@ -60,6 +62,10 @@ def cpu_parts(n_rows: int) -> int:
     return max(1, min(torch.get_num_threads(), n_rows // _MIN_ROWS_PER_PART))
 
 
+def _dtype_name(dtype: torch.dtype) -> str:
+    return str(dtype).removeprefix("torch.")
+
+
 def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: torch.Tensor, parts: int) -> None:
     """CPU forward: the row kernel over the ``B × H_out`` destination rows of ``out`` ``[B, C, H_out, W_out]``, split
     into ``parts`` disjoint row ranges launched concurrently (Warp runs a CPU launch on the calling thread and
@@ -68,12 +74,18 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
     ho, wo = out.shape[2:]
     n_rows = b * ho
     dst = to_warp(out.view(-1))
-    args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), to_warp(_lut(hinv.dtype)), c, h, w, ho, wo, border,
-            int(out.dtype == torch.uint8)]
+    native = _kcpu.ROW_KERNELS.get((_dtype_name(images.dtype), _dtype_name(out.dtype)))
+    if native is not None and hinv.dtype == torch.float32:  # the native C++ row kernel (the hot dtypes)
+        kernel = native
+        args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), c, h, w, ho, wo, border]
+    else:
+        kernel = _k.warp_perspective_fwd_rows
+        args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), to_warp(_lut(hinv.dtype)), c, h, w, ho, wo, border,
+                int(out.dtype == torch.uint8)]
     cpu = torch.device("cpu")
 
     def run(r0: int, r1: int) -> None:
-        launch(_k.warp_perspective_fwd_rows, dim=r1 - r0, inputs=[*args, r0, dst], device=cpu)
+        launch(kernel, dim=r1 - r0, inputs=[*args, r0, dst], device=cpu)
 
     bounds = [n_rows * i // parts for i in range(parts + 1)]
     if parts == 1:
@@ -177,14 +189,25 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
 
 
 def _inverse(homographies: torch.Tensor) -> torch.Tensor:
-    """float64 inverse of ``[B, 3, 3]``; raises ``ValueError`` for a non-finite or singular homography."""
-    h64 = homographies.detach().to(torch.float64)
-    hinv, info = torch.linalg.inv_ex(h64)
-    if not torch.compiler.is_compiling() and h64.numel():
-        scale = h64.abs().amax(dim=(-1, -2))  # [B]
-        det = torch.linalg.det(h64)
-        bad = ~torch.isfinite(h64).all() | (info != 0).any() | ~torch.isfinite(hinv).all()
-        bad = bad | (det.abs() <= 1e-12 * scale**3).any()
+    """float64 inverse of ``[B, 3, 3]`` by the adjugate; raises ``ValueError`` for a non-finite or singular homography.
+
+    Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP threads then spin for a while
+    and take the cores from the CPU row launches that follow (measured: the warp 1.5× slower right after it).
+    """
+    h = homographies.detach().to(torch.float64)  # [B, 3, 3]
+    a, b, c = h[:, 0, 0], h[:, 0, 1], h[:, 0, 2]
+    d, e, f = h[:, 1, 0], h[:, 1, 1], h[:, 1, 2]
+    g, k, m = h[:, 2, 0], h[:, 2, 1], h[:, 2, 2]
+    adj = torch.stack(
+        [e * m - f * k, c * k - b * m, b * f - c * e,
+         f * g - d * m, a * m - c * g, c * d - a * f,
+         d * k - e * g, b * g - a * k, a * e - b * d], dim=-1,
+    ).view(-1, 3, 3)  # [B, 3, 3] adjugate (transposed cofactors)
+    det = a * adj[:, 0, 0] + b * adj[:, 1, 0] + c * adj[:, 2, 0]  # [B]
+    hinv = adj / det[:, None, None]
+    if not torch.compiler.is_compiling() and h.numel():
+        scale = h.abs().amax(dim=(-1, -2))  # [B]
+        bad = ~torch.isfinite(h).all() | ~torch.isfinite(hinv).all() | (det.abs() <= 1e-12 * scale**3).any()
         if bool(bad):
             raise ValueError("homographies must be finite and invertible, got a singular or non-finite 3×3 matrix")
     return hinv
