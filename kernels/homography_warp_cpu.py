@@ -139,7 +139,8 @@ for (int xs = 0; xs < wo; xs += 256) {
 }
 """
 _STORE_FLOAT = "Q[i] = v;"
-_STORE_U8 = "v = floorf(v + 0.5f); Q[i] = (unsigned char)(int)(v < 0.0f ? 0.0f : (v > 255.0f ? 255.0f : v));"
+# round half up and clamp to [0, 255] (= clamp(floor(v + 0.5), 0, 255): truncation is floor once clamped to >= 0)
+_STORE_U8 = "v += 0.5f; Q[i] = (unsigned char)(int)(v > 0.0f ? (v < 255.0f ? v : 255.0f) : 0.0f);"
 
 
 def _snippet(src_t: str, dst_t: str) -> str:

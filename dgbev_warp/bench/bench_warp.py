@@ -65,7 +65,7 @@ def grid_sample_warp(images_u8: torch.Tensor, hom: torch.Tensor) -> torch.Tensor
 
 def run(device: torch.device, quick: bool) -> list[dict]:
     device = torch.device(device)
-    iters, warmup = (5, 1) if quick else (20, 3)
+    iters, warmup = (10, 3) if quick else (20, 3)
     if device.type == "cuda":
         iters, warmup = (20, 3) if quick else (100, 10)
     g = torch.Generator().manual_seed(0)
