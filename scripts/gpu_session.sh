@@ -8,6 +8,7 @@
 #   --no-index --no-deps --target /tmp/site .whl/*.whl && ln -sfn ../kernels dgbev_warp/kernels &&
 #   export PYTHONPATH=$PWD:$PWD/.devwarp/site:/tmp/site && bash scripts/gpu_session.sh all
 #   bash scripts/gpu_session.sh all         # the short version of checks + train throughput
+#   bash scripts/gpu_session.sh first       # cuda tests + benchmarks + renderer + the synthetic sets (then `train`)
 #   bash scripts/gpu_session.sh checks      # cuda tests + kernel microbenchmarks + renderer + synthetic sets
 #   bash scripts/gpu_session.sh train SECS  # training throughput warp vs torch; lyft2nus source-only and oracle
 #   bash scripts/gpu_session.sh more SECS   # lyft2nus dgbev with the same schedule
@@ -35,6 +36,20 @@ all)  # everything that matters in one 10-minute command: cuda tests, kernel ben
   timeout 130 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 10 --warmup 3 \
     "${common[@]}" --set data.synth_scenes=2 --set data.synth_val_scenes=1 \
     --json "$out/train_throughput.json" 2>&1 | tee "$out/train_throughput.txt" | tail -4
+  ;;
+first)  # call 2 of a lease (≈ 8 min): cuda tests, kernel benchmarks, renderer, the two synthetic sets `train` reuses
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  timeout 170 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
+  timeout 130 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
+  grep -v "^running" "$out/bench_cuda.txt" | tail -40
+  timeout 45 python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
+    > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
+  for rig in lyft nuscenes; do
+    t0=$(date +%s.%N)
+    timeout 70 python3 -m dgbev_warp.data.synth --rig $rig --out data_cache/synth/$rig-s24v3k10-x0.5-seed0 \
+      --scenes 24 --val-scenes 3 --samples-per-scene 10 --scale 0.5 --device cuda > "$out/synth_$rig.log" 2>&1
+    echo "$rig synth rc=$? (270 samples, scale 0.5, render + LiDAR + JPEG + tables): $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
+  done | tee "$out/synth_cuda.txt"
   ;;
 checks)
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
