@@ -44,11 +44,24 @@ def to_warp(t: torch.Tensor, dtype=None, requires_grad: bool = False) -> wp.arra
     return wp.from_torch(t, dtype=dtype, requires_grad=requires_grad)
 
 
+_STREAMS: dict[tuple[int, int], wp.Stream] = {}  # (device index, torch stream handle) -> its Warp wrapper
+
+
+def warp_stream(device: torch.device) -> wp.Stream:
+    """The Warp wrapper of torch's current CUDA stream on ``device`` (made once per stream, then reused: building a
+    ``wp.Stream`` per launch costs more than a small kernel)."""
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device.index, ts.cuda_stream)
+    stream = _STREAMS.get(key)
+    if stream is None:
+        stream = _STREAMS[key] = wp.stream_from_torch(ts)  # keeps a reference to ts, so the handle stays valid
+    return stream
+
+
 def launch(kernel, dim, inputs, device: torch.device) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream."""
     wdev = warp_device(device)
     if device.type == "cuda":
-        stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev, stream=stream)
+        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev, stream=warp_stream(device))
     else:
         wp.launch(kernel, dim=dim, inputs=inputs, device=wdev)
