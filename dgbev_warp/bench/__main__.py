@@ -17,20 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dgbev_warp.bench.timing import device_name
+
 MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
 COLUMNS = ("op", "impl", "B", "pass", "dtype", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup")
-
-
-def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def git_commit() -> str | None:

@@ -6,8 +6,10 @@ peak of live tensor bytes is not tracked by torch, so ``peak_extra_mb`` is repor
 """
 from __future__ import annotations
 
+import platform
 import statistics
 import time
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -45,3 +47,15 @@ def measure(fn: Callable[[], object], device: torch.device, warmup: int = 5, ite
         "iters": iters,
         "peak_extra_mb": peak,
     }
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

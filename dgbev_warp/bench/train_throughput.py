@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 import torch
+
+from dgbev_warp.bench.timing import device_name
 
 
 def measure(cfg, out_dir: Path, steps: int, warmup: int) -> dict:
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
         print(f"{backend:>5}: {rows[-1]['samples_per_s']:.2f} samples/s "
               f"({rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s)", flush=True)
     speedup = rows[0]["samples_per_s"] / rows[1]["samples_per_s"]
-    dev = torch.cuda.get_device_name() if torch.cuda.is_available() and args.device != "cpu" else platform.processor()
+    dev = device_name(torch.device("cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"))
     print(f"warp / torch-reference end-to-end training speed-up: {speedup:.2f}x on {dev}")
     if args.json:
         import warp
