@@ -27,13 +27,14 @@ run_method() {  # method steps
 }
 case "$stage" in
 all)  # everything that matters in one 10-minute command: cuda tests, kernel benchmarks, renderer, train throughput
+  # (per-step limits T_TEST, T_BENCH, T_RENDER, T_TRAIN in seconds, to fit what is left of a device budget)
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout 150 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
-  timeout 120 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
+  timeout ${T_TEST:-150} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
+  timeout ${T_BENCH:-120} python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
   grep -v "^running" "$out/bench_cuda.txt" | tail -40
-  timeout 45 python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
+  timeout ${T_RENDER:-45} python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
     > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
-  timeout 130 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 10 --warmup 3 \
+  timeout ${T_TRAIN:-130} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 10 --warmup 3 \
     "${common[@]}" --set data.synth_scenes=2 --set data.synth_val_scenes=1 \
     --json "$out/train_throughput.json" 2>&1 | tee "$out/train_throughput.txt" | tail -4
   ;;
