@@ -48,8 +48,8 @@ _STREAMS: dict[tuple[int, int], wp.Stream] = {}  # (device index, torch stream h
 
 
 def warp_stream(device: torch.device) -> wp.Stream:
-    """The Warp wrapper of torch's current CUDA stream on ``device`` (made once per stream, then reused: building a
-    ``wp.Stream`` per launch costs more than a small kernel)."""
+    """The Warp wrapper of torch's current CUDA stream on ``device``, made once per stream and then reused (instead of
+    a new ``wp.Stream`` object per launch)."""
     ts = torch.cuda.current_stream(device)
     key = (ts.device.index, ts.cuda_stream)
     stream = _STREAMS.get(key)

@@ -1,20 +1,24 @@
-"""CPU row kernels of the homography warp in native C++ (``wp.func_native``): the hot dtypes, vectorised by clang.
+"""The CPU forward kernel of the homography warp: one thread per destination row, native C++ (``wp.func_native``).
 
 Same convention and same arithmetic as ``homography_warp`` (whose module docstring states it), bit-identical to its
-per-pixel kernel: each thread warps one destination row, in chunks of up to 256 columns, in two passes —
+per-pixel kernel (the CUDA path). Warp's CPU backend runs a launch's threads one after another as scalar code; this
+layout gives the compiler contiguous, branch-free loops instead. Each thread warps one destination row, in chunks of
+up to 256 columns, in two passes —
 
 1. per column, the homography (``hinv[:, 0] · x + (hinv[:, 1] · y + hinv[:, 2])``, the divide), the four flat tap
    offsets and bilinear weights, written to small stack arrays. Interior sample points (all four taps inside) take the
    branch-free short path, which clang vectorises (AVX2/AVX-512 with Warp's ``-march=native``); the others are then
-   redone with the full range handling of ``homography_warp._taps_at`` (clamping, zero weights off-image, NaN/inf);
+   redone with the full range handling of ``homography_warp._taps_at`` (clamping, zero weights off-image, NaN/inf).
+   The chunk's source lines of every channel are then prefetched (rotated rows jump between source rows, which
+   defeats the hardware prefetcher);
 2. per channel plane, the four-tap blend over the chunk (``w00·s00 + w01·s01 + w10·s10 + w11·s11``, in that order)
    and the store (rounded half up and clamped for uint8 outputs).
 
-Warp's CPU backend otherwise runs a launch's threads as scalar code; this layout gives the compiler the contiguous,
-branch-free loops it needs. Only float32 arithmetic with uint8/float32 sources and uint8/float32 outputs is here
-(the dtypes of the training pipeline); every other combination uses ``homography_warp.warp_perspective_fwd_rows``.
-Nothing here validates its inputs: ``dgbev_warp.ops.warp_perspective`` does (offsets are int32: fewer than 2^31
-elements per array).
+One kernel per (source, destination) dtype pair of uint8/float16/float32/float64; the arithmetic is float64 when
+either is float64, else float32 (``dgbev_warp.reference.warp_perspective.compute_dtype``), and ``hinv`` has that
+dtype. A launch covers rows ``row_start … row_start + launch_dim − 1`` of the flattened ``B × H_out`` rows, so the
+caller can run disjoint row ranges concurrently (one launch per core). Nothing here validates its inputs:
+``dgbev_warp.ops.warp_perspective`` does (offsets are int32: fewer than 2^31 elements per array).
 """
 import warp as wp
 
@@ -23,40 +27,40 @@ wp.set_module_options({"enable_backward": False})
 _SNIPPET = r"""
 const SRC_T* __restrict__ S = src.data;
 DST_T* __restrict__ D = dst.data;
-const float* __restrict__ M = hinv.data + (r / ho) * 9;
 const int b = r / ho;
+const CT* __restrict__ M = hinv.data + b * 9;
 const int y = r - b * ho;
-const float fy = (float)y;
-const float a0 = M[0], a1 = M[3], a2 = M[6];
-const float kx = M[1] * fy + M[2];
-const float ky = M[4] * fy + M[5];
-const float kw = M[7] * fy + M[8];
+const CT fy = (CT)y;
+const CT a0 = M[0], a1 = M[3], a2 = M[6];
+const CT kx = M[1] * fy + M[2];
+const CT ky = M[4] * fy + M[5];
+const CT kw = M[7] * fy + M[8];
 const int plane = h * w;
 const int oplane = ho * wo;
 const SRC_T* __restrict__ S0 = S + (size_t)b * (size_t)c * (size_t)plane;
 DST_T* __restrict__ D0 = D + ((size_t)b * (size_t)c * (size_t)ho + (size_t)y) * (size_t)wo;
-const float xmax = (float)(w - 1);
-const float ymax = (float)(h - 1);
+const CT xmax = (CT)(w - 1);
+const CT ymax = (CT)(h - 1);
 int o00[256], o01[256], o10[256], o11[256];
-float w00[256], w01[256], w10[256], w11[256];
+CT w00[256], w01[256], w10[256], w11[256];
 unsigned char inside[256];
 for (int xs = 0; xs < wo; xs += 256) {
   const int n = wo - xs < 256 ? wo - xs : 256;
   int n_out = 0;  // sample points off the interior in this chunk
   for (int i = 0; i < n; ++i) {  // pass 1a: branch-free short path (interior sample points)
-    const float fx = (float)(xs + i);
-    const float sw = a2 * fx + kw;
-    const float sx = (a0 * fx + kx) / sw;
-    const float sy = (a1 * fx + ky) / sw;
-    const bool in = sx >= 0.0f && sx < xmax && sy >= 0.0f && sy < ymax;
-    const float px = in ? sx : 0.0f;
-    const float py = in ? sy : 0.0f;
-    const float x0f = floorf(px);
-    const float y0f = floorf(py);
-    const float ax = px - x0f;
-    const float ay = py - y0f;
-    const float wx0 = 1.0f - ax;
-    const float wy0 = 1.0f - ay;
+    const CT fx = (CT)(xs + i);
+    const CT sw = a2 * fx + kw;
+    const CT sx = (a0 * fx + kx) / sw;
+    const CT sy = (a1 * fx + ky) / sw;
+    const bool in = sx >= ((CT)0.0) && sx < xmax && sy >= ((CT)0.0) && sy < ymax;
+    const CT px = in ? sx : ((CT)0.0);
+    const CT py = in ? sy : ((CT)0.0);
+    const CT x0f = wp::floor(px);
+    const CT y0f = wp::floor(py);
+    const CT ax = px - x0f;
+    const CT ay = py - y0f;
+    const CT wx0 = ((CT)1.0) - ax;
+    const CT wy0 = ((CT)1.0) - ay;
     w00[i] = wy0 * wx0;
     w01[i] = wy0 * ax;
     w10[i] = ay * wx0;
@@ -80,31 +84,31 @@ for (int xs = 0; xs < wo; xs += 256) {
   for (int i = 0; n_out > 0 && i < n; ++i) {  // pass 1b: the others, with homography_warp._taps_at's range handling
     if (inside[i]) continue;
     --n_out;
-    const float fx = (float)(xs + i);
-    const float sw = a2 * fx + kw;
-    float sx = -2.0f, sy = -2.0f;
-    if (sw != 0.0f) {
+    const CT fx = (CT)(xs + i);
+    const CT sw = a2 * fx + kw;
+    CT sx = ((CT)-2.0), sy = ((CT)-2.0);
+    if (sw != ((CT)0.0)) {
       sx = (a0 * fx + kx) / sw;
       sy = (a1 * fx + ky) / sw;
     }
     if (!(sx == sx && sy == sy)) {
-      sx = -2.0f;
-      sy = -2.0f;
+      sx = ((CT)-2.0);
+      sy = ((CT)-2.0);
     }
-    sx = sx < -2.0f ? -2.0f : (sx > (float)(w + 1) ? (float)(w + 1) : sx);
-    sy = sy < -2.0f ? -2.0f : (sy > (float)(h + 1) ? (float)(h + 1) : sy);
-    const float x0f = floorf(sx);
-    const float y0f = floorf(sy);
-    const float ax = sx - x0f;
-    const float ay = sy - y0f;
+    sx = sx < ((CT)-2.0) ? ((CT)-2.0) : (sx > (CT)(w + 1) ? (CT)(w + 1) : sx);
+    sy = sy < ((CT)-2.0) ? ((CT)-2.0) : (sy > (CT)(h + 1) ? (CT)(h + 1) : sy);
+    const CT x0f = wp::floor(sx);
+    const CT y0f = wp::floor(sy);
+    const CT ax = sx - x0f;
+    const CT ay = sy - y0f;
     int x0 = (int)x0f, y0 = (int)y0f;
     int x1 = x0 + 1, y1 = y0 + 1;
-    float wx0 = 1.0f - ax, wx1 = ax, wy0 = 1.0f - ay, wy1 = ay;
+    CT wx0 = ((CT)1.0) - ax, wx1 = ax, wy0 = ((CT)1.0) - ay, wy1 = ay;
     if (border == 0) {
-      if (x0 < 0 || x0 >= w) wx0 = 0.0f;
-      if (x1 < 0 || x1 >= w) wx1 = 0.0f;
-      if (y0 < 0 || y0 >= h) wy0 = 0.0f;
-      if (y1 < 0 || y1 >= h) wy1 = 0.0f;
+      if (x0 < 0 || x0 >= w) wx0 = ((CT)0.0);
+      if (x1 < 0 || x1 >= w) wx1 = ((CT)0.0);
+      if (y0 < 0 || y0 >= h) wy0 = ((CT)0.0);
+      if (y1 < 0 || y1 >= h) wy1 = ((CT)0.0);
     }
     x0 = x0 < 0 ? 0 : (x0 > w - 1 ? w - 1 : x0);
     x1 = x1 < 0 ? 0 : (x1 > w - 1 ? w - 1 : x1);
@@ -125,42 +129,45 @@ for (int xs = 0; xs < wo; xs += 256) {
     if (all_inside) {  // the common case: taps o, o + 1, o + w, o + w + 1
       for (int i = 0; i < n; ++i) {
         const SRC_T* __restrict__ T = P + o00[i];
-        float v = w00[i] * (float)T[0] + w01[i] * (float)T[1] + w10[i] * (float)T[w] + w11[i] * (float)T[w + 1];
+        CT v = w00[i] * (CT)T[0] + w01[i] * (CT)T[1] + w10[i] * (CT)T[w] + w11[i] * (CT)T[w + 1];
         STORE
       }
     } else {
       for (int i = 0; i < n; ++i) {
-        float v = w00[i] * (float)P[o00[i]] + w01[i] * (float)P[o01[i]] + w10[i] * (float)P[o10[i]]
-                  + w11[i] * (float)P[o11[i]];
+        CT v = w00[i] * (CT)P[o00[i]] + w01[i] * (CT)P[o01[i]] + w10[i] * (CT)P[o10[i]]
+                  + w11[i] * (CT)P[o11[i]];
         STORE
       }
     }
   }
 }
 """
-_STORE_FLOAT = "Q[i] = v;"
+_STORE_FLOAT = "Q[i] = (DST_T)v;"
 # round half up and clamp to [0, 255] (= clamp(floor(v + 0.5), 0, 255): truncation is floor once clamped to >= 0)
-_STORE_U8 = "v += 0.5f; Q[i] = (unsigned char)(int)(v > 0.0f ? (v < 255.0f ? v : 255.0f) : 0.0f);"
+_STORE_U8 = "v += ((CT)0.5); Q[i] = (unsigned char)(int)(v > ((CT)0) ? (v < ((CT)255) ? v : ((CT)255)) : ((CT)0));"
 
-
-def _snippet(src_t: str, dst_t: str) -> str:
-    store = _STORE_U8 if dst_t == "unsigned char" else _STORE_FLOAT
-    return _SNIPPET.replace("SRC_T", src_t).replace("DST_T", dst_t).replace("STORE", store)
-
-
-_WP_TYPES = {"uint8": (wp.uint8, "unsigned char"), "float32": (wp.float32, "float")}
+# dtype name -> (Warp type, C++ type)
+_TYPES = {
+    "uint8": (wp.uint8, "unsigned char"),
+    "float16": (wp.float16, "wp::half"),
+    "float32": (wp.float32, "float"),
+    "float64": (wp.float64, "double"),
+}
 
 
 def _row_kernel(src_name: str, dst_name: str):
     """The row kernel of one (source, destination) dtype pair: func_native takes concrete types, so one each."""
-    (src_t, src_c), (dst_t, dst_c) = _WP_TYPES[src_name], _WP_TYPES[dst_name]
+    (src_t, src_c), (dst_t, dst_c) = _TYPES[src_name], _TYPES[dst_name]
+    ct, ct_c = (wp.float64, "double") if "float64" in (src_name, dst_name) else (wp.float32, "float")
+    store = _STORE_U8 if dst_name == "uint8" else _STORE_FLOAT
+    code = _SNIPPET.replace("STORE", store).replace("SRC_T", src_c).replace("DST_T", dst_c).replace("CT", ct_c)
 
-    @wp.func_native(_snippet(src_c, dst_c))
-    def row(src: wp.array(dtype=src_t), hinv: wp.array(dtype=wp.float32), c: int, h: int, w: int, ho: int, wo: int,
+    @wp.func_native(code)
+    def row(src: wp.array(dtype=src_t), hinv: wp.array(dtype=ct), c: int, h: int, w: int, ho: int, wo: int,
             border: int, r: int, dst: wp.array(dtype=dst_t)):
         ...
 
-    def rows(src: wp.array(dtype=src_t), hinv: wp.array(dtype=wp.float32), c: int, h: int, w: int, ho: int, wo: int,
+    def rows(src: wp.array(dtype=src_t), hinv: wp.array(dtype=ct), c: int, h: int, w: int, ho: int, wo: int,
              border: int, row_start: int, dst: wp.array(dtype=dst_t)):
         # src [B*C*H*W], hinv [B*9] destination -> source, dst [B*C*ho*wo]: flat views; one thread per destination row
         row(src, hinv, c, h, w, ho, wo, border, row_start + wp.tid(), dst)
@@ -169,5 +176,5 @@ def _row_kernel(src_name: str, dst_name: str):
     return wp.kernel(rows)
 
 
-# (source dtype name, destination dtype name) -> kernel; the caller picks by torch dtype names
-ROW_KERNELS = {(s, d): _row_kernel(s, d) for s in _WP_TYPES for d in _WP_TYPES}
+# (source dtype name, destination dtype name) -> kernel, for every pair
+ROW_KERNELS = {(s, d): _row_kernel(s, d) for s in _TYPES for d in _TYPES}

@@ -297,8 +297,8 @@ def test_cpu_row_path_identical_to_per_pixel_kernel(monkeypatch, in_dtype, out_d
 
 @pytest.mark.parametrize("in_dtype,out_dtype", PAIRS, ids=lambda d: str(d).replace("torch.", ""))
 def test_cpu_row_path_kernel_choice(monkeypatch, in_dtype, out_dtype):
-    """uint8/float32 → uint8/float32 in float32 take the native C++ row kernel; every other pair the Warp one."""
-    from dgbev_warp.kernels import homography_warp as k, homography_warp_cpu as kcpu
+    """On CPU every launch of a warp is the row kernel of its own (image, output) dtype pair."""
+    from dgbev_warp.kernels import homography_warp_cpu as kcpu
 
     used = []
     launch = _op.launch
@@ -306,9 +306,9 @@ def test_cpu_row_path_kernel_choice(monkeypatch, in_dtype, out_dtype):
     imgs = to_bchw(smooth_images(2, 3, 40, 50, seed=17), in_dtype)
     hom = torch.from_numpy(random_homographies(2, (40, 50), (64, 30), seed=18)).to(torch.float64)
     warp_perspective(imgs, hom, (64, 30), out_dtype=out_dtype)
-    native = kcpu.ROW_KERNELS.get((str(in_dtype)[6:], str(out_dtype)[6:]))
-    fast = native is not None and compute_dtype(in_dtype, out_dtype) == torch.float32
-    assert used and all(u is (native if fast else k.warp_perspective_fwd_rows) for u in used), used
+    mine = kcpu.ROW_KERNELS[(str(in_dtype)[6:], str(out_dtype)[6:])]
+    assert used and all(u is mine for u in used), used
+    assert sum(k is mine for k in kcpu.ROW_KERNELS.values()) == 1  # one kernel per pair
 
 
 def test_cpu_row_path_public_function(monkeypatch):

@@ -2,11 +2,11 @@
 
 Three layers:
 
-* ``dgbev_warp.kernels.homography_warp`` — Warp kernels: forward (CUDA: one thread per output pixel; CPU: one thread
-  per output row, the rows split into ``torch.get_num_threads()`` concurrent launches; bit-identical results; all
-  channels, reads uint8/float16/float32/float64 directly) and the image gradient (scatter of the bilinear weights,
-  atomics); ``dgbev_warp.kernels.homography_warp_cpu`` — the CPU row kernel of the hot dtypes (uint8/float32 in and
-  out, float32 arithmetic) as native C++ inside a Warp kernel (vectorised, software prefetch), bit-identical too;
+* ``dgbev_warp.kernels.homography_warp`` — Warp kernels: forward, one thread per output pixel (the CUDA path; all
+  channels, reads uint8/float16/float32/float64 directly), and the image gradient (scatter of the bilinear weights,
+  atomics); ``dgbev_warp.kernels.homography_warp_cpu`` — the CPU forward, one thread per output row in native C++
+  inside a Warp kernel (vectorised, software prefetch; bit-identical), the rows split into
+  ``torch.get_num_threads()`` concurrent launches;
 * ``torch.ops.dgbev_warp.warp_perspective_fwd`` / ``warp_perspective_bwd`` — custom ops with fake (meta) kernels; the
   backward is its own custom op so AOT autograd / ``torch.compile`` can trace through it;
 * :func:`warp_perspective` — the public function: validates, inverts the homographies (float64) and calls the op.
@@ -36,15 +36,8 @@ PADDINGS = ("zeros", "border")
 # ----------------------------------------------------------------------------------------------------------------------
 _FLAT_LIMIT = 2**31  # the CPU row kernel indexes flat int32 offsets
 _MIN_ROWS_PER_PART = 32  # below this many destination rows per part, threads cost more than they save
-_LUTS: dict[torch.dtype, torch.Tensor] = {}  # compute dtype -> [256] float(i): the row kernel's uint8 -> float table
 _POOL: list = []  # [ThreadPoolExecutor, size] once created
 _POOL_LOCK = threading.Lock()
-
-
-def _lut(dtype: torch.dtype) -> torch.Tensor:
-    if dtype not in _LUTS:
-        _LUTS[dtype] = torch.arange(256, dtype=dtype)
-    return _LUTS[dtype]
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
@@ -74,14 +67,8 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
     ho, wo = out.shape[2:]
     n_rows = b * ho
     dst = to_warp(out.view(-1))
-    native = _kcpu.ROW_KERNELS.get((_dtype_name(images.dtype), _dtype_name(out.dtype)))
-    if native is not None and hinv.dtype == torch.float32:  # the native C++ row kernel (the hot dtypes)
-        kernel = native
-        args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), c, h, w, ho, wo, border]
-    else:
-        kernel = _k.warp_perspective_fwd_rows
-        args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), to_warp(_lut(hinv.dtype)), c, h, w, ho, wo, border,
-                int(out.dtype == torch.uint8)]
+    kernel = _kcpu.ROW_KERNELS[(_dtype_name(images.dtype), _dtype_name(out.dtype))]
+    args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), c, h, w, ho, wo, border]
     cpu = torch.device("cpu")
 
     def run(r0: int, r1: int) -> None:

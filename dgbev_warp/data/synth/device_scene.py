@@ -15,7 +15,7 @@ import torch
 import warp as wp
 
 from dgbev_warp.kernels import raycast
-from dgbev_warp.warp_runtime import init, launch, to_warp, warp_device
+from dgbev_warp.warp_runtime import init, launch, to_warp, warp_device, warp_stream
 
 from . import meshes as M
 from .world import Scene
@@ -35,7 +35,7 @@ def as_torch_device(device) -> torch.device:
 
 def torch_stream_scope(device: torch.device):
     if device.type == "cuda":
-        return wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(device)))
+        return wp.ScopedStream(warp_stream(device))
     return contextlib.nullcontext()
 
 
