@@ -7,13 +7,12 @@
 # Call 2 (while warm): carry [.devwarp/b], command: bash .devwarp/b/install.sh && python3 -m pip install -q
 #   --no-index --no-deps --target /tmp/site .whl/*.whl && ln -sfn ../kernels dgbev_warp/kernels &&
 #   export PYTHONPATH=$PWD:$PWD/.devwarp/site:/tmp/site && bash scripts/gpu_session.sh all
-#   bash scripts/gpu_session.sh all         # the short version of checks + train throughput
+#   bash scripts/gpu_session.sh all         # the short version of first + train throughput
 #   bash scripts/gpu_session.sh first       # cuda tests + benchmarks + renderer + the synthetic sets (then `train`)
-#   bash scripts/gpu_session.sh checks      # cuda tests + kernel microbenchmarks + renderer + synthetic sets
 #   bash scripts/gpu_session.sh train SECS  # training throughput warp vs torch; lyft2nus source-only and oracle
-#   bash scripts/gpu_session.sh more SECS   # lyft2nus dgbev with the same schedule
+#   bash scripts/gpu_session.sh more        # lyft2nus dgbev with the steps `train` chose
 set -uo pipefail
-stage=${1:?stage: checks | train | more}
+stage=${1:?stage: all | first | train SECS | more}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -25,44 +24,28 @@ run_method() {  # method steps
   python3 train/run.py --cfg lyft2nus --method "$1" --device cuda --out "$out/lyft2nus-$1" --no-progress \
     --set train.steps="$2" "${common[@]}" 2>&1 | grep -v "^synthetic" | tail -9
 }
+checks() {  # cuda tests, kernel benchmarks, renderer; per-step limits (s) T_TEST T_BENCH T_RENDER, defaults $1 $2 $3
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  timeout ${T_TEST:-$1} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
+  timeout ${T_BENCH:-$2} python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
+  grep -v "^running" "$out/bench_cuda.txt" | tail -40
+  timeout ${T_RENDER:-$3} python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda \
+    --samples 40 > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
+}
 case "$stage" in
 all)  # everything that matters in one 10-minute command: cuda tests, kernel benchmarks, renderer, train throughput
   # (per-step limits T_TEST, T_BENCH, T_RENDER, T_TRAIN in seconds, to fit what is left of a device budget)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout ${T_TEST:-150} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
-  timeout ${T_BENCH:-120} python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
-  grep -v "^running" "$out/bench_cuda.txt" | tail -40
-  timeout ${T_RENDER:-45} python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
-    > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
+  checks 150 120 45
   timeout ${T_TRAIN:-130} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 10 --warmup 3 \
     "${common[@]}" --set data.synth_scenes=2 --set data.synth_val_scenes=1 \
     --json "$out/train_throughput.json" 2>&1 | tee "$out/train_throughput.txt" | tail -4
   ;;
 first)  # call 2 of a lease (≈ 8 min): cuda tests, kernel benchmarks, renderer, the two synthetic sets `train` reuses
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout 170 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
-  timeout 130 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
-  grep -v "^running" "$out/bench_cuda.txt" | tail -40
-  timeout 45 python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
-    > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
+  checks 170 130 45
   for rig in lyft nuscenes; do
     t0=$(date +%s.%N)
     timeout 70 python3 -m dgbev_warp.data.synth --rig $rig --out data_cache/synth/$rig-s24v3k10-x0.5-seed0 \
       --scenes 24 --val-scenes 3 --samples-per-scene 10 --scale 0.5 --device cuda > "$out/synth_$rig.log" 2>&1
-    echo "$rig synth rc=$? (270 samples, scale 0.5, render + LiDAR + JPEG + tables): $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
-  done | tee "$out/synth_cuda.txt"
-  ;;
-checks)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout 200 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -15
-  timeout 150 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
-  tail -45 "$out/bench_cuda.txt"
-  timeout 60 python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda --samples 40 \
-    > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
-  for rig in lyft nuscenes; do
-    t0=$(date +%s.%N)
-    timeout 100 python3 -m dgbev_warp.data.synth --rig $rig --out data_cache/synth/$rig-s24v3k10-x0.5-seed0 \
-      --scenes 24 --val-scenes 3 --samples-per-scene 10 --scale 0.5 --device cuda > /dev/null 2>&1
     echo "$rig synth rc=$? (270 samples, scale 0.5, render + LiDAR + JPEG + tables): $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
   done | tee "$out/synth_cuda.txt"
   ;;

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from dgbev_warp.bench.timing import measure
 from dgbev_warp.kernels import homography_warp as _k
-from dgbev_warp.ops.warp_perspective import warp_perspective
+from dgbev_warp.ops.warp_perspective import _inverse, warp_perspective
 from dgbev_warp.warp_runtime import launch, to_warp
 
 B, C, H, W, HO, WO = 6, 3, 900, 1600, 256, 704
@@ -87,7 +87,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         if device.type == "cpu":
             import cv2
 
-            hinv = torch.linalg.inv(hom.double()).float().contiguous()  # [6, 3, 3]
+            hinv = _inverse(hom).float().contiguous()  # [6, 3, 3] destination -> source, as the op computes it
             args = [to_warp(images), to_warp(hinv), 0, 0]
 
             def per_pixel():
