@@ -12,7 +12,9 @@ up to 256 columns, in two passes —
    The chunk's source lines of every channel are then prefetched (rotated rows jump between source rows, which
    defeats the hardware prefetcher);
 2. per channel plane, the four-tap blend over the chunk (``w00·s00 + w01·s01 + w10·s10 + w11·s11``, in that order)
-   and the store (rounded half up and clamped for uint8 outputs).
+   and the store (rounded half up and clamped for uint8 outputs). For uint8 sources the four taps of a column are
+   first packed into one uint32 (two 16-bit loads on the interior path) and the blend runs as a vector loop over
+   them: the scalar int → float conversions bounded the direct loop (single thread 7.5 → 6.3 ms, commit notes).
 
 One kernel per (source, destination) dtype pair of uint8/float16/float32/float64; the arithmetic is float64 when
 either is float64, else float32 (``dgbev_warp.reference.warp_perspective.compute_dtype``), and ``hinv`` has that
@@ -126,6 +128,12 @@ for (int xs = 0; xs < wo; xs += 256) {
   for (int ch = 0; ch < c; ++ch) {  // pass 2: blend and store, one channel plane at a time
     const SRC_T* __restrict__ P = S0 + (size_t)ch * (size_t)plane;
     DST_T* __restrict__ Q = D0 + (size_t)ch * (size_t)oplane + xs;
+    BLEND
+  }
+}
+"""
+# pass 2 for float sources: the four-tap blend straight from the source plane
+_BLEND_FLOAT = r"""
     if (all_inside) {  // the common case: taps o, o + 1, o + w, o + w + 1
       for (int i = 0; i < n; ++i) {
         const SRC_T* __restrict__ T = P + o00[i];
@@ -138,10 +146,31 @@ for (int xs = 0; xs < wo; xs += 256) {
                   + w11[i] * (CT)P[o11[i]];
         STORE
       }
+    }"""
+# pass 2 for uint8 sources: the scalar int -> float conversions (one per tap) bound the loop above, so the four taps
+# of each column are first packed into one uint32 (two 16-bit loads where all taps are interior), then unpacked,
+# converted and blended in a loop clang vectorises; same expression, same order, so the same bits
+_BLEND_U8 = r"""
+    unsigned int tap[256];  // byte k of tap[i]: tap k (00, 01, 10, 11) of column i
+    if (all_inside) {
+      for (int i = 0; i < n; ++i) {
+        const unsigned char* __restrict__ T = P + o00[i];
+        unsigned short lo, hi;
+        __builtin_memcpy(&lo, T, 2);  // little-endian (x86-64, aarch64): T[0] | T[1] << 8
+        __builtin_memcpy(&hi, T + w, 2);
+        tap[i] = (unsigned int)lo | ((unsigned int)hi << 16);
+      }
+    } else {
+      for (int i = 0; i < n; ++i)
+        tap[i] = (unsigned int)P[o00[i]] | ((unsigned int)P[o01[i]] << 8) | ((unsigned int)P[o10[i]] << 16)
+                 | ((unsigned int)P[o11[i]] << 24);
     }
-  }
-}
-"""
+    for (int i = 0; i < n; ++i) {
+      const unsigned int t = tap[i];
+      CT v = w00[i] * (CT)(int)(t & 255u) + w01[i] * (CT)(int)((t >> 8) & 255u)
+             + w10[i] * (CT)(int)((t >> 16) & 255u) + w11[i] * (CT)(int)(t >> 24);
+      STORE
+    }"""
 _STORE_FLOAT = "Q[i] = (DST_T)v;"
 # round half up and clamp to [0, 255] (= clamp(floor(v + 0.5), 0, 255): truncation is floor once clamped to >= 0)
 _STORE_U8 = "v += ((CT)0.5); Q[i] = (unsigned char)(int)(v > ((CT)0) ? (v < ((CT)255) ? v : ((CT)255)) : ((CT)0));"
@@ -160,7 +189,9 @@ def _row_kernel(src_name: str, dst_name: str):
     (src_t, src_c), (dst_t, dst_c) = _TYPES[src_name], _TYPES[dst_name]
     ct, ct_c = (wp.float64, "double") if "float64" in (src_name, dst_name) else (wp.float32, "float")
     store = _STORE_U8 if dst_name == "uint8" else _STORE_FLOAT
-    code = _SNIPPET.replace("STORE", store).replace("SRC_T", src_c).replace("DST_T", dst_c).replace("CT", ct_c)
+    blend = _BLEND_U8 if src_name == "uint8" else _BLEND_FLOAT
+    code = _SNIPPET.replace("BLEND", blend).replace("STORE", store)
+    code = code.replace("SRC_T", src_c).replace("DST_T", dst_c).replace("CT", ct_c)
 
     @wp.func_native(code)
     def row(src: wp.array(dtype=src_t), hinv: wp.array(dtype=ct), c: int, h: int, w: int, ho: int, wo: int,

@@ -20,7 +20,8 @@ import torch
 from dgbev_warp.bench.timing import device_name
 
 MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
-COLUMNS = ("op", "impl", "B", "pass", "dtype", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup")
+COLUMNS = ("op", "impl", "B", "pass", "dtype", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup", "vs_cv2",
+           "vs_cv2_interleaved")
 
 
 def git_commit() -> str | None:

@@ -15,7 +15,9 @@ Implementations:
 
 Convention: rows are dicts ``op, impl, B, pass, dtype, median_us, p10_us, p90_us, peak_extra_mb, speedup``
 (grid_sample median / this median), ``iters``, ``max_abs_diff`` (vs the Warp u8->f32 output, grey levels) and, on CPU,
-``vs_cv2`` (this median / the cv2 loop's median; the CPU target is ``warp u8->f32`` ≤ 2).
+``vs_cv2`` (this median / the cv2 loop's median; the CPU target is ``warp u8->f32`` ≤ 2). On CPU a last row,
+``warp_vs_cv2_interleaved``, times ``warp u8->f32`` and the cv2 loop alternately (``measure_interleaved``): its
+``vs_cv2_interleaved`` is the median per-pair ratio, steady where the machine's speed drifts between runs.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dgbev_warp.bench.timing import measure
+from dgbev_warp.bench.timing import measure, measure_interleaved
 from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.ops.warp_perspective import _inverse, warp_perspective
 from dgbev_warp.warp_runtime import launch, to_warp
@@ -106,6 +108,10 @@ def run(device: torch.device, quick: bool) -> list[dict]:
 
             cv_out = torch.from_numpy(np.stack(cv_loop())).permute(0, 3, 1, 2)
             add("cv2_loop", "u8->u8", cv_loop, cv_out)
+            ab = measure_interleaved(lambda: warp_perspective(images, hom, (HO, WO)), cv_loop, warmup, 3 * iters)
+            rows.append({"op": "warp_perspective", "impl": "warp_vs_cv2_interleaved", "B": B, "pass": "fwd",
+                         "dtype": "u8->f32", "median_us": ab["a_median_us"], "cv2_median_us": ab["b_median_us"],
+                         "iters": 3 * iters, "vs_cv2_interleaved": ab["ratio_median"]})
     base = rows[0]["median_us"]
     cv = [r["median_us"] for r in rows if r["impl"] == "cv2_loop"]
     for r in rows:

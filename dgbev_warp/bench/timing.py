@@ -49,6 +49,27 @@ def measure(fn: Callable[[], object], device: torch.device, warmup: int = 5, ite
     }
 
 
+def measure_interleaved(fa: Callable[[], object], fb: Callable[[], object], warmup: int = 3,
+                        iters: int = 30) -> dict:
+    """CPU A/B timing: ``fa`` and ``fb`` alternate (order swapped every pair), so both see the same machine state.
+
+    Returns ``a_median_us``, ``b_median_us`` and ``ratio_median`` (median over pairs of a / b). On a shared VM whose
+    speed drifts between runs, the per-pair ratio is far steadier than the ratio of two separately measured medians;
+    it also charges each side for the other's thread-pool wake-ups, as a pipeline that mixes them would.
+    """
+    for _ in range(warmup):
+        fa()
+        fb()
+    ta, tb = [], []
+    for i in range(iters):
+        for f, ts in ((fa, ta), (fb, tb)) if i % 2 == 0 else ((fb, tb), (fa, ta)):
+            t0 = time.perf_counter()
+            f()
+            ts.append((time.perf_counter() - t0) * 1e6)
+    return {"a_median_us": statistics.median(ta), "b_median_us": statistics.median(tb),
+            "ratio_median": statistics.median(a / b for a, b in zip(ta, tb))}
+
+
 def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
