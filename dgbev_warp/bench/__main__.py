@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=",".join(MODULES), help=f"comma-separated subset of {','.join(MODULES)}")
     ap.add_argument("--json", type=Path, default=None, help="write rows + environment here")
     args = ap.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = [n for n in names if n not in MODULES]
     if unknown:
@@ -74,8 +75,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"note: {modname} does not exist yet; skipped")
             continue
         print(f"running {modname} on {device} ({'quick' if args.quick else 'full'}) ...", flush=True)
-        rows.extend(mod.run(device, args.quick))
+        new = mod.run(device, args.quick)
+        rows.extend(new)
+        if len(names) > 1:  # each module's rows as soon as they exist (a run cut short still reports them)
+            print_table(new)
+            write_json(args, device, rows)
     print_table(rows)
+    write_json(args, device, rows)
+    return 0
+
+
+def write_json(args, device: torch.device, rows: list[dict]) -> None:
     if args.json is not None:
         import warp as wp
 
@@ -87,13 +97,12 @@ def main(argv: list[str] | None = None) -> int:
             "numpy": np.__version__,
             "python": platform.python_version(),
             "git_commit": git_commit(),
-            "command": " ".join([Path(sys.executable).name, "-m", "dgbev_warp.bench", *(argv if argv is not None else sys.argv[1:])]),
+            "command": " ".join([Path(sys.executable).name, "-m", "dgbev_warp.bench", *args.argv]),
             "quick": args.quick,
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
         print(f"wrote {args.json}")
-    return 0
 
 
 if __name__ == "__main__":
