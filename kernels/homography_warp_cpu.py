@@ -18,13 +18,23 @@ up to 256 columns, in two passes —
 
 One kernel per (source, destination) dtype pair of uint8/float16/float32/float64; the arithmetic is float64 when
 either is float64, else float32 (``dgbev_warp.reference.warp_perspective.compute_dtype``), and ``hinv`` has that
-dtype. A launch covers rows ``row_start … row_start + launch_dim − 1`` of the flattened ``B × H_out`` rows, so the
-caller can run disjoint row ranges concurrently (one launch per core). Nothing here validates its inputs:
+dtype. The flattened ``B × H_out`` rows are dealt in blocks of ``ROW_BLOCK`` rows round-robin over ``parts``
+launches, launch ``part`` taking blocks ``part, part + parts, …``, so the caller can run the parts concurrently (one
+launch per core) with balanced work: the cost of a row depends on where its samples fall (chunks with off-image
+samples take the slow path), and contiguous halves of a rig's batch differed by 1.35× in time. Nothing here validates its inputs:
 ``dgbev_warp.ops.warp_perspective`` does (offsets are int32: fewer than 2^31 elements per array).
 """
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+ROW_BLOCK = wp.constant(8)  # rows per block dealt to the concurrent launches
+
+
+def launch_dim(n_rows: int, part: int, parts: int) -> int:
+    """Threads of launch ``part`` of ``parts`` over ``n_rows`` rows (its blocks × ``ROW_BLOCK``; 0: nothing to do)."""
+    n_blocks = -(-n_rows // ROW_BLOCK)
+    return max(0, -(-(n_blocks - part) // parts)) * ROW_BLOCK
 
 _SNIPPET = r"""
 const SRC_T* __restrict__ S = src.data;
@@ -199,9 +209,12 @@ def _row_kernel(src_name: str, dst_name: str):
         ...
 
     def rows(src: wp.array(dtype=src_t), hinv: wp.array(dtype=ct), c: int, h: int, w: int, ho: int, wo: int,
-             border: int, row_start: int, dst: wp.array(dtype=dst_t)):
+             border: int, part: int, parts: int, n_rows: int, dst: wp.array(dtype=dst_t)):
         # src [B*C*H*W], hinv [B*9] destination -> source, dst [B*C*ho*wo]: flat views; one thread per destination row
-        row(src, hinv, c, h, w, ho, wo, border, row_start + wp.tid(), dst)
+        t = wp.tid()
+        r = ((t // ROW_BLOCK) * parts + part) * ROW_BLOCK + t % ROW_BLOCK
+        if r < n_rows:
+            row(src, hinv, c, h, w, ho, wo, border, r, dst)
 
     rows.__name__ = rows.__qualname__ = f"rows_{src_name}_{dst_name}"
     return wp.kernel(rows)

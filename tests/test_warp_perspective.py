@@ -326,6 +326,23 @@ def test_cpu_row_path_public_function(monkeypatch):
     assert (rows - ref).abs().max() <= TOLERANCES[torch.float32] * 255
 
 
+def test_cpu_row_blocks_partition_the_rows():
+    """The row blocks dealt over the concurrent launches cover every row exactly once (the kernel's own index map)."""
+    from dgbev_warp.kernels import homography_warp_cpu as kcpu
+
+    blk = int(kcpu.ROW_BLOCK)
+    for n_rows in (1, blk - 1, blk, blk + 1, 5 * blk + 3, 37):
+        for parts in (1, 2, 3, 5, 9):
+            seen = []
+            for part in range(parts):
+                dim = kcpu.launch_dim(n_rows, part, parts)
+                assert dim % blk == 0 and dim >= 0
+                rows = [((t // blk) * parts + part) * blk + t % blk for t in range(dim)]
+                assert rows == sorted(rows) and (not rows or rows[-1] < n_rows + blk)
+                seen += [r for r in rows if r < n_rows]
+            assert sorted(seen) == list(range(n_rows)), (n_rows, parts)
+
+
 def test_cpu_parts():
     n = torch.get_num_threads()
     assert _op.cpu_parts(1) == 1

@@ -60,9 +60,9 @@ def _dtype_name(dtype: torch.dtype) -> str:
 
 
 def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: torch.Tensor, parts: int) -> None:
-    """CPU forward: the row kernel over the ``B × H_out`` destination rows of ``out`` ``[B, C, H_out, W_out]``, split
-    into ``parts`` disjoint row ranges launched concurrently (Warp runs a CPU launch on the calling thread and
-    ctypes releases the GIL meanwhile, so each range gets a core)."""
+    """CPU forward: the row kernel over the ``B × H_out`` destination rows of ``out`` ``[B, C, H_out, W_out]``, dealt in
+    row blocks over ``parts`` launches run concurrently (Warp runs a CPU launch on the calling thread and ctypes
+    releases the GIL meanwhile, so each part gets a core)."""
     b, c, h, w = images.shape
     ho, wo = out.shape[2:]
     n_rows = b * ho
@@ -71,16 +71,17 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
     args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), c, h, w, ho, wo, border]
     cpu = torch.device("cpu")
 
-    def run(r0: int, r1: int) -> None:
-        launch(kernel, dim=r1 - r0, inputs=[*args, r0, dst], device=cpu)
+    def run(part: int) -> None:
+        dim = _kcpu.launch_dim(n_rows, part, parts)
+        if dim:
+            launch(kernel, dim=dim, inputs=[*args, part, parts, n_rows, dst], device=cpu)
 
-    bounds = [n_rows * i // parts for i in range(parts + 1)]
     if parts == 1:
-        run(0, n_rows)
+        run(0)
         return
     pool = _pool(parts - 1)
-    futures = [pool.submit(run, bounds[i], bounds[i + 1]) for i in range(1, parts)]
-    run(bounds[0], bounds[1])
+    futures = [pool.submit(run, i) for i in range(1, parts)]
+    run(0)
     for f in futures:
         f.result()
 
