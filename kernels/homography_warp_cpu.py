@@ -14,15 +14,15 @@ up to 256 columns, in two passes —
 2. per channel plane, the four-tap blend over the chunk (``w00·s00 + w01·s01 + w10·s10 + w11·s11``, in that order)
    and the store (rounded half up and clamped for uint8 outputs). For uint8 sources the four taps of a column are
    first packed into one uint32 (two 16-bit loads on the interior path) and the blend runs as a vector loop over
-   them: the scalar int → float conversions bounded the direct loop (single thread 7.5 → 6.3 ms, commit notes).
+   them: the scalar int → float conversions bounded the direct loop (single thread 7.5 → 6.3 ms, docs/benchmarks.md).
 
 One kernel per (source, destination) dtype pair of uint8/float16/float32/float64; the arithmetic is float64 when
 either is float64, else float32 (``dgbev_warp.reference.warp_perspective.compute_dtype``), and ``hinv`` has that
 dtype. The flattened ``B × H_out`` rows are dealt in blocks of ``ROW_BLOCK`` rows round-robin over ``parts``
 launches, launch ``part`` taking blocks ``part, part + parts, …``, so the caller can run the parts concurrently (one
 launch per core) with balanced work: the cost of a row depends on where its samples fall (chunks with off-image
-samples take the slow path), and contiguous halves of a rig's batch differed by 1.35× in time. Nothing here validates its inputs:
-``dgbev_warp.ops.warp_perspective`` does (offsets are int32: fewer than 2^31 elements per array).
+samples take the slow path), and contiguous halves of a rig's batch differed by 1.35× in time. Nothing here
+validates its inputs: ``dgbev_warp.ops.warp_perspective`` does (offsets are int32: fewer than 2^31 elements per array).
 """
 import warp as wp
 
@@ -35,6 +35,7 @@ def launch_dim(n_rows: int, part: int, parts: int) -> int:
     """Threads of launch ``part`` of ``parts`` over ``n_rows`` rows (its blocks × ``ROW_BLOCK``; 0: nothing to do)."""
     n_blocks = -(-n_rows // ROW_BLOCK)
     return max(0, -(-(n_blocks - part) // parts)) * ROW_BLOCK
+
 
 _SNIPPET = r"""
 const SRC_T* __restrict__ S = src.data;

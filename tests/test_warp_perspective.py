@@ -327,20 +327,23 @@ def test_cpu_row_path_public_function(monkeypatch):
 
 
 def test_cpu_row_blocks_partition_the_rows():
-    """The row blocks dealt over the concurrent launches cover every row exactly once (the kernel's own index map)."""
+    """The row blocks dealt over the concurrent launches cover every row exactly once, also with more parts than
+    blocks (launches with nothing to do): each split launch of the real kernel == one launch over all rows."""
     from dgbev_warp.kernels import homography_warp_cpu as kcpu
 
     blk = int(kcpu.ROW_BLOCK)
-    for n_rows in (1, blk - 1, blk, blk + 1, 5 * blk + 3, 37):
-        for parts in (1, 2, 3, 5, 9):
-            seen = []
-            for part in range(parts):
-                dim = kcpu.launch_dim(n_rows, part, parts)
-                assert dim % blk == 0 and dim >= 0
-                rows = [((t // blk) * parts + part) * blk + t % blk for t in range(dim)]
-                assert rows == sorted(rows) and (not rows or rows[-1] < n_rows + blk)
-                seen += [r for r in rows if r < n_rows]
-            assert sorted(seen) == list(range(n_rows)), (n_rows, parts)
+    rng = np.random.default_rng(19)
+    imgs = to_bchw(rng.integers(0, 256, (1, 9, 11, 2), dtype=np.uint8))
+    for n_rows in (1, blk - 1, blk, blk + 1, 5 * blk + 3):
+        hinv = _op._inverse(torch.from_numpy(random_homographies(1, (9, 11), (n_rows, 7), seed=n_rows))).float()
+        whole = torch.full((1, 2, n_rows, 7), -1.0)
+        _op._launch_rows(imgs, hinv.contiguous(), 0, whole, 1)
+        assert (whole != -1).all()
+        for parts in (2, 3, 5, 9):
+            assert sum(kcpu.launch_dim(n_rows, p, parts) for p in range(parts)) >= n_rows
+            split = torch.full_like(whole, -1.0)
+            _op._launch_rows(imgs, hinv.contiguous(), 0, split, parts)
+            assert torch.equal(split, whole), (n_rows, parts)
 
 
 def test_cpu_parts():

@@ -75,13 +75,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"note: {modname} does not exist yet; skipped")
             continue
         print(f"running {modname} on {device} ({'quick' if args.quick else 'full'}) ...", flush=True)
-        new = mod.run(device, args.quick)
-        rows.extend(new)
-        if len(names) > 1:  # each module's rows as soon as they exist (a run cut short still reports them)
-            print_table(new)
-            write_json(args, device, rows)
+        rows.extend(mod.run(device, args.quick))
+        write_json(args, device, rows)  # after every module: a run cut short still leaves what it measured
     print_table(rows)
-    write_json(args, device, rows)
     return 0
 
 

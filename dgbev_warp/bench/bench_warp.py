@@ -83,7 +83,10 @@ def run(device: torch.device, quick: bool) -> list[dict]:
 
     with torch.no_grad():
         add("torch_grid_sample", "u8->f32", lambda: grid_sample_warp(images, hom), grid_sample_warp(images, hom))
-        add("warp", "u8->f32", lambda: warp_perspective(images, hom, (HO, WO)), ours)
+        def warp_f32():
+            return warp_perspective(images, hom, (HO, WO))
+
+        add("warp", "u8->f32", warp_f32, ours)
         add("warp", "u8->u8", lambda: warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8),
             warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8))
         if device.type == "cpu":
@@ -108,7 +111,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
 
             cv_out = torch.from_numpy(np.stack(cv_loop())).permute(0, 3, 1, 2)
             add("cv2_loop", "u8->u8", cv_loop, cv_out)
-            ab = measure_interleaved(lambda: warp_perspective(images, hom, (HO, WO)), cv_loop, warmup, 3 * iters)
+            ab = measure_interleaved(warp_f32, cv_loop, warmup, 3 * iters)
             rows.append({"op": "warp_perspective", "impl": "warp_vs_cv2_interleaved", "B": B, "pass": "fwd",
                          "dtype": "u8->f32", "median_us": ab["a_median_us"], "cv2_median_us": ab["b_median_us"],
                          "iters": 3 * iters, "vs_cv2_interleaved": ab["ratio_median"]})
