@@ -6,6 +6,7 @@ A run is fully described by one :class:`ExperimentConfig`; the resolved config i
 from __future__ import annotations
 
 import json
+import math
 import typing
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -140,6 +141,22 @@ class ExperimentConfig:
             raise ValueError(f"train.schedule must be 'cosine' or 'step', got {self.train.schedule!r}")
         if self.train.steps < 1 or self.train.batch_size < 1:
             raise ValueError("train.steps and train.batch_size must be >= 1")
+        if self.train.amp not in ("bf16", "none"):
+            raise ValueError(f"train.amp must be 'bf16' or 'none', got {self.train.amp!r}")
+        if self.model.backbone not in ("resnet18", "resnet50"):
+            raise ValueError(f"model.backbone must be 'resnet18' or 'resnet50', got {self.model.backbone!r}")
+        positive = {"train.lr": self.train.lr, "train.lr_reference_batch": self.train.lr_reference_batch,
+                    "data.synth_scale": self.data.synth_scale, "data.input_scale": self.data.input_scale,
+                    "model.backbone_width": self.model.backbone_width,
+                    "model.context_channels": self.model.context_channels, "model.depth_step": self.model.depth_step,
+                    "train.ckpt_every": self.train.ckpt_every, "train.log_every": self.train.log_every}
+        for key, v in positive.items():
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{key} must be a positive finite number, got {v!r}")
+        for key, v in {"train.weight_decay": self.train.weight_decay, "train.grad_clip": self.train.grad_clip,
+                       "train.warmup_steps": self.train.warmup_steps}.items():
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
         return self
 
 
@@ -274,7 +291,13 @@ def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
     name = parts[-1]
     if name not in hints or name not in {f.name for f in fields(obj)}:
         raise ValueError(f"unknown config key {key!r}; {type(obj).__name__} has {[f.name for f in fields(obj)]}")
-    setattr(obj, name, _coerce(value, hints[name], key))
+    coerced = _coerce(value, hints[name], key)
+    if obj is cfg and name == "method":  # `method=` switches the DG-BEV components like --method does
+        if coerced not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {coerced!r}")
+        apply_method(cfg, coerced)
+        return
+    setattr(obj, name, coerced)
 
 
 def to_dict(cfg: ExperimentConfig) -> dict:

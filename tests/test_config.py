@@ -71,3 +71,28 @@ def test_invalid_method_rejected():
     cfg = from_dict({"method": "magic"})
     with pytest.raises(ValueError, match="method"):
         cfg.validate()
+
+
+def test_method_override_switches_components_like_the_flag():
+    cfg = get_preset("lyft2nus")  # dgbev: all three on
+    apply_override(cfg, "method=source_only")
+    assert cfg.method == "source_only" and not (cfg.idd.enabled or cfg.dpa.enabled or cfg.difl.enabled)
+    apply_override(cfg, "method=dgbev")
+    assert cfg.idd.enabled and cfg.dpa.enabled and cfg.difl.enabled
+    apply_override(cfg, "idd.enabled=false")  # a later component override still wins (ablations)
+    assert not cfg.idd.enabled and cfg.dpa.enabled
+    with pytest.raises(ValueError, match="method must be one of"):
+        apply_override(cfg, "method=magic")
+
+
+@pytest.mark.parametrize("assignment, key", [
+    ("train.amp=fp16", "train.amp"), ("model.backbone=resnet34", "model.backbone"), ("train.lr=-1", "train.lr"),
+    ("train.lr=nan", "train.lr"), ("data.synth_scale=-2", "data.synth_scale"), ("data.input_scale=0", "data.input_scale"),
+    ("train.grad_clip=-1", "train.grad_clip"), ("train.warmup_steps=-5", "train.warmup_steps"),
+    ("model.context_channels=0", "model.context_channels"), ("train.ckpt_every=0", "train.ckpt_every"),
+])
+def test_validate_rejects_bad_values_naming_the_key(assignment, key):
+    cfg = get_preset("lyft2nus")
+    apply_override(cfg, assignment)  # parses: the value has the right type
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        cfg.validate()

@@ -232,7 +232,7 @@ def _good(device):
 
 BAD = [
     ("intrinsics", lambda a: a["intrinsics"][:, :, :2], ValueError, "intrinsics"),
-    ("intrinsics", lambda a: a["intrinsics"].double(), TypeError, r"sensor2ego must have dtype in \(float64\)"),
+    ("intrinsics", lambda a: a["intrinsics"].double(), TypeError, "sensor2ego has dtype float32 but intrinsics has float64"),
     ("intrinsics", lambda a: a["intrinsics"].half(), TypeError, "intrinsics"),
     ("intrinsics", lambda a: a["intrinsics"].numpy() if a["intrinsics"].device.type == "cpu" else [1], TypeError, "intrinsics"),
     ("intrinsics", lambda a: a["intrinsics"].transpose(-1, -2), ValueError, "contiguous"),

@@ -70,8 +70,9 @@ def test_cli_unknown_rig_exits_with_message(tmp_path):
 def test_cli_with_world_generator(tmp_path):
     pytest.importorskip("dgbev_warp.data.synth.generate", reason="world generator not landed yet")
     out = tmp_path / "nus"
+    # the command line as written: no --val-scenes (default ceil(scenes / 8) = 1)
     r = subprocess.run([sys.executable, "-m", "dgbev_warp.data.synth", "--rig", "nuscenes", "--out", str(out),
-                        "--scenes", "1", "--val-scenes", "1", "--samples-per-scene", "2", "--scale", "0.05"],
+                        "--scenes", "1", "--samples-per-scene", "2", "--scale", "0.05"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     reader = open_dataset(out, "val")

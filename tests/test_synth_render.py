@@ -165,12 +165,14 @@ def test_two_rigs_attribute_same_instances(device, scene):
                 if 2.0 < z[i] < 40 and 0 <= u < c.width and 0 <= v < c.height and buf[v, u] >= 0:
                     hits.setdefault(i, set()).add(int(buf[v, u]))
         seen[name] = hits
-    both = set(seen["nuscenes"]) & set(seen["waymo"])
+    both = set(seen["nuscenes"]) & set(seen["waymo"])  # boxes whose centre ray hits some object in both rigs
     own_both = [i for i in both if i in seen["nuscenes"][i] and i in seen["waymo"][i]]
     assert len(own_both) >= 3
-    # a box whose centre ray hits the same object in one rig is not attributed to an unrelated far object in the other
-    for i in own_both:
-        assert seen["nuscenes"][i] & seen["waymo"][i]
+    # the two rigs' cameras are < 1 m apart, so a box's centre ray hits the same object (itself or one occluder)
+    # from both viewpoints for most boxes (measured: 12 of 15), and the box's own object for at least half (9 of 15).
+    # A rig pose, intrinsics or instance-id error breaks this agreement (a chance match of ids is rare).
+    agree = [i for i in both if seen["nuscenes"][i] & seen["waymo"][i]]
+    assert len(agree) >= 2 / 3 * len(both) and len(own_both) >= 0.5 * len(both), (len(own_both), len(agree), len(both))
 
 
 def test_render_validation(scene):

@@ -108,8 +108,32 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(synth_dir, tmp_path, monk
     monkeypatch.setattr(BEVDepthDetector, "loss", loss_turning_nan)
     out = tmp_path / "nan"
     assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=4", "--set", "train.ckpt_every=1")) == 3
-    assert "non-finite loss at step 2" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "non-finite loss at step 2" in err and "written at step 2" in err
     assert load_checkpoint(out / "checkpoints" / "last.pt")["step"] == 2
+
+
+def test_nonfinite_gradient_stops_before_the_weights_change(synth_dir, tmp_path, monkeypatch, capsys):
+    from dgbev_warp.model.detector import BEVDepthDetector
+
+    real_loss = BEVDepthDetector.loss
+    calls = {"n": 0}
+
+    def loss_with_nan_gradient(self, *a, **k):
+        losses = real_loss(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] >= 2:  # the loss stays finite (0 * sqrt(0) = 0); its gradient is 0 * inf = NaN
+            p = next(self.parameters())
+            losses["loss"] = losses["loss"] + 0 * torch.sqrt(p - p.detach()).sum()
+        return losses
+
+    monkeypatch.setattr(BEVDepthDetector, "loss", loss_with_nan_gradient)
+    out = tmp_path / "nan_grad"
+    assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=4", "--set", "train.ckpt_every=100")) == 3
+    err = capsys.readouterr().err
+    assert "non-finite gradient norm" in err and "at step 1" in err
+    assert "no checkpoint was written yet" in err
+    assert not (out / "checkpoints" / "last.pt").exists()
 
 
 def test_missing_camera_is_named(synth_dir, tmp_path):

@@ -124,6 +124,11 @@ frustum_lift.register_autograd(_backward, setup_context=_setup_context)
 def _check_inputs(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend):
     dims: dict[str, int] = {}
     check_tensor("intrinsics", intrinsics, ("B", "N", 3, 3), dtypes=FLOATS, dims=dims)
+    for name, t in (("sensor2ego", sensor2ego), ("img_aug", img_aug), ("bev_aug", bev_aug),
+                    ("depth_bins", depth_bins), ("depth_scale", depth_scale)):
+        if isinstance(t, torch.Tensor) and t.dtype in FLOATS and t.dtype != intrinsics.dtype:
+            raise TypeError(f"{name} has dtype {str(t.dtype).replace('torch.', '')} but intrinsics has "
+                            f"{str(intrinsics.dtype).replace('torch.', '')}: the float inputs must share one dtype")
     kw = dict(dtypes=(intrinsics.dtype,), device=intrinsics.device, dims=dims)
     check_tensor("sensor2ego", sensor2ego, ("B", "N", 4, 4), **kw)
     check_tensor("img_aug", img_aug, ("B", "N", 3, 3), **kw)

@@ -77,6 +77,7 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.train.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.step = 0
+        self._saved_step: int | None = None  # step of the last checkpoint this process wrote
         self.writer = None
         self.history: list[dict] = []
 
@@ -88,7 +89,15 @@ class Trainer:
         save_checkpoint(path, model=self.model.state_dict(), optimizer=self.optimizer.state_dict(),
                         scheduler=self.scheduler.state_dict(), step=self.step, rng=rng_state(),
                         config=to_dict(self.cfg), global_batch=self.global_batch, world_size=self.info.world_size)
+        self._saved_step = self.step
         return path
+
+    def _last_good(self) -> str:
+        path = self.out / "checkpoints" / "last.pt"
+        if path.exists():
+            when = f"written at step {self._saved_step}" if self._saved_step is not None else "from an earlier run"
+            return f"the last good checkpoint is {path} ({when})"
+        return "no checkpoint was written yet (the first comes at train.ckpt_every steps)"
 
     def resume(self, path: Path) -> None:
         ck = load_checkpoint(path, map_location=self.device)
@@ -143,10 +152,14 @@ class Trainer:
         if finite != 1.0:  # decided jointly: every rank stops, none waits in backward for the others
             raise NonFiniteLossError(
                 f"non-finite loss at step {self.step}: " + ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
-                + f". Training stopped; the last good checkpoint is in {self.out / 'checkpoints'}")
+                + f". Training stopped before the weights changed; {self._last_good()}")
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
+        if not bool(torch.isfinite(gnorm)):  # finite loss, non-finite gradient: DDP's all-reduce gives every rank this
+            raise NonFiniteLossError(
+                f"non-finite gradient norm ({float(gnorm)}) at step {self.step} with a finite loss "
+                f"({float(total.detach()):.4g}). Training stopped before the weights changed; {self._last_good()}")
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1

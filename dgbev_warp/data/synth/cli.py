@@ -1,6 +1,6 @@
 """Command line / trainer entry point: render synthetic train+val splits in the rig's own dataset format.
 
-``python -m dgbev_warp.data.synth --rig nuscenes --out DIR --scenes S --val-scenes V --samples-per-scene K
+``python -m dgbev_warp.data.synth --rig nuscenes --out DIR --scenes S [--val-scenes V] --samples-per-scene K
 --scale 0.5 [--seed 0] [--device cpu|cuda] [--overwrite]``
 
 The nuscenes rig writes nuScenes format, lyft -> Lyft, waymo -> Waymo v2. ``DIR/dgbev_synth_manifest.json`` records
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -104,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", required=True, choices=sorted(RIG_FORMATS))
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--scenes", required=True, type=int, help="train scenes")
-    p.add_argument("--val-scenes", required=True, type=int)
+    p.add_argument("--val-scenes", type=int, default=None,
+                   help="validation scenes (default: ceil(scenes / 8), the benchmark's 4,000 : 500 split)")
     p.add_argument("--samples-per-scene", required=True, type=int)
     p.add_argument("--scale", type=float, default=0.5, help="image scale relative to the rig's native resolution")
     p.add_argument("--seed", type=int, default=0)
@@ -115,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
+    if a.val_scenes is None:
+        a.val_scenes = max(1, math.ceil(a.scenes / 8))
     try:
         ensure_synthetic_dataset(a.rig, a.out, a.scenes, a.val_scenes, a.samples_per_scene, a.scale, a.seed,
                                  a.device, overwrite=a.overwrite)
