@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from dgbev_warp.data.formats.lyft_writer import write_lyft
+from dgbev_warp.data.formats.lyft_writer import lyft_attributes, write_lyft
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
 
@@ -58,6 +58,9 @@ def test_round_trip(written):
             np.testing.assert_allclose(out.boxes.sizes, ref.boxes.sizes[idx], atol=1e-6)
             np.testing.assert_allclose(np.angle(np.exp(1j * (out.boxes.yaws - ref.boxes.yaws[idx]))), 0, atol=1e-6)
             np.testing.assert_allclose(out.boxes.velocities, ref.boxes.velocities[idx], atol=1e-6)
+            speeds = [float(np.hypot(*v)) if np.all(np.isfinite(v)) else 0.0 for v in ref.boxes.velocities[idx]]
+            assert out.boxes.attributes == [(lyft_attributes(c, s) or [""])[0]
+                                            for c, s in zip(out.boxes.categories, speeds)]
             # paper mapping: only Lyft 'car' is a vehicle
             assert list(out.boxes.labels) == [0 if c == "car" else -1 for c in out.boxes.categories]
             np.testing.assert_allclose(out.lidar_points, ref.lidar_points, atol=1e-4)

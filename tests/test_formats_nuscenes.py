@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dgbev_warp.data.formats.classes import ClassMap
-from dgbev_warp.data.formats.nuscenes_writer import write_nuscenes
+from dgbev_warp.data.formats.nuscenes_writer import nuscenes_attributes, write_nuscenes
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
 
@@ -81,6 +81,9 @@ def test_round_trip_through_reader_and_devkit(written):
             np.testing.assert_allclose(dyaw, 0.0, atol=1e-6)
             np.testing.assert_allclose(b.velocities, r.velocities[idx], atol=1e-6)
             np.testing.assert_array_equal(b.num_lidar_pts, r.num_lidar_pts[idx])
+            speeds = [float(np.hypot(*v)) if np.all(np.isfinite(v)) else 0.0 for v in r.velocities[idx]]
+            want = [(nuscenes_attributes(c, s) or [""])[0] for c, s in zip(b.categories, speeds)]
+            assert b.attributes == want
             np.testing.assert_allclose(out.lidar_points, ref.lidar_points, atol=1e-4)  # float32 storage
             # devkit view of the same sample: global box = ego2global applied to our ego box
             rec = nusc.get("sample", out.token)

@@ -35,6 +35,8 @@ def test_run_folder_holds_config_metrics_checkpoint_and_table(synth_dir, tmp_pat
     assert set(metrics["reports"]) == {"lyft", "nuscenes"}
     for rep in metrics["reports"].values():
         assert 0.0 <= rep["mAP"] <= 1.0 and 0.0 <= rep["NDS_star"] <= 1.0
+        # both synthetic sets carry velocities and attributes (devkit schema): mAVE, mAAE and the official NDS exist
+        assert rep["NDS"] is not None and 0.0 <= rep["NDS"] <= 1.0 and rep["mAAE"] is not None and "mAVE" in rep
     assert "NDS*" in printed and "(source)" in printed and "(target)" in printed and "expected to be low" in printed
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["train"]["steps"] == 2 and cfg["method"] == "dgbev" and cfg["difl"]["enabled"]

@@ -53,6 +53,7 @@ class Boxes:
     labels: np.ndarray  # [M] int64, index into the benchmark class list of the reader, -1 = not evaluated
     instance_ids: list[str] = field(default_factory=list)  # tracking ids, where the dataset has them
     num_lidar_pts: np.ndarray | None = None  # [M] int64, where the dataset has them
+    attributes: list[str] = field(default_factory=list)  # one per box ("" = none), where the dataset has them
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])

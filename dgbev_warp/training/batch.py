@@ -82,7 +82,7 @@ class BatchBuilder:
             gts[-1]["labels"] = torch.as_tensor(it["gt_labels"], dtype=torch.int64, device=self.device)
             metas.append({"sample_token": it["token"], "cameras": it["cameras"],
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
-                                                "gt_num_lidar_pts")}})
+                                                "gt_num_lidar_pts", "gt_attributes")}})
 
         # One warp over all cameras of the batch: pad to a common source size (padding is never sampled inside
         # the valid region; outside it is zero, which is what "zeros" padding returns anyway).

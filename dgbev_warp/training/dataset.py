@@ -25,6 +25,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.reader = reader
         self.camera_names = list(camera_names or reader.camera_names)
         self.cache_images = cache_images
+        self.has_attributes = bool(getattr(reader, "has_attributes", False))  # per-box attribute labels (nuScenes, Lyft)
         self._cache: dict[int, list[torch.Tensor]] = {}
         self._n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
         if self._n == 0:
@@ -60,6 +61,8 @@ class DetectionDataset(torch.utils.data.Dataset):
             "gt_velocities": boxes.velocities[keep].astype(np.float64),
             "gt_labels": boxes.labels[keep].astype(np.int64),
             "gt_num_lidar_pts": (boxes.num_lidar_pts[keep] if boxes.num_lidar_pts is not None else None),
+            "gt_attributes": ([a for a, k in zip(boxes.attributes, keep) if k]
+                              if self.has_attributes and len(boxes.attributes) == len(boxes) else None),
             "lidar": np.ascontiguousarray(sample.lidar_points[:, :3], dtype=np.float32),  # [P, 3] ego frame
         }
 

@@ -215,6 +215,7 @@ class Trainer:
     # ---- evaluation --------------------------------------------------------------------------------------------
     @torch.no_grad()
     def evaluate(self, dataset_name: str, save_predictions: bool = True) -> dict:
+        from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
         from ..eval.metrics import EvalConfig, evaluate_detections
 
         data = build_domain(self.cfg, dataset_name, "val", self.device, self.log)
@@ -234,6 +235,7 @@ class Trainer:
                 preds.append({"sample_token": meta["sample_token"], **{k: v.float().cpu().numpy() for k, v in det.items()}})
                 gts.append({"sample_token": meta["sample_token"], "centers": meta["gt_centers"], "sizes": meta["gt_sizes"],
                             "yaws": meta["gt_yaws"], "velocities": meta["gt_velocities"], "labels": meta["gt_labels"],
+                            "attributes": meta["gt_attributes"],
                             **({"num_lidar_pts": meta["gt_num_lidar_pts"]}
                                if meta["gt_num_lidar_pts"] is not None else {})})
                 metas.append(meta)
@@ -244,9 +246,17 @@ class Trainer:
         preds = [p for part in parts for p in part[0]]
         gts = [g for part in parts for g in part[1]]
         metas = [m for part in parts for m in part[2]]
-        with_vel = bool(data.has_velocity and dataset_name == self.train_data.name)
+        # velocity where the model predicts it and the GT has it; attributes (and so the official NDS) where the GT
+        # has them, the predicted ones chosen from the predicted speed (dgbev_warp.eval.attributes)
+        with_vel = bool(data.has_velocity and self.model.cfg.with_velocity)
+        with_attr = bool(data.dataset.has_attributes and dataset_name in VEHICLE_ATTRIBUTES and gts
+                         and all(g["attributes"] is not None for g in gts))
+        if with_attr:
+            for p in preds:
+                vel = p.get("velocities") if self.model.cfg.with_velocity else None
+                p["attributes"] = vehicle_attributes(dataset_name, vel, len(p["scores"]))
         report = evaluate_detections(preds, gts, class_names=data.class_names,
-                                     cfg=EvalConfig(with_velocity=with_vel, with_attributes=False, max_range=50.0))
+                                     cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))
         report["num_samples"] = len(preds)
         if save_predictions:
             from ..viz.io import save_predictions as save

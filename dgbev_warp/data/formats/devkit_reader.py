@@ -29,6 +29,7 @@ CAMERA_ORDER = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "C
 
 class SchemaReader:
     dataset = ""
+    has_attributes = True  # sample_annotation.attribute_tokens (nuScenes and Lyft schema)
 
     def __init__(self, db, data_root: Path, scene_names, class_map: ClassMap, point_cloud_cls,
                  resolve: Callable[[str], Path] | None = None, lidar_channel: str = "LIDAR_TOP"):
@@ -119,7 +120,7 @@ class SchemaReader:
         if not ann_tokens:
             return Boxes.empty()
         q_inv = Quaternion(matrix=e2g[:3, :3], rtol=1e-6, atol=1e-6).inverse
-        centers, sizes, yaws, vels, cats, ids, nlp = [], [], [], [], [], [], []
+        centers, sizes, yaws, vels, cats, ids, nlp, atts = [], [], [], [], [], [], [], []
         for tok in ann_tokens:
             ann = self.db.get("sample_annotation", tok)
             box = self.db.get_box(tok)
@@ -134,6 +135,9 @@ class SchemaReader:
             cats.append(ann["category_name"])
             ids.append(ann["instance_token"])
             nlp.append(int(ann.get("num_lidar_pts", -1)))
+            tokens = ann.get("attribute_tokens") or []  # the devkits' boxes carry at most one that is evaluated
+            atts.append(self.db.get("attribute", tokens[0])["name"] if tokens else "")
         return Boxes(centers=np.asarray(centers, np.float64), sizes=np.asarray(sizes, np.float64),
                      yaws=np.asarray(yaws, np.float64), velocities=np.asarray(vels, np.float64), categories=cats,
-                     labels=self.class_map.labels(cats), instance_ids=ids, num_lidar_pts=np.asarray(nlp, np.int64))
+                     labels=self.class_map.labels(cats), instance_ids=ids, num_lidar_pts=np.asarray(nlp, np.int64),
+                     attributes=atts)

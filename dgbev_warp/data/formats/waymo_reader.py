@@ -52,6 +52,7 @@ def _col(table, name: str, path: Path) -> list:
 
 class WaymoReader:
     dataset = "waymo"
+    has_attributes = False  # Waymo boxes carry no attribute labels
 
     def __init__(self, root, split: str = "train", classes="vehicle", image_cache=None):
         self.root = Path(root)
