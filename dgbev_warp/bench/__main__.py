@@ -1,7 +1,7 @@
 """``python -m dgbev_warp.bench [--device cpu|cuda] [--quick] [--only pool,frustum,warp] [--json PATH]``.
 
 Runs each benchmark module's ``run(device, quick) -> list[dict]`` (modules ``dgbev_warp.bench.bench_<name>``),
-prints one table and optionally writes JSON with the rows and the environment (device name, versions, git commit,
+prints one table and writes JSON (``--json``, default ``runs/bench/bench_<device>[_quick].json``) with the rows and the environment (device name, versions, git commit,
 command line). A module that does not exist yet is skipped with a printed note.
 """
 from __future__ import annotations
@@ -54,8 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--quick", action="store_true", help="fewer iterations and B=1 only")
     ap.add_argument("--only", default=",".join(MODULES), help=f"comma-separated subset of {','.join(MODULES)}")
-    ap.add_argument("--json", type=Path, default=None, help="write rows + environment here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="write rows + environment here (default: runs/bench/bench_<device>[_quick].json)")
     args = ap.parse_args(argv)
+    if args.json is None:
+        args.json = Path("runs") / "bench" / f"bench_{args.device}{'_quick' if args.quick else ''}.json"
     args.argv = list(argv) if argv is not None else sys.argv[1:]
     names = [n.strip() for n in args.only.split(",") if n.strip()]
     unknown = [n for n in names if n not in MODULES]
@@ -98,7 +101,7 @@ def write_json(args, device: torch.device, rows: list[dict]) -> None:
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-        print(f"wrote {args.json}")
+        print(f"wrote {args.json}", flush=True)
 
 
 if __name__ == "__main__":
