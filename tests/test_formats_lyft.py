@@ -13,19 +13,35 @@ LYFT_OF = {"vehicle.car": "car", "vehicle.truck": "truck", "human.pedestrian.adu
            "vehicle.trailer": "other_vehicle", "vehicle.bicycle": "bicycle"}
 
 
+# Decoded images are compared by the PSNR of their BT.601 luma, not of RGB: the toy images are i.i.d. noise and the
+# writers' JPEG (OpenCV, q95) subsamples chroma 4:2:0, so even a correct round trip has RGB PSNR ~12.5 dB, whereas
+# luma (stored at full resolution) measures 41.7-42.4 dB. A BGR/RGB swap drops it to <= 32.9 dB, another camera's
+# image to <= 11.6 dB, so the bound sits a few dB below the measured minimum.
+MIN_LUMA_PSNR = 38.0
+
+
+def luma_psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of the luma of two ``[H, W, 3]`` uint8 RGB images (peak 255)."""
+    assert a.shape == b.shape and a.dtype == b.dtype == np.uint8, (a.shape, a.dtype, b.shape, b.dtype)
+    w = np.array([0.299, 0.587, 0.114])
+    mse = float(np.mean((a.astype(np.float64) @ w - b.astype(np.float64) @ w) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0 ** 2 / mse)
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("lyft")
     rig = toy_rig(("CAM_FRONT", "CAM_BACK"))
     src = [s for s, _ in toy_samples(rig)]
+    images = [im for _, im in toy_samples(rig)]  # camera name -> source RGB image, per sample
     write_lyft(root, toy_samples(rig), SPLITS, rig)
-    return root, rig, src
+    return root, rig, src, images
 
 
 def test_layout_and_sdk(written):
     from lyft_dataset_sdk.lyftdataset import LyftDataset
 
-    root, _, src = written
+    root, _, src, _ = written
     assert (root / "train_data" / "sample.json").is_file()
     assert any((root / "train_images").glob("*.jpeg")) and any((root / "train_lidar").glob("*.bin"))
     assert json.loads((root / "split.json").read_text()) == {"train": ["toy-a"], "val": ["toy-b"]}
@@ -40,7 +56,7 @@ def test_layout_and_sdk(written):
 def test_round_trip(written):
     from lyft_dataset_sdk.lyftdataset import LyftDataset
 
-    root, _, src = written
+    root, _, src, images = written
     lyft = LyftDataset(data_path=str(root), json_path=str(root / "train_data"), verbose=False)
     for split, offset in (("train", 0), ("val", 3)):
         reader = open_dataset(root, split)
@@ -49,9 +65,14 @@ def test_round_trip(written):
             out, ref = reader[k], src[offset + k]
             assert out.scene == ref.scene and out.timestamp == ref.timestamp
             np.testing.assert_allclose(out.ego2global, ref.ego2global, atol=1e-6)
+            assert [c.name for c in out.cameras] == [c.name for c in ref.cameras]
             for co, cr in zip(out.cameras, ref.cameras):
                 np.testing.assert_allclose(co.intrinsics, cr.intrinsics, atol=1e-6)
                 np.testing.assert_allclose(co.sensor2ego, cr.sensor2ego, atol=1e-6)
+                img = co.load_image()
+                assert img.shape == (cr.height, cr.width, 3)
+                psnr = luma_psnr(img, images[offset + k][cr.name])
+                assert psnr >= MIN_LUMA_PSNR, f"{out.token} {co.name}: luma PSNR {psnr:.1f} dB"
             idx = [i for i, c in enumerate(ref.boxes.categories) if c in LYFT_OF]
             assert out.boxes.categories == [LYFT_OF[ref.boxes.categories[i]] for i in idx]
             np.testing.assert_allclose(out.boxes.centers, ref.boxes.centers[idx], atol=1e-6)
@@ -70,9 +91,22 @@ def test_round_trip(written):
 def test_bad_inputs(written, tmp_path):
     import shutil
 
-    root, _, _ = written
+    root, _, _, _ = written
     copy = tmp_path / "copy"
     shutil.copytree(root, copy)
+    # corrupt JPEG: load_image names the file
+    reader = open_dataset(copy, "train")
+    cam = reader[1].cameras[0]
+    cam.image_path.write_bytes(b"not a jpeg")
+    with pytest.raises(ValueError, match=cam.image_path.name):
+        cam.load_image()
+    # missing image: the reader (and load_image of a frame read before) names the file
+    victim = reader[0].cameras[1]
+    victim.image_path.unlink()
+    with pytest.raises(FileNotFoundError, match=victim.image_path.name):
+        reader[0]
+    with pytest.raises(FileNotFoundError, match=victim.image_path.name):
+        victim.load_image()
     (copy / "split.json").unlink()
     assert len(open_dataset(copy, "train")) == 6  # no split file: train = every scene
     with pytest.raises(ValueError, match="split.json"):

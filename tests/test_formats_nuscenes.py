@@ -12,13 +12,29 @@ from dgbev_warp.data.readers import open_dataset
 SPLITS = {"toy-a": "train", "toy-b": "val"}
 
 
+# Decoded images are compared by the PSNR of their BT.601 luma, not of RGB: the toy images are i.i.d. noise and the
+# writers' JPEG (OpenCV, q95) subsamples chroma 4:2:0, so even a correct round trip has RGB PSNR ~12.5 dB, whereas
+# luma (stored at full resolution) measures 41.7-42.4 dB. A BGR/RGB swap drops it to <= 32.9 dB, another camera's
+# image to <= 11.6 dB, so the bound sits a few dB below the measured minimum.
+MIN_LUMA_PSNR = 38.0
+
+
+def luma_psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of the luma of two ``[H, W, 3]`` uint8 RGB images (peak 255)."""
+    assert a.shape == b.shape and a.dtype == b.dtype == np.uint8, (a.shape, a.dtype, b.shape, b.dtype)
+    w = np.array([0.299, 0.587, 0.114])
+    mse = float(np.mean((a.astype(np.float64) @ w - b.astype(np.float64) @ w) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0 ** 2 / mse)
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("nus")
     rig = toy_rig(("CAM_FRONT", "CAM_BACK_LEFT"))
     src = [s for s, _ in toy_samples(rig)]
+    images = [im for _, im in toy_samples(rig)]  # camera name -> source RGB image, per sample
     write_nuscenes(root, toy_samples(rig), SPLITS, rig)
-    return root, rig, src
+    return root, rig, src, images
 
 
 def _match(out, src_sample):
@@ -30,7 +46,7 @@ def test_devkit_loads_and_splits(written):
     from nuscenes.nuscenes import NuScenes
     from nuscenes.utils.splits import create_splits_scenes
 
-    root, _, src = written
+    root, _, src, _ = written
     nusc = NuScenes("v1.0-trainval", str(root), verbose=False)
     assert len(nusc.sample) == len(src) and len(nusc.scene) == 2
     splits = create_splits_scenes()
@@ -56,7 +72,7 @@ def test_devkit_loads_and_splits(written):
 def test_round_trip_through_reader_and_devkit(written):
     from nuscenes.nuscenes import NuScenes
 
-    root, rig, src = written
+    root, rig, src, images = written
     train = open_dataset(root, "train", classes="nuscenes10")
     val = open_dataset(root, "val")
     assert train.dataset == "nuscenes" and len(train) == 3 and len(val) == 3
@@ -72,7 +88,10 @@ def test_round_trip_through_reader_and_devkit(written):
                 assert cam_out.name == cam_ref.name and cam_out.timestamp == cam_ref.timestamp
                 np.testing.assert_allclose(cam_out.intrinsics, cam_ref.intrinsics, atol=1e-6)
                 np.testing.assert_allclose(cam_out.sensor2ego, cam_ref.sensor2ego, atol=1e-6)
-                assert cam_out.load_image().shape == (cam_ref.height, cam_ref.width, 3)
+                img = cam_out.load_image()
+                assert img.shape == (cam_ref.height, cam_ref.width, 3)
+                psnr = luma_psnr(img, images[offset + k][cam_ref.name])
+                assert psnr >= MIN_LUMA_PSNR, f"{out.token} {cam_out.name}: luma PSNR {psnr:.1f} dB"
             idx = _match(out, ref)
             b, r = out.boxes, ref.boxes
             np.testing.assert_allclose(b.centers, r.centers[idx], atol=1e-6)
@@ -102,13 +121,13 @@ def test_round_trip_through_reader_and_devkit(written):
 
 
 def test_custom_class_map(written):
-    root, _, _ = written
+    root, _, _, _ = written
     reader = open_dataset(root, "train", classes=ClassMap(("person",), {"human.pedestrian.adult": "person"}))
     assert list(reader[0].boxes.labels) == [-1, -1, 0, -1, -1, -1]
 
 
 def test_bad_inputs(written, tmp_path):
-    root, rig, _ = written
+    root, rig, _, _ = written
     with pytest.raises(ValueError, match="split"):
         open_dataset(root, "nope")
     with pytest.raises(ValueError, match="classes"):
@@ -147,7 +166,7 @@ def test_bad_inputs(written, tmp_path):
 
 
 def test_attributes_and_visibility_plausible(written):
-    root, _, _ = written
+    root, _, _, _ = written
     anns = json.loads((root / "v1.0-trainval" / "sample_annotation.json").read_text())
     attrs = {a["token"]: a["name"] for a in json.loads((root / "v1.0-trainval" / "attribute.json").read_text())}
     vis = {v["token"] for v in json.loads((root / "v1.0-trainval" / "visibility.json").read_text())}

@@ -11,19 +11,35 @@ SPLITS = {"toy-a": "train", "toy-b": "val"}
 CAMS = ("FRONT", "SIDE_LEFT", "FRONT_RIGHT")
 
 
+# Decoded images are compared by the PSNR of their BT.601 luma, not of RGB: the toy images are i.i.d. noise and the
+# writers' JPEG (OpenCV, q95) subsamples chroma 4:2:0, so even a correct round trip has RGB PSNR ~12.5 dB, whereas
+# luma (stored at full resolution) measures 41.7-42.4 dB. A BGR/RGB swap drops it to <= 32.9 dB, another camera's
+# image to <= 11.6 dB, so the bound sits a few dB below the measured minimum.
+MIN_LUMA_PSNR = 38.0
+
+
+def luma_psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of the luma of two ``[H, W, 3]`` uint8 RGB images (peak 255)."""
+    assert a.shape == b.shape and a.dtype == b.dtype == np.uint8, (a.shape, a.dtype, b.shape, b.dtype)
+    w = np.array([0.299, 0.587, 0.114])
+    mse = float(np.mean((a.astype(np.float64) @ w - b.astype(np.float64) @ w) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(255.0 ** 2 / mse)
+
+
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("waymo")
     rig = toy_rig(CAMS)
     src = [s for s, _ in toy_samples(rig)]
+    images = [im for _, im in toy_samples(rig)]  # camera name -> source RGB image, per sample
     write_waymo(root, toy_samples(rig), SPLITS, rig)
-    return root, rig, src
+    return root, rig, src, images
 
 
 def test_v2_columns(written):
     import pyarrow.parquet as pq
 
-    root, _, _ = written
+    root, _, _, _ = written
     for comp in wc.COMPONENTS:
         assert (root / "training" / comp / "toy-a.parquet").is_file()
         assert (root / "validation" / comp / "toy-b.parquet").is_file()
@@ -85,7 +101,7 @@ def test_range_image_layout():
 def test_round_trip(written):
     import pyarrow.parquet as pq
 
-    root, _, src = written
+    root, _, src, images = written
     for split, offset in (("train", 0), ("val", 3)):
         reader = open_dataset(root, split)
         assert reader.dataset == "waymo" and len(reader) == 3
@@ -99,7 +115,10 @@ def test_round_trip(written):
                 np.testing.assert_allclose(co.intrinsics, cr.intrinsics, atol=1e-6)
                 np.testing.assert_allclose(co.sensor2ego, cr.sensor2ego, atol=1e-6)
                 assert (co.width, co.height) == (cr.width, cr.height)
-                assert co.load_image().shape == (cr.height, cr.width, 3)
+                img = co.load_image()
+                assert img.shape == (cr.height, cr.width, 3)
+                psnr = luma_psnr(img, images[offset + k][co.name])
+                assert psnr >= MIN_LUMA_PSNR, f"{out.token} {co.name}: luma PSNR {psnr:.1f} dB"
             idx = [i for i, c in enumerate(ref.boxes.categories) if c != "movable_object.barrier"]
             b = out.boxes
             np.testing.assert_allclose(b.centers, ref.boxes.centers[idx], atol=1e-6)
@@ -125,7 +144,7 @@ def test_round_trip(written):
 def test_bad_inputs(written, tmp_path):
     import shutil
 
-    root, _, _ = written
+    root, _, _, _ = written
     copy = tmp_path / "copy"
     shutil.copytree(root, copy)
     (copy / "validation" / "vehicle_pose" / "toy-b.parquet").unlink()
@@ -136,3 +155,44 @@ def test_bad_inputs(written, tmp_path):
     (copy / "training" / "lidar_calibration" / "toy-a.parquet").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="lidar_calibration"):
         open_dataset(copy, "train")[0]
+
+
+def test_bad_images(written, tmp_path):
+    """A corrupt JPEG inside camera_image/<context>.parquet is reported against that file, frame and camera (not only
+    against the reader's image cache copy); so is a cache file that disappeared."""
+    import re
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root, _, src, _ = written
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("_dgbev_image_cache"))
+    p = copy / "training" / "camera_image" / "toy-a.parquet"
+    t = pq.read_table(p)
+    col = wc.CAM_IMG + "image"
+    data = t.column(col).to_pylist()
+    row = 4  # some camera of some frame other than the first
+    ts, enum = t.column(wc.K + "frame_timestamp_micros")[row].as_py(), t.column(wc.K + "camera_name")[row].as_py()
+    name = wc.CAMERA_NAMES[enum]
+    data[row] = b"garbage"
+    i = t.column_names.index(col)
+    pq.write_table(t.set_column(i, t.schema.field(i), pa.array(data, type=t.schema.field(i).type)), p)
+    reader = open_dataset(copy, "train")
+    sample = reader[[s.timestamp for s in src].index(ts)]
+    assert sample.timestamp == ts
+    cam = sample.camera(name)
+    origin = rf"camera_image[/\\]toy-a\.parquet, frame {ts}, camera {name}"
+    with pytest.raises(ValueError, match=origin) as err:
+        cam.load_image()
+    assert cam.image_path.name in str(err.value)  # the cache copy is still named too
+    for other in sample.cameras:  # the other cameras of that frame are fine
+        if other.name != name:
+            assert other.load_image().shape == (other.height, other.width, 3)
+    # a cache file removed after the sample was read: FileNotFoundError naming the cache file and the origin
+    ok = sample.cameras[0] if sample.cameras[0].name != name else sample.cameras[1]
+    ok.image_path.unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(ok.image_path.name)) as err:
+        ok.load_image()
+    assert re.search(rf"camera_image[/\\]toy-a\.parquet, frame {ts}, camera {ok.name}", str(err.value))

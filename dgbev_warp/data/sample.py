@@ -28,18 +28,27 @@ class CameraFrame:
     timestamp: int  # µs
     width: int
     height: int
+    # human-readable origin of the image bytes when ``image_path`` is only a copy (e.g. Waymo's image cache:
+    # "<root>/training/camera_image/<context>.parquet, frame <ts>, camera FRONT"); "" = the file is the origin
+    source: str = ""
 
     def load_image(self) -> np.ndarray:
-        """Decode the image as ``[H, W, 3]`` uint8 RGB; raises ``ValueError`` naming the file if it is unreadable."""
+        """Decode the image as ``[H, W, 3]`` uint8 RGB.
+
+        Raises ``FileNotFoundError`` / ``ValueError`` naming the camera and the file (and ``source`` when set) if the
+        file is missing / unreadable.
+        """
         import cv2
 
         path = Path(self.image_path)
+        origin = f" (image bytes from {self.source})" if self.source else ""
         if not path.is_file():
-            raise FileNotFoundError(f"camera {self.name}: image file {path} does not exist")
+            raise FileNotFoundError(f"camera {self.name}: image file {path} does not exist{origin}")
         data = np.fromfile(str(path), dtype=np.uint8)
         img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
         if img is None:
-            raise ValueError(f"camera {self.name}: image file {path} could not be decoded (corrupt or not an image)")
+            raise ValueError(f"camera {self.name}: image file {path} could not be decoded (corrupt or not an image)"
+                             f"{origin}")
         return img[:, :, ::-1].copy()
 
 

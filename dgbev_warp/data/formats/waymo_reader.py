@@ -2,7 +2,8 @@
 
 Reads ``ROOT/<training|validation|testing or the split name>/<component>/<context>.parquet``. One sample = one
 ``(context, frame_timestamp_micros)`` of ``vehicle_pose``. Camera images are stored inside ``camera_image``; the
-reader copies each sample's JPEG bytes (undecoded) to ``image_cache`` so that ``CameraFrame.image_path`` is a file.
+reader copies each sample's JPEG bytes (undecoded) to ``image_cache`` so that ``CameraFrame.image_path`` is a file;
+``CameraFrame.source`` names the parquet file, frame and camera the bytes came from (for error messages).
 
 Convention: see :mod:`dgbev_warp.data.formats.waymo_common` (camera frame conversion, range image layout).
 Boxes: vehicle frame = ego frame; ``(l, w, h)`` = ``box.size.x/y/z``; yaw = ``box.heading``; velocity =
@@ -153,7 +154,8 @@ class WaymoReader:
                 tmp = path.with_suffix(f".tmp{os.getpid()}")
                 tmp.write_bytes(data)
                 tmp.replace(path)
-            out.append(CameraFrame(name, path, Km.copy(), s2e.copy(), ts, w, h))
+            out.append(CameraFrame(name, path, Km.copy(), s2e.copy(), ts, w, h,
+                                   source=f"{p}, frame {ts}, camera {name}"))
         return out
 
     def _lidar(self, ctx: str, ts: int, info: dict) -> np.ndarray:
