@@ -1,0 +1,69 @@
+"""Smoke test of the benchmark entry point: ``python -m dgbev_warp.bench --quick --only ... --json ...`` in-process.
+
+Fails if a benchmark module breaks (exception, empty or non-finite timings, missing environment keys, a warp row
+gone, an implementation that no longer agrees with the Warp op). Quick mode: about 5 s (frustum) and 20 s (warp) on a
+2-core CPU.
+"""
+import json
+import math
+import re
+
+from dgbev_warp.bench.__main__ import main
+
+
+def run_bench(tmp_path, device, only: str) -> list[dict]:
+    path = tmp_path / "x.json"
+    assert main(["--device", device.type, "--quick", "--only", only, "--json", str(path)]) == 0
+    data = json.loads(path.read_text())
+    meta = data["meta"]
+    assert meta["device"] and meta["device_type"] == device.type and meta["quick"] is True
+    assert "git_commit" in meta
+    assert meta["git_commit"] is None or re.fullmatch(r"[0-9a-f]{40}", meta["git_commit"])
+    rows = data["rows"]
+    assert rows
+    for r in rows:
+        assert math.isfinite(r["median_us"]) and r["median_us"] > 0, r
+        if "p10_us" in r:  # rows timed by measure(): peak memory is tracked on CUDA only
+            assert r["p10_us"] <= r["median_us"] <= r["p90_us"], r
+            peak = r["peak_extra_mb"]
+            assert peak is None if device.type == "cpu" else (math.isfinite(peak) and peak >= 0), r
+    return rows
+
+
+def test_bench_frustum_quick(tmp_path, device):
+    rows = run_bench(tmp_path, device, "frustum")
+    assert {(r["op"], r["impl"], r["B"], r["pass"]) for r in rows} == {
+        ("frustum", impl, 1, p) for impl in ("warp", "torch_reference") for p in ("fwd", "fwd+bwd")}
+    for r in rows:
+        assert math.isfinite(r["speedup"]) and r["speedup"] > 0
+
+
+def test_bench_warp_quick(tmp_path, device):
+    rows = run_bench(tmp_path, device, "warp")
+    by_key = {(r["impl"], r["pass"], r["dtype"]): r for r in rows}
+    assert len(by_key) == len(rows)
+    expected = {("torch_grid_sample", "fwd", "u8->f32"), ("warp", "fwd", "u8->f32"), ("warp", "fwd", "u8->u8"),
+                ("torch_reference", "fwd", "u8->f32")}
+    expected |= {(impl, "fwd+bwd", "f32->f32") for impl in ("torch_grid_sample", "warp", "torch_reference")}
+    if device.type == "cpu":
+        expected |= {("warp_per_pixel", "fwd", "u8->f32"), ("cv2_loop", "fwd", "u8->u8"),
+                     ("warp_vs_cv2_interleaved", "fwd", "u8->f32")}
+    assert set(by_key) == expected
+    for r in rows:
+        assert r["op"] == "warp_perspective" and r["B"] == 1 and r["images"] == 6, r  # B = samples of 6 cameras
+        assert math.isfinite(r["speedup"]) and r["speedup"] > 0, r
+        assert ("vs_cv2" in r) == (device.type == "cpu" and r["pass"] == "fwd"), r
+    for p in ("fwd", "fwd+bwd"):  # the baseline of each pass is its own grid_sample row
+        assert by_key[("torch_grid_sample", p, "u8->f32" if p == "fwd" else "f32->f32")]["speedup"] == 1.0
+    # max_abs_diff: fwd vs the Warp u8->f32 output (grey levels), fwd+bwd image gradient vs the Warp op's gradient
+    assert by_key[("warp", "fwd", "u8->f32")]["max_abs_diff"] == 0.0
+    assert by_key[("warp", "fwd", "u8->u8")]["max_abs_diff"] <= 0.5 + 1e-4  # rounding only
+    assert by_key[("torch_reference", "fwd", "u8->f32")]["max_abs_diff"] < 0.25
+    assert by_key[("torch_grid_sample", "fwd", "u8->f32")]["max_abs_diff"] < 0.25
+    assert by_key[("torch_reference", "fwd+bwd", "f32->f32")]["max_abs_diff"] < 1e-2
+    assert by_key[("torch_grid_sample", "fwd+bwd", "f32->f32")]["max_abs_diff"] < 1e-2
+    if device.type == "cpu":
+        assert by_key[("warp_per_pixel", "fwd", "u8->f32")]["max_abs_diff"] == 0.0  # bit-identical kernels
+        assert by_key[("cv2_loop", "fwd", "u8->u8")]["max_abs_diff"] < 1.0
+        assert by_key[("cv2_loop", "fwd", "u8->u8")]["vs_cv2"] == 1.0
+        assert math.isfinite(by_key[("warp_vs_cv2_interleaved", "fwd", "u8->f32")]["vs_cv2_interleaved"])
