@@ -63,6 +63,10 @@ train)
   run_method source_only "$steps"
   run_method oracle "$steps"
   ;;
+methods)  # methods STEPS: lyft2nus source-only and oracle with a given schedule (throughput measured before)
+  run_method source_only "$secs"
+  run_method oracle "$secs"
+  ;;
 more)
   run_method dgbev "$(cat "$out/steps.txt" 2>/dev/null || echo 300)"
   ;;

@@ -80,7 +80,11 @@ def test_plan_cache(device, monkeypatch):
     b0 = vt(depth, ctx, K, E, A, bev_aug)
     assert vt.plan_builds == 1
     b1 = vt(depth, ctx, K.clone(), E.clone(), A.clone(), bev_aug.clone())  # same values, new tensors: reused
-    assert vt.plan_builds == 1 and torch.equal(b0, b1)
+    assert vt.plan_builds == 1
+    if device.type == "cpu":
+        assert torch.equal(b0, b1)
+    else:  # the torch reference pool's index_add uses float atomics on CUDA: equal up to summation order
+        torch.testing.assert_close(b0, b1, rtol=1e-6, atol=1e-6)
     K2 = K.clone()
     K2[..., 0, 0] *= 1.1
     b2 = vt(depth, ctx, K2, E, A, bev_aug)  # changed values: rebuilt

@@ -4,7 +4,8 @@
 
 Both backends train the same preset on the same (synthetic or given) data in one process, one after the other, from
 the same seed; each reports samples/s over ``--steps`` timed steps after ``--warmup`` untimed ones (the whole step:
-batch building with the image warp and depth targets, forward, loss, backward, optimizer). Prints a table and writes
+batch building with the image warp and depth targets, forward, loss, backward, optimizer), after every training
+image has been decoded into the dataset's cache (the steady state after a run's first epoch). Prints a table and writes
 JSON with the device and versions.
 """
 from __future__ import annotations
@@ -24,6 +25,13 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int) -> dict:
     from ..training.trainer import Trainer
 
     trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None)
+    # steady state: every image decoded once (the dataset caches them, as after a run's first epoch); without this the
+    # timed steps mostly measure JPEG decoding of samples seen for the first time
+    t_cache = time.perf_counter()
+    ds = trainer.train_data.dataset
+    for i in range(len(ds)):
+        ds[i]
+    t_cache = time.perf_counter() - t_cache
     for _ in range(warmup):
         trainer.train_step()
     if trainer.device.type == "cuda":
@@ -37,7 +45,8 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int) -> dict:
     dt = time.perf_counter() - t0
     peak = torch.cuda.max_memory_allocated(trainer.device) / 2**30 if trainer.device.type == "cuda" else None
     return {"backend": cfg.model.ops_backend, "steps": steps, "batch_size": cfg.train.batch_size,
-            "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak}
+            "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
+            "image_cache_fill_s": t_cache, "dataset_samples": len(ds)}
 
 
 def main(argv=None) -> int:
