@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 
 import torch
 import warp as wp
@@ -58,10 +59,71 @@ def warp_stream(device: torch.device) -> wp.Stream:
     return stream
 
 
+# (kernel, Warp device, thread, argument signature) -> a recorded wp.Launch whose parameters are re-set per call
+_LAUNCHES: dict[tuple, object] = {}
+_LAUNCHES_MAX = 512
+_RECORD_LOCK = threading.Lock()
+
+
+def _signature(inputs) -> tuple:
+    sig = []
+    for x in inputs:
+        if isinstance(x, torch.Tensor):
+            sig.append(("t", x.dtype, x.dim()))
+        elif isinstance(x, wp.array):
+            sig.append(("w", x.dtype, x.ndim))
+        else:
+            sig.append(("s", type(x)))
+    return tuple(sig)
+
+
+try:  # the kernel-side array struct (Warp keeps it in its private types module)
+    from warp._src.types import array_t as _ArrayT
+except ImportError:  # older Warp releases
+    _ArrayT = getattr(wp.types, "array_t", None)
+
+
+def _array_ctype(t: torch.Tensor):
+    """The kernel-side array struct of a tensor (pointer, shape, byte strides); holds no reference to ``t``."""
+    size = t.element_size()
+    return _ArrayT(data=t.data_ptr(), grad=0, ndim=t.dim(), shape=t.shape,
+                            strides=[st * size for st in t.stride()])
+
+
 def launch(kernel, dim, inputs, device: torch.device) -> None:
-    """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream."""
+    """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
+
+    ``inputs`` may hold torch tensors (plain dtypes, passed as Warp arrays of the same shape without a ``wp.array``
+    wrapper), ``wp.array`` objects and scalars. The first launch of a kernel with a given argument signature goes
+    through ``wp.launch`` (overload resolution, argument checks) and is recorded (``record_cmd=True``); later ones
+    re-set only the parameters of that ``wp.Launch`` — tensors as raw array structs — and launch it. This cuts the
+    Python overhead per launch from ≈ 10 µs per array argument plus ≈ 10–30 µs of packing to a few µs in all
+    (measured on the CPU; it matters on CUDA, where the kernels themselves take tens of µs). Tensors must be
+    contiguous or explicitly strided; the callers (the ops) keep them alive until the launch has been enqueued, and
+    CUDA's stream order keeps their memory valid until the kernel has run.
+    """
+    if (dim if isinstance(dim, int) else int(torch.tensor(dim).prod())) == 0:
+        return  # an empty launch does nothing
     wdev = warp_device(device)
-    if device.type == "cuda":
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev, stream=warp_stream(device))
+    stream = warp_stream(device) if device.type == "cuda" else None
+    key = (kernel, wdev, threading.get_ident(), _signature(inputs))
+    cmd = _LAUNCHES.get(key)
+    if cmd is None:
+        args = [to_warp(x) if isinstance(x, torch.Tensor) else x for x in inputs]
+        with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
+            cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
+            if len(_LAUNCHES) >= _LAUNCHES_MAX:
+                _LAUNCHES.clear()
+            _LAUNCHES[key] = cmd
+        del args
     else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=wdev)
+        cmd.set_dim(dim)
+    for i, x in enumerate(inputs):
+        if isinstance(x, torch.Tensor):
+            if _ArrayT is None:
+                cmd.set_param_at_index(i, to_warp(x))
+            else:  # also drops the recorded call's array references
+                cmd.set_param_at_index_from_ctype(i, _array_ctype(x))
+        else:
+            cmd.set_param_at_index(i, x)
+    cmd.launch(stream=stream)

@@ -27,7 +27,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import init, launch, to_warp
+from dgbev_warp.warp_runtime import init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -67,17 +67,17 @@ def _bev_pool_fwd(
             K.bev_pool_fwd_kernel,
             m * C,
             [
-                to_warp(depth.view(-1)),
-                to_warp(feat.view(-1)),
-                to_warp(ranks_depth),
-                to_warp(ranks_feat),
-                to_warp(ranks_bev),
-                to_warp(interval_starts),
-                to_warp(interval_lengths),
+                depth.view(-1),
+                feat.view(-1),
+                ranks_depth,
+                ranks_feat,
+                ranks_bev,
+                interval_starts,
+                interval_lengths,
                 C,
                 inner,
                 _zero(feat.dtype),
-                to_warp(out.view(-1)),
+                out.view(-1),
             ],
             feat.device,
         )
@@ -112,15 +112,15 @@ def _bev_pool_bwd(
     C = feat.shape[-1]
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
-    g = to_warp(grad_out.view(-1))
+    g = grad_out.view(-1)
     zero = _zero(feat.dtype)
     p = ranks_bev.shape[0]
     if need_depth and p > 0:
         launch(
             K.bev_pool_bwd_depth_kernel,
             p,
-            [g, to_warp(feat.view(-1)), to_warp(ranks_depth), to_warp(ranks_feat), to_warp(ranks_bev), C, inner, zero,
-             to_warp(grad_depth.view(-1))],
+            [g, feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, inner, zero,
+             grad_depth.view(-1)],
             feat.device,
         )
     m = feat_interval_starts.shape[0]
@@ -128,9 +128,9 @@ def _bev_pool_bwd(
         launch(
             K.bev_pool_bwd_feat_kernel,
             m * C,
-            [g, to_warp(depth.view(-1)), to_warp(feat_ranks_depth), to_warp(feat_ranks_feat), to_warp(feat_ranks_bev),
-             to_warp(feat_interval_starts), to_warp(feat_interval_lengths), C, inner, zero,
-             to_warp(grad_feat.view(-1))],
+            [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev,
+             feat_interval_starts, feat_interval_lengths, C, inner, zero,
+             grad_feat.view(-1)],
             feat.device,
         )
     return grad_depth, grad_feat

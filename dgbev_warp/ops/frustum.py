@@ -19,7 +19,7 @@ import torch
 from dgbev_warp.kernels import frustum as _k
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
-from dgbev_warp.warp_runtime import init, launch, to_warp
+from dgbev_warp.warp_runtime import init, launch
 
 __all__ = ["frustum_points", "frustum_lift"]
 
@@ -45,10 +45,10 @@ def frustum_lift(rays: torch.Tensor, depth: torch.Tensor, mat: torch.Tensor) -> 
             _k.frustum_lift_fwd,
             dim=(bn, d, cells),
             inputs=[
-                to_warp(rays.view(bn, cells, 3)),
-                to_warp(depth.view(bn, d)),
-                to_warp(mat.view(bn, 3, 4)),
-                to_warp(out.view(bn, d, cells, 3)),
+                rays.view(bn, cells, 3),
+                depth.view(bn, d),
+                mat.view(bn, 3, 4),
+                out.view(bn, d, cells, 3),
             ],
             device=rays.device,
         )
@@ -78,17 +78,17 @@ def frustum_lift_backward(
     partials = torch.zeros((b, n, d, fh, 12), dtype=rays.dtype, device=rays.device)  # [B, N, D, fH, 12]
     if grad.numel():
         dev, bn, cells = rays.device, b * n, fh * fw
-        grad_w = to_warp(grad.view(bn, d, cells, 3))
+        grad_w = grad.view(bn, d, cells, 3)
         launch(
             _k.frustum_lift_bwd_rays,
             dim=(bn, cells),
-            inputs=[grad_w, to_warp(depth.view(bn, d)), to_warp(mat.view(bn, 3, 4)), d, to_warp(grad_rays.view(bn, cells, 3))],
+            inputs=[grad_w, depth.view(bn, d), mat.view(bn, 3, 4), d, grad_rays.view(bn, cells, 3)],
             device=dev,
         )
         launch(
             _k.frustum_lift_bwd_partials,
             dim=(bn, d, fh),
-            inputs=[grad_w, to_warp(rays.view(bn, cells, 3)), fw, to_warp(partials.view(bn, d, fh, 12))],
+            inputs=[grad_w, rays.view(bn, cells, 3), fw, partials.view(bn, d, fh, 12)],
             device=dev,
         )
     sums = partials.sum(dim=3)  # [B, N, D, 12]

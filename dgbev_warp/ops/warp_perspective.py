@@ -22,7 +22,7 @@ from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
-from dgbev_warp.warp_runtime import init, launch, to_warp
+from dgbev_warp.warp_runtime import init, launch
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -66,9 +66,9 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
     b, c, h, w = images.shape
     ho, wo = out.shape[2:]
     n_rows = b * ho
-    dst = to_warp(out.view(-1))
+    dst = out.view(-1)
     kernel = _kcpu.ROW_KERNELS[(_dtype_name(images.dtype), _dtype_name(out.dtype))]
-    args = [to_warp(images.view(-1)), to_warp(hinv.view(-1)), c, h, w, ho, wo, border]
+    args = [images.view(-1), hinv.view(-1), c, h, w, ho, wo, border]
     cpu = torch.device("cpu")
 
     def run(part: int) -> None:
@@ -105,7 +105,7 @@ def warp_perspective_fwd(
         if images.device.type == "cpu" and max(images.numel(), out.numel()) < _FLAT_LIMIT:
             _launch_rows(images, hinv, int(border), out, cpu_parts(b * out_h))
         else:
-            args = [to_warp(images), to_warp(hinv), int(border), int(out_dtype == torch.uint8), to_warp(out)]
+            args = [images, hinv, int(border), int(out_dtype == torch.uint8), out]
             launch(_k.warp_perspective_fwd, dim=(b, out_h, out_w), inputs=args, device=images.device)
     return out
 
@@ -129,7 +129,7 @@ def warp_perspective_bwd(grad_out: torch.Tensor, hinv: torch.Tensor, in_h: int, 
         launch(
             _k.warp_perspective_bwd,
             dim=(b, ho, wo),
-            inputs=[to_warp(grad_out), to_warp(hinv), int(border), to_warp(grad)],
+            inputs=[grad_out, hinv, int(border), grad],
             device=grad_out.device,
         )
     return grad

@@ -1,0 +1,74 @@
+"""The launch layer: recorded launches re-targeted per call, no references kept, concurrent first launches."""
+import gc
+import threading
+import weakref
+
+import torch
+import warp as wp
+
+from dgbev_warp.warp_runtime import _LAUNCHES, init, launch, warp_device
+
+init()
+
+
+@wp.kernel
+def axpy_kernel(x: wp.array(dtype=float), a: float, y: wp.array(dtype=float)):
+    i = wp.tid()
+    y[i] = a * x[i] + y[i]
+
+
+@wp.kernel
+def fill_rows_kernel(out: wp.array2d(dtype=float), value: float):
+    i, j = wp.tid()
+    out[i, j] = value + float(i)
+
+
+def test_recorded_launch_follows_new_tensors_sizes_and_scalars(device):
+    for n, a in ((5, 2.0), (17, -1.0), (3, 0.5), (17, 4.0)):
+        x = torch.arange(n, dtype=torch.float32, device=device)
+        y = torch.ones(n, device=device)
+        launch(axpy_kernel, n, [x, a, y], device)
+        torch.testing.assert_close(y, a * x + 1)
+    mine = [k for k in _LAUNCHES if k[0] is axpy_kernel and k[1] == warp_device(device) and k[2] == threading.get_ident()]
+    assert len(mine) == 1  # one recorded command per (kernel, device, thread, argument signature), re-used
+
+
+def test_strided_2d_tensor_and_empty_launch(device):
+    base = torch.zeros(4, 6, device=device)
+    view = base[:, ::2]  # [4, 3], strides (6, 2): passed with its byte strides
+    launch(fill_rows_kernel, (4, 3), [view, 1.5], device)
+    assert torch.equal(base[:, ::2], 1.5 + torch.arange(4.0, device=device)[:, None].expand(4, 3))
+    assert torch.equal(base[:, 1::2], torch.zeros(4, 3, device=device))
+    launch(fill_rows_kernel, (0, 3), [base[:0, ::2], 9.0], device)  # nothing to do, nothing happens
+    assert float(base.max()) == 4.5
+
+
+def test_no_reference_to_the_tensors_of_earlier_calls(device):
+    x = torch.rand(8, device=device)
+    y = torch.zeros(8, device=device)
+    launch(axpy_kernel, 8, [x, 1.0, y], device)
+    refs = [weakref.ref(x), weakref.ref(y)]
+    del x, y
+    gc.collect()
+    assert all(r() is None for r in refs)  # the recorded command holds raw pointers only
+
+
+def test_first_launches_from_several_threads():
+    errors = []
+
+    def work(k):
+        try:
+            for n in range(1, 40):
+                x = torch.full((n,), float(k))
+                y = torch.zeros(n)
+                launch(axpy_kernel, n, [x, 2.0, y], torch.device("cpu"))
+                assert torch.equal(y, torch.full((n,), 2.0 * k))
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
