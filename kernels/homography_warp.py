@@ -159,3 +159,43 @@ for _c in (wp.float32, wp.float64):
             "grad_src": wp.array(dtype=_c, ndim=4),
         },
     )
+
+
+@wp.kernel
+def invert_homographies(
+    h: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] source -> destination
+    hinv: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] destination -> source
+    bad: wp.array(dtype=wp.int32),  # [1], set to 1 if any matrix is non-finite or singular
+):
+    # closed-form adjugate / determinant, one thread per matrix (a single launch instead of ~30 tiny torch ops);
+    # singular: |det| <= 1e-12 * (max |entry|)^3
+    b = wp.tid()
+    a00, a01, a02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
+    a10, a11, a12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
+    a20, a21, a22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
+    c00 = a11 * a22 - a12 * a21
+    c01 = a02 * a21 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c10 = a12 * a20 - a10 * a22
+    c11 = a00 * a22 - a02 * a20
+    c12 = a02 * a10 - a00 * a12
+    c20 = a10 * a21 - a11 * a20
+    c21 = a01 * a20 - a00 * a21
+    c22 = a00 * a11 - a01 * a10
+    det = a00 * c00 + a01 * c10 + a02 * c20
+    scale = wp.max(wp.max(wp.max(wp.abs(a00), wp.abs(a01)), wp.max(wp.abs(a02), wp.abs(a10))),
+                   wp.max(wp.max(wp.abs(a11), wp.abs(a12)), wp.max(wp.max(wp.abs(a20), wp.abs(a21)), wp.abs(a22))))
+    total = a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22
+    ok = wp.isfinite(total) and wp.isfinite(det) and wp.abs(det) > wp.float64(1e-12) * scale * scale * scale
+    if not ok:
+        bad[0] = 1
+        det = wp.float64(1.0)  # keep the output finite; the caller raises
+    hinv[b, 0, 0] = c00 / det
+    hinv[b, 0, 1] = c01 / det
+    hinv[b, 0, 2] = c02 / det
+    hinv[b, 1, 0] = c10 / det
+    hinv[b, 1, 1] = c11 / det
+    hinv[b, 1, 2] = c12 / det
+    hinv[b, 2, 0] = c20 / det
+    hinv[b, 2, 1] = c21 / det
+    hinv[b, 2, 2] = c22 / det

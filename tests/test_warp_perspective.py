@@ -307,6 +307,7 @@ def test_cpu_row_path_kernel_choice(monkeypatch, in_dtype, out_dtype):
     hom = torch.from_numpy(random_homographies(2, (40, 50), (64, 30), seed=18)).to(torch.float64)
     warp_perspective(imgs, hom, (64, 30), out_dtype=out_dtype)
     mine = kcpu.ROW_KERNELS[(str(in_dtype)[6:], str(out_dtype)[6:])]
+    used = [u for u in used if u is not _op._k.invert_homographies]  # the homography inverse: one launch of its own
     assert used and all(u is mine for u in used), used
     assert sum(k is mine for k in kcpu.ROW_KERNELS.values()) == 1  # one kernel per pair
 
@@ -439,3 +440,19 @@ def test_bad_input_device_mismatch():
     args["images"] = args["images"].cuda()
     with pytest.raises(ValueError, match="homographies must be on device"):
         warp_perspective(**args)
+
+
+def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
+    hom = torch.from_numpy(random_homographies(5, (40, 50), (64, 30), seed=21)).to(device)  # [5, 3, 3]
+    hinv = _op._inverse(hom)
+    assert hinv.dtype == torch.float64 and hinv.device.type == device.type
+    torch.testing.assert_close(hinv, _op._inverse_torch(hom.double()), rtol=1e-12, atol=1e-12)
+    eye = torch.eye(3, dtype=torch.float64, device=device).expand(5, 3, 3)
+    torch.testing.assert_close(hom.double() @ hinv, eye, rtol=0, atol=1e-9)
+    for b in range(5):  # any one bad matrix of the batch is caught
+        for bad in (torch.zeros(3, 3), torch.full((3, 3), float("nan")), torch.tensor([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])):
+            h = hom.clone()
+            h[b] = bad.to(h)
+            with pytest.raises(ValueError, match="homographies"):
+                _op._inverse(h)
+    assert _op._inverse(hom[:0]).shape == (0, 3, 3)

@@ -176,13 +176,8 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
     return out_size
 
 
-def _inverse(homographies: torch.Tensor) -> torch.Tensor:
-    """float64 inverse of ``[B, 3, 3]`` by the adjugate; raises ``ValueError`` for a non-finite or singular homography.
-
-    Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP threads then spin for a while
-    and take the cores from the CPU row launches that follow (measured: the warp 1.5× slower right after it).
-    """
-    h = homographies.detach().to(torch.float64)  # [B, 3, 3]
+def _inverse_torch(h: torch.Tensor) -> torch.Tensor:
+    """float64 ``[B, 3, 3]`` inverse by the adjugate in torch ops (traceable: used under ``torch.compile``)."""
     a, b, c = h[:, 0, 0], h[:, 0, 1], h[:, 0, 2]
     d, e, f = h[:, 1, 0], h[:, 1, 1], h[:, 1, 2]
     g, k, m = h[:, 2, 0], h[:, 2, 1], h[:, 2, 2]
@@ -192,10 +187,26 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
          d * k - e * g, b * g - a * k, a * e - b * d], dim=-1,
     ).view(-1, 3, 3)  # [B, 3, 3] adjugate (transposed cofactors)
     det = a * adj[:, 0, 0] + b * adj[:, 1, 0] + c * adj[:, 2, 0]  # [B]
-    hinv = adj / det[:, None, None]
-    if not torch.compiler.is_compiling() and h.numel():
-        scale = h.abs().amax(dim=(-1, -2))  # [B]
-        bad = ~torch.isfinite(h).all() | ~torch.isfinite(hinv).all() | (det.abs() <= 1e-12 * scale**3).any()
+    return adj / det[:, None, None]
+
+
+def _inverse(homographies: torch.Tensor) -> torch.Tensor:
+    """float64 inverse of ``[B, 3, 3]`` by the adjugate; raises ``ValueError`` for a non-finite or singular homography
+    (``|det| <= 1e-12 · max|entry|³``).
+
+    Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
+    instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP
+    threads then spin for a while and take the cores from the CPU row launches that follow (measured: the warp 1.5×
+    slower right after it). Under ``torch.compile`` the same formula runs as torch ops, unchecked.
+    """
+    h = homographies.detach().to(torch.float64).contiguous()  # [B, 3, 3]
+    if torch.compiler.is_compiling():
+        return _inverse_torch(h)
+    hinv = torch.empty_like(h)
+    if h.shape[0]:
+        bad = torch.zeros(1, dtype=torch.int32, device=h.device)
+        init()
+        launch(_k.invert_homographies, dim=h.shape[0], inputs=[h, hinv, bad], device=h.device)
         if bool(bad):
             raise ValueError("homographies must be finite and invertible, got a singular or non-finite 3×3 matrix")
     return hinv
