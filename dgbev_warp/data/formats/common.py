@@ -10,6 +10,9 @@ Convention:
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +82,32 @@ def encode_jpeg(image: np.ndarray, what: str) -> bytes:
     if not ok:
         raise ValueError(f"{what}: JPEG encoding failed")
     return buf.tobytes()
+
+
+_JPEG_POOL: list = []  # [ThreadPoolExecutor] once created
+_JPEG_POOL_LOCK = threading.Lock()
+
+
+def encode_jpegs(images: list, whats: list[str]) -> list[bytes]:
+    """:func:`encode_jpeg` of each image, several at a time (cv2 releases the GIL while it encodes): the JPEG
+    encoding of a sample's cameras was the largest part of the synthetic-data writers' time on the GPU machine."""
+    workers = min(8, os.cpu_count() or 1, len(images))
+    if workers <= 1:
+        return [encode_jpeg(im, w) for im, w in zip(images, whats)]
+    with _JPEG_POOL_LOCK:
+        if not _JPEG_POOL:
+            _JPEG_POOL.append(ThreadPoolExecutor(min(8, os.cpu_count() or 1), thread_name_prefix="dgbev_warp_jpeg"))
+        pool = _JPEG_POOL[0]
+    return list(pool.map(encode_jpeg, images, whats))
+
+
+def write_jpegs(items: list[tuple[Path, np.ndarray, str]]) -> None:
+    """:func:`write_jpeg` for each ``(path, image, what)``, encoding several at a time."""
+    data = encode_jpegs([im for _, im, _ in items], [w for _, _, w in items])
+    for (path, _, _), buf in zip(items, data):
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(buf)
 
 
 def check_image_size(image: np.ndarray, cam, what: str) -> None:

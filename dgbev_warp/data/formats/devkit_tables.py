@@ -21,7 +21,7 @@ import numpy as np
 
 from ..sample import Sample
 from .common import (check_image_size, check_samples_images, make_token, pose_to_tq, ring_index, transform_points,
-                     write_jpeg, yaw_quaternion)
+                     write_jpegs, yaw_quaternion)
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -175,11 +175,15 @@ class SchemaWriter:
 
         e2g = np.asarray(sample.ego2global, np.float64)
         # cameras
+        jpegs = []
         for cam in sample.cameras:
             img = np.asarray(images[cam.name])
             check_image_size(img, cam, f"{L.dataset} writer, sample {sample.token}")
+            jpegs.append((L.data_root / L.image_file(scene, cam.name, int(cam.timestamp)), img,
+                          f"{L.dataset} writer, camera {cam.name}"))
+        write_jpegs(jpegs)  # the sample's cameras encoded concurrently
+        for cam in sample.cameras:
             fname = L.image_file(scene, cam.name, int(cam.timestamp))
-            write_jpeg(L.data_root / fname, img, f"{L.dataset} writer, camera {cam.name}")
             calib = self._calibrated(scene, cam.name, "camera", cam.sensor2ego, cam.intrinsics)
             self._sample_data(scene, sample_tok, cam.name, cam.timestamp, calib, e2g, fname, L.image_format,
                               cam.width, cam.height)

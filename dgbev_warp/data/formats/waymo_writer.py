@@ -17,7 +17,7 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from .classes import SYNTH_TO_WAYMO, WAYMO_TYPES
-from .common import check_image_size, check_samples_images, encode_jpeg
+from .common import check_image_size, check_samples_images, encode_jpegs
 from .nuscenes_writer import _split_of
 from .waymo_common import (BOX, CAM_CAL, CAM_IMG, COMPONENTS, LIDAR, LIDAR_CAL, POSE, SPLIT_DIRS, TOP_LASER, K,
                            camera_enum, extrinsic_from_sensor2ego, flat, points_to_range_image)
@@ -98,12 +98,14 @@ def _add_sample(ctx: _Context, sample, images, lidar_ext, incl, width) -> None:
     key = {K + "segment_context_name": ctx.name, K + "frame_timestamp_micros": ts}
     e2g = np.asarray(sample.ego2global, np.float64)
     ctx.rows["vehicle_pose"].append({**key, POSE + "world_from_vehicle.transform": flat(e2g)})
-    for cam in sample.cameras:
-        enum = camera_enum(cam.name)
-        img = np.asarray(images[cam.name])
+    imgs = [np.asarray(images[cam.name]) for cam in sample.cameras]
+    for cam, img in zip(sample.cameras, imgs):
         check_image_size(img, cam, f"waymo writer, sample {sample.token}")
+    jpegs = encode_jpegs(imgs, [f"waymo writer, camera {cam.name}" for cam in sample.cameras])  # concurrently
+    for cam, jpeg in zip(sample.cameras, jpegs):
+        enum = camera_enum(cam.name)
         ctx.rows["camera_image"].append({
-            **key, K + "camera_name": enum, CAM_IMG + "image": encode_jpeg(img, f"waymo writer, camera {cam.name}"),
+            **key, K + "camera_name": enum, CAM_IMG + "image": jpeg,
             CAM_IMG + "pose.transform": flat(e2g), CAM_IMG + "pose_timestamp": cam.timestamp * 1e-6,
             CAM_IMG + "camera_trigger_time": cam.timestamp * 1e-6})
         if cam.name not in ctx.calibrated:
