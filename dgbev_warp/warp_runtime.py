@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 import threading
+import typing
 
 import torch
 import warp as wp
@@ -65,10 +66,19 @@ _LAUNCHES_MAX = 512
 _RECORD_LOCK = threading.Lock()
 
 
+class Typed(typing.NamedTuple):
+    """A tensor passed to a kernel as an array of ``dtype`` (a Warp vector/matrix type): its last dimension(s) are
+    absorbed into the element, e.g. ``Typed(t.view(-1, 4), wp.vec4f)`` is a 1-D array of 4-vectors."""
+    tensor: torch.Tensor
+    dtype: object
+
+
 def _signature(inputs) -> tuple:
     sig = []
     for x in inputs:
-        if isinstance(x, torch.Tensor):
+        if isinstance(x, Typed):
+            sig.append(("v", x.dtype, x.tensor.dtype, x.tensor.dim()))
+        elif isinstance(x, torch.Tensor):
             sig.append(("t", x.dtype, x.dim()))
         elif isinstance(x, wp.array):
             sig.append(("w", x.dtype, x.ndim))
@@ -83,11 +93,12 @@ except ImportError:  # older Warp releases
     _ArrayT = getattr(wp.types, "array_t", None)
 
 
-def _array_ctype(t: torch.Tensor):
-    """The kernel-side array struct of a tensor (pointer, shape, byte strides); holds no reference to ``t``."""
+def _array_ctype(t: torch.Tensor, element_dims: int = 0):
+    """The kernel-side array struct of a tensor (pointer, shape, byte strides); holds no reference to ``t``. The last
+    ``element_dims`` dimensions form the element (a vector or matrix, contiguous)."""
     size = t.element_size()
-    return _ArrayT(data=t.data_ptr(), grad=0, ndim=t.dim(), shape=t.shape,
-                            strides=[st * size for st in t.stride()])
+    nd = t.dim() - element_dims
+    return _ArrayT(data=t.data_ptr(), grad=0, ndim=nd, shape=t.shape[:nd], strides=[st * size for st in t.stride()[:nd]])
 
 
 def launch(kernel, dim, inputs, device: torch.device) -> None:
@@ -109,7 +120,8 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     key = (kernel, wdev, threading.get_ident(), _signature(inputs))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
-        args = [to_warp(x) if isinstance(x, torch.Tensor) else x for x in inputs]
+        args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
+                else x for x in inputs]
         with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
             if len(_LAUNCHES) >= _LAUNCHES_MAX:
@@ -119,7 +131,13 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     else:
         cmd.set_dim(dim)
     for i, x in enumerate(inputs):
-        if isinstance(x, torch.Tensor):
+        if isinstance(x, Typed):
+            elem = len(getattr(x.dtype, "_shape_", ())) or 1
+            if _ArrayT is None:
+                cmd.set_param_at_index(i, to_warp(x.tensor, dtype=x.dtype))
+            else:
+                cmd.set_param_at_index_from_ctype(i, _array_ctype(x.tensor, elem))
+        elif isinstance(x, torch.Tensor):
             if _ArrayT is None:
                 cmd.set_param_at_index(i, to_warp(x))
             else:  # also drops the recorded call's array references

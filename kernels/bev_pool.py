@@ -102,6 +102,103 @@ def bev_pool_bwd_feat_kernel(
     grad_feat[ranks_feat[start] * channels + c] = grad_feat.dtype(acc)
 
 
+# ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): the features are read as 4-vectors ----
+# (one 8- or 16-byte load instead of four scalar ones, and a quarter of the index loads and loop trips). Same sums
+# per channel in the same point order as the scalar kernels (so the forward and grad_feat match them bit for bit on
+# the CPU; a compiler may still contract differently); grad_depth sums each 4-channel group first.
+@wp.kernel
+def bev_pool_fwd_vec4_kernel(
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    ranks_depth: wp.array(dtype=wp.int32),
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    interval_starts: wp.array(dtype=wp.int32),
+    interval_lengths: wp.array(dtype=wp.int32),
+    quads: wp.int32,  # C / 4
+    inner: wp.int32,
+    out: wp.array(dtype=Any),  # [n_outer * C * inner] of T, pre-zeroed
+):
+    tid = wp.tid()  # (interval, channel quad), quad fastest
+    i = tid // quads
+    q = tid - i * quads
+    start = interval_starts[i]
+    count = interval_lengths[i]
+    acc = wp.vec4f()
+    for k in range(count):
+        p = start + k
+        acc += wp.vec4f(feat[ranks_feat[p] * quads + q]) * wp.float32(depth[ranks_depth[p]])
+    r = ranks_bev[start]
+    channels = quads * 4
+    base = (r // inner) * channels * inner + (q * 4) * inner + r % inner
+    out[base] = out.dtype(acc[0])
+    out[base + inner] = out.dtype(acc[1])
+    out[base + 2 * inner] = out.dtype(acc[2])
+    out[base + 3 * inner] = out.dtype(acc[3])
+
+
+@wp.kernel
+def bev_pool_bwd_depth_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner] of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    ranks_depth: wp.array(dtype=wp.int32),
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    inner: wp.int32,
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
+):
+    p = wp.tid()  # one thread per point
+    r = ranks_bev[p]
+    base = (r // inner) * quads * 4 * inner + r % inner
+    fbase = ranks_feat[p] * quads
+    acc = wp.float32(0.0)
+    for q in range(quads):
+        f = wp.vec4f(feat[fbase + q])
+        c = base + q * 4 * inner
+        g = wp.vec4f(wp.float32(grad_out[c]), wp.float32(grad_out[c + inner]), wp.float32(grad_out[c + 2 * inner]),
+                     wp.float32(grad_out[c + 3 * inner]))
+        acc += wp.dot(g, f)
+    grad_depth[ranks_depth[p]] = grad_depth.dtype(acc)
+
+
+@wp.kernel
+def bev_pool_bwd_feat_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner] of T
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # sorted by feature pixel
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    interval_starts: wp.array(dtype=wp.int32),
+    interval_lengths: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    inner: wp.int32,
+    grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T, pre-zeroed
+):
+    tid = wp.tid()  # (feature pixel, channel quad)
+    j = tid // quads
+    q = tid - j * quads
+    start = interval_starts[j]
+    count = interval_lengths[j]
+    channels = quads * 4
+    acc = wp.vec4f()
+    for k in range(count):
+        p = start + k
+        r = ranks_bev[p]
+        c = (r // inner) * channels * inner + (q * 4) * inner + r % inner
+        g = wp.vec4f(wp.float32(grad_out[c]), wp.float32(grad_out[c + inner]), wp.float32(grad_out[c + 2 * inner]),
+                     wp.float32(grad_out[c + 3 * inner]))
+        acc += g * wp.float32(depth[ranks_depth[p]])
+    grad_feat[ranks_feat[start] * quads + q] = grad_feat.dtype(acc)
+
+
+VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels
+    "float16": (wp.float16, wp.types.vector(4, wp.float16)),
+    "bfloat16": (wp.bfloat16, wp.types.vector(4, wp.bfloat16)),
+    "float32": (wp.float32, wp.vec4f),
+}
+
+
 def _declare_overloads():
     # explicit instances so that one module build covers every supported dtype
     for t, a in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64)):
@@ -109,6 +206,11 @@ def _declare_overloads():
         wp.overload(bev_pool_fwd_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, a, ta])
         wp.overload(bev_pool_bwd_depth_kernel, [ta, ta, ia, ia, ia, wp.int32, wp.int32, a, ta])
         wp.overload(bev_pool_bwd_feat_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, a, ta])
+    for t, v in VEC4.values():
+        ta, va, ia = wp.array(dtype=t), wp.array(dtype=v), wp.array(dtype=wp.int32)
+        wp.overload(bev_pool_fwd_vec4_kernel, [ta, va, ia, ia, ia, ia, ia, wp.int32, wp.int32, ta])
+        wp.overload(bev_pool_bwd_depth_vec4_kernel, [ta, va, ia, ia, ia, wp.int32, wp.int32, ta])
+        wp.overload(bev_pool_bwd_feat_vec4_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, va])
 
 
 _declare_overloads()

@@ -153,9 +153,10 @@ def test_deterministic(device):
     assert torch.equal(ga[0], gb[0]) and torch.equal(ga[1], gb[1])
 
 
+@pytest.mark.parametrize("C", [6, 8], ids=["C6-scalar", "C8-vec4"])
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
-def test_reduced_precision_matches_fp32(device, dtype):
-    depth, feat, geom = make_inputs((2, 2, 5, 3, 4), 6, device, "dense", dtype)
+def test_reduced_precision_matches_fp32(device, dtype, C):
+    depth, feat, geom = make_inputs((2, 2, 5, 3, 4), C, device, "dense", dtype)
     plan = build_pool_plan(geom, GRID)
     depth.requires_grad_(True)
     feat.requires_grad_(True)
@@ -255,3 +256,32 @@ def test_bad_geometry(device):
     nan = geom.clone()
     nan[0, 0, 0, 0, 0] = float("nan")
     assert build_pool_plan(nan, GRID).num_points == geom[..., 0].numel() - 1  # NaN points are dropped
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("mode,shape,grid", [(c[0], c[1], c[3]) for c in CASES], ids=[f"{c[0]}-nz{c[3].nz}" for c in CASES])
+def test_vec4_kernels_match_scalar_kernels(device, monkeypatch, mode, shape, grid, dtype):
+    """C % 4 == 0 runs the four-channels-per-thread kernels; they agree with the one-channel kernels."""
+    import importlib
+
+    op = importlib.import_module("dgbev_warp.ops.bev_pool")  # the module (the package re-exports the function)
+
+    depth, feat, geom = make_inputs(shape, 8, device, mode, dtype, grid)
+    plan = build_pool_plan(geom, grid)
+    g = torch.randn(shape[0], 8 * grid.nz, grid.ny, grid.nx, device=device).to(dtype)
+
+    def run():
+        d, f = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
+        out = bev_pool(d, f, plan)
+        return (out, *torch.autograd.grad(out, (d, f), g))
+
+    assert op._vec4(dtype, 8) is not None and op._vec4(dtype, 6) is None and op._vec4(torch.float64, 8) is None
+    vec = run()
+    monkeypatch.setattr(op, "_vec4", lambda dtype, channels: None)
+    scalar = run()
+    tol = TOLERANCES[dtype] if dtype != torch.float32 else 1e-6
+    for name, a, b in zip(("out", "grad_depth", "grad_feat"), vec, scalar):
+        if device.type == "cpu" and name != "grad_depth":  # same sums in the same order
+            assert torch.equal(a, b), name
+        err = (a.double() - b.double()).abs().max().item() if a.numel() else 0.0
+        assert err <= tol * max(1.0, b.double().abs().max().item() if b.numel() else 0.0), (name, err)

@@ -27,7 +27,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import init, launch
+from dgbev_warp.warp_runtime import Typed, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -37,6 +37,14 @@ _INT32_MAX = 2**31 - 1
 
 def _zero(dtype: torch.dtype):
     return wp.float64(0.0) if dtype == torch.float64 else wp.float32(0.0)
+
+
+def _vec4(dtype: torch.dtype, channels: int):
+    """The Warp 4-vector type of the four-channels-per-thread kernels, or None (C % 4 != 0, or float64)."""
+    if channels <= 0 or channels % 4:
+        return None
+    entry = K.VEC4.get(str(dtype).removeprefix("torch."))
+    return entry[1] if entry else None
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
@@ -62,7 +70,12 @@ def _bev_pool_fwd(
     C = feat.shape[-1]
     out = torch.zeros(n_outer, C, inner, dtype=feat.dtype, device=feat.device)
     m = interval_starts.shape[0]
-    if m > 0 and C > 0:
+    v4 = _vec4(feat.dtype, C)
+    if m > 0 and v4 is not None:
+        launch(K.bev_pool_fwd_vec4_kernel, m * (C // 4),
+               [depth.view(-1), Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev, interval_starts,
+                interval_lengths, C // 4, inner, out.view(-1)], feat.device)
+    elif m > 0 and C > 0:
         launch(
             K.bev_pool_fwd_kernel,
             m * C,
@@ -115,6 +128,18 @@ def _bev_pool_bwd(
     g = grad_out.view(-1)
     zero = _zero(feat.dtype)
     p = ranks_bev.shape[0]
+    v4 = _vec4(feat.dtype, C)
+    m = feat_interval_starts.shape[0]
+    if v4 is not None:
+        if need_depth and p > 0:
+            launch(K.bev_pool_bwd_depth_vec4_kernel, p,
+                   [g, Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev, C // 4, inner,
+                    grad_depth.view(-1)], feat.device)
+        if need_feat and m > 0:
+            launch(K.bev_pool_bwd_feat_vec4_kernel, m * (C // 4),
+                   [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev, feat_interval_starts,
+                    feat_interval_lengths, C // 4, inner, Typed(grad_feat.view(-1, 4), v4)], feat.device)
+        return grad_depth, grad_feat
     if need_depth and p > 0:
         launch(
             K.bev_pool_bwd_depth_kernel,
@@ -123,7 +148,6 @@ def _bev_pool_bwd(
              grad_depth.view(-1)],
             feat.device,
         )
-    m = feat_interval_starts.shape[0]
     if need_feat and m > 0 and C > 0:
         launch(
             K.bev_pool_bwd_feat_kernel,
