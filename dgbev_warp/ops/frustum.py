@@ -141,11 +141,13 @@ def _check_inputs(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, d
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), **kw)
     check_choice("backend", backend, ("warp", "torch"))
-    if not torch.compiler.is_compiling():
-        # singular matrices would silently produce inf/NaN geometry
-        for name, m in (("intrinsics", intrinsics), ("img_aug", img_aug)):
-            if m.numel() and not bool((torch.linalg.det(m.detach()).abs() > 0).all()):
-                raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
+    if not torch.compiler.is_compiling() and intrinsics.numel():
+        # singular matrices would silently produce inf/NaN geometry; one host read (on CUDA one sync) for both
+        ok_k = (torch.linalg.det(intrinsics.detach()).abs() > 0).all()
+        ok_a = (torch.linalg.det(img_aug.detach()).abs() > 0).all()
+        if not bool(ok_k & ok_a):
+            name = "intrinsics" if not bool(ok_k) else "img_aug"
+            raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
     return (fh, fw), stride
 
 
@@ -186,9 +188,10 @@ def frustum_points(
         )
     b, n = intrinsics.shape[:2]
     pix = cell_centres(feat_size, stride, intrinsics.dtype, intrinsics.device)  # [fH, fW, 3]
-    p = torch.einsum("bnxy,hwy->bnhwx", torch.linalg.inv(img_aug), pix)  # [B, N, fH, fW, 3] original pixels
+    # inv_ex: no error check (hence no device sync) — invertibility was checked above
+    p = torch.einsum("bnxy,hwy->bnhwx", torch.linalg.inv_ex(img_aug).inverse, pix)  # [B, N, fH, fW, 3] original px
     p = p / p[..., 2:3]
-    rays = torch.einsum("bnxy,bnhwy->bnhwx", torch.linalg.inv(intrinsics), p).contiguous()  # [B, N, fH, fW, 3]
+    rays = torch.einsum("bnxy,bnhwy->bnhwx", torch.linalg.inv_ex(intrinsics).inverse, p).contiguous()  # [B,N,fH,fW,3]
     depth = depth_bins.view(1, 1, -1).expand(b, n, -1)  # [B, N, D]
     if depth_scale is not None:
         depth = depth * depth_scale[..., None]
