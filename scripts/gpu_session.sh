@@ -40,16 +40,16 @@ checks() {  # cuda tests, kernel benchmarks, renderer; per-step limits (s) T_TES
 case "$stage" in
 all)  # everything that matters in one 10-minute command: cuda tests, kernel benchmarks, renderer, train throughput
   # (per-step limits T_TEST, T_BENCH, T_RENDER, T_TRAIN in seconds, to fit what is left of a device budget)
-  checks 150 120 45
+  checks 90 240 45
   timeout ${T_TRAIN:-130} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 10 --warmup 3 \
     "${common[@]}" --set data.synth_scenes=2 --set data.synth_val_scenes=1 \
     --json "$out/train_throughput.json" 2>&1 | tee "$out/train_throughput.txt" | tail -4
   ;;
 first)  # call 2 of a lease (≈ 8 min): cuda tests, kernel benchmarks, renderer, the two synthetic sets `train` reuses
-  checks 170 130 45
+  checks 90 280 45
   for rig in lyft nuscenes; do
     t0=$(date +%s.%N)
-    timeout 70 python3 -m dgbev_warp.data.synth --rig $rig --out data_cache/synth/$rig-s24v3k10-x0.5-seed0 \
+    timeout 60 python3 -m dgbev_warp.data.synth --rig $rig --out data_cache/synth/$rig-s24v3k10-x0.5-seed0 \
       --scenes 24 --val-scenes 3 --samples-per-scene 10 --scale 0.5 --device cuda > "$out/synth_$rig.log" 2>&1
     echo "$rig synth rc=$? (270 samples, scale 0.5, render + LiDAR + JPEG + tables): $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
   done | tee "$out/synth_cuda.txt"
