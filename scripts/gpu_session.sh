@@ -14,8 +14,11 @@
 #   bash scripts/gpu_session.sh first       # cuda tests + benchmarks + renderer + the synthetic sets (then `train`)
 #   bash scripts/gpu_session.sh train SECS  # training throughput warp vs torch; lyft2nus source-only and oracle
 #   bash scripts/gpu_session.sh more        # lyft2nus dgbev with the steps `train` chose
+#   bash scripts/gpu_session.sh verify      # after session 4: tests, bench, vec4 A/B, host profile, warm throughput
+#   bash scripts/gpu_session.sh synth4500   # one rig's 4,500 samples end to end (the < 3 min target)
+#   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more}
+stage=${1:?stage: all | first | train SECS | more | verify | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -62,6 +65,24 @@ train)
   echo "$steps" > "$out/steps.txt"; echo "steps per run: $steps"
   run_method source_only "$steps"
   run_method oracle "$steps"
+  ;;
+verify)  # one call (≈ 8 min), after session 4's fixes: cuda tests, full kernel bench, pool vec4 A/B, host-time
+  # profile, training throughput with a warm image cache (8 result files: the most the device tool returns)
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  timeout 90 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+  timeout 260 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
+  grep -v "^running" "$out/bench_cuda.txt" | grep -E "warp |cv2|grid_sample" | tail -30
+  timeout 60 python3 scripts/ab_pool_vec4.py cuda 8 20 2>&1 | tee "$out/ab_pool_vec4.txt" | tail -4
+  timeout 40 python3 scripts/profile_ops.py cuda > "$out/profile_ops.txt" 2>&1; grep "us/call" "$out/profile_ops.txt"
+  timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 \
+    "${common[@]}" --json "$out/train_throughput.json" 2>&1 | grep -v "synth:" | tee "$out/train_throughput.txt" | tail -3
+  ;;
+synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
+  t0=$(date +%s.%N)
+  timeout 540 python3 -m dgbev_warp.data.synth --rig nuscenes --out data_cache/synth/nuscenes-4500 --scenes 400 \
+    --val-scenes 50 --samples-per-scene 10 --scale 0.5 --device cuda --overwrite > "$out/synth4500.log" 2>&1
+  echo "nuscenes synth rc=$? (4,500 samples, scale 0.5): $(python3 -c "import time;print(round(time.time()-$t0,1))") s" \
+    | tee "$out/synth4500.txt"; tr '\r' '\n' < "$out/synth4500.log" | tail -2
   ;;
 methods)  # methods STEPS: lyft2nus source-only and oracle with a given schedule (throughput measured before)
   run_method source_only "$secs"
