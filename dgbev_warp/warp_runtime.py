@@ -10,6 +10,7 @@ Every op in ``dgbev_warp.ops`` launches its kernels through :func:`launch` so th
 from __future__ import annotations
 
 import functools
+import math
 import os
 import threading
 import typing
@@ -113,7 +114,7 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     contiguous or explicitly strided; the callers (the ops) keep them alive until the launch has been enqueued, and
     CUDA's stream order keeps their memory valid until the kernel has run.
     """
-    if (dim if isinstance(dim, int) else int(torch.tensor(dim).prod())) == 0:
+    if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
         return  # an empty launch does nothing
     wdev = warp_device(device)
     stream = warp_stream(device) if device.type == "cuda" else None
