@@ -123,15 +123,16 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
     b = kept // per_sample
     n = (kept // (D * fH * fW)) % N
     hw = kept % (fH * fW)
-    ranks_feat = (b * N + n) * (fH * fW) + hw
-    ranks_bev = ((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]
+    ranks_feat = ((b * N + n) * (fH * fW) + hw).to(torch.int32)
+    # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
+    ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
     order = torch.argsort(ranks_bev, stable=True)
     ranks_bev = ranks_bev[order]
     starts, lengths = intervals_of(ranks_bev)
     return PoolPlan(
         ranks_depth=kept[order].to(torch.int32).contiguous(),
-        ranks_feat=ranks_feat[order].to(torch.int32).contiguous(),
-        ranks_bev=ranks_bev.to(torch.int32).contiguous(),
+        ranks_feat=ranks_feat[order].contiguous(),
+        ranks_bev=ranks_bev.contiguous(),
         interval_starts=starts,
         interval_lengths=lengths,
         input_shape=(B, N, D, fH, fW),
