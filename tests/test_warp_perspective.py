@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.warp_perspective import warp_perspective, warp_perspective_bwd, warp_perspective_fwd
 from dgbev_warp.reference.warp_perspective import compute_dtype, sample_points, warp_perspective_reference
 
@@ -446,7 +447,7 @@ def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
     hom = torch.from_numpy(random_homographies(5, (40, 50), (64, 30), seed=21)).to(device)  # [5, 3, 3]
     hinv = _op._inverse(hom)
     assert hinv.dtype == torch.float64 and hinv.device.type == device.type
-    torch.testing.assert_close(hinv, _op._inverse_torch(hom.double()), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(hinv, inverse_3x3(hom.double())[0], rtol=1e-12, atol=1e-12)
     eye = torch.eye(3, dtype=torch.float64, device=device).expand(5, 3, 3)
     torch.testing.assert_close(hom.double() @ hinv, eye, rtol=0, atol=1e-9)
     for b in range(5):  # any one bad matrix of the batch is caught

@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from dgbev_warp.kernels import frustum as _k
+from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
 from dgbev_warp.warp_runtime import init, launch
@@ -141,13 +142,6 @@ def _check_inputs(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, d
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), **kw)
     check_choice("backend", backend, ("warp", "torch"))
-    if not torch.compiler.is_compiling() and intrinsics.numel():
-        # singular matrices would silently produce inf/NaN geometry; one host read (on CUDA one sync) for both
-        ok_k = (torch.linalg.det(intrinsics.detach()).abs() > 0).all()
-        ok_a = (torch.linalg.det(img_aug.detach()).abs() > 0).all()
-        if not bool(ok_k & ok_a):
-            name = "intrinsics" if not bool(ok_k) else "img_aug"
-            raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
     return (fh, fw), stride
 
 
@@ -182,16 +176,23 @@ def frustum_points(
     feat_size, stride = _check_inputs(
         intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
     )
+    k_inv, k_det = inverse_3x3(intrinsics)  # [B, N, 3, 3], [B, N]: closed form, differentiable
+    a_inv, a_det = inverse_3x3(img_aug)
+    if not torch.compiler.is_compiling() and intrinsics.numel():
+        # singular matrices would silently produce inf/NaN geometry; one host read (on CUDA one sync) for both
+        ok_k = (k_det.detach().abs() > 0).all()
+        if not bool(ok_k & (a_det.detach().abs() > 0).all()):
+            name = "intrinsics" if not bool(ok_k) else "img_aug"
+            raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
     if backend == "torch":
         return frustum_points_reference(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale
         )
     b, n = intrinsics.shape[:2]
     pix = cell_centres(feat_size, stride, intrinsics.dtype, intrinsics.device)  # [fH, fW, 3]
-    # inv_ex: no error check (hence no device sync) — invertibility was checked above
-    p = torch.einsum("bnxy,hwy->bnhwx", torch.linalg.inv_ex(img_aug).inverse, pix)  # [B, N, fH, fW, 3] original px
+    p = torch.einsum("bnxy,hwy->bnhwx", a_inv, pix)  # [B, N, fH, fW, 3] original-image pixels
     p = p / p[..., 2:3]
-    rays = torch.einsum("bnxy,bnhwy->bnhwx", torch.linalg.inv_ex(intrinsics).inverse, p).contiguous()  # [B,N,fH,fW,3]
+    rays = torch.einsum("bnxy,bnhwy->bnhwx", k_inv, p).contiguous()  # [B, N, fH, fW, 3] camera rays, z = 1
     depth = depth_bins.view(1, 1, -1).expand(b, n, -1)  # [B, N, D]
     if depth_scale is not None:
         depth = depth * depth_scale[..., None]

@@ -20,6 +20,7 @@ import torch
 
 from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
+from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.warp_runtime import init, launch
@@ -176,20 +177,6 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
     return out_size
 
 
-def _inverse_torch(h: torch.Tensor) -> torch.Tensor:
-    """float64 ``[B, 3, 3]`` inverse by the adjugate in torch ops (traceable: used under ``torch.compile``)."""
-    a, b, c = h[:, 0, 0], h[:, 0, 1], h[:, 0, 2]
-    d, e, f = h[:, 1, 0], h[:, 1, 1], h[:, 1, 2]
-    g, k, m = h[:, 2, 0], h[:, 2, 1], h[:, 2, 2]
-    adj = torch.stack(
-        [e * m - f * k, c * k - b * m, b * f - c * e,
-         f * g - d * m, a * m - c * g, c * d - a * f,
-         d * k - e * g, b * g - a * k, a * e - b * d], dim=-1,
-    ).view(-1, 3, 3)  # [B, 3, 3] adjugate (transposed cofactors)
-    det = a * adj[:, 0, 0] + b * adj[:, 1, 0] + c * adj[:, 2, 0]  # [B]
-    return adj / det[:, None, None]
-
-
 def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     """float64 inverse of ``[B, 3, 3]`` by the adjugate; raises ``ValueError`` for a non-finite or singular homography
     (``|det| <= 1e-12 · max|entry|³``).
@@ -201,7 +188,7 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     """
     h = homographies.detach().to(torch.float64).contiguous()  # [B, 3, 3]
     if torch.compiler.is_compiling():
-        return _inverse_torch(h)
+        return inverse_3x3(h)[0]
     hinv = torch.empty_like(h)
     if h.shape[0]:
         bad = torch.zeros(1, dtype=torch.int32, device=h.device)

@@ -1,0 +1,19 @@
+"""Closed-form 3×3 inverse (adjugate / determinant) in torch ops: differentiable, traceable, no LAPACK/cuSOLVER.
+
+For the tiny batched 3×3 matrices of camera geometry (intrinsics, image-augmentation homographies) this is a dozen
+elementwise kernels instead of an LU factorisation per call (``torch.linalg.inv`` / ``det``: several launches each and,
+for ``inv``, a device sync for its error check on CUDA; on the CPU, MKL's OpenMP threads that keep spinning after it).
+
+Convention: ``m`` is ``[..., 3, 3]`` (row-major, as torch stores it); returns ``(inverse [..., 3, 3], det [...])``.
+A singular matrix gives ``det == 0`` and a non-finite inverse: callers check ``det`` first.
+"""
+from __future__ import annotations
+
+import torch
+
+
+def inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # rows r0, r1, r2: the cofactor rows are r1×r2, r2×r0, r0×r1; det = r0·(r1×r2); inverse = cofactorsᵀ / det
+    cof = torch.linalg.cross(m.roll(-1, dims=-2), m.roll(-2, dims=-2), dim=-1)  # [..., 3, 3]
+    det = (m[..., 0, :] * cof[..., 0, :]).sum(-1)  # [...]
+    return cof.transpose(-1, -2) / det[..., None, None], det
