@@ -94,6 +94,11 @@ except ImportError:  # older Warp releases
     _ArrayT = getattr(wp.types, "array_t", None)
 
 
+def _tensor_of(x) -> tuple[torch.Tensor, object]:
+    """``(tensor, Warp element dtype or None)`` of a ``Typed`` or plain tensor argument."""
+    return (x.tensor, x.dtype) if isinstance(x, Typed) else (x, None)
+
+
 def _array_ctype(t: torch.Tensor, element_dims: int = 0):
     """The kernel-side array struct of a tensor (pointer, shape, byte strides); holds no reference to ``t``. The last
     ``element_dims`` dimensions form the element (a vector or matrix, contiguous)."""
@@ -121,8 +126,7 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     key = (kernel, wdev, threading.get_ident(), _signature(inputs))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
-        args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
-                else x for x in inputs]
+        args = [to_warp(*_tensor_of(x)) if isinstance(x, (Typed, torch.Tensor)) else x for x in inputs]
         with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
             if len(_LAUNCHES) >= _LAUNCHES_MAX:
@@ -132,17 +136,13 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     else:
         cmd.set_dim(dim)
     for i, x in enumerate(inputs):
-        if isinstance(x, Typed):
-            elem = len(getattr(x.dtype, "_shape_", ())) or 1
-            if _ArrayT is None:
-                cmd.set_param_at_index(i, to_warp(x.tensor, dtype=x.dtype))
-            else:
-                cmd.set_param_at_index_from_ctype(i, _array_ctype(x.tensor, elem))
-        elif isinstance(x, torch.Tensor):
-            if _ArrayT is None:
-                cmd.set_param_at_index(i, to_warp(x))
-            else:  # also drops the recorded call's array references
-                cmd.set_param_at_index_from_ctype(i, _array_ctype(x))
-        else:
+        if not isinstance(x, (Typed, torch.Tensor)):
             cmd.set_param_at_index(i, x)
+            continue
+        t, dtype = _tensor_of(x)
+        if _ArrayT is None:
+            cmd.set_param_at_index(i, to_warp(t, dtype=dtype))
+        else:  # also drops the recorded call's array references
+            elem = 0 if dtype is None else len(getattr(dtype, "_shape_", ())) or 1
+            cmd.set_param_at_index_from_ctype(i, _array_ctype(t, elem))
     cmd.launch(stream=stream)

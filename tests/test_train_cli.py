@@ -94,20 +94,25 @@ def test_cuda_requested_but_absent(monkeypatch, tmp_path, capsys):
     assert "CUDA is not available" in capsys.readouterr().err
 
 
-def test_nan_loss_stops_and_keeps_last_good_checkpoint(synth_dir, tmp_path, monkeypatch, capsys):
+def patch_loss_from_call(monkeypatch, first_call: int, change):
+    """From the ``first_call``-th call on (1-based), the detector's loss dict goes through ``change(model, losses)``."""
     from dgbev_warp.model.detector import BEVDepthDetector
 
     real_loss = BEVDepthDetector.loss
     calls = {"n": 0}
 
-    def loss_turning_nan(self, *a, **k):
+    def patched(self, *a, **k):
         losses = real_loss(self, *a, **k)
         calls["n"] += 1
-        if calls["n"] >= 3:  # the third training step diverges
-            losses["loss"] = losses["loss"] * float("nan")
+        if calls["n"] >= first_call:
+            losses["loss"] = change(self, losses["loss"])
         return losses
 
-    monkeypatch.setattr(BEVDepthDetector, "loss", loss_turning_nan)
+    monkeypatch.setattr(BEVDepthDetector, "loss", patched)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(synth_dir, tmp_path, monkeypatch, capsys):
+    patch_loss_from_call(monkeypatch, 3, lambda model, loss: loss * float("nan"))  # the third training step diverges
     out = tmp_path / "nan"
     assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=4", "--set", "train.ckpt_every=1")) == 3
     err = capsys.readouterr().err
@@ -116,20 +121,11 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(synth_dir, tmp_path, monk
 
 
 def test_nonfinite_gradient_stops_before_the_weights_change(synth_dir, tmp_path, monkeypatch, capsys):
-    from dgbev_warp.model.detector import BEVDepthDetector
+    def nan_gradient(model, loss):  # the loss stays finite (0 * sqrt(0) = 0); its gradient is 0 * inf = NaN
+        p = next(model.parameters())
+        return loss + 0 * torch.sqrt(p - p.detach()).sum()
 
-    real_loss = BEVDepthDetector.loss
-    calls = {"n": 0}
-
-    def loss_with_nan_gradient(self, *a, **k):
-        losses = real_loss(self, *a, **k)
-        calls["n"] += 1
-        if calls["n"] >= 2:  # the loss stays finite (0 * sqrt(0) = 0); its gradient is 0 * inf = NaN
-            p = next(self.parameters())
-            losses["loss"] = losses["loss"] + 0 * torch.sqrt(p - p.detach()).sum()
-        return losses
-
-    monkeypatch.setattr(BEVDepthDetector, "loss", loss_with_nan_gradient)
+    patch_loss_from_call(monkeypatch, 2, nan_gradient)
     out = tmp_path / "nan_grad"
     assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=4", "--set", "train.ckpt_every=100")) == 3
     err = capsys.readouterr().err

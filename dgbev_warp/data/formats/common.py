@@ -58,21 +58,8 @@ def transform_points(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def write_jpeg(path: Path, image: np.ndarray, what: str) -> None:
-    """Write an ``[H, W, 3]`` uint8 RGB image as JPEG (quality 95) via cv2."""
-    import cv2
-
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"{what}: image must be [H, W, 3] uint8 RGB, got {image.dtype} {image.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(image[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:
-        raise ValueError(f"{what}: JPEG encoding failed")
-    buf.tofile(str(path))
-
-
 def encode_jpeg(image: np.ndarray, what: str) -> bytes:
+    """JPEG (quality 95, cv2) bytes of an ``[H, W, 3]`` uint8 RGB image; ``what`` names it in errors."""
     import cv2
 
     image = np.asarray(image)
@@ -91,8 +78,7 @@ _JPEG_POOL_LOCK = threading.Lock()
 def encode_jpegs(images: list, whats: list[str]) -> list[bytes]:
     """:func:`encode_jpeg` of each image, several at a time (cv2 releases the GIL while it encodes): the JPEG
     encoding of a sample's cameras was the largest part of the synthetic-data writers' time on the GPU machine."""
-    workers = min(8, os.cpu_count() or 1, len(images))
-    if workers <= 1:
+    if len(images) <= 1 or (os.cpu_count() or 1) == 1:
         return [encode_jpeg(im, w) for im, w in zip(images, whats)]
     with _JPEG_POOL_LOCK:
         if not _JPEG_POOL:
@@ -102,7 +88,7 @@ def encode_jpegs(images: list, whats: list[str]) -> list[bytes]:
 
 
 def write_jpegs(items: list[tuple[Path, np.ndarray, str]]) -> None:
-    """:func:`write_jpeg` for each ``(path, image, what)``, encoding several at a time."""
+    """Write each ``(path, image, what)`` as a JPEG file (:func:`encode_jpeg`), encoding several at a time."""
     data = encode_jpegs([im for _, im, _ in items], [w for _, _, w in items])
     for (path, _, _), buf in zip(items, data):
         path = Path(path)
