@@ -7,9 +7,14 @@ Convention:
     (``interval_starts[i]``, ``interval_lengths[i]`` >= 1) are runs of consecutive points that share one cell (forward)
     or one feature pixel (backward of ``feat``).
 
-    Output layout: cell ``r`` and channel ``c`` live at ``(r // inner) * C * inner + c * inner + r % inner``, i.e. the
-    output is ``[r // inner, C, inner]``. With ``inner = Z*Y*X`` this is BEVDet's ``[B, C, Z, Y, X]``; with
-    ``inner = Y*X`` it is ``[B, Z, C, Y, X]`` (z-major channel stacking).
+    Output layout: cell-major, channel-last: cell ``r`` and channel ``c`` live at ``r * C + c`` (``[n_cells, C]``);
+    ``grad_out`` has the same layout. The torch op turns this into ``[B, C, Y, X]`` by a permuted view, as
+    BEVDet's ``bev_pool_v2`` does. Writes and ``grad_out`` reads are then contiguous rows of C values per cell.
+
+    Runs: within one interval, points that repeat the previous point's feature pixel (forward) or cell (backward of
+    ``feat``) are summed as scalars first and their shared row is read once: ``sum_p d_p * f = (sum_p d_p) * f``.
+    :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` orders each cell's points by pixel, then depth, so that the
+    depth bins of one ray that fall into one cell are consecutive. Any order is correct; this one reads less.
 
     Element types: ``depth``/``feat``/``out`` share one type T (float16, bfloat16, float32, float64); sums run in the
     type of ``zero`` (float32, or float64 for float64 inputs) and are rounded to T once at the end.
@@ -31,9 +36,8 @@ def bev_pool_fwd_kernel(
     interval_starts: wp.array(dtype=wp.int32),  # [M]
     interval_lengths: wp.array(dtype=wp.int32),  # [M]
     channels: wp.int32,
-    inner: wp.int32,
     zero: Any,  # accumulator type's zero
-    out: wp.array(dtype=Any),  # [n_outer * C * inner], pre-zeroed
+    out: wp.array(dtype=Any),  # [n_cells * C], pre-zeroed
 ):
     # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring feature channels
     tid = wp.tid()
@@ -42,39 +46,56 @@ def bev_pool_fwd_kernel(
     start = interval_starts[i]
     count = interval_lengths[i]
     acc = zero
+    pix = ranks_feat[start]
+    w = zero  # depth summed over the current run of points of pixel `pix`
     for k in range(count):
         p = start + k
-        acc += type(zero)(depth[ranks_depth[p]]) * type(zero)(feat[ranks_feat[p] * channels + c])
-    r = ranks_bev[start]
-    out[(r // inner) * channels * inner + c * inner + r % inner] = out.dtype(acc)
+        f = ranks_feat[p]
+        if f != pix:
+            acc += w * type(zero)(feat[pix * channels + c])
+            w = zero
+            pix = f
+        w += type(zero)(depth[ranks_depth[p]])
+    acc += w * type(zero)(feat[pix * channels + c])
+    out[ranks_bev[start] * channels + c] = out.dtype(acc)
 
 
 @wp.kernel
 def bev_pool_bwd_depth_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner]
+    grad_out: wp.array(dtype=Any),  # [n_cells * C]
     feat: wp.array(dtype=Any),  # [B*N*fH*fW*C]
     ranks_depth: wp.array(dtype=wp.int32),  # [P], each depth index at most once
     ranks_feat: wp.array(dtype=wp.int32),  # [P]
     ranks_bev: wp.array(dtype=wp.int32),  # [P]
     channels: wp.int32,
-    inner: wp.int32,
     zero: Any,
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW], pre-zeroed
 ):
-    # one thread per point: grad_depth = dot(grad_out[cell, :], feat[pixel, :])
+    # grad_depth[p] = dot(grad_out[cell, :], feat[pixel, :]): one thread per point, but only the first point of a
+    # run of equal (cell, pixel) computes it and writes it to the whole run (the others return at once)
     p = wp.tid()
     r = ranks_bev[p]
-    base = (r // inner) * channels * inner + r % inner
-    fbase = ranks_feat[p] * channels
+    f = ranks_feat[p]
+    if p > 0:
+        if ranks_bev[p - 1] == r and ranks_feat[p - 1] == f:
+            return
     acc = zero
     for c in range(channels):
-        acc += type(zero)(grad_out[base + c * inner]) * type(zero)(feat[fbase + c])
-    grad_depth[ranks_depth[p]] = grad_depth.dtype(acc)
+        acc += type(zero)(grad_out[r * channels + c]) * type(zero)(feat[f * channels + c])
+    value = grad_depth.dtype(acc)
+    grad_depth[ranks_depth[p]] = value
+    n = ranks_bev.shape[0]
+    k = p + 1
+    while k < n:
+        if ranks_bev[k] != r or ranks_feat[k] != f:
+            break
+        grad_depth[ranks_depth[k]] = value
+        k += 1
 
 
 @wp.kernel
 def bev_pool_bwd_feat_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner]
+    grad_out: wp.array(dtype=Any),  # [n_cells * C]
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW]
     ranks_depth: wp.array(dtype=wp.int32),  # [P], sorted by feature pixel
     ranks_feat: wp.array(dtype=wp.int32),  # [P]
@@ -82,7 +103,6 @@ def bev_pool_bwd_feat_kernel(
     interval_starts: wp.array(dtype=wp.int32),  # [M'], one run per feature pixel
     interval_lengths: wp.array(dtype=wp.int32),  # [M']
     channels: wp.int32,
-    inner: wp.int32,
     zero: Any,
     grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C], pre-zeroed
 ):
@@ -93,17 +113,22 @@ def bev_pool_bwd_feat_kernel(
     start = interval_starts[j]
     count = interval_lengths[j]
     acc = zero
+    cell = ranks_bev[start]
+    w = zero  # depth summed over the current run of points in cell `cell`
     for k in range(count):
         p = start + k
         r = ranks_bev[p]
-        acc += type(zero)(grad_out[(r // inner) * channels * inner + c * inner + r % inner]) * type(zero)(
-            depth[ranks_depth[p]]
-        )
+        if r != cell:
+            acc += w * type(zero)(grad_out[cell * channels + c])
+            w = zero
+            cell = r
+        w += type(zero)(depth[ranks_depth[p]])
+    acc += w * type(zero)(grad_out[cell * channels + c])
     grad_feat[ranks_feat[start] * channels + c] = grad_feat.dtype(acc)
 
 
-# ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): the features are read as 4-vectors ----
-# (one 8- or 16-byte load instead of four scalar ones, and a quarter of the index loads and loop trips). Same sums
+# ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): rows are read and written as 4-vectors ----
+# (one 8- or 16-byte access instead of four scalar ones, and a quarter of the index loads and loop trips). Same sums
 # per channel in the same point order as the scalar kernels (so the forward and grad_feat match them bit for bit on
 # the CPU; a compiler may still contract differently); grad_depth sums each 4-channel group first.
 @wp.kernel
@@ -116,8 +141,7 @@ def bev_pool_fwd_vec4_kernel(
     interval_starts: wp.array(dtype=wp.int32),
     interval_lengths: wp.array(dtype=wp.int32),
     quads: wp.int32,  # C / 4
-    inner: wp.int32,
-    out: wp.array(dtype=Any),  # [n_outer * C * inner] of T, pre-zeroed
+    out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T, pre-zeroed
 ):
     tid = wp.tid()  # (interval, channel quad), quad fastest
     i = tid // quads
@@ -125,46 +149,53 @@ def bev_pool_fwd_vec4_kernel(
     start = interval_starts[i]
     count = interval_lengths[i]
     acc = wp.vec4f()
+    pix = ranks_feat[start]
+    w = wp.float32(0.0)
     for k in range(count):
         p = start + k
-        acc += wp.vec4f(feat[ranks_feat[p] * quads + q]) * wp.float32(depth[ranks_depth[p]])
-    r = ranks_bev[start]
-    channels = quads * 4
-    base = (r // inner) * channels * inner + (q * 4) * inner + r % inner
-    out[base] = out.dtype(acc[0])
-    out[base + inner] = out.dtype(acc[1])
-    out[base + 2 * inner] = out.dtype(acc[2])
-    out[base + 3 * inner] = out.dtype(acc[3])
+        f = ranks_feat[p]
+        if f != pix:
+            acc += wp.vec4f(feat[pix * quads + q]) * w
+            w = wp.float32(0.0)
+            pix = f
+        w += wp.float32(depth[ranks_depth[p]])
+    acc += wp.vec4f(feat[pix * quads + q]) * w
+    out[ranks_bev[start] * quads + q] = out.dtype(acc)
 
 
 @wp.kernel
 def bev_pool_bwd_depth_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner] of T
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
     feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
     ranks_depth: wp.array(dtype=wp.int32),
     ranks_feat: wp.array(dtype=wp.int32),
     ranks_bev: wp.array(dtype=wp.int32),
     quads: wp.int32,
-    inner: wp.int32,
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
 ):
-    p = wp.tid()  # one thread per point
+    p = wp.tid()  # one thread per point; the first of a (cell, pixel) run writes the whole run
     r = ranks_bev[p]
-    base = (r // inner) * quads * 4 * inner + r % inner
-    fbase = ranks_feat[p] * quads
+    f = ranks_feat[p]
+    if p > 0:
+        if ranks_bev[p - 1] == r and ranks_feat[p - 1] == f:
+            return
     acc = wp.float32(0.0)
     for q in range(quads):
-        f = wp.vec4f(feat[fbase + q])
-        c = base + q * 4 * inner
-        g = wp.vec4f(wp.float32(grad_out[c]), wp.float32(grad_out[c + inner]), wp.float32(grad_out[c + 2 * inner]),
-                     wp.float32(grad_out[c + 3 * inner]))
-        acc += wp.dot(g, f)
-    grad_depth[ranks_depth[p]] = grad_depth.dtype(acc)
+        acc += wp.dot(wp.vec4f(grad_out[r * quads + q]), wp.vec4f(feat[f * quads + q]))
+    value = grad_depth.dtype(acc)
+    grad_depth[ranks_depth[p]] = value
+    n = ranks_bev.shape[0]
+    k = p + 1
+    while k < n:
+        if ranks_bev[k] != r or ranks_feat[k] != f:
+            break
+        grad_depth[ranks_depth[k]] = value
+        k += 1
 
 
 @wp.kernel
 def bev_pool_bwd_feat_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_outer * C * inner] of T
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
     ranks_depth: wp.array(dtype=wp.int32),  # sorted by feature pixel
     ranks_feat: wp.array(dtype=wp.int32),
@@ -172,7 +203,6 @@ def bev_pool_bwd_feat_vec4_kernel(
     interval_starts: wp.array(dtype=wp.int32),
     interval_lengths: wp.array(dtype=wp.int32),
     quads: wp.int32,
-    inner: wp.int32,
     grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T, pre-zeroed
 ):
     tid = wp.tid()  # (feature pixel, channel quad)
@@ -180,15 +210,18 @@ def bev_pool_bwd_feat_vec4_kernel(
     q = tid - j * quads
     start = interval_starts[j]
     count = interval_lengths[j]
-    channels = quads * 4
     acc = wp.vec4f()
+    cell = ranks_bev[start]
+    w = wp.float32(0.0)
     for k in range(count):
         p = start + k
         r = ranks_bev[p]
-        c = (r // inner) * channels * inner + (q * 4) * inner + r % inner
-        g = wp.vec4f(wp.float32(grad_out[c]), wp.float32(grad_out[c + inner]), wp.float32(grad_out[c + 2 * inner]),
-                     wp.float32(grad_out[c + 3 * inner]))
-        acc += g * wp.float32(depth[ranks_depth[p]])
+        if r != cell:
+            acc += wp.vec4f(grad_out[cell * quads + q]) * w
+            w = wp.float32(0.0)
+            cell = r
+        w += wp.float32(depth[ranks_depth[p]])
+    acc += wp.vec4f(grad_out[cell * quads + q]) * w
     grad_feat[ranks_feat[start] * quads + q] = grad_feat.dtype(acc)
 
 
@@ -197,20 +230,3 @@ VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels
     "bfloat16": (wp.bfloat16, wp.types.vector(4, wp.bfloat16)),
     "float32": (wp.float32, wp.vec4f),
 }
-
-
-def _declare_overloads():
-    # explicit instances so that one module build covers every supported dtype
-    for t, a in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64)):
-        ta, ia = wp.array(dtype=t), wp.array(dtype=wp.int32)
-        wp.overload(bev_pool_fwd_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, a, ta])
-        wp.overload(bev_pool_bwd_depth_kernel, [ta, ta, ia, ia, ia, wp.int32, wp.int32, a, ta])
-        wp.overload(bev_pool_bwd_feat_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, a, ta])
-    for t, v in VEC4.values():
-        ta, va, ia = wp.array(dtype=t), wp.array(dtype=v), wp.array(dtype=wp.int32)
-        wp.overload(bev_pool_fwd_vec4_kernel, [ta, va, ia, ia, ia, ia, ia, wp.int32, wp.int32, ta])
-        wp.overload(bev_pool_bwd_depth_vec4_kernel, [ta, va, ia, ia, ia, wp.int32, wp.int32, ta])
-        wp.overload(bev_pool_bwd_feat_vec4_kernel, [ta, ta, ia, ia, ia, ia, ia, wp.int32, wp.int32, va])
-
-
-_declare_overloads()

@@ -14,7 +14,9 @@
 #   bash scripts/gpu_session.sh first       # cuda tests + benchmarks + renderer + the synthetic sets (then `train`)
 #   bash scripts/gpu_session.sh train SECS  # training throughput warp vs torch; lyft2nus source-only and oracle
 #   bash scripts/gpu_session.sh more        # lyft2nus dgbev with the steps `train` chose
-#   bash scripts/gpu_session.sh verify      # after session 4: tests, bench, vec4 A/B, host profile, warm throughput
+#   bash scripts/gpu_session.sh verify      # after session 4: tests, bench, pool A/B vs .ab/base, host profile, warm
+#                                           # throughput (.ab/base: mkdir -p .ab/base && git archive 69b999d dgbev_warp
+#                                           # kernels | tar -x -C .ab/base && mv .ab/base/kernels .ab/base/dgbev_warp/)
 #   bash scripts/gpu_session.sh synth4500   # one rig's 4,500 samples end to end (the < 3 min target)
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
@@ -66,13 +68,15 @@ train)
   run_method source_only "$steps"
   run_method oracle "$steps"
   ;;
-verify)  # one call (≈ 8 min), after session 4's fixes: cuda tests, full kernel bench, pool vec4 A/B, host-time
+verify)  # one call (≈ 8 min), after session 4's fixes: cuda tests, full kernel bench, pool A/B of two trees, host-time
   # profile, training throughput with a warm image cache (8 result files: the most the device tool returns)
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
   timeout 90 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
   timeout 260 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
   grep -v "^running" "$out/bench_cuda.txt" | grep -E "warp |cv2|grid_sample" | tail -30
-  timeout 60 python3 scripts/ab_pool_vec4.py cuda 8 20 2>&1 | tee "$out/ab_pool_vec4.txt" | tail -4
+  # session 5: this tree's pooling against .ab/base (`git archive` of the session-4 code, carried), alternating
+  rm -rf .ab/new && mkdir -p .ab/new && cp -rL dgbev_warp .ab/new/
+  timeout 150 python3 scripts/ab_pool_trees.py cuda 8 4 .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
   timeout 40 python3 scripts/profile_ops.py cuda > "$out/profile_ops.txt" 2>&1; grep "us/call" "$out/profile_ops.txt"
   timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 \
     "${common[@]}" --json "$out/train_throughput.json" 2>&1 | grep -v "synth:" | tee "$out/train_throughput.txt" | tail -3

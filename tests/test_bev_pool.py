@@ -132,11 +132,11 @@ def test_opcheck_custom_ops(device):
     plan = build_pool_plan(geom, GRID)
     b, nz, ny, nx = plan.bev_shape
     args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
-            plan.interval_starts, plan.interval_lengths, *plan.feat_sorted(), b * nz, ny * nx)
+            plan.interval_starts, plan.interval_lengths, *plan.feat_sorted(), b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
-    grad = torch.randn(b * nz, 4, ny * nx, device=device)
+    grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
     bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
-                *plan.feat_sorted(), ny * nx, True, True)
+                *plan.feat_sorted(), True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 

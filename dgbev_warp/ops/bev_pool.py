@@ -8,6 +8,12 @@ Convention:
     stacked z-major (channel ``z*C + c``), exactly BEVDet's ``torch.cat(x.unbind(2), 1)`` of ``[B, C, Z, Y, X]``.
     :func:`bev_pool_v2` is a drop-in for BEVDet/mmdet3d's op: output ``[B, C, Z, Y, X]``.
 
+Memory layout: the kernels write cell-major, channel-last rows (``[B*nz*ny*nx, C]``, each a contiguous write).
+With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e. a ``[B, C, ny, nx]`` tensor in
+``torch.channels_last`` memory format (convolutions take it as is; call ``.contiguous()`` before ``.view``). With
+``nz > 1`` the z-major channel stacking needs a copy and the result is contiguous. :func:`bev_pool_v2` always
+returns a contiguous tensor, as BEVDet's op does.
+
 Determinism: the forward runs one thread per (cell interval, channel) summing its points in plan order; the
 backward of ``depth`` one thread per point (a dot product over channels), the backward of ``feat`` one thread per
 (feature pixel, channel) over a feature-sorted copy of the plan. No float atomics anywhere, so results are bitwise
@@ -62,45 +68,29 @@ def _bev_pool_fwd(
     feat_ranks_bev: torch.Tensor,
     feat_interval_starts: torch.Tensor,
     feat_interval_lengths: torch.Tensor,
-    n_outer: int,
-    inner: int,
+    n_cells: int,
 ) -> torch.Tensor:
-    """Forward: ``[n_outer, C, inner]`` (``feat_*`` are only kept for the backward)."""
+    """Forward: ``[n_cells, C]``, cell-major and channel-last (``feat_*`` are only kept for the backward)."""
     init()
     C = feat.shape[-1]
-    out = torch.zeros(n_outer, C, inner, dtype=feat.dtype, device=feat.device)
+    out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
     m = interval_starts.shape[0]
     v4 = _vec4(feat.dtype, C)
     if m > 0 and v4 is not None:
         launch(K.bev_pool_fwd_vec4_kernel, m * (C // 4),
                [depth.view(-1), Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev, interval_starts,
-                interval_lengths, C // 4, inner, out.view(-1)], feat.device)
+                interval_lengths, C // 4, Typed(out.view(-1, 4), v4)], feat.device)
     elif m > 0 and C > 0:
-        launch(
-            K.bev_pool_fwd_kernel,
-            m * C,
-            [
-                depth.view(-1),
-                feat.view(-1),
-                ranks_depth,
-                ranks_feat,
-                ranks_bev,
-                interval_starts,
-                interval_lengths,
-                C,
-                inner,
-                _zero(feat.dtype),
-                out.view(-1),
-            ],
-            feat.device,
-        )
+        launch(K.bev_pool_fwd_kernel, m * C,
+               [depth.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
+                C, _zero(feat.dtype), out.view(-1)], feat.device)
     return out
 
 
 @_bev_pool_fwd.register_fake
 def _(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, feat_ranks_depth,
-      feat_ranks_feat, feat_ranks_bev, feat_interval_starts, feat_interval_lengths, n_outer, inner):
-    return feat.new_empty((n_outer, feat.shape[-1], inner))
+      feat_ranks_feat, feat_ranks_bev, feat_interval_starts, feat_interval_lengths, n_cells):
+    return feat.new_empty((n_cells, feat.shape[-1]))
 
 
 @torch.library.custom_op("dgbev_warp::bev_pool_bwd", mutates_args=())
@@ -116,68 +106,55 @@ def _bev_pool_bwd(
     feat_ranks_bev: torch.Tensor,
     feat_interval_starts: torch.Tensor,
     feat_interval_lengths: torch.Tensor,
-    inner: int,
     need_depth: bool,
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Backward: ``(grad_depth, grad_feat)`` shaped like ``depth`` / ``feat`` (zeros where not requested)."""
+    """Backward of ``grad_out [n_cells, C]``: ``(grad_depth, grad_feat)`` shaped like ``depth`` / ``feat`` (zeros where
+    not requested)."""
     init()
     C = feat.shape[-1]
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
-    g = grad_out.view(-1)
-    zero = _zero(feat.dtype)
     p = ranks_bev.shape[0]
-    v4 = _vec4(feat.dtype, C)
     m = feat_interval_starts.shape[0]
+    v4 = _vec4(feat.dtype, C)
     if v4 is not None:
+        g, f, gf, quads = Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), Typed(grad_feat.view(-1, 4), v4), C // 4
         if need_depth and p > 0:
             launch(K.bev_pool_bwd_depth_vec4_kernel, p,
-                   [g, Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev, C // 4, inner,
-                    grad_depth.view(-1)], feat.device)
+                   [g, f, ranks_depth, ranks_feat, ranks_bev, quads, grad_depth.view(-1)], feat.device)
         if need_feat and m > 0:
-            launch(K.bev_pool_bwd_feat_vec4_kernel, m * (C // 4),
+            launch(K.bev_pool_bwd_feat_vec4_kernel, m * quads,
                    [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev, feat_interval_starts,
-                    feat_interval_lengths, C // 4, inner, Typed(grad_feat.view(-1, 4), v4)], feat.device)
+                    feat_interval_lengths, quads, gf], feat.device)
         return grad_depth, grad_feat
-    if need_depth and p > 0:
-        launch(
-            K.bev_pool_bwd_depth_kernel,
-            p,
-            [g, feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, inner, zero,
-             grad_depth.view(-1)],
-            feat.device,
-        )
+    g, zero = grad_out.view(-1), _zero(feat.dtype)
+    if need_depth and p > 0 and C > 0:
+        launch(K.bev_pool_bwd_depth_kernel, p,
+               [g, feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, zero, grad_depth.view(-1)], feat.device)
     if need_feat and m > 0 and C > 0:
-        launch(
-            K.bev_pool_bwd_feat_kernel,
-            m * C,
-            [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev,
-             feat_interval_starts, feat_interval_lengths, C, inner, zero,
-             grad_feat.view(-1)],
-            feat.device,
-        )
+        launch(K.bev_pool_bwd_feat_kernel, m * C,
+               [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev, feat_interval_starts,
+                feat_interval_lengths, C, zero, grad_feat.view(-1)], feat.device)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
 def _(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, feat_ranks_depth, feat_ranks_feat, feat_ranks_bev,
-      feat_interval_starts, feat_interval_lengths, inner, need_depth, need_feat):
+      feat_interval_starts, feat_interval_lengths, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, rd, rf, rb, _, _, frd, frf, frb, fs, fl, _, inner = inputs
+    depth, feat, rd, rf, rb, _, _, frd, frf, frb, fs, fl, _ = inputs
     ctx.save_for_backward(depth, feat, rd, rf, rb, frd, frf, frb, fs, fl)
-    ctx.inner = inner
 
 
 def _backward(ctx, grad):
     depth, feat, rd, rf, rb, frd, frf, frb, fs, fl = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, rd, rf, rb, frd, frf, frb, fs, fl, ctx.inner,
-                           need_depth, need_feat)
-    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 12
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, rd, rf, rb, frd, frf, frb, fs, fl, need_depth, need_feat)
+    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 11
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -259,8 +236,9 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     bwd = plan.feat_sorted() if needs_grad else _empty_feat_sorted(plan.device)
     out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, plan.interval_starts,
-                        plan.interval_lengths, *bwd, b * nz, ny * nx)  # [B*nz, C, ny*nx]
-    return out.view(b, nz * C, ny, nx)
+                        plan.interval_lengths, *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
+    return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
 def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, ...]:
@@ -340,8 +318,8 @@ def bev_pool_v2(
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
     bwd = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev) if needs_grad else _empty_feat_sorted(dev)
     out = _bev_pool_fwd(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, *bwd,
-                        B, Z * Y * X)  # [B, C, Z*Y*X]
-    return out.view(B, C, Z, Y, X)
+                        n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 
 def _check_intervals(ranks_bev, starts, lengths, n_cells: int) -> None:

@@ -53,7 +53,7 @@ class PoolPlan:
     Convention: see the module docstring. All index tensors are int32 and live on the plan's device.
     """
 
-    ranks_depth: torch.Tensor  # [P] int32, points sorted by BEV cell (stable: depth order within a cell)
+    ranks_depth: torch.Tensor  # [P] int32, points sorted by BEV cell; within a cell by (camera, pixel, depth bin)
     ranks_feat: torch.Tensor  # [P] int32
     ranks_bev: torch.Tensor  # [P] int32
     interval_starts: torch.Tensor  # [M] int32, one interval per non-empty cell
@@ -110,27 +110,30 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
         )
     dev = geometry.device
     cdt = torch.float64 if geometry.dtype == torch.float64 else torch.float32
-    pts = geometry.detach().reshape(-1, 3).to(cdt)  # [P0, 3]
+    # enumerate points ray by ray: (b, n, h, w, d), so that after the stable sort by cell the depth bins of one ray
+    # that share a cell are consecutive (the kernels then read that pixel's feature row once per run)
+    HW = fH * fW
+    pts = geometry.detach().reshape(B * N, D, HW, 3).transpose(1, 2).reshape(-1, 3).to(cdt)  # [P0, 3] (b, n, hw, d)
     lo = torch.tensor([grid.xbound[0], grid.ybound[0], grid.zbound[0]], dtype=cdt, device=dev)
     hi = torch.tensor([grid.xbound[1], grid.ybound[1], grid.zbound[1]], dtype=cdt, device=dev)
     step = torch.tensor([grid.xbound[2], grid.ybound[2], grid.zbound[2]], dtype=cdt, device=dev)
     inside = ((pts >= lo) & (pts < hi)).all(dim=1)  # [P0]; NaN compares False
-    kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = depth order
+    kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
     cell = torch.floor((pts[kept] - lo) / step).long()  # [P, 3] (x, y, z)
     upper = torch.tensor([nx - 1, ny - 1, nz - 1], device=dev)
     cell = torch.minimum(cell.clamp_min(0), upper)  # guard against rounding at max
-    per_sample = N * D * fH * fW
-    b = kept // per_sample
-    n = (kept // (D * fH * fW)) % N
-    hw = kept % (fH * fW)
-    ranks_feat = ((b * N + n) * (fH * fW) + hw).to(torch.int32)
+    ray = kept // D  # (b*N + n) * HW + hw: the feature row
+    bn = ray // HW
+    b = bn // N
+    ranks_feat = ray.to(torch.int32)
+    ranks_depth = (bn * D + kept % D) * HW + ray % HW  # flat index into depth [B, N, D, fH, fW]
     # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
     ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
     order = torch.argsort(ranks_bev, stable=True)
     ranks_bev = ranks_bev[order]
     starts, lengths = intervals_of(ranks_bev)
     return PoolPlan(
-        ranks_depth=kept[order].to(torch.int32).contiguous(),
+        ranks_depth=ranks_depth[order].to(torch.int32).contiguous(),
         ranks_feat=ranks_feat[order].contiguous(),
         ranks_bev=ranks_bev.contiguous(),
         interval_starts=starts,
