@@ -11,7 +11,7 @@ import pytest
 
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
-from dgbev_warp.data.synth.cli import MANIFEST, ensure_synthetic_dataset
+from dgbev_warp.data.synth.cli import MANIFEST, ensure_synthetic_dataset, prefetch
 
 CAMS = {"nuscenes": ("CAM_FRONT", "CAM_BACK"), "lyft": ("CAM_FRONT", "CAM_BACK"), "waymo": ("FRONT", "SIDE_LEFT")}
 
@@ -78,3 +78,38 @@ def test_cli_with_world_generator(tmp_path):
     reader = open_dataset(out, "val")
     assert len(reader) == 2 and len(reader[0].cameras) == 6
     assert reader[0].cameras[0].load_image().shape[2] == 3
+
+
+def test_prefetch_keeps_order_and_reraises():
+    assert list(prefetch(iter(range(50)), depth=3)) == list(range(50))
+
+    def failing():
+        yield 1
+        yield 2
+        raise RuntimeError("render failed at sample 3")
+
+    got = []
+    with pytest.raises(RuntimeError, match="sample 3"):
+        for x in prefetch(failing(), depth=1):
+            got.append(x)
+    assert got == [1, 2]
+
+
+def test_prefetch_stops_the_producer_when_the_consumer_stops():
+    produced = []
+
+    def endless():
+        i = 0
+        while True:
+            produced.append(i)
+            yield i
+            i += 1
+
+    it = prefetch(endless(), depth=2)
+    assert [next(it) for _ in range(3)] == [0, 1, 2]
+    it.close()  # the consumer stops (as on an exception in the writer): the producer must stop, not run forever
+    n = len(produced)
+    import time
+
+    time.sleep(0.3)
+    assert len(produced) == n <= 3 + 2 + 2

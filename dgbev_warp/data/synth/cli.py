@@ -41,6 +41,49 @@ class _SplitByOrder(Mapping):
         return len(self._d)
 
 
+def prefetch(items, depth: int = 4):
+    """Iterate ``items`` in a background thread, ``depth`` ahead: rendering (GPU, and the GIL-free parts of scene
+    building) overlaps with JPEG encoding and table writing in the caller. Same items, same order; an exception of
+    the producer is re-raised in the caller; stopping early (an exception in the caller) stops the producer."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done, stop = object(), threading.Event()
+
+    def put(entry) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce():
+        try:
+            for item in items:
+                if not put((item, None)):
+                    return
+            put((done, None))
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            put((done, e))
+
+    t = threading.Thread(target=produce, name="synth-prefetch", daemon=True)
+    t.start()
+    try:
+        while True:
+            item, err = q.get()
+            if item is done:
+                if err is not None:
+                    raise err
+                return
+            yield item
+    finally:
+        stop.set()
+        t.join(timeout=10)
+
+
 def _progress(items, total: int, desc: str):
     from tqdm import tqdm
 
@@ -94,7 +137,8 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     stream = generator(rig=rig, scenes=total, samples_per_scene=samples_per_scene, scale=scale, seed=seed,
                        device=device)
     splits = _SplitByOrder(scenes)
-    get_writer(RIG_FORMATS[rig])(out, _progress(stream, total * samples_per_scene, f"{rig} synth"), splits, rig_obj)
+    get_writer(RIG_FORMATS[rig])(out, _progress(prefetch(stream), total * samples_per_scene, f"{rig} synth"), splits,
+                                 rig_obj)
     manifest.update(complete=True, splits={k: [s for s, v in splits.items() if v == k] for k in ("train", "val")})
     mpath.write_text(json.dumps(manifest, indent=1))
     return out
