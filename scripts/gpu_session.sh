@@ -69,17 +69,19 @@ train)
   run_method oracle "$steps"
   ;;
 verify)  # one call (≈ 8 min), after session 4's fixes: cuda tests, full kernel bench, pool A/B of two trees, host-time
-  # profile, training throughput with a warm image cache (8 result files: the most the device tool returns)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout 90 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
-  timeout 260 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
+  # profile, training throughput with a warm image cache and a profile of 5 steps per backend (8 result files: the
+  # most the device tool returns)
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
+  timeout 90 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
+  timeout 180 python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
   grep -v "^running" "$out/bench_cuda.txt" | grep -E "warp |cv2|grid_sample" | tail -30
   # session 5: this tree's pooling against .ab/base (`git archive` of the session-4 code, carried), alternating
   rm -rf .ab/new && mkdir -p .ab/new && cp -rL dgbev_warp .ab/new/
-  timeout 150 python3 scripts/ab_pool_trees.py cuda 8 4 .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
+  timeout 120 python3 scripts/ab_pool_trees.py cuda 8 4 .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
   timeout 40 python3 scripts/profile_ops.py cuda > "$out/profile_ops.txt" 2>&1; grep "us/call" "$out/profile_ops.txt"
-  timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 \
-    "${common[@]}" --json "$out/train_throughput.json" 2>&1 | grep -v "synth:" | tee "$out/train_throughput.txt" | tail -3
+  timeout 170 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 \
+    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput.txt" | tail -3
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)

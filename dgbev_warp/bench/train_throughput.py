@@ -21,7 +21,25 @@ import torch
 from dgbev_warp.bench.timing import device_name
 
 
-def measure(cfg, out_dir: Path, steps: int, warmup: int) -> dict:
+def profile_table(trainer, steps: int) -> str:
+    """torch.profiler over ``steps`` training steps: the top ops by device time (CUDA) and by host time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        for _ in range(steps):
+            trainer.train_step()
+        if trainer.device.type == "cuda":
+            torch.cuda.synchronize(trainer.device)
+    ka = prof.key_averages()
+    parts = [f"{steps} steps, backend {trainer.cfg.model.ops_backend}"]
+    if trainer.device.type == "cuda":
+        parts.append(ka.table(sort_by="cuda_time_total", row_limit=30, max_name_column_width=60))
+    parts.append(ka.table(sort_by="cpu_time_total", row_limit=30, max_name_column_width=60))
+    return "\n".join(parts)
+
+
+def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None) -> dict:
     from ..training.trainer import Trainer
 
     trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None)
@@ -44,6 +62,9 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int) -> dict:
         torch.cuda.synchronize(trainer.device)
     dt = time.perf_counter() - t0
     peak = torch.cuda.max_memory_allocated(trainer.device) / 2**30 if trainer.device.type == "cuda" else None
+    if profile_to is not None:
+        with profile_to.open("a") as f:
+            f.write(profile_table(trainer, 5) + "\n\n")
     return {"backend": cfg.model.ops_backend, "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
             "image_cache_fill_s": t_cache, "dataset_samples": len(ds)}
@@ -59,6 +80,7 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--out", default="runs/train_throughput")
     p.add_argument("--json")
+    p.add_argument("--profile", help="after timing, profile 5 steps of each backend; tables appended to this file")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     args = p.parse_args(argv)
     rows = []
@@ -68,7 +90,8 @@ def main(argv=None) -> int:
         for o in args.overrides:
             apply_override(cfg, o)
         cfg.model.ops_backend = backend
-        rows.append(measure(cfg.validate(), Path(args.out) / backend, args.steps, args.warmup))
+        prof = Path(args.profile) if args.profile else None
+        rows.append(measure(cfg.validate(), Path(args.out) / backend, args.steps, args.warmup, prof))
         print(f"{backend:>5}: {rows[-1]['samples_per_s']:.2f} samples/s "
               f"({rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s)", flush=True)
     speedup = rows[0]["samples_per_s"] / rows[1]["samples_per_s"]

@@ -85,9 +85,13 @@ def bev_pool_cumsum(depth: torch.Tensor, feat: torch.Tensor, plan) -> torch.Tens
     cells = torch.zeros(B * nz * ny * nx, C, dtype=acc, device=feat.device)
     if plan.num_intervals > 0:
         d = depth.reshape(-1)[plan.ranks_depth.long()].to(acc)  # [P]
-        x = (d[:, None] * feat.reshape(-1, C)[plan.ranks_feat.long()].to(acc)).cumsum(0)  # [P, C]
+        x = d[:, None] * feat.reshape(-1, C)[plan.ranks_feat.long()].to(acc)  # [P, C]
+        # the scan runs along the innermost axis of a [C, P] copy: torch's CUDA cumsum of [P, C] along dim 0 scans
+        # each of the C columns serially (with it this op took 105 ms at the bench's B = 1 on an H100 in session 4,
+        # the index_add reference 0.5 ms)
+        x = x.t().contiguous().cumsum(1)  # [C, P]
         ends = (plan.interval_starts + plan.interval_lengths - 1).long()  # [M]
-        x = x[ends]
+        x = x[:, ends].t()  # [M, C]
         x = torch.cat([x[:1], x[1:] - x[:-1]], 0)  # [M, C]
         cells = cells.index_copy(0, plan.ranks_bev[ends].long(), x)
     return _cells_to_bev(cells, B, nz, ny, nx, depth.dtype)
