@@ -112,6 +112,31 @@ def test_plan_is_sorted_and_reusable(device):
         plan.ranks_bev = plan.ranks_bev  # frozen
 
 
+def test_plan_orders_each_cell_by_ray_then_depth(device):
+    # "dense": many depth bins of one ray fall in one cell, so the kernels' same-pixel / same-cell runs are exercised
+    depth, feat, geom = make_inputs((2, 2, 6, 3, 3), 8, device, "dense")
+    plan = build_pool_plan(geom, GRID)
+    B, N, D, fH, fW = plan.input_shape
+    rd, rf, rb = (t.long() for t in (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev))
+    d = (rd // (fH * fW)) % D
+    assert bool((rf == (rd // (D * fH * fW)) * fH * fW + rd % (fH * fW)).all())  # feature row of each depth index
+    key = (rb * (B * N * fH * fW) + rf) * D + d  # (cell, ray, depth bin): strictly increasing along the plan
+    assert bool((key[1:] > key[:-1]).all())
+    same_run = (rb[1:] == rb[:-1]) & (rf[1:] == rf[:-1])
+    assert int(same_run.sum()) > 0  # runs longer than one point exist in this input
+    f_rd, f_rf, f_rb, _, _ = plan.feat_sorted()
+    assert int(((f_rb[1:] == f_rb[:-1]) & (f_rf[1:] == f_rf[:-1])).sum()) == int(same_run.sum())
+
+
+def test_output_is_a_channels_last_view_for_one_z_slice(device):
+    depth, feat, geom = make_inputs((1, 2, 4, 3, 3), 8, device, "random")
+    out = bev_pool(depth, feat, build_pool_plan(geom, GRID))
+    assert out.shape == (1, 8, GRID.ny, GRID.nx) and out.is_contiguous(memory_format=torch.channels_last)
+    depth, feat, geom = make_inputs((1, 2, 4, 3, 3), 8, device, "random", grid=GRID_Z)
+    out_z = bev_pool(depth, feat, build_pool_plan(geom, GRID_Z))
+    assert out_z.is_contiguous()  # z-major stacking copies into plain NCHW
+
+
 def test_cumsum_trick_matches_reference(device):
     for mode in ("random", "dense", "outside"):
         depth, feat, geom = make_inputs((2, 2, 4, 3, 3), 5, device, mode, torch.float64)
