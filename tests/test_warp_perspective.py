@@ -436,10 +436,14 @@ def test_bad_input(arg, make, exc, match):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device type (cuda) to mix devices")
-def test_bad_input_device_mismatch():
+def test_homographies_on_the_cpu_or_the_images_device():
     args = _good()
     args["images"] = args["images"].cuda()
-    with pytest.raises(ValueError, match="homographies must be on device"):
+    on_host = warp_perspective(**args)  # CPU homographies with CUDA images: inverted on the host, no device sync
+    args["homographies"] = args["homographies"].cuda()
+    torch.testing.assert_close(on_host, warp_perspective(**args), rtol=0, atol=0)
+    args["images"] = args["images"].cpu()  # CUDA homographies with CPU images: refused
+    with pytest.raises(ValueError, match="homographies must be on images' device"):
         warp_perspective(**args)
 
 

@@ -21,7 +21,7 @@ from dgbev_warp.bench.timing import device_name
 
 MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
 COLUMNS = ("op", "impl", "B", "pass", "dtype", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup", "vs_cv2",
-           "vs_cv2_interleaved")
+           "vs_cv2_interleaved", "hom")
 
 
 def git_commit() -> str | None:

@@ -23,11 +23,16 @@ Implementations:
   ``torch.nn.functional.grid_sample(..., align_corners=False)``; conversion and grid build are inside the timing;
 * ``torch_reference`` (``B=1``, both passes) — the project's pure-torch reference
   :func:`dgbev_warp.reference.warp_perspective.warp_perspective_reference` (four gathers, differentiable);
+* on CUDA, ``fwd``, every B: ``torch_grid_sample`` and ``warp`` again with the homographies on the CPU (``hom``
+  column ``cpu``; ``device`` otherwise), as a data pipeline builds them: the baseline inverts them there and copies
+  the inverses, the op inverts and checks them on the host, so neither waits for the GPU (with device homographies
+  both sync once: ``torch.linalg.inv``'s error check, the op's singularity flag). ``speedup`` compares rows of the
+  same ``hom``;
 * ``cv2_loop`` (CPU only, ``fwd``, every B) — a loop of ``cv2.warpPerspective`` over the ``B·6`` HWC uint8 images
   (uint8 output, OpenCV threads).
 
 Convention: rows are dicts ``op, impl, B, images, pass, dtype, median_us, p10_us, p90_us, peak_extra_mb, speedup``
-(the ``torch_grid_sample`` median of the same ``B`` and ``pass`` / this median), ``iters``, ``max_abs_diff`` (``fwd``:
+(the ``torch_grid_sample`` median of the same ``B``, ``pass`` and ``hom`` / this median), ``iters``, ``max_abs_diff`` (``fwd``:
 the output vs the Warp ``u8->f32`` output of the same B, grey levels; ``fwd+bwd``: the image gradient vs the Warp
 op's image gradient of the same B) and, on CPU for ``fwd`` rows, ``vs_cv2`` (this median / the cv2 loop's median at
 the same B; the CPU target is ``warp u8->f32`` ≤ 2). On CPU, after the cv2 loop at ``B=1``, a row
@@ -79,7 +84,7 @@ def grid_sample_warp(images: torch.Tensor, hom: torch.Tensor) -> torch.Tensor:
 
     ``images`` uint8 or float32 ``[N, C, H, W]`` (float32 is used as is, so gradients flow to it)."""
     x = images.float()  # [N, C, H, W]
-    hinv = torch.linalg.inv(hom)  # [N, 3, 3]
+    hinv = torch.linalg.inv(hom).to(x.device)  # [N, 3, 3] (homographies on the CPU: inverted there, then copied)
     ys, xs = torch.meshgrid(torch.arange(HO, device=x.device, dtype=torch.float32),
                             torch.arange(WO, device=x.device, dtype=torch.float32), indexing="ij")
     pts = torch.stack([xs, ys, torch.ones_like(xs)], -1)  # [HO, WO, 3]
@@ -125,6 +130,14 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             add("torch_grid_sample", B, "fwd", "u8->f32", lambda: grid_sample_warp(images, hom),
                 grid_sample_warp(images, hom), ours, it)
             add("warp", B, "fwd", "u8->f32", warp_f32, ours, ours, it)
+            if device.type == "cuda":  # homographies built on the host, as a data pipeline does: no device sync
+                hom_cpu = hom.cpu()
+                add("torch_grid_sample", B, "fwd", "u8->f32", lambda: grid_sample_warp(images, hom_cpu),
+                    grid_sample_warp(images, hom_cpu), ours, it)
+                rows[-1]["hom"] = "cpu"
+                add("warp", B, "fwd", "u8->f32", lambda: warp_perspective(images, hom_cpu, (HO, WO)),
+                    warp_perspective(images, hom_cpu, (HO, WO)), ours, it)
+                rows[-1]["hom"] = "cpu"
             if B == 1:
                 add("warp", B, "fwd", "u8->u8", lambda: warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8),
                     warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8), ours, it)
@@ -181,10 +194,12 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         if device.type == "cuda":
             torch.cuda.empty_cache()
 
-    base = {(r["B"], r["pass"]): r["median_us"] for r in rows if r["impl"] == "torch_grid_sample"}
+    for r in rows:
+        r.setdefault("hom", "device")
+    base = {(r["B"], r["pass"], r["hom"]): r["median_us"] for r in rows if r["impl"] == "torch_grid_sample"}
     cv = {r["B"]: r["median_us"] for r in rows if r["impl"] == "cv2_loop"}
     for r in rows:
-        ref = base.get((r["B"], r["pass"]))
+        ref = base.get((r["B"], r["pass"], r["hom"]))
         r["speedup"] = ref / r["median_us"] if ref else None
         if r["pass"] == "fwd" and r["B"] in cv:
             r["vs_cv2"] = r["median_us"] / cv[r["B"]]

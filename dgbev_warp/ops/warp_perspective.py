@@ -168,7 +168,10 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
     check_tensor("images", images, ("B", "C", "H", "W"), dtypes=IMAGE_DTYPES, dims=dims)
     if images.shape[2] == 0 or images.shape[3] == 0:
         raise ValueError(f"images must have a positive height and width, got shape {list(images.shape)}")
-    check_tensor("homographies", homographies, ("B", 3, 3), dtypes=FLOATS, device=images.device, dims=dims)
+    check_tensor("homographies", homographies, ("B", 3, 3), dtypes=FLOATS, dims=dims)
+    hd = homographies.device
+    if hd.type != "cpu" and (hd.type != images.device.type or (hd.index or 0) != (images.device.index or 0)):
+        raise ValueError(f"homographies must be on images' device {images.device} or on the cpu, got {hd}")
     out_size = check_size2("out_size", out_size)
     check_choice("padding", padding, PADDINGS)
     if not isinstance(out_dtype, torch.dtype) or out_dtype not in OUT_DTYPES:
@@ -223,16 +226,19 @@ def warp_perspective(
         * Arithmetic in float64 when the image or ``out_dtype`` is float64, else float32.
 
     ``images`` may be uint8 or float16/float32/float64 (read directly, no float copy) and are typically a stack of
-    ``B = batch × cameras`` images. Gradients flow to float ``images`` (not to ``homographies``) when ``out_dtype`` is
+    ``B = batch × cameras`` images. ``homographies`` may live on the images' device or on the CPU; CPU homographies
+    (as a data pipeline builds them) are inverted and checked on the host, so a CUDA call then needs no device sync
+    (CUDA homographies cost one sync, to read the singularity flag). Gradients flow to float ``images`` (not to ``homographies``) when ``out_dtype`` is
     a float type; the backward scatters with atomics. ``backend="torch"`` runs the pure-torch reference. On CPU the
     forward runs on up to ``torch.get_num_threads()`` threads (disjoint row ranges; same result for any count).
     Raises ``TypeError``/``ValueError`` naming the bad argument (type, dtype, shape, device, layout, a singular or
     non-finite homography, a non-positive ``out_size``, an unknown ``padding``/``backend``/``out_dtype``).
     """
     out_size = _check_inputs(images, homographies, out_size, padding, out_dtype, backend)
-    hinv = _inverse(homographies)
+    hinv = _inverse(homographies)  # on the homographies' device: CPU ones are checked without a device sync
     if backend == "torch":
-        return warp_perspective_reference(images, homographies, out_size, padding, out_dtype)
+        return warp_perspective_reference(images, homographies.to(images.device), out_size, padding, out_dtype)
     ct = compute_dtype(images.dtype, out_dtype)
     border = 1 if padding == "border" else 0
-    return warp_perspective_fwd(images, hinv.to(ct), out_size[0], out_size[1], border, out_dtype)
+    hinv = hinv.to(device=images.device, dtype=ct, non_blocking=True)
+    return warp_perspective_fwd(images, hinv, out_size[0], out_size[1], border, out_dtype)
