@@ -26,6 +26,30 @@ from typing import Any
 import warp as wp
 
 
+@wp.func
+def continues_run(ranks_bev: wp.array(dtype=wp.int32), ranks_feat: wp.array(dtype=wp.int32), p: wp.int32):
+    """True when point ``p`` has the previous point's cell and pixel (it is not the first of its run)."""
+    if p == 0:
+        return False
+    return ranks_bev[p - 1] == ranks_bev[p] and ranks_feat[p - 1] == ranks_feat[p]
+
+
+@wp.func
+def write_run(grad_depth: wp.array(dtype=Any), ranks_depth: wp.array(dtype=wp.int32),
+              ranks_bev: wp.array(dtype=wp.int32), ranks_feat: wp.array(dtype=wp.int32), p: wp.int32, value: Any):
+    """Write ``value`` to the depth gradient of point ``p`` and of every following point of its (cell, pixel) run."""
+    r = ranks_bev[p]
+    f = ranks_feat[p]
+    grad_depth[ranks_depth[p]] = value
+    n = ranks_bev.shape[0]
+    k = p + 1
+    while k < n:
+        if ranks_bev[k] != r or ranks_feat[k] != f:
+            break
+        grad_depth[ranks_depth[k]] = value
+        k += 1
+
+
 @wp.kernel
 def bev_pool_fwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW]
@@ -74,23 +98,14 @@ def bev_pool_bwd_depth_kernel(
     # grad_depth[p] = dot(grad_out[cell, :], feat[pixel, :]): one thread per point, but only the first point of a
     # run of equal (cell, pixel) computes it and writes it to the whole run (the others return at once)
     p = wp.tid()
+    if continues_run(ranks_bev, ranks_feat, p):
+        return
     r = ranks_bev[p]
     f = ranks_feat[p]
-    if p > 0:
-        if ranks_bev[p - 1] == r and ranks_feat[p - 1] == f:
-            return
     acc = zero
     for c in range(channels):
         acc += type(zero)(grad_out[r * channels + c]) * type(zero)(feat[f * channels + c])
-    value = grad_depth.dtype(acc)
-    grad_depth[ranks_depth[p]] = value
-    n = ranks_bev.shape[0]
-    k = p + 1
-    while k < n:
-        if ranks_bev[k] != r or ranks_feat[k] != f:
-            break
-        grad_depth[ranks_depth[k]] = value
-        k += 1
+    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
 
 
 @wp.kernel
@@ -174,23 +189,14 @@ def bev_pool_bwd_depth_vec4_kernel(
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
 ):
     p = wp.tid()  # one thread per point; the first of a (cell, pixel) run writes the whole run
+    if continues_run(ranks_bev, ranks_feat, p):
+        return
     r = ranks_bev[p]
     f = ranks_feat[p]
-    if p > 0:
-        if ranks_bev[p - 1] == r and ranks_feat[p - 1] == f:
-            return
     acc = wp.float32(0.0)
     for q in range(quads):
         acc += wp.dot(wp.vec4f(grad_out[r * quads + q]), wp.vec4f(feat[f * quads + q]))
-    value = grad_depth.dtype(acc)
-    grad_depth[ranks_depth[p]] = value
-    n = ranks_bev.shape[0]
-    k = p + 1
-    while k < n:
-        if ranks_bev[k] != r or ranks_feat[k] != f:
-            break
-        grad_depth[ranks_depth[k]] = value
-        k += 1
+    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
 
 
 @wp.kernel
