@@ -54,7 +54,7 @@ class ModelConfig:
     grid_ybound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
     grid_zbound: tuple[float, float, float] = (-5.0, 3.0, 8.0)
     bev_channels: int = 0  # 0 = the detector's default
-    ops_backend: str = "warp"  # "warp" | "torch" (pure-torch reference ops)
+    ops_backend: str = "warp"  # "warp" | "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
     depth_loss_weight: float = 3.0
     freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
 

@@ -1,4 +1,5 @@
-"""End-to-end training throughput: the detector on the Warp ops vs the same model on the pure-torch reference ops.
+"""End-to-end training throughput: the detector on the Warp ops vs the same model on the pure-torch reference ops
+(``model.ops_backend``: frustum, pooling and the batch builder's image warp).
 
     python -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 [--set k=v ...]
 

@@ -94,7 +94,8 @@ class BatchBuilder:
             src[k, :, : img.shape[1], : img.shape[2]] = img.to(self.device, non_blocking=True)
         t_img_aug = torch.as_tensor(img_aug, dtype=torch.float32, device=self.device)
         t_warp = torch.from_numpy(warp_mat).reshape(B * N, 3, 3)  # stays on the host: checked there, no device sync
-        warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros")
+        warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
+                                  backend=self.cfg.model.ops_backend)  # "torch": the pure-torch reference warp
         images = ((warped - self.mean) / self.std).view(B, N, 3, h_in, w_in)
 
         t_K = torch.as_tensor(K, dtype=torch.float32, device=self.device)
