@@ -93,7 +93,7 @@ class BatchBuilder:
         for k, img in enumerate(imgs):
             src[k, :, : img.shape[1], : img.shape[2]] = img.to(self.device, non_blocking=True)
         t_img_aug = torch.as_tensor(img_aug, dtype=torch.float32, device=self.device)
-        t_warp = torch.from_numpy(warp_mat).reshape(B * N, 3, 3)  # stays on the host: checked there, no device sync
+        t_warp = torch.from_numpy(warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
         warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
                                   backend=self.cfg.model.ops_backend)  # "torch": the pure-torch reference warp
         images = ((warped - self.mean) / self.std).view(B, N, 3, h_in, w_in)
