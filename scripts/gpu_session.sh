@@ -88,20 +88,23 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
   # (so the synthesis time is an upper bound: it shares the CPUs with pytest), then the kernel bench, the
   # pool A/B against .ab/base and the training throughput with its profile (8 result files)
   # `s5 short` (≈ 7 min): synthesis limit 200 s, pool and warp benches only, one A/B round, 15 timed training steps
-  if [ "${2:-}" = short ]; then t_syn=200 only="--only pool,warp" rounds=1 tsteps=15; else t_syn=240 only="" rounds=2 tsteps=30; fi
+  # `s5 tiny` (≈ 4 min): no synthesis and no training throughput
+  if [ "${2:-}" = short ]; then t_syn=200 only="--only pool,warp" rounds=1 tsteps=15
+  elif [ "${2:-}" = tiny ]; then t_syn=0 only="--only pool,warp" rounds=1 tsteps=0
+  else t_syn=240 only="" rounds=2 tsteps=30; fi
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
-  ( t0=$(date +%s.%N)
+  [ "$t_syn" -gt 0 ] && ( t0=$(date +%s.%N)
     timeout $t_syn python3 -m dgbev_warp.data.synth --rig nuscenes --out data_cache/synth/nuscenes-4500 --scenes 400 \
       --val-scenes 50 --samples-per-scene 10 --scale 0.5 --device cuda --overwrite > /tmp/synth4500.log 2>&1
     echo "nuscenes synth rc=$? (4,500 samples, scale 0.5, beside the CUDA tests): $(python3 -c "import time;print(round(time.time()-$t0,1))") s" \
       > "$out/synth4500.txt"; tr '\r' '\n' < /tmp/synth4500.log | grep -v "^$" | tail -3 >> "$out/synth4500.txt" ) &
   timeout 120 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
-  wait; cat "$out/synth4500.txt"
+  wait; cat "$out/synth4500.txt" 2>/dev/null
   timeout 130 python3 -m dgbev_warp.bench --device cuda $only --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
   grep -v "^running" "$out/bench_cuda.txt" | grep -E "warp |grid_sample" | tail -30
   rm -rf .ab/new && mkdir -p .ab/new && cp -rL dgbev_warp .ab/new/
   timeout 70 python3 scripts/ab_pool_trees.py cuda 8 $rounds .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
-  timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps $tsteps --warmup 5 \
+  [ "$tsteps" -gt 0 ] && timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps $tsteps --warmup 5 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
   ;;
