@@ -119,7 +119,8 @@ def _bev_pool_bwd(
     m = feat_interval_starts.shape[0]
     v4 = _vec4(feat.dtype, C)
     if v4 is not None:
-        g, f, gf, quads = Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), Typed(grad_feat.view(-1, 4), v4), C // 4
+        quads = C // 4
+        g, f, gf = (Typed(t.view(-1, 4), v4) for t in (grad_out, feat, grad_feat))  # rows of 4-vectors
         if need_depth and p > 0:
             launch(K.bev_pool_bwd_depth_vec4_kernel, p,
                    [g, f, ranks_depth, ranks_feat, ranks_bev, quads, grad_depth.view(-1)], feat.device)
