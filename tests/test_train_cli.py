@@ -156,3 +156,34 @@ def test_eval_only_reproduces_the_metrics_of_the_run(synth_dir, tmp_path):
     for dom in ("lyft", "nuscenes"):
         for key in ("mAP", "mATE", "mASE", "mAOE", "NDS_star"):
             assert b["reports"][dom][key] == pytest.approx(a["reports"][dom][key], abs=1e-6), (dom, key)
+
+
+def test_dataset_reads_each_sample_once_when_caching(synth_dir, tmp_path):
+    from dgbev_warp.data.readers import open_dataset
+    from dgbev_warp.training.dataset import DetectionDataset
+
+    assert main(tiny(synth_dir, "--out", str(tmp_path / "r"), "--set", "train.steps=1")) == 0
+    root = next(p for p in synth_dir.iterdir() if p.name.startswith("lyft"))
+    reader = open_dataset(root, split="train")
+    reads = []
+
+    class Counting:  # the reader, counting its sample loads
+        camera_names, dataset = reader.camera_names, reader.dataset
+
+        def __len__(self):
+            return len(reader)
+
+        def __getitem__(self, i):
+            reads.append(i)
+            return reader[i]
+
+    for cache, expected in ((True, [0, 1]), (False, [0, 1, 0, 1])):
+        reads.clear()
+        ds = DetectionDataset(Counting(), cache_images=cache)
+        first = [ds[0], ds[1]]
+        again = [ds[0], ds[1]]
+        assert reads == expected
+        for a, b in zip(first, again):
+            assert a["token"] == b["token"] and len(a["images"]) == len(b["images"])
+            assert all(torch.equal(x, y) for x, y in zip(a["images"], b["images"]))
+            assert (a["lidar"] == b["lidar"]).all() and (a["gt_centers"] == b["gt_centers"]).all()

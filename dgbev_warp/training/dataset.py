@@ -1,4 +1,4 @@
-"""Torch dataset over any reader (nuScenes / Lyft / Waymo format), with decoded images cached once per run.
+"""Torch dataset over any reader (nuScenes / Lyft / Waymo format), with decoded items cached once per run.
 
 Items are raw (original-resolution uint8 images, original calibrations, ego-frame boxes and LiDAR points); all
 augmentation happens batched on the training device in :mod:`dgbev_warp.training.batch`.
@@ -16,7 +16,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         reader: a dataset reader from :func:`dgbev_warp.data.readers.open_dataset`.
         camera_names: cameras to use, in order; default: the reader's. A sample missing one raises ``KeyError``
             naming the sample and camera.
-        cache_images: keep decoded images in memory (as uint8 CHW tensors) after the first access.
+        cache_images: keep each item in memory after its first access: the decoded images (uint8 CHW tensors) and
+            the parsed sample (calibrations, boxes, LiDAR points), so that later epochs neither decode JPEGs nor
+            re-read the tables and LiDAR files. Items are then shared between calls: treat them as read-only.
         max_samples: use only the first ``max_samples`` samples.
     """
 
@@ -26,7 +28,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.camera_names = list(camera_names or reader.camera_names)
         self.cache_images = cache_images
         self.has_attributes = bool(getattr(reader, "has_attributes", False))  # per-box attribute labels (nuScenes, Lyft)
-        self._cache: dict[int, list[torch.Tensor]] = {}
+        self._items: dict[int, dict] = {}
         self._n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
         if self._n == 0:
             raise ValueError(f"dataset {getattr(reader, 'dataset', '?')} has no samples")
@@ -34,23 +36,26 @@ class DetectionDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return self._n
 
-    def _images(self, index: int, sample) -> list[torch.Tensor]:
-        if index in self._cache:
-            return self._cache[index]
-        imgs = [torch.from_numpy(sample.camera(name).load_image()).permute(2, 0, 1).contiguous()
+    def _images(self, sample) -> list[torch.Tensor]:
+        return [torch.from_numpy(sample.camera(name).load_image()).permute(2, 0, 1).contiguous()
                 for name in self.camera_names]  # N x [3, H, W] uint8
-        if self.cache_images:
-            self._cache[index] = imgs
-        return imgs
 
     def __getitem__(self, index: int) -> dict:
+        if index in self._items:
+            return dict(self._items[index])
+        item = self._item(index)
+        if self.cache_images:
+            self._items[index] = item
+        return dict(item)
+
+    def _item(self, index: int) -> dict:
         sample = self.reader[index]
         cams = [sample.camera(name) for name in self.camera_names]
         boxes = sample.boxes
         keep = boxes.labels >= 0
         return {
             "token": sample.token,
-            "images": self._images(index, sample),
+            "images": self._images(sample),
             "intrinsics": np.stack([c.intrinsics for c in cams]).astype(np.float64),  # [N, 3, 3]
             "sensor2ego": np.stack([c.sensor2ego for c in cams]).astype(np.float64),  # [N, 4, 4]
             "cameras": [{"name": c.name, "image_path": str(c.image_path), "intrinsics": c.intrinsics,
