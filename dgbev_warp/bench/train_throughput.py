@@ -44,8 +44,8 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
     from ..training.trainer import Trainer
 
     trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None)
-    # steady state: every item read and decoded once (the dataset caches them, as after a run's first epoch); without this the
-    # timed steps mostly measure JPEG decoding of samples seen for the first time
+    # steady state: every item read and decoded once (the dataset caches them, as after a run's first epoch); without
+    # this the timed steps mostly measure JPEG decoding and table/LiDAR reading of samples seen for the first time
     t_cache = time.perf_counter()
     ds = trainer.train_data.dataset
     for i in range(len(ds)):
