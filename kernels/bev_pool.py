@@ -51,37 +51,41 @@ def write_run(grad_depth: wp.array(dtype=Any), ranks_depth: wp.array(dtype=wp.in
 
 
 @wp.kernel
-def bev_pool_fwd_kernel(
+def interval_sum_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW]
-    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C]
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], sorted by cell
-    ranks_feat: wp.array(dtype=wp.int32),  # [P]
-    ranks_bev: wp.array(dtype=wp.int32),  # [P]
+    rows: wp.array(dtype=Any),  # [n_rows * C]: feat (forward) or grad_out (backward of feat)
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], grouped into intervals
+    row_of: wp.array(dtype=wp.int32),  # [P], the row of `rows` each point reads
+    out_of: wp.array(dtype=wp.int32),  # [P], the output row, one per interval
     interval_starts: wp.array(dtype=wp.int32),  # [M]
     interval_lengths: wp.array(dtype=wp.int32),  # [M]
     channels: wp.int32,
     zero: Any,  # accumulator type's zero
-    out: wp.array(dtype=Any),  # [n_cells * C], pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed
 ):
-    # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring feature channels
+    # out[out_of[i], c] = sum over the interval's points p of depth[ranks_depth[p]] * rows[row_of[p], c]:
+    #   forward:         rows = feat,     row_of = ranks_feat, out_of = ranks_bev  (intervals: cells)
+    #   backward (feat): rows = grad_out, row_of = ranks_bev,  out_of = ranks_feat (intervals: feature pixels)
+    # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels; a run of
+    # points with one row sums its depths first and reads the row once
     tid = wp.tid()
     i = tid // channels
     c = tid - i * channels
     start = interval_starts[i]
     count = interval_lengths[i]
     acc = zero
-    pix = ranks_feat[start]
-    w = zero  # depth summed over the current run of points of pixel `pix`
+    row = row_of[start]
+    w = zero  # depth summed over the current run of points that read `row`
     for k in range(count):
         p = start + k
-        f = ranks_feat[p]
-        if f != pix:
-            acc += w * type(zero)(feat[pix * channels + c])
+        r = row_of[p]
+        if r != row:
+            acc += w * type(zero)(rows[row * channels + c])
             w = zero
-            pix = f
+            row = r
         w += type(zero)(depth[ranks_depth[p]])
-    acc += w * type(zero)(feat[pix * channels + c])
-    out[ranks_bev[start] * channels + c] = out.dtype(acc)
+    acc += w * type(zero)(rows[row * channels + c])
+    out[out_of[start] * channels + c] = out.dtype(acc)
 
 
 @wp.kernel
@@ -108,74 +112,41 @@ def bev_pool_bwd_depth_kernel(
     write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
 
 
-@wp.kernel
-def bev_pool_bwd_feat_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C]
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW]
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], sorted by feature pixel
-    ranks_feat: wp.array(dtype=wp.int32),  # [P]
-    ranks_bev: wp.array(dtype=wp.int32),  # [P]
-    interval_starts: wp.array(dtype=wp.int32),  # [M'], one run per feature pixel
-    interval_lengths: wp.array(dtype=wp.int32),  # [M']
-    channels: wp.int32,
-    zero: Any,
-    grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C], pre-zeroed
-):
-    # one thread per (feature pixel, channel): gather grad_out of every cell its depth points fell in
-    tid = wp.tid()
-    j = tid // channels
-    c = tid - j * channels
-    start = interval_starts[j]
-    count = interval_lengths[j]
-    acc = zero
-    cell = ranks_bev[start]
-    w = zero  # depth summed over the current run of points in cell `cell`
-    for k in range(count):
-        p = start + k
-        r = ranks_bev[p]
-        if r != cell:
-            acc += w * type(zero)(grad_out[cell * channels + c])
-            w = zero
-            cell = r
-        w += type(zero)(depth[ranks_depth[p]])
-    acc += w * type(zero)(grad_out[cell * channels + c])
-    grad_feat[ranks_feat[start] * channels + c] = grad_feat.dtype(acc)
-
-
 # ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): rows are read and written as 4-vectors ----
 # (one 8- or 16-byte access instead of four scalar ones, and a quarter of the index loads and loop trips). Same sums
 # per channel in the same point order as the scalar kernels (so the forward and grad_feat match them bit for bit on
 # the CPU; a compiler may still contract differently); grad_depth sums each 4-channel group first.
 @wp.kernel
-def bev_pool_fwd_vec4_kernel(
+def interval_sum_vec4_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
     ranks_depth: wp.array(dtype=wp.int32),
-    ranks_feat: wp.array(dtype=wp.int32),
-    ranks_bev: wp.array(dtype=wp.int32),
+    row_of: wp.array(dtype=wp.int32),
+    out_of: wp.array(dtype=wp.int32),
     interval_starts: wp.array(dtype=wp.int32),
     interval_lengths: wp.array(dtype=wp.int32),
     quads: wp.int32,  # C / 4
-    out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T, pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T, pre-zeroed
 ):
-    tid = wp.tid()  # (interval, channel quad), quad fastest
+    # interval_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
+    tid = wp.tid()
     i = tid // quads
     q = tid - i * quads
     start = interval_starts[i]
     count = interval_lengths[i]
     acc = wp.vec4f()
-    pix = ranks_feat[start]
+    row = row_of[start]
     w = wp.float32(0.0)
     for k in range(count):
         p = start + k
-        f = ranks_feat[p]
-        if f != pix:
-            acc += wp.vec4f(feat[pix * quads + q]) * w
+        r = row_of[p]
+        if r != row:
+            acc += wp.vec4f(rows[row * quads + q]) * w
             w = wp.float32(0.0)
-            pix = f
+            row = r
         w += wp.float32(depth[ranks_depth[p]])
-    acc += wp.vec4f(feat[pix * quads + q]) * w
-    out[ranks_bev[start] * quads + q] = out.dtype(acc)
+    acc += wp.vec4f(rows[row * quads + q]) * w
+    out[out_of[start] * quads + q] = out.dtype(acc)
 
 
 @wp.kernel
@@ -197,38 +168,6 @@ def bev_pool_bwd_depth_vec4_kernel(
     for q in range(quads):
         acc += wp.dot(wp.vec4f(grad_out[r * quads + q]), wp.vec4f(feat[f * quads + q]))
     write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
-
-
-@wp.kernel
-def bev_pool_bwd_feat_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # sorted by feature pixel
-    ranks_feat: wp.array(dtype=wp.int32),
-    ranks_bev: wp.array(dtype=wp.int32),
-    interval_starts: wp.array(dtype=wp.int32),
-    interval_lengths: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T, pre-zeroed
-):
-    tid = wp.tid()  # (feature pixel, channel quad)
-    j = tid // quads
-    q = tid - j * quads
-    start = interval_starts[j]
-    count = interval_lengths[j]
-    acc = wp.vec4f()
-    cell = ranks_bev[start]
-    w = wp.float32(0.0)
-    for k in range(count):
-        p = start + k
-        r = ranks_bev[p]
-        if r != cell:
-            acc += wp.vec4f(grad_out[cell * quads + q]) * w
-            w = wp.float32(0.0)
-            cell = r
-        w += wp.float32(depth[ranks_depth[p]])
-    acc += wp.vec4f(grad_out[cell * quads + q]) * w
-    grad_feat[ranks_feat[start] * quads + q] = grad_feat.dtype(acc)
 
 
 VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels

@@ -179,7 +179,7 @@ def test_dataset_reads_each_sample_once_when_caching(synth_dir, tmp_path):
 
     for cache, expected in ((True, [0, 1]), (False, [0, 1, 0, 1])):
         reads.clear()
-        ds = DetectionDataset(Counting(), cache_images=cache)
+        ds = DetectionDataset(Counting(), cache_items=cache)
         first = [ds[0], ds[1]]
         again = [ds[0], ds[1]]
         assert reads == expected

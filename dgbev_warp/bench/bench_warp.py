@@ -108,10 +108,10 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         main_it, big_it = ((10, 3), (5, 2)) if quick else ((50, 5), (20, 2))
     rows: list[dict] = []
 
-    def add(impl, B, pas, dtype, fn, out, ref, it):
+    def add(impl, B, pas, dtype, fn, out, ref, it, hom="device"):
         stats = measure(fn, device, warmup=it[1], iters=it[0])
-        rows.append({"op": OP, "impl": impl, "B": B, "images": B * N_CAM, "pass": pas, "dtype": dtype, **stats,
-                     "max_abs_diff": _max_abs_diff(out, ref)})
+        rows.append({"op": OP, "impl": impl, "B": B, "images": B * N_CAM, "pass": pas, "dtype": dtype, "hom": hom,
+                     **stats, "max_abs_diff": _max_abs_diff(out, ref)})
 
     for B in batches:
         n = B * N_CAM
@@ -133,11 +133,9 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             if device.type == "cuda":  # homographies built on the host, as a data pipeline does: no device sync
                 hom_cpu = hom.cpu()
                 add("torch_grid_sample", B, "fwd", "u8->f32", lambda: grid_sample_warp(images, hom_cpu),
-                    grid_sample_warp(images, hom_cpu), ours, it)
-                rows[-1]["hom"] = "cpu"
+                    grid_sample_warp(images, hom_cpu), ours, it, hom="cpu")
                 add("warp", B, "fwd", "u8->f32", lambda: warp_perspective(images, hom_cpu, (HO, WO)),
-                    warp_perspective(images, hom_cpu, (HO, WO)), ours, it)
-                rows[-1]["hom"] = "cpu"
+                    warp_perspective(images, hom_cpu, (HO, WO)), ours, it, hom="cpu")
             if B == 1:
                 add("warp", B, "fwd", "u8->u8", lambda: warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8),
                     warp_perspective(images, hom, (HO, WO), out_dtype=torch.uint8), ours, it)
@@ -167,7 +165,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                 if B == 1:
                     ab = measure_interleaved(warp_f32, cv_loop, it[1], 3 * it[0])
                     rows.append({"op": OP, "impl": "warp_vs_cv2_interleaved", "B": B, "images": n, "pass": "fwd",
-                                 "dtype": "u8->f32", "median_us": ab["a_median_us"], "cv2_median_us": ab["b_median_us"],
+                                 "hom": "device", "dtype": "u8->f32", "median_us": ab["a_median_us"], "cv2_median_us": ab["b_median_us"],
                                  "iters": 3 * it[0], "vs_cv2_interleaved": ab["ratio_median"]})
                 del hwc, cv_out
             if B == 1:
@@ -194,8 +192,6 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         if device.type == "cuda":
             torch.cuda.empty_cache()
 
-    for r in rows:
-        r.setdefault("hom", "device")
     base = {(r["B"], r["pass"], r["hom"]): r["median_us"] for r in rows if r["impl"] == "torch_grid_sample"}
     cv = {r["B"]: r["median_us"] for r in rows if r["impl"] == "cv2_loop"}
     for r in rows:

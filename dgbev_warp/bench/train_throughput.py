@@ -6,7 +6,7 @@
 Both backends train the same preset on the same (synthetic or given) data in one process, one after the other, from
 the same seed; each reports samples/s over ``--steps`` timed steps after ``--warmup`` untimed ones (the whole step:
 batch building with the image warp and depth targets, forward, loss, backward, optimizer), after every training
-image has been decoded into the dataset's cache (the steady state after a run's first epoch). Prints a table and writes
+item has been read and decoded into the dataset's cache (the steady state after a run's first epoch). Prints a table and writes
 JSON with the device and versions.
 """
 from __future__ import annotations
@@ -68,7 +68,7 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
             f.write(profile_table(trainer, 5) + "\n\n")
     return {"backend": cfg.model.ops_backend, "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
-            "image_cache_fill_s": t_cache, "dataset_samples": len(ds)}
+            "cache_fill_s": t_cache, "dataset_samples": len(ds)}
 
 
 def main(argv=None) -> int:

@@ -53,6 +53,22 @@ def _vec4(dtype: torch.dtype, channels: int):
     return entry[1] if entry else None
 
 
+def _interval_sum(depth, rows, ranks_depth, row_of, out_of, starts, lengths, out) -> None:
+    """``out[out_of[i]] = Σ_p depth[ranks_depth[p]] · rows[row_of[p]]`` over each interval ``i`` (rows of C values):
+    the forward (feat → cells) and the backward of feat (grad_out → pixels) are this one kernel."""
+    C = rows.shape[-1]
+    v4 = _vec4(rows.dtype, C)
+    m = starts.shape[0]
+    if v4 is not None:
+        launch(K.interval_sum_vec4_kernel, m * (C // 4),
+               [depth.view(-1), Typed(rows.view(-1, 4), v4), ranks_depth, row_of, out_of, starts, lengths, C // 4,
+                Typed(out.view(-1, 4), v4)], rows.device)
+    elif C > 0:
+        launch(K.interval_sum_kernel, m * C,
+               [depth.view(-1), rows.view(-1), ranks_depth, row_of, out_of, starts, lengths, C, _zero(rows.dtype),
+                out.view(-1)], rows.device)
+
+
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
 @torch.library.custom_op("dgbev_warp::bev_pool_fwd", mutates_args=())
 def _bev_pool_fwd(
@@ -74,16 +90,8 @@ def _bev_pool_fwd(
     init()
     C = feat.shape[-1]
     out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
-    m = interval_starts.shape[0]
-    v4 = _vec4(feat.dtype, C)
-    if m > 0 and v4 is not None:
-        launch(K.bev_pool_fwd_vec4_kernel, m * (C // 4),
-               [depth.view(-1), Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev, interval_starts,
-                interval_lengths, C // 4, Typed(out.view(-1, 4), v4)], feat.device)
-    elif m > 0 and C > 0:
-        launch(K.bev_pool_fwd_kernel, m * C,
-               [depth.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
-                C, _zero(feat.dtype), out.view(-1)], feat.device)
+    if interval_starts.shape[0] > 0:  # rows of feat per pixel, summed into rows of out per cell
+        _interval_sum(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, out)
     return out
 
 
@@ -116,27 +124,19 @@ def _bev_pool_bwd(
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
     p = ranks_bev.shape[0]
-    m = feat_interval_starts.shape[0]
-    v4 = _vec4(feat.dtype, C)
-    if v4 is not None:
-        quads = C // 4
-        g, f, gf = (Typed(t.view(-1, 4), v4) for t in (grad_out, feat, grad_feat))  # rows of 4-vectors
-        if need_depth and p > 0:
-            launch(K.bev_pool_bwd_depth_vec4_kernel, p,
-                   [g, f, ranks_depth, ranks_feat, ranks_bev, quads, grad_depth.view(-1)], feat.device)
-        if need_feat and m > 0:
-            launch(K.bev_pool_bwd_feat_vec4_kernel, m * quads,
-                   [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev, feat_interval_starts,
-                    feat_interval_lengths, quads, gf], feat.device)
-        return grad_depth, grad_feat
-    g, zero = grad_out.view(-1), _zero(feat.dtype)
     if need_depth and p > 0 and C > 0:
-        launch(K.bev_pool_bwd_depth_kernel, p,
-               [g, feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, zero, grad_depth.view(-1)], feat.device)
-    if need_feat and m > 0 and C > 0:
-        launch(K.bev_pool_bwd_feat_kernel, m * C,
-               [g, depth.view(-1), feat_ranks_depth, feat_ranks_feat, feat_ranks_bev, feat_interval_starts,
-                feat_interval_lengths, C, zero, grad_feat.view(-1)], feat.device)
+        v4 = _vec4(feat.dtype, C)
+        if v4 is not None:
+            launch(K.bev_pool_bwd_depth_vec4_kernel, p,
+                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev,
+                    C // 4, grad_depth.view(-1)], feat.device)
+        else:
+            launch(K.bev_pool_bwd_depth_kernel, p,
+                   [grad_out.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, _zero(feat.dtype),
+                    grad_depth.view(-1)], feat.device)
+    if need_feat and feat_interval_starts.shape[0] > 0:  # rows of grad_out per cell, summed into rows per pixel
+        _interval_sum(depth, grad_out, feat_ranks_depth, feat_ranks_bev, feat_ranks_feat, feat_interval_starts,
+                      feat_interval_lengths, grad_feat)
     return grad_depth, grad_feat
 
 

@@ -16,17 +16,17 @@ class DetectionDataset(torch.utils.data.Dataset):
         reader: a dataset reader from :func:`dgbev_warp.data.readers.open_dataset`.
         camera_names: cameras to use, in order; default: the reader's. A sample missing one raises ``KeyError``
             naming the sample and camera.
-        cache_images: keep each item in memory after its first access: the decoded images (uint8 CHW tensors) and
+        cache_items: keep each item in memory after its first access: the decoded images (uint8 CHW tensors) and
             the parsed sample (calibrations, boxes, LiDAR points), so that later epochs neither decode JPEGs nor
             re-read the tables and LiDAR files. Items are then shared between calls: treat them as read-only.
         max_samples: use only the first ``max_samples`` samples.
     """
 
-    def __init__(self, reader, camera_names: list[str] | None = None, cache_images: bool = True,
+    def __init__(self, reader, camera_names: list[str] | None = None, cache_items: bool = True,
                  max_samples: int | None = None):
         self.reader = reader
         self.camera_names = list(camera_names or reader.camera_names)
-        self.cache_images = cache_images
+        self.cache_items = cache_items
         self.has_attributes = bool(getattr(reader, "has_attributes", False))  # per-box attribute labels (nuScenes, Lyft)
         self._items: dict[int, dict] = {}
         self._n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
@@ -44,7 +44,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         if index in self._items:
             return dict(self._items[index])
         item = self._item(index)
-        if self.cache_images:
+        if self.cache_items:
             self._items[index] = item
         return dict(item)
 

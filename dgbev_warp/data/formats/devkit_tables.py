@@ -175,15 +175,14 @@ class SchemaWriter:
 
         e2g = np.asarray(sample.ego2global, np.float64)
         # cameras
+        fnames = [L.image_file(scene, cam.name, int(cam.timestamp)) for cam in sample.cameras]
         jpegs = []
-        for cam in sample.cameras:
+        for cam, fname in zip(sample.cameras, fnames):
             img = np.asarray(images[cam.name])
             check_image_size(img, cam, f"{L.dataset} writer, sample {sample.token}")
-            jpegs.append((L.data_root / L.image_file(scene, cam.name, int(cam.timestamp)), img,
-                          f"{L.dataset} writer, camera {cam.name}"))
+            jpegs.append((L.data_root / fname, img, f"{L.dataset} writer, camera {cam.name}"))
         write_jpegs(jpegs)  # the sample's cameras encoded concurrently
-        for cam in sample.cameras:
-            fname = L.image_file(scene, cam.name, int(cam.timestamp))
+        for cam, fname in zip(sample.cameras, fnames):
             calib = self._calibrated(scene, cam.name, "camera", cam.sensor2ego, cam.intrinsics)
             self._sample_data(scene, sample_tok, cam.name, cam.timestamp, calib, e2g, fname, L.image_format,
                               cam.width, cam.height)
