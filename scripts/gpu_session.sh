@@ -86,7 +86,7 @@ verify)  # one call (≈ 8 min), after session 4's fixes: cuda tests, full kerne
   ;;
 s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests run beside the 4,500-sample synthesis
   # (so the synthesis time is an upper bound: it shares the CPUs with pytest), then the kernel bench, the
-  # pool A/B against .ab/base and the training throughput with its profile (8 result files)
+  # pool A/B against .ab/base, the pooling-kernel sweep (scripts/pool_kernel_sweep.py) and the training throughput with its profile (8 result files)
   # `s5 short` (≈ 7 min): synthesis limit 200 s, pool and warp benches only, one A/B round, 15 timed training steps
   # `s5 tiny` (≈ 4 min): no synthesis and no training throughput
   if [ "${2:-}" = short ]; then t_syn=200 only="--only pool,warp" rounds=1 tsteps=15
@@ -104,6 +104,7 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
   grep -v "^running" "$out/bench_cuda.txt" | grep -E "warp |grid_sample" | tail -30
   rm -rf .ab/new && mkdir -p .ab/new && cp -rL dgbev_warp .ab/new/
   timeout 70 python3 scripts/ab_pool_trees.py cuda 8 $rounds .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
+  timeout 60 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee -a "$out/ab_pool_trees.txt" | tail -30
   [ "$tsteps" -gt 0 ] && timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps $tsteps --warmup 5 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3

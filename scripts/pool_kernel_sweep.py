@@ -1,0 +1,196 @@
+"""Kernel-only timings of the BEV pooling kernels and of candidate variants, at the bench size, in one process.
+
+    python scripts/pool_kernel_sweep.py [DEVICE] [B]        # defaults: cuda 8
+
+What is timed (no op layer, no validation, no host work besides the launch itself): each kernel is recorded once
+with ``wp.launch(record_cmd=True)`` and relaunched ``ITERS`` times between two CUDA events (``time.perf_counter``
+on the CPU); median over ``REPS`` windows, µs per launch. fp32 unless noted, N=6, D=112, 16x44, C=80, 128x128 BEV
+(``dgbev_warp.bench.bench_pool``'s geometry). Rows:
+
+* ``memset``: the ``torch.zeros`` of the forward's output ``[B*128*128, 80]`` that the op does before the kernel.
+* ``fwd interval`` (what ``bev_pool`` launches): one thread per (non-empty cell, 4 channels), intervals in cell order;
+  per launch ``block_dim``.
+* ``fwd interval morton``: the same intervals processed in Z-order of their cells (so a thread block covers a compact
+  patch of cells, whose rays overlap: more of the feature-row gathers may hit L1).
+* ``fwd dense`` / ``fwd dense morton``: one thread per (cell, 4 channels) over *all* cells (an int32 cell -> interval map,
+  -1 for empty cells, written as zeros), so no memset is needed: the output is written once, in full.
+* ``bwd feat`` / ``bwd depth``: the two backward kernels the op launches, per ``block_dim``.
+* ``fwd interval fp16``: the forward on float16 depth and features (half the gather bytes).
+
+Every variant's output is checked against the op's (fp32: max abs diff printed) before it is timed.
+"""
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+
+import torch
+import warp as wp
+
+from dgbev_warp.bench import bench_pool
+from dgbev_warp.grid import BEVGrid
+from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.ops.bev_pool import bev_pool
+from dgbev_warp.ops.pool_plan import build_pool_plan
+from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
+
+ITERS, REPS = 100, 7
+
+
+@wp.kernel
+def dense_cell_sum_vec4_kernel(
+    depth: wp.array(dtype=float),  # [B*N*D*fH*fW]
+    rows: wp.array(dtype=wp.vec4f),  # [n_rows * C/4]
+    ranks_depth: wp.array(dtype=wp.int32),
+    row_of: wp.array(dtype=wp.int32),
+    cell_order: wp.array(dtype=wp.int32),  # [n_cells]: the cell each group of `quads` threads writes
+    cell_interval: wp.array(dtype=wp.int32),  # [n_cells]: interval of a cell, -1 when empty
+    interval_starts: wp.array(dtype=wp.int32),
+    interval_lengths: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4], not pre-zeroed
+):
+    tid = wp.tid()
+    j = tid // quads
+    q = tid - j * quads
+    cell = cell_order[j]
+    i = cell_interval[cell]
+    acc = wp.vec4f()
+    if i >= 0:
+        start = interval_starts[i]
+        count = interval_lengths[i]
+        row = row_of[start]
+        w = float(0.0)
+        for k in range(count):
+            p = start + k
+            r = row_of[p]
+            if r != row:
+                acc += rows[row * quads + q] * w
+                w = float(0.0)
+                row = r
+            w += depth[ranks_depth[p]]
+        acc += rows[row * quads + q] * w
+    out[cell * quads + q] = acc
+
+
+def morton_key(cell: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
+    """Z-order key of flat cells ``(b*ny + y)*nx + x`` (nz = 1): batch first, then interleaved y/x bits."""
+    x, y, b = cell % nx, (cell // nx) % ny, cell // (nx * ny)
+    key = torch.zeros_like(cell)
+    for bit in range(16):
+        key |= ((x >> bit) & 1) << (2 * bit) | ((y >> bit) & 1) << (2 * bit + 1)
+    return b * (1 << 32) + key
+
+
+def timer(dev: torch.device):
+    def run(fn) -> float:
+        for _ in range(5):
+            fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        per = []
+        for _ in range(REPS):
+            if dev.type == "cuda":
+                s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                s.record()
+                for _ in range(ITERS):
+                    fn()
+                e.record()
+                e.synchronize()
+                per.append(s.elapsed_time(e) * 1000.0 / ITERS)
+            else:
+                t0 = time.perf_counter()
+                for _ in range(ITERS):
+                    fn()
+                per.append((time.perf_counter() - t0) * 1e6 / ITERS)
+        return statistics.median(per)
+    return run
+
+
+def main() -> None:
+    global ITERS, REPS
+    dev = torch.device(sys.argv[1] if len(sys.argv) > 1 else "cuda")
+    B = int(sys.argv[2]) if len(sys.argv) > 2 else 8
+    if dev.type == "cpu":
+        ITERS, REPS = 2, 3
+    init()
+    wdev = warp_device(dev)
+    stream = warp_stream(dev) if dev.type == "cuda" else None
+    t = timer(dev)
+    torch.manual_seed(0)
+    grid = BEVGrid()
+    plan = build_pool_plan(bench_pool.geometry(B, dev), grid)
+    _, nz, ny, nx = plan.bev_shape
+    n_cells, C, quads = B * nz * ny * nx, 80, 20
+    depth = torch.rand(B, 6, 112, 16, 44, device=dev).softmax(2).contiguous()  # [B, N, D, fH, fW]
+    feat = torch.randn(B, 6, 16, 44, C, device=dev)  # [B, N, fH, fW, C]
+    grad_out = torch.randn(n_cells, C, device=dev)  # [n_cells, C]
+    ref = bev_pool(depth, feat, plan).permute(0, 2, 3, 1).reshape(n_cells, C)  # [n_cells, C] (nz = 1)
+    m = plan.num_intervals
+    print(f"device {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}), B={B}: "
+          f"{plan.num_points} points, {m} non-empty cells of {n_cells}; kernel-only µs per launch, median of {REPS} x {ITERS}")
+
+    def rec(kernel, dim, args, block_dim=None):
+        return wp.launch(kernel, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True, block_dim=block_dim)
+
+    def show(name, us, diff=None):
+        print(f"  {name:34s} {us:9.1f}" + ("" if diff is None else f"   max|diff| {diff:.2e}"), flush=True)
+
+    out = torch.empty(n_cells, C, device=dev)
+    show("memset (torch.zeros of the output)", t(lambda: out.zero_()))
+    wd, wf, wo = to_warp(depth.view(-1)), to_warp(feat.view(-1, 4), wp.vec4f), to_warp(out.view(-1, 4), wp.vec4f)
+    base = [to_warp(plan.ranks_depth), to_warp(plan.ranks_feat), to_warp(plan.ranks_bev)]
+
+    starts, lengths = plan.interval_starts, plan.interval_lengths
+    cells = plan.ranks_bev[starts.long()].long()  # [M]
+    perm = torch.argsort(morton_key(cells, nx, ny))
+    m_starts, m_lengths = starts[perm].contiguous(), lengths[perm].contiguous()
+    for label, (s, l) in (("", (starts, lengths)), (" morton", (m_starts, m_lengths))):
+        ws, wl = to_warp(s), to_warp(l)
+        for bd in (64, 128, 256, 512, 1024):
+            cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, *base, ws, wl, quads, wo], bd)
+            out.zero_()
+            cmd.launch(stream=stream)
+            diff = float((out - ref).abs().max())
+            show(f"fwd interval{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
+
+    cell_interval = torch.full((n_cells,), -1, dtype=torch.int32, device=dev)
+    cell_interval[cells] = torch.arange(m, dtype=torch.int32, device=dev)
+    ident = torch.arange(n_cells, dtype=torch.int32, device=dev)
+    all_cells = torch.arange(n_cells, device=dev)
+    morton_cells = torch.argsort(morton_key(all_cells, nx, ny)).to(torch.int32)
+    for label, order in (("", ident), (" morton", morton_cells)):
+        for bd in (128, 256, 512):
+            cmd = rec(dense_cell_sum_vec4_kernel, n_cells * quads,
+                      [wd, wf, base[0], base[1], to_warp(order), to_warp(cell_interval), to_warp(starts),
+                       to_warp(lengths), quads, wo], bd)
+            out.fill_(float("nan"))
+            cmd.launch(stream=stream)
+            diff = float((out - ref).abs().max())
+            show(f"fwd dense{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
+
+    f_rd, f_rf, f_rb, f_s, f_l = plan.feat_sorted()
+    gf = torch.zeros_like(feat)
+    gd = torch.zeros_like(depth)
+    wg = to_warp(grad_out.view(-1, 4), wp.vec4f)
+    for bd in (128, 256, 512):
+        cmd = rec(K.interval_sum_vec4_kernel, f_s.shape[0] * quads,
+                  [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(f_rf), to_warp(f_s), to_warp(f_l), quads,
+                   to_warp(gf.view(-1, 4), wp.vec4f)], bd)
+        show(f"bwd feat bd={bd}", t(lambda: cmd.launch(stream=stream)))
+    for bd in (128, 256, 512):
+        cmd = rec(K.bev_pool_bwd_depth_vec4_kernel, plan.num_points,
+                  [wg, wf, *base, quads, to_warp(gd.view(-1))], bd)
+        show(f"bwd depth bd={bd}", t(lambda: cmd.launch(stream=stream)))
+
+    v4h = K.VEC4["float16"][1]
+    dh, fh, oh = depth.half(), feat.half(), out.half()
+    cmd = rec(K.interval_sum_vec4_kernel, m * quads,
+              [to_warp(dh.view(-1)), to_warp(fh.view(-1, 4), v4h), *base, to_warp(starts), to_warp(lengths), quads,
+               to_warp(oh.view(-1, 4), v4h)])
+    show("fwd interval fp16 bd=256", t(lambda: cmd.launch(stream=stream)))
+
+
+if __name__ == "__main__":
+    main()
