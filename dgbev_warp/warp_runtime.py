@@ -74,75 +74,87 @@ class Typed(typing.NamedTuple):
     dtype: object
 
 
-def _signature(inputs) -> tuple:
-    sig = []
-    for x in inputs:
-        if isinstance(x, Typed):
-            sig.append(("v", x.dtype, x.tensor.dtype, x.tensor.dim()))
-        elif isinstance(x, torch.Tensor):
-            sig.append(("t", x.dtype, x.dim()))
-        elif isinstance(x, wp.array):
-            sig.append(("w", x.dtype, x.ndim))
-        else:
-            sig.append(("s", type(x)))
-    return tuple(sig)
-
-
 try:  # the kernel-side array struct (Warp keeps it in its private types module)
     from warp._src.types import array_t as _ArrayT
 except ImportError:  # older Warp releases
     _ArrayT = getattr(wp.types, "array_t", None)
 
-
-def _tensor_of(x) -> tuple[torch.Tensor, object]:
-    """``(tensor, Warp element dtype or None)`` of a ``Typed`` or plain tensor argument."""
-    return (x.tensor, x.dtype) if isinstance(x, Typed) else (x, None)
+# (pointer, shape, strides, element dims, element size) -> its kernel-side array struct: the plan's index tensors are
+# the same every call and the caching allocator hands back the same blocks, so most arguments hit. A struct holds
+# only these numbers (no reference to the tensor), so a stale entry can only be reused for an equal tensor view.
+_STRUCTS: dict[tuple, object] = {}
+_STRUCTS_MAX = 4096
 
 
 def _array_ctype(t: torch.Tensor, element_dims: int = 0):
     """The kernel-side array struct of a tensor (pointer, shape, byte strides); holds no reference to ``t``. The last
     ``element_dims`` dimensions form the element (a vector or matrix, contiguous)."""
-    size = t.element_size()
-    nd = t.dim() - element_dims
-    return _ArrayT(data=t.data_ptr(), grad=0, ndim=nd, shape=t.shape[:nd], strides=[st * size for st in t.stride()[:nd]])
+    shape, stride = t.shape, t.stride()
+    key = (t.data_ptr(), shape, stride, element_dims, t.element_size())
+    struct = _STRUCTS.get(key)
+    if struct is None:
+        size = key[4]
+        nd = t.dim() - element_dims
+        struct = _ArrayT(data=key[0], grad=0, ndim=nd, shape=shape[:nd], strides=[st * size for st in stride[:nd]])
+        if len(_STRUCTS) >= _STRUCTS_MAX:
+            _STRUCTS.clear()
+        _STRUCTS[key] = struct
+    return struct
+
+
+def _record(kernel, dim, inputs, wdev: str):
+    """The first launch of a signature: through ``wp.launch`` (overload resolution, argument checks), recorded."""
+    args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
+            else x for x in inputs]
+    with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
+        cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
+        if len(_LAUNCHES) >= _LAUNCHES_MAX:
+            _LAUNCHES.clear()
+    return cmd
 
 
 def launch(kernel, dim, inputs, device: torch.device) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
 
     ``inputs`` may hold torch tensors (plain dtypes, passed as Warp arrays of the same shape without a ``wp.array``
-    wrapper), ``wp.array`` objects and scalars. The first launch of a kernel with a given argument signature goes
-    through ``wp.launch`` (overload resolution, argument checks) and is recorded (``record_cmd=True``); later ones
-    re-set only the parameters of that ``wp.Launch`` — tensors as raw array structs — and launch it. This cuts the
-    Python overhead per launch from ≈ 10 µs per array argument plus ≈ 10–30 µs of packing to a few µs in all
-    (measured on the CPU; it matters on CUDA, where the kernels themselves take tens of µs). Tensors must be
-    contiguous or explicitly strided; the callers (the ops) keep them alive until the launch has been enqueued, and
-    CUDA's stream order keeps their memory valid until the kernel has run.
+    wrapper), ``Typed`` tensors, ``wp.array`` objects and scalars. The first launch of a kernel with a given argument
+    signature goes through ``wp.launch`` (overload resolution, argument checks) and is recorded
+    (``record_cmd=True``); later ones re-set only the parameters of that ``wp.Launch`` — tensors as raw array
+    structs, themselves cached — and launch it. This cuts the Python overhead per launch from ≈ 10 µs per array
+    argument plus ≈ 10–30 µs of packing to a few µs in all (measured on the CPU; it matters on CUDA, where the
+    kernels themselves take tens of µs). Tensors must be contiguous or explicitly strided; the callers (the ops)
+    keep them alive until the launch has been enqueued, and CUDA's stream order keeps their memory valid until the
+    kernel has run.
     """
     if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
         return  # an empty launch does nothing
     wdev = warp_device(device)
-    stream = warp_stream(device) if device.type == "cuda" else None
-    key = (kernel, wdev, threading.get_ident(), _signature(inputs))
+    sig, params = [], []  # one pass: the signature part and the parameter of each argument
+    for x in inputs:
+        if isinstance(x, Typed):
+            t = x.tensor
+            sig.append((x.dtype, t.dtype, t.dim()))
+            params.append((t, len(getattr(x.dtype, "_shape_", ())) or 1, x.dtype))
+        elif isinstance(x, torch.Tensor):
+            sig.append((x.dtype, x.dim()))
+            params.append((x, 0, None))
+        elif isinstance(x, wp.array):
+            sig.append((wp.array, x.dtype, x.ndim))
+            params.append(x)
+        else:
+            sig.append(type(x))
+            params.append(x)
+    key = (kernel, wdev, threading.get_ident(), tuple(sig))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
-        args = [to_warp(*_tensor_of(x)) if isinstance(x, (Typed, torch.Tensor)) else x for x in inputs]
-        with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
-            cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
-            if len(_LAUNCHES) >= _LAUNCHES_MAX:
-                _LAUNCHES.clear()
-            _LAUNCHES[key] = cmd
-        del args
+        cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev)
     else:
         cmd.set_dim(dim)
-    for i, x in enumerate(inputs):
-        if not isinstance(x, (Typed, torch.Tensor)):
+    for i, x in enumerate(params):
+        if type(x) is not tuple:
             cmd.set_param_at_index(i, x)
-            continue
-        t, dtype = _tensor_of(x)
-        if _ArrayT is None:
-            cmd.set_param_at_index(i, to_warp(t, dtype=dtype))
+        elif _ArrayT is None:
+            cmd.set_param_at_index(i, to_warp(x[0], dtype=x[2]))
         else:  # also drops the recorded call's array references
-            elem = 0 if dtype is None else len(getattr(dtype, "_shape_", ())) or 1
-            cmd.set_param_at_index_from_ctype(i, _array_ctype(t, elem))
-    cmd.launch(stream=stream)
+            cmd.set_param_at_index_from_ctype(i, _array_ctype(x[0], x[1]))
+    cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)

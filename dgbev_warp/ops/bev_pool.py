@@ -242,8 +242,15 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
+_EMPTY: dict[torch.device, tuple[torch.Tensor, ...]] = {}
+
+
 def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.zeros(0, dtype=torch.int32, device=device) for _ in range(5))
+    """Five empty int32 tensors: the feature-sorted arrays of a call that needs no backward (made once per device)."""
+    empty = _EMPTY.get(device)
+    if empty is None:
+        empty = _EMPTY[device] = tuple(torch.zeros(0, dtype=torch.int32, device=device) for _ in range(5))
+    return empty
 
 
 def bev_pool_from_geometry(
