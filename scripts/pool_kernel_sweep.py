@@ -170,7 +170,7 @@ def main() -> None:
             diff = float((out - ref).abs().max())
             show(f"fwd dense{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
 
-    f_rd, f_rf, f_rb, f_s, f_l = plan.feat_sorted()
+    (f_rd, f_rf, f_rb), (f_s, f_l) = plan.feat_sorted()
     gf = torch.zeros_like(feat)
     gd = torch.zeros_like(depth)
     wg = to_warp(grad_out.view(-1, 4), wp.vec4f)

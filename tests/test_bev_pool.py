@@ -106,7 +106,7 @@ def test_plan_is_sorted_and_reusable(device):
     assert torch.unique(plan.ranks_bev).numel() == plan.num_intervals
     first = plan.feat_sorted()
     assert plan.feat_sorted() is first  # built once, cached
-    f_rd, f_rf, f_rb, f_s, f_l = first
+    (f_rd, f_rf, f_rb), (f_s, f_l) = first
     assert bool((f_rf[1:] >= f_rf[:-1]).all()) and int(f_l.sum()) == plan.num_points
     with pytest.raises(Exception):
         plan.ranks_bev = plan.ranks_bev  # frozen
@@ -124,7 +124,7 @@ def test_plan_orders_each_cell_by_ray_then_depth(device):
     assert bool((key[1:] > key[:-1]).all())
     same_run = (rb[1:] == rb[:-1]) & (rf[1:] == rf[:-1])
     assert int(same_run.sum()) > 0  # runs longer than one point exist in this input
-    f_rd, f_rf, f_rb, _, _ = plan.feat_sorted()
+    f_rd, f_rf, f_rb = plan.feat_sorted()[0]
     assert int(((f_rb[1:] == f_rb[:-1]) & (f_rf[1:] == f_rf[:-1])).sum()) == int(same_run.sum())
 
 
@@ -156,12 +156,12 @@ def test_opcheck_custom_ops(device):
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "dense", torch.float32)
     plan = build_pool_plan(geom, GRID)
     b, nz, ny, nx = plan.bev_shape
-    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
-            plan.interval_starts, plan.interval_lengths, *plan.feat_sorted(), b * nz * ny * nx)
+    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks, plan.intervals, *plan.feat_sorted(),
+            b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
-    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
-                *plan.feat_sorted(), True, True)
+    f_ranks, f_intervals = plan.feat_sorted()
+    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks, f_ranks, f_intervals, True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 

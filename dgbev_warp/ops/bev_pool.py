@@ -22,7 +22,8 @@ float32 and float64 inputs are accepted; sums run in float32 (float64 for float6
 input dtype. No ``[points, C]`` tensor is materialised.
 
 Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_fwd`` /
-``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, no validation); public functions here (all validation).
+``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, index arrays packed ``[3, P]`` / ``[2, M]`` as in
+:class:`~dgbev_warp.ops.pool_plan.PoolPlan`, no validation); public functions here (all validation).
 """
 from __future__ import annotations
 
@@ -70,50 +71,41 @@ def _interval_sum(depth, rows, ranks_depth, row_of, out_of, starts, lengths, out
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
+# The index arrays travel packed (``ranks [3, P]``: rows ranks_depth, ranks_feat, ranks_bev; ``intervals [2, M]``: rows
+# starts, lengths), so the ops take few arguments: torch's autograd wrapper of a custom op spends time quadratic in
+# the argument count (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM).
 @torch.library.custom_op("dgbev_warp::bev_pool_fwd", mutates_args=())
 def _bev_pool_fwd(
-    depth: torch.Tensor,
-    feat: torch.Tensor,
-    ranks_depth: torch.Tensor,
-    ranks_feat: torch.Tensor,
-    ranks_bev: torch.Tensor,
-    interval_starts: torch.Tensor,
-    interval_lengths: torch.Tensor,
-    feat_ranks_depth: torch.Tensor,
-    feat_ranks_feat: torch.Tensor,
-    feat_ranks_bev: torch.Tensor,
-    feat_interval_starts: torch.Tensor,
-    feat_interval_lengths: torch.Tensor,
+    depth: torch.Tensor,  # [B, N, D, fH, fW]
+    feat: torch.Tensor,  # [B, N, fH, fW, C]
+    ranks: torch.Tensor,  # [3, P], cell order
+    intervals: torch.Tensor,  # [2, M], one per non-empty cell
+    feat_ranks: torch.Tensor,  # [3, P], feature order (only kept for the backward; [3, 0] when none is needed)
+    feat_intervals: torch.Tensor,  # [2, M'], one per feature pixel that has points
     n_cells: int,
 ) -> torch.Tensor:
-    """Forward: ``[n_cells, C]``, cell-major and channel-last (``feat_*`` are only kept for the backward)."""
+    """Forward: ``[n_cells, C]``, cell-major and channel-last."""
     init()
     C = feat.shape[-1]
     out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
-    if interval_starts.shape[0] > 0:  # rows of feat per pixel, summed into rows of out per cell
-        _interval_sum(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, out)
+    if intervals.shape[1] > 0:  # rows of feat per pixel, summed into rows of out per cell
+        _interval_sum(depth, feat, ranks[0], ranks[1], ranks[2], intervals[0], intervals[1], out)
     return out
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, feat_ranks_depth,
-      feat_ranks_feat, feat_ranks_bev, feat_interval_starts, feat_interval_lengths, n_cells):
+def _(depth, feat, ranks, intervals, feat_ranks, feat_intervals, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
 @torch.library.custom_op("dgbev_warp::bev_pool_bwd", mutates_args=())
 def _bev_pool_bwd(
-    grad_out: torch.Tensor,
+    grad_out: torch.Tensor,  # [n_cells, C]
     depth: torch.Tensor,
     feat: torch.Tensor,
-    ranks_depth: torch.Tensor,
-    ranks_feat: torch.Tensor,
-    ranks_bev: torch.Tensor,
-    feat_ranks_depth: torch.Tensor,
-    feat_ranks_feat: torch.Tensor,
-    feat_ranks_bev: torch.Tensor,
-    feat_interval_starts: torch.Tensor,
-    feat_interval_lengths: torch.Tensor,
+    ranks: torch.Tensor,
+    feat_ranks: torch.Tensor,
+    feat_intervals: torch.Tensor,
     need_depth: bool,
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -123,39 +115,38 @@ def _bev_pool_bwd(
     C = feat.shape[-1]
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
-    p = ranks_bev.shape[0]
+    p = ranks.shape[1]
     if need_depth and p > 0 and C > 0:
         v4 = _vec4(feat.dtype, C)
         if v4 is not None:
             launch(K.bev_pool_bwd_depth_vec4_kernel, p,
-                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, ranks_feat, ranks_bev,
+                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks[0], ranks[1], ranks[2],
                     C // 4, grad_depth.view(-1)], feat.device)
         else:
             launch(K.bev_pool_bwd_depth_kernel, p,
-                   [grad_out.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev, C, _zero(feat.dtype),
+                   [grad_out.view(-1), feat.view(-1), ranks[0], ranks[1], ranks[2], C, _zero(feat.dtype),
                     grad_depth.view(-1)], feat.device)
-    if need_feat and feat_interval_starts.shape[0] > 0:  # rows of grad_out per cell, summed into rows per pixel
-        _interval_sum(depth, grad_out, feat_ranks_depth, feat_ranks_bev, feat_ranks_feat, feat_interval_starts,
-                      feat_interval_lengths, grad_feat)
+    if need_feat and feat_intervals.shape[1] > 0:  # rows of grad_out per cell, summed into rows per pixel
+        _interval_sum(depth, grad_out, feat_ranks[0], feat_ranks[2], feat_ranks[1], feat_intervals[0],
+                      feat_intervals[1], grad_feat)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
-def _(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, feat_ranks_depth, feat_ranks_feat, feat_ranks_bev,
-      feat_interval_starts, feat_interval_lengths, need_depth, need_feat):
+def _(grad_out, depth, feat, ranks, feat_ranks, feat_intervals, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, rd, rf, rb, _, _, frd, frf, frb, fs, fl, _ = inputs
-    ctx.save_for_backward(depth, feat, rd, rf, rb, frd, frf, frb, fs, fl)
+    depth, feat, ranks, _, feat_ranks, feat_intervals, _ = inputs
+    ctx.save_for_backward(depth, feat, ranks, feat_ranks, feat_intervals)
 
 
 def _backward(ctx, grad):
-    depth, feat, rd, rf, rb, frd, frf, frb, fs, fl = ctx.saved_tensors
+    depth, feat, ranks, feat_ranks, feat_intervals = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, rd, rf, rb, frd, frf, frb, fs, fl, need_depth, need_feat)
-    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 11
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks, feat_ranks, feat_intervals, need_depth, need_feat)
+    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 5
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -236,20 +227,21 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     bwd = plan.feat_sorted() if needs_grad else _empty_feat_sorted(plan.device)
-    out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, plan.interval_starts,
-                        plan.interval_lengths, *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    out = _bev_pool_fwd(depth, feat, plan.ranks, plan.intervals, *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
-_EMPTY: dict[torch.device, tuple[torch.Tensor, ...]] = {}
+_EMPTY: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
 
 
-def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Five empty int32 tensors: the feature-sorted arrays of a call that needs no backward (made once per device)."""
+def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Empty ``(ranks [3, 0], intervals [2, 0])``: the feature-sorted arrays of a call that needs no backward (made
+    once per device)."""
     empty = _EMPTY.get(device)
     if empty is None:
-        empty = _EMPTY[device] = tuple(torch.zeros(0, dtype=torch.int32, device=device) for _ in range(5))
+        empty = _EMPTY[device] = (torch.zeros(3, 0, dtype=torch.int32, device=device),
+                                  torch.zeros(2, 0, dtype=torch.int32, device=device))
     return empty
 
 
@@ -325,7 +317,8 @@ def bev_pool_v2(
         if int(seen.sum()) != n:
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
     bwd = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev) if needs_grad else _empty_feat_sorted(dev)
-    out = _bev_pool_fwd(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, *bwd,
+    ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev))  # [3, P]: the ops' packed layout (a copy)
+    out = _bev_pool_fwd(depth, feat, ranks, torch.stack((interval_starts, interval_lengths)), *bwd,
                         n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 

@@ -34,16 +34,23 @@ def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
 
 def feat_sorted_arrays(
     ranks_depth: torch.Tensor, ranks_feat: torch.Tensor, ranks_bev: torch.Tensor
-) -> tuple[torch.Tensor, ...]:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Re-sort the point lists by feature rank (stable) for the backward of ``feat``.
 
-    Returns int32 ``(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)`` where each interval is
-    the run of points that read one feature pixel.
+    Returns int32 ``(ranks [3, P], intervals [2, M])``: rows ``ranks_depth, ranks_feat, ranks_bev`` in feature order,
+    and rows ``starts, lengths`` of the runs of points that read one feature pixel.
     """
     order = torch.argsort(ranks_feat, stable=True)  # [P]
-    f_rf = ranks_feat[order].contiguous()
-    starts, lengths = intervals_of(f_rf)
-    return ranks_depth[order].contiguous(), f_rf, ranks_bev[order].contiguous(), starts, lengths
+    ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
+    return ranks, torch.stack(intervals_of(ranks[1]))
+
+
+def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Tensor:
+    """``torch.stack([r[order] for r in rows])`` as int32, written in place: ``[len(rows), len(order)]``."""
+    out = torch.empty((len(rows), order.shape[0]), dtype=torch.int32, device=order.device)
+    for i, r in enumerate(rows):
+        torch.index_select(r.to(torch.int32), 0, order, out=out[i])
+    return out
 
 
 @dataclass(frozen=True)
@@ -53,14 +60,34 @@ class PoolPlan:
     Convention: see the module docstring. All index tensors are int32 and live on the plan's device.
     """
 
-    ranks_depth: torch.Tensor  # [P] int32, points sorted by BEV cell; within a cell by (camera, pixel, depth bin)
-    ranks_feat: torch.Tensor  # [P] int32
-    ranks_bev: torch.Tensor  # [P] int32
-    interval_starts: torch.Tensor  # [M] int32, one interval per non-empty cell
-    interval_lengths: torch.Tensor  # [M] int32, >= 1
+    ranks: torch.Tensor  # [3, P] int32: rows ranks_depth, ranks_feat, ranks_bev; points sorted by BEV cell, within a
+    #                      cell by (camera, pixel, depth bin)
+    intervals: torch.Tensor  # [2, M] int32: rows interval_starts, interval_lengths (>= 1), one per non-empty cell
     input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
     bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    # the rows as 1-D views (BEVDet's names); packed so that the custom op takes few arguments (torch's autograd
+    # wrapper of a custom op costs time quadratic in its argument count)
+    @property
+    def ranks_depth(self) -> torch.Tensor:  # [P]
+        return self.ranks[0]
+
+    @property
+    def ranks_feat(self) -> torch.Tensor:  # [P]
+        return self.ranks[1]
+
+    @property
+    def ranks_bev(self) -> torch.Tensor:  # [P]
+        return self.ranks[2]
+
+    @property
+    def interval_starts(self) -> torch.Tensor:  # [M]
+        return self.intervals[0]
+
+    @property
+    def interval_lengths(self) -> torch.Tensor:  # [M]
+        return self.intervals[1]
 
     @property
     def device(self) -> torch.device:
@@ -79,8 +106,9 @@ class PoolPlan:
         b, nz, ny, nx = self.bev_shape
         return (b, nz * channels, ny, nx)
 
-    def feat_sorted(self) -> tuple[torch.Tensor, ...]:
-        """Feature-sorted arrays for the backward (built on first call, then cached)."""
+    def feat_sorted(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Feature-sorted ``(ranks [3, P], intervals [2, M'])`` for the backward of ``feat`` (see
+        :func:`feat_sorted_arrays`; built on first call, then cached)."""
         if "feat_sorted" not in self._cache:
             self._cache["feat_sorted"] = feat_sorted_arrays(self.ranks_depth, self.ranks_feat, self.ranks_bev)
         return self._cache["feat_sorted"]
@@ -130,14 +158,10 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
     # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
     ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
     order = torch.argsort(ranks_bev, stable=True)
-    ranks_bev = ranks_bev[order]
-    starts, lengths = intervals_of(ranks_bev)
+    ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
     return PoolPlan(
-        ranks_depth=ranks_depth[order].to(torch.int32).contiguous(),
-        ranks_feat=ranks_feat[order].contiguous(),
-        ranks_bev=ranks_bev.contiguous(),
-        interval_starts=starts,
-        interval_lengths=lengths,
+        ranks=ranks,
+        intervals=torch.stack(intervals_of(ranks[2])),
         input_shape=(B, N, D, fH, fW),
         bev_shape=(B, nz, ny, nx),
     )
