@@ -102,19 +102,22 @@ def _array_ctype(t: torch.Tensor, element_dims: int = 0):
     return struct
 
 
-def _record(kernel, dim, inputs, wdev: str):
+def _record(kernel, dim, inputs, wdev: str, block_dim: int | None):
     """The first launch of a signature: through ``wp.launch`` (overload resolution, argument checks), recorded."""
     args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
             else x for x in inputs]
     with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
-        cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
+        cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True, block_dim=block_dim)
         if len(_LAUNCHES) >= _LAUNCHES_MAX:
             _LAUNCHES.clear()
     return cmd
 
 
-def launch(kernel, dim, inputs, device: torch.device) -> None:
+def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
+
+    ``block_dim``: threads per block (Warp's default when None); a tiled kernel gets ``dim = (..., block_dim)``
+    from its caller, see :func:`tile_width`.
 
     ``inputs`` may hold torch tensors (plain dtypes, passed as Warp arrays of the same shape without a ``wp.array``
     wrapper), ``Typed`` tensors, ``wp.array`` objects and scalars. The first launch of a kernel with a given argument
@@ -144,10 +147,10 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
         else:
             sig.append(type(x))
             params.append(x)
-    key = (kernel, wdev, threading.get_ident(), tuple(sig))
+    key = (kernel, wdev, threading.get_ident(), block_dim, wp.config.enable_cpu_blocks, tuple(sig))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
-        cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev)
+        cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev, block_dim)
     else:
         cmd.set_dim(dim)
     for i, x in enumerate(params):
@@ -158,3 +161,14 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
         else:  # also drops the recorded call's array references
             cmd.set_param_at_index_from_ctype(i, _array_ctype(x[0], x[1]))
     cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)
+
+
+def tile_width(device: torch.device, lanes: int) -> int | None:
+    """The block width (32 or 64) of a tiled launch that gives every block at least ``lanes`` threads, or None where
+    blocks are that narrow: on the CPU, Warp runs one thread per block unless ``warp.config.enable_cpu_blocks``."""
+    if device.type == "cpu" and not wp.config.enable_cpu_blocks:
+        return None
+    for width in (32, 64):
+        if lanes <= width:
+            return width
+    return None

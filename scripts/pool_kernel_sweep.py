@@ -15,8 +15,8 @@ on the CPU); median over ``REPS`` windows, µs per launch. fp32 unless noted, N=
 * ``fwd dense`` / ``fwd dense morton``: one thread per (cell, 4 channels) over *all* cells (an int32 cell -> interval map,
   -1 for empty cells, written as zeros), so no memset is needed: the output is written once, in full.
 * ``bwd feat`` / ``bwd depth``: the two backward kernels the op launches, per ``block_dim``.
-* ``bwd fused`` (CUDA only): an experimental kernel computing both gradients in one pass (one block per feature
-  pixel, a block-wide dot product per run), against the two separate kernels launched back to back.
+* ``bwd fused`` (CUDA only): the kernel the op launches on CUDA when both gradients are needed (one block per
+  feature pixel, a block-wide dot product per run), against the two separate kernels launched back to back.
 * ``fwd interval fp16``: the forward on float16 depth and features (half the gather bytes).
 
 Every variant's output is checked against the op's (fp32: max abs diff printed) before it is timed.
@@ -74,57 +74,6 @@ def dense_cell_sum_vec4_kernel(
             w += depth[ranks_depth[p]]
         acc += rows[row * quads + q] * w
     out[cell * quads + q] = acc
-
-
-@wp.kernel
-def fused_bwd_vec4_kernel(
-    grad_out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4]
-    feat: wp.array(dtype=wp.vec4f),  # [n_pix * C/4]
-    depth: wp.array(dtype=float),  # [B*N*D*fH*fW]
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], feature order
-    ranks_feat: wp.array(dtype=wp.int32),
-    ranks_bev: wp.array(dtype=wp.int32),
-    interval_starts: wp.array(dtype=wp.int32),  # [M'], one per feature pixel
-    interval_lengths: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    grad_depth: wp.array(dtype=float),  # pre-zeroed
-    grad_feat: wp.array(dtype=wp.vec4f),  # [n_pix * C/4]
-):
-    # both gradients in one pass over the feature-sorted plan: one block (width >= quads lanes) per feature pixel,
-    # lane q holds quad q of the pixel's feature row and of its grad_feat accumulator; per (cell) run of the pixel's
-    # points the cell's grad_out row is read once, for grad_feat (+= w * g) and for grad_depth (a block-wide dot
-    # product, tile_sum). Reads each grad_out row once per run and each feat row once, where the two separate kernels
-    # read grad_out twice and feat once per run.
-    i, lane = wp.tid()
-    start = interval_starts[i]
-    count = interval_lengths[i]
-    pix = ranks_feat[start]
-    fq = wp.vec4f()
-    if lane < quads:
-        fq = feat[pix * quads + lane]
-    acc = wp.vec4f()
-    k = int(0)
-    while k < count:
-        cell = ranks_bev[start + k]
-        w = float(0.0)
-        j = k
-        while j < count:
-            if ranks_bev[start + j] != cell:
-                break
-            w += depth[ranks_depth[start + j]]
-            j += 1
-        part = float(0.0)
-        if lane < quads:
-            g = grad_out[cell * quads + lane]
-            acc += g * w
-            part = wp.dot(g, fq)
-        total = wp.tile_sum(wp.tile(part))[0]
-        if lane == 0:
-            for jj in range(k, j):
-                grad_depth[ranks_depth[start + jj]] = total
-        k = j
-    if lane < quads:
-        grad_feat[pix * quads + lane] = acc
 
 
 def morton_key(cell: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
@@ -244,7 +193,7 @@ def main() -> None:
     if dev.type == "cuda":  # needs blocks of >= quads lanes (CPU blocks are one lane unless enabled)
         for width in (32, 64):
             gd2, gf2 = torch.zeros_like(depth), torch.zeros_like(feat)
-            cmd = rec(fused_bwd_vec4_kernel, (f_s.shape[0], width),
+            cmd = rec(K.bev_pool_bwd_fused_vec4_kernel, (f_s.shape[0], width),
                       [wg, wf, wd, to_warp(f_rd), to_warp(f_rf), to_warp(f_rb), to_warp(f_s), to_warp(f_l), quads,
                        to_warp(gd2.view(-1)), to_warp(gf2.view(-1, 4), wp.vec4f)], width)
             cmd.launch(stream=stream)
