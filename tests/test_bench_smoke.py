@@ -8,6 +8,8 @@ import json
 import math
 import re
 
+import torch
+
 from dgbev_warp.bench.__main__ import main
 
 
@@ -67,3 +69,14 @@ def test_bench_warp_quick(tmp_path, device):
         assert by_key[("cv2_loop", "fwd", "u8->u8")]["max_abs_diff"] < 1.0
         assert by_key[("cv2_loop", "fwd", "u8->u8")]["vs_cv2"] == 1.0
         assert math.isfinite(by_key[("warp_vs_cv2_interleaved", "fwd", "u8->f32")]["vs_cv2_interleaved"])
+
+
+def test_measure_budget_caps_slow_calls():
+    import time
+
+    from dgbev_warp.bench.timing import measure
+
+    slow = measure(lambda: time.sleep(0.02), torch.device("cpu"), warmup=1, iters=50, budget_s=0.2)
+    assert 5 <= slow["iters"] <= 12 and slow["median_us"] >= 19_000
+    fast = measure(lambda: None, torch.device("cpu"), warmup=1, iters=50, budget_s=0.2)
+    assert fast["iters"] == 50

@@ -118,7 +118,8 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                     def call(fn=fn, depth=depth, feat=feat, grad=grad):
                         return torch.autograd.grad(fn(depth, feat, plan), (depth, feat), grad)
                     res_mb = out_mb + _mb(depth, feat)
-                st = measure(call, device, warmup=warmup, iters=iters)
+                # the LSS cumsum baseline may take seconds per call on some devices: at most ~3 s of timed runs each
+                st = measure(call, device, warmup=warmup, iters=iters, budget_s=3.0 if impl == "lss_cumsum" else None)
                 us = add("bev_pool", impl, B, pas, dt, st, _mb(depth, feat), res_mb, ref=ref_us)
                 if impl == "torch_reference":
                     ref_us = us

@@ -15,10 +15,24 @@ from typing import Callable
 import torch
 
 
-def measure(fn: Callable[[], object], device: torch.device, warmup: int = 5, iters: int = 50) -> dict:
-    """Run ``fn`` ``warmup`` times untimed, then ``iters`` times timed; return median/p10/p90 in µs and peak memory."""
+def measure(fn: Callable[[], object], device: torch.device, warmup: int = 5, iters: int = 50,
+            budget_s: float | None = None) -> dict:
+    """Run ``fn`` ``warmup`` times untimed, then ``iters`` times timed; return median/p10/p90 in µs and peak memory.
+
+    ``budget_s``: cap the timed runs so that they take about this long (at least 5 runs), judged from the last
+    warm-up call; the row's ``iters`` says how many ran. For slow baselines that would otherwise eat a whole
+    benchmark's time limit."""
     for _ in range(warmup):
+        if budget_s is not None:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
         fn()
+    if budget_s is not None and warmup > 0:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        per_call = time.perf_counter() - t0
+        iters = max(5, min(iters, int(budget_s / max(per_call, 1e-9))))
     if device.type == "cuda":
         torch.cuda.synchronize(device)
         base = torch.cuda.memory_allocated(device)
