@@ -117,7 +117,7 @@ def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = No
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
 
     ``block_dim``: threads per block (Warp's default when None); a tiled kernel gets ``dim = (..., block_dim)``
-    from its caller, see :func:`tile_width`.
+    from its caller. On the CPU Warp runs one thread per block unless ``warp.config.enable_cpu_blocks``.
 
     ``inputs`` may hold torch tensors (plain dtypes, passed as Warp arrays of the same shape without a ``wp.array``
     wrapper), ``Typed`` tensors, ``wp.array`` objects and scalars. The first launch of a kernel with a given argument
@@ -162,13 +162,3 @@ def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = No
             cmd.set_param_at_index_from_ctype(i, _array_ctype(x[0], x[1]))
     cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)
 
-
-def tile_width(device: torch.device, lanes: int) -> int | None:
-    """The block width (32 or 64) of a tiled launch that gives every block at least ``lanes`` threads, or None where
-    blocks are that narrow: on the CPU, Warp runs one thread per block unless ``warp.config.enable_cpu_blocks``."""
-    if device.type == "cpu" and not wp.config.enable_cpu_blocks:
-        return None
-    for width in (32, 64):
-        if lanes <= width:
-            return width
-    return None

@@ -170,59 +170,6 @@ def bev_pool_bwd_depth_vec4_kernel(
     write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
 
 
-
-@wp.kernel
-def bev_pool_bwd_fused_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
-    feat: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], feature order: grouped by pixel, within a pixel by cell
-    ranks_feat: wp.array(dtype=wp.int32),
-    ranks_bev: wp.array(dtype=wp.int32),
-    interval_starts: wp.array(dtype=wp.int32),  # [M'], one per feature pixel that has points
-    interval_lengths: wp.array(dtype=wp.int32),
-    quads: wp.int32,  # C / 4 <= block width
-    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
-    grad_feat: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T, pre-zeroed
-):
-    # Both gradients in one pass over the feature-sorted plan (launched tiled: one block per feature pixel, block
-    # width >= quads). Lane q holds quad q of the pixel's feature row and of its grad_feat sum. For each run of the
-    # pixel's points in one cell, the cell's grad_out row is read once and serves both: grad_feat += (sum of the
-    # run's depths) * g, and grad_depth of the run's points = dot(g, feat row), a block-wide sum (tile_sum, in a
-    # fixed order for a given block width: deterministic). The two separate kernels read each run's grad_out row
-    # twice and its feat row once; this reads grad_out once and feat once per pixel.
-    i, lane = wp.tid()
-    start = interval_starts[i]
-    count = interval_lengths[i]
-    pix = ranks_feat[start]
-    fq = wp.vec4f()
-    if lane < quads:
-        fq = wp.vec4f(feat[pix * quads + lane])
-    acc = wp.vec4f()
-    k = int(0)
-    while k < count:
-        cell = ranks_bev[start + k]
-        w = wp.float32(0.0)
-        j = k
-        while j < count:
-            if ranks_bev[start + j] != cell:
-                break
-            w += wp.float32(depth[ranks_depth[start + j]])
-            j += 1
-        part = wp.float32(0.0)
-        if lane < quads:
-            g = wp.vec4f(grad_out[cell * quads + lane])
-            acc += g * w
-            part = wp.dot(g, fq)
-        total = wp.tile_sum(wp.tile(part))[0]  # every lane of the block reaches this (same trip count)
-        if lane == 0:
-            value = grad_depth.dtype(total)
-            for jj in range(k, j):
-                grad_depth[ranks_depth[start + jj]] = value
-        k = j
-    if lane < quads:
-        grad_feat[pix * quads + lane] = grad_feat.dtype(acc)
-
 VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels
     "float16": (wp.float16, wp.types.vector(4, wp.float16)),
     "bfloat16": (wp.bfloat16, wp.types.vector(4, wp.bfloat16)),

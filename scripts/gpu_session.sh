@@ -19,9 +19,10 @@
 #                                           # kernels | tar -x -C .ab/base && mv .ab/base/kernels .ab/base/dgbev_warp/)
 #   bash scripts/gpu_session.sh synth4500   # one rig's 4,500 samples end to end (the < 3 min target)
 #   bash scripts/gpu_session.sh s5          # session 5's one call: tests beside synth4500, bench, pool A/B, throughput
+#   bash scripts/gpu_session.sh s6          # session 6: cuda tests, pooling-kernel sweep, training throughput + profile
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -106,6 +107,15 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
   timeout 70 python3 scripts/ab_pool_trees.py cuda 8 $rounds .ab/base .ab/new 2>&1 | tee "$out/ab_pool_trees.txt" | tail -3
   timeout 60 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee -a "$out/ab_pool_trees.txt" | tail -30
   [ "$tsteps" -gt 0 ] && timeout 150 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps $tsteps --warmup 5 \
+    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput.txt" | tail -3
+  ;;
+s6)  # session 6, one short call (≈ 4.5 min): CUDA tests, the pooling-kernel sweep (chunked and unrolled variants) and
+  # the training throughput with its profile after the host-side fixes of the training step
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
+  timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
+  timeout 50 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
+  timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
   ;;

@@ -12,11 +12,16 @@ on the CPU); median over ``REPS`` windows, µs per launch. fp32 unless noted, N=
   per launch ``block_dim``.
 * ``fwd interval morton``: the same intervals processed in Z-order of their cells (so a thread block covers a compact
   patch of cells, whose rays overlap: more of the feature-row gathers may hit L1).
+* ``fwd chunked L``: intervals split into chunks of at most L points, summed in two passes (chunk sums, then each
+  cell's chunks in order): shorter per-thread chains of dependent loads.
 * ``fwd dense`` / ``fwd dense morton``: one thread per (cell, 4 channels) over *all* cells (an int32 cell -> interval map,
   -1 for empty cells, written as zeros), so no memset is needed: the output is written once, in full.
 * ``bwd feat`` / ``bwd depth``: the two backward kernels the op launches, per ``block_dim``.
-* ``bwd fused`` (CUDA only): the kernel the op launches on CUDA when both gradients are needed (one block per
-  feature pixel, a block-wide dot product per run), against the two separate kernels launched back to back.
+* ``bwd fused`` (CUDA only): an experiment, both gradients in one pass (one block per feature pixel, a block-wide
+  dot product per run), against the two separate kernels launched back to back. Session 6, H100: 606 µs against
+  397 µs, so the op keeps the separate kernels.
+* ``bwd depth unrolled``: the depth-gradient kernel with C/4 a compile-time constant (loop unrolled); ``bwd feat
+  chunked L``: the chunked two-pass sum for grad_feat.
 * ``fwd interval fp16``: the forward on float16 depth and features (half the gather bytes).
 
 Every variant's output is checked against the op's (fp32: max abs diff printed) before it is timed.
@@ -26,6 +31,7 @@ from __future__ import annotations
 import statistics
 import sys
 import time
+from typing import Any
 
 import torch
 import warp as wp
@@ -74,6 +80,150 @@ def dense_cell_sum_vec4_kernel(
             w += depth[ranks_depth[p]]
         acc += rows[row * quads + q] * w
     out[cell * quads + q] = acc
+
+
+
+@wp.kernel
+def fused_bwd_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
+    feat: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], feature order: grouped by pixel, within a pixel by cell
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    interval_starts: wp.array(dtype=wp.int32),  # [M'], one per feature pixel that has points
+    interval_lengths: wp.array(dtype=wp.int32),
+    quads: wp.int32,  # C / 4 <= block width
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
+    grad_feat: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T, pre-zeroed
+):
+    # (Measured slower than the two separate kernels on an H100, session 6: kept here as a record, not in the op.)
+    # Both gradients in one pass over the feature-sorted plan (launched tiled: one block per feature pixel, block
+    # width >= quads). Lane q holds quad q of the pixel's feature row and of its grad_feat sum. For each run of the
+    # pixel's points in one cell, the cell's grad_out row is read once and serves both: grad_feat += (sum of the
+    # run's depths) * g, and grad_depth of the run's points = dot(g, feat row), a block-wide sum (tile_sum, in a
+    # fixed order for a given block width: deterministic). The two separate kernels read each run's grad_out row
+    # twice and its feat row once; this reads grad_out once and feat once per pixel.
+    i, lane = wp.tid()
+    start = interval_starts[i]
+    count = interval_lengths[i]
+    pix = ranks_feat[start]
+    fq = wp.vec4f()
+    if lane < quads:
+        fq = wp.vec4f(feat[pix * quads + lane])
+    acc = wp.vec4f()
+    k = int(0)
+    while k < count:
+        cell = ranks_bev[start + k]
+        w = wp.float32(0.0)
+        j = k
+        while j < count:
+            if ranks_bev[start + j] != cell:
+                break
+            w += wp.float32(depth[ranks_depth[start + j]])
+            j += 1
+        part = wp.float32(0.0)
+        if lane < quads:
+            g = wp.vec4f(grad_out[cell * quads + lane])
+            acc += g * w
+            part = wp.dot(g, fq)
+        total = wp.tile_sum(wp.tile(part))[0]  # every lane of the block reaches this (same trip count)
+        if lane == 0:
+            value = grad_depth.dtype(total)
+            for jj in range(k, j):
+                grad_depth[ranks_depth[start + jj]] = value
+        k = j
+    if lane < quads:
+        grad_feat[pix * quads + lane] = grad_feat.dtype(acc)
+
+QUADS = wp.constant(20)  # C / 4 at the bench size, a compile-time constant: the loop below can be unrolled
+wp.set_module_options({"max_unroll": 32})
+
+
+@wp.kernel
+def chunk_sum_vec4_kernel(
+    depth: wp.array(dtype=float),
+    rows: wp.array(dtype=wp.vec4f),
+    ranks_depth: wp.array(dtype=wp.int32),
+    row_of: wp.array(dtype=wp.int32),
+    chunk_start: wp.array(dtype=wp.int32),  # [n_chunks]: pieces of at most L points of the intervals
+    chunk_len: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    partial: wp.array(dtype=wp.vec4f),  # [n_chunks * C/4]
+):
+    # pass 1 of a chunked interval sum: the same loop as interval_sum_vec4_kernel over a chunk of an interval
+    # (short chains of dependent loads per thread, many more threads in flight)
+    tid = wp.tid()
+    j = tid // quads
+    q = tid - j * quads
+    start = chunk_start[j]
+    count = chunk_len[j]
+    acc = wp.vec4f()
+    row = row_of[start]
+    w = float(0.0)
+    for k in range(count):
+        p = start + k
+        r = row_of[p]
+        if r != row:
+            acc += rows[row * quads + q] * w
+            w = float(0.0)
+            row = r
+        w += depth[ranks_depth[p]]
+    acc += rows[row * quads + q] * w
+    partial[j * quads + q] = acc
+
+
+@wp.kernel
+def chunk_reduce_vec4_kernel(
+    partial: wp.array(dtype=wp.vec4f),
+    first_chunk: wp.array(dtype=wp.int32),  # [M]
+    n_chunks: wp.array(dtype=wp.int32),  # [M]
+    out_of: wp.array(dtype=wp.int32),
+    interval_starts: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=wp.vec4f),
+):
+    # pass 2: each interval's chunk sums, in chunk order (deterministic), into its output row
+    tid = wp.tid()
+    i = tid // quads
+    q = tid - i * quads
+    acc = wp.vec4f()
+    f = first_chunk[i]
+    for c in range(n_chunks[i]):
+        acc += partial[(f + c) * quads + q]
+    out[out_of[interval_starts[i]] * quads + q] = acc
+
+
+@wp.kernel
+def bwd_depth_unrolled_vec4_kernel(
+    grad_out: wp.array(dtype=wp.vec4f),
+    feat: wp.array(dtype=wp.vec4f),
+    ranks_depth: wp.array(dtype=wp.int32),
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    grad_depth: wp.array(dtype=float),
+):
+    # bev_pool_bwd_depth_vec4_kernel with C/4 a compile-time constant (unrolled: all 40 loads can be in flight)
+    p = wp.tid()
+    if K.continues_run(ranks_bev, ranks_feat, p):
+        return
+    r = ranks_bev[p]
+    f = ranks_feat[p]
+    acc = float(0.0)
+    for q in range(QUADS):
+        acc += wp.dot(grad_out[r * QUADS + q], feat[f * QUADS + q])
+    K.write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, acc)
+
+
+def chunks_of(starts: torch.Tensor, lengths: torch.Tensor, L: int):
+    """Split each interval into pieces of at most L points: (chunk_start, chunk_len, first_chunk, n_chunks), int32."""
+    n = (lengths.long() + L - 1) // L  # [M]
+    first = torch.cumsum(n, 0) - n
+    owner = torch.repeat_interleave(torch.arange(n.shape[0], device=n.device), n)  # [n_chunks]
+    off = (torch.arange(owner.shape[0], device=n.device) - first[owner]) * L
+    c_start = starts.long()[owner] + off
+    c_len = torch.minimum(lengths.long()[owner] - off, torch.full_like(off, L))
+    return tuple(t.to(torch.int32).contiguous() for t in (c_start, c_len, first, n))
 
 
 def morton_key(cell: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
@@ -157,6 +307,20 @@ def main() -> None:
             diff = float((out - ref).abs().max())
             show(f"fwd interval{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
 
+    ws, wl = to_warp(starts), to_warp(lengths)
+    for L in (8, 16, 32, 64):
+        c_start, c_len, first, nch = chunks_of(starts, lengths, L)
+        part = torch.empty(c_start.shape[0], C, device=dev)
+        c1 = rec(chunk_sum_vec4_kernel, c_start.shape[0] * quads,
+                 [wd, wf, base[0], base[1], to_warp(c_start), to_warp(c_len), quads, to_warp(part.view(-1, 4), wp.vec4f)])
+        c2 = rec(chunk_reduce_vec4_kernel, m * quads,
+                 [to_warp(part.view(-1, 4), wp.vec4f), to_warp(first), to_warp(nch), base[2], ws, quads, wo])
+        out.fill_(float("nan"))
+        c1.launch(stream=stream)
+        c2.launch(stream=stream)  # (empty cells stay NaN: compare the non-empty ones)
+        diff = float((out[cells] - ref[cells]).abs().max())
+        show(f"fwd chunked L={L} ({c_start.shape[0]} chunks)", t(lambda: (c1.launch(stream=stream), c2.launch(stream=stream))), diff)
+
     cell_interval = torch.full((n_cells,), -1, dtype=torch.int32, device=dev)
     cell_interval[cells] = torch.arange(m, dtype=torch.int32, device=dev)
     ident = torch.arange(n_cells, dtype=torch.int32, device=dev)
@@ -189,11 +353,31 @@ def main() -> None:
         show(f"bwd depth bd={bd}", t(lambda: cmd.launch(stream=stream)))
         if bd == 256:
             sep.append(cmd)
+    cmd.launch(stream=stream)
+    gd_u = torch.zeros_like(depth)
+    cmd = rec(bwd_depth_unrolled_vec4_kernel, plan.num_points, [wg, wf, *base, to_warp(gd_u.view(-1))])
+    cmd.launch(stream=stream)
+    show("bwd depth unrolled (C/4 constant)", t(lambda: cmd.launch(stream=stream)), float((gd_u - gd).abs().max()))
+    for L in (16, 32):  # the chunked interval sum for grad_feat (intervals: feature pixels)
+        c_start, c_len, first, nch = chunks_of(f_s, f_l, L)
+        part = torch.empty(c_start.shape[0], C, device=dev)
+        gf_c = torch.zeros_like(feat)
+        c1 = rec(chunk_sum_vec4_kernel, c_start.shape[0] * quads,
+                 [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(c_start), to_warp(c_len), quads,
+                  to_warp(part.view(-1, 4), wp.vec4f)])
+        c2 = rec(chunk_reduce_vec4_kernel, f_s.shape[0] * quads,
+                 [to_warp(part.view(-1, 4), wp.vec4f), to_warp(first), to_warp(nch), to_warp(f_rf), to_warp(f_s), quads,
+                  to_warp(gf_c.view(-1, 4), wp.vec4f)])
+        c1.launch(stream=stream)
+        c2.launch(stream=stream)
+        sep[0].launch(stream=stream)
+        show(f"bwd feat chunked L={L}", t(lambda: (c1.launch(stream=stream), c2.launch(stream=stream))),
+             float((gf_c - gf).abs().max()))
 
     if dev.type == "cuda":  # needs blocks of >= quads lanes (CPU blocks are one lane unless enabled)
         for width in (32, 64):
             gd2, gf2 = torch.zeros_like(depth), torch.zeros_like(feat)
-            cmd = rec(K.bev_pool_bwd_fused_vec4_kernel, (f_s.shape[0], width),
+            cmd = rec(fused_bwd_vec4_kernel, (f_s.shape[0], width),
                       [wg, wf, wd, to_warp(f_rd), to_warp(f_rf), to_warp(f_rb), to_warp(f_s), to_warp(f_l), quads,
                        to_warp(gd2.view(-1)), to_warp(gf2.view(-1, 4), wp.vec4f)], width)
             cmd.launch(stream=stream)

@@ -42,6 +42,13 @@ def test_bench_frustum_quick(tmp_path, device):
 
 def test_bench_warp_quick(tmp_path, device):
     rows = run_bench(tmp_path, device, "warp")
+    # on CUDA, fwd rows are also timed with the homographies on the host (hom "cpu"), each against its own baseline
+    host_rows = [r for r in rows if r["hom"] == "cpu"]
+    assert {(r["impl"], r["pass"], r["dtype"]) for r in host_rows} == (
+        {("torch_grid_sample", "fwd", "u8->f32"), ("warp", "fwd", "u8->f32")} if device.type == "cuda" else set())
+    for r in host_rows:
+        assert math.isfinite(r["speedup"]) and r["speedup"] > 0, r
+    rows = [r for r in rows if r["hom"] == "device"]
     by_key = {(r["impl"], r["pass"], r["dtype"]): r for r in rows}
     assert len(by_key) == len(rows)
     expected = {("torch_grid_sample", "fwd", "u8->f32"), ("warp", "fwd", "u8->f32"), ("warp", "fwd", "u8->u8"),

@@ -311,37 +311,3 @@ def test_vec4_kernels_match_scalar_kernels(device, monkeypatch, mode, shape, gri
         err = (a.double() - b.double()).abs().max().item() if a.numel() else 0.0
         assert err <= tol * max(1.0, b.double().abs().max().item() if b.numel() else 0.0), (name, err)
 
-
-@pytest.mark.parametrize("C,dtype", [(80, torch.float32), (4, torch.float32), (132, torch.float32),
-                                     (8, torch.float16), (8, torch.bfloat16)],
-                         ids=["C80", "C4", "C132-width64", "C8-fp16", "C8-bf16"])
-def test_fused_backward_matches_reference(device, C, dtype):
-    # the one-pass backward of both gradients (CUDA's path) is also run on the CPU, through Warp's CPU blocks
-    import warp as wp
-
-    from dgbev_warp.warp_runtime import tile_width
-
-    prev = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = True
-    try:
-        assert tile_width(device, C // 4) == (32 if C <= 128 else 64)
-        depth, feat, geom = make_inputs((2, 2, 6, 3, 4), C, device, "dense", dtype)
-        plan = build_pool_plan(geom, GRID)
-        depth.requires_grad_(True)
-        feat.requires_grad_(True)
-        out = bev_pool(depth, feat, plan)
-        g = torch.randn(out.shape, device=device).to(dtype)
-        gd, gf = torch.autograd.grad(out, (depth, feat), g)
-        gd2, gf2 = torch.autograd.grad(bev_pool(depth, feat, plan), (depth, feat), g)
-        assert torch.equal(gd, gd2) and torch.equal(gf, gf2)  # deterministic
-    finally:
-        wp.config.enable_cpu_blocks = prev
-    d64 = depth.detach().double().requires_grad_(True)
-    f64 = feat.detach().double().requires_grad_(True)
-    rd, rf = torch.autograd.grad(bev_pool_reference(d64, f64, geom, GRID), (d64, f64), g.double())
-    tol = TOLERANCES[dtype]
-    for x, y in ((gd, rd), (gf, rf)):
-        assert x.dtype == dtype
-        err = (x.double() - y).abs().max().item()
-        assert err <= tol * max(1.0, y.abs().max().item()), (dtype, err)
-    assert int((rd != 0).sum()) > 0 and int((rf != 0).sum()) > 0

@@ -81,10 +81,13 @@ def test_plan_cache(device, monkeypatch):
     assert vt.plan_builds == 1
     b1 = vt(depth, ctx, K.clone(), E.clone(), A.clone(), bev_aug.clone())  # same values, new tensors: reused
     assert vt.plan_builds == 1
-    if device.type == "cpu":
-        assert torch.equal(b0, b1)
-    else:  # the torch reference pool's index_add uses float atomics on CUDA: equal up to summation order
-        torch.testing.assert_close(b0, b1, rtol=1e-6, atol=1e-6)
+    def same(x, y):
+        if device.type == "cpu":
+            assert torch.equal(x, y)
+        else:  # the torch reference pool's index_add uses float atomics on CUDA: equal up to summation order
+            torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-6)
+
+    same(b0, b1)
     K2 = K.clone()
     K2[..., 0, 0] *= 1.1
     b2 = vt(depth, ctx, K2, E, A, bev_aug)  # changed values: rebuilt
@@ -92,7 +95,8 @@ def test_plan_cache(device, monkeypatch):
     vt(depth, ctx, K, E, A, bev_aug)  # back to the first cameras: the cache holds one plan (K2's), so rebuilt
     assert vt.plan_builds == 3
     b3 = vt(depth, ctx, K2, E, A, bev_aug, fixed_cameras=True)  # caller promises fixed cameras: no comparison, no rebuild
-    assert vt.plan_builds == 3 and torch.equal(b3, b0)  # (the stale plan of K is used, as promised)
+    assert vt.plan_builds == 3  # (the stale plan of K is used, as promised)
+    same(b3, b0)
     vt(depth, ctx, K, E, A, bev_aug, depth_scale=torch.ones(2, 2, device=device))  # depth_scale appears: rebuilt
     assert vt.plan_builds == 4
     vt(depth[:1], ctx[:1], K[:1], E[:1], A[:1], bev_aug[:1], fixed_cameras=True)  # other batch shape: rebuilt

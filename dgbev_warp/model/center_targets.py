@@ -9,8 +9,10 @@ Convention:
 """
 from __future__ import annotations
 
+import functools
 import math
 
+import numpy as np
 import torch
 
 from dgbev_warp.grid import BEVGrid
@@ -22,32 +24,50 @@ CODE_SIZE = 10
 
 def gaussian_radius(height: float, width: float, min_overlap: float = 0.1) -> float:
     """CornerNet's radius (in cells) such that a corner shift by it keeps IoU ≥ ``min_overlap`` (CenterPoint's form)."""
-    h, w, m = height, width, min_overlap
-    b1 = h + w
-    c1 = w * h * (1 - m) / (1 + m)
-    r1 = (b1 + math.sqrt(max(b1 * b1 - 4 * c1, 0.0))) / 2
-    b2 = 2 * (h + w)
-    c2 = (1 - m) * w * h
-    r2 = (b2 + math.sqrt(max(b2 * b2 - 16 * c2, 0.0))) / 2
-    a3 = 4 * m
-    b3 = -2 * m * (h + w)
-    c3 = (m - 1) * w * h
-    r3 = (b3 + math.sqrt(max(b3 * b3 - 4 * a3 * c3, 0.0))) / 2
-    return min(r1, r2, r3)
+    return float(_gaussian_radius_np(np.float64(height), np.float64(width), min_overlap))
+
+
+@functools.lru_cache(maxsize=64)
+def _gaussian_patch(radius: int) -> np.ndarray:
+    """``exp(-(dx²+dy²)/(2σ²))`` over ``[-r, r]²`` with σ = (2r+1)/6: ``[2r+1, 2r+1]`` float32 (read-only)."""
+    sigma = (2 * radius + 1) / 6.0
+    r = np.arange(-radius, radius + 1, dtype=np.float32)
+    g = np.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / np.float32(2 * sigma * sigma)).astype(np.float32)
+    g.setflags(write=False)
+    return g
+
+
+def _window(shape: tuple[int, int], cx: int, cy: int, radius: int):
+    """The heatmap slice and the matching patch slice of a Gaussian at ``(cx, cy)``, or None when it misses."""
+    Y, X = shape
+    x0, x1 = max(0, cx - radius), min(X, cx + radius + 1)
+    y0, y1 = max(0, cy - radius), min(Y, cy + radius + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return (slice(y0, y1), slice(x0, x1)), (slice(y0 - cy + radius, y1 - cy + radius),
+                                            slice(x0 - cx + radius, x1 - cx + radius))
 
 
 def draw_gaussian(heatmap: torch.Tensor, cx: int, cy: int, radius: int) -> None:
     """In place: ``heatmap [Y, X] = max(heatmap, exp(-(dx²+dy²)/(2σ²)))`` around ``(cx, cy)``, σ = (2r+1)/6."""
-    Y, X = heatmap.shape
-    sigma = (2 * radius + 1) / 6.0
-    r = torch.arange(-radius, radius + 1, dtype=heatmap.dtype, device=heatmap.device)
-    g = torch.exp(-(r[:, None] ** 2 + r[None, :] ** 2) / (2 * sigma * sigma))  # [2r+1, 2r+1]
-    x0, x1 = max(0, cx - radius), min(X, cx + radius + 1)
-    y0, y1 = max(0, cy - radius), min(Y, cy + radius + 1)
-    if x0 >= x1 or y0 >= y1:
+    win = _window(tuple(heatmap.shape), cx, cy, radius)
+    if win is None:
         return
-    patch = g[y0 - cy + radius:y1 - cy + radius, x0 - cx + radius:x1 - cx + radius]
-    heatmap[y0:y1, x0:x1] = torch.maximum(heatmap[y0:y1, x0:x1], patch)
+    (hy, hx), (py, px) = win
+    patch = torch.from_numpy(_gaussian_patch(radius)[py, px].copy()).to(heatmap.device, heatmap.dtype)
+    heatmap[hy, hx] = torch.maximum(heatmap[hy, hx], patch)
+
+
+def _gaussian_radius_np(height: np.ndarray, width: np.ndarray, min_overlap: float) -> np.ndarray:
+    """:func:`gaussian_radius` over arrays (float64), the same three roots."""
+    h, w, m = height, width, min_overlap
+    b1, c1 = h + w, w * h * (1 - m) / (1 + m)
+    r1 = (b1 + np.sqrt(np.maximum(b1 * b1 - 4 * c1, 0.0))) / 2
+    b2, c2 = 2 * (h + w), (1 - m) * w * h
+    r2 = (b2 + np.sqrt(np.maximum(b2 * b2 - 16 * c2, 0.0))) / 2
+    a3, b3, c3 = 4 * m, -2 * m * (h + w), (m - 1) * w * h
+    r3 = (b3 + np.sqrt(np.maximum(b3 * b3 - 4 * a3 * c3, 0.0))) / 2
+    return np.minimum(np.minimum(r1, r2), r3)
 
 
 def _check_gt(i: int, g: dict) -> None:
@@ -76,35 +96,37 @@ def assign_targets(gt: list[dict], grid: BEVGrid, num_classes: int, device: torc
     """
     (xmin, _, dx), (ymin, _, dy) = grid.xbound[:3], grid.ybound[:3]
     X, Y = grid.nx, grid.ny
-    heat = torch.zeros(len(gt), num_classes, Y, X)
-    rows = []
-    for b, g in enumerate(gt):
+    heat = np.zeros((len(gt), num_classes, Y, X), dtype=np.float32)
+    batch, index, labels, boxes, vel_valid = [], [], [], [], []
+    for b, g in enumerate(gt):  # on the host, vectorised per sample (GT arrive as CPU tensors from the batch builder)
         _check_gt(b, g)
-        c = g["centers"].detach().double().cpu()
-        s = g["sizes"].detach().double().cpu()
-        yaw = g["yaws"].detach().double().cpu()
-        vel = g["velocities"].detach().double().cpu()
-        lab = g["labels"].detach().long().cpu()
-        if not torch.isfinite(c).all() or not (torch.isfinite(s).all() and (s > 0).all()) or not torch.isfinite(yaw).all():
+        c, s, yaw, vel = (g[k].detach().cpu().double().numpy() for k in ("centers", "sizes", "yaws", "velocities"))
+        lab = g["labels"].detach().cpu().long().numpy()
+        if not np.isfinite(c).all() or not (np.isfinite(s).all() and (s > 0).all()) or not np.isfinite(yaw).all():
             raise ValueError(f"gt[{b}]: centers and yaws must be finite and sizes finite and > 0")
-        fx = (c[:, 0] - xmin) / dx
-        fy = (c[:, 1] - ymin) / dy
-        ix, iy = torch.floor(fx).long(), torch.floor(fy).long()
+        fx, fy = (c[:, 0] - xmin) / dx, (c[:, 1] - ymin) / dy
+        ix, iy = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
         ok = (ix >= 0) & (ix < X) & (iy >= 0) & (iy < Y) & (lab >= 0) & (lab < num_classes)
-        for k in torch.nonzero(ok).flatten().tolist():
-            r = max(int(min_radius), int(gaussian_radius(float(s[k, 1]) / dy, float(s[k, 0]) / dx, min_overlap)))
-            draw_gaussian(heat[b, lab[k]], int(ix[k]), int(iy[k]), r)
-            v = vel[k]
-            vv = bool(torch.isfinite(v).all())
-            code = [fx[k] - ix[k], fy[k] - iy[k], c[k, 2], *torch.log(s[k]).tolist(), math.sin(yaw[k]), math.cos(yaw[k]),
-                    float(v[0]) if vv else 0.0, float(v[1]) if vv else 0.0]
-            rows.append((b, int(iy[k]) * X + int(ix[k]), int(lab[k]), [float(t) for t in code], vv))
-    out = {
-        "heatmap": heat.to(device),
-        "batch": torch.tensor([r[0] for r in rows], dtype=torch.long, device=device),
-        "index": torch.tensor([r[1] for r in rows], dtype=torch.long, device=device),
-        "labels": torch.tensor([r[2] for r in rows], dtype=torch.long, device=device),
-        "boxes": torch.tensor([r[3] for r in rows], dtype=torch.float32, device=device).reshape(len(rows), CODE_SIZE),
-        "vel_valid": torch.tensor([r[4] for r in rows], dtype=torch.bool, device=device),
+        k = np.nonzero(ok)[0]
+        radius = np.maximum(int(min_radius), _gaussian_radius_np(s[k, 1] / dy, s[k, 0] / dx, min_overlap).astype(np.int64))
+        for j, r in zip(k.tolist(), radius.tolist()):
+            (hy, hx), (py, px) = _window((Y, X), int(ix[j]), int(iy[j]), r)  # the centre cell is inside: never None
+            np.maximum(heat[b, lab[j], hy, hx], _gaussian_patch(r)[py, px], out=heat[b, lab[j], hy, hx])
+        vv = np.isfinite(vel[k]).all(axis=1)
+        v = np.where(vv[:, None], vel[k], 0.0)
+        boxes.append(np.column_stack([fx[k] - ix[k], fy[k] - iy[k], c[k, 2], np.log(s[k]), np.sin(yaw[k]),
+                                      np.cos(yaw[k]), v]).reshape(-1, CODE_SIZE))
+        batch.append(np.full(k.shape[0], b, dtype=np.int64))
+        index.append(iy[k] * X + ix[k])
+        labels.append(lab[k])
+        vel_valid.append(vv)
+    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))  # noqa: E731
+    return {
+        "heatmap": torch.from_numpy(heat).to(device),
+        "batch": torch.from_numpy(cat(batch, np.int64)).to(device),
+        "index": torch.from_numpy(cat(index, np.int64)).to(device),
+        "labels": torch.from_numpy(cat(labels, np.int64)).to(device),
+        "boxes": torch.from_numpy(np.concatenate(boxes).astype(np.float32) if boxes
+                                  else np.zeros((0, CODE_SIZE), np.float32)).to(device),
+        "vel_valid": torch.from_numpy(cat(vel_valid, np.bool_)).to(device),
     }
-    return out

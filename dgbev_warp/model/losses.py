@@ -50,9 +50,10 @@ def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor) -> torch
         raise TypeError(f"depth_targets must be an int64 tensor, got {getattr(depth_targets, 'dtype', type(depth_targets).__name__)}")
     if tuple(depth_targets.shape) != (B, N, fH, fW):
         raise ValueError(f"depth_targets must be [B, N, fH, fW] = {[B, N, fH, fW]}, got {list(depth_targets.shape)}")
-    if depth_targets.numel() and (int(depth_targets.min()) < -1 or int(depth_targets.max()) >= D):
-        raise ValueError(f"depth_targets must hold bin indices in [0, {D}) or -1, got range "
-                         f"[{int(depth_targets.min())}, {int(depth_targets.max())}]")
+    if depth_targets.numel():
+        lo, hi = torch.stack(torch.aminmax(depth_targets)).tolist()  # one host read (one sync on CUDA)
+        if lo < -1 or hi >= D:
+            raise ValueError(f"depth_targets must hold bin indices in [0, {D}) or -1, got range [{lo}, {hi}]")
     with torch.autocast(device_type=depth_logits.device.type, enabled=False):
         prob = depth_logits.float().permute(0, 1, 3, 4, 2).reshape(-1, D).softmax(-1)  # [B*N*fH*fW, D]
         tgt = depth_targets.to(prob.device).reshape(-1)

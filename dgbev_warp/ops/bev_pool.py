@@ -16,10 +16,8 @@ returns a contiguous tensor, as BEVDet's op does.
 
 Determinism: the forward runs one thread per (cell interval, channel) summing its points in plan order; the
 backward of ``depth`` one thread per point (a dot product over channels), the backward of ``feat`` one thread per
-(feature pixel, channel) over a feature-sorted copy of the plan. When both gradients are needed, ``C % 4 == 0``,
-``C <= 256`` and blocks can be that wide (CUDA; on the CPU only with ``warp.config.enable_cpu_blocks``), one fused
-kernel computes both in one pass instead (one block per feature pixel, a block-wide dot product for ``depth``). No
-float atomics anywhere, so results are bitwise reproducible on a given device. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary),
+(feature pixel, channel) over a feature-sorted copy of the plan. No float atomics anywhere, so results are bitwise
+reproducible. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary),
 float32 and float64 inputs are accepted; sums run in float32 (float64 for float64 inputs) and the output has the
 input dtype. No ``[points, C]`` tensor is materialised.
 
@@ -36,7 +34,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import Typed, init, launch, tile_width
+from dgbev_warp.warp_runtime import Typed, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -119,14 +117,6 @@ def _bev_pool_bwd(
     grad_feat = torch.zeros_like(feat)
     p = ranks.shape[1]
     v4 = _vec4(feat.dtype, C)
-    width = tile_width(feat.device, C // 4) if v4 is not None and need_depth and need_feat else None
-    if width is not None:  # both gradients in one pass over the feature-sorted plan, one block per feature pixel
-        m = feat_intervals.shape[1]
-        launch(K.bev_pool_bwd_fused_vec4_kernel, (m, width),
-               [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), depth.view(-1), feat_ranks[0],
-                feat_ranks[1], feat_ranks[2], feat_intervals[0], feat_intervals[1], C // 4, grad_depth.view(-1),
-                Typed(grad_feat.view(-1, 4), v4)], feat.device, block_dim=width)
-        return grad_depth, grad_feat
     if need_depth and p > 0 and C > 0:
         if v4 is not None:
             launch(K.bev_pool_bwd_depth_vec4_kernel, p,

@@ -29,7 +29,7 @@ class ModelBatch:
     depth_scale: torch.Tensor | None  # [B, N] metric depth per unit of predicted depth (IDD), None = metric bins
     depth_targets: torch.Tensor | None  # [B, N, fH, fW] int64 bin index, -1 = no LiDAR point
     domain_labels: torch.Tensor | None  # [B * N] int64 focal-length pseudo-domain (DIFL)
-    gt: list[dict]  # per sample, boxes in the augmented ego frame (tensors on the device)
+    gt: list[dict]  # per sample, boxes in the augmented ego frame (CPU tensors: targets are assigned on the host)
     tokens: list[str]
     meta: list[dict]  # per sample: sample_token, cameras (original calibrations, image paths), raw ego-frame GT
 
@@ -77,9 +77,10 @@ class BatchBuilder:
                 sample_bev_aug(None, 0, (1, 1), False)
             bev_aug[b] = bp.matrix()
             c, s, y, v = bp.apply_to_boxes(it["gt_centers"], it["gt_sizes"], it["gt_yaws"], it["gt_velocities"])
-            gts.append({k: torch.as_tensor(val, dtype=torch.float32, device=self.device)
+            # host tensors: the target assignment runs on the host (no copy to the device and back, no sync)
+            gts.append({k: torch.as_tensor(val, dtype=torch.float32)
                         for k, val in (("centers", c), ("sizes", s), ("yaws", y), ("velocities", v))})
-            gts[-1]["labels"] = torch.as_tensor(it["gt_labels"], dtype=torch.int64, device=self.device)
+            gts[-1]["labels"] = torch.as_tensor(it["gt_labels"], dtype=torch.int64)
             metas.append({"sample_token": it["token"], "cameras": it["cameras"],
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
                                                 "gt_num_lidar_pts", "gt_attributes")}})

@@ -20,13 +20,16 @@ class DetectionDataset(torch.utils.data.Dataset):
             the parsed sample (calibrations, boxes, LiDAR points), so that later epochs neither decode JPEGs nor
             re-read the tables and LiDAR files. Items are then shared between calls: treat them as read-only.
         max_samples: use only the first ``max_samples`` samples.
+        pin_memory: decode images into page-locked host memory (training on CUDA): their copies to the device are
+            then DMA transfers that do not block the host, instead of a host-side copy through a staging buffer.
     """
 
     def __init__(self, reader, camera_names: list[str] | None = None, cache_items: bool = True,
-                 max_samples: int | None = None):
+                 max_samples: int | None = None, pin_memory: bool = False):
         self.reader = reader
         self.camera_names = list(camera_names or reader.camera_names)
         self.cache_items = cache_items
+        self.pin_memory = bool(pin_memory)
         self.has_attributes = bool(getattr(reader, "has_attributes", False))  # per-box attribute labels (nuScenes, Lyft)
         self._items: dict[int, dict] = {}
         self._n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
@@ -37,8 +40,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         return self._n
 
     def _images(self, sample) -> list[torch.Tensor]:
-        return [torch.from_numpy(sample.camera(name).load_image()).permute(2, 0, 1).contiguous()
+        imgs = [torch.from_numpy(sample.camera(name).load_image()).permute(2, 0, 1).contiguous()
                 for name in self.camera_names]  # N x [3, H, W] uint8
+        return [i.pin_memory() for i in imgs] if self.pin_memory else imgs
 
     def __getitem__(self, index: int) -> dict:
         if index in self._items:

@@ -90,14 +90,15 @@ class DGHooks:
         from ..model.depth_target import lidar_depth_targets
 
         p_max = max(1, max(len(it["lidar"]) for it in items))
-        pts = torch.zeros((len(items), p_max, 3), dtype=torch.float32)
-        valid = torch.zeros((len(items), p_max), dtype=torch.bool)
+        pin = device.type == "cuda"  # page-locked: the copies below are DMA transfers that do not block the host
+        pts = torch.zeros((len(items), p_max, 3), dtype=torch.float32, pin_memory=pin)
+        valid = torch.zeros((len(items), p_max), dtype=torch.bool, pin_memory=pin)
         for b, it in enumerate(items):
             n = len(it["lidar"])
             pts[b, :n] = torch.from_numpy(it["lidar"])
             valid[b, :n] = True
-        return lidar_depth_targets(pts.to(device), valid.to(device), K, s2e, img_aug, feat_size, stride,
-                                   self.bin_values(), depth_scale)
+        return lidar_depth_targets(pts.to(device, non_blocking=True), valid.to(device, non_blocking=True), K, s2e,
+                                   img_aug, feat_size, stride, self.bin_values(), depth_scale)
 
     def domain_labels(self, K: torch.Tensor, img_aug: torch.Tensor) -> torch.Tensor | None:
         if not self.cfg.difl.enabled:
