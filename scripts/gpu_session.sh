@@ -110,14 +110,14 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
   ;;
-s6)  # session 6, one short call (≈ 4.5 min): CUDA tests, the pooling-kernel sweep (chunked and unrolled variants) and
-  # the training throughput with its profile after the host-side fixes of the training step
+s6)  # session 6, one short call (≈ 4.5 min), most wanted first: the training throughput with its profile after the
+  # host-side fixes of the training step, the pooling-kernel sweep (chunked and unrolled variants), the CUDA tests
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
-  timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
-  timeout 50 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
   timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
+  timeout 50 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
+  timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
   ;;
 synth4500)  # the scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
