@@ -321,6 +321,14 @@ def main() -> None:
         diff = float((out[cells] - ref[cells]).abs().max())
         show(f"fwd chunked L={L} ({c_start.shape[0]} chunks)", t(lambda: (c1.launch(stream=stream), c2.launch(stream=stream))), diff)
 
+    # session 4's point order within a cell (flat depth index: depth bin, then pixel) instead of (pixel, depth bin)
+    o = torch.argsort(plan.ranks_bev.long() * depth.numel() + plan.ranks_depth.long())
+    old_order = [to_warp(plan.ranks[r][o].contiguous()) for r in range(3)]
+    cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, *old_order, ws, wl, quads, wo])
+    out.zero_()
+    cmd.launch(stream=stream)
+    show("fwd interval, depth-major order", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
+
     cell_interval = torch.full((n_cells,), -1, dtype=torch.int32, device=dev)
     cell_interval[cells] = torch.arange(m, dtype=torch.int32, device=dev)
     ident = torch.arange(n_cells, dtype=torch.int32, device=dev)
