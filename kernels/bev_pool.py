@@ -11,6 +11,11 @@ Convention:
     ``grad_out`` has the same layout. The torch op turns this into ``[B, C, Y, X]`` by a permuted view, as
     BEVDet's ``bev_pool_v2`` does. Writes and ``grad_out`` reads are then contiguous rows of C values per cell.
 
+    Chunks: intervals longer than the plan's ``max_chunk`` points are summed in two passes, so that no thread walks
+    a long chain of dependent loads (the longest cell interval at the bench size holds 416 points, and the forward's
+    time followed it): first each chunk of at most ``max_chunk`` points into a partial row (accumulator type), then
+    each long interval's chunks in order (``chunk_reduce_kernel``). Deterministic, like the rest.
+
     Runs: within one interval, points that repeat the previous point's feature pixel (forward) or cell (backward of
     ``feat``) are summed as scalars first and their shared row is read once: ``sum_p d_p * f = (sum_p d_p) * f``.
     :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` orders each cell's points by pixel, then depth, so that the
@@ -56,16 +61,17 @@ def interval_sum_kernel(
     rows: wp.array(dtype=Any),  # [n_rows * C]: feat (forward) or grad_out (backward of feat)
     ranks_depth: wp.array(dtype=wp.int32),  # [P], grouped into intervals
     row_of: wp.array(dtype=wp.int32),  # [P], the row of `rows` each point reads
-    out_of: wp.array(dtype=wp.int32),  # [P], the output row, one per interval
     interval_starts: wp.array(dtype=wp.int32),  # [M]
     interval_lengths: wp.array(dtype=wp.int32),  # [M]
+    out_rows: wp.array(dtype=wp.int32),  # [M], the output row of each interval
     channels: wp.int32,
     zero: Any,  # accumulator type's zero
     out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed
 ):
-    # out[out_of[i], c] = sum over the interval's points p of depth[ranks_depth[p]] * rows[row_of[p], c]:
-    #   forward:         rows = feat,     row_of = ranks_feat, out_of = ranks_bev  (intervals: cells)
-    #   backward (feat): rows = grad_out, row_of = ranks_bev,  out_of = ranks_feat (intervals: feature pixels)
+    # out[out_rows[i], c] = sum over the interval's points p of depth[ranks_depth[p]] * rows[row_of[p], c]:
+    #   forward:         rows = feat,     row_of = ranks_feat, out_rows = cells   (intervals: cells)
+    #   backward (feat): rows = grad_out, row_of = ranks_bev,  out_rows = pixels  (intervals: feature pixels)
+    #   chunks of long intervals: out = the partial sums, out_rows = chunk numbers (then chunk_reduce_kernel)
     # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels; a run of
     # points with one row sums its depths first and reads the row once
     tid = wp.tid()
@@ -85,7 +91,28 @@ def interval_sum_kernel(
             row = r
         w += type(zero)(depth[ranks_depth[p]])
     acc += w * type(zero)(rows[row * channels + c])
-    out[out_of[start] * channels + c] = out.dtype(acc)
+    out[out_rows[i] * channels + c] = out.dtype(acc)
+
+
+@wp.kernel
+def chunk_reduce_kernel(
+    partial: wp.array(dtype=Any),  # [n_chunks * C] in the accumulator type
+    out_rows: wp.array(dtype=wp.int32),  # [L]: the output row of each long interval
+    first_chunk: wp.array(dtype=wp.int32),  # [L]
+    n_chunks: wp.array(dtype=wp.int32),  # [L]
+    channels: wp.int32,
+    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed
+):
+    # second pass for intervals split into chunks: out[out_rows[i], c] = sum of the interval's chunk sums, in chunk
+    # order (deterministic)
+    tid = wp.tid()
+    i = tid // channels
+    c = tid - i * channels
+    f = first_chunk[i]
+    acc = partial[f * channels + c]
+    for k in range(1, n_chunks[i]):
+        acc += partial[(f + k) * channels + c]
+    out[out_rows[i] * channels + c] = out.dtype(acc)
 
 
 @wp.kernel
@@ -122,9 +149,9 @@ def interval_sum_vec4_kernel(
     rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
     ranks_depth: wp.array(dtype=wp.int32),
     row_of: wp.array(dtype=wp.int32),
-    out_of: wp.array(dtype=wp.int32),
     interval_starts: wp.array(dtype=wp.int32),
     interval_lengths: wp.array(dtype=wp.int32),
+    out_rows: wp.array(dtype=wp.int32),
     quads: wp.int32,  # C / 4
     out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T, pre-zeroed
 ):
@@ -146,7 +173,26 @@ def interval_sum_vec4_kernel(
             row = r
         w += wp.float32(depth[ranks_depth[p]])
     acc += wp.vec4f(rows[row * quads + q]) * w
-    out[out_of[start] * quads + q] = out.dtype(acc)
+    out[out_rows[i] * quads + q] = out.dtype(acc)
+
+
+@wp.kernel
+def chunk_reduce_vec4_kernel(
+    partial: wp.array(dtype=wp.vec4f),  # [n_chunks * C/4]
+    out_rows: wp.array(dtype=wp.int32),
+    first_chunk: wp.array(dtype=wp.int32),
+    n_chunks: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T
+):
+    tid = wp.tid()  # chunk_reduce_kernel, four channels per thread
+    i = tid // quads
+    q = tid - i * quads
+    f = first_chunk[i]
+    acc = partial[f * quads + q]
+    for k in range(1, n_chunks[i]):
+        acc += partial[(f + k) * quads + q]
+    out[out_rows[i] * quads + q] = out.dtype(acc)
 
 
 @wp.kernel

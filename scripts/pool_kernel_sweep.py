@@ -300,8 +300,9 @@ def main() -> None:
     m_starts, m_lengths = starts[perm].contiguous(), lengths[perm].contiguous()
     for label, (s, l) in (("", (starts, lengths)), (" morton", (m_starts, m_lengths))):
         ws, wl = to_warp(s), to_warp(l)
+        wr = to_warp(plan.ranks_bev[s.long()].contiguous())  # each interval's output row (its cell)
         for bd in (64, 128, 256, 512, 1024):
-            cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, *base, ws, wl, quads, wo], bd)
+            cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, base[0], base[1], ws, wl, wr, quads, wo], bd)
             out.zero_()
             cmd.launch(stream=stream)
             diff = float((out - ref).abs().max())
@@ -324,7 +325,8 @@ def main() -> None:
     # session 4's point order within a cell (flat depth index: depth bin, then pixel) instead of (pixel, depth bin)
     o = torch.argsort(plan.ranks_bev.long() * depth.numel() + plan.ranks_depth.long())
     old_order = [to_warp(plan.ranks[r][o].contiguous()) for r in range(3)]
-    cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, *old_order, ws, wl, quads, wo])
+    cmd = rec(K.interval_sum_vec4_kernel, m * quads,
+              [wd, wf, old_order[0], old_order[1], ws, wl, to_warp(cells.to(torch.int32)), quads, wo])
     out.zero_()
     cmd.launch(stream=stream)
     show("fwd interval, depth-major order", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
@@ -350,8 +352,8 @@ def main() -> None:
     wg = to_warp(grad_out.view(-1, 4), wp.vec4f)
     for bd in (128, 256, 512):
         cmd = rec(K.interval_sum_vec4_kernel, f_s.shape[0] * quads,
-                  [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(f_rf), to_warp(f_s), to_warp(f_l), quads,
-                   to_warp(gf.view(-1, 4), wp.vec4f)], bd)
+                  [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(f_s), to_warp(f_l),
+                   to_warp(f_rf[f_s.long()].contiguous()), quads, to_warp(gf.view(-1, 4), wp.vec4f)], bd)
         show(f"bwd feat bd={bd}", t(lambda: cmd.launch(stream=stream)))
         if bd == 256:
             sep = [cmd]
@@ -399,8 +401,8 @@ def main() -> None:
     v4h = K.VEC4["float16"][1]
     dh, fh, oh = depth.half(), feat.half(), out.half()
     cmd = rec(K.interval_sum_vec4_kernel, m * quads,
-              [to_warp(dh.view(-1)), to_warp(fh.view(-1, 4), v4h), *base, to_warp(starts), to_warp(lengths), quads,
-               to_warp(oh.view(-1, 4), v4h)])
+              [to_warp(dh.view(-1)), to_warp(fh.view(-1, 4), v4h), base[0], base[1], to_warp(starts),
+               to_warp(lengths), to_warp(cells.to(torch.int32)), quads, to_warp(oh.view(-1, 4), v4h)])
     show("fwd interval fp16 bd=256", t(lambda: cmd.launch(stream=stream)))
 
 

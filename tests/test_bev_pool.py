@@ -152,17 +152,48 @@ def test_gradcheck_float64(device):
     assert torch.autograd.gradcheck(lambda d, f: bev_pool(d, f, plan), (depth, feat))
 
 
-def test_opcheck_custom_ops(device):
+@pytest.mark.parametrize("max_chunk", [64, 4], ids=["one-pass", "chunked"])
+def test_opcheck_custom_ops(device, max_chunk):
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "dense", torch.float32)
-    plan = build_pool_plan(geom, GRID)
+    plan = build_pool_plan(geom, GRID, max_chunk=max_chunk)
+    assert (plan.schedule()[1].shape[1] > 0) == (max_chunk == 4)  # the chunked case has chunks
     b, nz, ny, nx = plan.bev_shape
-    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks, plan.intervals, *plan.feat_sorted(),
-            b * nz * ny * nx)
+    f_ranks = plan.feat_sorted()[0]
+    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks, plan.schedule(), f_ranks,
+            plan.feat_schedule(), b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
-    f_ranks, f_intervals = plan.feat_sorted()
-    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks, f_ranks, f_intervals, True, True)
+    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks, f_ranks, plan.feat_schedule(), True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
+
+
+@pytest.mark.parametrize("C,dtype", [(8, torch.float32), (6, torch.float64), (8, torch.float16)],
+                         ids=["vec4-fp32", "scalar-fp64", "vec4-fp16"])
+@pytest.mark.parametrize("max_chunk", [1, 3])
+def test_chunked_schedule_matches_reference(device, C, dtype, max_chunk):
+    # cells (forward) and pixels (grad_feat) longer than max_chunk points are summed in chunks, then added
+    depth, feat, geom = make_inputs((2, 2, 6, 3, 4), C, device, "dense", dtype)
+    plan = build_pool_plan(geom, GRID, max_chunk=max_chunk)
+    direct, chunks, long = plan.schedule()
+    assert chunks.shape[1] > 0 and long.shape[1] > 0 and int(chunks[1].max()) <= max_chunk
+    assert int(direct[1].sum() + chunks[1].sum()) == plan.num_points  # every point in exactly one piece
+    assert plan.feat_schedule()[1].shape[1] > 0
+    depth.requires_grad_(True)
+    feat.requires_grad_(True)
+    out = bev_pool(depth, feat, plan)
+    d64 = depth.detach().double().requires_grad_(True)
+    f64 = feat.detach().double().requires_grad_(True)
+    ref = bev_pool_reference(d64, f64, geom, GRID)
+    g = torch.randn(out.shape, device=device).to(dtype)
+    got = (out,) + torch.autograd.grad(out, (depth, feat), g)
+    want = (ref,) + torch.autograd.grad(ref, (d64, f64), g.double())
+    tol = TOLERANCES[dtype]
+    for x, y in zip(got, want):
+        assert x.dtype == dtype
+        err = (x.double() - y).abs().max().item()
+        assert err <= tol * max(1.0, y.abs().max().item()), (dtype, err)
+    again = bev_pool(depth, feat, plan)
+    assert torch.equal(out, again)  # deterministic
 
 
 def test_deterministic(device):

@@ -96,12 +96,15 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         st = measure(lambda: plan._cache.clear() or plan.feat_sorted(), device, warmup=warmup, iters=iters)
         add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, st, _mb(geom), _mb(plan.ranks_bev) * 3)
         plan.feat_sorted()
+        plan_one_pass = build_pool_plan(geom, grid, max_chunk=0)
         g = torch.Generator(device=device).manual_seed(B)
         depth32 = torch.rand(B, N_CAM, len(torch.arange(*D_BINS)), FH, FW, device=device, generator=g).softmax(2)
         feat32 = torch.randn(B, N_CAM, FH, FW, C, device=device, generator=g)
         for pas in ("fwd", "fwd+bwd"):
             impls = [("torch_reference", torch.float32, bev_pool_plan_reference), ("lss_cumsum", torch.float32, bev_pool_cumsum)]
             impls += [("warp", dt, bev_pool) for dt in dtypes]
+            # the same op with every cell summed in one pass (max_chunk=0), against the default chunked schedule
+            impls += [("warp_one_pass", torch.float32, lambda d, f, _p: bev_pool(d, f, plan_one_pass))]
             ref_us = None
             for impl, dt, fn in impls:
                 depth = depth32.to(dt).requires_grad_(pas == "fwd+bwd")

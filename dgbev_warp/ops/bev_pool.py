@@ -22,7 +22,7 @@ float32 and float64 inputs are accepted; sums run in float32 (float64 for float6
 input dtype. No ``[points, C]`` tensor is materialised.
 
 Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_fwd`` /
-``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, index arrays packed ``[3, P]`` / ``[2, M]`` as in
+``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, index arrays packed ``[3, P]`` plus interval schedules as in
 :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, no validation); public functions here (all validation).
 """
 from __future__ import annotations
@@ -32,7 +32,7 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays
+from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays, interval_schedule
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import Typed, init, launch
 
@@ -54,47 +54,62 @@ def _vec4(dtype: torch.dtype, channels: int):
     return entry[1] if entry else None
 
 
-def _interval_sum(depth, rows, ranks_depth, row_of, out_of, starts, lengths, out) -> None:
-    """``out[out_of[i]] = Σ_p depth[ranks_depth[p]] · rows[row_of[p]]`` over each interval ``i`` (rows of C values):
-    the forward (feat → cells) and the backward of feat (grad_out → pixels) are this one kernel."""
+def _interval_sum(depth, rows, ranks_depth, row_of, schedule, out) -> None:
+    """``out[row_i] = Σ_p depth[ranks_depth[p]] · rows[row_of[p]]`` over each interval ``i`` of ``schedule`` (see
+    :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward (feat → cells) and the
+    backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks through a partial
+    buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in order."""
+    direct, chunks, long = schedule
     C = rows.shape[-1]
+    if C == 0:
+        return
     v4 = _vec4(rows.dtype, C)
-    m = starts.shape[0]
+    acc = torch.float64 if rows.dtype == torch.float64 else torch.float32
+    partial = torch.empty(chunks.shape[1], C, dtype=acc, device=rows.device)  # [n_chunks, C]
+    for sched, dst in ((direct, out), (chunks, partial)):
+        m = sched.shape[1]
+        if v4 is not None:
+            launch(K.interval_sum_vec4_kernel, m * (C // 4),
+                   [depth.view(-1), Typed(rows.view(-1, 4), v4), ranks_depth, row_of, sched[0], sched[1], sched[2],
+                    C // 4, Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], rows.device)
+        else:
+            launch(K.interval_sum_kernel, m * C,
+                   [depth.view(-1), rows.view(-1), ranks_depth, row_of, sched[0], sched[1], sched[2], C,
+                    _zero(rows.dtype), dst.view(-1)], rows.device)
+    m = long.shape[1]
     if v4 is not None:
-        launch(K.interval_sum_vec4_kernel, m * (C // 4),
-               [depth.view(-1), Typed(rows.view(-1, 4), v4), ranks_depth, row_of, out_of, starts, lengths, C // 4,
-                Typed(out.view(-1, 4), v4)], rows.device)
-    elif C > 0:
-        launch(K.interval_sum_kernel, m * C,
-               [depth.view(-1), rows.view(-1), ranks_depth, row_of, out_of, starts, lengths, C, _zero(rows.dtype),
-                out.view(-1)], rows.device)
+        launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
+               [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], C // 4, Typed(out.view(-1, 4), v4)],
+               rows.device)
+    else:
+        launch(K.chunk_reduce_kernel, m * C, [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)],
+               rows.device)
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
-# The index arrays travel packed (``ranks [3, P]``: rows ranks_depth, ranks_feat, ranks_bev; ``intervals [2, M]``: rows
-# starts, lengths), so the ops take few arguments: torch's autograd wrapper of a custom op spends time quadratic in
-# the argument count (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM).
+# The index arrays travel packed (``ranks [3, P]``: rows ranks_depth, ranks_feat, ranks_bev; a schedule: the three
+# ``[3, *]`` tensors of ``interval_schedule``), so the ops take few arguments: torch's autograd wrapper of a custom
+# op spends time quadratic in the argument count (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for
+# 6, on the CPU of the CI VM).
 @torch.library.custom_op("dgbev_warp::bev_pool_fwd", mutates_args=())
 def _bev_pool_fwd(
     depth: torch.Tensor,  # [B, N, D, fH, fW]
     feat: torch.Tensor,  # [B, N, fH, fW, C]
     ranks: torch.Tensor,  # [3, P], cell order
-    intervals: torch.Tensor,  # [2, M], one per non-empty cell
+    schedule: list[torch.Tensor],  # interval_schedule of the cells
     feat_ranks: torch.Tensor,  # [3, P], feature order (only kept for the backward; [3, 0] when none is needed)
-    feat_intervals: torch.Tensor,  # [2, M'], one per feature pixel that has points
+    feat_schedule: list[torch.Tensor],  # interval_schedule of the feature pixels
     n_cells: int,
 ) -> torch.Tensor:
     """Forward: ``[n_cells, C]``, cell-major and channel-last."""
     init()
-    C = feat.shape[-1]
-    out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
-    if intervals.shape[1] > 0:  # rows of feat per pixel, summed into rows of out per cell
-        _interval_sum(depth, feat, ranks[0], ranks[1], ranks[2], intervals[0], intervals[1], out)
+    out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
+    _interval_sum(depth, feat, ranks[0], ranks[1], schedule, out)  # rows of feat per pixel → rows of out per cell
     return out
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks, intervals, feat_ranks, feat_intervals, n_cells):
+def _(depth, feat, ranks, schedule, feat_ranks, feat_schedule, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
@@ -105,7 +120,7 @@ def _bev_pool_bwd(
     feat: torch.Tensor,
     ranks: torch.Tensor,
     feat_ranks: torch.Tensor,
-    feat_intervals: torch.Tensor,
+    feat_schedule: list[torch.Tensor],
     need_depth: bool,
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,27 +141,29 @@ def _bev_pool_bwd(
             launch(K.bev_pool_bwd_depth_kernel, p,
                    [grad_out.view(-1), feat.view(-1), ranks[0], ranks[1], ranks[2], C, _zero(feat.dtype),
                     grad_depth.view(-1)], feat.device)
-    if need_feat and feat_intervals.shape[1] > 0:  # rows of grad_out per cell, summed into rows per pixel
-        _interval_sum(depth, grad_out, feat_ranks[0], feat_ranks[2], feat_ranks[1], feat_intervals[0],
-                      feat_intervals[1], grad_feat)
+    if need_feat:  # rows of grad_out per cell, summed into rows per pixel
+        _interval_sum(depth, grad_out, feat_ranks[0], feat_ranks[2], feat_schedule, grad_feat)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
-def _(grad_out, depth, feat, ranks, feat_ranks, feat_intervals, need_depth, need_feat):
+def _(grad_out, depth, feat, ranks, feat_ranks, feat_schedule, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, ranks, _, feat_ranks, feat_intervals, _ = inputs
-    ctx.save_for_backward(depth, feat, ranks, feat_ranks, feat_intervals)
+    depth, feat, ranks, _, feat_ranks, feat_schedule, _ = inputs
+    ctx.save_for_backward(depth, feat, ranks, feat_ranks, *feat_schedule)
 
 
 def _backward(ctx, grad):
-    depth, feat, ranks, feat_ranks, feat_intervals = ctx.saved_tensors
+    depth, feat, ranks, feat_ranks, *feat_schedule = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks, feat_ranks, feat_intervals, need_depth, need_feat)
-    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 5
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks, feat_ranks, list(feat_schedule), need_depth,
+                           need_feat)
+    # one entry per input, a list of Nones for each list of tensors (the schedules)
+    return (gd if need_depth else None, gf if need_feat else None, None, [None] * 3, None,
+            [None] * len(feat_schedule), None)
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -226,22 +243,22 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     if backend == "torch":
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
-    bwd = plan.feat_sorted() if needs_grad else _empty_feat_sorted(plan.device)
-    out = _bev_pool_fwd(depth, feat, plan.ranks, plan.intervals, *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    bwd = (plan.feat_sorted()[0], plan.feat_schedule()) if needs_grad else _empty_feat_sorted(plan.device)
+    out = _bev_pool_fwd(depth, feat, plan.ranks, plan.schedule(), *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
-_EMPTY: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+_EMPTY: dict[torch.device, tuple] = {}
 
 
-def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Empty ``(ranks [3, 0], intervals [2, 0])``: the feature-sorted arrays of a call that needs no backward (made
-    once per device)."""
+def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Empty ``(ranks [3, 0], schedule)``: the feature-sorted arrays of a call that needs no backward (made once per
+    device)."""
     empty = _EMPTY.get(device)
     if empty is None:
-        empty = _EMPTY[device] = (torch.zeros(3, 0, dtype=torch.int32, device=device),
-                                  torch.zeros(2, 0, dtype=torch.int32, device=device))
+        z = lambda: torch.zeros(3, 0, dtype=torch.int32, device=device)  # noqa: E731
+        empty = _EMPTY[device] = (z(), [z(), z(), z()])
     return empty
 
 
@@ -316,10 +333,14 @@ def bev_pool_v2(
         seen[ranks_depth.long()] = True
         if int(seen.sum()) != n:
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
-    bwd = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev) if needs_grad else _empty_feat_sorted(dev)
+    if needs_grad:
+        f_ranks, f_int = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev)
+        bwd = (f_ranks, interval_schedule(f_int[0], f_int[1], f_ranks[1][f_int[0].long()]))
+    else:
+        bwd = _empty_feat_sorted(dev)
     ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev))  # [3, P]: the ops' packed layout (a copy)
-    out = _bev_pool_fwd(depth, feat, ranks, torch.stack((interval_starts, interval_lengths)), *bwd,
-                        n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+    schedule = interval_schedule(interval_starts, interval_lengths, ranks_bev[interval_starts.long()])
+    out = _bev_pool_fwd(depth, feat, ranks, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 

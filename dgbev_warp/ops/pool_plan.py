@@ -53,6 +53,36 @@ def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Te
     return out
 
 
+MAX_CHUNK = 64  # points per thread chain in the interval sums (see ``interval_schedule``)
+
+
+def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, out_rows: torch.Tensor,
+                      max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
+    """How the kernels sum a set of intervals: ``[direct [3, Md], chunks [3, Mc], long [3, Ml]]`` (int32).
+
+    ``direct`` rows ``(start, length, out_row)``: intervals of at most ``max_chunk`` points, summed in one pass.
+    Longer intervals are split into chunks of at most ``max_chunk`` points, ``chunks`` rows ``(start, length, j)``
+    (``j`` numbers the chunks, the row of the partial sums), and ``long`` rows ``(out_row, first_chunk, n_chunks)``
+    add each long interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass.
+    """
+    dev = starts.device
+    empty = torch.zeros(3, 0, dtype=torch.int32, device=dev)
+    if max_chunk <= 0 or starts.numel() == 0:
+        return [torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()]
+    is_long = lengths > max_chunk  # [M]
+    short = ~is_long
+    direct = torch.stack((starts[short], lengths[short], out_rows[short])).to(torch.int32)
+    ls, ll = starts[is_long].long(), lengths[is_long].long()  # [Ml]
+    n = (ll + max_chunk - 1) // max_chunk  # [Ml] chunks per long interval
+    first = torch.cumsum(n, 0) - n
+    owner = torch.repeat_interleave(torch.arange(n.shape[0], device=dev), n)  # [Mc]
+    off = (torch.arange(owner.shape[0], device=dev) - first[owner]) * max_chunk
+    chunks = torch.stack((ls[owner] + off, torch.clamp(ll[owner] - off, max=max_chunk),
+                          torch.arange(owner.shape[0], device=dev))).to(torch.int32)
+    long = torch.stack((out_rows[is_long].long(), first, n)).to(torch.int32)
+    return [direct.contiguous(), chunks.contiguous(), long.contiguous()]
+
+
 @dataclass(frozen=True)
 class PoolPlan:
     """Device-resident pooling plan built by :func:`build_pool_plan`.
@@ -65,6 +95,7 @@ class PoolPlan:
     intervals: torch.Tensor  # [2, M] int32: rows interval_starts, interval_lengths (>= 1), one per non-empty cell
     input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
     bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
+    max_chunk: int = MAX_CHUNK  # longest chain of points one thread sums (see interval_schedule)
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     # the rows as 1-D views (BEVDet's names); packed so that the custom op takes few arguments (torch's autograd
@@ -106,6 +137,21 @@ class PoolPlan:
         b, nz, ny, nx = self.bev_shape
         return (b, nz * channels, ny, nx)
 
+    def schedule(self) -> list[torch.Tensor]:
+        """:func:`interval_schedule` of the cell intervals (output rows: the cells), built on first call, cached."""
+        if "schedule" not in self._cache:
+            self._cache["schedule"] = interval_schedule(self.interval_starts, self.interval_lengths,
+                                                        self.ranks_bev[self.interval_starts.long()], self.max_chunk)
+        return self._cache["schedule"]
+
+    def feat_schedule(self) -> list[torch.Tensor]:
+        """:func:`interval_schedule` of the feature-pixel intervals of :meth:`feat_sorted` (output rows: pixels)."""
+        if "feat_schedule" not in self._cache:
+            ranks, intervals = self.feat_sorted()
+            self._cache["feat_schedule"] = interval_schedule(intervals[0], intervals[1],
+                                                             ranks[1][intervals[0].long()], self.max_chunk)
+        return self._cache["feat_schedule"]
+
     def feat_sorted(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Feature-sorted ``(ranks [3, P], intervals [2, M'])`` for the backward of ``feat`` (see
         :func:`feat_sorted_arrays`; built on first call, then cached)."""
@@ -114,8 +160,11 @@ class PoolPlan:
         return self._cache["feat_sorted"]
 
 
-def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
+def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
     """Build the pooling plan of ``geometry`` ``[B, N, D, fH, fW, 3]`` (augmented-ego-frame points) on ``grid``.
+
+    ``max_chunk``: cells with more points are summed in chunks of this many points and then added (0: never split;
+    see :func:`interval_schedule`).
 
     Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort).
     """
@@ -129,6 +178,8 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
         raise TypeError(f"geometry must be a floating-point tensor, got {geometry.dtype}")
     if geometry.device.type not in ("cpu", "cuda"):
         raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
+    if not isinstance(max_chunk, int) or isinstance(max_chunk, bool) or max_chunk < 0:
+        raise ValueError(f"max_chunk must be an int >= 0 (0: never split a cell's points), got {max_chunk!r}")
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
     nz, ny, nx = grid.shape_zyx
     n_points = B * N * D * fH * fW
@@ -164,4 +215,5 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid) -> PoolPlan:
         intervals=torch.stack(intervals_of(ranks[2])),
         input_shape=(B, N, D, fH, fW),
         bev_shape=(B, nz, ny, nx),
+        max_chunk=max_chunk,
     )
