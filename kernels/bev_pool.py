@@ -210,10 +210,25 @@ def bev_pool_bwd_depth_vec4_kernel(
         return
     r = ranks_bev[p]
     f = ranks_feat[p]
-    acc = wp.float32(0.0)
-    for q in range(quads):
-        acc += wp.dot(wp.vec4f(grad_out[r * quads + q]), wp.vec4f(feat[f * quads + q]))
-    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
+    # four quads per trip into four accumulators: the eight loads of a trip do not wait for each other (a loop of
+    # one quad per trip keeps two loads in flight; the H100 sweep had this kernel at ≈ 196 µs for B = 8)
+    a0 = wp.float32(0.0)
+    a1 = wp.float32(0.0)
+    a2 = wp.float32(0.0)
+    a3 = wp.float32(0.0)
+    g = r * quads
+    h = f * quads
+    q = int(0)
+    while q + 4 <= quads:
+        a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
+        a1 += wp.dot(wp.vec4f(grad_out[g + q + 1]), wp.vec4f(feat[h + q + 1]))
+        a2 += wp.dot(wp.vec4f(grad_out[g + q + 2]), wp.vec4f(feat[h + q + 2]))
+        a3 += wp.dot(wp.vec4f(grad_out[g + q + 3]), wp.vec4f(feat[h + q + 3]))
+        q += 4
+    while q < quads:
+        a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
+        q += 1
+    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype((a0 + a1) + (a2 + a3)))
 
 
 VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels
