@@ -12,16 +12,16 @@ on the CPU); median over ``REPS`` windows, µs per launch. fp32 unless noted, N=
   per launch ``block_dim``.
 * ``fwd interval morton``: the same intervals processed in Z-order of their cells (so a thread block covers a compact
   patch of cells, whose rays overlap: more of the feature-row gathers may hit L1).
-* ``fwd chunked L``: intervals split into chunks of at most L points, summed in two passes (chunk sums, then each
-  cell's chunks in order): shorter per-thread chains of dependent loads.
+* ``fwd chunked L``: the op's schedule (``interval_schedule``, ``max_chunk = L``; the op's default is 64): cells of
+  more than L points summed in chunks, then each cell's chunks in order: shorter per-thread chains of dependent loads.
 * ``fwd dense`` / ``fwd dense morton``: one thread per (cell, 4 channels) over *all* cells (an int32 cell -> interval map,
   -1 for empty cells, written as zeros), so no memset is needed: the output is written once, in full.
 * ``bwd feat`` / ``bwd depth``: the two backward kernels the op launches, per ``block_dim``.
 * ``bwd fused`` (CUDA only): an experiment, both gradients in one pass (one block per feature pixel, a block-wide
   dot product per run), against the two separate kernels launched back to back. Session 6, H100: 606 µs against
   397 µs, so the op keeps the separate kernels.
-* ``bwd depth unrolled``: the depth-gradient kernel with C/4 a compile-time constant (loop unrolled); ``bwd feat
-  chunked L``: the chunked two-pass sum for grad_feat.
+* ``bwd depth unrolled``: the depth-gradient kernel with C/4 a compile-time constant (loop unrolled; the op's kernel
+  takes four quads per trip); ``bwd feat chunked L``: the op's schedule for grad_feat.
 * ``fwd interval fp16``: the forward on float16 depth and features (half the gather bytes).
 
 Every variant's output is checked against the op's (fp32: max abs diff printed) before it is timed.
@@ -40,7 +40,7 @@ from dgbev_warp.bench import bench_pool
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
-from dgbev_warp.ops.pool_plan import build_pool_plan
+from dgbev_warp.ops.pool_plan import build_pool_plan, interval_schedule
 from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
 
 ITERS, REPS = 100, 7
@@ -141,60 +141,6 @@ wp.set_module_options({"max_unroll": 32})
 
 
 @wp.kernel
-def chunk_sum_vec4_kernel(
-    depth: wp.array(dtype=float),
-    rows: wp.array(dtype=wp.vec4f),
-    ranks_depth: wp.array(dtype=wp.int32),
-    row_of: wp.array(dtype=wp.int32),
-    chunk_start: wp.array(dtype=wp.int32),  # [n_chunks]: pieces of at most L points of the intervals
-    chunk_len: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    partial: wp.array(dtype=wp.vec4f),  # [n_chunks * C/4]
-):
-    # pass 1 of a chunked interval sum: the same loop as interval_sum_vec4_kernel over a chunk of an interval
-    # (short chains of dependent loads per thread, many more threads in flight)
-    tid = wp.tid()
-    j = tid // quads
-    q = tid - j * quads
-    start = chunk_start[j]
-    count = chunk_len[j]
-    acc = wp.vec4f()
-    row = row_of[start]
-    w = float(0.0)
-    for k in range(count):
-        p = start + k
-        r = row_of[p]
-        if r != row:
-            acc += rows[row * quads + q] * w
-            w = float(0.0)
-            row = r
-        w += depth[ranks_depth[p]]
-    acc += rows[row * quads + q] * w
-    partial[j * quads + q] = acc
-
-
-@wp.kernel
-def chunk_reduce_vec4_kernel(
-    partial: wp.array(dtype=wp.vec4f),
-    first_chunk: wp.array(dtype=wp.int32),  # [M]
-    n_chunks: wp.array(dtype=wp.int32),  # [M]
-    out_of: wp.array(dtype=wp.int32),
-    interval_starts: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    out: wp.array(dtype=wp.vec4f),
-):
-    # pass 2: each interval's chunk sums, in chunk order (deterministic), into its output row
-    tid = wp.tid()
-    i = tid // quads
-    q = tid - i * quads
-    acc = wp.vec4f()
-    f = first_chunk[i]
-    for c in range(n_chunks[i]):
-        acc += partial[(f + c) * quads + q]
-    out[out_of[interval_starts[i]] * quads + q] = acc
-
-
-@wp.kernel
 def bwd_depth_unrolled_vec4_kernel(
     grad_out: wp.array(dtype=wp.vec4f),
     feat: wp.array(dtype=wp.vec4f),
@@ -213,17 +159,6 @@ def bwd_depth_unrolled_vec4_kernel(
     for q in range(QUADS):
         acc += wp.dot(grad_out[r * QUADS + q], feat[f * QUADS + q])
     K.write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, acc)
-
-
-def chunks_of(starts: torch.Tensor, lengths: torch.Tensor, L: int):
-    """Split each interval into pieces of at most L points: (chunk_start, chunk_len, first_chunk, n_chunks), int32."""
-    n = (lengths.long() + L - 1) // L  # [M]
-    first = torch.cumsum(n, 0) - n
-    owner = torch.repeat_interleave(torch.arange(n.shape[0], device=n.device), n)  # [n_chunks]
-    off = (torch.arange(owner.shape[0], device=n.device) - first[owner]) * L
-    c_start = starts.long()[owner] + off
-    c_len = torch.minimum(lengths.long()[owner] - off, torch.full_like(off, L))
-    return tuple(t.to(torch.int32).contiguous() for t in (c_start, c_len, first, n))
 
 
 def morton_key(cell: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
@@ -309,18 +244,30 @@ def main() -> None:
             show(f"fwd interval{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
 
     ws, wl = to_warp(starts), to_warp(lengths)
-    for L in (8, 16, 32, 64):
-        c_start, c_len, first, nch = chunks_of(starts, lengths, L)
-        part = torch.empty(c_start.shape[0], C, device=dev)
-        c1 = rec(chunk_sum_vec4_kernel, c_start.shape[0] * quads,
-                 [wd, wf, base[0], base[1], to_warp(c_start), to_warp(c_len), quads, to_warp(part.view(-1, 4), wp.vec4f)])
-        c2 = rec(chunk_reduce_vec4_kernel, m * quads,
-                 [to_warp(part.view(-1, 4), wp.vec4f), to_warp(first), to_warp(nch), base[2], ws, quads, wo])
-        out.fill_(float("nan"))
-        c1.launch(stream=stream)
-        c2.launch(stream=stream)  # (empty cells stay NaN: compare the non-empty ones)
-        diff = float((out[cells] - ref[cells]).abs().max())
-        show(f"fwd chunked L={L} ({c_start.shape[0]} chunks)", t(lambda: (c1.launch(stream=stream), c2.launch(stream=stream))), diff)
+
+    def schedule_cmds(sched, rows_w, ranks_depth_w, row_of_w, dst):
+        """The op's three launches for an interval_schedule: direct intervals, chunks into partials, chunk sums."""
+        direct, chunks, long = sched
+        part = torch.empty(chunks.shape[1], C, device=dev)
+        d4, p4 = to_warp(dst.view(-1, 4), wp.vec4f), to_warp(part.view(-1, 4), wp.vec4f)
+        cmds = []
+        for sch, o in ((direct, d4), (chunks, p4)):
+            if sch.shape[1]:
+                cmds.append(rec(K.interval_sum_vec4_kernel, sch.shape[1] * quads,
+                                [wd, rows_w, ranks_depth_w, row_of_w, *(to_warp(sch[r]) for r in range(3)), quads, o]))
+        if long.shape[1]:
+            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                            [p4, *(to_warp(long[r]) for r in range(3)), quads, d4]))
+        return cmds
+
+    for L in (8, 16, 32, 64, 128):  # the op's schedule (max_chunk = L) over the cells
+        sched = interval_schedule(starts, lengths, cells.to(torch.int32), L)
+        cmds = schedule_cmds(sched, wf, base[0], base[1], out)
+        out.zero_()
+        for c in cmds:
+            c.launch(stream=stream)
+        diff = float((out - ref).abs().max())
+        show(f"fwd chunked L={L} ({sched[1].shape[1]} chunks)", t(lambda: [c.launch(stream=stream) for c in cmds]), diff)
 
     # session 4's point order within a cell (flat depth index: depth bin, then pixel) instead of (pixel, depth bin)
     o = torch.argsort(plan.ranks_bev.long() * depth.numel() + plan.ranks_depth.long())
@@ -368,21 +315,14 @@ def main() -> None:
     cmd = rec(bwd_depth_unrolled_vec4_kernel, plan.num_points, [wg, wf, *base, to_warp(gd_u.view(-1))])
     cmd.launch(stream=stream)
     show("bwd depth unrolled (C/4 constant)", t(lambda: cmd.launch(stream=stream)), float((gd_u - gd).abs().max()))
-    for L in (16, 32):  # the chunked interval sum for grad_feat (intervals: feature pixels)
-        c_start, c_len, first, nch = chunks_of(f_s, f_l, L)
-        part = torch.empty(c_start.shape[0], C, device=dev)
+    for L in (16, 32, 64):  # the op's schedule for grad_feat (intervals: feature pixels)
         gf_c = torch.zeros_like(feat)
-        c1 = rec(chunk_sum_vec4_kernel, c_start.shape[0] * quads,
-                 [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(c_start), to_warp(c_len), quads,
-                  to_warp(part.view(-1, 4), wp.vec4f)])
-        c2 = rec(chunk_reduce_vec4_kernel, f_s.shape[0] * quads,
-                 [to_warp(part.view(-1, 4), wp.vec4f), to_warp(first), to_warp(nch), to_warp(f_rf), to_warp(f_s), quads,
-                  to_warp(gf_c.view(-1, 4), wp.vec4f)])
-        c1.launch(stream=stream)
-        c2.launch(stream=stream)
+        sched = interval_schedule(f_s, f_l, f_rf[f_s.long()].contiguous(), L)
+        cmds = schedule_cmds(sched, wg, to_warp(f_rd), to_warp(f_rb), gf_c)
+        for c in cmds:
+            c.launch(stream=stream)
         sep[0].launch(stream=stream)
-        show(f"bwd feat chunked L={L}", t(lambda: (c1.launch(stream=stream), c2.launch(stream=stream))),
-             float((gf_c - gf).abs().max()))
+        show(f"bwd feat chunked L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]), float((gf_c - gf).abs().max()))
 
     if dev.type == "cuda":  # needs blocks of >= quads lanes (CPU blocks are one lane unless enabled)
         for width in (32, 64):
