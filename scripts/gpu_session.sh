@@ -19,7 +19,7 @@
 #                                           # kernels | tar -x -C .ab/base && mv .ab/base/kernels .ab/base/dgbev_warp/)
 #   bash scripts/gpu_session.sh synth4500   # one rig's 4,500 samples end to end (the < 3 min target)
 #   bash scripts/gpu_session.sh s5          # session 5's one call: tests beside synth4500, bench, pool A/B, throughput
-#   bash scripts/gpu_session.sh s6          # session 6: cuda tests, pooling-kernel sweep, training throughput + profile
+#   bash scripts/gpu_session.sh s6          # session 6: throughput + profile, kernel sweep, cuda tests, pool bench
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
 stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | synth4500 | methods STEPS}
@@ -110,7 +110,7 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
   ;;
-s6)  # session 6, one short call (≈ 4.5 min), most wanted first: the training throughput with its profile after the
+s6)  # session 6, one call (≈ 7 min), most wanted first: the training throughput with its profile after the
   # host-side fixes of the training step, the pooling-kernel sweep (chunked and unrolled variants), the CUDA tests
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
   timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
@@ -118,6 +118,9 @@ s6)  # session 6, one short call (≈ 4.5 min), most wanted first: the training 
     | tee "$out/train_throughput.txt" | tail -3
   timeout 50 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
   timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
+  # the op-level rows: warp (chunked schedule, max_chunk 64) against warp_one_pass (max_chunk 0), B = 1, 4, 8
+  timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
+    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp" "$out/bench_pool_cuda.txt" | cut -c1-100
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
