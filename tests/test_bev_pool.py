@@ -167,8 +167,9 @@ def test_opcheck_custom_ops(device, max_chunk):
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 
-@pytest.mark.parametrize("C,dtype", [(8, torch.float32), (20, torch.float32), (6, torch.float64), (8, torch.float16)],
-                         ids=["vec4-fp32", "vec4-C20-fp32", "scalar-fp64", "vec4-fp16"])
+@pytest.mark.parametrize("C,dtype", [(8, torch.float32), (20, torch.float32), (6, torch.float64), (8, torch.float16),
+                                     (6, torch.bfloat16)],
+                         ids=["vec4-fp32", "vec4-C20-fp32", "scalar-fp64", "vec4-fp16", "scalar-bf16"])
 @pytest.mark.parametrize("max_chunk", [1, 3])
 def test_chunked_schedule_matches_reference(device, C, dtype, max_chunk):
     # cells (forward) and pixels (grad_feat) longer than max_chunk points are summed in chunks, then added
