@@ -70,15 +70,19 @@ def lidar_depth_targets(
     if h_in > fh * stride or w_in > fw * stride:
         raise ValueError(f"input_size {(h_in, w_in)} is larger than feat_size × stride {(fh * stride, fw * stride)}")
     check_tensor("depth_bins", depth_bins, (None,), dtypes=FLOATS, device=dev, contiguous=False)
-    if depth_bins.numel() < 2 or bool((depth_bins[1:] <= depth_bins[:-1]).any()):
+    if depth_bins.numel() < 2:
         raise ValueError("depth_bins must be strictly increasing with at least 2 bins")
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
-        if not bool((depth_scale > 0).all() & torch.isfinite(depth_scale).all()):
-            raise ValueError("depth_scale must be positive and finite")
+    # the value checks, read back in one go (one sync on CUDA instead of one per check)
+    bad = {"depth_bins must be strictly increasing with at least 2 bins": (depth_bins[1:] <= depth_bins[:-1]).any()}
+    if depth_scale is not None:
+        bad["depth_scale must be positive and finite"] = ~((depth_scale > 0) & torch.isfinite(depth_scale)).all()
     for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug)):
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} must be finite")
+        bad[f"{name} must be finite"] = ~torch.isfinite(t).all()
+    for message, flag in zip(bad, torch.stack(list(bad.values())).tolist()):
+        if flag:
+            raise ValueError(message)
     b, n = intrinsics.shape[:2]
 
     f64 = torch.float64  # projection in float64: pixel/cell assignment must not flip on rounding
