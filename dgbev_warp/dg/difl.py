@@ -116,12 +116,12 @@ def pseudo_domain_labels(focal: torch.Tensor, thresholds) -> torch.Tensor:
     """``#{k : t_k ≤ f}`` for each focal length: int64, same shape as ``focal`` (tie → class above)."""
     if not isinstance(focal, torch.Tensor) or not focal.is_floating_point():
         raise TypeError(f"focal must be a floating-point torch.Tensor, got {type(focal).__name__}")
-    if not bool(torch.isfinite(focal).all()):
-        raise ValueError("focal must be finite")
-    t = torch.as_tensor(thresholds, dtype=focal.dtype, device=focal.device).reshape(-1)  # [K+1]
+    t = torch.as_tensor(thresholds, dtype=focal.dtype).reshape(-1)  # [K+1], checked on the host first
     if t.numel() < 1 or bool((t[1:] <= t[:-1]).any()):
         raise ValueError(f"thresholds must be strictly increasing and non-empty, got {thresholds!r}")
-    return torch.bucketize(focal.contiguous(), t, right=True)
+    if not bool(torch.isfinite(focal).all()):
+        raise ValueError("focal must be finite")
+    return torch.bucketize(focal.contiguous(), t.to(focal.device, non_blocking=True), right=True)
 
 
 class GradReverse(torch.autograd.Function):

@@ -103,19 +103,20 @@ def effective_pixel_size(intrinsics: torch.Tensor, img_aug: torch.Tensor | None 
     input dtype. Raises ``ValueError`` if the projection is singular or not finite.
     """
     p = _effective_projection(intrinsics, img_aug).double()  # [..., 3, 3]
-    if not bool(torch.isfinite(p).all()):
-        raise ValueError("intrinsics / img_aug must be finite, got NaN or inf entries")
     omega = p @ p.transpose(-1, -2)  # [..., 3, 3]  dual image of the absolute conic, up to scale
     w33 = omega[..., 2, 2]
-    if bool((w33 <= 0).any()):
-        raise ValueError("img_aug @ intrinsics must be an invertible projection (its last row is zero)")
     omega = omega / w33[..., None, None]
     c = omega[..., :2, 2]  # [..., 2] principal point
     w = omega[..., :2, :2] - c[..., :, None] * c[..., None, :]  # [..., 2, 2] = L Lᵀ
     det = w[..., 0, 0] * w[..., 1, 1] - w[..., 0, 1] * w[..., 1, 0]
     tr = w[..., 0, 0] + w[..., 1, 1]
-    if bool((det <= 1e-12 * tr * tr).any()):
-        raise ValueError("img_aug @ intrinsics must be an invertible projection, got a singular one")
+    # the three checks, in this order, read back in one go (one sync on CUDA)
+    bad = torch.stack((~torch.isfinite(p).all(), (w33 <= 0).any(), (det <= 1e-12 * tr * tr).any())).tolist()
+    for flag, message in zip(bad, ("intrinsics / img_aug must be finite, got NaN or inf entries",
+                                   "img_aug @ intrinsics must be an invertible projection (its last row is zero)",
+                                   "img_aug @ intrinsics must be an invertible projection, got a singular one")):
+        if flag:
+            raise ValueError(message)
     return torch.sqrt(tr / det).to(intrinsics.dtype)
 
 
