@@ -277,6 +277,13 @@ def main() -> None:
     out.zero_()
     cmd.launch(stream=stream)
     show("fwd interval, depth-major order", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
+    cmds = schedule_cmds(interval_schedule(starts, lengths, cells.to(torch.int32), 64), wf, old_order[0],
+                         old_order[1], out)  # the same cells, so the same schedule; only the order within differs
+    out.zero_()
+    for c in cmds:
+        c.launch(stream=stream)
+    show("fwd chunked L=64, depth-major order", t(lambda: [c.launch(stream=stream) for c in cmds]),
+         float((out - ref).abs().max()))
 
     cell_interval = torch.full((n_cells,), -1, dtype=torch.int32, device=dev)
     cell_interval[cells] = torch.arange(m, dtype=torch.int32, device=dev)
