@@ -102,22 +102,19 @@ def _array_ctype(t: torch.Tensor, element_dims: int = 0):
     return struct
 
 
-def _record(kernel, dim, inputs, wdev: str, block_dim: int | None):
+def _record(kernel, dim, inputs, wdev: str):
     """The first launch of a signature: through ``wp.launch`` (overload resolution, argument checks), recorded."""
     args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
             else x for x in inputs]
     with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
-        cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True, block_dim=block_dim)
+        cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
         if len(_LAUNCHES) >= _LAUNCHES_MAX:
             _LAUNCHES.clear()
     return cmd
 
 
-def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = None) -> None:
+def launch(kernel, dim, inputs, device: torch.device) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
-
-    ``block_dim``: threads per block (Warp's default when None); a tiled kernel gets ``dim = (..., block_dim)``
-    from its caller. On the CPU Warp runs one thread per block unless ``warp.config.enable_cpu_blocks``.
 
     ``inputs`` may hold torch tensors (plain dtypes, passed as Warp arrays of the same shape without a ``wp.array``
     wrapper), ``Typed`` tensors, ``wp.array`` objects and scalars. The first launch of a kernel with a given argument
@@ -147,10 +144,10 @@ def launch(kernel, dim, inputs, device: torch.device, block_dim: int | None = No
         else:
             sig.append(type(x))
             params.append(x)
-    key = (kernel, wdev, threading.get_ident(), block_dim, wp.config.enable_cpu_blocks, tuple(sig))
+    key = (kernel, wdev, threading.get_ident(), tuple(sig))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
-        cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev, block_dim)
+        cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev)
     else:
         cmd.set_dim(dim)
     for i, x in enumerate(params):

@@ -261,7 +261,7 @@ def main() -> None:
         return cmds
 
     for L in (8, 16, 32, 64, 128):  # the op's schedule (max_chunk = L) over the cells
-        sched = interval_schedule(starts, lengths, cells.to(torch.int32), L)
+        sched = interval_schedule(starts, lengths, plan.ranks_bev, L)
         cmds = schedule_cmds(sched, wf, base[0], base[1], out)
         out.zero_()
         for c in cmds:
@@ -277,7 +277,7 @@ def main() -> None:
     out.zero_()
     cmd.launch(stream=stream)
     show("fwd interval, depth-major order", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
-    cmds = schedule_cmds(interval_schedule(starts, lengths, cells.to(torch.int32), 64), wf, old_order[0],
+    cmds = schedule_cmds(interval_schedule(starts, lengths, plan.ranks_bev, 64), wf, old_order[0],
                          old_order[1], out)  # the same cells, so the same schedule; only the order within differs
     out.zero_()
     for c in cmds:
@@ -324,7 +324,7 @@ def main() -> None:
     show("bwd depth unrolled (C/4 constant)", t(lambda: cmd.launch(stream=stream)), float((gd_u - gd).abs().max()))
     for L in (16, 32, 64):  # the op's schedule for grad_feat (intervals: feature pixels)
         gf_c = torch.zeros_like(feat)
-        sched = interval_schedule(f_s, f_l, f_rf[f_s.long()].contiguous(), L)
+        sched = interval_schedule(f_s, f_l, f_rf, L)
         cmds = schedule_cmds(sched, wg, to_warp(f_rd), to_warp(f_rb), gf_c)
         for c in cmds:
             c.launch(stream=stream)

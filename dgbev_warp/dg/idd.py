@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import torch
 
-from dgbev_warp.ops.validate import FLOATS, check_tensor
+from dgbev_warp.ops.validate import FLOATS, check_tensor, raise_first
 
 __all__ = [
     "DEFAULT_F_REF",
@@ -110,13 +110,11 @@ def effective_pixel_size(intrinsics: torch.Tensor, img_aug: torch.Tensor | None 
     w = omega[..., :2, :2] - c[..., :, None] * c[..., None, :]  # [..., 2, 2] = L Lᵀ
     det = w[..., 0, 0] * w[..., 1, 1] - w[..., 0, 1] * w[..., 1, 0]
     tr = w[..., 0, 0] + w[..., 1, 1]
-    # the three checks, in this order, read back in one go (one sync on CUDA)
-    bad = torch.stack((~torch.isfinite(p).all(), (w33 <= 0).any(), (det <= 1e-12 * tr * tr).any())).tolist()
-    for flag, message in zip(bad, ("intrinsics / img_aug must be finite, got NaN or inf entries",
-                                   "img_aug @ intrinsics must be an invertible projection (its last row is zero)",
-                                   "img_aug @ intrinsics must be an invertible projection, got a singular one")):
-        if flag:
-            raise ValueError(message)
+    raise_first({  # in this order, read back in one go
+        "intrinsics / img_aug must be finite, got NaN or inf entries": ~torch.isfinite(p).all(),
+        "img_aug @ intrinsics must be an invertible projection (its last row is zero)": (w33 <= 0).any(),
+        "img_aug @ intrinsics must be an invertible projection, got a singular one": (det <= 1e-12 * tr * tr).any(),
+    })
     return torch.sqrt(tr / det).to(intrinsics.dtype)
 
 

@@ -10,7 +10,6 @@ Convention:
 from __future__ import annotations
 
 import functools
-import math
 
 import numpy as np
 import torch
@@ -126,7 +125,6 @@ def assign_targets(gt: list[dict], grid: BEVGrid, num_classes: int, device: torc
         "batch": torch.from_numpy(cat(batch, np.int64)).to(device),
         "index": torch.from_numpy(cat(index, np.int64)).to(device),
         "labels": torch.from_numpy(cat(labels, np.int64)).to(device),
-        "boxes": torch.from_numpy(np.concatenate(boxes).astype(np.float32) if boxes
-                                  else np.zeros((0, CODE_SIZE), np.float32)).to(device),
+        "boxes": torch.from_numpy(cat(boxes, np.float32).reshape(-1, CODE_SIZE)).to(device),
         "vel_valid": torch.from_numpy(cat(vel_valid, np.bool_)).to(device),
     }

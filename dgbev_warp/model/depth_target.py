@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from dgbev_warp.ops.validate import FLOATS, check_positive_int, check_size2, check_tensor
+from dgbev_warp.ops.validate import FLOATS, check_positive_int, check_size2, check_tensor, raise_first
 
 __all__ = ["lidar_depth_targets", "nearest_bin"]
 
@@ -74,15 +74,13 @@ def lidar_depth_targets(
         raise ValueError("depth_bins must be strictly increasing with at least 2 bins")
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
-    # the value checks, read back in one go (one sync on CUDA instead of one per check)
+    # the value checks, read back in one go
     bad = {"depth_bins must be strictly increasing with at least 2 bins": (depth_bins[1:] <= depth_bins[:-1]).any()}
     if depth_scale is not None:
         bad["depth_scale must be positive and finite"] = ~((depth_scale > 0) & torch.isfinite(depth_scale)).all()
     for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug)):
         bad[f"{name} must be finite"] = ~torch.isfinite(t).all()
-    for message, flag in zip(bad, torch.stack(list(bad.values())).tolist()):
-        if flag:
-            raise ValueError(message)
+    raise_first(bad)
     b, n = intrinsics.shape[:2]
 
     f64 = torch.float64  # projection in float64: pixel/cell assignment must not flip on rounding

@@ -161,9 +161,8 @@ def _backward(ctx, grad):
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
     gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks, feat_ranks, list(feat_schedule), need_depth,
                            need_feat)
-    # one entry per input, a list of Nones for each list of tensors (the schedules)
-    return (gd if need_depth else None, gf if need_feat else None, None, [None] * 3, None,
-            [None] * len(feat_schedule), None)
+    # one entry per input, a list of Nones for each list of tensors (a schedule is three tensors)
+    return (gd if need_depth else None, gf if need_feat else None, None, [None] * 3, None, [None] * 3, None)
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -335,11 +334,11 @@ def bev_pool_v2(
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
     if needs_grad:
         f_ranks, f_int = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev)
-        bwd = (f_ranks, interval_schedule(f_int[0], f_int[1], f_ranks[1][f_int[0].long()]))
+        bwd = (f_ranks, interval_schedule(f_int[0], f_int[1], f_ranks[1]))
     else:
         bwd = _empty_feat_sorted(dev)
     ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev))  # [3, P]: the ops' packed layout (a copy)
-    schedule = interval_schedule(interval_starts, interval_lengths, ranks_bev[interval_starts.long()])
+    schedule = interval_schedule(interval_starts, interval_lengths, ranks_bev)
     out = _bev_pool_fwd(depth, feat, ranks, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 

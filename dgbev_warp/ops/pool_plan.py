@@ -56,16 +56,18 @@ def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Te
 MAX_CHUNK = 64  # points per thread chain in the interval sums (see ``interval_schedule``)
 
 
-def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, out_rows: torch.Tensor,
+def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.Tensor,
                       max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
     """How the kernels sum a set of intervals: ``[direct [3, Md], chunks [3, Mc], long [3, Ml]]`` (int32).
 
-    ``direct`` rows ``(start, length, out_row)``: intervals of at most ``max_chunk`` points, summed in one pass.
+    ``keys [P]`` is the sorted key the intervals group (``ranks_bev`` for cells, ``ranks_feat`` for feature pixels):
+    an interval's output row is its key, ``out_row = keys[start]``. ``direct`` rows ``(start, length, out_row)``: intervals of at most ``max_chunk`` points, summed in one pass.
     Longer intervals are split into chunks of at most ``max_chunk`` points, ``chunks`` rows ``(start, length, j)``
     (``j`` numbers the chunks, the row of the partial sums), and ``long`` rows ``(out_row, first_chunk, n_chunks)``
     add each long interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass.
     """
     dev = starts.device
+    out_rows = keys[starts.long()]  # [M]
     empty = torch.zeros(3, 0, dtype=torch.int32, device=dev)
     if max_chunk <= 0 or starts.numel() == 0:
         return [torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()]
@@ -140,16 +142,15 @@ class PoolPlan:
     def schedule(self) -> list[torch.Tensor]:
         """:func:`interval_schedule` of the cell intervals (output rows: the cells), built on first call, cached."""
         if "schedule" not in self._cache:
-            self._cache["schedule"] = interval_schedule(self.interval_starts, self.interval_lengths,
-                                                        self.ranks_bev[self.interval_starts.long()], self.max_chunk)
+            self._cache["schedule"] = interval_schedule(self.interval_starts, self.interval_lengths, self.ranks_bev,
+                                                        self.max_chunk)
         return self._cache["schedule"]
 
     def feat_schedule(self) -> list[torch.Tensor]:
         """:func:`interval_schedule` of the feature-pixel intervals of :meth:`feat_sorted` (output rows: pixels)."""
         if "feat_schedule" not in self._cache:
             ranks, intervals = self.feat_sorted()
-            self._cache["feat_schedule"] = interval_schedule(intervals[0], intervals[1],
-                                                             ranks[1][intervals[0].long()], self.max_chunk)
+            self._cache["feat_schedule"] = interval_schedule(intervals[0], intervals[1], ranks[1], self.max_chunk)
         return self._cache["feat_schedule"]
 
     def feat_sorted(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -25,6 +25,15 @@ def _dtype_names(dtypes: Iterable[torch.dtype]) -> str:
     return ", ".join(str(d).replace("torch.", "") for d in dtypes)
 
 
+def raise_first(checks: dict[str, torch.Tensor]) -> None:
+    """``checks``: message → 0-d bool tensor (True = bad). Reads all flags back in one go (one sync on CUDA instead of
+    one per check) and raises ``ValueError`` with the first bad one's message, in insertion order."""
+    if checks:
+        for message, bad in zip(checks, torch.stack(list(checks.values())).tolist()):
+            if bad:
+                raise ValueError(message)
+
+
 def check_tensor(
     name: str,
     t,
