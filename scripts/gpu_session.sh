@@ -113,10 +113,10 @@ s5)  # session 5, one call (≈ 9 min) when device time is short: the CUDA tests
 s6)  # session 6, one call (≈ 7 min), most wanted first: the training throughput with its profile after the
   # host-side fixes of the training step, the pooling-kernel sweep (chunked and unrolled variants), the CUDA tests
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
+  timeout 120 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
   timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
-  timeout 90 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
   timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
   # the op-level rows: warp (chunked schedule, max_chunk 64) against warp_one_pass (max_chunk 0), B = 1, 4, 8
   timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \

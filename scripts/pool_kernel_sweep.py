@@ -136,6 +136,122 @@ def fused_bwd_vec4_kernel(
     if lane < quads:
         grad_feat[pix * quads + lane] = grad_feat.dtype(acc)
 
+
+# ---- run plan (experiment): a "run" is a maximal stretch of consecutive plan points with one (cell, pixel). Its
+# depths are summed once into a run weight (one thread per run), and the interval sums then go over runs, reading
+# one weight and one feature row per run, four runs per trip into four accumulators (independent loads in flight).
+@wp.kernel
+def run_weight_kernel(
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
+    run_start: wp.array(dtype=wp.int32),  # [R] first point of each run (any run order)
+    run_len: wp.array(dtype=wp.int32),  # [R]
+    w: wp.array(dtype=wp.float32),  # [R]
+):
+    j = wp.tid()
+    s = run_start[j]
+    acc = wp.float32(0.0)
+    for k in range(run_len[j]):
+        acc += wp.float32(depth[ranks_depth[s + k]])
+    w[j] = acc
+
+
+@wp.kernel
+def run_sum_vec4_kernel(
+    w: wp.array(dtype=wp.float32),  # [R] run weights, in interval order
+    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
+    run_row: wp.array(dtype=wp.int32),  # [R] the row of `rows` each run reads
+    starts: wp.array(dtype=wp.int32),  # [M] first run of each interval
+    lengths: wp.array(dtype=wp.int32),  # [M] runs per interval
+    out_rows: wp.array(dtype=wp.int32),  # [M]
+    quads: wp.int32,
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors
+):
+    tid = wp.tid()
+    i = tid // quads
+    q = tid - i * quads
+    s = starts[i]
+    n = lengths[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    k = int(0)
+    while k + 4 <= n:
+        j = s + k
+        r0 = run_row[j]
+        r1 = run_row[j + 1]
+        r2 = run_row[j + 2]
+        r3 = run_row[j + 3]
+        a0 += wp.vec4f(rows[r0 * quads + q]) * w[j]
+        a1 += wp.vec4f(rows[r1 * quads + q]) * w[j + 1]
+        a2 += wp.vec4f(rows[r2 * quads + q]) * w[j + 2]
+        a3 += wp.vec4f(rows[r3 * quads + q]) * w[j + 3]
+        k += 4
+    while k < n:
+        a0 += wp.vec4f(rows[run_row[s + k] * quads + q]) * w[s + k]
+        k += 1
+    out[out_rows[i] * quads + q] = out.dtype((a0 + a1) + (a2 + a3))
+
+
+@wp.kernel
+def run_sum1_vec4_kernel(
+    w: wp.array(dtype=wp.float32),
+    rows: wp.array(dtype=Any),
+    run_row: wp.array(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    lengths: wp.array(dtype=wp.int32),
+    out_rows: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=Any),
+):
+    # run_sum_vec4_kernel with one run per trip (to separate the effect of the run weights from the unrolling)
+    tid = wp.tid()
+    i = tid // quads
+    q = tid - i * quads
+    s = starts[i]
+    acc = wp.vec4f()
+    for k in range(lengths[i]):
+        acc += wp.vec4f(rows[run_row[s + k] * quads + q]) * w[s + k]
+    out[out_rows[i] * quads + q] = out.dtype(acc)
+
+
+@wp.kernel
+def run_bwd_depth_vec4_kernel(
+    grad_out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4]
+    feat: wp.array(dtype=wp.vec4f),  # [n_pixels * C/4]
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
+    run_start: wp.array(dtype=wp.int32),
+    run_len: wp.array(dtype=wp.int32),
+    run_cell: wp.array(dtype=wp.int32),
+    run_feat: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    grad_depth: wp.array(dtype=float),
+):
+    # one thread per run (no continues_run test per point): dot(grad_out[cell], feat[pixel]), written to the run
+    j = wp.tid()
+    g = run_cell[j] * quads
+    h = run_feat[j] * quads
+    a0 = float(0.0)
+    a1 = float(0.0)
+    a2 = float(0.0)
+    a3 = float(0.0)
+    q = int(0)
+    while q + 4 <= quads:
+        a0 += wp.dot(grad_out[g + q], feat[h + q])
+        a1 += wp.dot(grad_out[g + q + 1], feat[h + q + 1])
+        a2 += wp.dot(grad_out[g + q + 2], feat[h + q + 2])
+        a3 += wp.dot(grad_out[g + q + 3], feat[h + q + 3])
+        q += 4
+    while q < quads:
+        a0 += wp.dot(grad_out[g + q], feat[h + q])
+        q += 1
+    v = (a0 + a1) + (a2 + a3)
+    s = run_start[j]
+    for k in range(run_len[j]):
+        grad_depth[ranks_depth[s + k]] = v
+
+
 QUADS = wp.constant(20)  # C / 4 at the bench size, a compile-time constant: the loop below can be unrolled
 wp.set_module_options({"max_unroll": 32})
 
@@ -299,6 +415,88 @@ def main() -> None:
             cmd.launch(stream=stream)
             diff = float((out - ref).abs().max())
             show(f"fwd dense{label} bd={bd}", t(lambda: cmd.launch(stream=stream)), diff)
+
+    wg_ = to_warp(grad_out.view(-1, 4), wp.vec4f)
+
+    # ---- the run plan (experiment; see run_weight_kernel)
+    from dgbev_warp.ops.pool_plan import intervals_of
+    rd_, rf_, rb_ = plan.ranks.long()
+    new = torch.ones(plan.num_points, dtype=torch.bool, device=dev)
+    new[1:] = (rb_[1:] != rb_[:-1]) | (rf_[1:] != rf_[:-1])
+    run_start = torch.nonzero(new).squeeze(1)  # [R]
+    run_len = torch.diff(run_start, append=torch.tensor([plan.num_points], device=dev))
+    run_cell, run_feat = rb_[run_start], rf_[run_start]
+    R = int(run_start.shape[0])
+    i32 = lambda t: to_warp(t.to(torch.int32).contiguous())  # noqa: E731
+    w_runs = torch.empty(R, device=dev)
+    cmd_w = rec(run_weight_kernel, R, [wd, base[0], i32(run_start), i32(run_len), to_warp(w_runs)])
+    show(f"runs: weights ({R} runs, {plan.num_points / R:.2f} points/run)", t(lambda: cmd_w.launch(stream=stream)))
+    cmd_w.launch(stream=stream)
+    cs, cl = intervals_of(run_cell)  # cell intervals over runs
+
+    def run_cmds(kernel, w_arr, rows_w, run_row, starts_, lengths_, keys, L, dst):
+        direct, chunks, long = interval_schedule(starts_, lengths_, keys, L)
+        part = torch.empty(chunks.shape[1], C, device=dev)
+        d4, p4 = to_warp(dst.view(-1, 4), wp.vec4f), to_warp(part.view(-1, 4), wp.vec4f)
+        cmds = []
+        for sch, o in ((direct, d4), (chunks, p4)):
+            if sch.shape[1]:
+                cmds.append(rec(kernel, sch.shape[1] * quads,
+                                [to_warp(w_arr), rows_w, i32(run_row), *(to_warp(sch[r]) for r in range(3)), quads, o]))
+        if long.shape[1]:
+            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                            [p4, *(to_warp(long[r]) for r in range(3)), quads, d4]))
+        return cmds
+
+    for kname, kernel in (("4/trip", run_sum_vec4_kernel), ("1/trip", run_sum1_vec4_kernel)):
+        for L in (0, 16, 32, 64):
+            cmds = run_cmds(kernel, w_runs, wf, run_feat, cs, cl, run_cell.to(torch.int32), L, out)
+            out.zero_()
+            for c in cmds:
+                c.launch(stream=stream)
+            diff = float((out - ref).abs().max())
+            show(f"runs: fwd sum {kname} L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]), diff)
+            if kname == "4/trip" and L == 32:
+                best = cmds
+    show("runs: fwd total (memset+weights+sum 4/trip L=32)",
+         t(lambda: [out.zero_(), cmd_w.launch(stream=stream), *[c.launch(stream=stream) for c in best]]))
+    # fp16 rows (weights still fp32)
+    fh16 = feat.half()
+    oh16 = torch.zeros(n_cells, C, device=dev, dtype=torch.float16)
+    v4h_ = K.VEC4["float16"][1]
+    direct, chunks, long = interval_schedule(cs, cl, run_cell.to(torch.int32), 0)
+    cmd = rec(run_sum_vec4_kernel, direct.shape[1] * quads,
+              [to_warp(w_runs), to_warp(fh16.view(-1, 4), v4h_), i32(run_feat), *(to_warp(direct[r]) for r in range(3)),
+               quads, to_warp(oh16.view(-1, 4), v4h_)])
+    cmd.launch(stream=stream)
+    show("runs: fwd sum 4/trip fp16 rows L=0", t(lambda: cmd.launch(stream=stream)),
+         float((oh16.float() - ref).abs().max()))
+    # backward of feat over runs sorted by pixel: weights recomputed in that order, then the same sum kernel
+    perm = torch.argsort(run_feat, stable=True)
+    f_start, f_len, f_cell, f_pix = run_start[perm], run_len[perm], run_cell[perm], run_feat[perm]
+    w_f = torch.empty(R, device=dev)
+    cmd_wf = rec(run_weight_kernel, R, [wd, base[0], i32(f_start), i32(f_len), to_warp(w_f)])
+    cmd_wf.launch(stream=stream)
+    ps, pl = intervals_of(f_pix)
+    gf_ref = torch.zeros_like(feat)
+    (f_rd0, f_rf0, f_rb0), (f_s0, f_l0) = plan.feat_sorted()
+    rec(K.interval_sum_vec4_kernel, f_s0.shape[0] * quads,
+        [wd, wg_, to_warp(f_rd0), to_warp(f_rb0), to_warp(f_s0), to_warp(f_l0), to_warp(f_rf0[f_s0.long()].contiguous()),
+         quads, to_warp(gf_ref.view(-1, 4), wp.vec4f)]).launch(stream=stream)
+    for L in (0, 32, 64):
+        gfr = torch.zeros_like(feat)
+        cmds = run_cmds(run_sum_vec4_kernel, w_f, wg_, f_cell, ps, pl, f_pix.to(torch.int32), L, gfr)
+        for c in cmds:
+            c.launch(stream=stream)
+        show(f"runs: bwd feat (weights+sum) L={L}",
+             t(lambda: [cmd_wf.launch(stream=stream), *[c.launch(stream=stream) for c in cmds]]),
+             float((gfr - gf_ref).abs().max()))
+    gd_r, gd_ref = torch.zeros_like(depth), torch.zeros_like(depth)
+    rec(K.bev_pool_bwd_depth_vec4_kernel, plan.num_points, [wg_, wf, *base, quads, to_warp(gd_ref.view(-1))]).launch(stream=stream)
+    cmd = rec(run_bwd_depth_vec4_kernel, R, [wg_, wf, base[0], i32(run_start), i32(run_len), i32(run_cell), i32(run_feat),
+                                             quads, to_warp(gd_r.view(-1))])
+    cmd.launch(stream=stream)
+    show("runs: bwd depth (thread per run)", t(lambda: cmd.launch(stream=stream)), float((gd_r - gd_ref).abs().max()))
 
     (f_rd, f_rf, f_rb), (f_s, f_l) = plan.feat_sorted()
     gf = torch.zeros_like(feat)
