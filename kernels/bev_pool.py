@@ -1,28 +1,35 @@
-"""Warp kernels of the BEV (voxel) pooling op: deterministic interval sums, no float atomics.
+"""Warp kernels of the BEV (voxel) pooling op over a *run plan*: deterministic sums, no float atomics.
 
 Convention:
-    Inputs are flat views. ``depth`` is ``[B*N*D*fH*fW]``, ``feat`` is ``[B*N*fH*fW*C]`` (channel-last),
-    ``ranks_depth[p]`` / ``ranks_feat[p]`` / ``ranks_bev[p]`` give, for point ``p``, its flat index into depth, its
-    feature-pixel index (row of ``feat`` viewed ``[-1, C]``) and its flat BEV cell index. Intervals
-    (``interval_starts[i]``, ``interval_lengths[i]`` >= 1) are runs of consecutive points that share one cell (forward)
-    or one feature pixel (backward of ``feat``).
+    Inputs are flat views. ``depth`` is ``[B*N*D*fH*fW]``, ``feat`` is ``[B*N*fH*fW*C]`` (channel-last). The plan's
+    points are sorted by BEV cell; ``ranks_depth[p]`` is point ``p``'s flat index into depth. A *run* is a maximal
+    stretch of consecutive points with one (cell, feature pixel): its depth bins lie on one camera ray and in one
+    cell, so they all multiply one feature row, and ``sum_p d_p * f = (sum_p d_p) * f``. Runs are given as
+    ``run_start[j]`` / ``run_len[j]`` (into the points), ``run_cell[j]`` and ``run_pixel[j]``.
 
     Output layout: cell-major, channel-last: cell ``r`` and channel ``c`` live at ``r * C + c`` (``[n_cells, C]``);
-    ``grad_out`` has the same layout. The torch op turns this into ``[B, C, Y, X]`` by a permuted view, as
-    BEVDet's ``bev_pool_v2`` does. Writes and ``grad_out`` reads are then contiguous rows of C values per cell.
+    ``grad_out`` has the same layout. The torch op turns this into ``[B, C, Y, X]`` by a permuted view, as BEVDet's
+    ``bev_pool_v2`` does. Writes and ``grad_out`` reads are then contiguous rows of C values per cell.
 
-    Chunks: intervals longer than the plan's ``max_chunk`` points are summed in two passes, so that no thread walks
-    a long chain of dependent loads (the longest cell interval at the bench size holds 416 points, and the forward's
-    time followed it): first each chunk of at most ``max_chunk`` points into a partial row (accumulator type), then
-    each long interval's chunks in order (``chunk_reduce_kernel``). Deterministic, like the rest.
+    The three computations:
+      * run weights ``w[j] = sum of depth over run j's points`` (:func:`run_weight_kernel`, one thread per run);
+      * forward ``out[cell] = sum over the cell's runs of w[j] * feat[run_pixel[j]]`` and backward of feat
+        ``grad_feat[pixel] = sum over the pixel's runs of w[j] * grad_out[run_cell[j]]``: one interval sum
+        (:func:`run_sum_kernel`) over runs grouped by output row;
+      * backward of depth ``grad_depth[p] = dot(grad_out[cell], feat[pixel])`` for every point of a run (one thread
+        per run).
 
-    Runs: within one interval, points that repeat the previous point's feature pixel (forward) or cell (backward of
-    ``feat``) are summed as scalars first and their shared row is read once: ``sum_p d_p * f = (sum_p d_p) * f``.
-    :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` orders each cell's points by pixel, then depth, so that the
-    depth bins of one ray that fall into one cell are consecutive. Any order is correct; this one reads less.
+    Interval sums read four runs per trip into four accumulators (their loads do not wait for each other), added as
+    ``(a0 + a1) + (a2 + a3)`` at the end; run ``k`` of an interval goes to accumulator ``k % 4`` except a tail of
+    fewer than four, which goes to ``a0``. The scalar and the four-channel (vec4) kernels use this same order, so they
+    agree bit for bit on the CPU (a compiler may still contract differently).
 
-    Element types: ``depth``/``feat``/``out`` share one type T (float16, bfloat16, float32, float64); sums run in the
-    type of ``zero`` (float32, or float64 for float64 inputs) and are rounded to T once at the end.
+    Chunks: intervals of more than the plan's ``max_chunk`` runs are summed in two passes, so that no thread walks a
+    long chain of loads: first each chunk into a partial row (accumulator type), then each long interval's chunks in
+    order (``chunk_reduce_kernel``). Deterministic, like the rest.
+
+    Element types: ``depth``/``feat``/``out`` share one type T (float16, bfloat16, float32, float64); run weights and
+    sums are in the accumulator type (float32, or float64 for float64 inputs), rounded to T once at the end.
 
 Nothing here checks bounds: the torch-facing ops in ``dgbev_warp.ops.bev_pool`` validate every index first.
 """
@@ -31,67 +38,56 @@ from typing import Any
 import warp as wp
 
 
-@wp.func
-def continues_run(ranks_bev: wp.array(dtype=wp.int32), ranks_feat: wp.array(dtype=wp.int32), p: wp.int32):
-    """True when point ``p`` has the previous point's cell and pixel (it is not the first of its run)."""
-    if p == 0:
-        return False
-    return ranks_bev[p - 1] == ranks_bev[p] and ranks_feat[p - 1] == ranks_feat[p]
-
-
-@wp.func
-def write_run(grad_depth: wp.array(dtype=Any), ranks_depth: wp.array(dtype=wp.int32),
-              ranks_bev: wp.array(dtype=wp.int32), ranks_feat: wp.array(dtype=wp.int32), p: wp.int32, value: Any):
-    """Write ``value`` to the depth gradient of point ``p`` and of every following point of its (cell, pixel) run."""
-    r = ranks_bev[p]
-    f = ranks_feat[p]
-    grad_depth[ranks_depth[p]] = value
-    n = ranks_bev.shape[0]
-    k = p + 1
-    while k < n:
-        if ranks_bev[k] != r or ranks_feat[k] != f:
-            break
-        grad_depth[ranks_depth[k]] = value
-        k += 1
+@wp.kernel
+def run_weight_kernel(
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
+    run_start: wp.array(dtype=wp.int32),  # [R], first point of each run (the runs in any order)
+    run_len: wp.array(dtype=wp.int32),  # [R]
+    w: wp.array(dtype=Any),  # [R] of the accumulator type
+):
+    j = wp.tid()
+    s = run_start[j]
+    acc = w.dtype(0.0)
+    for k in range(run_len[j]):
+        acc += w.dtype(depth[ranks_depth[s + k]])
+    w[j] = acc
 
 
 @wp.kernel
-def interval_sum_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW]
-    rows: wp.array(dtype=Any),  # [n_rows * C]: feat (forward) or grad_out (backward of feat)
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], grouped into intervals
-    row_of: wp.array(dtype=wp.int32),  # [P], the row of `rows` each point reads
-    interval_starts: wp.array(dtype=wp.int32),  # [M]
-    interval_lengths: wp.array(dtype=wp.int32),  # [M]
-    out_rows: wp.array(dtype=wp.int32),  # [M], the output row of each interval
+def run_sum_kernel(
+    w: wp.array(dtype=Any),  # [R] run weights (accumulator type), in the order of the intervals below
+    rows: wp.array(dtype=Any),  # [n_rows * C] of T: feat (forward) or grad_out (backward of feat)
+    run_row: wp.array(dtype=wp.int32),  # [R], the row of `rows` each run reads (pixel, or cell)
+    starts: wp.array(dtype=wp.int32),  # [M], first run of each interval
+    lengths: wp.array(dtype=wp.int32),  # [M], runs per interval (>= 1)
+    out_rows: wp.array(dtype=wp.int32),  # [M], the output row of each interval (or chunk number)
     channels: wp.int32,
-    zero: Any,  # accumulator type's zero
-    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed; T, or the accumulator type for chunk partials
 ):
-    # out[out_rows[i], c] = sum over the interval's points p of depth[ranks_depth[p]] * rows[row_of[p], c]:
-    #   forward:         rows = feat,     row_of = ranks_feat, out_rows = cells   (intervals: cells)
-    #   backward (feat): rows = grad_out, row_of = ranks_bev,  out_rows = pixels  (intervals: feature pixels)
-    #   chunks of long intervals: out = the partial sums, out_rows = chunk numbers (then chunk_reduce_kernel)
-    # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels; a run of
-    # points with one row sums its depths first and reads the row once
+    # out[out_rows[i], c] = sum over the interval's runs j of w[j] * rows[run_row[j], c]
+    # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels
     tid = wp.tid()
     i = tid // channels
     c = tid - i * channels
-    start = interval_starts[i]
-    count = interval_lengths[i]
-    acc = zero
-    row = row_of[start]
-    w = zero  # depth summed over the current run of points that read `row`
-    for k in range(count):
-        p = start + k
-        r = row_of[p]
-        if r != row:
-            acc += w * type(zero)(rows[row * channels + c])
-            w = zero
-            row = r
-        w += type(zero)(depth[ranks_depth[p]])
-    acc += w * type(zero)(rows[row * channels + c])
-    out[out_rows[i] * channels + c] = out.dtype(acc)
+    s = starts[i]
+    n = lengths[i]
+    a0 = w.dtype(0.0)
+    a1 = w.dtype(0.0)
+    a2 = w.dtype(0.0)
+    a3 = w.dtype(0.0)
+    k = int(0)
+    while k + 4 <= n:
+        j = s + k
+        a0 += w[j] * w.dtype(rows[run_row[j] * channels + c])
+        a1 += w[j + 1] * w.dtype(rows[run_row[j + 1] * channels + c])
+        a2 += w[j + 2] * w.dtype(rows[run_row[j + 2] * channels + c])
+        a3 += w[j + 3] * w.dtype(rows[run_row[j + 3] * channels + c])
+        k += 4
+    while k < n:
+        a0 += w[s + k] * w.dtype(rows[run_row[s + k] * channels + c])
+        k += 1
+    out[out_rows[i] * channels + c] = out.dtype((a0 + a1) + (a2 + a3))
 
 
 @wp.kernel
@@ -116,64 +112,63 @@ def chunk_reduce_kernel(
 
 
 @wp.kernel
-def bev_pool_bwd_depth_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C]
-    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C]
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], each depth index at most once
-    ranks_feat: wp.array(dtype=wp.int32),  # [P]
-    ranks_bev: wp.array(dtype=wp.int32),  # [P]
+def run_grad_depth_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * C] of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order; each depth index at most once
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
     channels: wp.int32,
-    zero: Any,
-    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW], pre-zeroed
+    zero: Any,  # accumulator type's zero
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
 ):
-    # grad_depth[p] = dot(grad_out[cell, :], feat[pixel, :]): one thread per point, but only the first point of a
-    # run of equal (cell, pixel) computes it and writes it to the whole run (the others return at once)
-    p = wp.tid()
-    if continues_run(ranks_bev, ranks_feat, p):
-        return
-    r = ranks_bev[p]
-    f = ranks_feat[p]
+    # one thread per run: dot(grad_out[cell, :], feat[pixel, :]), written to each of the run's depth bins
+    j = wp.tid()
+    g = runs[2, j] * channels
+    h = runs[3, j] * channels
     acc = zero
     for c in range(channels):
-        acc += type(zero)(grad_out[r * channels + c]) * type(zero)(feat[f * channels + c])
-    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype(acc))
+        acc += type(zero)(grad_out[g + c]) * type(zero)(feat[h + c])
+    value = grad_depth.dtype(acc)
+    s = runs[0, j]
+    for k in range(runs[1, j]):
+        grad_depth[ranks_depth[s + k]] = value
 
 
 # ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): rows are read and written as 4-vectors ----
-# (one 8- or 16-byte access instead of four scalar ones, and a quarter of the index loads and loop trips). Same sums
-# per channel in the same point order as the scalar kernels (so the forward and grad_feat match them bit for bit on
-# the CPU; a compiler may still contract differently); grad_depth sums each 4-channel group first.
+# (one 8- or 16-byte access instead of four scalar ones, and a quarter of the index loads and loop trips).
 @wp.kernel
-def interval_sum_vec4_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+def run_sum_vec4_kernel(
+    w: wp.array(dtype=wp.float32),  # [R]
     rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
-    ranks_depth: wp.array(dtype=wp.int32),
-    row_of: wp.array(dtype=wp.int32),
-    interval_starts: wp.array(dtype=wp.int32),
-    interval_lengths: wp.array(dtype=wp.int32),
-    out_rows: wp.array(dtype=wp.int32),
+    run_row: wp.array(dtype=wp.int32),  # [R]
+    starts: wp.array(dtype=wp.int32),  # [M]
+    lengths: wp.array(dtype=wp.int32),  # [M]
+    out_rows: wp.array(dtype=wp.int32),  # [M]
     quads: wp.int32,  # C / 4
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T, pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
 ):
-    # interval_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
+    # run_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
     tid = wp.tid()
     i = tid // quads
     q = tid - i * quads
-    start = interval_starts[i]
-    count = interval_lengths[i]
-    acc = wp.vec4f()
-    row = row_of[start]
-    w = wp.float32(0.0)
-    for k in range(count):
-        p = start + k
-        r = row_of[p]
-        if r != row:
-            acc += wp.vec4f(rows[row * quads + q]) * w
-            w = wp.float32(0.0)
-            row = r
-        w += wp.float32(depth[ranks_depth[p]])
-    acc += wp.vec4f(rows[row * quads + q]) * w
-    out[out_rows[i] * quads + q] = out.dtype(acc)
+    s = starts[i]
+    n = lengths[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    k = int(0)
+    while k + 4 <= n:
+        j = s + k
+        a0 += w[j] * wp.vec4f(rows[run_row[j] * quads + q])
+        a1 += w[j + 1] * wp.vec4f(rows[run_row[j + 1] * quads + q])
+        a2 += w[j + 2] * wp.vec4f(rows[run_row[j + 2] * quads + q])
+        a3 += w[j + 3] * wp.vec4f(rows[run_row[j + 3] * quads + q])
+        k += 4
+    while k < n:
+        a0 += w[s + k] * wp.vec4f(rows[run_row[s + k] * quads + q])
+        k += 1
+    out[out_rows[i] * quads + q] = out.dtype((a0 + a1) + (a2 + a3))
 
 
 @wp.kernel
@@ -196,28 +191,21 @@ def chunk_reduce_vec4_kernel(
 
 
 @wp.kernel
-def bev_pool_bwd_depth_vec4_kernel(
+def run_grad_depth_vec4_kernel(
     grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
     feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
     ranks_depth: wp.array(dtype=wp.int32),
-    ranks_feat: wp.array(dtype=wp.int32),
-    ranks_bev: wp.array(dtype=wp.int32),
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
     quads: wp.int32,
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
 ):
-    p = wp.tid()  # one thread per point; the first of a (cell, pixel) run writes the whole run
-    if continues_run(ranks_bev, ranks_feat, p):
-        return
-    r = ranks_bev[p]
-    f = ranks_feat[p]
-    # four quads per trip into four accumulators: the eight loads of a trip do not wait for each other (a loop of
-    # one quad per trip keeps two loads in flight; the H100 sweep had this kernel at ≈ 196 µs for B = 8)
+    j = wp.tid()  # run_grad_depth_kernel, four quads per trip into four accumulators (eight loads in flight)
+    g = runs[2, j] * quads
+    h = runs[3, j] * quads
     a0 = wp.float32(0.0)
     a1 = wp.float32(0.0)
     a2 = wp.float32(0.0)
     a3 = wp.float32(0.0)
-    g = r * quads
-    h = f * quads
     q = int(0)
     while q + 4 <= quads:
         a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
@@ -228,7 +216,10 @@ def bev_pool_bwd_depth_vec4_kernel(
     while q < quads:
         a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
         q += 1
-    write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, grad_depth.dtype((a0 + a1) + (a2 + a3)))
+    value = grad_depth.dtype((a0 + a1) + (a2 + a3))
+    s = runs[0, j]
+    for k in range(runs[1, j]):
+        grad_depth[ranks_depth[s + k]] = value
 
 
 VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels

@@ -40,7 +40,9 @@ from dgbev_warp.bench import bench_pool
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
-from dgbev_warp.ops.pool_plan import build_pool_plan, interval_schedule
+from dgbev_warp.ops.pool_plan import build_pool_plan, gather_rows, interval_schedule, intervals_of
+
+import pool_kernels_s6 as S6  # the session-6 op's point-level kernels (this script's folder is on sys.path)
 from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
 
 ITERS, REPS = 100, 7
@@ -141,60 +143,6 @@ def fused_bwd_vec4_kernel(
 # depths are summed once into a run weight (one thread per run), and the interval sums then go over runs, reading
 # one weight and one feature row per run, four runs per trip into four accumulators (independent loads in flight).
 @wp.kernel
-def run_weight_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
-    run_start: wp.array(dtype=wp.int32),  # [R] first point of each run (any run order)
-    run_len: wp.array(dtype=wp.int32),  # [R]
-    w: wp.array(dtype=wp.float32),  # [R]
-):
-    j = wp.tid()
-    s = run_start[j]
-    acc = wp.float32(0.0)
-    for k in range(run_len[j]):
-        acc += wp.float32(depth[ranks_depth[s + k]])
-    w[j] = acc
-
-
-@wp.kernel
-def run_sum_vec4_kernel(
-    w: wp.array(dtype=wp.float32),  # [R] run weights, in interval order
-    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
-    run_row: wp.array(dtype=wp.int32),  # [R] the row of `rows` each run reads
-    starts: wp.array(dtype=wp.int32),  # [M] first run of each interval
-    lengths: wp.array(dtype=wp.int32),  # [M] runs per interval
-    out_rows: wp.array(dtype=wp.int32),  # [M]
-    quads: wp.int32,
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors
-):
-    tid = wp.tid()
-    i = tid // quads
-    q = tid - i * quads
-    s = starts[i]
-    n = lengths[i]
-    a0 = wp.vec4f()
-    a1 = wp.vec4f()
-    a2 = wp.vec4f()
-    a3 = wp.vec4f()
-    k = int(0)
-    while k + 4 <= n:
-        j = s + k
-        r0 = run_row[j]
-        r1 = run_row[j + 1]
-        r2 = run_row[j + 2]
-        r3 = run_row[j + 3]
-        a0 += wp.vec4f(rows[r0 * quads + q]) * w[j]
-        a1 += wp.vec4f(rows[r1 * quads + q]) * w[j + 1]
-        a2 += wp.vec4f(rows[r2 * quads + q]) * w[j + 2]
-        a3 += wp.vec4f(rows[r3 * quads + q]) * w[j + 3]
-        k += 4
-    while k < n:
-        a0 += wp.vec4f(rows[run_row[s + k] * quads + q]) * w[s + k]
-        k += 1
-    out[out_rows[i] * quads + q] = out.dtype((a0 + a1) + (a2 + a3))
-
-
-@wp.kernel
 def run_sum1_vec4_kernel(
     w: wp.array(dtype=wp.float32),
     rows: wp.array(dtype=Any),
@@ -205,7 +153,7 @@ def run_sum1_vec4_kernel(
     quads: wp.int32,
     out: wp.array(dtype=Any),
 ):
-    # run_sum_vec4_kernel with one run per trip (to separate the effect of the run weights from the unrolling)
+    # K.run_sum_vec4_kernel with one run per trip (to separate the effect of the run weights from the unrolling)
     tid = wp.tid()
     i = tid // quads
     q = tid - i * quads
@@ -214,42 +162,6 @@ def run_sum1_vec4_kernel(
     for k in range(lengths[i]):
         acc += wp.vec4f(rows[run_row[s + k] * quads + q]) * w[s + k]
     out[out_rows[i] * quads + q] = out.dtype(acc)
-
-
-@wp.kernel
-def run_bwd_depth_vec4_kernel(
-    grad_out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4]
-    feat: wp.array(dtype=wp.vec4f),  # [n_pixels * C/4]
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
-    run_start: wp.array(dtype=wp.int32),
-    run_len: wp.array(dtype=wp.int32),
-    run_cell: wp.array(dtype=wp.int32),
-    run_feat: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    grad_depth: wp.array(dtype=float),
-):
-    # one thread per run (no continues_run test per point): dot(grad_out[cell], feat[pixel]), written to the run
-    j = wp.tid()
-    g = run_cell[j] * quads
-    h = run_feat[j] * quads
-    a0 = float(0.0)
-    a1 = float(0.0)
-    a2 = float(0.0)
-    a3 = float(0.0)
-    q = int(0)
-    while q + 4 <= quads:
-        a0 += wp.dot(grad_out[g + q], feat[h + q])
-        a1 += wp.dot(grad_out[g + q + 1], feat[h + q + 1])
-        a2 += wp.dot(grad_out[g + q + 2], feat[h + q + 2])
-        a3 += wp.dot(grad_out[g + q + 3], feat[h + q + 3])
-        q += 4
-    while q < quads:
-        a0 += wp.dot(grad_out[g + q], feat[h + q])
-        q += 1
-    v = (a0 + a1) + (a2 + a3)
-    s = run_start[j]
-    for k in range(run_len[j]):
-        grad_depth[ranks_depth[s + k]] = v
 
 
 QUADS = wp.constant(20)  # C / 4 at the bench size, a compile-time constant: the loop below can be unrolled
@@ -267,14 +179,21 @@ def bwd_depth_unrolled_vec4_kernel(
 ):
     # bev_pool_bwd_depth_vec4_kernel with C/4 a compile-time constant (unrolled: all 40 loads can be in flight)
     p = wp.tid()
-    if K.continues_run(ranks_bev, ranks_feat, p):
+    if S6.continues_run(ranks_bev, ranks_feat, p):
         return
     r = ranks_bev[p]
     f = ranks_feat[p]
     acc = float(0.0)
     for q in range(QUADS):
         acc += wp.dot(grad_out[r * QUADS + q], feat[f * QUADS + q])
-    K.write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, acc)
+    S6.write_run(grad_depth, ranks_depth, ranks_bev, ranks_feat, p, acc)
+
+
+def point_feat_sorted(plan):
+    """Session 6's backward arrays: the points re-sorted by feature pixel, ``(ranks [3, P], (starts, lengths))``."""
+    order = torch.argsort(plan.ranks_feat, stable=True)
+    ranks = gather_rows((plan.ranks_depth, plan.ranks_feat, plan.ranks_bev), order)
+    return ranks, intervals_of(ranks[1])
 
 
 def morton_key(cell: torch.Tensor, nx: int, ny: int) -> torch.Tensor:
@@ -353,7 +272,7 @@ def main() -> None:
         ws, wl = to_warp(s), to_warp(l)
         wr = to_warp(plan.ranks_bev[s.long()].contiguous())  # each interval's output row (its cell)
         for bd in (64, 128, 256, 512, 1024):
-            cmd = rec(K.interval_sum_vec4_kernel, m * quads, [wd, wf, base[0], base[1], ws, wl, wr, quads, wo], bd)
+            cmd = rec(S6.interval_sum_vec4_kernel, m * quads, [wd, wf, base[0], base[1], ws, wl, wr, quads, wo], bd)
             out.zero_()
             cmd.launch(stream=stream)
             diff = float((out - ref).abs().max())
@@ -369,7 +288,7 @@ def main() -> None:
         cmds = []
         for sch, o in ((direct, d4), (chunks, p4)):
             if sch.shape[1]:
-                cmds.append(rec(K.interval_sum_vec4_kernel, sch.shape[1] * quads,
+                cmds.append(rec(S6.interval_sum_vec4_kernel, sch.shape[1] * quads,
                                 [wd, rows_w, ranks_depth_w, row_of_w, *(to_warp(sch[r]) for r in range(3)), quads, o]))
         if long.shape[1]:
             cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
@@ -388,7 +307,7 @@ def main() -> None:
     # session 4's point order within a cell (flat depth index: depth bin, then pixel) instead of (pixel, depth bin)
     o = torch.argsort(plan.ranks_bev.long() * depth.numel() + plan.ranks_depth.long())
     old_order = [to_warp(plan.ranks[r][o].contiguous()) for r in range(3)]
-    cmd = rec(K.interval_sum_vec4_kernel, m * quads,
+    cmd = rec(S6.interval_sum_vec4_kernel, m * quads,
               [wd, wf, old_order[0], old_order[1], ws, wl, to_warp(cells.to(torch.int32)), quads, wo])
     out.zero_()
     cmd.launch(stream=stream)
@@ -419,7 +338,6 @@ def main() -> None:
     wg_ = to_warp(grad_out.view(-1, 4), wp.vec4f)
 
     # ---- the run plan (experiment; see run_weight_kernel)
-    from dgbev_warp.ops.pool_plan import intervals_of
     rd_, rf_, rb_ = plan.ranks.long()
     new = torch.ones(plan.num_points, dtype=torch.bool, device=dev)
     new[1:] = (rb_[1:] != rb_[:-1]) | (rf_[1:] != rf_[:-1])
@@ -429,7 +347,7 @@ def main() -> None:
     R = int(run_start.shape[0])
     i32 = lambda t: to_warp(t.to(torch.int32).contiguous())  # noqa: E731
     w_runs = torch.empty(R, device=dev)
-    cmd_w = rec(run_weight_kernel, R, [wd, base[0], i32(run_start), i32(run_len), to_warp(w_runs)])
+    cmd_w = rec(K.run_weight_kernel, R, [wd, base[0], i32(run_start), i32(run_len), to_warp(w_runs)])
     show(f"runs: weights ({R} runs, {plan.num_points / R:.2f} points/run)", t(lambda: cmd_w.launch(stream=stream)))
     cmd_w.launch(stream=stream)
     cs, cl = intervals_of(run_cell)  # cell intervals over runs
@@ -448,7 +366,7 @@ def main() -> None:
                             [p4, *(to_warp(long[r]) for r in range(3)), quads, d4]))
         return cmds
 
-    for kname, kernel in (("4/trip", run_sum_vec4_kernel), ("1/trip", run_sum1_vec4_kernel)):
+    for kname, kernel in (("4/trip", K.run_sum_vec4_kernel), ("1/trip", run_sum1_vec4_kernel)):
         for L in (0, 16, 32, 64):
             cmds = run_cmds(kernel, w_runs, wf, run_feat, cs, cl, run_cell.to(torch.int32), L, out)
             out.zero_()
@@ -465,7 +383,7 @@ def main() -> None:
     oh16 = torch.zeros(n_cells, C, device=dev, dtype=torch.float16)
     v4h_ = K.VEC4["float16"][1]
     direct, chunks, long = interval_schedule(cs, cl, run_cell.to(torch.int32), 0)
-    cmd = rec(run_sum_vec4_kernel, direct.shape[1] * quads,
+    cmd = rec(K.run_sum_vec4_kernel, direct.shape[1] * quads,
               [to_warp(w_runs), to_warp(fh16.view(-1, 4), v4h_), i32(run_feat), *(to_warp(direct[r]) for r in range(3)),
                quads, to_warp(oh16.view(-1, 4), v4h_)])
     cmd.launch(stream=stream)
@@ -475,42 +393,42 @@ def main() -> None:
     perm = torch.argsort(run_feat, stable=True)
     f_start, f_len, f_cell, f_pix = run_start[perm], run_len[perm], run_cell[perm], run_feat[perm]
     w_f = torch.empty(R, device=dev)
-    cmd_wf = rec(run_weight_kernel, R, [wd, base[0], i32(f_start), i32(f_len), to_warp(w_f)])
+    cmd_wf = rec(K.run_weight_kernel, R, [wd, base[0], i32(f_start), i32(f_len), to_warp(w_f)])
     cmd_wf.launch(stream=stream)
     ps, pl = intervals_of(f_pix)
     gf_ref = torch.zeros_like(feat)
-    (f_rd0, f_rf0, f_rb0), (f_s0, f_l0) = plan.feat_sorted()
-    rec(K.interval_sum_vec4_kernel, f_s0.shape[0] * quads,
+    (f_rd0, f_rf0, f_rb0), (f_s0, f_l0) = point_feat_sorted(plan)
+    rec(S6.interval_sum_vec4_kernel, f_s0.shape[0] * quads,
         [wd, wg_, to_warp(f_rd0), to_warp(f_rb0), to_warp(f_s0), to_warp(f_l0), to_warp(f_rf0[f_s0.long()].contiguous()),
          quads, to_warp(gf_ref.view(-1, 4), wp.vec4f)]).launch(stream=stream)
     for L in (0, 32, 64):
         gfr = torch.zeros_like(feat)
-        cmds = run_cmds(run_sum_vec4_kernel, w_f, wg_, f_cell, ps, pl, f_pix.to(torch.int32), L, gfr)
+        cmds = run_cmds(K.run_sum_vec4_kernel, w_f, wg_, f_cell, ps, pl, f_pix.to(torch.int32), L, gfr)
         for c in cmds:
             c.launch(stream=stream)
         show(f"runs: bwd feat (weights+sum) L={L}",
              t(lambda: [cmd_wf.launch(stream=stream), *[c.launch(stream=stream) for c in cmds]]),
              float((gfr - gf_ref).abs().max()))
     gd_r, gd_ref = torch.zeros_like(depth), torch.zeros_like(depth)
-    rec(K.bev_pool_bwd_depth_vec4_kernel, plan.num_points, [wg_, wf, *base, quads, to_warp(gd_ref.view(-1))]).launch(stream=stream)
-    cmd = rec(run_bwd_depth_vec4_kernel, R, [wg_, wf, base[0], i32(run_start), i32(run_len), i32(run_cell), i32(run_feat),
-                                             quads, to_warp(gd_r.view(-1))])
+    rec(S6.bev_pool_bwd_depth_vec4_kernel, plan.num_points, [wg_, wf, *base, quads, to_warp(gd_ref.view(-1))]).launch(stream=stream)
+    runs4 = torch.stack((run_start, run_len, run_cell, run_feat)).to(torch.int32).contiguous()
+    cmd = rec(K.run_grad_depth_vec4_kernel, R, [wg_, wf, base[0], to_warp(runs4), quads, to_warp(gd_r.view(-1))])
     cmd.launch(stream=stream)
     show("runs: bwd depth (thread per run)", t(lambda: cmd.launch(stream=stream)), float((gd_r - gd_ref).abs().max()))
 
-    (f_rd, f_rf, f_rb), (f_s, f_l) = plan.feat_sorted()
+    (f_rd, f_rf, f_rb), (f_s, f_l) = point_feat_sorted(plan)
     gf = torch.zeros_like(feat)
     gd = torch.zeros_like(depth)
     wg = to_warp(grad_out.view(-1, 4), wp.vec4f)
     for bd in (128, 256, 512):
-        cmd = rec(K.interval_sum_vec4_kernel, f_s.shape[0] * quads,
+        cmd = rec(S6.interval_sum_vec4_kernel, f_s.shape[0] * quads,
                   [wd, wg, to_warp(f_rd), to_warp(f_rb), to_warp(f_s), to_warp(f_l),
                    to_warp(f_rf[f_s.long()].contiguous()), quads, to_warp(gf.view(-1, 4), wp.vec4f)], bd)
         show(f"bwd feat bd={bd}", t(lambda: cmd.launch(stream=stream)))
         if bd == 256:
             sep = [cmd]
     for bd in (128, 256, 512):
-        cmd = rec(K.bev_pool_bwd_depth_vec4_kernel, plan.num_points,
+        cmd = rec(S6.bev_pool_bwd_depth_vec4_kernel, plan.num_points,
                   [wg, wf, *base, quads, to_warp(gd.view(-1))], bd)
         show(f"bwd depth bd={bd}", t(lambda: cmd.launch(stream=stream)))
         if bd == 256:
@@ -545,7 +463,7 @@ def main() -> None:
 
     v4h = K.VEC4["float16"][1]
     dh, fh, oh = depth.half(), feat.half(), out.half()
-    cmd = rec(K.interval_sum_vec4_kernel, m * quads,
+    cmd = rec(S6.interval_sum_vec4_kernel, m * quads,
               [to_warp(dh.view(-1)), to_warp(fh.view(-1, 4), v4h), base[0], base[1], to_warp(starts),
                to_warp(lengths), to_warp(cells.to(torch.int32)), quads, to_warp(oh.view(-1, 4), v4h)])
     show("fwd interval fp16 bd=256", t(lambda: cmd.launch(stream=stream)))

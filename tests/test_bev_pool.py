@@ -104,10 +104,15 @@ def test_plan_is_sorted_and_reusable(device):
     assert bool((plan.ranks_bev[1:] >= plan.ranks_bev[:-1]).all())
     assert int(plan.interval_lengths.sum()) == plan.num_points
     assert torch.unique(plan.ranks_bev).numel() == plan.num_intervals
-    first = plan.feat_sorted()
-    assert plan.feat_sorted() is first  # built once, cached
-    (f_rd, f_rf, f_rb), (f_s, f_l) = first
-    assert bool((f_rf[1:] >= f_rf[:-1]).all()) and int(f_l.sum()) == plan.num_points
+    first = plan.feat_runs()
+    assert plan.feat_runs() is first and plan.runs() is plan.runs()  # built once, cached
+    runs = plan.runs()  # [4, R]: start, length, cell, pixel
+    assert int(runs[1].sum()) == plan.num_points and bool((runs[1] >= 1).all())
+    assert torch.equal(runs[0][1:], (runs[0] + runs[1])[:-1])  # consecutive stretches covering all points
+    (f_start, f_len, f_cell), (direct, chunks, _) = first
+    f_pix = plan.ranks_feat[f_start.long()]
+    assert bool((f_pix[1:] >= f_pix[:-1]).all()) and int(f_len.sum()) == plan.num_points
+    assert chunks.shape[1] == 0 and int(direct[1].sum()) == runs.shape[1]  # pixel groups: one pass, every run
     with pytest.raises(Exception):
         plan.ranks_bev = plan.ranks_bev  # frozen
 
@@ -124,8 +129,14 @@ def test_plan_orders_each_cell_by_ray_then_depth(device):
     assert bool((key[1:] > key[:-1]).all())
     same_run = (rb[1:] == rb[:-1]) & (rf[1:] == rf[:-1])
     assert int(same_run.sum()) > 0  # runs longer than one point exist in this input
-    f_rd, f_rf, f_rb = plan.feat_sorted()[0]
-    assert int(((f_rb[1:] == f_rb[:-1]) & (f_rf[1:] == f_rf[:-1])).sum()) == int(same_run.sum())
+    runs = plan.runs()
+    assert runs.shape[1] == plan.num_points - int(same_run.sum())  # one run per maximal (cell, pixel) stretch
+    s, n = runs[0].long(), runs[1].long()
+    assert torch.equal(rb[s], runs[2].long()) and torch.equal(rf[s], runs[3].long())
+    last = s + n - 1  # a run's points share its cell and pixel
+    assert torch.equal(rb[last], rb[s]) and torch.equal(rf[last], rf[s])
+    nxt = last[:-1] + 1  # and the next point starts a new (cell, pixel)
+    assert bool(((rb[nxt] != rb[s[:-1]]) | (rf[nxt] != rf[s[:-1]])).all())
 
 
 def test_output_is_a_channels_last_view_for_one_z_slice(device):
@@ -158,12 +169,12 @@ def test_opcheck_custom_ops(device, max_chunk):
     plan = build_pool_plan(geom, GRID, max_chunk=max_chunk)
     assert (plan.schedule()[1].shape[1] > 0) == (max_chunk == 4)  # the chunked case has chunks
     b, nz, ny, nx = plan.bev_shape
-    f_ranks = plan.feat_sorted()[0]
-    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks, plan.schedule(), f_ranks,
-            plan.feat_schedule(), b * nz * ny * nx)
+    f_runs, f_sched = plan.feat_runs()
+    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.runs(), plan.schedule(),
+            f_runs, f_sched, b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
-    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks, f_ranks, plan.feat_schedule(), True, True)
+    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, f_sched, True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 
@@ -172,13 +183,12 @@ def test_opcheck_custom_ops(device, max_chunk):
                          ids=["vec4-fp32", "vec4-C20-fp32", "scalar-fp64", "vec4-fp16", "scalar-bf16"])
 @pytest.mark.parametrize("max_chunk", [1, 3])
 def test_chunked_schedule_matches_reference(device, C, dtype, max_chunk):
-    # cells (forward) and pixels (grad_feat) longer than max_chunk points are summed in chunks, then added
+    # cells of more than max_chunk runs are summed in chunks, then added
     depth, feat, geom = make_inputs((2, 2, 6, 3, 4), C, device, "dense", dtype)
     plan = build_pool_plan(geom, GRID, max_chunk=max_chunk)
     direct, chunks, long = plan.schedule()
     assert chunks.shape[1] > 0 and long.shape[1] > 0 and int(chunks[1].max()) <= max_chunk
-    assert int(direct[1].sum() + chunks[1].sum()) == plan.num_points  # every point in exactly one piece
-    assert plan.feat_schedule()[1].shape[1] > 0
+    assert int(direct[1].sum() + chunks[1].sum()) == plan.runs().shape[1]  # every run in exactly one piece
     depth.requires_grad_(True)
     feat.requires_grad_(True)
     out = bev_pool(depth, feat, plan)
@@ -242,7 +252,7 @@ def test_no_grad_path_and_single_input_grad(device):
     plan = build_pool_plan(geom, GRID)
     with torch.no_grad():
         out = bev_pool(depth, feat, plan)
-    assert "feat_sorted" not in plan._cache  # inference never builds the backward's arrays
+    assert "feat_runs" not in plan._cache  # inference never builds the backward's arrays
     torch.testing.assert_close(out, bev_pool_reference(depth, feat, geom, GRID))
     feat.requires_grad_(True)
     (gf,) = torch.autograd.grad(bev_pool(depth, feat, plan).sum(), (feat,))

@@ -90,12 +90,14 @@ def run(device: torch.device, quick: bool) -> list[dict]:
     for B in batches:
         geom = geometry(B, device)
         plan = build_pool_plan(geom, grid)
-        st = measure(lambda: build_pool_plan(geom, grid), device, warmup=warmup, iters=iters)
-        add("pool_plan", "torch-sort", B, "build", torch.float32, st, _mb(geom), _mb(plan.ranks_bev) * 3)
-        rows[-1].update(points_in_grid=plan.num_points, cells_hit=plan.num_intervals, points_total=geom[..., 0].numel())
-        st = measure(lambda: plan._cache.clear() or plan.feat_sorted(), device, warmup=warmup, iters=iters)
-        add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, st, _mb(geom), _mb(plan.ranks_bev) * 3)
-        plan.feat_sorted()
+        # the plan with what a forward needs (the sort, its runs and their schedule), then the backward's runs
+        st = measure(lambda: build_pool_plan(geom, grid).schedule(), device, warmup=warmup, iters=iters)
+        add("pool_plan", "torch-sort", B, "build", torch.float32, st, _mb(geom), _mb(plan.ranks, plan.runs()))
+        rows[-1].update(points_in_grid=plan.num_points, cells_hit=plan.num_intervals, points_total=geom[..., 0].numel(),
+                        runs=int(plan.runs().shape[1]))
+        st = measure(lambda: plan._cache.pop("feat_runs", None) or plan.feat_runs(), device, warmup=warmup, iters=iters)
+        add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, st, _mb(geom), _mb(plan.feat_runs()[0]))
+        plan.schedule()
         plan_one_pass = build_pool_plan(geom, grid, max_chunk=0)
         g = torch.Generator(device=device).manual_seed(B)
         depth32 = torch.rand(B, N_CAM, len(torch.arange(*D_BINS)), FH, FW, device=device, generator=g).softmax(2)
@@ -103,7 +105,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         for pas in ("fwd", "fwd+bwd"):
             impls = [("torch_reference", torch.float32, bev_pool_plan_reference), ("lss_cumsum", torch.float32, bev_pool_cumsum)]
             impls += [("warp", dt, bev_pool) for dt in dtypes]
-            # the same op with every cell summed in one pass (max_chunk=0), against the default chunked schedule
+            # the same op with every cell's runs summed in one pass (max_chunk=0), against the default chunked one
             impls += [("warp_one_pass", torch.float32, lambda d, f, _p: bev_pool(d, f, plan_one_pass))]
             ref_us = None
             for impl, dt, fn in impls:

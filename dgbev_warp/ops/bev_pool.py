@@ -14,15 +14,18 @@ With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e.
 ``nz > 1`` the z-major channel stacking needs a copy and the result is contiguous. :func:`bev_pool_v2` always
 returns a contiguous tensor, as BEVDet's op does.
 
-Determinism: the forward runs one thread per (cell interval, channel) summing its points in plan order; the
-backward of ``depth`` one thread per point (a dot product over channels), the backward of ``feat`` one thread per
-(feature pixel, channel) over a feature-sorted copy of the plan. No float atomics anywhere, so results are bitwise
-reproducible. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary),
-float32 and float64 inputs are accepted; sums run in float32 (float64 for float64 inputs) and the output has the
-input dtype. No ``[points, C]`` tensor is materialised.
+Determinism: the kernels work on the plan's *runs* (the depth bins of one camera ray inside one cell, see
+:func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward sums each run's depths into a run weight (one thread per
+run), then runs one thread per (cell, channel) over the cell's runs in plan order (cells with more than
+``plan.max_chunk`` runs in chunks, then the chunks in order); the backward of ``depth`` is one thread per run (a dot
+product over channels, written to the run's depth bins), the backward of ``feat`` one thread per (feature pixel,
+channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. float16 /
+bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary), float32 and float64 inputs
+are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
+``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows.
 
 Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_fwd`` /
-``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, index arrays packed ``[3, P]`` plus interval schedules as in
+``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, ``ranks_depth``, runs packed ``[4, R]`` / ``[3, R]`` plus interval schedules as in
 :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, no validation); public functions here (all validation).
 """
 from __future__ import annotations
@@ -32,7 +35,8 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, feat_sorted_arrays, interval_schedule
+from dgbev_warp.ops.pool_plan import (PoolPlan, build_pool_plan, interval_schedule, intervals_of, runs_by_pixel,
+                                      runs_of)
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import Typed, init, launch
 
@@ -54,8 +58,19 @@ def _vec4(dtype: torch.dtype, channels: int):
     return entry[1] if entry else None
 
 
-def _interval_sum(depth, rows, ranks_depth, row_of, schedule, out) -> None:
-    """``out[row_i] = Σ_p depth[ranks_depth[p]] · rows[row_of[p]]`` over each interval ``i`` of ``schedule`` (see
+def _acc(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
+    """``w[j] = Σ depth[ranks_depth[p]]`` over the points of run ``j`` (accumulator dtype): ``[R]``."""
+    w = torch.empty(starts.shape[0], dtype=_acc(depth.dtype), device=depth.device)  # [R]
+    launch(K.run_weight_kernel, w.shape[0], [depth.view(-1), ranks_depth, starts, lengths, w], depth.device)
+    return w
+
+
+def _run_sum(w, rows, run_row, schedule, out) -> None:
+    """``out[row_i] = Σ_j w[j] · rows[run_row[j]]`` over the runs ``j`` of each interval ``i`` of ``schedule`` (see
     :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward (feat → cells) and the
     backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks through a partial
     buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in order."""
@@ -64,18 +79,16 @@ def _interval_sum(depth, rows, ranks_depth, row_of, schedule, out) -> None:
     if C == 0:
         return
     v4 = _vec4(rows.dtype, C)
-    acc = torch.float64 if rows.dtype == torch.float64 else torch.float32
-    partial = torch.empty(chunks.shape[1], C, dtype=acc, device=rows.device)  # [n_chunks, C]
+    partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=rows.device)  # [n_chunks, C]
     for sched, dst in ((direct, out), (chunks, partial)):
         m = sched.shape[1]
         if v4 is not None:
-            launch(K.interval_sum_vec4_kernel, m * (C // 4),
-                   [depth.view(-1), Typed(rows.view(-1, 4), v4), ranks_depth, row_of, sched[0], sched[1], sched[2],
-                    C // 4, Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], rows.device)
+            launch(K.run_sum_vec4_kernel, m * (C // 4),
+                   [w, Typed(rows.view(-1, 4), v4), run_row, sched[0], sched[1], sched[2], C // 4,
+                    Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], rows.device)
         else:
-            launch(K.interval_sum_kernel, m * C,
-                   [depth.view(-1), rows.view(-1), ranks_depth, row_of, sched[0], sched[1], sched[2], C,
-                    _zero(rows.dtype), dst.view(-1)], rows.device)
+            launch(K.run_sum_kernel, m * C,
+                   [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], rows.device)
     m = long.shape[1]
     if v4 is not None:
         launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
@@ -87,29 +100,32 @@ def _interval_sum(depth, rows, ranks_depth, row_of, schedule, out) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
-# The index arrays travel packed (``ranks [3, P]``: rows ranks_depth, ranks_feat, ranks_bev; a schedule: the three
-# ``[3, *]`` tensors of ``interval_schedule``), so the ops take few arguments: torch's autograd wrapper of a custom
-# op spends time quadratic in the argument count (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for
-# 6, on the CPU of the CI VM).
+# The index arrays travel packed (``runs [4, R]``: rows start, length, cell, pixel; ``feat_runs [3, R]``: start,
+# length, cell in pixel order; a schedule: the three ``[3, *]`` tensors of ``interval_schedule``), so the ops take
+# few arguments: torch's autograd wrapper of a custom op spends time quadratic in the argument count
+# (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM).
 @torch.library.custom_op("dgbev_warp::bev_pool_fwd", mutates_args=())
 def _bev_pool_fwd(
     depth: torch.Tensor,  # [B, N, D, fH, fW]
     feat: torch.Tensor,  # [B, N, fH, fW, C]
-    ranks: torch.Tensor,  # [3, P], cell order
-    schedule: list[torch.Tensor],  # interval_schedule of the cells
-    feat_ranks: torch.Tensor,  # [3, P], feature order (only kept for the backward; [3, 0] when none is needed)
-    feat_schedule: list[torch.Tensor],  # interval_schedule of the feature pixels
+    ranks_depth: torch.Tensor,  # [P], cell order
+    runs: torch.Tensor,  # [4, R], cell order
+    schedule: list[torch.Tensor],  # interval_schedule of the runs by cell
+    feat_runs: torch.Tensor,  # [3, R], pixel order (only kept for the backward; [3, 0] when none is needed)
+    feat_schedule: list[torch.Tensor],  # interval_schedule of the runs by pixel
     n_cells: int,
 ) -> torch.Tensor:
     """Forward: ``[n_cells, C]``, cell-major and channel-last."""
     init()
     out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
-    _interval_sum(depth, feat, ranks[0], ranks[1], schedule, out)  # rows of feat per pixel → rows of out per cell
+    if runs.shape[1] and feat.shape[-1]:
+        w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
+        _run_sum(w, feat, runs[3], schedule, out)  # rows of feat per pixel → rows of out per cell
     return out
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks, schedule, feat_ranks, feat_schedule, n_cells):
+def _(depth, feat, ranks_depth, runs, schedule, feat_runs, feat_schedule, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
@@ -118,8 +134,9 @@ def _bev_pool_bwd(
     grad_out: torch.Tensor,  # [n_cells, C]
     depth: torch.Tensor,
     feat: torch.Tensor,
-    ranks: torch.Tensor,
-    feat_ranks: torch.Tensor,
+    ranks_depth: torch.Tensor,
+    runs: torch.Tensor,
+    feat_runs: torch.Tensor,
     feat_schedule: list[torch.Tensor],
     need_depth: bool,
     need_feat: bool,
@@ -130,39 +147,42 @@ def _bev_pool_bwd(
     C = feat.shape[-1]
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
-    p = ranks.shape[1]
+    r = runs.shape[1]
+    if r == 0 or C == 0:
+        return grad_depth, grad_feat
     v4 = _vec4(feat.dtype, C)
-    if need_depth and p > 0 and C > 0:
+    if need_depth:
         if v4 is not None:
-            launch(K.bev_pool_bwd_depth_vec4_kernel, p,
-                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks[0], ranks[1], ranks[2],
-                    C // 4, grad_depth.view(-1)], feat.device)
-        else:
-            launch(K.bev_pool_bwd_depth_kernel, p,
-                   [grad_out.view(-1), feat.view(-1), ranks[0], ranks[1], ranks[2], C, _zero(feat.dtype),
+            launch(K.run_grad_depth_vec4_kernel, r,
+                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, runs, C // 4,
                     grad_depth.view(-1)], feat.device)
-    if need_feat:  # rows of grad_out per cell, summed into rows per pixel
-        _interval_sum(depth, grad_out, feat_ranks[0], feat_ranks[2], feat_schedule, grad_feat)
+        else:
+            launch(K.run_grad_depth_kernel, r,
+                   [grad_out.view(-1), feat.view(-1), ranks_depth, runs, C, _zero(feat.dtype), grad_depth.view(-1)],
+                   feat.device)
+    if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
+        w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
+        _run_sum(w, grad_out, feat_runs[2], feat_schedule, grad_feat)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
-def _(grad_out, depth, feat, ranks, feat_ranks, feat_schedule, need_depth, need_feat):
+def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, feat_schedule, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, ranks, _, feat_ranks, feat_schedule, _ = inputs
-    ctx.save_for_backward(depth, feat, ranks, feat_ranks, *feat_schedule)
+    depth, feat, ranks_depth, runs, _, feat_runs, feat_schedule, _ = inputs
+    ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, *feat_schedule)
 
 
 def _backward(ctx, grad):
-    depth, feat, ranks, feat_ranks, *feat_schedule = ctx.saved_tensors
+    depth, feat, ranks_depth, runs, feat_runs, *feat_schedule = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks, feat_ranks, list(feat_schedule), need_depth,
-                           need_feat)
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, list(feat_schedule),
+                           need_depth, need_feat)
     # one entry per input, a list of Nones for each list of tensors (a schedule is three tensors)
-    return (gd if need_depth else None, gf if need_feat else None, None, [None] * 3, None, [None] * 3, None)
+    return (gd if need_depth else None, gf if need_feat else None, None, None, [None] * 3, None, [None] * 3, None)
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -242,8 +262,9 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     if backend == "torch":
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
-    bwd = (plan.feat_sorted()[0], plan.feat_schedule()) if needs_grad else _empty_feat_sorted(plan.device)
-    out = _bev_pool_fwd(depth, feat, plan.ranks, plan.schedule(), *bwd, b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
+    out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), *bwd,
+                        b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
@@ -251,8 +272,8 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
 _EMPTY: dict[torch.device, tuple] = {}
 
 
-def _empty_feat_sorted(device: torch.device) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Empty ``(ranks [3, 0], schedule)``: the feature-sorted arrays of a call that needs no backward (made once per
+def _empty_feat_runs(device: torch.device) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Empty ``(feat_runs [3, 0], schedule)``: the pixel-sorted runs of a call that needs no backward (made once per
     device)."""
     empty = _EMPTY.get(device)
     if empty is None:
@@ -332,14 +353,11 @@ def bev_pool_v2(
         seen[ranks_depth.long()] = True
         if int(seen.sum()) != n:
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
-    if needs_grad:
-        f_ranks, f_int = feat_sorted_arrays(ranks_depth, ranks_feat, ranks_bev)
-        bwd = (f_ranks, interval_schedule(f_int[0], f_int[1], f_ranks[1]))
-    else:
-        bwd = _empty_feat_sorted(dev)
-    ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev))  # [3, P]: the ops' packed layout (a copy)
-    schedule = interval_schedule(interval_starts, interval_lengths, ranks_bev)
-    out = _bev_pool_fwd(depth, feat, ranks, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+    runs = runs_of(torch.stack((ranks_depth, ranks_feat, ranks_bev)))  # [4, R]
+    bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
+    cell_starts, cell_lengths = intervals_of(runs[2])  # the intervals' cells, over runs
+    schedule = interval_schedule(cell_starts, cell_lengths, runs[2])
+    out = _bev_pool_fwd(depth, feat, ranks_depth, runs, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 

@@ -8,8 +8,10 @@ Convention:
     the flat index into ``depth [B, N, D, fH, fW]``; feature rank is the row of ``feat [B, N, fH, fW, C]`` viewed
     ``[-1, C]``.
 
-Cameras that do not move between calls can reuse one plan and skip the sort. The feature-sorted arrays needed by
-the backward of ``feat`` are built lazily on first use and cached in the plan.
+The kernels work on *runs* (:func:`runs_of`): stretches of a cell's points that share one feature pixel, i.e. the
+depth bins of one camera ray inside one cell. Their depths are summed once and their feature row is read once.
+Cameras that do not move between calls can reuse one plan and skip the sort. The runs, their schedule and the
+pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan.
 """
 from __future__ import annotations
 
@@ -32,17 +34,35 @@ def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return starts.to(torch.int32).contiguous(), counts.to(torch.int32).contiguous()
 
 
-def feat_sorted_arrays(
-    ranks_depth: torch.Tensor, ranks_feat: torch.Tensor, ranks_bev: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Re-sort the point lists by feature rank (stable) for the backward of ``feat``.
+def runs_of(ranks: torch.Tensor) -> torch.Tensor:
+    """The runs of a cell-sorted point list ``ranks [3, P]`` (rows ranks_depth, ranks_feat, ranks_bev).
 
-    Returns int32 ``(ranks [3, P], intervals [2, M])``: rows ``ranks_depth, ranks_feat, ranks_bev`` in feature order,
-    and rows ``starts, lengths`` of the runs of points that read one feature pixel.
+    A run is a maximal stretch of consecutive points with one cell and one feature pixel (depth bins of one ray that
+    fall into one cell). Returns int32 ``[4, R]``: rows ``start`` (first point), ``length``, ``cell``, ``pixel``.
     """
-    order = torch.argsort(ranks_feat, stable=True)  # [P]
-    ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
-    return ranks, torch.stack(intervals_of(ranks[1]))
+    n = ranks.shape[1]
+    if n == 0:
+        return torch.zeros(4, 0, dtype=torch.int32, device=ranks.device)
+    rf, rb = ranks[1], ranks[2]
+    new = torch.ones(n, dtype=torch.bool, device=ranks.device)  # [P]: point starts a run
+    new[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
+    start = torch.nonzero(new).squeeze(1)  # [R] int64
+    length = torch.diff(start, append=start.new_tensor([n]))
+    return torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
+
+
+def runs_by_pixel(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The runs re-sorted by feature pixel (stable) for the backward of ``feat``.
+
+    Returns ``(feat_runs [3, R], schedule)``, int32: rows ``start, length, cell`` of each run in pixel order, and the
+    :func:`interval_schedule` of the groups of runs that read one pixel (output rows: the pixels). A pixel has at most
+    D runs (one per depth bin), so the groups are never split into chunks.
+    """
+    order = torch.argsort(runs[3], stable=True)  # [R]
+    feat_runs = gather_rows((runs[0], runs[1], runs[2]), order)  # [3, R]
+    pixel = runs[3][order].contiguous()  # [R]
+    starts, lengths = intervals_of(pixel)
+    return feat_runs, interval_schedule(starts, lengths, pixel, 0)
 
 
 def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Tensor:
@@ -53,18 +73,19 @@ def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Te
     return out
 
 
-MAX_CHUNK = 64  # points per thread chain in the interval sums (see ``interval_schedule``)
+MAX_CHUNK = 32  # runs per thread chain in the cell sums (see ``interval_schedule``)
 
 
 def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.Tensor,
                       max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
     """How the kernels sum a set of intervals: ``[direct [3, Md], chunks [3, Mc], long [3, Ml]]`` (int32).
 
-    ``keys [P]`` is the sorted key the intervals group (``ranks_bev`` for cells, ``ranks_feat`` for feature pixels):
-    an interval's output row is its key, ``out_row = keys[start]``. ``direct`` rows ``(start, length, out_row)``: intervals of at most ``max_chunk`` points, summed in one pass.
-    Longer intervals are split into chunks of at most ``max_chunk`` points, ``chunks`` rows ``(start, length, j)``
-    (``j`` numbers the chunks, the row of the partial sums), and ``long`` rows ``(out_row, first_chunk, n_chunks)``
-    add each long interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass.
+    An interval is ``lengths[i]`` consecutive items (runs, in the op) from ``starts[i]``; ``keys`` (one per item,
+    constant within an interval) is the row the interval's sum goes to: ``out_row = keys[start]``. ``direct`` rows
+    ``(start, length, out_row)``: intervals of at most ``max_chunk`` items, summed in one pass. Longer intervals are
+    split into chunks of at most ``max_chunk`` items, ``chunks`` rows ``(start, length, j)`` (``j`` numbers the
+    chunks, the row of the partial sums), and ``long`` rows ``(out_row, first_chunk, n_chunks)`` add each long
+    interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass.
     """
     dev = starts.device
     out_rows = keys[starts.long()]  # [M]
@@ -97,7 +118,7 @@ class PoolPlan:
     intervals: torch.Tensor  # [2, M] int32: rows interval_starts, interval_lengths (>= 1), one per non-empty cell
     input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
     bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
-    max_chunk: int = MAX_CHUNK  # longest chain of points one thread sums (see interval_schedule)
+    max_chunk: int = MAX_CHUNK  # longest chain of runs one thread sums for a cell (see interval_schedule)
     _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     # the rows as 1-D views (BEVDet's names); packed so that the custom op takes few arguments (torch's autograd
@@ -139,33 +160,34 @@ class PoolPlan:
         b, nz, ny, nx = self.bev_shape
         return (b, nz * channels, ny, nx)
 
+    def runs(self) -> torch.Tensor:
+        """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order; built once, cached)."""
+        if "runs" not in self._cache:
+            self._cache["runs"] = runs_of(self.ranks)
+        return self._cache["runs"]
+
     def schedule(self) -> list[torch.Tensor]:
-        """:func:`interval_schedule` of the cell intervals (output rows: the cells), built on first call, cached."""
+        """:func:`interval_schedule` of the runs grouped by cell (output rows: the cells; chunks of at most
+        ``max_chunk`` runs). Built on first call, cached."""
         if "schedule" not in self._cache:
-            self._cache["schedule"] = interval_schedule(self.interval_starts, self.interval_lengths, self.ranks_bev,
-                                                        self.max_chunk)
+            cells = self.runs()[2]
+            starts, lengths = intervals_of(cells)
+            self._cache["schedule"] = interval_schedule(starts, lengths, cells, self.max_chunk)
         return self._cache["schedule"]
 
-    def feat_schedule(self) -> list[torch.Tensor]:
-        """:func:`interval_schedule` of the feature-pixel intervals of :meth:`feat_sorted` (output rows: pixels)."""
-        if "feat_schedule" not in self._cache:
-            ranks, intervals = self.feat_sorted()
-            self._cache["feat_schedule"] = interval_schedule(intervals[0], intervals[1], ranks[1], self.max_chunk)
-        return self._cache["feat_schedule"]
-
-    def feat_sorted(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Feature-sorted ``(ranks [3, P], intervals [2, M'])`` for the backward of ``feat`` (see
-        :func:`feat_sorted_arrays`; built on first call, then cached)."""
-        if "feat_sorted" not in self._cache:
-            self._cache["feat_sorted"] = feat_sorted_arrays(self.ranks_depth, self.ranks_feat, self.ranks_bev)
-        return self._cache["feat_sorted"]
+    def feat_runs(self) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The runs in pixel order and their schedule (:func:`runs_by_pixel`), for the backward of ``feat``. Built on
+        first call, cached: inference never builds them."""
+        if "feat_runs" not in self._cache:
+            self._cache["feat_runs"] = runs_by_pixel(self.runs())
+        return self._cache["feat_runs"]
 
 
 def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
     """Build the pooling plan of ``geometry`` ``[B, N, D, fH, fW, 3]`` (augmented-ego-frame points) on ``grid``.
 
-    ``max_chunk``: cells with more points are summed in chunks of this many points and then added (0: never split;
-    see :func:`interval_schedule`).
+    ``max_chunk``: cells with more runs (see :func:`runs_of`) are summed in chunks of this many runs and then added
+    (0: never split; see :func:`interval_schedule`).
 
     Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort).
     """
@@ -180,7 +202,7 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
     if geometry.device.type not in ("cpu", "cuda"):
         raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
     if not isinstance(max_chunk, int) or isinstance(max_chunk, bool) or max_chunk < 0:
-        raise ValueError(f"max_chunk must be an int >= 0 (0: never split a cell's points), got {max_chunk!r}")
+        raise ValueError(f"max_chunk must be an int >= 0 (0: never split a cell's runs), got {max_chunk!r}")
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
     nz, ny, nx = grid.shape_zyx
     n_points = B * N * D * fH * fW
