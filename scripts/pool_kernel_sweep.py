@@ -374,9 +374,9 @@ def main() -> None:
                 c.launch(stream=stream)
             diff = float((out - ref).abs().max())
             show(f"runs: fwd sum {kname} L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]), diff)
-            if kname == "4/trip" and L == 32:
+            if kname == "4/trip" and L == 64:
                 best = cmds
-    show("runs: fwd total (memset+weights+sum 4/trip L=32)",
+    show("runs: fwd total (memset+weights+sum 4/trip L=64)",
          t(lambda: [out.zero_(), cmd_w.launch(stream=stream), *[c.launch(stream=stream) for c in best]]))
     # fp16 rows (weights still fp32)
     fh16 = feat.half()

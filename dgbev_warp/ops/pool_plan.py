@@ -73,7 +73,7 @@ def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Te
     return out
 
 
-MAX_CHUNK = 32  # runs per thread chain in the cell sums (see ``interval_schedule``)
+MAX_CHUNK = 64  # runs per thread chain in the cell sums (see ``interval_schedule``)
 
 
 def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.Tensor,
