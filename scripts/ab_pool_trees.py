@@ -26,7 +26,7 @@ plan = build_pool_plan(bench_pool.geometry(B, dev), BEVGrid())
 depth = torch.rand(B, 6, 112, 16, 44, device=dev).softmax(2).requires_grad_(True)  # [B, N, D, fH, fW]
 feat = torch.randn(B, 6, 16, 44, 80, device=dev).requires_grad_(True)  # [B, N, fH, fW, C]
 g = torch.randn(B, 80, 128, 128, device=dev)  # [B, C, Y, X]
-plan.feat_sorted()
+(plan.feat_runs if hasattr(plan, "feat_runs") else plan.feat_sorted)()  # build the backward arrays up front
 def fwd():
     with torch.no_grad():
         bev_pool(depth, feat, plan)

@@ -20,9 +20,10 @@
 #   bash scripts/gpu_session.sh synth4500   # one rig's 4,500 samples end to end (the < 3 min target)
 #   bash scripts/gpu_session.sh s5          # session 5's one call: tests beside synth4500, bench, pool A/B, throughput
 #   bash scripts/gpu_session.sh s6          # session 6: throughput + profile, kernel sweep, cuda tests, pool bench
+#   bash scripts/gpu_session.sh s7          # session 7: run-plan sweep, pool bench, cuda tests, throughput + profile
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -121,6 +122,17 @@ s6)  # session 6, one call (≈ 7 min), most wanted first: the training throughp
   # the op-level rows: warp (chunked schedule, max_chunk 64) against warp_one_pass (max_chunk 0), B = 1, 4, 8
   timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
     > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp" "$out/bench_pool_cuda.txt" | cut -c1-100
+  ;;
+s7)  # session 7, one call (≈ 8 min): the run-plan pooling (kernel sweep against session 6's point kernels in one
+  # process, then the op bench), the CUDA tests, the training throughput with its profile
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
+  timeout 120 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "bd=64\|bd=1024\|dense"
+  timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
+    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-100
+  timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
+  timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
+    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput.txt" | tail -3
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
