@@ -159,3 +159,13 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
             cmd.set_param_at_index_from_ctype(i, _array_ctype(x[0], x[1]))
     cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)
 
+
+def direct_call_ok(*tensors: torch.Tensor) -> bool:
+    """True when an op may run its implementation directly instead of through its ``torch.library`` custom op:
+    eager mode (not traced by ``torch.compile``/``torch.export``) and plain tensors only (no FakeTensor or other
+    subclass). Callers also require that no autograd graph is needed. The custom op's dispatch and autograd wrapper
+    cost ≈ 20–45 µs per call on the CPU of the CI VM, as much as a small kernel; a direct call skips them."""
+    if torch.compiler.is_compiling():
+        return False
+    return all(type(t) is torch.Tensor for t in tensors)
+

@@ -38,7 +38,7 @@ from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import (PoolPlan, build_pool_plan, interval_schedule, intervals_of, runs_by_pixel,
                                       runs_of)
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import Typed, init, launch
+from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -104,6 +104,17 @@ def _run_sum(w, rows, run_row, schedule, out) -> None:
 # length, cell in pixel order; a schedule: the three ``[3, *]`` tensors of ``interval_schedule``), so the ops take
 # few arguments: torch's autograd wrapper of a custom op spends time quadratic in the argument count
 # (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM).
+def _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells: int) -> torch.Tensor:
+    """Forward: ``[n_cells, C]``, cell-major and channel-last. The body of the custom op ``bev_pool_fwd``; the public
+    functions call it directly when no autograd graph is needed in eager mode (``direct_call_ok``)."""
+    init()
+    out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
+    if runs.shape[1] and feat.shape[-1]:
+        w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
+        _run_sum(w, feat, runs[3], schedule, out)  # rows of feat per pixel → rows of out per cell
+    return out
+
+
 @torch.library.custom_op("dgbev_warp::bev_pool_fwd", mutates_args=())
 def _bev_pool_fwd(
     depth: torch.Tensor,  # [B, N, D, fH, fW]
@@ -115,13 +126,8 @@ def _bev_pool_fwd(
     feat_schedule: list[torch.Tensor],  # interval_schedule of the runs by pixel
     n_cells: int,
 ) -> torch.Tensor:
-    """Forward: ``[n_cells, C]``, cell-major and channel-last."""
-    init()
-    out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
-    if runs.shape[1] and feat.shape[-1]:
-        w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
-        _run_sum(w, feat, runs[3], schedule, out)  # rows of feat per pixel → rows of out per cell
-    return out
+    """Forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_fwd_impl`."""
+    return _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells)
 
 
 @_bev_pool_fwd.register_fake
@@ -262,9 +268,12 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     if backend == "torch":
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
-    bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
-    out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), *bwd,
-                        b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    if not needs_grad and direct_call_ok(depth, feat):
+        out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), b * nz * ny * nx)
+    else:
+        bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
+        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), *bwd,
+                            b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
@@ -354,10 +363,13 @@ def bev_pool_v2(
         if int(seen.sum()) != n:
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
     runs = runs_of(torch.stack((ranks_depth, ranks_feat, ranks_bev)))  # [4, R]
-    bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
     cell_starts, cell_lengths = intervals_of(runs[2])  # the intervals' cells, over runs
     schedule = interval_schedule(cell_starts, cell_lengths, runs[2])
-    out = _bev_pool_fwd(depth, feat, ranks_depth, runs, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+    if not needs_grad and direct_call_ok(depth, feat):
+        out = _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells)
+    else:
+        bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
+        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 

@@ -23,7 +23,7 @@ from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
-from dgbev_warp.warp_runtime import init, launch
+from dgbev_warp.warp_runtime import direct_call_ok, init, launch
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -90,13 +90,14 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
 # ----------------------------------------------------------------------------------------------------------------------
 # custom ops
 # ----------------------------------------------------------------------------------------------------------------------
-@torch.library.custom_op("dgbev_warp::warp_perspective_fwd", mutates_args=())
-def warp_perspective_fwd(
+def _warp_fwd_impl(
     images: torch.Tensor, hinv: torch.Tensor, out_h: int, out_w: int, border: int, out_dtype: torch.dtype
 ) -> torch.Tensor:
     """images ``[B, C, H, W]``, hinv ``[B, 3, 3]`` (destination → source, in the compute dtype) → ``[B, C, out_h, out_w]``.
 
     Convention: see ``dgbev_warp.kernels.homography_warp``. ``border``: 0 zeros, 1 replicate. No validation here.
+    The body of the custom op ``warp_perspective_fwd``; :func:`warp_perspective` calls it directly when no autograd
+    graph is needed in eager mode (``direct_call_ok``).
     """
     init()  # to_warp needs an initialised Warp runtime
     images, hinv = images.contiguous(), hinv.contiguous()
@@ -109,6 +110,14 @@ def warp_perspective_fwd(
             args = [images, hinv, int(border), int(out_dtype == torch.uint8), out]
             launch(_k.warp_perspective_fwd, dim=(b, out_h, out_w), inputs=args, device=images.device)
     return out
+
+
+@torch.library.custom_op("dgbev_warp::warp_perspective_fwd", mutates_args=())
+def warp_perspective_fwd(
+    images: torch.Tensor, hinv: torch.Tensor, out_h: int, out_w: int, border: int, out_dtype: torch.dtype
+) -> torch.Tensor:
+    """The forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_warp_fwd_impl`."""
+    return _warp_fwd_impl(images, hinv, out_h, out_w, border, out_dtype)
 
 
 @warp_perspective_fwd.register_fake
@@ -241,4 +250,7 @@ def warp_perspective(
     ct = compute_dtype(images.dtype, out_dtype)
     border = 1 if padding == "border" else 0
     hinv = hinv.to(device=images.device, dtype=ct, non_blocking=True)
+    needs_graph = torch.is_grad_enabled() and images.requires_grad
+    if not needs_graph and direct_call_ok(images, hinv):  # e.g. uint8 images in a data pipeline
+        return _warp_fwd_impl(images, hinv, out_size[0], out_size[1], border, out_dtype)
     return warp_perspective_fwd(images, hinv, out_size[0], out_size[1], border, out_dtype)
