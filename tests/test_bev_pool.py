@@ -170,11 +170,11 @@ def test_opcheck_custom_ops(device, max_chunk):
     assert (plan.schedule()[1].shape[1] > 0) == (max_chunk == 4)  # the chunked case has chunks
     b, nz, ny, nx = plan.bev_shape
     f_runs, f_sched = plan.feat_runs()
-    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.runs(), plan.schedule(),
-            f_runs, f_sched, b * nz * ny * nx)
+    args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.runs(), *plan.schedule(),
+            f_runs, f_sched[0], b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
-    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, f_sched, True, True)
+    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, f_sched[0], True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 

@@ -69,12 +69,12 @@ def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.T
     return w
 
 
-def _run_sum(w, rows, run_row, schedule, out) -> None:
-    """``out[row_i] = Σ_j w[j] · rows[run_row[j]]`` over the runs ``j`` of each interval ``i`` of ``schedule`` (see
-    :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward (feat → cells) and the
-    backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks through a partial
-    buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in order."""
-    direct, chunks, long = schedule
+def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
+    """``out[row_i] = Σ_j w[j] · rows[run_row[j]]`` over the runs ``j`` of each interval ``i`` of the schedule
+    ``direct, chunks, long`` (see :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward
+    (feat → cells) and the backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks
+    through a partial buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in
+    order."""
     C = rows.shape[-1]
     if C == 0:
         return
@@ -101,17 +101,19 @@ def _run_sum(w, rows, run_row, schedule, out) -> None:
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
 # The index arrays travel packed (``runs [4, R]``: rows start, length, cell, pixel; ``feat_runs [3, R]``: start,
-# length, cell in pixel order; a schedule: the three ``[3, *]`` tensors of ``interval_schedule``), so the ops take
-# few arguments: torch's autograd wrapper of a custom op spends time quadratic in the argument count
-# (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM).
-def _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells: int) -> torch.Tensor:
+# length, cell in pixel order; a schedule: ``[3, *]`` tensors of ``interval_schedule``), and as plain tensor
+# arguments, not lists: torch's autograd wrapper of a custom op spends time quadratic in the argument count
+# (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM), and a
+# ``list[Tensor]`` argument costs more than its tensors passed one by one (a no-op op with this signature, with grad:
+# 69 µs with two lists of three, 45 µs with the same tensors as separate arguments).
+def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int) -> torch.Tensor:
     """Forward: ``[n_cells, C]``, cell-major and channel-last. The body of the custom op ``bev_pool_fwd``; the public
     functions call it directly when no autograd graph is needed in eager mode (``direct_call_ok``)."""
     init()
     out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
     if runs.shape[1] and feat.shape[-1]:
         w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
-        _run_sum(w, feat, runs[3], schedule, out)  # rows of feat per pixel → rows of out per cell
+        _run_sum(w, feat, runs[3], direct, chunks, long, out)  # rows of feat per pixel → rows of out per cell
     return out
 
 
@@ -121,17 +123,19 @@ def _bev_pool_fwd(
     feat: torch.Tensor,  # [B, N, fH, fW, C]
     ranks_depth: torch.Tensor,  # [P], cell order
     runs: torch.Tensor,  # [4, R], cell order
-    schedule: list[torch.Tensor],  # interval_schedule of the runs by cell
+    direct: torch.Tensor,  # [3, Md] \
+    chunks: torch.Tensor,  # [3, Mc]  } interval_schedule of the runs by cell
+    long: torch.Tensor,  # [3, Ml]   /
     feat_runs: torch.Tensor,  # [3, R], pixel order (only kept for the backward; [3, 0] when none is needed)
-    feat_schedule: list[torch.Tensor],  # interval_schedule of the runs by pixel
+    feat_direct: torch.Tensor,  # [3, M'] the runs' groups by pixel (never chunked; [3, 0] when none is needed)
     n_cells: int,
 ) -> torch.Tensor:
     """Forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_fwd_impl`."""
-    return _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells)
+    return _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells)
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks_depth, runs, schedule, feat_runs, feat_schedule, n_cells):
+def _(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, feat_direct, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
@@ -143,7 +147,7 @@ def _bev_pool_bwd(
     ranks_depth: torch.Tensor,
     runs: torch.Tensor,
     feat_runs: torch.Tensor,
-    feat_schedule: list[torch.Tensor],
+    feat_direct: torch.Tensor,
     need_depth: bool,
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -168,27 +172,27 @@ def _bev_pool_bwd(
                    feat.device)
     if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
         w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
-        _run_sum(w, grad_out, feat_runs[2], feat_schedule, grad_feat)
+        empty = feat_direct[:, :0]
+        _run_sum(w, grad_out, feat_runs[2], feat_direct, empty, empty, grad_feat)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
-def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, feat_schedule, need_depth, need_feat):
+def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, feat_direct, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, ranks_depth, runs, _, feat_runs, feat_schedule, _ = inputs
-    ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, *feat_schedule)
+    depth, feat, ranks_depth, runs, _, _, _, feat_runs, feat_direct, _ = inputs
+    ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, feat_direct)
 
 
 def _backward(ctx, grad):
-    depth, feat, ranks_depth, runs, feat_runs, *feat_schedule = ctx.saved_tensors
+    depth, feat, ranks_depth, runs, feat_runs, feat_direct = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, list(feat_schedule),
-                           need_depth, need_feat)
-    # one entry per input, a list of Nones for each list of tensors (a schedule is three tensors)
-    return (gd if need_depth else None, gf if need_feat else None, None, None, [None] * 3, None, [None] * 3, None)
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, feat_direct, need_depth,
+                           need_feat)
+    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8  # one entry per input
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -269,10 +273,10 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     if not needs_grad and direct_call_ok(depth, feat):
-        out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), b * nz * ny * nx)
+        out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), b * nz * ny * nx)
     else:
-        bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
-        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), plan.schedule(), *bwd,
+        f_runs, f_sched = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
+        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), f_runs, f_sched[0],
                             b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
@@ -366,10 +370,11 @@ def bev_pool_v2(
     cell_starts, cell_lengths = intervals_of(runs[2])  # the intervals' cells, over runs
     schedule = interval_schedule(cell_starts, cell_lengths, runs[2])
     if not needs_grad and direct_call_ok(depth, feat):
-        out = _fwd_impl(depth, feat, ranks_depth, runs, schedule, n_cells)
+        out = _fwd_impl(depth, feat, ranks_depth, runs, *schedule, n_cells)
     else:
-        bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
-        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+        f_runs, f_sched = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
+        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, f_runs, f_sched[0],
+                            n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 
