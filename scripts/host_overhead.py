@@ -44,6 +44,7 @@ with torch.no_grad():
     print(f"bev_pool, tiny: {best_us(lambda: bev_pool(depth, feat, plan)):.1f} us/call")
     print(f"warp_perspective, tiny: {best_us(lambda: warp_perspective(img, hom, (4, 4))):.1f} us/call")
 dg, fg, g = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True), torch.rand(1, 4, 8, 8)
+print(f"bev_pool fwd with grad, tiny: {best_us(lambda: bev_pool(dg, fg, plan), 1000):.1f} us/call")
 print(f"bev_pool fwd+bwd, tiny: {best_us(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), g), 1000):.1f} us/call")
 try:
     from dgbev_warp.ops.mat3 import inverse_3x3
