@@ -168,6 +168,55 @@ QUADS = wp.constant(20)  # C / 4 at the bench size, a compile-time constant: the
 wp.set_module_options({"max_unroll": 32})
 
 
+@wp.func
+def run_depth_sum(depth: wp.array(dtype=float), ranks_depth: wp.array(dtype=wp.int32),
+                  run_start: wp.array(dtype=wp.int32), run_len: wp.array(dtype=wp.int32), j: wp.int32):
+    s = run_start[j]
+    acc = float(0.0)
+    for k in range(run_len[j]):
+        acc += depth[ranks_depth[s + k]]
+    return acc
+
+
+@wp.kernel
+def run_sum_inline_vec4_kernel(
+    depth: wp.array(dtype=float),
+    ranks_depth: wp.array(dtype=wp.int32),
+    run_start: wp.array(dtype=wp.int32),
+    run_len: wp.array(dtype=wp.int32),
+    rows: wp.array(dtype=wp.vec4f),
+    run_row: wp.array(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    lengths: wp.array(dtype=wp.int32),
+    out_rows: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=wp.vec4f),
+):
+    # K.run_sum_vec4_kernel with each run's weight summed inside the loop (no weights kernel, no [R] buffer; every
+    # channel thread of a cell re-reads the run's depths)
+    tid = wp.tid()
+    i = tid // quads
+    q = tid - i * quads
+    s = starts[i]
+    n = lengths[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    k = int(0)
+    while k + 4 <= n:
+        j = s + k
+        a0 += run_depth_sum(depth, ranks_depth, run_start, run_len, j) * rows[run_row[j] * quads + q]
+        a1 += run_depth_sum(depth, ranks_depth, run_start, run_len, j + 1) * rows[run_row[j + 1] * quads + q]
+        a2 += run_depth_sum(depth, ranks_depth, run_start, run_len, j + 2) * rows[run_row[j + 2] * quads + q]
+        a3 += run_depth_sum(depth, ranks_depth, run_start, run_len, j + 3) * rows[run_row[j + 3] * quads + q]
+        k += 4
+    while k < n:
+        a0 += run_depth_sum(depth, ranks_depth, run_start, run_len, s + k) * rows[run_row[s + k] * quads + q]
+        k += 1
+    out[out_rows[i] * quads + q] = (a0 + a1) + (a2 + a3)
+
+
 @wp.kernel
 def bwd_depth_unrolled_vec4_kernel(
     grad_out: wp.array(dtype=wp.vec4f),
@@ -376,6 +425,21 @@ def main() -> None:
             show(f"runs: fwd sum {kname} L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]), diff)
             if kname == "4/trip" and L == 64:
                 best = cmds
+    for L in (0, 64):
+        direct, chunks, long = interval_schedule(cs, cl, run_cell.to(torch.int32), L)
+        part = torch.empty(chunks.shape[1], C, device=dev)
+        d4, p4 = to_warp(out.view(-1, 4), wp.vec4f), to_warp(part.view(-1, 4), wp.vec4f)
+        cmds = [rec(run_sum_inline_vec4_kernel, sch.shape[1] * quads,
+                    [wd, base[0], i32(run_start), i32(run_len), wf, i32(run_feat), *(to_warp(sch[r]) for r in range(3)),
+                     quads, o]) for sch, o in ((direct, d4), (chunks, p4)) if sch.shape[1]]
+        if long.shape[1]:
+            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                            [p4, *(to_warp(long[r]) for r in range(3)), quads, d4]))
+        out.zero_()
+        for c in cmds:
+            c.launch(stream=stream)
+        show(f"runs: fwd inline weights 4/trip L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]),
+             float((out - ref).abs().max()))
     show("runs: fwd total (memset+weights+sum 4/trip L=64)",
          t(lambda: [out.zero_(), cmd_w.launch(stream=stream), *[c.launch(stream=stream) for c in best]]))
     # fp16 rows (weights still fp32)
