@@ -260,6 +260,20 @@ def test_no_grad_path_and_single_input_grad(device):
     torch.testing.assert_close(gf, rf)
 
 
+def test_direct_call_without_graph_equals_custom_op(device):
+    # no_grad calls skip the custom op (direct_call_ok) and must give exactly what the custom op gives
+    depth, feat, geom = make_inputs((2, 2, 6, 3, 4), 8, device, "dense", torch.float32)
+    plan = build_pool_plan(geom, GRID, max_chunk=2)  # with chunks
+    b, nz, ny, nx = plan.bev_shape
+    empty = torch.zeros(3, 0, dtype=torch.int32, device=device)
+    via_op = torch.ops.dgbev_warp.bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), empty,
+                                               empty, b * nz * ny * nx)  # [cells, C]
+    with torch.no_grad():
+        direct = bev_pool(depth, feat, plan)
+    torch.testing.assert_close(direct.permute(0, 2, 3, 1).reshape(-1, 8), via_op, rtol=0, atol=0)
+    torch.testing.assert_close(direct, bev_pool_reference(depth, feat, geom, GRID), rtol=1e-5, atol=1e-5)
+
+
 def test_torch_compile_matches_eager(device):
     torch._dynamo.reset()
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")

@@ -224,6 +224,23 @@ def test_opcheck_forward_and_backward(device):
     torch.library.opcheck(torch.ops.dgbev_warp.warp_perspective_bwd.default, (grad, hinv, 5, 6, 1))
 
 
+def test_direct_call_without_graph_equals_custom_op(device):
+    # uint8 images never need a graph, so warp_perspective calls the op body directly (direct_call_ok); float images
+    # that require grad go through the custom op. Both must equal the custom op called explicitly.
+    hom = torch.from_numpy(random_homographies(2, (8, 10), (6, 9), seed=5)).float().to(device)
+    img = torch.randint(0, 256, (2, 3, 8, 10), dtype=torch.uint8, device=device)
+    hinv = torch.linalg.inv(hom.double()).float()
+    for out_dtype in (torch.uint8, torch.float32):
+        direct = warp_perspective(img, hom, (6, 9), out_dtype=out_dtype)
+        via_op = torch.ops.dgbev_warp.warp_perspective_fwd(img, hinv, 6, 9, 0, out_dtype)
+        torch.testing.assert_close(direct, via_op, rtol=0, atol=1 if out_dtype == torch.uint8 else 1e-4)
+    x = img.float().requires_grad_(True)
+    out = warp_perspective(x, hom, (6, 9))
+    assert out.grad_fn is not None  # through the custom op: differentiable
+    torch.testing.assert_close(out.detach(), torch.ops.dgbev_warp.warp_perspective_fwd(x.detach(), hinv, 6, 9, 0, torch.float32),
+                               rtol=0, atol=1e-4)
+
+
 def test_backward_op_is_adjoint_of_forward(device):
     """<warp(x), g> == <x, warp_bwd(g)> for every x, g: the scatter is the exact transpose of the gather."""
     img, hinv = _op_inputs(device, torch.float64)
