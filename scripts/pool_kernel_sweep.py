@@ -218,6 +218,47 @@ def run_sum_inline_vec4_kernel(
 
 
 @wp.kernel
+def run_sum_oct_kernel(
+    w: wp.array(dtype=wp.float32),
+    rows: wp.array(dtype=wp.vec4f),
+    run_row: wp.array(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    lengths: wp.array(dtype=wp.int32),
+    out_rows: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=wp.vec4f),
+):
+    # K.run_sum_vec4_kernel with eight channels (two quads) per thread: half the threads, two row loads per run
+    tid = wp.tid()
+    octs = quads // 2
+    i = tid // octs
+    q = (tid - i * octs) * 2
+    s = starts[i]
+    n = lengths[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    b0 = wp.vec4f()
+    b1 = wp.vec4f()
+    k = int(0)
+    while k + 2 <= n:
+        j = s + k
+        r0 = run_row[j] * quads + q
+        r1 = run_row[j + 1] * quads + q
+        a0 += w[j] * rows[r0]
+        b0 += w[j] * rows[r0 + 1]
+        a1 += w[j + 1] * rows[r1]
+        b1 += w[j + 1] * rows[r1 + 1]
+        k += 2
+    if k < n:
+        r0 = run_row[s + k] * quads + q
+        a0 += w[s + k] * rows[r0]
+        b0 += w[s + k] * rows[r0 + 1]
+    o = out_rows[i] * quads + q
+    out[o] = a0 + a1
+    out[o + 1] = b0 + b1
+
+
+@wp.kernel
 def bwd_depth_unrolled_vec4_kernel(
     grad_out: wp.array(dtype=wp.vec4f),
     feat: wp.array(dtype=wp.vec4f),
@@ -440,6 +481,12 @@ def main() -> None:
             c.launch(stream=stream)
         show(f"runs: fwd inline weights 4/trip L={L}", t(lambda: [c.launch(stream=stream) for c in cmds]),
              float((out - ref).abs().max()))
+    direct, chunks, long = interval_schedule(cs, cl, run_cell.to(torch.int32), 0)
+    cmd = rec(run_sum_oct_kernel, direct.shape[1] * (quads // 2),
+              [to_warp(w_runs), wf, i32(run_feat), *(to_warp(direct[r]) for r in range(3)), quads, wo])
+    out.zero_()
+    cmd.launch(stream=stream)
+    show("runs: fwd sum 8 channels/thread L=0", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
     show("runs: fwd total (memset+weights+sum 4/trip L=64)",
          t(lambda: [out.zero_(), cmd_w.launch(stream=stream), *[c.launch(stream=stream) for c in best]]))
     # fp16 rows (weights still fp32)
