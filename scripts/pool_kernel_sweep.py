@@ -259,6 +259,41 @@ def run_sum_oct_kernel(
 
 
 @wp.kernel
+def run_sum_x4_kernel(
+    w: wp.array(dtype=wp.float32),
+    rows: wp.array(dtype=wp.vec4f),
+    run_row: wp.array(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    lengths: wp.array(dtype=wp.int32),
+    out_rows: wp.array(dtype=wp.int32),
+    quads: wp.int32,
+    out: wp.array(dtype=wp.vec4f),
+):
+    # sixteen channels (four quads) per thread, one run per trip (the four row loads of a trip are independent)
+    tid = wp.tid()
+    groups = quads // 4
+    i = tid // groups
+    q = (tid - i * groups) * 4
+    s = starts[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    for k in range(lengths[i]):
+        r = run_row[s + k] * quads + q
+        wk = w[s + k]
+        a0 += wk * rows[r]
+        a1 += wk * rows[r + 1]
+        a2 += wk * rows[r + 2]
+        a3 += wk * rows[r + 3]
+    o = out_rows[i] * quads + q
+    out[o] = a0
+    out[o + 1] = a1
+    out[o + 2] = a2
+    out[o + 3] = a3
+
+
+@wp.kernel
 def bwd_depth_unrolled_vec4_kernel(
     grad_out: wp.array(dtype=wp.vec4f),
     feat: wp.array(dtype=wp.vec4f),
@@ -487,6 +522,11 @@ def main() -> None:
     out.zero_()
     cmd.launch(stream=stream)
     show("runs: fwd sum 8 channels/thread L=0", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
+    cmd = rec(run_sum_x4_kernel, direct.shape[1] * (quads // 4),
+              [to_warp(w_runs), wf, i32(run_feat), *(to_warp(direct[r]) for r in range(3)), quads, wo])
+    out.zero_()
+    cmd.launch(stream=stream)
+    show("runs: fwd sum 16 channels/thread L=0", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
     show("runs: fwd total (memset+weights+sum 4/trip L=64)",
          t(lambda: [out.zero_(), cmd_w.launch(stream=stream), *[c.launch(stream=stream) for c in best]]))
     # fp16 rows (weights still fp32)
