@@ -22,7 +22,8 @@ Convention:
     Interval sums read four runs per trip into four accumulators (their loads do not wait for each other), added as
     ``(a0 + a1) + (a2 + a3)`` at the end; run ``k`` of an interval goes to accumulator ``k % 4`` except a tail of
     fewer than four, which goes to ``a0``. The scalar and the four-channel (vec4) kernels use this same order, so they
-    agree bit for bit on the CPU (a compiler may still contract differently).
+    agree bit for bit (a compiler may still contract differently). On the CPU, where threads run one after another,
+    the op uses ``run_sum_vec4x4_kernel`` instead when C % 16 == 0: sixteen channels per thread, runs in order.
 
     Chunks: intervals of more than the plan's ``max_chunk`` runs are summed in two passes, so that no thread walks a
     long chain of loads: first each chunk into a partial row (accumulator type), then each long interval's chunks in
@@ -169,6 +170,43 @@ def run_sum_vec4_kernel(
         a0 += w[s + k] * wp.vec4f(rows[run_row[s + k] * quads + q])
         k += 1
     out[out_rows[i] * quads + q] = out.dtype((a0 + a1) + (a2 + a3))
+
+
+@wp.kernel
+def run_sum_vec4x4_kernel(
+    w: wp.array(dtype=wp.float32),  # [R]
+    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
+    run_row: wp.array(dtype=wp.int32),  # [R]
+    starts: wp.array(dtype=wp.int32),  # [M]
+    lengths: wp.array(dtype=wp.int32),  # [M]
+    out_rows: wp.array(dtype=wp.int32),  # [M]
+    quads: wp.int32,  # C / 4, a multiple of 4
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
+):
+    # the CPU's interval sum (C % 16 == 0): sixteen channels (four quads) per thread, one run per trip, so a run's
+    # index and weight are read once per 16 channels instead of once per 4 (the CPU runs the threads one after
+    # another; this VM: 8.7 → 5.9 ms at B = 1). Each channel sums its runs in order (not the vec4 kernel's order).
+    tid = wp.tid()
+    groups = quads // 4
+    i = tid // groups
+    q = (tid - i * groups) * 4
+    s = starts[i]
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    for k in range(lengths[i]):
+        r = run_row[s + k] * quads + q
+        wk = w[s + k]
+        a0 += wk * wp.vec4f(rows[r])
+        a1 += wk * wp.vec4f(rows[r + 1])
+        a2 += wk * wp.vec4f(rows[r + 2])
+        a3 += wk * wp.vec4f(rows[r + 3])
+    o = out_rows[i] * quads + q
+    out[o] = out.dtype(a0)
+    out[o + 1] = out.dtype(a1)
+    out[o + 2] = out.dtype(a2)
+    out[o + 3] = out.dtype(a3)
 
 
 @wp.kernel

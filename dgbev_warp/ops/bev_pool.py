@@ -38,7 +38,7 @@ from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import (PoolPlan, build_pool_plan, interval_schedule, intervals_of, runs_by_pixel,
                                       runs_of)
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import Typed, cpu_parts, direct_call_ok, init, launch, run_parts
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -62,10 +62,35 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
+_MIN_ITEMS_PER_PART = 2048  # CPU: below this many runs / intervals per concurrent launch, threads cost more
+
+
+def _launch_items(kernel, n: int, per_item: int, args_of, device: torch.device) -> None:
+    """Launch ``kernel`` over ``n`` items × ``per_item`` threads, ``args_of(a, b)`` giving the inputs for items
+    ``[a, b)``. On the CPU the items are split into ``torch.get_num_threads()`` concurrent launches (disjoint outputs,
+    so the result does not depend on the split); on CUDA it is one launch."""
+    if n == 0:
+        return
+    if device.type != "cpu":
+        launch(kernel, n * per_item, args_of(0, n), device)
+        return
+    parts = cpu_parts(n, _MIN_ITEMS_PER_PART)
+    bounds = [n * k // parts for k in range(parts + 1)]
+
+    def run(k: int) -> None:
+        a, b = bounds[k], bounds[k + 1]
+        if b > a:
+            launch(kernel, (b - a) * per_item, args_of(a, b), device)
+
+    run_parts(run, parts)
+
+
 def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
     """``w[j] = Σ depth[ranks_depth[p]]`` over the points of run ``j`` (accumulator dtype): ``[R]``."""
     w = torch.empty(starts.shape[0], dtype=_acc(depth.dtype), device=depth.device)  # [R]
-    launch(K.run_weight_kernel, w.shape[0], [depth.view(-1), ranks_depth, starts, lengths, w], depth.device)
+    d = depth.view(-1)
+    _launch_items(K.run_weight_kernel, w.shape[0], 1,
+                  lambda a, b: [d, ranks_depth, starts[a:b], lengths[a:b], w[a:b]], depth.device)
     return w
 
 
@@ -78,25 +103,28 @@ def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
     C = rows.shape[-1]
     if C == 0:
         return
+    dev = rows.device
     v4 = _vec4(rows.dtype, C)
-    partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=rows.device)  # [n_chunks, C]
+    partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=dev)  # [n_chunks, C]
     for sched, dst in ((direct, out), (chunks, partial)):
         m = sched.shape[1]
         if v4 is not None:
-            launch(K.run_sum_vec4_kernel, m * (C // 4),
-                   [w, Typed(rows.view(-1, 4), v4), run_row, sched[0], sched[1], sched[2], C // 4,
-                    Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], rows.device)
+            r4, d4 = Typed(rows.view(-1, 4), v4), Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)
+            wide = dev.type == "cpu" and C % 16 == 0
+            kernel, per = (K.run_sum_vec4x4_kernel, C // 16) if wide else (K.run_sum_vec4_kernel, C // 4)
+            _launch_items(kernel, m, per, lambda a, b, sched=sched, r4=r4, d4=d4:
+                          [w, r4, run_row, sched[0][a:b], sched[1][a:b], sched[2][a:b], C // 4, d4], dev)
         else:
-            launch(K.run_sum_kernel, m * C,
-                   [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], rows.device)
+            flat = dst.view(-1)
+            _launch_items(K.run_sum_kernel, m, C, lambda a, b, sched=sched, flat=flat:
+                          [w, rows.view(-1), run_row, sched[0][a:b], sched[1][a:b], sched[2][a:b], C, flat], dev)
     m = long.shape[1]
     if v4 is not None:
         launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
                [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], C // 4, Typed(out.view(-1, 4), v4)],
-               rows.device)
+               dev)
     else:
-        launch(K.chunk_reduce_kernel, m * C, [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)],
-               rows.device)
+        launch(K.chunk_reduce_kernel, m * C, [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)], dev)
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
@@ -162,14 +190,15 @@ def _bev_pool_bwd(
         return grad_depth, grad_feat
     v4 = _vec4(feat.dtype, C)
     if need_depth:
+        gd = grad_depth.view(-1)
         if v4 is not None:
-            launch(K.run_grad_depth_vec4_kernel, r,
-                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, runs, C // 4,
-                    grad_depth.view(-1)], feat.device)
+            g4, f4 = Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4)
+            _launch_items(K.run_grad_depth_vec4_kernel, r, 1,
+                          lambda a, b: [g4, f4, ranks_depth, runs[:, a:b], C // 4, gd], feat.device)
         else:
-            launch(K.run_grad_depth_kernel, r,
-                   [grad_out.view(-1), feat.view(-1), ranks_depth, runs, C, _zero(feat.dtype), grad_depth.view(-1)],
-                   feat.device)
+            go, fl, zero = grad_out.view(-1), feat.view(-1), _zero(feat.dtype)
+            _launch_items(K.run_grad_depth_kernel, r, 1,
+                          lambda a, b: [go, fl, ranks_depth, runs[:, a:b], C, zero, gd], feat.device)
     if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
         w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
         empty = feat_direct[:, :0]
