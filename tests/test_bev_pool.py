@@ -275,30 +275,6 @@ def test_direct_call_without_graph_equals_custom_op(device):
     torch.testing.assert_close(direct, bev_pool_reference(depth, feat, geom, GRID), rtol=1e-5, atol=1e-5)
 
 
-def test_cpu_split_into_concurrent_launches_gives_the_same_bits(monkeypatch):
-    # on the CPU the runs / intervals are split over concurrent launches; the split must not change a single bit
-    import importlib
-    op = importlib.import_module("dgbev_warp.ops.bev_pool")
-    depth, feat, geom = make_inputs((2, 2, 6, 3, 4), 16, torch.device("cpu"), "dense", torch.float32)
-    plan = build_pool_plan(geom, GRID, max_chunk=2)
-    g = torch.randn(2, 16, GRID.ny, GRID.nx)
-
-    def run():
-        d, f = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
-        out = bev_pool(d, f, plan)
-        return (out,) + torch.autograd.grad(out, (d, f), g)
-
-    monkeypatch.setattr(op, "cpu_parts", lambda n, min_per_part: 1)
-    one = run()
-    calls = []
-    monkeypatch.setattr(op, "cpu_parts", lambda n, min_per_part: calls.append(n) or min(3, n))
-    three = run()
-    assert calls and max(calls) >= 3  # the split was exercised
-    for a, b in zip(one, three):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-    torch.testing.assert_close(one[0], bev_pool_reference(depth, feat, geom, GRID), rtol=1e-5, atol=1e-5)
-
-
 def test_torch_compile_matches_eager(device):
     torch._dynamo.reset()
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")

@@ -38,7 +38,7 @@ from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import (PoolPlan, build_pool_plan, interval_schedule, intervals_of, runs_by_pixel,
                                       runs_of)
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import Typed, cpu_parts, direct_call_ok, init, launch, run_parts
+from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
@@ -62,27 +62,13 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-_MIN_ITEMS_PER_PART = 2048  # CPU: below this many runs / intervals per concurrent launch, threads cost more
-
-
 def _launch_items(kernel, n: int, per_item: int, args_of, device: torch.device) -> None:
     """Launch ``kernel`` over ``n`` items × ``per_item`` threads, ``args_of(a, b)`` giving the inputs for items
-    ``[a, b)``. On the CPU the items are split into ``torch.get_num_threads()`` concurrent launches (disjoint outputs,
-    so the result does not depend on the split); on CUDA it is one launch."""
-    if n == 0:
-        return
-    if device.type != "cpu":
+    ``[a, b)``: one launch. (Splitting the items over concurrent CPU launches, as the CPU warp does with its rows,
+    was measured on the 2-core CI VM in session 7: no gain for these gather-bound kernels, e.g. forward 9.0 vs
+    9.8 ms best of 15 at B = 1; so it is not done.)"""
+    if n:
         launch(kernel, n * per_item, args_of(0, n), device)
-        return
-    parts = cpu_parts(n, _MIN_ITEMS_PER_PART)
-    bounds = [n * k // parts for k in range(parts + 1)]
-
-    def run(k: int) -> None:
-        a, b = bounds[k], bounds[k + 1]
-        if b > a:
-            launch(kernel, (b - a) * per_item, args_of(a, b), device)
-
-    run_parts(run, parts)
 
 
 def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
