@@ -21,9 +21,10 @@
 #   bash scripts/gpu_session.sh s5          # session 5's one call: tests beside synth4500, bench, pool A/B, throughput
 #   bash scripts/gpu_session.sh s6          # session 6: throughput + profile, kernel sweep, cuda tests, pool bench
 #   bash scripts/gpu_session.sh s7          # session 7: run-plan sweep, pool bench, cuda tests, throughput + profile
+#   bash scripts/gpu_session.sh s7a / s7b   # the same in two calls (sweep + bench; tests + throughput)
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -131,6 +132,19 @@ s7)  # session 7, one call (≈ 8 min): the run-plan pooling (kernel sweep again
     > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-100
   timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
   timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
+    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput.txt" | tail -3
+  ;;
+s7a)  # session 7 in two calls (each call's files come back even if a later one is lost): the pooling sweep and bench
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  timeout ${T_SWEEP:-100} python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" \
+    | grep -v "bd=64\|bd=1024\|dense\|morton"
+  timeout ${T_BENCH:-150} python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
+    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-100
+  ;;
+s7b)  # session 7, second call: the CUDA tests and the training throughput with its profile
+  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+  timeout ${T_TRAIN:-120} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
   ;;
