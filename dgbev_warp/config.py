@@ -96,6 +96,8 @@ class TrainConfig:
     step_milestones: tuple[float, ...] = (0.73, 0.91)  # fractions of steps, for "step"
     grad_clip: float = 5.0
     amp: str = "bf16"  # "bf16" on CUDA | "none"
+    memory_format: str = "auto"  # model weights/activations: "auto" (channels_last on CUDA, contiguous on CPU) |
+    #                              "channels_last" | "contiguous"
     seed: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
     ckpt_every: int = 500
@@ -143,6 +145,9 @@ class ExperimentConfig:
             raise ValueError("train.steps and train.batch_size must be >= 1")
         if self.train.amp not in ("bf16", "none"):
             raise ValueError(f"train.amp must be 'bf16' or 'none', got {self.train.amp!r}")
+        if self.train.memory_format not in ("auto", "channels_last", "contiguous"):
+            raise ValueError(f"train.memory_format must be 'auto', 'channels_last' or 'contiguous', "
+                             f"got {self.train.memory_format!r}")
         if self.model.backbone not in ("resnet18", "resnet50"):
             raise ValueError(f"model.backbone must be 'resnet18' or 'resnet50', got {self.model.backbone!r}")
         positive = {"train.lr": self.train.lr, "train.lr_reference_batch": self.train.lr_reference_batch,

@@ -60,6 +60,24 @@ def test_resume_continues_exactly(synth_dir, tmp_path):
         assert torch.allclose(v.float(), b["model"][k].float(), rtol=1e-5, atol=1e-6), k
 
 
+def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
+    # train.memory_format only changes the layout ("auto" = channels_last on CUDA); the math is the same
+    runs, first = {}, {}
+    for fmt in ("contiguous", "channels_last"):
+        out = tmp_path / fmt
+        assert main(tiny(synth_dir, "--out", str(out), "--set", f"train.memory_format={fmt}")) == 0
+        runs[fmt] = load_checkpoint(out / "checkpoints" / "last.pt")["model"]
+        first[fmt] = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    assert any(v.dim() == 4 and v.is_contiguous(memory_format=torch.channels_last) and not v.is_contiguous()
+               for v in runs["channels_last"].values())  # conv weights were stored NHWC
+    for key in ("total", "heatmap", "bbox", "depth"):  # step 1: the same weights, the same losses
+        assert first["channels_last"][key] == pytest.approx(first["contiguous"][key], rel=1e-4), key
+    assert first["channels_last"]["grad_norm"] == pytest.approx(first["contiguous"]["grad_norm"], rel=1e-3)
+    # (the trained weights are not compared: AdamW's first steps move every weight by ≈ lr whatever the gradient's
+    # size, so last-bit gradient differences from another conv algorithm become lr-sized weight differences)
+    assert runs["contiguous"].keys() == runs["channels_last"].keys()
+
+
 def test_source_only_switches_dg_components_off(synth_dir, tmp_path):
     out = tmp_path / "so"
     assert main(tiny(synth_dir, "--out", str(out), "--method", "source_only", "--set", "train.steps=1")) == 0

@@ -68,6 +68,10 @@ class Trainer:
         self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log)
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
+        if use_channels_last(cfg.train.memory_format, self.device):
+            # NHWC convolutions and batch norms (cuDNN's native layout under bf16: the session-6 H100 profile spent
+            # ≈ 10 ms a step converting NCHW <-> NHWC and ≈ 16 ms in NCHW bf16 batch-norm backward kernels)
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.builder = BatchBuilder(cfg, self.train_data.name, self.device, self.dg)
         # ddp_model = DDP(ForwardWithExtras(model)) under torchrun (K > 1), else ForwardWithExtras(model)
         self.model, self.ddp_model = wrap_model(self.model, self.info, self.device, sync_bn=cfg.train.sync_bn)
@@ -264,3 +268,11 @@ class Trainer:
             save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
         barrier(self.info)
         return report
+
+
+def use_channels_last(memory_format: str, device: torch.device) -> bool:
+    """``train.memory_format``: "auto" is channels_last on CUDA and contiguous elsewhere."""
+    if memory_format == "auto":
+        return device.type == "cuda"
+    return memory_format == "channels_last"
+
