@@ -24,6 +24,13 @@ on the CPU); median over ``REPS`` windows, µs per launch. fp32 unless noted, N=
   takes four quads per trip); ``bwd feat chunked L``: the op's schedule for grad_feat.
 * ``fwd interval fp16``: the forward on float16 depth and features (half the gather bytes).
 
+The rows above time session 6's point kernels (``scripts/pool_kernels_s6.py``: one thread per (interval of
+points, 4 channels)), the baseline. The ``runs:`` rows time session 7's run plan (``dgbev_warp.kernels.bev_pool``,
+what ``bev_pool`` launches now): ``weights`` (one thread per run), ``fwd sum 4/trip`` (the op's CUDA sums, at
+``max_chunk`` L in runs) and ``1/trip`` (no unrolling), ``inline weights`` (depths summed inside the channel
+threads), ``8`` / ``16 channels/thread`` (the latter is the op's CPU kernel), ``fwd total`` (memset + weights +
+sums, as the op's forward), fp16 rows, and the two backward kernels over runs.
+
 Every variant's output is checked against the op's (fp32: max abs diff printed) before it is timed.
 """
 from __future__ import annotations
@@ -259,41 +266,6 @@ def run_sum_oct_kernel(
 
 
 @wp.kernel
-def run_sum_x4_kernel(
-    w: wp.array(dtype=wp.float32),
-    rows: wp.array(dtype=wp.vec4f),
-    run_row: wp.array(dtype=wp.int32),
-    starts: wp.array(dtype=wp.int32),
-    lengths: wp.array(dtype=wp.int32),
-    out_rows: wp.array(dtype=wp.int32),
-    quads: wp.int32,
-    out: wp.array(dtype=wp.vec4f),
-):
-    # sixteen channels (four quads) per thread, one run per trip (the four row loads of a trip are independent)
-    tid = wp.tid()
-    groups = quads // 4
-    i = tid // groups
-    q = (tid - i * groups) * 4
-    s = starts[i]
-    a0 = wp.vec4f()
-    a1 = wp.vec4f()
-    a2 = wp.vec4f()
-    a3 = wp.vec4f()
-    for k in range(lengths[i]):
-        r = run_row[s + k] * quads + q
-        wk = w[s + k]
-        a0 += wk * rows[r]
-        a1 += wk * rows[r + 1]
-        a2 += wk * rows[r + 2]
-        a3 += wk * rows[r + 3]
-    o = out_rows[i] * quads + q
-    out[o] = a0
-    out[o + 1] = a1
-    out[o + 2] = a2
-    out[o + 3] = a3
-
-
-@wp.kernel
 def bwd_depth_unrolled_vec4_kernel(
     grad_out: wp.array(dtype=wp.vec4f),
     feat: wp.array(dtype=wp.vec4f),
@@ -522,7 +494,7 @@ def main() -> None:
     out.zero_()
     cmd.launch(stream=stream)
     show("runs: fwd sum 8 channels/thread L=0", t(lambda: cmd.launch(stream=stream)), float((out - ref).abs().max()))
-    cmd = rec(run_sum_x4_kernel, direct.shape[1] * (quads // 4),
+    cmd = rec(K.run_sum_vec4x4_kernel, direct.shape[1] * (quads // 4),  # the op's CPU kernel
               [to_warp(w_runs), wf, i32(run_feat), *(to_warp(direct[r]) for r in range(3)), quads, wo])
     out.zero_()
     cmd.launch(stream=stream)
