@@ -14,7 +14,6 @@ import math
 import os
 import threading
 import typing
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import warp as wp
@@ -169,38 +168,3 @@ def direct_call_ok(*tensors: torch.Tensor) -> bool:
     if torch.compiler.is_compiling():
         return False
     return all(type(t) is torch.Tensor for t in tensors)
-
-
-_POOL: list = []  # [ThreadPoolExecutor, size] once created
-_POOL_LOCK = threading.Lock()
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """A shared pool of at least ``workers`` threads (a smaller old one is dropped, not shut down: a concurrent call
-    may still be submitting to it)."""
-    with _POOL_LOCK:
-        if not _POOL or _POOL[1] < workers:
-            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_cpu"), workers]
-        return _POOL[0]
-
-
-def run_parts(fn, parts: int) -> None:
-    """``fn(0), …, fn(parts - 1)`` concurrently: part 0 on the calling thread, the others on a shared pool. For CPU
-    launches over disjoint ranges: Warp runs a CPU launch on the calling thread and ctypes releases the GIL
-    meanwhile, so each part gets a core. The first exception is re-raised after all parts have finished."""
-    if parts <= 1:
-        fn(0)
-        return
-    futures = [_pool(parts - 1).submit(fn, i) for i in range(1, parts)]
-    try:
-        fn(0)
-    finally:
-        for f in futures:
-            f.result()
-
-
-def cpu_parts(n: int, min_per_part: int) -> int:
-    """How many concurrent CPU launches to split ``n`` independent items into: ``torch.get_num_threads()``, fewer
-    when a part would get fewer than ``min_per_part`` items, at least 1."""
-    return max(1, min(torch.get_num_threads(), n // max(1, min_per_part)))
-

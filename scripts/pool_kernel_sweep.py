@@ -435,12 +435,8 @@ def main() -> None:
     wg_ = to_warp(grad_out.view(-1, 4), wp.vec4f)
 
     # ---- the run plan (experiment; see run_weight_kernel)
-    rd_, rf_, rb_ = plan.ranks.long()
-    new = torch.ones(plan.num_points, dtype=torch.bool, device=dev)
-    new[1:] = (rb_[1:] != rb_[:-1]) | (rf_[1:] != rf_[:-1])
-    run_start = torch.nonzero(new).squeeze(1)  # [R]
-    run_len = torch.diff(run_start, append=torch.tensor([plan.num_points], device=dev))
-    run_cell, run_feat = rb_[run_start], rf_[run_start]
+    runs4 = plan.runs()  # [4, R]: start, length, cell, pixel
+    run_start, run_len, run_cell, run_feat = runs4.long()
     R = int(run_start.shape[0])
     i32 = lambda t: to_warp(t.to(torch.int32).contiguous())  # noqa: E731
     w_runs = torch.empty(R, device=dev)
@@ -534,7 +530,6 @@ def main() -> None:
              float((gfr - gf_ref).abs().max()))
     gd_r, gd_ref = torch.zeros_like(depth), torch.zeros_like(depth)
     rec(S6.bev_pool_bwd_depth_vec4_kernel, plan.num_points, [wg_, wf, *base, quads, to_warp(gd_ref.view(-1))]).launch(stream=stream)
-    runs4 = torch.stack((run_start, run_len, run_cell, run_feat)).to(torch.int32).contiguous()
     cmd = rec(K.run_grad_depth_vec4_kernel, R, [wg_, wf, base[0], to_warp(runs4), quads, to_warp(gd_r.view(-1))])
     cmd.launch(stream=stream)
     show("runs: bwd depth (thread per run)", t(lambda: cmd.launch(stream=stream)), float((gd_r - gd_ref).abs().max()))

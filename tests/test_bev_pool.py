@@ -109,10 +109,12 @@ def test_plan_is_sorted_and_reusable(device):
     runs = plan.runs()  # [4, R]: start, length, cell, pixel
     assert int(runs[1].sum()) == plan.num_points and bool((runs[1] >= 1).all())
     assert torch.equal(runs[0][1:], (runs[0] + runs[1])[:-1])  # consecutive stretches covering all points
-    (f_start, f_len, f_cell), (direct, chunks, _) = first
+    (f_start, f_len, f_cell), groups = first  # groups [3, M']: start, length, pixel
     f_pix = plan.ranks_feat[f_start.long()]
     assert bool((f_pix[1:] >= f_pix[:-1]).all()) and int(f_len.sum()) == plan.num_points
-    assert chunks.shape[1] == 0 and int(direct[1].sum()) == runs.shape[1]  # pixel groups: one pass, every run
+    # pixel groups: one pass (no chunks), every run, at most D runs per pixel
+    assert groups.shape[0] == 3 and int(groups[1].sum()) == runs.shape[1]
+    assert int(groups[1].max()) <= plan.input_shape[2] and torch.equal(f_pix[groups[0].long()], groups[2])
     with pytest.raises(Exception):
         plan.ranks_bev = plan.ranks_bev  # frozen
 
@@ -169,12 +171,12 @@ def test_opcheck_custom_ops(device, max_chunk):
     plan = build_pool_plan(geom, GRID, max_chunk=max_chunk)
     assert (plan.schedule()[1].shape[1] > 0) == (max_chunk == 4)  # the chunked case has chunks
     b, nz, ny, nx = plan.bev_shape
-    f_runs, f_sched = plan.feat_runs()
+    f_runs, groups = plan.feat_runs()
     args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.runs(), *plan.schedule(),
-            f_runs, f_sched[0], b * nz * ny * nx)
+            f_runs, groups, b * nz * ny * nx)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
-    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, f_sched[0], True, True)
+    bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, groups, True, True)
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_bwd.default, bwd_args)
 
 

@@ -35,8 +35,7 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.pool_plan import (PoolPlan, build_pool_plan, interval_schedule, intervals_of, runs_by_pixel,
-                                      runs_of)
+from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, cell_schedule, runs_by_pixel, runs_of
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
 
@@ -62,21 +61,10 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _launch_items(kernel, n: int, per_item: int, args_of, device: torch.device) -> None:
-    """Launch ``kernel`` over ``n`` items × ``per_item`` threads, ``args_of(a, b)`` giving the inputs for items
-    ``[a, b)``: one launch. (Splitting the items over concurrent CPU launches, as the CPU warp does with its rows,
-    was measured on the 2-core CI VM in session 7: no gain for these gather-bound kernels, e.g. forward 9.0 vs
-    9.8 ms best of 15 at B = 1; so it is not done.)"""
-    if n:
-        launch(kernel, n * per_item, args_of(0, n), device)
-
-
 def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
     """``w[j] = Σ depth[ranks_depth[p]]`` over the points of run ``j`` (accumulator dtype): ``[R]``."""
     w = torch.empty(starts.shape[0], dtype=_acc(depth.dtype), device=depth.device)  # [R]
-    d = depth.view(-1)
-    _launch_items(K.run_weight_kernel, w.shape[0], 1,
-                  lambda a, b: [d, ranks_depth, starts[a:b], lengths[a:b], w[a:b]], depth.device)
+    launch(K.run_weight_kernel, w.shape[0], [depth.view(-1), ranks_depth, starts, lengths, w], depth.device)
     return w
 
 
@@ -95,15 +83,14 @@ def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
     for sched, dst in ((direct, out), (chunks, partial)):
         m = sched.shape[1]
         if v4 is not None:
-            r4, d4 = Typed(rows.view(-1, 4), v4), Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)
+            # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
             wide = dev.type == "cpu" and C % 16 == 0
             kernel, per = (K.run_sum_vec4x4_kernel, C // 16) if wide else (K.run_sum_vec4_kernel, C // 4)
-            _launch_items(kernel, m, per, lambda a, b, sched=sched, r4=r4, d4=d4:
-                          [w, r4, run_row, sched[0][a:b], sched[1][a:b], sched[2][a:b], C // 4, d4], dev)
+            launch(kernel, m * per, [w, Typed(rows.view(-1, 4), v4), run_row, sched[0], sched[1], sched[2], C // 4,
+                                     Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], dev)
         else:
-            flat = dst.view(-1)
-            _launch_items(K.run_sum_kernel, m, C, lambda a, b, sched=sched, flat=flat:
-                          [w, rows.view(-1), run_row, sched[0][a:b], sched[1][a:b], sched[2][a:b], C, flat], dev)
+            launch(K.run_sum_kernel, m * C,
+                   [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], dev)
     m = long.shape[1]
     if v4 is not None:
         launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
@@ -141,7 +128,7 @@ def _bev_pool_fwd(
     chunks: torch.Tensor,  # [3, Mc]  } interval_schedule of the runs by cell
     long: torch.Tensor,  # [3, Ml]   /
     feat_runs: torch.Tensor,  # [3, R], pixel order (only kept for the backward; [3, 0] when none is needed)
-    feat_direct: torch.Tensor,  # [3, M'] the runs' groups by pixel (never chunked; [3, 0] when none is needed)
+    pixel_groups: torch.Tensor,  # [3, M'] feat_runs grouped by pixel ([3, 0] when none is needed)
     n_cells: int,
 ) -> torch.Tensor:
     """Forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_fwd_impl`."""
@@ -149,7 +136,7 @@ def _bev_pool_fwd(
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, feat_direct, n_cells):
+def _(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
@@ -161,7 +148,7 @@ def _bev_pool_bwd(
     ranks_depth: torch.Tensor,
     runs: torch.Tensor,
     feat_runs: torch.Tensor,
-    feat_direct: torch.Tensor,
+    pixel_groups: torch.Tensor,
     need_depth: bool,
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,36 +163,35 @@ def _bev_pool_bwd(
         return grad_depth, grad_feat
     v4 = _vec4(feat.dtype, C)
     if need_depth:
-        gd = grad_depth.view(-1)
         if v4 is not None:
-            g4, f4 = Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4)
-            _launch_items(K.run_grad_depth_vec4_kernel, r, 1,
-                          lambda a, b: [g4, f4, ranks_depth, runs[:, a:b], C // 4, gd], feat.device)
+            launch(K.run_grad_depth_vec4_kernel, r,
+                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, runs, C // 4,
+                    grad_depth.view(-1)], feat.device)
         else:
-            go, fl, zero = grad_out.view(-1), feat.view(-1), _zero(feat.dtype)
-            _launch_items(K.run_grad_depth_kernel, r, 1,
-                          lambda a, b: [go, fl, ranks_depth, runs[:, a:b], C, zero, gd], feat.device)
+            launch(K.run_grad_depth_kernel, r,
+                   [grad_out.view(-1), feat.view(-1), ranks_depth, runs, C, _zero(feat.dtype), grad_depth.view(-1)],
+                   feat.device)
     if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
         w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
-        empty = feat_direct[:, :0]
-        _run_sum(w, grad_out, feat_runs[2], feat_direct, empty, empty, grad_feat)
+        no_chunks = pixel_groups[:, :0]  # a pixel has at most D runs: never chunked
+        _run_sum(w, grad_out, feat_runs[2], pixel_groups, no_chunks, no_chunks, grad_feat)
     return grad_depth, grad_feat
 
 
 @_bev_pool_bwd.register_fake
-def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, feat_direct, need_depth, need_feat):
+def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, ranks_depth, runs, _, _, _, feat_runs, feat_direct, _ = inputs
-    ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, feat_direct)
+    depth, feat, ranks_depth, runs, _, _, _, feat_runs, pixel_groups, _ = inputs
+    ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
 
 
 def _backward(ctx, grad):
-    depth, feat, ranks_depth, runs, feat_runs, feat_direct = ctx.saved_tensors
+    depth, feat, ranks_depth, runs, feat_runs, pixel_groups = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, feat_direct, need_depth,
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth,
                            need_feat)
     return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8  # one entry per input
 
@@ -290,23 +276,23 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     if not needs_grad and direct_call_ok(depth, feat):
         out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), b * nz * ny * nx)
     else:
-        f_runs, f_sched = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
-        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), f_runs, f_sched[0],
+        bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
+        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), *bwd,
                             b * nz * ny * nx)  # [B*nz*ny*nx, C]
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
-_EMPTY: dict[torch.device, tuple] = {}
+_EMPTY: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
 
 
-def _empty_feat_runs(device: torch.device) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Empty ``(feat_runs [3, 0], schedule)``: the pixel-sorted runs of a call that needs no backward (made once per
-    device)."""
+def _empty_feat_runs(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Empty ``(feat_runs [3, 0], pixel_groups [3, 0])``: the pixel-sorted runs of a call that needs no backward (made
+    once per device)."""
     empty = _EMPTY.get(device)
     if empty is None:
-        z = lambda: torch.zeros(3, 0, dtype=torch.int32, device=device)  # noqa: E731
-        empty = _EMPTY[device] = (z(), [z(), z(), z()])
+        empty = _EMPTY[device] = (torch.zeros(3, 0, dtype=torch.int32, device=device),
+                                  torch.zeros(3, 0, dtype=torch.int32, device=device))
     return empty
 
 
@@ -382,14 +368,12 @@ def bev_pool_v2(
         if int(seen.sum()) != n:
             raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
     runs = runs_of(torch.stack((ranks_depth, ranks_feat, ranks_bev)))  # [4, R]
-    cell_starts, cell_lengths = intervals_of(runs[2])  # the intervals' cells, over runs
-    schedule = interval_schedule(cell_starts, cell_lengths, runs[2])
+    schedule = cell_schedule(runs)
     if not needs_grad and direct_call_ok(depth, feat):
         out = _fwd_impl(depth, feat, ranks_depth, runs, *schedule, n_cells)
     else:
-        f_runs, f_sched = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
-        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, f_runs, f_sched[0],
-                            n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+        bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
+        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 

@@ -54,15 +54,16 @@ def runs_of(ranks: torch.Tensor) -> torch.Tensor:
 def runs_by_pixel(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The runs re-sorted by feature pixel (stable) for the backward of ``feat``.
 
-    Returns ``(feat_runs [3, R], schedule)``, int32: rows ``start, length, cell`` of each run in pixel order, and the
-    :func:`interval_schedule` of the groups of runs that read one pixel (output rows: the pixels). A pixel has at most
-    D runs (one per depth bin), so the groups are never split into chunks.
+    Returns ``(feat_runs [3, R], pixel_groups [3, M'])``, int32: rows ``start, length, cell`` of each run in pixel
+    order, and rows ``start, length, pixel`` of the groups of runs that read one pixel (the ``direct`` part of an
+    :func:`interval_schedule`). A pixel has at most D runs (one per depth bin), so the groups are never split into
+    chunks.
     """
     order = torch.argsort(runs[3], stable=True)  # [R]
     feat_runs = gather_rows((runs[0], runs[1], runs[2]), order)  # [3, R]
     pixel = runs[3][order].contiguous()  # [R]
     starts, lengths = intervals_of(pixel)
-    return feat_runs, interval_schedule(starts, lengths, pixel, 0)
+    return feat_runs, interval_schedule(starts, lengths, pixel, 0)[0]
 
 
 def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Tensor:
@@ -104,6 +105,13 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
                           torch.arange(owner.shape[0], device=dev))).to(torch.int32)
     long = torch.stack((out_rows[is_long].long(), first, n)).to(torch.int32)
     return [direct.contiguous(), chunks.contiguous(), long.contiguous()]
+
+
+def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
+    """:func:`interval_schedule` of cell-sorted ``runs [4, R]`` grouped by cell (output rows: the cells)."""
+    cells = runs[2]
+    starts, lengths = intervals_of(cells)
+    return interval_schedule(starts, lengths, cells, max_chunk)
 
 
 @dataclass(frozen=True)
@@ -170,14 +178,12 @@ class PoolPlan:
         """:func:`interval_schedule` of the runs grouped by cell (output rows: the cells; chunks of at most
         ``max_chunk`` runs). Built on first call, cached."""
         if "schedule" not in self._cache:
-            cells = self.runs()[2]
-            starts, lengths = intervals_of(cells)
-            self._cache["schedule"] = interval_schedule(starts, lengths, cells, self.max_chunk)
+            self._cache["schedule"] = cell_schedule(self.runs(), self.max_chunk)
         return self._cache["schedule"]
 
-    def feat_runs(self) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """The runs in pixel order and their schedule (:func:`runs_by_pixel`), for the backward of ``feat``. Built on
-        first call, cached: inference never builds them."""
+    def feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The runs in pixel order and their groups by pixel (:func:`runs_by_pixel`), for the backward of ``feat``.
+        Built on first call, cached: inference never builds them."""
         if "feat_runs" not in self._cache:
             self._cache["feat_runs"] = runs_by_pixel(self.runs())
         return self._cache["feat_runs"]

@@ -13,6 +13,9 @@ Three layers:
 """
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import torch
 
 from dgbev_warp.kernels import homography_warp as _k
@@ -20,8 +23,7 @@ from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
-from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
-from dgbev_warp.warp_runtime import direct_call_ok, init, launch, run_parts
+from dgbev_warp.warp_runtime import direct_call_ok, init, launch
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -35,12 +37,23 @@ PADDINGS = ("zeros", "border")
 # ----------------------------------------------------------------------------------------------------------------------
 _FLAT_LIMIT = 2**31  # the CPU row kernel indexes flat int32 offsets
 _MIN_ROWS_PER_PART = 32  # below this many destination rows per part, threads cost more than they save
+_POOL: list = []  # [ThreadPoolExecutor, size] once created
+_POOL_LOCK = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A shared pool of at least ``workers`` threads (a smaller old one is dropped, not shut down: a concurrent call
+    may still be submitting to it)."""
+    with _POOL_LOCK:
+        if not _POOL or _POOL[1] < workers:
+            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_warp_perspective"), workers]
+        return _POOL[0]
 
 
 def cpu_parts(n_rows: int) -> int:
     """Number of concurrent row-range launches for ``n_rows`` destination rows: ``torch.get_num_threads()``, fewer
     for small warps (at least ``_MIN_ROWS_PER_PART`` rows each), at least 1."""
-    return _cpu_parts(n_rows, _MIN_ROWS_PER_PART)
+    return max(1, min(torch.get_num_threads(), n_rows // _MIN_ROWS_PER_PART))
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
@@ -64,7 +77,14 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
         if dim:
             launch(kernel, dim=dim, inputs=[*args, part, parts, n_rows, dst], device=cpu)
 
-    run_parts(run, parts)
+    if parts == 1:
+        run(0)
+        return
+    pool = _pool(parts - 1)
+    futures = [pool.submit(run, i) for i in range(1, parts)]
+    run(0)
+    for f in futures:
+        f.result()
 
 
 # ----------------------------------------------------------------------------------------------------------------------
