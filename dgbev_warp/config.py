@@ -98,6 +98,9 @@ class TrainConfig:
     amp: str = "bf16"  # "bf16" on CUDA | "none"
     memory_format: str = "auto"  # model weights/activations: "auto" (channels_last on CUDA, contiguous on CPU) |
     #                              "channels_last" | "contiguous"
+    compile: str = "off"  # "off" | a torch.compile backend ("inductor": fused kernels; "aot_eager": tracing only, as
+    #                       the tests use) for the dense modules (backbone, neck, DepthNet, BEV encoder, head), each
+    #                       compiled on its own; the geometry ops stay eager. The first steps pay the compile time.
     seed: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
     ckpt_every: int = 500
@@ -145,6 +148,13 @@ class ExperimentConfig:
             raise ValueError("train.steps and train.batch_size must be >= 1")
         if self.train.amp not in ("bf16", "none"):
             raise ValueError(f"train.amp must be 'bf16' or 'none', got {self.train.amp!r}")
+        if self.train.compile != "off":
+            import torch._dynamo
+
+            backends = torch._dynamo.list_backends(exclude_tags=())
+            if self.train.compile not in backends:
+                raise ValueError(f"train.compile must be 'off' or a torch.compile backend ({', '.join(sorted(backends))}), "
+                                 f"got {self.train.compile!r}")
         if self.train.memory_format not in ("auto", "channels_last", "contiguous"):
             raise ValueError(f"train.memory_format must be 'auto', 'channels_last' or 'contiguous', "
                              f"got {self.train.memory_format!r}")

@@ -22,9 +22,10 @@
 #   bash scripts/gpu_session.sh s6          # session 6: throughput + profile, kernel sweep, cuda tests, pool bench
 #   bash scripts/gpu_session.sh s7          # session 7: run-plan sweep, pool bench, cuda tests, throughput + profile
 #   bash scripts/gpu_session.sh s7a / s7b   # the same in two calls (sweep + bench; tests + throughput)
+#   bash scripts/gpu_session.sh s7c         # session 8: the throughput with train.compile=inductor
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -147,6 +148,12 @@ s7b)  # session 7, second call: the CUDA tests and the training throughput with 
   timeout ${T_TRAIN:-120} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput.txt" | tail -3
+  ;;
+s7c)  # session 8, third call: the same throughput with the dense modules compiled (train.compile=inductor) in both
+  # backends: the Warp/torch ratio once the CNNs stop dominating the step (the compile is paid in the warm-up steps)
+  timeout ${T_TRAIN:-300} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
+    "${common[@]}" --set train.compile=inductor --json "$out/train_throughput_compiled.json" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput_compiled.txt" | tail -4
   ;;
 synth4500)  # the scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)

@@ -86,7 +86,7 @@ def test_method_override_switches_components_like_the_flag():
 
 
 @pytest.mark.parametrize("assignment, key", [
-    ("train.amp=fp16", "train.amp"), ("train.memory_format=nhwc", "train.memory_format"), ("model.backbone=resnet34", "model.backbone"), ("train.lr=-1", "train.lr"),
+    ("train.amp=fp16", "train.amp"), ("train.memory_format=nhwc", "train.memory_format"), ("train.compile=nosuch", "train.compile"), ("model.backbone=resnet34", "model.backbone"), ("train.lr=-1", "train.lr"),
     ("train.lr=nan", "train.lr"), ("data.synth_scale=-2", "data.synth_scale"), ("data.input_scale=0", "data.input_scale"),
     ("train.grad_clip=-1", "train.grad_clip"), ("train.warmup_steps=-5", "train.warmup_steps"),
     ("model.context_channels=0", "model.context_channels"), ("train.ckpt_every=0", "train.ckpt_every"),

@@ -7,6 +7,7 @@ import torch
 
 from dgbev_warp.training.checkpoint import load_checkpoint
 from dgbev_warp.training.cli import main
+from dgbev_warp.training.trainer import DENSE_MODULES
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,28 @@ def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
     # (the trained weights are not compared: AdamW's first steps move every weight by ≈ lr whatever the gradient's
     # size, so last-bit gradient differences from another conv algorithm become lr-sized weight differences)
     assert runs["contiguous"].keys() == runs["channels_last"].keys()
+
+
+def test_compiled_dense_modules_match_eager(synth_dir, tmp_path):
+    # train.compile torch.compiles the backbone, neck, DepthNet, BEV encoder and head: same losses, same checkpoint keys
+    # ("aot_eager" traces forward and backward as "inductor" does but runs them eagerly: inductor's CPU code generation
+    # takes minutes, the GPU benchmark uses it)
+    from torch._dynamo.utils import counters
+
+    runs, first = {}, {}
+    counters.clear()
+    for flag in ("off", "aot_eager"):
+        out = tmp_path / flag
+        assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=1", "--set", f"train.compile={flag}")) == 0
+        runs[flag] = load_checkpoint(out / "checkpoints" / "last.pt")["model"]
+        first[flag] = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+        if flag == "off":
+            assert counters["stats"]["unique_graphs"] == 0
+    assert counters["stats"]["unique_graphs"] >= len(DENSE_MODULES)  # each dense module was traced
+    for key in ("total", "heatmap", "bbox", "depth"):
+        assert first["aot_eager"][key] == pytest.approx(first["off"][key], rel=1e-4), key
+    assert first["aot_eager"]["grad_norm"] == pytest.approx(first["off"]["grad_norm"], rel=1e-3)
+    assert runs["aot_eager"].keys() == runs["off"].keys()  # no "_orig_mod." prefixes: checkpoints load either way
 
 
 def test_source_only_switches_dg_components_off(synth_dir, tmp_path):

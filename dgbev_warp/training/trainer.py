@@ -72,6 +72,8 @@ class Trainer:
             # NHWC convolutions and batch norms (cuDNN's native layout under bf16: the session-6 H100 profile spent
             # ≈ 10 ms a step converting NCHW <-> NHWC and ≈ 16 ms in NCHW bf16 batch-norm backward kernels)
             self.model = self.model.to(memory_format=torch.channels_last)
+        if cfg.train.compile != "off":
+            compile_dense_modules(self.model, cfg.train.compile)
         self.builder = BatchBuilder(cfg, self.train_data.name, self.device, self.dg)
         # ddp_model = DDP(ForwardWithExtras(model)) under torchrun (K > 1), else ForwardWithExtras(model)
         self.model, self.ddp_model = wrap_model(self.model, self.info, self.device, sync_bn=cfg.train.sync_bn)
@@ -268,6 +270,20 @@ class Trainer:
             save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
         barrier(self.info)
         return report
+
+
+DENSE_MODULES = ("backbone", "neck", "depthnet", "bev_encoder", "head")
+
+
+def compile_dense_modules(model: torch.nn.Module, backend: str = "inductor") -> None:
+    """``train.compile = backend``: ``torch.compile`` each dense module of the detector in place (``nn.Module.compile``, so the
+    state-dict keys and checkpoints stay those of the eager model). The view transform is not compiled: its Warp
+    ops and the torch reference ops run eagerly, so both ``model.ops_backend`` values time the same compiled CNNs."""
+    for name in DENSE_MODULES:
+        sub = getattr(model, name, None)
+        if sub is None:
+            raise ValueError(f"train.compile: the model has no module {name!r} (expected {DENSE_MODULES})")
+        sub.compile(backend=backend)
 
 
 def use_channels_last(memory_format: str, device: torch.device) -> bool:
