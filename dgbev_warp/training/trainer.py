@@ -80,7 +80,9 @@ class Trainer:
         self.global_batch = cfg.train.batch_size * self.info.world_size
         lr = cfg.train.lr * self.global_batch / cfg.train.lr_reference_batch
         params = [p for p in self.model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.train.weight_decay)
+        # fused AdamW on CUDA: one kernel over all parameters instead of a launch per tensor group (same update rule)
+        self.optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.train.weight_decay,
+                                           fused=self.device.type == "cuda")
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.step = 0
         self._saved_step: int | None = None  # step of the last checkpoint this process wrote
