@@ -23,9 +23,10 @@
 #   bash scripts/gpu_session.sh s7          # session 7: run-plan sweep, pool bench, cuda tests, throughput + profile
 #   bash scripts/gpu_session.sh s7a / s7b   # the same in two calls (sweep + bench; tests + throughput)
 #   bash scripts/gpu_session.sh s7c         # session 8: the throughput with train.compile=inductor
+#   bash scripts/gpu_session.sh s8          # session 8's short call: the pooling op bench, then throughput + profile
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | s8 | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -154,6 +155,15 @@ s7c)  # session 8, third call: the same throughput with the dense modules compil
   timeout ${T_TRAIN:-300} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" --set train.compile=inductor --json "$out/train_throughput_compiled.json" 2>&1 | grep -v "synth:" \
     | tee "$out/train_throughput_compiled.txt" | tail -4
+  ;;
+s8)  # session 8's one short call (≈ 5 min, after the set-up call): the pooling op bench, then the training throughput
+  # with its profile (what the closing notes most need: the run-plan pooling on CUDA; channels_last + fused AdamW)
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  timeout ${T_BENCH:-130} python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
+    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-110
+  timeout ${T_TRAIN:-150} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
+    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
+    | tee "$out/train_throughput.txt" | tail -4
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
