@@ -40,6 +40,15 @@ run_method() {  # method steps: the run folder (checkpoints, TensorBoard) under 
     --set train.steps="$2" "${common[@]}" 2>&1 | grep -v "^synthetic" | tail -9
   for f in results.txt metrics.json; do cp "$run/$f" "$out/$1_$f" 2>/dev/null; done
 }
+pool_bench() {  # SECS: the pooling op bench (B = 1, 4, 8) -> bench_pool_cuda.json/.txt; prints its warp and plan rows
+  timeout "$1" python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
+    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-110
+}
+throughput() {  # SECS NAME [ARGS...]: lyft2nus training throughput, both backends, 12 timed steps after 4 warm-up
+  local secs=$1 name=$2; shift 2  # -> NAME.json / NAME.txt; ARGS e.g. --set k=v or --profile FILE
+  timeout "$secs" python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
+    "${common[@]}" "$@" --json "$out/$name.json" 2>&1 | grep -v "synth:" | tee "$out/$name.txt" | tail -4
+}
 checks() {  # cuda tests, kernel benchmarks, renderer; per-step limits (s) T_TEST T_BENCH T_RENDER, defaults $1 $2 $3
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
   timeout ${T_TEST:-$1} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
@@ -118,52 +127,38 @@ s6)  # session 6, one call (≈ 7 min), most wanted first: the training throughp
   # host-side fixes of the training step, the pooling-kernel sweep (chunked and unrolled variants), the CUDA tests
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
   timeout 120 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "fwd interval\|dense"
-  timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
-    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
-    | tee "$out/train_throughput.txt" | tail -3
+  throughput 120 train_throughput --profile "$out/train_profile.txt"
   timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
   # the op-level rows: warp (chunked schedule, max_chunk 64) against warp_one_pass (max_chunk 0), B = 1, 4, 8
-  timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
-    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp" "$out/bench_pool_cuda.txt" | cut -c1-100
+  pool_bench 150
   ;;
 s7)  # session 7, one call (≈ 8 min): the run-plan pooling (kernel sweep against session 6's point kernels in one
   # process, then the op bench), the CUDA tests, the training throughput with its profile
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/pytest_cuda.txt"
   timeout 120 python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" | grep -v "bd=64\|bd=1024\|dense"
-  timeout 150 python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
-    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-100
+  pool_bench 150
   timeout 100 python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee -a "$out/pytest_cuda.txt" | tail -4
-  timeout 120 python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
-    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
-    | tee "$out/train_throughput.txt" | tail -3
+  throughput 120 train_throughput --profile "$out/train_profile.txt"
   ;;
 s7a)  # session 7 in two calls (each call's files come back even if a later one is lost): the pooling sweep and bench
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
   timeout ${T_SWEEP:-100} python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" \
     | grep -v "bd=64\|bd=1024\|dense\|morton"
-  timeout ${T_BENCH:-150} python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
-    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-100
+  pool_bench ${T_BENCH:-150}
   ;;
 s7b)  # session 7, second call: the CUDA tests and the training throughput with its profile
   timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
-  timeout ${T_TRAIN:-120} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
-    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
-    | tee "$out/train_throughput.txt" | tail -3
+  throughput ${T_TRAIN:-120} train_throughput --profile "$out/train_profile.txt"
   ;;
 s7c)  # session 8, third call: the same throughput with the dense modules compiled (train.compile=inductor) in both
   # backends: the Warp/torch ratio once the CNNs stop dominating the step (the compile is paid in the warm-up steps)
-  timeout ${T_TRAIN:-300} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
-    "${common[@]}" --set train.compile=inductor --json "$out/train_throughput_compiled.json" 2>&1 | grep -v "synth:" \
-    | tee "$out/train_throughput_compiled.txt" | tail -4
+  throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
   ;;
 s8)  # session 8's one short call (≈ 5 min, after the set-up call): the pooling op bench, then the training throughput
   # with its profile (what the closing notes most need: the run-plan pooling on CUDA; channels_last + fused AdamW)
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-  timeout ${T_BENCH:-130} python3 -m dgbev_warp.bench --device cuda --only pool --json "$out/bench_pool_cuda.json" \
-    > "$out/bench_pool_cuda.txt" 2>&1; grep -E "warp|plan" "$out/bench_pool_cuda.txt" | cut -c1-110
-  timeout ${T_TRAIN:-150} python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
-    "${common[@]}" --json "$out/train_throughput.json" --profile "$out/train_profile.txt" 2>&1 | grep -v "synth:" \
-    | tee "$out/train_throughput.txt" | tail -4
+  pool_bench ${T_BENCH:-130}
+  throughput ${T_TRAIN:-150} train_throughput --profile "$out/train_profile.txt"
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)

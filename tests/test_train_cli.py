@@ -61,19 +61,30 @@ def test_resume_continues_exactly(synth_dir, tmp_path):
         assert torch.allclose(v.float(), b["model"][k].float(), rtol=1e-5, atol=1e-6), k
 
 
+def train_each(synth_dir, tmp_path, key, values, *extra):
+    """One tiny run per ``--set key=value``: {value: last checkpoint's model state}, {value: step 1's log record}."""
+    runs, first = {}, {}
+    for v in values:
+        out = tmp_path / v
+        assert main(tiny(synth_dir, "--out", str(out), "--set", f"{key}={v}", *extra)) == 0
+        runs[v] = load_checkpoint(out / "checkpoints" / "last.pt")["model"]
+        first[v] = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    return runs, first
+
+
+def assert_same_first_step(a: dict, b: dict) -> None:
+    """Step 1 from the same weights: the same losses (rel 1e-4) and gradient norm (rel 1e-3)."""
+    for key in ("total", "heatmap", "bbox", "depth"):
+        assert a[key] == pytest.approx(b[key], rel=1e-4), key
+    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-3)
+
+
 def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
     # train.memory_format only changes the layout ("auto" = channels_last on CUDA); the math is the same
-    runs, first = {}, {}
-    for fmt in ("contiguous", "channels_last"):
-        out = tmp_path / fmt
-        assert main(tiny(synth_dir, "--out", str(out), "--set", f"train.memory_format={fmt}")) == 0
-        runs[fmt] = load_checkpoint(out / "checkpoints" / "last.pt")["model"]
-        first[fmt] = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
+    runs, first = train_each(synth_dir, tmp_path, "train.memory_format", ("contiguous", "channels_last"))
     assert any(v.dim() == 4 and v.is_contiguous(memory_format=torch.channels_last) and not v.is_contiguous()
                for v in runs["channels_last"].values())  # conv weights were stored NHWC
-    for key in ("total", "heatmap", "bbox", "depth"):  # step 1: the same weights, the same losses
-        assert first["channels_last"][key] == pytest.approx(first["contiguous"][key], rel=1e-4), key
-    assert first["channels_last"]["grad_norm"] == pytest.approx(first["contiguous"]["grad_norm"], rel=1e-3)
+    assert_same_first_step(first["channels_last"], first["contiguous"])
     # (the trained weights are not compared: AdamW's first steps move every weight by ≈ lr whatever the gradient's
     # size, so last-bit gradient differences from another conv algorithm become lr-sized weight differences)
     assert runs["contiguous"].keys() == runs["channels_last"].keys()
@@ -85,19 +96,14 @@ def test_compiled_dense_modules_match_eager(synth_dir, tmp_path):
     # takes minutes, the GPU benchmark uses it)
     from torch._dynamo.utils import counters
 
-    runs, first = {}, {}
     counters.clear()
-    for flag in ("off", "aot_eager"):
-        out = tmp_path / flag
-        assert main(tiny(synth_dir, "--out", str(out), "--set", "train.steps=1", "--set", f"train.compile={flag}")) == 0
-        runs[flag] = load_checkpoint(out / "checkpoints" / "last.pt")["model"]
-        first[flag] = json.loads((out / "train_log.jsonl").read_text().splitlines()[0])
-        if flag == "off":
-            assert counters["stats"]["unique_graphs"] == 0
+    runs, first = train_each(synth_dir, tmp_path, "train.compile", ("off",), "--set", "train.steps=1")
+    assert counters["stats"]["unique_graphs"] == 0
+    more_runs, more_first = train_each(synth_dir, tmp_path, "train.compile", ("aot_eager",), "--set", "train.steps=1")
+    runs.update(more_runs)
+    first.update(more_first)
     assert counters["stats"]["unique_graphs"] >= len(DENSE_MODULES)  # each dense module was traced
-    for key in ("total", "heatmap", "bbox", "depth"):
-        assert first["aot_eager"][key] == pytest.approx(first["off"][key], rel=1e-4), key
-    assert first["aot_eager"]["grad_norm"] == pytest.approx(first["off"]["grad_norm"], rel=1e-3)
+    assert_same_first_step(first["aot_eager"], first["off"])
     assert runs["aot_eager"].keys() == runs["off"].keys()  # no "_orig_mod." prefixes: checkpoints load either way
 
 

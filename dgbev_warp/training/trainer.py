@@ -277,7 +277,7 @@ class Trainer:
 DENSE_MODULES = ("backbone", "neck", "depthnet", "bev_encoder", "head")
 
 
-def compile_dense_modules(model: torch.nn.Module, backend: str = "inductor") -> None:
+def compile_dense_modules(model: torch.nn.Module, backend: str) -> None:
     """``train.compile = backend``: ``torch.compile`` each dense module of the detector in place (``nn.Module.compile``, so the
     state-dict keys and checkpoints stay those of the eager model). The view transform is not compiled: its Warp
     ops and the torch reference ops run eagerly, so both ``model.ops_backend`` values time the same compiled CNNs."""
