@@ -24,9 +24,10 @@
 #   bash scripts/gpu_session.sh s7a / s7b   # the same in two calls (sweep + bench; tests + throughput)
 #   bash scripts/gpu_session.sh s7c         # session 8: the throughput with train.compile=inductor
 #   bash scripts/gpu_session.sh s8          # session 8's short call: the pooling op bench, then throughput + profile
+#   bash scripts/gpu_session.sh s9b         # session 9, after s8: the CUDA tests, then the compiled throughput
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | s8 | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | s8 | s9b | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -159,6 +160,10 @@ s8)  # session 8's one short call (≈ 5 min, after the set-up call): the poolin
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
   pool_bench ${T_BENCH:-130}
   throughput ${T_TRAIN:-150} train_throughput --profile "$out/train_profile.txt"
+  ;;
+s9b)  # session 9, after s8: the CUDA tests, then the compiled throughput (s7c)
+  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+  throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
