@@ -25,10 +25,11 @@
 #   bash scripts/gpu_session.sh s7c         # session 8: the throughput with train.compile=inductor
 #   bash scripts/gpu_session.sh s8          # session 8's short call: the pooling op bench, then throughput + profile
 #   bash scripts/gpu_session.sh s9          # session 9's short call: the pooling op bench, then the compiled throughput
+#   bash scripts/gpu_session.sh s9s         # session 9's smallest call: the pooling op bench, then the CUDA tests
 #   bash scripts/gpu_session.sh s9b         # session 9, after s8: the CUDA tests, then the compiled throughput
 #   bash scripts/gpu_session.sh methods N   # lyft2nus source-only and oracle with N steps
 set -uo pipefail
-stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | s8 | s9 | s9b | synth4500 | methods STEPS}
+stage=${1:?stage: all | first | train SECS | more | verify | s5 | s6 | s7 | s7a | s7b | s7c | s8 | s9 | s9s | s9b | synth4500 | methods STEPS}
 secs=${2:-120}
 out=${OUT:-runs/gpu_session}
 mkdir -p "$out"
@@ -167,6 +168,11 @@ s9)  # session 9's one call for a small budget (≈ 7 min): the pooling op bench
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
   pool_bench ${T_BENCH:-120}
   throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
+  ;;
+s9s)  # session 9's smallest call (≈ 3.5 min): the pooling op bench, then the CUDA tests (issue 2's two GPU reports)
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  pool_bench ${T_BENCH:-100}
+  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
   ;;
 s9b)  # session 9, after s8: the CUDA tests, then the compiled throughput (s7c)
   timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
