@@ -52,8 +52,17 @@ throughput() {  # SECS NAME [ARGS...]: lyft2nus training throughput, both backen
   timeout "$secs" python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 --warmup 4 \
     "${common[@]}" "$@" --json "$out/$name.json" 2>&1 | grep -v "synth:" | tee "$out/$name.txt" | tail -4
 }
-checks() {  # cuda tests, kernel benchmarks, renderer; per-step limits (s) T_TEST T_BENCH T_RENDER, defaults $1 $2 $3
+gpu_name() {  # the card, driver and memory -> gpu.txt
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+}
+cuda_tests() {  # SECS: the CUDA tests -> pytest_cuda.txt
+  timeout "$1" python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+}
+compiled_throughput() {  # SECS: the throughput with the dense modules compiled (train.compile=inductor), both backends
+  throughput "$1" train_throughput_compiled --set train.compile=inductor
+}
+checks() {  # cuda tests, kernel benchmarks, renderer; per-step limits (s) T_TEST T_BENCH T_RENDER, defaults $1 $2 $3
+  gpu_name
   timeout ${T_TEST:-$1} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -8
   timeout ${T_BENCH:-$2} python3 -m dgbev_warp.bench --device cuda --json "$out/bench_cuda.json" > "$out/bench_cuda.txt" 2>&1
   grep -v "^running" "$out/bench_cuda.txt" | tail -40
@@ -144,39 +153,39 @@ s7)  # session 7, one call (≈ 8 min): the run-plan pooling (kernel sweep again
   throughput 120 train_throughput --profile "$out/train_profile.txt"
   ;;
 s7a)  # session 7 in two calls (each call's files come back even if a later one is lost): the pooling sweep and bench
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  gpu_name
   timeout ${T_SWEEP:-100} python3 scripts/pool_kernel_sweep.py cuda 8 2>&1 | tee "$out/pool_kernel_sweep.txt" \
     | grep -v "bd=64\|bd=1024\|dense\|morton"
   pool_bench ${T_BENCH:-150}
   ;;
 s7b)  # session 7, second call: the CUDA tests and the training throughput with its profile
-  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+  cuda_tests ${T_TEST:-90}
   throughput ${T_TRAIN:-120} train_throughput --profile "$out/train_profile.txt"
   ;;
 s7c)  # session 8, third call: the same throughput with the dense modules compiled (train.compile=inductor) in both
   # backends: the Warp/torch ratio once the CNNs stop dominating the step (the compile is paid in the warm-up steps)
-  throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
+  compiled_throughput ${T_TRAIN:-300}
   ;;
 s8)  # session 8's one short call (≈ 5 min, after the set-up call): the pooling op bench, then the training throughput
   # with its profile (what the closing notes most need: the run-plan pooling on CUDA; channels_last + fused AdamW)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  gpu_name
   pool_bench ${T_BENCH:-130}
   throughput ${T_TRAIN:-150} train_throughput --profile "$out/train_profile.txt"
   ;;
 s9)  # session 9's one call for a small budget (≈ 7 min): the pooling op bench, then the compiled throughput (s7c),
   # which decides issue 4 (if the compiled step misses 1.5x, the eager one does too)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  gpu_name
   pool_bench ${T_BENCH:-120}
-  throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
+  compiled_throughput ${T_TRAIN:-300}
   ;;
 s9s)  # session 9's smallest call (≈ 3.5 min): the pooling op bench, then the CUDA tests (issue 2's two GPU reports)
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
+  gpu_name
   pool_bench ${T_BENCH:-100}
-  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
+  cuda_tests ${T_TEST:-90}
   ;;
 s9b)  # session 9, after s8: the CUDA tests, then the compiled throughput (s7c)
-  timeout ${T_TEST:-90} python3 -m pytest -q -p no:cacheprovider -k cuda tests 2>&1 | tee "$out/pytest_cuda.txt" | tail -4
-  throughput ${T_TRAIN:-300} train_throughput_compiled --set train.compile=inductor
+  cuda_tests ${T_TEST:-90}
+  compiled_throughput ${T_TRAIN:-300}
   ;;
 synth4500)  # the issue's scale for one rig: 400 + 50 scenes x 10 samples = 4,500 samples at scale 0.5 (target < 3 min)
   t0=$(date +%s.%N)
