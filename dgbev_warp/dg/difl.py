@@ -25,6 +25,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..transfer import to_device
+
 __all__ = [
     "DIFL_THRESHOLD_PRESETS",
     "DIFLConfig",
@@ -121,7 +123,7 @@ def pseudo_domain_labels(focal: torch.Tensor, thresholds) -> torch.Tensor:
         raise ValueError(f"thresholds must be strictly increasing and non-empty, got {thresholds!r}")
     if not bool(torch.isfinite(focal).all()):
         raise ValueError("focal must be finite")
-    return torch.bucketize(focal.contiguous(), t.to(focal.device, non_blocking=True), right=True)
+    return torch.bucketize(focal.contiguous(), to_device(t, focal.device), right=True)
 
 
 class GradReverse(torch.autograd.Function):

@@ -23,6 +23,7 @@ from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
+from dgbev_warp.transfer import to_device
 from dgbev_warp.warp_runtime import direct_call_ok, init, launch
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
@@ -249,7 +250,7 @@ def warp_perspective(
         return warp_perspective_reference(images, homographies.to(images.device), out_size, padding, out_dtype)
     ct = compute_dtype(images.dtype, out_dtype)
     border = 1 if padding == "border" else 0
-    hinv = hinv.to(device=images.device, dtype=ct, non_blocking=True)
+    hinv = to_device(hinv, images.device, ct)  # CPU → CUDA through pinned memory: no stream sync
     needs_graph = torch.is_grad_enabled() and images.requires_grad
     if not needs_graph and direct_call_ok(images, hinv):  # e.g. uint8 images in a data pipeline
         return _warp_fwd_impl(images, hinv, out_size[0], out_size[1], border, out_dtype)

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ..config import ExperimentConfig, RESIZE_DELTA
+from ..transfer import to_device
 from .augment import sample_bev_aug, sample_image_aug
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -93,15 +94,15 @@ class BatchBuilder:
         src = torch.zeros((B * N, 3, hmax, wmax), dtype=torch.uint8, device=self.device)
         for k, img in enumerate(imgs):
             src[k, :, : img.shape[1], : img.shape[2]] = img.to(self.device, non_blocking=True)
-        t_img_aug = torch.as_tensor(img_aug, dtype=torch.float32, device=self.device)
+        t_img_aug = to_device(img_aug, self.device, torch.float32)  # (pinned staging on CUDA: no stream sync)
         t_warp = torch.from_numpy(warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
         warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
                                   backend=self.cfg.model.ops_backend)  # "torch": the pure-torch reference warp
         images = ((warped - self.mean) / self.std).view(B, N, 3, h_in, w_in)
 
-        t_K = torch.as_tensor(K, dtype=torch.float32, device=self.device)
-        t_s2e = torch.as_tensor(s2e, dtype=torch.float32, device=self.device)
-        t_bev = torch.as_tensor(bev_aug, dtype=torch.float32, device=self.device)
+        t_K = to_device(K, self.device, torch.float32)
+        t_s2e = to_device(s2e, self.device, torch.float32)
+        t_bev = to_device(bev_aug, self.device, torch.float32)
         depth_scale = self.dg.depth_scale(t_K, t_img_aug)  # None without IDD
         depth_targets = None
         if with_depth_targets:
