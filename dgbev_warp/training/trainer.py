@@ -156,25 +156,31 @@ class Trainer:
             losses = self.model.loss(out, batch.gt, batch.depth_targets)
             losses.update(out.pop("extra_losses"))
             total = sum(v for k, v in losses.items() if k.startswith("loss"))
-        finite = mean_over_ranks({"finite": float(torch.isfinite(total.detach()))}, self.info, self.device)["finite"]
-        if finite != 1.0:  # decided jointly: every rank stops, none waits in backward for the others
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()  # also on a non-finite loss: every rank joins DDP's gradient all-reduce, none waits
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
+        # Both checks in one host read, after the backward is queued: a read between forward and backward would make
+        # the host wait for the forward on the GPU before it could queue any of the backward. The weights change
+        # only at optimizer.step(), below, so a stop here still leaves them as the last good step made them.
+        flags = torch.stack([torch.isfinite(total.detach()), torch.isfinite(gnorm)]).double().tolist()
+        flags = mean_over_ranks({"loss": flags[0], "grad": flags[1]}, self.info, self.device)  # decided jointly
+        if flags["loss"] != 1.0:
             raise NonFiniteLossError(
                 f"non-finite loss at step {self.step}: " + ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in losses.items())
                 + f". Training stopped before the weights changed; {self._last_good()}")
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
-        if not bool(torch.isfinite(gnorm)):  # finite loss, non-finite gradient: DDP's all-reduce gives every rank this
+        if flags["grad"] != 1.0:  # finite loss, non-finite gradient: DDP's all-reduce gives every rank this
             raise NonFiniteLossError(
                 f"non-finite gradient norm ({float(gnorm)}) at step {self.step} with a finite loss "
                 f"({float(total.detach()):.4g}). Training stopped before the weights changed; {self._last_good()}")
         self.optimizer.step()
         self.scheduler.step()
         self.step += 1
-        rec = {k: float(v.detach()) for k, v in losses.items()}
-        rec["total"] = float(total.detach())
+        names = list(losses)  # the logged values in one host read
+        values = torch.stack([losses[k].detach().float() for k in names] + [total.detach().float(),
+                                                                           gnorm.detach().float()]).tolist()
+        rec = dict(zip(names + ["total"], values[:-1]))
         rec = mean_over_ranks(rec, self.info, self.device)  # = the global-batch losses (normalisers are global)
-        rec.update(grad_norm=float(gnorm), lr=self.scheduler.get_last_lr()[0])
+        rec.update(grad_norm=values[-1], lr=self.scheduler.get_last_lr()[0])
         return rec
 
     def train(self, progress: bool = True, stop_at: int | None = None) -> list[dict]:
