@@ -111,3 +111,20 @@ def test_view_transform_validates(device, monkeypatch):
         vt(torch.rand(2, 2, 15, 4, 11, device=device), torch.rand(2, 2, 4, 11, 3, device=device), K, E, A, bev_aug)
     with pytest.raises(ValueError, match="context must be"):
         vt(torch.rand(2, 2, 16, 4, 11, device=device), torch.rand(2, 2, 4, 10, 3, device=device), K, E, A, bev_aug)
+
+
+def test_plan_passed_in(device, monkeypatch):
+    """The detector gets the plan before its backbone and passes it in: same BEV, no second build; a plan of
+    another depth shape is rejected."""
+    use_ops(monkeypatch)
+    K, E, A, bev_aug = rig(device=device)
+    vt = ViewTransform(GRID, BINS, backend="torch").to(device)
+    depth = torch.rand(2, 2, 16, 4, 11, device=device)
+    ctx = torch.rand(2, 2, 4, 11, 3, device=device)
+    plan = vt.plan(K, E, A, bev_aug, (4, 11))
+    got = vt(depth, ctx, K, E, A, bev_aug, plan=plan)
+    assert vt.plan_builds == 1
+    fresh = ViewTransform(GRID, BINS, backend="torch").to(device)(depth, ctx, K, E, A, bev_aug)
+    torch.testing.assert_close(got, fresh, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="plan was built for depth"):
+        vt(depth[:1], ctx[:1], K[:1], E[:1], A[:1], bev_aug[:1], plan=plan)

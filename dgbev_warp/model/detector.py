@@ -114,6 +114,9 @@ class BEVDepthDetector(nn.Module):
         B, N = self._check_inputs(images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale)
         H, W = self.cfg.input_size
         fH, fW = self.cfg.feat_size
+        # the pooling plan first: its host reads (camera comparison, singularity check, plan sizes) then wait only for
+        # the batch's image warp on the GPU, not for the image backbone queued after it
+        plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras)
         feats = self.backbone(images.reshape(B * N, 3, H, W))
         img_feats = self.neck(feats, input_hw=(H, W))  # [B*N, C_img, fH, fW]
         cam = camera_params(intrinsics, sensor2ego, img_aug, bev_aug).reshape(B * N, -1)  # [B*N, P]
@@ -122,7 +125,8 @@ class BEVDepthDetector(nn.Module):
         depth_logits = depth_logits.reshape(B, N, D, fH, fW)
         depth_prob = depth_logits.float().softmax(2)  # [B, N, D, fH, fW]
         context = ctx.reshape(B, N, C, fH, fW).permute(0, 1, 3, 4, 2)  # [B, N, fH, fW, C]
-        bev = self.view_transform(depth_prob, context, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale, fixed_cameras)
+        bev = self.view_transform(depth_prob, context, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale, fixed_cameras,
+                                  plan=plan)
         heads = self.head(self.bev_encoder(bev))  # each [B, c, Y, X]
         return {"heads": heads, "depth_logits": depth_logits, "img_feats": img_feats, "bev": bev}
 

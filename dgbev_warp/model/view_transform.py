@@ -98,14 +98,21 @@ class ViewTransform(nn.Module):
         return True
 
     def forward(self, depth: torch.Tensor, context: torch.Tensor, intrinsics, sensor2ego, img_aug, bev_aug,
-                depth_scale=None, fixed_cameras: bool = False) -> torch.Tensor:
-        """``depth [B, N, D, fH, fW]`` (softmaxed), ``context [B, N, fH, fW, C]`` → BEV ``[B, C, Y, X]`` (float32)."""
+                depth_scale=None, fixed_cameras: bool = False, plan=None) -> torch.Tensor:
+        """``depth [B, N, D, fH, fW]`` (softmaxed), ``context [B, N, fH, fW, C]`` → BEV ``[B, C, Y, X]`` (float32).
+
+        ``plan``: the pooling plan of these cameras from :meth:`plan` (called earlier by the detector, before its
+        image backbone is queued, so that the plan's host reads do not wait for the backbone on the GPU); None =
+        get it here."""
         if depth.dim() != 5 or depth.shape[2] != self.num_bins:
             raise ValueError(f"depth must be [B, N, {self.num_bins}, fH, fW], got {tuple(depth.shape)}")
         if context.dim() != 5 or context.shape[:2] != depth.shape[:2] or context.shape[2:4] != depth.shape[3:5]:
             raise ValueError(f"context must be [B, N, fH, fW, C] matching depth {tuple(depth.shape)}, got {tuple(context.shape)}")
         _, _, bev_pool = _ops()
         feat_size = tuple(depth.shape[3:5])
-        plan = self.plan(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, fixed_cameras)
+        if plan is None:
+            plan = self.plan(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, fixed_cameras)
+        elif tuple(plan.input_shape) != tuple(depth.shape):
+            raise ValueError(f"plan was built for depth {tuple(plan.input_shape)}, got depth {tuple(depth.shape)}")
         with torch.autocast(device_type=depth.device.type, enabled=False):
             return bev_pool(depth.float().contiguous(), context.float().contiguous(), plan, backend=self.backend)  # [B, C, Y, X]
