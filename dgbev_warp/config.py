@@ -101,6 +101,8 @@ class TrainConfig:
     compile: str = "off"  # "off" | a torch.compile backend ("inductor": fused kernels; "aot_eager": tracing only, as
     #                       the tests use) for the dense modules (backbone, neck, DepthNet, BEV encoder, head), each
     #                       compiled on its own; the geometry ops stay eager. The first steps pay the compile time.
+    prefetch: str = "auto"  # the next step's host-side batch (items, augmentation, DPA) in a background thread while
+    #                        the GPU runs this step: "auto" (on for CUDA) | "on" | "off"; same batches either way
     seed: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
     ckpt_every: int = 500
@@ -158,6 +160,8 @@ class ExperimentConfig:
         if self.train.memory_format not in ("auto", "channels_last", "contiguous"):
             raise ValueError(f"train.memory_format must be 'auto', 'channels_last' or 'contiguous', "
                              f"got {self.train.memory_format!r}")
+        if self.train.prefetch not in ("auto", "on", "off"):
+            raise ValueError(f"train.prefetch must be 'auto', 'on' or 'off', got {self.train.prefetch!r}")
         if self.model.backbone not in ("resnet18", "resnet50"):
             raise ValueError(f"model.backbone must be 'resnet18' or 'resnet50', got {self.model.backbone!r}")
         positive = {"train.lr": self.train.lr, "train.lr_reference_batch": self.train.lr_reference_batch,

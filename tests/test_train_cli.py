@@ -90,6 +90,18 @@ def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
     assert runs["contiguous"].keys() == runs["channels_last"].keys()
 
 
+def test_prefetched_batches_train_the_same_weights(synth_dir, tmp_path):
+    # train.prefetch builds the next step's host batch (items, augmentation, DPA) in a background thread: the batches
+    # depend only on (seed, step), so the run is the same bit for bit, and no batch past the last step is prepared
+    runs, _ = train_each(synth_dir, tmp_path, "train.prefetch", ("off", "on"), "--set", "train.steps=3")
+    for k, v in runs["off"].items():
+        assert torch.equal(v, runs["on"][k]), k
+    logs = {v: [json.loads(x) for x in (tmp_path / v / "train_log.jsonl").read_text().splitlines()] for v in ("off", "on")}
+    assert [r["total"] for r in logs["on"]] == [r["total"] for r in logs["off"]] and len(logs["on"]) == 3
+    branches = {v: json.loads((tmp_path / v / "metrics.json").read_text())["dpa_branches"] for v in ("off", "on")}
+    assert branches["on"] == branches["off"] and sum(branches["on"].values()) == 3 * 6
+
+
 def test_compiled_dense_modules_match_eager(synth_dir, tmp_path):
     # train.compile torch.compiles the backbone, neck, DepthNet, BEV encoder and head: same losses, same checkpoint keys
     # ("aot_eager" traces forward and backward as "inductor" does but runs them eagerly: inductor's CPU code generation

@@ -4,6 +4,10 @@ All image augmentation of a camera (resize, crop, flip, rotation and, with DG-BE
 composed into one 3×3 matrix and applied with one call of the Warp homography-warp op over every camera of the batch.
 Intrinsics stay those of the original image; ``img_aug`` carries the augmentation, ``sensor2ego`` is updated by the
 perspective augmentation, ``bev_aug`` carries the BEV augmentation (also applied to the boxes).
+
+Two halves: :meth:`BatchBuilder.prepare` (host only: augmentation parameters from the per-item generators, DPA, the
+boxes) and :meth:`BatchBuilder.finish` (the device work: copies, the warp, depth targets). The trainer runs the next
+step's ``prepare`` in a background thread while the GPU works on the current step (``train.prefetch``).
 """
 from __future__ import annotations
 
@@ -35,6 +39,21 @@ class ModelBatch:
     meta: list[dict]  # per sample: sample_token, cameras (original calibrations, image paths), raw ego-frame GT
 
 
+@dataclass
+class HostBatch:
+    """:meth:`BatchBuilder.prepare`'s output: a batch's items and augmentation, all on the host (numpy)."""
+
+    items: list[dict]
+    train: bool  # augmented (training) or not (evaluation)
+    img_aug: np.ndarray  # [B, N, 3, 3]
+    warp_mat: np.ndarray  # [B, N, 3, 3] what the stored images are warped with
+    s2e: np.ndarray  # [B, N, 4, 4] after DPA
+    K: np.ndarray  # [B, N, 3, 3]
+    bev_aug: np.ndarray  # [B, 4, 4]
+    gts: list[dict]
+    metas: list[dict]
+
+
 class BatchBuilder:
     """Builds :class:`ModelBatch` es for one dataset (its cameras and the experiment's augmentation settings)."""
 
@@ -51,15 +70,18 @@ class BatchBuilder:
                  with_depth_targets: bool = True) -> ModelBatch:
         """``rng``: one generator for the whole batch, one per item (so an item's augmentation does not depend on
         which other items share its batch: DDP with any number of processes), or None (evaluation: no augmentation)."""
-        from ..ops.warp_perspective import warp_perspective
+        return self.finish(self.prepare(items, rng), stride, with_depth_targets)
 
+    def prepare(self, items: list[dict], rng: np.random.Generator | list[np.random.Generator] | None) -> HostBatch:
+        """The host part of a batch: augmentation parameters (numpy, from the given generators only), DPA, BEV
+        augmentation of the boxes. No device work, no global RNG: the trainer runs it for the next step in a
+        background thread while the GPU works on the current one, with the same result."""
         d = self.cfg.data
         B, N = len(items), len(items[0]["images"])
         rngs = list(rng) if isinstance(rng, (list, tuple)) else [rng] * B
         if len(rngs) != B:
             raise ValueError(f"rng: expected one generator per item ({B}), got {len(rngs)}")
         train = rngs[0] is not None
-        h_in, w_in = self.input_hw
         img_aug = np.zeros((B, N, 3, 3))  # camera's augmentation (geometry)
         warp_mat = np.zeros((B, N, 3, 3))  # what the stored image is warped with (= img_aug, or img_aug·H_dpa)
         s2e = np.stack([it["sensor2ego"] for it in items])  # [B, N, 4, 4]
@@ -85,7 +107,15 @@ class BatchBuilder:
             metas.append({"sample_token": it["token"], "cameras": it["cameras"],
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
                                                 "gt_num_lidar_pts", "gt_attributes")}})
+        return HostBatch(items, train, img_aug, warp_mat, s2e, K, bev_aug, gts, metas)
 
+    def finish(self, host: HostBatch, stride: int, with_depth_targets: bool = True) -> ModelBatch:
+        """The device part: the images warped in one call, the camera tensors, depth targets and DIFL labels."""
+        from ..ops.warp_perspective import warp_perspective
+
+        items = host.items
+        B, N = len(items), len(items[0]["images"])
+        h_in, w_in = self.input_hw
         # One warp over all cameras of the batch: pad to a common source size (padding is never sampled inside
         # the valid region; outside it is zero, which is what "zeros" padding returns anyway).
         imgs = [img for it in items for img in it["images"]]
@@ -94,20 +124,20 @@ class BatchBuilder:
         src = torch.zeros((B * N, 3, hmax, wmax), dtype=torch.uint8, device=self.device)
         for k, img in enumerate(imgs):
             src[k, :, : img.shape[1], : img.shape[2]] = img.to(self.device, non_blocking=True)
-        t_img_aug = to_device(img_aug, self.device, torch.float32)  # (pinned staging on CUDA: no stream sync)
-        t_warp = torch.from_numpy(warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
+        t_img_aug = to_device(host.img_aug, self.device, torch.float32)  # (pinned staging on CUDA: no stream sync)
+        t_warp = torch.from_numpy(host.warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
         warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
                                   backend=self.cfg.model.ops_backend)  # "torch": the pure-torch reference warp
         images = ((warped - self.mean) / self.std).view(B, N, 3, h_in, w_in)
 
-        t_K = to_device(K, self.device, torch.float32)
-        t_s2e = to_device(s2e, self.device, torch.float32)
-        t_bev = to_device(bev_aug, self.device, torch.float32)
+        t_K = to_device(host.K, self.device, torch.float32)
+        t_s2e = to_device(host.s2e, self.device, torch.float32)
+        t_bev = to_device(host.bev_aug, self.device, torch.float32)
         depth_scale = self.dg.depth_scale(t_K, t_img_aug)  # None without IDD
         depth_targets = None
         if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
                                                   stride, depth_scale, self.device)
-        domain_labels = self.dg.domain_labels(t_K, t_img_aug) if train else None
-        return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, gts,
-                          [it["token"] for it in items], metas)
+        domain_labels = self.dg.domain_labels(t_K, t_img_aug) if host.train else None
+        return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, host.gts,
+                          [it["token"] for it in items], host.metas)

@@ -85,6 +85,12 @@ class Trainer:
                                            fused=self.device.type == "cuda")
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.step = 0
+        # train.prefetch: the next step's host batch in a background thread (numpy work and torch calls release the
+        # GIL, so it overlaps the main thread's waits on the GPU); off on the CPU by default, where the cores are busy
+        self._use_prefetch = cfg.train.prefetch == "on" or (cfg.train.prefetch == "auto" and self.device.type == "cuda")
+        self._pending = None  # (step, Future of its host batch)
+        self._end = cfg.train.steps  # no prefetch past the last step (train(stop_at=...) lowers it)
+        self._pool = None
         self._saved_step: int | None = None  # step of the last checkpoint this process wrote
         self.writer = None
         self.history: list[dict] = []
@@ -139,12 +145,10 @@ class Trainer:
 
     def train_step(self) -> dict:
         cfg = self.cfg
-        idx = shard(global_batch_indices(len(self.train_data.dataset), self.global_batch, self.step, cfg.train.seed),
-                    self.info)
-        items = [self.train_data.dataset[int(i)] for i in idx]
-        first = self.info.rank * len(idx)  # global-batch slot of this rank's first item: augmentation independent of K
-        rngs = [np.random.default_rng([cfg.train.seed, self.step, first + j, 7]) for j in range(len(idx))]
-        batch = self.builder(items, rngs, self.model.stride)
+        host = self._host_batch_of(self.step)
+        if self._use_prefetch and self.step + 1 < self._end:  # the next step's host part, while this step's GPU work runs
+            self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
+        batch = self.builder.finish(host, self.model.stride)
         self.model.train()
         if cfg.model.freeze_bn:
             freeze_batchnorm(self.model)
@@ -183,6 +187,33 @@ class Trainer:
         rec.update(grad_norm=values[-1], lr=self.scheduler.get_last_lr()[0])
         return rec
 
+    def _host_batch(self, step: int):
+        """The host part of training step ``step``'s batch (its items, augmentation, DPA): a function of the step
+        and the seed only, so it may run ahead in the prefetch thread."""
+        cfg = self.cfg
+        idx = shard(global_batch_indices(len(self.train_data.dataset), self.global_batch, step, cfg.train.seed),
+                    self.info)
+        items = [self.train_data.dataset[int(i)] for i in idx]
+        first = self.info.rank * len(idx)  # global-batch slot of this rank's first item: augmentation independent of K
+        rngs = [np.random.default_rng([cfg.train.seed, step, first + j, 7]) for j in range(len(idx))]
+        return self.builder.prepare(items, rngs)
+
+    def _host_batch_of(self, step: int):
+        """Step ``step``'s host batch: the prefetched one when it is for this step, else built now."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            ready = pending[1].result()  # waits for it; re-raises its error (e.g. a missing camera) here
+            if pending[0] == step:
+                return ready
+        return self._host_batch(step)
+
+    def _prefetcher(self):
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="dgbev_warp_prefetch")
+        return self._pool
+
     def train(self, progress: bool = True, stop_at: int | None = None) -> list[dict]:
         """Train to ``train.steps`` (or stop early at step ``stop_at``, e.g. for a time-limited job; ``--resume``
         then continues exactly: the schedule always refers to ``train.steps``)."""
@@ -190,6 +221,7 @@ class Trainer:
 
         cfg = self.cfg.train
         end = cfg.steps if stop_at is None else min(cfg.steps, int(stop_at))
+        self._end = end
         if self.info.is_main:
             from torch.utils.tensorboard import SummaryWriter
 
