@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from dgbev_warp.grid import BEVGrid
+from dgbev_warp.transfer import to_device
 
 __all__ = ["CODE_SIZE", "gaussian_radius", "draw_gaussian", "assign_targets"]
 
@@ -120,11 +121,12 @@ def assign_targets(gt: list[dict], grid: BEVGrid, num_classes: int, device: torc
         labels.append(lab[k])
         vel_valid.append(vv)
     cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))  # noqa: E731
+    # (through pinned memory on CUDA: the copies queue behind the forward instead of waiting for it)
     return {
-        "heatmap": torch.from_numpy(heat).to(device),
-        "batch": torch.from_numpy(cat(batch, np.int64)).to(device),
-        "index": torch.from_numpy(cat(index, np.int64)).to(device),
-        "labels": torch.from_numpy(cat(labels, np.int64)).to(device),
-        "boxes": torch.from_numpy(cat(boxes, np.float32).reshape(-1, CODE_SIZE)).to(device),
-        "vel_valid": torch.from_numpy(cat(vel_valid, np.bool_)).to(device),
+        "heatmap": to_device(heat, device),
+        "batch": to_device(cat(batch, np.int64), device),
+        "index": to_device(cat(index, np.int64), device),
+        "labels": to_device(cat(labels, np.int64), device),
+        "boxes": to_device(cat(boxes, np.float32).reshape(-1, CODE_SIZE), device),
+        "vel_valid": to_device(cat(vel_valid, np.bool_), device),
     }
