@@ -9,6 +9,7 @@ Every op in ``dgbev_warp.ops`` launches its kernels through :func:`launch` so th
 """
 from __future__ import annotations
 
+import ctypes
 import functools
 import math
 import os
@@ -102,14 +103,26 @@ def _array_ctype(t: torch.Tensor, element_dims: int = 0):
     return struct
 
 
+# ctypes that a Python int/float/bool argument is written into as it is. Warp packs float16 scalars as their bit
+# pattern in a c_uint16, so unsigned 16-bit (and anything else) keeps going through Warp's own conversion.
+_PLAIN_SCALARS = (ctypes.c_int32, ctypes.c_int64, ctypes.c_uint32, ctypes.c_uint64, ctypes.c_float, ctypes.c_double,
+                  ctypes.c_bool, ctypes.c_int8, ctypes.c_uint8, ctypes.c_int16)
+
+
 def _record(kernel, dim, inputs, wdev: str):
-    """The first launch of a signature: through ``wp.launch`` (overload resolution, argument checks), recorded."""
+    """The first launch of a signature: through ``wp.launch`` (overload resolution, argument checks), recorded.
+
+    The recorded launch also keeps the dims it was last set to (``_dgbev_dim``) and which of its parameters are
+    plain ctypes scalars that a Python number can be written into directly (``_dgbev_plain``)."""
     args = [to_warp(x.tensor, dtype=x.dtype) if isinstance(x, Typed) else to_warp(x) if isinstance(x, torch.Tensor)
             else x for x in inputs]
     with _RECORD_LOCK:  # one recording at a time: the first also loads the module (not safe to race on the CPU)
         cmd = wp.launch(kernel, dim=dim, inputs=args, device=wdev, record_cmd=True)
         if len(_LAUNCHES) >= _LAUNCHES_MAX:
             _LAUNCHES.clear()
+    cmd._dgbev_dim = dim
+    cmd._dgbev_plain = tuple(type(p) in _PLAIN_SCALARS and type(x) in (int, float, bool)
+                             for p, x in zip(cmd.params[1:], inputs))
     return cmd
 
 
@@ -148,10 +161,14 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     cmd = _LAUNCHES.get(key)
     if cmd is None:
         cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev)
-    else:
+    elif cmd._dgbev_dim != dim:  # (set_dim validates and rebuilds the launch bounds: only when they change)
         cmd.set_dim(dim)
+        cmd._dgbev_dim = dim
+    plain, values = cmd._dgbev_plain, cmd.params
     for i, x in enumerate(params):
-        if type(x) is not tuple:
+        if plain[i] and type(x) in (int, float, bool):
+            values[i + 1].value = x  # in place: CUDA's argument-address table keeps pointing at it
+        elif type(x) is not tuple:
             cmd.set_param_at_index(i, x)
         elif _ArrayT is None:
             cmd.set_param_at_index(i, to_warp(x[0], dtype=x[2]))
