@@ -82,6 +82,8 @@ def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
     partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=dev)  # [n_chunks, C]
     for sched, dst in ((direct, out), (chunks, partial)):
         m = sched.shape[1]
+        if m == 0:  # (no launch to build: most plans have no long intervals)
+            continue
         if v4 is not None:
             # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
             wide = dev.type == "cpu" and C % 16 == 0
@@ -92,6 +94,8 @@ def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
             launch(K.run_sum_kernel, m * C,
                    [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], dev)
     m = long.shape[1]
+    if m == 0:
+        return
     if v4 is not None:
         launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
                [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], C // 4, Typed(out.view(-1, 4), v4)],
