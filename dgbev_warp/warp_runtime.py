@@ -166,7 +166,7 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
         cmd._dgbev_dim = dim
     plain, values = cmd._dgbev_plain, cmd.params
     for i, x in enumerate(params):
-        if plain[i] and type(x) in (int, float, bool):
+        if plain[i]:  # (the key holds each scalar's type, so x is a Python number as at the recording)
             values[i + 1].value = x  # in place: CUDA's argument-address table keeps pointing at it
         elif type(x) is not tuple:
             cmd.set_param_at_index(i, x)
