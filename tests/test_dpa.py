@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from dgbev_warp.dg.dpa import DPAConfig, DynamicPerspectiveAugmentation, box_bottom_points
-from dgbev_warp.dg.homography import (apply_homography, euler_from_rotation, fit_homography,
+from dgbev_warp.dg.homography import (apply_homography, euler_from_rotation, fit_homographies, fit_homography,
                                       rotation_from_euler)
 from dgbev_warp.reference.frustum import frustum_points_reference
 
@@ -135,6 +135,50 @@ def test_dlt_rejects_rank_deficient_and_accepts_exact():
     assert fit_homography(src, src[::-1]).status in ("residual", "ill_conditioned")  # no homography fits this
     with pytest.raises(ValueError, match="min_pairs"):
         fit_homography(src, src, min_pairs=3)
+
+
+def test_dlt_fits_four_generic_points_exactly():
+    h = np.array([[0.97, 0.03, 12.0], [0.01, 1.04, -7.0], [2e-5, 1e-5, 1.0]])
+    src = np.array([[10.0, 20.0], [900.0, 35.0], [870.0, 610.0], [40.0, 580.0]])
+    fit = fit_homography(src, apply_homography(h, src))  # 8 equations, 8 unknowns: one exact solution
+    assert fit.ok and fit.rms_px < 1e-6 and np.allclose(fit.H, h / np.cbrt(np.linalg.det(h)), rtol=1e-6, atol=1e-9)
+
+
+def test_batched_fit_matches_one_set_at_a_time():
+    """fit_homographies over padded sets with masks = fit_homography of each set's valid pairs alone (every branch)."""
+    rng = np.random.default_rng(11)
+    h = np.array([[1.01, 0.02, 4.0], [-0.01, 0.99, 2.0], [3e-6, -4e-6, 1.0]])
+    sets = []
+    for k in range(60):
+        m = int(rng.integers(0, 14))
+        src = rng.uniform(0, 1600, (m, 2))
+        if k % 6 == 1:
+            src[:, 1] = 0.5 * src[:, 0] + 3.0  # collinear
+        if k % 6 == 2 and m >= 4:
+            src[:] = src[0]  # coincident
+        if k % 6 == 3 and m >= 4:
+            src[1:4] = [[0.0, 0.0], [10.0, 10.0], [20.0, 20.0]]  # three on a line
+        dst = apply_homography(h, src) + (rng.normal(0, 3.0, src.shape) if k % 6 == 4 else 0.0)
+        if k % 6 == 5:
+            dst = dst[::-1].copy()  # no homography fits this
+        sets.append((src, dst))
+    width = 16
+    src_b = rng.normal(0, 1e6, (len(sets), width, 2))  # junk where not valid, NaN in some rows
+    dst_b = src_b.copy()
+    src_b[::7, -1] = np.nan
+    valid = np.zeros((len(sets), width), dtype=bool)
+    for c, (src, dst) in enumerate(sets):
+        pos = np.sort(rng.choice(width, src.shape[0], replace=False))
+        src_b[c, pos], dst_b[c, pos], valid[c, pos] = src, dst, True
+    batched = fit_homographies(src_b, dst_b, valid)
+    one = [fit_homography(src, dst) for src, dst in sets]
+    assert [f.status for f in batched] == [f.status for f in one]
+    assert len({f.status for f in one}) >= 5  # the sets reach most branches
+    for fb, fo in zip(batched, one):
+        if fo.ok:
+            assert np.allclose(fb.H, fo.H, rtol=1e-9, atol=1e-12) and abs(fb.rms_px - fo.rms_px) < 1e-9
+    with pytest.raises(ValueError, match="valid"):
+        fit_homographies(src_b, dst_b, valid[:, :3])
 
 
 def test_torch_in_torch_out_and_bad_input():

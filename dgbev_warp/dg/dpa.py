@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from dgbev_warp.dg.homography import euler_from_rotation, fit_homography, rotation_from_euler
+from dgbev_warp.dg.homography import euler_from_rotation, fit_homographies, rotation_from_euler
 
 __all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points"]
 
@@ -138,14 +138,17 @@ def box_bottom_points(centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray) 
     return out
 
 
-def _project(k: np.ndarray, r_c2e: np.ndarray, centre: np.ndarray, pts: np.ndarray, hw: tuple[int, int]):
-    cam = (pts - centre) @ r_c2e  # [M, 3] = R_c2eᵀ (p − c)
-    z = cam[:, 2]
-    q = cam @ k.T
+def _project(k: np.ndarray, r_c2e: np.ndarray, centre: np.ndarray, pts: np.ndarray, hw: list[tuple[int, int]]):
+    """``pts`` ``[P, 3]`` (ego) into ``n`` cameras (``k`` ``[n, 3, 3]``, ``r_c2e`` ``[n, 3, 3]``, ``centre`` ``[n, 3]``,
+    image sizes ``hw``): pixels ``[n, P, 2]`` and ``[n, P]`` bool, in front of the camera and inside its image."""
+    cam = (pts[None] - centre[:, None]) @ r_c2e  # [n, P, 3] = R_c2eᵀ (p − c)
+    z = cam[..., 2]
+    q = cam @ k.transpose(0, 2, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = q[:, :2] / q[:, 2:3]
-    h, w = hw
-    ok = (z > 1e-6) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+        uv = q[..., :2] / q[..., 2:3]
+    h = np.array([s[0] for s in hw], dtype=np.float64)[:, None]
+    w = np.array([s[1] for s in hw], dtype=np.float64)[:, None]
+    ok = (z > 1e-6) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
     return uv, ok
 
 
@@ -190,31 +193,28 @@ class DynamicPerspectiveAugmentation:
         hom = np.tile(np.eye(3), (n, 1, 1))
         s2e_out = s2e_all.copy()
         applied = np.zeros(n, dtype=bool)
-        statuses: list[str] = []
         deltas = np.zeros((n, 3))
-        ranges = self.cfg.ranges()
-        for i in range(n):
-            if not self.cfg.enabled:
-                statuses.append("disabled")
-                self.stats.add("disabled")
-                continue
-            deltas[i] = [rng.uniform(lo, hi) if hi > lo else lo for lo, hi in ranges]
-            r = s2e_all[i, :3, :3]
-            centre = s2e_all[i, :3, 3]
-            yaw, pitch, roll = euler_from_rotation(r)
-            r_new = rotation_from_euler(yaw + deltas[i, 0], pitch + deltas[i, 1], roll + deltas[i, 2])
-            uv, ok = _project(k_all[i], r, centre, pts, sizes[i])
-            uv2, ok2 = _project(k_all[i], r_new, centre, pts, sizes[i])
-            keep = ok & ok2
-            fit = fit_homography(uv[keep], uv2[keep], self.cfg.min_pairs, self.cfg.collinear_tol, self.cfg.rank_tol,
-                                 self.cfg.cond_max, self.cfg.max_rms_px)
-            status = "applied" if fit.ok else fit.status
-            statuses.append(status)
+        if not self.cfg.enabled:
+            statuses = ["disabled"] * n
+        else:
+            ranges = self.cfg.ranges()
+            r_new = np.empty((n, 3, 3))
+            for i in range(n):  # the draws in the documented order: camera by camera, yaw, pitch, roll
+                deltas[i] = [rng.uniform(lo, hi) if hi > lo else lo for lo, hi in ranges]
+                yaw, pitch, roll = euler_from_rotation(s2e_all[i, :3, :3])
+                r_new[i] = rotation_from_euler(yaw + deltas[i, 0], pitch + deltas[i, 1], roll + deltas[i, 2])
+            uv, ok = _project(k_all, s2e_all[:, :3, :3], s2e_all[:, :3, 3], pts, sizes)  # [n, P, 2], [n, P]
+            uv2, ok2 = _project(k_all, r_new, s2e_all[:, :3, 3], pts, sizes)
+            fits = fit_homographies(uv, uv2, ok & ok2, self.cfg.min_pairs, self.cfg.collinear_tol,
+                                    self.cfg.rank_tol, self.cfg.cond_max, self.cfg.max_rms_px)
+            statuses = ["applied" if fit.ok else fit.status for fit in fits]
+            for i, fit in enumerate(fits):
+                if fit.ok:
+                    hom[i] = fit.H
+                    s2e_out[i, :3, :3] = r_new[i]
+                    applied[i] = True
+        for status in statuses:
             self.stats.add(status)
-            if fit.ok:
-                hom[i] = fit.H
-                s2e_out[i, :3, :3] = r_new
-                applied[i] = True
         image_aug = aug_all @ hom
         out = (image_aug, s2e_out, aug_all.copy(), hom, applied)
         if torch_like is not None:

@@ -28,6 +28,7 @@ __all__ = [
     "apply_homography",
     "HomographyFit",
     "fit_homography",
+    "fit_homographies",
 ]
 
 R_CAM2BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera (RDF) → body (FLU)
@@ -78,20 +79,44 @@ class HomographyFit:
         return self.status == "ok"
 
 
-def _normaliser(pts: np.ndarray) -> np.ndarray | None:
-    """Hartley: translate the centroid to 0, scale the mean distance to sqrt(2). ``None`` if all points coincide."""
-    c = pts.mean(axis=0)
-    d = np.sqrt(((pts - c) ** 2).sum(axis=1)).mean()
-    if not np.isfinite(d) or d <= 1e-12 * max(1.0, np.abs(c).max()):
-        return None
-    s = math.sqrt(2.0) / d
-    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+def _masked_mean(x: np.ndarray, w: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 of ``x`` ``[C, M, k]`` with weights ``w`` ``[C, M]`` (0/1) and counts ``m`` ``[C]``."""
+    return (x * w[..., None]).sum(axis=1) / m[:, None]
 
 
-def _flatness(pts: np.ndarray) -> float:
-    """sqrt(λ_min / λ_max) of the 2-D scatter: 0 for collinear points, 1 for an isotropic cloud."""
-    ev = np.linalg.eigvalsh(np.cov((pts - pts.mean(axis=0)).T))
-    return float(math.sqrt(max(ev[0], 0.0) / ev[1])) if ev[1] > 0 else 0.0
+def _flatness(pts: np.ndarray, w: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``[C]`` sqrt(λ_min / λ_max) of each 2-D scatter: 0 for collinear points, 1 for an isotropic cloud."""
+    d = (pts - _masked_mean(pts, w, m)[:, None]) * w[..., None]  # [C, M, 2], zero where not valid
+    cov = d.transpose(0, 2, 1) @ d / np.maximum(m - 1, 1)[:, None, None]
+    ev = np.linalg.eigvalsh(cov)  # [C, 2] ascending
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(ev[:, 1] > 0, np.sqrt(np.maximum(ev[:, 0], 0.0) / ev[:, 1]), 0.0)
+
+
+def _masked_median(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``[R]`` median of each row of ``x`` ``[R, M]`` over its ``valid`` entries (at least one per row)."""
+    xs = np.sort(np.where(valid, x, np.inf), axis=1)
+    m = valid.sum(axis=1)
+    lo = np.take_along_axis(xs, ((m - 1) // 2)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(xs, (m // 2)[:, None], axis=1)[:, 0]
+    return (lo + hi) / 2
+
+
+def _normaliser(pts: np.ndarray, w: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hartley: translate the centroid to 0, scale the mean distance to sqrt(2). Returns the centroids ``[C, 2]``,
+    the scales ``[C]`` and ``[C]`` bool, False where all points coincide (no normalisation exists)."""
+    c = _masked_mean(pts, w, m)
+    d = (np.sqrt(((pts - c[:, None]) ** 2).sum(axis=2)) * w).sum(axis=1) / m
+    ok = np.isfinite(d) & (d > 1e-12 * np.maximum(1.0, np.abs(c).max(axis=1)))
+    with np.errstate(divide="ignore"):
+        return c, np.where(ok, math.sqrt(2.0) / np.where(ok, d, 1.0), 0.0), ok
+
+
+def _check_fit_args(src: np.ndarray, dst: np.ndarray, min_pairs) -> None:
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError("src and dst must be finite")
+    if isinstance(min_pairs, bool) or not isinstance(min_pairs, int) or min_pairs < 4:
+        raise ValueError(f"min_pairs must be an int >= 4, got {min_pairs!r}")
 
 
 def fit_homography(src: np.ndarray, dst: np.ndarray, min_pairs: int = 4, collinear_tol: float = 1e-3,
@@ -109,47 +134,100 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, min_pairs: int = 4, colline
         max_rms_px: reject a fit whose reprojection RMS exceeds this many destination pixels.
 
     Returns a :class:`HomographyFit`; never raises for degenerate *data* (only for malformed arguments).
+    :func:`fit_homographies` fits many point sets at once with the same result for each.
     """
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     if src.ndim != 2 or src.shape[1:] != (2,) or dst.shape != src.shape:
         raise ValueError(f"src and dst must both be [M, 2], got {src.shape} and {dst.shape}")
-    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
-        raise ValueError("src and dst must be finite")
-    if isinstance(min_pairs, bool) or not isinstance(min_pairs, int) or min_pairs < 4:
-        raise ValueError(f"min_pairs must be an int >= 4, got {min_pairs!r}")
-    m = src.shape[0]
-    if m < min_pairs:
-        return HomographyFit("too_few")
-    if _flatness(src) < collinear_tol or _flatness(dst) < collinear_tol:
-        return HomographyFit("collinear")
-    ts, td = _normaliser(src), _normaliser(dst)
-    if ts is None or td is None:
-        return HomographyFit("collinear")
-    xs = src @ ts[:2, :2].T + ts[:2, 2]  # [M, 2] normalised
-    xd = dst @ td[:2, :2].T + td[:2, 2]
-    one, zero = np.ones((m, 1)), np.zeros((m, 3))
-    ps = np.concatenate([xs, one], axis=1)  # [M, 3]
-    # rows of A h = 0 for h = vec(H) (row-major): x' = (h0·p)/(h2·p), y' = (h1·p)/(h2·p)
+    _check_fit_args(src, dst, min_pairs)
+    return fit_homographies(src[None], dst[None], None, min_pairs, collinear_tol, rank_tol, cond_max, max_rms_px)[0]
+
+
+def fit_homographies(src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None = None, min_pairs: int = 4,
+                     collinear_tol: float = 1e-3, rank_tol: float = 1e-6, cond_max: float = 1e8,
+                     max_rms_px: float = 1.0) -> list[HomographyFit]:
+    """:func:`fit_homography` of ``C`` point sets at once (one batched SVD): ``src``, ``dst`` ``[C, M, 2]``, ``valid``
+    ``[C, M]`` bool (the pairs that belong to each set; None = all). Values at invalid pairs are ignored (they may be
+    non-finite: points behind a camera). Returns ``C`` :class:`HomographyFit` s, in the order of the sets."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 3 or src.shape[2:] != (2,) or dst.shape != src.shape:
+        raise ValueError(f"src and dst must both be [C, M, 2], got {src.shape} and {dst.shape}")
+    n_sets, n_pts = src.shape[:2]
+    valid = np.ones((n_sets, n_pts), dtype=bool) if valid is None else np.asarray(valid)
+    if valid.shape != (n_sets, n_pts) or valid.dtype != bool:
+        raise ValueError(f"valid must be a bool array of shape [{n_sets}, {n_pts}], got {valid.dtype} {valid.shape}")
+    src, dst = np.where(valid[..., None], src, 0.0), np.where(valid[..., None], dst, 0.0)
+    _check_fit_args(src, dst, min_pairs)
+    fits: list[HomographyFit | None] = [None] * n_sets
+    m_all = valid.sum(axis=1)
+
+    def reject(rows: np.ndarray, bad: np.ndarray, status: str, rms=None) -> np.ndarray:
+        for k in np.flatnonzero(bad):
+            fits[rows[k]] = HomographyFit(status) if rms is None else HomographyFit(status, None, float(rms[k]))
+        return ~bad
+
+    rows = np.arange(n_sets)
+    keep = reject(rows, m_all < min_pairs, "too_few")
+    rows = rows[keep]
+    if not rows.size:
+        return fits
+    s, d, w = src[rows], dst[rows], valid[rows].astype(np.float64)  # [R, M, 2], [R, M, 2], [R, M]
+    m = m_all[rows].astype(np.float64)
+    keep = reject(rows, (_flatness(s, w, m) < collinear_tol) | (_flatness(d, w, m) < collinear_tol), "collinear")
+    rows, s, d, w, m = rows[keep], s[keep], d[keep], w[keep], m[keep]
+    if not rows.size:
+        return fits
+    cs, ss, oks = _normaliser(s, w, m)
+    cd, sd, okd = _normaliser(d, w, m)
+    keep = reject(rows, ~(oks & okd), "collinear")
+    rows, s, d, w, m, cs, ss, cd, sd = (a_[keep] for a_ in (rows, s, d, w, m, cs, ss, cd, sd))
+    if not rows.size:
+        return fits
+    xs = (s - cs[:, None]) * ss[:, None, None]  # [R, M, 2] normalised
+    xd = (d - cd[:, None]) * sd[:, None, None]
+    ps = np.concatenate([xs, np.ones_like(xs[..., :1])], axis=2) * w[..., None]  # [R, M, 3], zero rows if invalid
+    zero = np.zeros_like(ps)
+    # rows of A h = 0 for h = vec(H) (row-major): x' = (h0·p)/(h2·p), y' = (h1·p)/(h2·p); zero rows change nothing
     a = np.concatenate([
-        np.concatenate([ps, zero, -xd[:, :1] * ps], axis=1),
-        np.concatenate([zero, ps, -xd[:, 1:] * ps], axis=1),
-    ], axis=0)  # [2M, 9]
-    _, sv, vt = np.linalg.svd(a)
-    if sv.shape[0] < 9 or sv[7] < rank_tol * sv[0]:
-        return HomographyFit("rank_deficient")
-    hn = vt[-1].reshape(3, 3)
-    h = np.linalg.inv(td) @ hn @ ts
-    w = src @ h[2, :2] + h[2, 2]
-    if np.median(w) < 0:
-        h, w = -h, -w
+        np.concatenate([ps, zero, -xd[..., :1] * ps], axis=2),
+        np.concatenate([zero, ps, -xd[..., 1:] * ps], axis=2),
+    ], axis=1)  # [R, 2M, 9]
+    if a.shape[1] < 9:  # at least 9 rows, so that the last right singular vector spans the null space
+        a = np.concatenate([a, np.zeros((a.shape[0], 9 - a.shape[1], 9))], axis=1)
+    _, sv, vt = np.linalg.svd(a, full_matrices=False)  # sv [R, 9], vt [R, 9, 9]
+    keep = reject(rows, sv[:, 7] < rank_tol * sv[:, 0], "rank_deficient")
+    rows, s, d, w, cs, ss, cd, sd, vt = (a_[keep] for a_ in (rows, s, d, w, cs, ss, cd, sd, vt))
+    if not rows.size:
+        return fits
+    hn = vt[:, -1].reshape(-1, 3, 3)
+    ts = np.zeros((rows.size, 3, 3))
+    ts[:, 0, 0] = ts[:, 1, 1] = ss
+    ts[:, :2, 2] = -ss[:, None] * cs
+    ts[:, 2, 2] = 1.0
+    td_inv = np.zeros((rows.size, 3, 3))
+    td_inv[:, 0, 0] = td_inv[:, 1, 1] = 1.0 / sd
+    td_inv[:, :2, 2] = cd
+    td_inv[:, 2, 2] = 1.0
+    h = td_inv @ hn @ ts
+    wz = (s @ h[:, 2, :2, None])[..., 0] + h[:, 2, 2:]  # [R, M] projective depth of each source point
+    flip = _masked_median(wz, w > 0) < 0
+    h = np.where(flip[:, None, None], -h, h)
+    wz = np.where(flip[:, None], -wz, wz)
     det = np.linalg.det(h)
-    if not np.all(w > 0) or not det > 0:
-        return HomographyFit("ill_conditioned")
-    h = h / np.cbrt(det)
-    if np.linalg.cond(h) > cond_max:
-        return HomographyFit("ill_conditioned")
-    rms = float(np.sqrt(((apply_homography(h, src) - dst) ** 2).sum(axis=1).mean()))
-    if not rms <= max_rms_px:
-        return HomographyFit("residual", None, rms)
-    return HomographyFit("ok", h, rms)
+    keep = reject(rows, ~(np.all((wz > 0) | (w == 0), axis=1) & (det > 0)), "ill_conditioned")
+    rows, s, d, w, h, det = rows[keep], s[keep], d[keep], w[keep], h[keep], det[keep]
+    if not rows.size:
+        return fits
+    h = h / np.cbrt(det)[:, None, None]
+    keep = reject(rows, np.linalg.cond(h) > cond_max, "ill_conditioned")
+    rows, s, d, w, h = rows[keep], s[keep], d[keep], w[keep], h[keep]
+    q = s @ h[:, :, :2].transpose(0, 2, 1) + h[:, None, :, 2]  # [R, M, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = (((q[..., :2] / q[..., 2:]) - d) ** 2).sum(axis=2)
+    rms = np.sqrt(np.where(w > 0, err, 0.0).sum(axis=1) / w.sum(axis=1))
+    keep = reject(rows, ~(rms <= max_rms_px), "residual", rms)
+    for r, hk, e in zip(rows[keep], h[keep], rms[keep]):
+        fits[r] = HomographyFit("ok", hk, float(e))
+    return fits
