@@ -10,8 +10,9 @@ Convention:
       left/right axis, roll about its optical axis; intrinsic Z-Y′-X″ of the camera body frame in the ego frame).
       The perturbed rotation is ``Φ(φ(R) + Δ)``, as Algorithm 1.
     * Ranges: a float ``r`` means ``Δ ~ U(−r, r)`` radians (the paper's Table 3 "Δp = 0.02" read as ±0.02); a pair
-      ``(lo, hi)`` means ``U(lo, hi)``. Three draws per camera in the order yaw, pitch, roll, for every camera
-      (whether or not it ends up augmented), so a given ``rng`` state gives the same result.
+      ``(lo, hi)`` means ``U(lo, hi)``. Per camera, in the order yaw, pitch, roll, one draw for each angle whose
+      range is not a single value (a zero range draws nothing), for every camera whether or not it ends up augmented,
+      so a given ``rng`` state gives the same result.
     * Pivot: the camera rotates about its own optical centre (``sensor2ego`` translation kept). The paper writes the
       perturbed projection as ``K(Φ(P̂)Q + T)`` with ``T`` (ego → camera translation) fixed, which also moves the
       centre by ``(R⁻¹ − R̂⁻¹)T`` (a few cm); keeping the centre makes the homography ``H = K R̂ R⁻¹ K⁻¹``
