@@ -181,6 +181,28 @@ def test_batched_fit_matches_one_set_at_a_time():
         fit_homographies(src_b, dst_b, valid[:, :3])
 
 
+def test_many_samples_at_once_match_one_at_a_time():
+    """apply_many (one fit over every camera of several samples, with different box counts) = apply per sample."""
+    cfg = DPAConfig(0.2, 0.05, 0.1)
+    k, e, a = _cams((0.0, -55.0, 180.0, 90.0))
+    rng = np.random.default_rng(3)
+    boxes = [_boxes_around((0.0, -55.0), rng, per_cam=3), _boxes_around((), rng), _boxes_around((180.0, 90.0), rng)]
+    one, many = DynamicPerspectiveAugmentation(cfg), DynamicPerspectiveAugmentation(cfg)
+    singles = [one.apply(k, e, a, HW, bx, np.random.default_rng(20 + b)) for b, bx in enumerate(boxes)]
+    deltas = [many.draw(4, np.random.default_rng(20 + b)) for b in range(3)]
+    batched = many.apply_many([(k, e, a, HW, bx) for bx in boxes], deltas)
+    assert one.stats.as_dict() == many.stats.as_dict() and one.stats.counts["applied"] >= 3
+    assert "too_few" in singles[1].statuses
+    for s1, sm in zip(singles, batched):
+        assert s1.statuses == sm.statuses and np.array_equal(s1.deltas, sm.deltas)
+        for f in ("image_aug", "sensor2ego", "homography"):
+            assert np.allclose(getattr(s1, f), getattr(sm, f), rtol=1e-9, atol=1e-9), f
+    with pytest.raises(ValueError, match="deltas"):
+        many.apply_many([(k, e, a, HW, boxes[0])], [deltas[0][:2]])
+    with pytest.raises(ValueError, match="deltas"):
+        many.apply_many([(k, e, a, HW, boxes[0])], [])
+
+
 def test_torch_in_torch_out_and_bad_input():
     k, e, a = _cams()
     rng = np.random.default_rng(6)

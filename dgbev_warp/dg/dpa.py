@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from dgbev_warp.dg.homography import euler_from_rotation, fit_homographies, rotation_from_euler
+from dgbev_warp.dg.homography import eulers_from_rotations, fit_homographies, rotations_from_euler
 
 __all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points"]
 
@@ -140,9 +140,10 @@ def box_bottom_points(centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray) 
 
 
 def _project(k: np.ndarray, r_c2e: np.ndarray, centre: np.ndarray, pts: np.ndarray, hw: list[tuple[int, int]]):
-    """``pts`` ``[P, 3]`` (ego) into ``n`` cameras (``k`` ``[n, 3, 3]``, ``r_c2e`` ``[n, 3, 3]``, ``centre`` ``[n, 3]``,
-    image sizes ``hw``): pixels ``[n, P, 2]`` and ``[n, P]`` bool, in front of the camera and inside its image."""
-    cam = (pts[None] - centre[:, None]) @ r_c2e  # [n, P, 3] = R_c2eᵀ (p − c)
+    """Each camera's points ``pts`` ``[C, P, 3]`` (ego) into it (``k`` ``[C, 3, 3]``, ``r_c2e`` ``[C, 3, 3]``,
+    ``centre`` ``[C, 3]``, image sizes ``hw``): pixels ``[C, P, 2]`` and ``[C, P]`` bool, in front of the camera and
+    inside its image."""
+    cam = (pts - centre[:, None]) @ r_c2e  # [C, P, 3] = R_c2eᵀ (p − c)
     z = cam[..., 2]
     q = cam @ k.transpose(0, 2, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -173,15 +174,49 @@ class DynamicPerspectiveAugmentation:
             boxes: a :class:`dgbev_warp.data.sample.Boxes` or a ``(centers [M,3], sizes [M,3], yaws [M])`` tuple, ego
                 frame (before BEV augmentation).
             rng: ``numpy.random.Generator``.
+
+        The same as ``apply_many([(intrinsics, sensor2ego, img_aug, image_size, boxes)], [draw(N, rng)])[0]``.
         """
+        sample = self._sample(intrinsics, sensor2ego, img_aug, image_size, boxes)
+        return self._apply_samples([sample], [self.draw(sample[0].shape[0], rng)])[0]
+
+    def draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """The perturbations of ``n`` cameras, ``[n, 3]`` (Δyaw, Δpitch, Δroll) in radians, drawn from ``rng`` in the
+        documented order (module docstring); zeros, and nothing drawn, when DPA is disabled."""
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        deltas = np.zeros((n, 3))
+        if self.cfg.enabled:
+            ranges = self.cfg.ranges()
+            for i in range(n):
+                deltas[i] = [rng.uniform(lo, hi) if hi > lo else lo for lo, hi in ranges]
+        return deltas
+
+    def apply_many(self, samples: list[tuple], deltas: list[np.ndarray]) -> list[DPAResult]:
+        """:meth:`apply` of several samples with one batched homography fit over all their cameras.
+
+        ``samples``: ``(intrinsics, sensor2ego, img_aug, image_size, boxes)`` per sample (as :meth:`apply`);
+        ``deltas``: :meth:`draw`'s ``[N, 3]`` per sample. Drawing first lets a caller keep its generators' order
+        (e.g. image augmentation, DPA, BEV augmentation per sample) and still fit every camera at once.
+        """
+        if len(samples) != len(deltas):
+            raise ValueError(f"deltas: expected one [N, 3] array per sample ({len(samples)}), got {len(deltas)}")
+        checked = [self._sample(*s) for s in samples]
+        for b, (d, s) in enumerate(zip(deltas, checked)):
+            d = np.asarray(d, dtype=np.float64)
+            if d.shape != (s[0].shape[0], 3) or not np.all(np.isfinite(d)):
+                raise ValueError(f"deltas[{b}] must be a finite [{s[0].shape[0]}, 3] array, got shape {d.shape}")
+        return self._apply_samples(checked, [np.asarray(d, dtype=np.float64) for d in deltas])
+
+    def _sample(self, intrinsics, sensor2ego, img_aug, image_size, boxes) -> tuple:
+        """One sample's arguments checked → (K [N,3,3], sensor2ego [N,4,4], img_aug [N,3,3], sizes, points [P,3],
+        the tensor whose type the output follows or None)."""
         torch_like = intrinsics if isinstance(intrinsics, torch.Tensor) else None
         k_all = self._arr("intrinsics", intrinsics, (3, 3))
         n = k_all.shape[0]
         s2e_all = self._arr("sensor2ego", sensor2ego, (4, 4), n)
         aug_all = self._arr("img_aug", img_aug, (3, 3), n)
         sizes = self._sizes(image_size, n)
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         if hasattr(boxes, "centers") and hasattr(boxes, "sizes") and hasattr(boxes, "yaws"):
             boxes = (boxes.centers, boxes.sizes, boxes.yaws)
         if not (isinstance(boxes, (tuple, list)) and len(boxes) == 3):
@@ -190,23 +225,32 @@ class DynamicPerspectiveAugmentation:
         pts = pts.reshape(-1, 3)
         if not np.all(np.isfinite(pts)):
             raise ValueError("boxes must be finite")
+        return k_all, s2e_all, aug_all, sizes, pts, torch_like
 
+    def _apply_samples(self, samples: list[tuple], deltas: list[np.ndarray]) -> list[DPAResult]:
+        counts = [s[0].shape[0] for s in samples]
+        k_all, s2e_all, aug_all = (np.concatenate([s[j] for s in samples]) for j in range(3))  # [C, ...] cameras
+        sizes = [hw for s in samples for hw in s[3]]
+        n = k_all.shape[0]
         hom = np.tile(np.eye(3), (n, 1, 1))
         s2e_out = s2e_all.copy()
         applied = np.zeros(n, dtype=bool)
-        deltas = np.zeros((n, 3))
         if not self.cfg.enabled:
             statuses = ["disabled"] * n
         else:
-            ranges = self.cfg.ranges()
-            r_new = np.empty((n, 3, 3))
-            for i in range(n):  # the draws in the documented order: camera by camera, yaw, pitch, roll
-                deltas[i] = [rng.uniform(lo, hi) if hi > lo else lo for lo, hi in ranges]
-                yaw, pitch, roll = euler_from_rotation(s2e_all[i, :3, :3])
-                r_new[i] = rotation_from_euler(yaw + deltas[i, 0], pitch + deltas[i, 1], roll + deltas[i, 2])
-            uv, ok = _project(k_all, s2e_all[:, :3, :3], s2e_all[:, :3, 3], pts, sizes)  # [n, P, 2], [n, P]
+            p_max = max(s[4].shape[0] for s in samples)
+            pts = np.zeros((n, p_max, 3))  # each camera's sample's box points, padded
+            has = np.zeros((n, p_max), dtype=bool)
+            first = 0
+            for s, c in zip(samples, counts):
+                pts[first:first + c, : s[4].shape[0]] = s[4]
+                has[first:first + c, : s[4].shape[0]] = True
+                first += c
+            r = s2e_all[:, :3, :3]
+            r_new = rotations_from_euler(eulers_from_rotations(r) + np.concatenate(deltas))  # Φ(φ(R) + Δ)
+            uv, ok = _project(k_all, r, s2e_all[:, :3, 3], pts, sizes)  # [C, P, 2], [C, P]
             uv2, ok2 = _project(k_all, r_new, s2e_all[:, :3, 3], pts, sizes)
-            fits = fit_homographies(uv, uv2, ok & ok2, self.cfg.min_pairs, self.cfg.collinear_tol,
+            fits = fit_homographies(uv, uv2, has & ok & ok2, self.cfg.min_pairs, self.cfg.collinear_tol,
                                     self.cfg.rank_tol, self.cfg.cond_max, self.cfg.max_rms_px)
             statuses = ["applied" if fit.ok else fit.status for fit in fits]
             for i, fit in enumerate(fits):
@@ -217,11 +261,17 @@ class DynamicPerspectiveAugmentation:
         for status in statuses:
             self.stats.add(status)
         image_aug = aug_all @ hom
-        out = (image_aug, s2e_out, aug_all.copy(), hom, applied)
-        if torch_like is not None:
-            out = tuple(torch.as_tensor(a, dtype=torch.bool if a.dtype == bool else torch_like.dtype,
-                                        device=torch_like.device) for a in out)
-        return DPAResult(*out, statuses=statuses, deltas=deltas)
+        results, first = [], 0
+        for s, d, c in zip(samples, deltas, counts):
+            part = slice(first, first + c)
+            out = (image_aug[part], s2e_out[part], aug_all[part].copy(), hom[part], applied[part])
+            torch_like = s[5]
+            if torch_like is not None:
+                out = tuple(torch.as_tensor(a, dtype=torch.bool if a.dtype == bool else torch_like.dtype,
+                                            device=torch_like.device) for a in out)
+            results.append(DPAResult(*out, statuses=statuses[part], deltas=d))
+            first += c
+        return results
 
     @staticmethod
     def _arr(name: str, a, tail: tuple[int, int], n: int | None = None) -> np.ndarray:

@@ -24,7 +24,9 @@ import numpy as np
 __all__ = [
     "R_CAM2BODY",
     "rotation_from_euler",
+    "rotations_from_euler",
     "euler_from_rotation",
+    "eulers_from_rotations",
     "apply_homography",
     "HomographyFit",
     "fit_homography",
@@ -36,13 +38,20 @@ R_CAM2BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # 
 
 def rotation_from_euler(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """Camera → ego rotation ``[3, 3]`` (float64) of a camera with the given Euler angles (radians; see module)."""
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cr, sr = math.cos(roll), math.sin(roll)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return rz @ ry @ rx @ R_CAM2BODY
+    return rotations_from_euler(np.array([[yaw, pitch, roll]], dtype=np.float64))[0]
+
+
+def rotations_from_euler(angles: np.ndarray) -> np.ndarray:
+    """:func:`rotation_from_euler` of ``[C, 3]`` (yaw, pitch, roll) rows → ``[C, 3, 3]``."""
+    a = np.asarray(angles, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)  # [C, 3]
+    cy, cp, cr = c.T
+    sy, sp, sr = s.T
+    b = np.empty((a.shape[0], 3, 3))  # body → ego = Rz(yaw) Ry(pitch) Rx(roll)
+    b[:, 0, 0], b[:, 0, 1], b[:, 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    b[:, 1, 0], b[:, 1, 1], b[:, 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    b[:, 2, 0], b[:, 2, 1], b[:, 2, 2] = -sp, cp * sr, cp * cr
+    return b @ R_CAM2BODY
 
 
 def euler_from_rotation(r_c2e: np.ndarray) -> tuple[float, float, float]:
@@ -50,13 +59,22 @@ def euler_from_rotation(r_c2e: np.ndarray) -> tuple[float, float, float]:
     r = np.asarray(r_c2e, dtype=np.float64)
     if r.shape != (3, 3) or not np.all(np.isfinite(r)):
         raise ValueError(f"r_c2e must be a finite [3, 3] rotation, got shape {r.shape}")
-    if abs(np.linalg.det(r) - 1.0) > 1e-6 or np.abs(r.T @ r - np.eye(3)).max() > 1e-6:
+    return tuple(float(v) for v in eulers_from_rotations(r[None])[0])
+
+
+def eulers_from_rotations(r_c2e: np.ndarray) -> np.ndarray:
+    """:func:`euler_from_rotation` of ``[C, 3, 3]`` rotations → ``[C, 3]`` (yaw, pitch, roll) rows."""
+    r = np.asarray(r_c2e, dtype=np.float64)
+    if r.ndim != 3 or r.shape[1:] != (3, 3) or not np.all(np.isfinite(r)):
+        raise ValueError(f"r_c2e must be finite [C, 3, 3] rotations, got shape {r.shape}")
+    orth = np.abs(r.transpose(0, 2, 1) @ r - np.eye(3)).max(axis=(1, 2)) if r.shape[0] else np.zeros(0)
+    if np.any(np.abs(np.linalg.det(r) - 1.0) > 1e-6) or np.any(orth > 1e-6):
         raise ValueError("r_c2e must be a rotation matrix (orthonormal, det +1)")
     b = r @ R_CAM2BODY.T  # body → ego = Rz Ry Rx
-    pitch = math.asin(max(-1.0, min(1.0, -b[2, 0])))
-    yaw = math.atan2(b[1, 0], b[0, 0])
-    roll = math.atan2(b[2, 1], b[2, 2])
-    return yaw, pitch, roll
+    pitch = np.arcsin(np.clip(-b[:, 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(b[:, 1, 0], b[:, 0, 0])
+    roll = np.arctan2(b[:, 2, 1], b[:, 2, 2])
+    return np.stack([yaw, pitch, roll], axis=1)
 
 
 def apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -83,19 +83,19 @@ class BatchBuilder:
             raise ValueError(f"rng: expected one generator per item ({B}), got {len(rngs)}")
         train = rngs[0] is not None
         img_aug = np.zeros((B, N, 3, 3))  # camera's augmentation (geometry)
-        warp_mat = np.zeros((B, N, 3, 3))  # what the stored image is warped with (= img_aug, or img_aug·H_dpa)
         s2e = np.stack([it["sensor2ego"] for it in items])  # [B, N, 4, 4]
         K = np.stack([it["intrinsics"] for it in items])  # [B, N, 3, 3]
         bev_aug = np.zeros((B, 4, 4))
         gts, metas = [], []
+        dpa = train and self.dg.dpa is not None
+        dpa_deltas = []
         for b, it in enumerate(items):
             for n, img in enumerate(it["images"]):
                 p = sample_image_aug(rngs[b], tuple(img.shape[1:]), self.input_hw, self.resize_delta,
                                      d.rot_range_deg, d.flip)
                 img_aug[b, n] = p.matrix(self.input_hw)
-            warp_mat[b] = img_aug[b]
-            if train and self.dg.dpa is not None:
-                warp_mat[b], s2e[b] = self.dg.perspective(K[b], s2e[b], img_aug[b], it, rngs[b])
+            if dpa:  # drawn here, between this item's image and BEV augmentation; fitted for all items below
+                dpa_deltas.append(self.dg.dpa.draw(N, rngs[b]))
             bp = sample_bev_aug(rngs[b], d.bev_rot_range_deg, d.bev_scale_range, d.bev_flip) if train else \
                 sample_bev_aug(None, 0, (1, 1), False)
             bev_aug[b] = bp.matrix()
@@ -107,6 +107,10 @@ class BatchBuilder:
             metas.append({"sample_token": it["token"], "cameras": it["cameras"],
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
                                                 "gt_num_lidar_pts", "gt_attributes")}})
+        if dpa:  # one homography fit over every camera of the batch
+            warp_mat, s2e = self.dg.perspective(K, s2e, img_aug, items, dpa_deltas)
+        else:
+            warp_mat = img_aug.copy()
         return HostBatch(items, train, img_aug, warp_mat, s2e, K, bev_aug, gts, metas)
 
     def finish(self, host: HostBatch, stride: int, with_depth_targets: bool = True) -> ModelBatch:

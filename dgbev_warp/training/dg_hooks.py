@@ -65,12 +65,14 @@ class DGHooks:
         return model
 
     # ---- batch-time hooks --------------------------------------------------------------------------------------
-    def perspective(self, K: np.ndarray, s2e: np.ndarray, img_aug: np.ndarray, item: dict,
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """DPA on one sample's cameras → (matrix to warp the stored images with, perturbed sensor2ego)."""
-        sizes = np.array([img.shape[1:] for img in item["images"]], dtype=np.int64)  # [N, 2] (H, W)
-        res = self.dpa.apply(K, s2e, img_aug, sizes, (item["gt_centers"], item["gt_sizes"], item["gt_yaws"]), rng)
-        return np.asarray(res.image_aug), np.asarray(res.sensor2ego)
+    def perspective(self, K: np.ndarray, s2e: np.ndarray, img_aug: np.ndarray, items: list[dict],
+                    deltas: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """DPA on a batch's cameras (``K``, ``s2e``, ``img_aug`` ``[B, N, ...]``), with the perturbations ``deltas``
+        drawn per sample (``self.dpa.draw``) → (matrices to warp the stored images with, perturbed sensor2ego)."""
+        samples = [(K[b], s2e[b], img_aug[b], np.array([img.shape[1:] for img in it["images"]], dtype=np.int64),
+                    (it["gt_centers"], it["gt_sizes"], it["gt_yaws"])) for b, it in enumerate(items)]
+        res = self.dpa.apply_many(samples, deltas)
+        return np.stack([np.asarray(r.image_aug) for r in res]), np.stack([np.asarray(r.sensor2ego) for r in res])
 
     def depth_scale(self, K: torch.Tensor, img_aug: torch.Tensor) -> torch.Tensor | None:
         if self.f_ref is None:
