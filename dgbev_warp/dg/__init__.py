@@ -5,7 +5,7 @@ from dgbev_warp.dg.difl import (DIFL_THRESHOLD_PRESETS, DIFLConfig, DIFLHead, Do
                                 focal_domain_loss, grad_reverse, grl_lambda, ordinal_domain_loss, pseudo_domain_labels,
                                 uniform_thresholds)
 from dgbev_warp.dg.dpa import DPAConfig, DPAResult, DPAStats, DynamicPerspectiveAugmentation, box_bottom_points
-from dgbev_warp.dg.homography import euler_from_rotation, fit_homography, rotation_from_euler
+from dgbev_warp.dg.homography import euler_from_rotation, fit_homographies, fit_homography, rotation_from_euler
 from dgbev_warp.dg.idd import (DEFAULT_F_REF, DEPTH_BIN_PRESETS, DepthBins, depth_bins_for,
                                depth_scale_from_intrinsics, effective_pixel_size, equivalent_focal)
 
@@ -13,7 +13,7 @@ __all__ = [
     "DEFAULT_F_REF", "DEPTH_BIN_PRESETS", "DepthBins", "depth_bins_for", "depth_scale_from_intrinsics",
     "effective_pixel_size", "equivalent_focal",
     "DPAConfig", "DPAResult", "DPAStats", "DynamicPerspectiveAugmentation", "box_bottom_points",
-    "euler_from_rotation", "fit_homography", "rotation_from_euler",
+    "euler_from_rotation", "fit_homographies", "fit_homography", "rotation_from_euler",
     "DIFL_THRESHOLD_PRESETS", "DIFLConfig", "DIFLHead", "DomainClassifier", "ce_domain_loss", "focal_domain_loss",
     "grad_reverse", "grl_lambda", "ordinal_domain_loss", "pseudo_domain_labels", "uniform_thresholds",
 ]
