@@ -139,17 +139,16 @@ def box_bottom_points(centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray) 
     return out
 
 
-def _project(k: np.ndarray, r_c2e: np.ndarray, centre: np.ndarray, pts: np.ndarray, hw: list[tuple[int, int]]):
+def _project(k: np.ndarray, r_c2e: np.ndarray, centre: np.ndarray, pts: np.ndarray, hw: np.ndarray):
     """Each camera's points ``pts`` ``[C, P, 3]`` (ego) into it (``k`` ``[C, 3, 3]``, ``r_c2e`` ``[C, 3, 3]``,
-    ``centre`` ``[C, 3]``, image sizes ``hw``): pixels ``[C, P, 2]`` and ``[C, P]`` bool, in front of the camera and
-    inside its image."""
+    ``centre`` ``[C, 3]``, image sizes ``hw`` ``[C, 2]`` (H, W)): pixels ``[C, P, 2]`` and ``[C, P]`` bool, in front
+    of the camera and inside its image."""
     cam = (pts - centre[:, None]) @ r_c2e  # [C, P, 3] = R_c2eᵀ (p − c)
     z = cam[..., 2]
     q = cam @ k.transpose(0, 2, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = q[..., :2] / q[..., 2:3]
-    h = np.array([s[0] for s in hw], dtype=np.float64)[:, None]
-    w = np.array([s[1] for s in hw], dtype=np.float64)[:, None]
+    h, w = hw[:, :1], hw[:, 1:]
     ok = (z > 1e-6) & (uv[..., 0] >= -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < h - 0.5)
     return uv, ok
 
@@ -202,14 +201,14 @@ class DynamicPerspectiveAugmentation:
         if len(samples) != len(deltas):
             raise ValueError(f"deltas: expected one [N, 3] array per sample ({len(samples)}), got {len(deltas)}")
         checked = [self._sample(*s) for s in samples]
+        deltas = [np.asarray(d, dtype=np.float64) for d in deltas]
         for b, (d, s) in enumerate(zip(deltas, checked)):
-            d = np.asarray(d, dtype=np.float64)
             if d.shape != (s[0].shape[0], 3) or not np.all(np.isfinite(d)):
                 raise ValueError(f"deltas[{b}] must be a finite [{s[0].shape[0]}, 3] array, got shape {d.shape}")
-        return self._apply_samples(checked, [np.asarray(d, dtype=np.float64) for d in deltas])
+        return self._apply_samples(checked, deltas)
 
     def _sample(self, intrinsics, sensor2ego, img_aug, image_size, boxes) -> tuple:
-        """One sample's arguments checked → (K [N,3,3], sensor2ego [N,4,4], img_aug [N,3,3], sizes, points [P,3],
+        """One sample's arguments checked → (K [N,3,3], sensor2ego [N,4,4], img_aug [N,3,3], sizes [N,2], points [P,3],
         the tensor whose type the output follows or None)."""
         torch_like = intrinsics if isinstance(intrinsics, torch.Tensor) else None
         k_all = self._arr("intrinsics", intrinsics, (3, 3))
@@ -230,7 +229,7 @@ class DynamicPerspectiveAugmentation:
     def _apply_samples(self, samples: list[tuple], deltas: list[np.ndarray]) -> list[DPAResult]:
         counts = [s[0].shape[0] for s in samples]
         k_all, s2e_all, aug_all = (np.concatenate([s[j] for s in samples]) for j in range(3))  # [C, ...] cameras
-        sizes = [hw for s in samples for hw in s[3]]
+        sizes = np.concatenate([s[3] for s in samples])  # [C, 2] (H, W)
         n = k_all.shape[0]
         hom = np.tile(np.eye(3), (n, 1, 1))
         s2e_out = s2e_all.copy()
@@ -289,10 +288,10 @@ class DynamicPerspectiveAugmentation:
         return a
 
     @staticmethod
-    def _sizes(image_size, n: int) -> list[tuple[int, int]]:
+    def _sizes(image_size, n: int) -> np.ndarray:  # [n, 2] (height, width)
         arr = np.asarray(image_size.detach().cpu() if isinstance(image_size, torch.Tensor) else image_size)
         if arr.shape == (2,):
             arr = np.tile(arr, (n, 1))
         if arr.shape != (n, 2) or not np.issubdtype(arr.dtype, np.number) or np.any(arr <= 0):
             raise ValueError(f"image_size must be a positive (height, width) or [{n}, 2] of them, got {image_size!r}")
-        return [(int(h), int(w)) for h, w in arr]
+        return arr.astype(np.float64)

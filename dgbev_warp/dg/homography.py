@@ -78,10 +78,10 @@ def eulers_from_rotations(r_c2e: np.ndarray) -> np.ndarray:
 
 
 def apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Map ``[M, 2]`` pixels through ``H`` ``[3, 3]`` → ``[M, 2]`` (no check of the sign of w)."""
+    """Map ``[..., M, 2]`` pixels through ``H`` ``[..., 3, 3]`` → ``[..., M, 2]`` (no check of the sign of w)."""
     pts = np.asarray(pts, dtype=np.float64)
-    q = pts @ h[:, :2].T + h[:, 2]
-    return q[:, :2] / q[:, 2:3]
+    q = pts @ np.swapaxes(h[..., :, :2], -1, -2) + h[..., None, :, 2]
+    return q[..., :2] / q[..., 2:3]
 
 
 @dataclass
@@ -130,13 +130,6 @@ def _normaliser(pts: np.ndarray, w: np.ndarray, m: np.ndarray) -> tuple[np.ndarr
         return c, np.where(ok, math.sqrt(2.0) / np.where(ok, d, 1.0), 0.0), ok
 
 
-def _check_fit_args(src: np.ndarray, dst: np.ndarray, min_pairs) -> None:
-    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
-        raise ValueError("src and dst must be finite")
-    if isinstance(min_pairs, bool) or not isinstance(min_pairs, int) or min_pairs < 4:
-        raise ValueError(f"min_pairs must be an int >= 4, got {min_pairs!r}")
-
-
 def fit_homography(src: np.ndarray, dst: np.ndarray, min_pairs: int = 4, collinear_tol: float = 1e-3,
                    rank_tol: float = 1e-6, cond_max: float = 1e8, max_rms_px: float = 1.0) -> HomographyFit:
     """Least-squares homography ``dst ~ H src`` by the normalised DLT (Hartley & Zisserman, Alg. 4.2).
@@ -158,7 +151,6 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, min_pairs: int = 4, colline
     dst = np.asarray(dst, dtype=np.float64)
     if src.ndim != 2 or src.shape[1:] != (2,) or dst.shape != src.shape:
         raise ValueError(f"src and dst must both be [M, 2], got {src.shape} and {dst.shape}")
-    _check_fit_args(src, dst, min_pairs)
     return fit_homographies(src[None], dst[None], None, min_pairs, collinear_tol, rank_tol, cond_max, max_rms_px)[0]
 
 
@@ -177,7 +169,10 @@ def fit_homographies(src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None 
     if valid.shape != (n_sets, n_pts) or valid.dtype != bool:
         raise ValueError(f"valid must be a bool array of shape [{n_sets}, {n_pts}], got {valid.dtype} {valid.shape}")
     src, dst = np.where(valid[..., None], src, 0.0), np.where(valid[..., None], dst, 0.0)
-    _check_fit_args(src, dst, min_pairs)
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError("src and dst must be finite")
+    if isinstance(min_pairs, bool) or not isinstance(min_pairs, int) or min_pairs < 4:
+        raise ValueError(f"min_pairs must be an int >= 4, got {min_pairs!r}")
     fits: list[HomographyFit | None] = [None] * n_sets
     m_all = valid.sum(axis=1)
 
@@ -200,7 +195,7 @@ def fit_homographies(src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None 
     cs, ss, oks = _normaliser(s, w, m)
     cd, sd, okd = _normaliser(d, w, m)
     keep = reject(rows, ~(oks & okd), "collinear")
-    rows, s, d, w, m, cs, ss, cd, sd = (a_[keep] for a_ in (rows, s, d, w, m, cs, ss, cd, sd))
+    rows, s, d, w, cs, ss, cd, sd = (a_[keep] for a_ in (rows, s, d, w, cs, ss, cd, sd))
     if not rows.size:
         return fits
     xs = (s - cs[:, None]) * ss[:, None, None]  # [R, M, 2] normalised
@@ -241,9 +236,8 @@ def fit_homographies(src: np.ndarray, dst: np.ndarray, valid: np.ndarray | None 
     h = h / np.cbrt(det)[:, None, None]
     keep = reject(rows, np.linalg.cond(h) > cond_max, "ill_conditioned")
     rows, s, d, w, h = rows[keep], s[keep], d[keep], w[keep], h[keep]
-    q = s @ h[:, :, :2].transpose(0, 2, 1) + h[:, None, :, 2]  # [R, M, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = (((q[..., :2] / q[..., 2:]) - d) ** 2).sum(axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):  # (w > 0 at every valid point; others are masked)
+        err = ((apply_homography(h, s) - d) ** 2).sum(axis=2)  # [R, M]
     rms = np.sqrt(np.where(w > 0, err, 0.0).sum(axis=1) / w.sum(axis=1))
     keep = reject(rows, ~(rms <= max_rms_px), "residual", rms)
     for r, hk, e in zip(rows[keep], h[keep], rms[keep]):

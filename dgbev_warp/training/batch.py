@@ -110,7 +110,7 @@ class BatchBuilder:
         if dpa:  # one homography fit over every camera of the batch
             warp_mat, s2e = self.dg.perspective(K, s2e, img_aug, items, dpa_deltas)
         else:
-            warp_mat = img_aug.copy()
+            warp_mat = img_aug  # (read only below: finish copies both to tensors)
         return HostBatch(items, train, img_aug, warp_mat, s2e, K, bev_aug, gts, metas)
 
     def finish(self, host: HostBatch, stride: int, with_depth_targets: bool = True) -> ModelBatch:
