@@ -113,3 +113,13 @@ def test_prefetch_stops_the_producer_when_the_consumer_stops():
 
     time.sleep(0.3)
     assert len(produced) == n <= 3 + 2 + 2
+
+
+def test_progress_false_prints_no_bar(tmp_path, capfd):
+    ensure_synthetic_dataset("nuscenes", tmp_path / "quiet", 1, 1, 2, 0.05, generator=toy_generator([]),
+                             progress=False)
+    quiet = capfd.readouterr()
+    ensure_synthetic_dataset("nuscenes", tmp_path / "loud", 1, 1, 2, 0.05, generator=toy_generator([]))
+    loud = capfd.readouterr()
+    assert "nuscenes synth" in loud.err  # the bar is on by default
+    assert "synth" not in quiet.err + quiet.out and "sample/s" not in quiet.err + quiet.out

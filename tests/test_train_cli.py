@@ -246,3 +246,13 @@ def test_dataset_reads_each_sample_once_when_caching(synth_dir, tmp_path):
             assert a["token"] == b["token"] and len(a["images"]) == len(b["images"])
             assert all(torch.equal(x, y) for x, y in zip(a["images"], b["images"]))
             assert (a["lidar"] == b["lidar"]).all() and (a["gt_centers"] == b["gt_centers"]).all()
+
+
+def test_no_progress_silences_every_bar(tmp_path, capfd):
+    # a fresh synthetic folder, so that the renderer runs for the source (train) and the target (evaluation)
+    assert main(tiny(tmp_path / "synth", "--out", str(tmp_path / "run"))) == 0
+    printed = capfd.readouterr()
+    text = printed.out + printed.err
+    assert "(target)" in printed.out  # the run went through evaluation on the target
+    for bar in ("lyft synth", "nuscenes synth", "sample/s", "it/s", "train:"):
+        assert bar not in text, bar

@@ -43,7 +43,7 @@ def profile_table(trainer, steps: int) -> str:
 def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None) -> dict:
     from ..training.trainer import Trainer
 
-    trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None)
+    trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None, progress=False)
     # steady state: every item read and decoded once (the dataset caches them, as after a run's first epoch); without
     # this the timed steps mostly measure JPEG decoding and table/LiDAR reading of samples seen for the first time
     t_cache = time.perf_counter()

@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     # rank 0 names the run folder (the default holds the time, which may differ by a second between ranks)
     out = Path(broadcast_object(args.out or f"runs/{cfg.name}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}", info))
     try:
-        trainer = Trainer(cfg, out, info)
+        trainer = Trainer(cfg, out, info, progress=not args.no_progress)
         if args.eval_only:
             trainer.load_weights(Path(args.eval_only))
         else:

@@ -21,8 +21,10 @@ class DomainData:
     synthetic: bool
 
 
-def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, log=print) -> tuple[Path, bool]:
-    """The folder holding ``dataset_name``: the user's ``--data-root`` for that domain, else the synthetic set."""
+def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, log=print,
+              progress: bool = True) -> tuple[Path, bool]:
+    """The folder holding ``dataset_name``: the user's ``--data-root`` for that domain, else the synthetic set
+    (rendered if missing; ``progress=False``: without a progress bar)."""
     d = cfg.data
     given = d.source_root if dataset_name == d.source else d.target_root if dataset_name == d.target else None
     if given:
@@ -43,14 +45,16 @@ def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, lo
     with main_process_first():  # under torchrun rank 0 generates; the others wait, then find the finished set
         root = ensure_synthetic_dataset(rig=dataset_name, out=out, scenes=d.synth_scenes,
                                         val_scenes=d.synth_val_scenes, samples_per_scene=d.synth_samples_per_scene,
-                                        scale=d.synth_scale, seed=d.synth_seed, device=synth_device)
+                                        scale=d.synth_scale, seed=d.synth_seed, device=synth_device,
+                                        progress=progress)
     return Path(root), True
 
 
-def build_domain(cfg: ExperimentConfig, dataset_name: str, split: str, device: torch.device, log=print) -> DomainData:
+def build_domain(cfg: ExperimentConfig, dataset_name: str, split: str, device: torch.device, log=print,
+                 progress: bool = True) -> DomainData:
     from ..data.readers import open_dataset
 
-    root, synthetic = data_root(cfg, dataset_name, device, log)
+    root, synthetic = data_root(cfg, dataset_name, device, log, progress)
     reader = open_dataset(root, split=split)
     if reader.dataset != dataset_name:
         raise ValueError(f"data root {root} holds a {reader.dataset} dataset, but it was given for {dataset_name}")

@@ -54,18 +54,21 @@ def lr_lambda(cfg: ExperimentConfig):
 
 
 class Trainer:
-    def __init__(self, cfg: ExperimentConfig, out_dir: Path, info: DistInfo | None = None, log=print):
+    def __init__(self, cfg: ExperimentConfig, out_dir: Path, info: DistInfo | None = None, log=print,
+                 progress: bool = True):
         self.cfg = cfg.validate()
         self.out = Path(out_dir)
         self.info = info or DistInfo()
         self.log = log if self.info.is_main else (lambda *a, **k: None)
+        self.progress = progress  # False: no progress bars (synthetic-data rendering; train() takes its own flag)
         self.device = resolve_device(cfg.train.device, self.info)
         torch.manual_seed(cfg.train.seed)
         np.random.seed(cfg.train.seed)
         if self.info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
             save_config(cfg, self.out / "config.json")
-        self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log)
+        self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log,
+                                                   progress)
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
         if use_channels_last(cfg.train.memory_format, self.device):
@@ -264,7 +267,7 @@ class Trainer:
         from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
         from ..eval.metrics import EvalConfig, evaluate_detections
 
-        data = build_domain(self.cfg, dataset_name, "val", self.device, self.log)
+        data = build_domain(self.cfg, dataset_name, "val", self.device, self.log, self.progress)
         self.model.eval()
         n = len(data.dataset)
         mine = np.arange(n)[self.info.rank::self.info.world_size]

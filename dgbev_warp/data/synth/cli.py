@@ -1,7 +1,7 @@
 """Command line / trainer entry point: render synthetic train+val splits in the rig's own dataset format.
 
 ``python -m dgbev_warp.data.synth --rig nuscenes --out DIR --scenes S [--val-scenes V] --samples-per-scene K
---scale 0.5 [--seed 0] [--device cpu|cuda] [--overwrite]``
+--scale 0.5 [--seed 0] [--device cpu|cuda] [--overwrite] [--no-progress]``
 
 The nuscenes rig writes nuScenes format, lyft -> Lyft, waymo -> Waymo v2. ``DIR/dgbev_synth_manifest.json`` records
 the arguments; re-running with the same arguments on a complete dataset does nothing; different arguments into a
@@ -84,15 +84,18 @@ def prefetch(items, depth: int = 4):
         t.join(timeout=10)
 
 
-def _progress(items, total: int, desc: str):
+def _progress(items, total: int, desc: str, enabled: bool = True):
     from tqdm import tqdm
 
-    return tqdm(items, total=total, desc=desc, unit="sample")
+    return tqdm(items, total=total, desc=desc, unit="sample", disable=not enabled)
 
 
 def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, samples_per_scene: int, scale: float,
-                             seed: int = 0, device: str = "cpu", overwrite: bool = False, generator=None) -> Path:
+                             seed: int = 0, device: str = "cpu", overwrite: bool = False, generator=None,
+                             progress: bool = True) -> Path:
     """Make sure ``out`` holds the synthetic dataset for these arguments; generate it if needed. Returns ``out``.
+
+    ``progress=False`` turns the rendering progress bar off.
 
     ``generator`` (default :func:`dgbev_warp.data.synth.generate.generate_samples`) is called as
     ``generator(rig=, scenes=, samples_per_scene=, scale=, seed=, device=)`` and yields ``(Sample, images)``.
@@ -137,8 +140,8 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     stream = generator(rig=rig, scenes=total, samples_per_scene=samples_per_scene, scale=scale, seed=seed,
                        device=device)
     splits = _SplitByOrder(scenes)
-    get_writer(RIG_FORMATS[rig])(out, _progress(prefetch(stream), total * samples_per_scene, f"{rig} synth"), splits,
-                                 rig_obj)
+    samples = _progress(prefetch(stream), total * samples_per_scene, f"{rig} synth", progress)
+    get_writer(RIG_FORMATS[rig])(out, samples, splits, rig_obj)
     manifest.update(complete=True, splits={k: [s for s, v in splits.items() if v == k] for k in ("train", "val")})
     mpath.write_text(json.dumps(manifest, indent=1))
     return out
@@ -156,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -165,7 +169,7 @@ def main(argv=None) -> int:
         a.val_scenes = max(1, math.ceil(a.scenes / 8))
     try:
         ensure_synthetic_dataset(a.rig, a.out, a.scenes, a.val_scenes, a.samples_per_scene, a.scale, a.seed,
-                                 a.device, overwrite=a.overwrite)
+                                 a.device, overwrite=a.overwrite, progress=not a.no_progress)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
     return 0
