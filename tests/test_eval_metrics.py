@@ -202,6 +202,19 @@ def test_gt_without_lidar_points_is_dropped():
     assert evaluate_detections(p, g, ["vehicle"])["mAP"] == pytest.approx(4 / 9)
 
 
+def test_gt_with_radar_points_only_is_kept():
+    """The devkit's point count is num_lidar_pts + num_radar_pts: a radar-only GT box is evaluated."""
+    g = [gt("a", [[10, 0, 0], [20, 0, 0], [30, 0, 0]], num_lidar_pts=[5, 0, 0], num_radar_pts=[0, 2, 0])]
+    p = [pred("a", [[10, 0, 0]], [0.5])]
+    r = evaluate_detections(p, g, ["vehicle"])
+    # the radar-only GT is a miss (recall 1/2 → AP 4/9, as above); the box without any points is dropped
+    assert r["mAP"] == pytest.approx(4 / 9) and r["counts"]["gt_no_points"] == 1 and r["counts"]["gt_evaluated"] == 2
+    p = [pred("a", [[10, 0, 0], [20, 0, 0]], [0.5, 0.4])]
+    assert evaluate_detections(p, g, ["vehicle"])["mAP"] == pytest.approx(1.0)
+    g[0]["num_lidar_pts"] = [-1, -1, -1]  # unknown LiDAR counts: nothing is dropped, whatever radar says
+    assert evaluate_detections(p, g, ["vehicle"])["counts"]["gt_no_points"] == 0
+
+
 def test_empty_predictions():
     preds, gts = perfect_set()
     empty = [pred(d["sample_token"], np.zeros((0, 3)), []) for d in gts]
@@ -276,6 +289,8 @@ def test_format_table():
     (lambda p, g: p.append(dict(p[0])), r"more than once"),
     (lambda p, g: p[0].pop("yaws"), r"missing key 'yaws'"),
     (lambda p, g: g[0].update(num_lidar_pts=[np.nan, 1]), r"num_lidar_pts"),
+    (lambda p, g: g[0].update(num_lidar_pts=[0, 1], num_radar_pts=[-1, 1]), r"num_radar_pts.*>= 0"),
+    (lambda p, g: g[0].update(num_lidar_pts=[0, 1], num_radar_pts=[1, 2, 3]), r"num_radar_pts.*shape \[2\]"),
 ])
 def test_bad_input_raises(mutate, match):
     preds, gts = perfect_set()

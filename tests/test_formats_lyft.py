@@ -65,6 +65,10 @@ def test_round_trip(written):
             np.testing.assert_allclose(out.boxes.sizes, ref.boxes.sizes[idx], atol=1e-6)
             np.testing.assert_allclose(np.angle(np.exp(1j * (out.boxes.yaws - ref.boxes.yaws[idx]))), 0, atol=1e-6)
             np.testing.assert_allclose(out.boxes.velocities, ref.boxes.velocities[idx], atol=1e-6)
+            np.testing.assert_array_equal(out.boxes.num_lidar_pts, ref.boxes.num_lidar_pts[idx])
+            np.testing.assert_array_equal(out.boxes.num_radar_pts, ref.boxes.num_radar_pts[idx])  # incl. radar-only
+            anns = [lyft.get("sample_annotation", t) for t in lyft.get("sample", out.token)["anns"]]
+            assert [a["num_radar_pts"] for a in anns] == list(out.boxes.num_radar_pts)
             speeds = [float(np.hypot(*v)) if np.all(np.isfinite(v)) else 0.0 for v in ref.boxes.velocities[idx]]
             assert out.boxes.attributes == [(lyft_attributes(c, s) or [""])[0]
                                             for c, s in zip(out.boxes.categories, speeds)]

@@ -86,6 +86,7 @@ def test_round_trip_through_reader_and_devkit(written):
             np.testing.assert_allclose(dyaw, 0.0, atol=1e-6)
             np.testing.assert_allclose(b.velocities, r.velocities[idx], atol=1e-6)
             np.testing.assert_array_equal(b.num_lidar_pts, r.num_lidar_pts[idx])
+            np.testing.assert_array_equal(b.num_radar_pts, r.num_radar_pts[idx])  # radar-only boxes included
             speeds = [float(np.hypot(*v)) if np.all(np.isfinite(v)) else 0.0 for v in r.velocities[idx]]
             want = [(nuscenes_attributes(c, s) or [""])[0] for c, s in zip(b.categories, speeds)]
             assert b.attributes == want
@@ -96,6 +97,9 @@ def test_round_trip_through_reader_and_devkit(written):
             for tok, c in zip(rec["anns"], b.centers):
                 box = nusc.get_box(tok)
                 np.testing.assert_allclose(box.center, ref.ego2global[:3, :3] @ c + ref.ego2global[:3, 3], atol=1e-6)
+            # the devkit's evaluation point count (load_gt: num_lidar_pts + num_radar_pts) = ours
+            assert [nusc.get("sample_annotation", t)["num_lidar_pts"] + nusc.get("sample_annotation", t)["num_radar_pts"]
+                    for t in rec["anns"]] == list(b.num_lidar_pts + b.num_radar_pts)
     # labels follow the class map: nuscenes10 vs the paper's single vehicle class
     s_train = train[0]
     assert list(s_train.boxes.labels) == [train.classes.index(x) for x in

@@ -112,6 +112,9 @@ def test_round_trip(written):
             np.testing.assert_allclose(b.yaws, ref.boxes.yaws[idx], atol=1e-6)
             np.testing.assert_allclose(b.velocities, ref.boxes.velocities[idx], atol=1e-6)
             assert b.instance_ids == [ref.boxes.instance_ids[i] for i in idx]
+            # num_lidar_points_in_box is the only point count: no radar, so the point filter is LiDAR-only
+            np.testing.assert_array_equal(b.num_lidar_pts, ref.boxes.num_lidar_pts[idx])
+            assert b.num_radar_pts is None
             assert list(b.labels) == [0 if c == "TYPE_VEHICLE" else -1 for c in b.categories]
             a = out.lidar_points[np.lexsort(out.lidar_points.T[:3])]
             r = ref.lidar_points[np.lexsort(ref.lidar_points.T[:3])]

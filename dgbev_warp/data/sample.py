@@ -9,6 +9,9 @@ Convention:
     * ``ego2global`` maps ego coordinates to the dataset's global/world frame.
     * boxes: geometric centre ``(x, y, z)``, size ``(l, w, h)`` with ``l`` along the heading, yaw about +z measured
       from +x (counter-clockwise seen from above), velocity ``(vx, vy)`` in the ego frame (m/s, NaN when unknown).
+    * point counts: ``num_lidar_pts`` / ``num_radar_pts`` are the sensor points inside each box as the dataset
+      annotates them. The nuScenes evaluation keeps a GT box iff ``num_lidar_pts + num_radar_pts > 0``
+      (:mod:`dgbev_warp.eval.boxes`); ``num_radar_pts`` is None for datasets without radar (Waymo).
     * timestamps are integer microseconds.
 """
 from __future__ import annotations
@@ -61,8 +64,9 @@ class Boxes:
     categories: list[str]  # dataset's own category names, e.g. "vehicle.car" / "car" / "TYPE_VEHICLE"
     labels: np.ndarray  # [M] int64, index into the benchmark class list of the reader, -1 = not evaluated
     instance_ids: list[str] = field(default_factory=list)  # tracking ids, where the dataset has them
-    num_lidar_pts: np.ndarray | None = None  # [M] int64, where the dataset has them
+    num_lidar_pts: np.ndarray | None = None  # [M] int64, where the dataset has them (-1 = unknown)
     attributes: list[str] = field(default_factory=list)  # one per box ("" = none), where the dataset has them
+    num_radar_pts: np.ndarray | None = None  # [M] int64, where the dataset has radar counts (nuScenes, Lyft schema)
 
     def __len__(self) -> int:
         return int(self.centers.shape[0])

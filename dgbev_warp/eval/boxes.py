@@ -90,7 +90,9 @@ def normalize_boxes(d: dict, where: str, num_classes: int, is_gt: bool, with_vel
     """Validate one sample's box dict and return numpy copies.
 
     Returns dict(sample_token, centers [K,3], sizes [K,3] (l,w,h), yaws [K], velocities [K,2], labels [K] int64,
-    scores [K] (predictions; GT gets -1), num_lidar_pts [K] int64 (-1 = unknown), attributes list[str]).
+    scores [K] (predictions; GT gets -1), num_lidar_pts [K] int64 (-1 = unknown), num_radar_pts [K] int64 (0 when
+    not given), num_pts [K] int64 (the devkit's ``num_lidar_pts + num_radar_pts``, -1 where LiDAR is unknown; the
+    point filter drops GT with ``num_pts == 0``), attributes list[str]).
     """
     if not isinstance(d, dict):
         raise TypeError(f"{where} must be a dict, got {type(d).__name__}")
@@ -115,18 +117,28 @@ def normalize_boxes(d: dict, where: str, num_classes: int, is_gt: bool, with_vel
         scores = np.full((n,), -1.0)
     else:
         scores = _field(d, "scores", (), where, n)
-    if is_gt and d.get("num_lidar_pts") is not None:
-        pts = _to_numpy(d["num_lidar_pts"], f"{where}['num_lidar_pts']").reshape(-1)
-        if pts.shape[0] != n:
-            raise ValueError(f"{where}['num_lidar_pts'] must have shape [{n}], got {list(pts.shape)}")
-        if pts.size and not (np.all(np.isfinite(pts)) and np.all(pts >= -1)):
-            raise ValueError(f"{where}['num_lidar_pts'] must be point counts >= 0 (or -1 = unknown)")
-        num_pts = pts.astype(np.int64)
-    else:
-        num_pts = np.full((n,), -1, np.int64)  # the devkit's "unknown": never filtered
+    lidar = _point_counts(d, "num_lidar_pts", where, n, -1) if is_gt else None
+    radar = _point_counts(d, "num_radar_pts", where, n, 0) if is_gt else None
+    lidar = np.full((n,), -1, np.int64) if lidar is None else lidar  # the devkit's "unknown": never filtered
+    radar = np.zeros((n,), np.int64) if radar is None else radar
+    # the devkit's DetectionBox.num_pts = num_lidar_pts + num_radar_pts; unknown (-1) where LiDAR is unknown
+    num_pts = np.where(lidar < 0, -1, lidar + radar)
     attributes = _attributes(d, where, n) if with_attributes else [""] * n
     return dict(sample_token=token, centers=centers, sizes=sizes, yaws=yaws, velocities=velocities, labels=labels,
-                scores=scores, num_lidar_pts=num_pts, attributes=attributes)
+                scores=scores, num_lidar_pts=lidar, num_radar_pts=radar, num_pts=num_pts, attributes=attributes)
+
+
+def _point_counts(d: dict, key: str, where: str, n: int, lowest: int) -> np.ndarray | None:
+    """``d[key]`` as ``[n]`` int64 point counts >= ``lowest`` (-1 = unknown where allowed), None when absent."""
+    if d.get(key) is None:
+        return None
+    pts = _to_numpy(d[key], f"{where}[{key!r}]").reshape(-1)
+    if pts.shape[0] != n:
+        raise ValueError(f"{where}[{key!r}] must have shape [{n}], got {list(pts.shape)}")
+    if pts.size and not (np.all(np.isfinite(pts)) and np.all(pts >= lowest) and np.all(pts == np.round(pts))):
+        raise ValueError(f"{where}[{key!r}] must be integer point counts >= 0" + (" (or -1 = unknown)" if lowest < 0
+                                                                                  else ""))
+    return pts.astype(np.int64)
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
@@ -176,7 +188,7 @@ def class_eval_boxes(samples: list[dict], class_index: int, detection_name: str,
         counts["total"] += int(sel.sum())
         rng = in_range(s["centers"], max_range)
         counts["out_of_range"] += int((sel & ~rng).sum())
-        pts_ok = s["num_lidar_pts"] != 0
+        pts_ok = s["num_pts"] != 0  # filter_eval_boxes: num_lidar_pts + num_radar_pts == 0 is dropped
         counts["no_points"] += int((sel & rng & ~pts_ok).sum())
         keep = np.nonzero(sel & rng & pts_ok)[0]
         counts["kept"] += int(keep.size)
@@ -184,7 +196,7 @@ def class_eval_boxes(samples: list[dict], class_index: int, detection_name: str,
             to_detection_box(s["sample_token"], s["centers"][i], s["sizes"][i], s["yaws"][i], s["velocities"][i],
                              detection_name, score=float(s["scores"][i]) if not is_gt else -1.0,
                              attribute_name=attribute_map.get(s["attributes"][i], ""),
-                             num_pts=int(s["num_lidar_pts"][i]))
+                             num_pts=int(s["num_pts"][i]))
             for i in keep
         ])
     return boxes, counts

@@ -9,8 +9,9 @@ What we do instead of the devkit (which needs a ``NuScenes`` instance for these 
 
 * **Range / point filter** (``filter_eval_boxes``): done here in the ego frame. A box (GT or prediction) is kept iff
   ``hypot(x, y) < range`` (strict, the devkit's rule; the range is ``EvalConfig.max_range`` or its per-class
-  ``class_range`` entry) and, for GT with ``num_lidar_pts`` given, ``num_lidar_pts != 0``. The devkit's bike-rack
-  filter (nuScenes map annotations) is not applied.
+  ``class_range`` entry) and, for GT with ``num_lidar_pts`` given, ``num_lidar_pts + num_radar_pts != 0`` (the
+  devkit's ``num_pts``; ``num_radar_pts`` counts as 0 when not given, as for Waymo, which has no radar). The
+  devkit's bike-rack filter (nuScenes map annotations) is not applied.
 * **Class names**: ``DetectionBox`` only accepts the ten nuScenes detection names. We evaluate each of our classes on
   its own (``accumulate`` only ever compares boxes of one class, so this is exactly equivalent) and give its boxes a
   *surrogate* devkit name: the class's own name when it is a nuScenes detection name (so ``"barrier"`` keeps the
@@ -143,7 +144,9 @@ def evaluate_detections(predictions: list[dict], ground_truth: list[dict], class
         (0..C-1), velocities [K,2] (needed with ``cfg.with_velocity``), attributes list[str] (with
         ``cfg.with_attributes``). Tensors, numpy arrays or lists.
     ground_truth: one dict per sample, same keys without scores; labels [M] may be -1 (not evaluated);
-        num_lidar_pts [M] optional (boxes with 0 points are dropped); attribute '' = none (ignored in AAE).
+        num_lidar_pts [M] and num_radar_pts [M] optional point counts (-1 = unknown LiDAR count): a box is dropped
+        when ``num_lidar_pts + num_radar_pts == 0`` (the devkit's rule; radar counts as 0 when not given, nothing is
+        dropped without ``num_lidar_pts``); attribute '' = none (ignored in AAE).
     The two lists must cover the same sample tokens (devkit rule).
 
     Returns dict: mAP, mATE, mASE, mAOE, (mAVE, mAAE when enabled), NDS (both enabled, else None), NDS_star,

@@ -69,7 +69,9 @@ class DetectionDataset(torch.utils.data.Dataset):
             "gt_yaws": boxes.yaws[keep].astype(np.float64),
             "gt_velocities": boxes.velocities[keep].astype(np.float64),
             "gt_labels": boxes.labels[keep].astype(np.int64),
+            # GT point counts for the evaluation's point filter (kept iff LiDAR + radar > 0); None = not annotated
             "gt_num_lidar_pts": (boxes.num_lidar_pts[keep] if boxes.num_lidar_pts is not None else None),
+            "gt_num_radar_pts": (boxes.num_radar_pts[keep] if boxes.num_radar_pts is not None else None),
             "gt_attributes": ([a for a, k in zip(boxes.attributes, keep) if k]
                               if self.has_attributes and len(boxes.attributes) == len(boxes) else None),
             "lidar": np.ascontiguousarray(sample.lidar_points[:, :3], dtype=np.float32),  # [P, 3] ego frame

@@ -9,6 +9,9 @@ Convention:
     * boxes: devkit ``Box`` in the global frame -> ego frame; size ``(l, w, h)`` from ``wlh``; yaw of the box's
       rotated +x axis about +z; velocity = devkit ``box_velocity`` (global, from prev/next annotations) rotated into
       ego axes, ``(vx, vy)``, NaN when it cannot be estimated.
+    * point counts: ``num_lidar_pts`` and ``num_radar_pts`` of each sample_annotation (both schemas have them; the
+      devkit's evaluation keeps a GT box iff their sum is > 0). A missing ``num_lidar_pts`` reads as -1 (unknown), a
+      missing ``num_radar_pts`` as 0.
     * ``lidar_points`` [P, 4] float32 ego-frame ``(x, y, z, intensity)``.
 """
 from __future__ import annotations
@@ -120,7 +123,7 @@ class SchemaReader:
         if not ann_tokens:
             return Boxes.empty()
         q_inv = Quaternion(matrix=e2g[:3, :3], rtol=1e-6, atol=1e-6).inverse
-        centers, sizes, yaws, vels, cats, ids, nlp, atts = [], [], [], [], [], [], [], []
+        centers, sizes, yaws, vels, cats, ids, nlp, nrp, atts = [], [], [], [], [], [], [], [], []
         for tok in ann_tokens:
             ann = self.db.get("sample_annotation", tok)
             box = self.db.get_box(tok)
@@ -135,9 +138,10 @@ class SchemaReader:
             cats.append(ann["category_name"])
             ids.append(ann["instance_token"])
             nlp.append(int(ann.get("num_lidar_pts", -1)))
+            nrp.append(int(ann.get("num_radar_pts", 0)))
             tokens = ann.get("attribute_tokens") or []  # the devkits' boxes carry at most one that is evaluated
             atts.append(self.db.get("attribute", tokens[0])["name"] if tokens else "")
         return Boxes(centers=np.asarray(centers, np.float64), sizes=np.asarray(sizes, np.float64),
                      yaws=np.asarray(yaws, np.float64), velocities=np.asarray(vels, np.float64), categories=cats,
                      labels=self.class_map.labels(cats), instance_ids=ids, num_lidar_pts=np.asarray(nlp, np.int64),
-                     attributes=atts)
+                     attributes=atts, num_radar_pts=np.asarray(nrp, np.int64))

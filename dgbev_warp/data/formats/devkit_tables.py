@@ -9,6 +9,8 @@ Convention:
     * ``calibrated_sensor`` translation/rotation = sensor2ego (camera: OpenCV frame -> ego), ``camera_intrinsic`` = K.
     * LiDAR files hold float32 ``(x, y, z, intensity, ring)`` rows in the LiDAR sensor frame.
     * every sample_data gets its own ego_pose record (as in nuScenes), equal to the sample's ego2global.
+    * sample_annotation ``num_lidar_pts`` = ``Boxes.num_lidar_pts`` (counted in the written LiDAR sweep when None),
+      ``num_radar_pts`` = ``Boxes.num_radar_pts`` (0 when None: the synthetic world has no radar).
 """
 from __future__ import annotations
 
@@ -206,6 +208,7 @@ class SchemaWriter:
             return
         nlp = (np.asarray(b.num_lidar_pts, np.int64) if b.num_lidar_pts is not None
                else points_in_boxes(pts[:, :3].astype(np.float64), b.centers, b.sizes, b.yaws))
+        nrp = np.asarray(b.num_radar_pts, np.int64) if b.num_radar_pts is not None else np.zeros(n, np.int64)
         ids = list(b.instance_ids) if len(b.instance_ids) == n else [f"{sample.token}-{i}" for i in range(n)]
         R = e2g[:3, :3]
         for i in range(n):
@@ -236,7 +239,7 @@ class SchemaWriter:
                    "attribute_tokens": [self._att_tok[a] for a in self.L.attribute_of(cat, speed)],
                    "translation": [float(v) for v in center], "size": [w, l, h],
                    "rotation": [float(v) for v in q.normalised.elements], "prev": "", "next": "",
-                   "num_lidar_pts": int(nlp[i]), "num_radar_pts": 0}
+                   "num_lidar_pts": int(nlp[i]), "num_radar_pts": int(nrp[i])}
             prev = self._last_ann.get(key)
             if prev is not None:
                 prev["next"] = ann_tok

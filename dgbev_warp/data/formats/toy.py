@@ -95,7 +95,8 @@ def toy_samples(rig: ToyRig | None = None, scenes=("toy-a", "toy-b"), samples_pe
             boxes = Boxes(centers=centers[keep], sizes=sizes[keep], yaws=yaws[keep], velocities=vel[keep],
                           categories=[CATEGORIES[i] for i in keep], labels=-np.ones(len(keep), np.int64),
                           instance_ids=[f"{scene}-obj{i}" for i in keep],
-                          num_lidar_pts=np.arange(len(keep), dtype=np.int64) * 7)
+                          num_lidar_pts=np.arange(len(keep), dtype=np.int64) * 7,
+                          num_radar_pts=np.arange(len(keep), dtype=np.int64)[::-1] % 3)  # box 0: radar only
             cams = [CameraFrame(c.name, Path(f"placeholder/{c.name}.jpg"), c.intrinsics.copy(), c.sensor2ego.copy(),
                                 ts, c.width, c.height) for c in rig.cameras]
             images = {c.name: rng.integers(0, 255, (c.height, c.width, 3), dtype=np.uint8) for c in rig.cameras}

@@ -7,8 +7,10 @@ reader copies each sample's JPEG bytes (undecoded) to ``image_cache`` so that ``
 
 Convention: see :mod:`dgbev_warp.data.formats.waymo_common` (camera frame conversion, range image layout).
 Boxes: vehicle frame = ego frame; ``(l, w, h)`` = ``box.size.x/y/z``; yaw = ``box.heading``; velocity =
-``speed.x/.y`` when the columns exist, else NaN. LiDAR: TOP laser, return 1, converted to ego points with the
-``lidar_calibration`` of the context. Categories are Waymo type names (``TYPE_VEHICLE`` ...).
+``speed.x/.y`` when the columns exist, else NaN; ``num_lidar_pts`` = ``num_lidar_points_in_box`` (-1 when
+absent), ``num_radar_pts`` None (Waymo has no radar, so the evaluation's point filter is LiDAR-only). LiDAR: TOP
+laser, return 1, converted to ego points with the ``lidar_calibration`` of the context. Categories are Waymo type
+names (``TYPE_VEHICLE`` ...).
 """
 from __future__ import annotations
 
