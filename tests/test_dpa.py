@@ -1,5 +1,5 @@
 """DPA: Euler convention, DLT fit = K R' R⁻¹ K⁻¹ for a pure rotation, fallbacks and their counts, camera/warp
-consistency, and the warped image against a fresh render of the perturbed camera."""
+consistency, the closed-form mode, and the warped image against a fresh render of the perturbed camera."""
 import math
 
 import cv2
@@ -9,7 +9,7 @@ import torch
 
 from dgbev_warp.dg.dpa import DPAConfig, DynamicPerspectiveAugmentation, box_bottom_points
 from dgbev_warp.dg.homography import (apply_homography, euler_from_rotation, fit_homographies, fit_homography,
-                                      rotation_from_euler)
+                                      rotation_from_euler, rotation_homographies)
 from dgbev_warp.reference.frustum import frustum_points_reference
 
 HW = (900, 1600)
@@ -102,6 +102,89 @@ def test_new_camera_is_consistent_with_the_warp():
     unit = lambda g: torch.nn.functional.normalize(g - centre, dim=-1)
     assert (unit(g1) - unit(g2)).abs().max() < 1e-9
     assert (unit(g3) - unit(g2)).abs().max() > 1e-3
+
+
+def _closed_form(k, e, s2e_new):
+    """K R'_{e2c} R_{e2c}⁻¹ K⁻¹ per camera, det 1 (written out here, independent of homography.py)."""
+    out = []
+    for n in range(k.shape[0]):
+        h = k[n] @ s2e_new[n, :3, :3].T @ np.linalg.inv(e[n, :3, :3].T) @ np.linalg.inv(k[n])
+        out.append(h / np.cbrt(np.linalg.det(h)))
+    return np.array(out)
+
+
+def test_closed_form_equals_the_point_fit_where_it_applies_and_covers_every_camera():
+    yaws = (0.0, -55.0, 180.0, 90.0, 125.0)
+    k, e, a = _cams(yaws)
+    rng = np.random.default_rng(8)
+    boxes = _boxes_around((0.0, -55.0, 180.0), rng)  # the cameras at 90° and 125° see no box
+    cfg = dict(yaw_range=0.08, pitch_range=0.04, roll_range=(-0.05, 0.02))
+    pts, cf = (DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode=m)) for m in ("points", "closed_form"))
+    assert DPAConfig().mode == "points"
+    fit = pts.apply(k, e, a, HW, boxes, np.random.default_rng(9))
+    res = cf.apply(k, e, a, HW, boxes, np.random.default_rng(9))
+    assert np.array_equal(fit.deltas, res.deltas)  # the same draws in both modes
+    assert fit.statuses[:3] == ["applied"] * 3 and fit.statuses[3:] == ["too_few"] * 2
+    assert res.statuses == ["applied"] * 5 and res.applied.all()
+    assert cf.stats.counts["applied"] == 5 and cf.stats.total == 5
+    on = fit.applied
+    # where the fit applies: the same homography, camera and warp (to the fit's own accuracy)
+    np.testing.assert_allclose(res.homography[on], fit.homography[on], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(res.sensor2ego[on], fit.sensor2ego[on], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.image_aug[on], fit.image_aug[on], rtol=1e-6, atol=1e-9)
+    # every camera, with or without boxes: K R' R⁻¹ K⁻¹ of its perturbed rotation, centre kept
+    np.testing.assert_allclose(res.homography, _closed_form(k, e, res.sensor2ego), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(res.homography), 1.0, rtol=1e-12)
+    assert np.array_equal(res.sensor2ego[:, :3, 3], e[:, :3, 3])
+    for n in range(5):
+        diff = np.subtract(euler_from_rotation(res.sensor2ego[n, :3, :3]),
+                           np.add(euler_from_rotation(e[n, :3, :3]), res.deltas[n]))
+        assert np.allclose(np.angle(np.exp(1j * diff)), 0.0, atol=1e-9)  # (yaw wraps at ±π)
+    assert not np.allclose(res.homography[~on], np.eye(3), atol=1e-3)  # the box-less cameras are augmented
+    np.testing.assert_allclose(res.image_aug, a @ res.homography, rtol=1e-12, atol=1e-12)
+    # no boxes at all, and apply_many = apply per sample
+    empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    many = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form"))
+    d = [many.draw(5, np.random.default_rng(9)), many.draw(5, np.random.default_rng(10))]
+    both = many.apply_many([(k, e, a, HW, boxes), (k, e, a, HW, empty)], d)
+    assert np.array_equal(both[0].homography, res.homography) and both[1].applied.all()
+    alone = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form")).apply(
+        k, e, a, HW, empty, np.random.default_rng(10))
+    np.testing.assert_allclose(both[1].homography, alone.homography, rtol=1e-12, atol=1e-12)
+    # disabled: nothing drawn, nothing applied, in either mode
+    off = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form", enabled=False))
+    res = off.apply(k, e, a, HW, boxes, rng)
+    assert res.statuses == ["disabled"] * 5 and np.array_equal(res.sensor2ego, e) and np.array_equal(res.image_aug, a)
+
+
+def test_closed_form_camera_is_consistent_with_the_warp_without_boxes():
+    k, e, a = _cams()
+    rng = np.random.default_rng(12)
+    empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    res = DynamicPerspectiveAugmentation(DPAConfig(0.06, 0.04, 0.06, mode="closed_form")).apply(
+        k, e, a, HW, empty, rng)
+    assert res.applied.all()
+    pts = box_bottom_points(*_boxes_around((0.0, -55.0, 180.0), rng, 20)).reshape(-1, 3) + [0, 0, 1.0]  # any 3D points
+    for n in range(3):
+        def proj(s2e, aug):
+            cam = (pts - s2e[:3, 3]) @ s2e[:3, :3]
+            q = cam @ (aug @ K).T
+            return q[:, :2] / q[:, 2:3], cam[:, 2] > 0
+
+        q_new, front = proj(res.sensor2ego[n], res.img_aug[n])  # perturbed camera, camera's img_aug
+        q_old, _ = proj(e[n], np.eye(3))  # original camera, original image
+        q_warp = apply_homography(res.image_aug[n], q_old)  # where the image warp puts that pixel
+        assert front.sum() > 20 and np.abs(q_new - q_warp)[front].max() < 1e-6
+
+
+def test_bad_mode_raises():
+    for bad in ("closed-form", "", None, 1):
+        with pytest.raises(ValueError, match="DPAConfig.mode"):
+            DPAConfig(mode=bad)
+    with pytest.raises(ValueError, match="k must be invertible"):
+        rotation_homographies(np.zeros((1, 3, 3)), np.eye(3)[None], np.eye(3)[None])
+    with pytest.raises(ValueError, match="r_c2e_new"):
+        rotation_homographies(K[None], np.eye(3)[None], np.eye(3)[None, :2])
 
 
 def test_degenerate_point_sets_fall_back_and_are_counted():

@@ -5,6 +5,14 @@ with the original and the perturbed camera, keep the pairs in front of the camer
 fit the homography ``H`` (original pixels → perturbed-camera pixels) by normalised DLT, and describe the warped image
 as the image of the perturbed camera.
 
+Modes (``DPAConfig.mode``):
+    * ``"points"`` (default, the paper's Algorithm 1): ``H`` is fitted to the projected box points; a camera with too
+      few usable points or a degenerate fit is left unaugmented (its reason counted in :class:`DPAStats`).
+    * ``"closed_form"``: every camera gets the exact rotation homography ``H = K R̂ R⁻¹ K⁻¹`` (``R`` ego → camera,
+      normalised to det 1 like the fit; :func:`dgbev_warp.dg.homography.rotation_homographies`), whether or not it
+      sees any box; counted as ``applied``. Where the fit succeeds it recovers this same ``H`` (see Pivot below), so
+      the mode only changes which cameras are augmented. The perturbations are drawn identically in both modes.
+
 Convention:
     * Euler angles and frames: :mod:`dgbev_warp.dg.homography` (yaw about the camera's up axis, pitch about its
       left/right axis, roll about its optical axis; intrinsic Z-Y′-X″ of the camera body frame in the ego frame).
@@ -35,11 +43,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from dgbev_warp.dg.homography import eulers_from_rotations, fit_homographies, rotations_from_euler
+from dgbev_warp.dg.homography import (eulers_from_rotations, fit_homographies, rotation_homographies,
+                                      rotations_from_euler)
 
-__all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points"]
+__all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points", "MODES"]
 
 STATUSES = ("applied", "disabled", "too_few", "collinear", "rank_deficient", "ill_conditioned", "residual")
+MODES = ("points", "closed_form")  # DPAConfig.mode: the paper's point fit, or the exact rotation homography
 
 
 def _range(name: str, r) -> tuple[float, float]:
@@ -60,7 +70,9 @@ def _range(name: str, r) -> tuple[float, float]:
 
 @dataclass
 class DPAConfig:
-    """DPA settings. Ranges in radians: ``r`` → ``U(−r, r)``, ``(lo, hi)`` → ``U(lo, hi)``."""
+    """DPA settings. Ranges in radians: ``r`` → ``U(−r, r)``, ``(lo, hi)`` → ``U(lo, hi)``. ``mode``: ``"points"``
+    (fit ``H`` to the GT box points, the paper's Algorithm 1) or ``"closed_form"`` (``H = K R̂ R⁻¹ K⁻¹`` for every
+    camera; module docstring). ``min_pairs`` and the tolerances apply to ``"points"`` only."""
 
     yaw_range: float | tuple[float, float] = 0.0
     pitch_range: float | tuple[float, float] = 0.02
@@ -71,9 +83,12 @@ class DPAConfig:
     rank_tol: float = 1e-6
     cond_max: float = 1e8
     max_rms_px: float = 1.0
+    mode: str = "points"
 
     def __post_init__(self):
         self.ranges()  # validate
+        if not isinstance(self.mode, str) or self.mode not in MODES:
+            raise ValueError(f"DPAConfig.mode must be one of {MODES}, got {self.mode!r}")
         if isinstance(self.min_pairs, bool) or not isinstance(self.min_pairs, int) or self.min_pairs < 4:
             raise ValueError(f"DPAConfig.min_pairs must be an int >= 4 (8 degrees of freedom), got {self.min_pairs!r}")
 
@@ -236,6 +251,13 @@ class DynamicPerspectiveAugmentation:
         applied = np.zeros(n, dtype=bool)
         if not self.cfg.enabled:
             statuses = ["disabled"] * n
+        elif self.cfg.mode == "closed_form":
+            r = s2e_all[:, :3, :3]
+            r_new = rotations_from_euler(eulers_from_rotations(r) + np.concatenate(deltas))  # Φ(φ(R) + Δ)
+            hom = rotation_homographies(k_all, r, r_new)
+            s2e_out[:, :3, :3] = r_new
+            applied[:] = True
+            statuses = ["applied"] * n
         else:
             p_max = max(s[4].shape[0] for s in samples)
             pts = np.zeros((n, p_max, 3))  # each camera's sample's box points, padded

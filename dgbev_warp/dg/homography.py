@@ -31,6 +31,7 @@ __all__ = [
     "HomographyFit",
     "fit_homography",
     "fit_homographies",
+    "rotation_homographies",
 ]
 
 R_CAM2BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # camera (RDF) → body (FLU)
@@ -82,6 +83,26 @@ def apply_homography(h: np.ndarray, pts: np.ndarray) -> np.ndarray:
     pts = np.asarray(pts, dtype=np.float64)
     q = pts @ np.swapaxes(h[..., :, :2], -1, -2) + h[..., None, :, 2]
     return q[..., :2] / q[..., 2:3]
+
+
+def rotation_homographies(k: np.ndarray, r_c2e: np.ndarray, r_c2e_new: np.ndarray) -> np.ndarray:
+    """The exact homographies of cameras turned about their optical centres: ``[C, 3, 3]``
+    ``H = K R'_{e2c} R_{e2c}⁻¹ K⁻¹ = K R'_{c2e}ᵀ R_{c2e} K⁻¹`` (pixels of the camera ``(K, r_c2e)`` → pixels of
+    ``(K, r_c2e_new)``, same centre), scaled to ``det(H) = 1`` like :func:`fit_homography`'s result.
+
+    Args: ``k`` ``[C, 3, 3]`` intrinsics (invertible), ``r_c2e`` / ``r_c2e_new`` ``[C, 3, 3]`` camera → ego rotations.
+    """
+    k = np.asarray(k, dtype=np.float64)
+    r, r_new = np.asarray(r_c2e, dtype=np.float64), np.asarray(r_c2e_new, dtype=np.float64)
+    for name, a in (("k", k), ("r_c2e", r), ("r_c2e_new", r_new)):
+        if a.ndim != 3 or a.shape[1:] != (3, 3) or a.shape[0] != k.shape[0] or not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be a finite [C, 3, 3] array (C = {k.shape[0] if k.ndim == 3 else '?'}), "
+                             f"got shape {a.shape}")
+    det_k = np.linalg.det(k) if k.shape[0] else np.zeros(0)
+    if np.any(~(np.abs(det_k) > 1e-12 * np.abs(k).max(axis=(1, 2)) ** 3)):
+        raise ValueError("k must be invertible intrinsics")
+    h = k @ r_new.transpose(0, 2, 1) @ r @ np.linalg.inv(k)
+    return h / np.cbrt(np.linalg.det(h))[:, None, None]
 
 
 @dataclass
