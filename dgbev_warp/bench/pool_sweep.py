@@ -1,0 +1,177 @@
+"""Kernel-only timings of the BEV pooling op's kernels at the bench size, with the schedule and channel grouping as
+parameters: what decides ``max_chunk`` and the channels per thread on a device.
+
+    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8]
+
+Geometry and sizes are :mod:`dgbev_warp.bench.bench_pool`'s (N = 6, D = 112, 16×44 feature map, C = 80, 128×128
+BEV), fp32 unless noted. Each kernel is recorded once with ``wp.launch(record_cmd=True)`` and relaunched ``ITERS``
+times between two CUDA events (``time.perf_counter`` on the CPU); the median over ``REPS`` windows is printed, µs
+per launch (no op layer, no validation, no host work besides the launches). Rows:
+
+* ``memset``: the ``torch.zeros`` of the forward's output ``[B·128·128, C]``.
+* ``fwd weights``: one thread per run (the depth bins of one ray in one cell) sums its depths.
+* ``fwd sums, 4 ch/thread, max_chunk L``: one thread per (cell, 4 channels) over the cell's runs, cells of more
+  than L runs in chunks, then each cell's chunks in order (``L = 0``: one pass); what the op launches on CUDA.
+* ``fwd sums, 16 ch/thread``: the same with four quads per thread; what the op launches on the CPU.
+* ``fwd sums fp16``: float16 features (half the gathered bytes), weights in float32.
+* ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
+* ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
+* ``bwd depth``: one thread per run, a dot product over the channels.
+
+Every row's output is checked against the op's (``max|diff|``) before it is timed.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+import warp as wp
+
+from dgbev_warp.bench import bench_pool
+from dgbev_warp.bench.timing import device_name
+from dgbev_warp.grid import BEVGrid
+from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.ops.bev_pool import bev_pool
+from dgbev_warp.ops.pool_plan import MAX_CHUNK, build_pool_plan, cell_schedule
+from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
+
+ITERS, REPS = 100, 7  # CUDA; the CPU takes 2 x 3
+
+
+def timer(dev: torch.device, iters: int, reps: int):
+    def run(fn) -> float:
+        for _ in range(3):
+            fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        per = []
+        for _ in range(reps):
+            if dev.type == "cuda":
+                s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                s.record()
+                for _ in range(iters):
+                    fn()
+                e.record()
+                e.synchronize()
+                per.append(s.elapsed_time(e) * 1000.0 / iters)
+            else:
+                t0 = time.perf_counter()
+                for _ in range(iters):
+                    fn()
+                per.append((time.perf_counter() - t0) * 1e6 / iters)
+        return statistics.median(per)
+    return run
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dgbev_warp.bench.pool_sweep", description=__doc__.split("\n")[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--batch", type=int, default=8, help="samples of the 6-camera rig (default 8)")
+    a = ap.parse_args(argv)
+    dev, B = torch.device(a.device), a.batch
+    iters, reps = (ITERS, REPS) if dev.type == "cuda" else (2, 3)
+    init()
+    wdev, stream = warp_device(dev), (warp_stream(dev) if dev.type == "cuda" else None)
+    t = timer(dev, iters, reps)
+    torch.manual_seed(0)
+    plan = build_pool_plan(bench_pool.geometry(B, dev), BEVGrid())
+    _, nz, ny, nx = plan.bev_shape
+    n_cells, C = B * nz * ny * nx, 80
+    quads = C // 4
+    depth = torch.rand(B, 6, 112, 16, 44, device=dev).softmax(2).contiguous().requires_grad_(True)
+    feat = torch.randn(B, 6, 16, 44, C, device=dev).requires_grad_(True)
+    grad_out = torch.randn(n_cells, C, device=dev)  # [n_cells, C], cell-major like the op's output rows
+    out_op = bev_pool(depth, feat, plan)  # [B, C, ny, nx] (nz = 1)
+    ref = out_op.permute(0, 2, 3, 1).reshape(n_cells, C).detach()
+    gd_ref, gf_ref = torch.autograd.grad(out_op, (depth, feat), grad_out.view(B, ny, nx, C).permute(0, 3, 1, 2))
+    depth, feat = depth.detach(), feat.detach()
+    runs = plan.runs()  # [4, R]: start, length, cell, pixel
+    R = runs.shape[1]
+    print(f"device {dev} ({device_name(dev)}), B={B}: {plan.num_points} points in {R} runs "
+          f"({plan.num_points / R:.2f} points/run), {plan.num_intervals} non-empty cells of {n_cells}; "
+          f"kernel-only µs per launch, median of {reps} x {iters}", flush=True)
+
+    def rec(kernel, dim, args):
+        return wp.launch(kernel, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True)
+
+    def launch_all(cmds):
+        for c in cmds:
+            c.launch(stream=stream)
+
+    def show(name, us, diff=None):
+        print(f"  {name:52s} {us:9.1f}" + ("" if diff is None else f"   max|diff| {diff:.2e}"), flush=True)
+
+    def diff_of(x, y) -> float:
+        return float((x.float() - y.float()).abs().max())
+
+    v4 = lambda x, vt=wp.vec4f: to_warp(x.view(-1, 4), vt)  # noqa: E731
+    out = torch.empty(n_cells, C, device=dev)
+    show("memset (torch.zeros of the output)", t(lambda: out.zero_()))
+
+    w = torch.empty(R, device=dev)
+    ranks_depth = to_warp(plan.ranks_depth)
+    cmd_w = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(runs[0]), to_warp(runs[1]),
+                                         to_warp(w)])
+    show("fwd weights (one thread per run)", t(lambda: cmd_w.launch(stream=stream)))
+    cmd_w.launch(stream=stream)
+
+    def sum_cmds(kernel, per_thread, rows, rows_t, run_row, sched, dst, dst_t, weights=w):
+        """The op's launches for one interval schedule: direct intervals, chunks into partials, chunk sums."""
+        direct, chunks, long = sched
+        part = torch.empty(chunks.shape[1], C, device=dev)
+        cmds = []
+        for s, o in ((direct, v4(dst, dst_t)), (chunks, v4(part))):
+            if s.shape[1]:
+                cmds.append(rec(kernel, s.shape[1] * (C // per_thread),
+                                [to_warp(weights), v4(rows, rows_t), to_warp(run_row), to_warp(s[0]), to_warp(s[1]),
+                                 to_warp(s[2]), quads, o]))
+        if long.shape[1]:
+            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                            [v4(part), to_warp(long[0]), to_warp(long[1]), to_warp(long[2]), quads, v4(dst, dst_t)]))
+        return cmds
+
+    op_kernel = (K.run_sum_vec4x4_kernel, 16) if dev.type == "cpu" else (K.run_sum_vec4_kernel, 4)
+    op_cmds = None
+    for kernel, per, label in ((K.run_sum_vec4_kernel, 4, "4 ch/thread"), (K.run_sum_vec4x4_kernel, 16,
+                                                                             "16 ch/thread")):
+        for L in ((0, 16, 32, 64, 128) if per == 4 else (0, 64)):
+            sched = cell_schedule(runs, L)
+            cmds = sum_cmds(kernel, per, feat, wp.vec4f, runs[3], sched, out, wp.vec4f)
+            out.zero_()
+            launch_all(cmds)
+            show(f"fwd sums, {label}, max_chunk {L} ({sched[1].shape[1]} chunks)", t(lambda: launch_all(cmds)),
+                 diff_of(out, ref))
+            if (kernel, per) == op_kernel and L == MAX_CHUNK:
+                op_cmds = cmds
+    fh = feat.half()
+    oh = torch.zeros(n_cells, C, device=dev, dtype=torch.float16)
+    vh = K.VEC4["float16"][1]
+    cmds = sum_cmds(K.run_sum_vec4_kernel, 4, fh, vh, runs[3], cell_schedule(runs, MAX_CHUNK), oh, vh)
+    launch_all(cmds)
+    show(f"fwd sums fp16, 4 ch/thread, max_chunk {MAX_CHUNK}", t(lambda: launch_all(cmds)), diff_of(oh, ref))
+    if op_cmds is not None:
+        show(f"fwd total (memset + weights + sums, max_chunk {MAX_CHUNK})",
+             t(lambda: [out.zero_(), cmd_w.launch(stream=stream), launch_all(op_cmds)]))
+
+    feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
+    w_f = torch.empty(R, device=dev)
+    cmd_wf = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]),
+                                          to_warp(feat_runs[1]), to_warp(w_f)])
+    gf = torch.zeros_like(feat)
+    no_chunks = groups[:, :0]
+    cmds = [cmd_wf, *sum_cmds(op_kernel[0], op_kernel[1], grad_out, wp.vec4f, feat_runs[2],
+                              (groups, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)]
+    launch_all(cmds)
+    show("bwd feat (weights + sums by pixel)", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
+    gd = torch.zeros_like(depth)
+    cmd = rec(K.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
+                                                to_warp(gd.view(-1))])
+    cmd.launch(stream=stream)
+    show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
