@@ -16,8 +16,25 @@ METHODS = ("source_only", "oracle", "dgbev")
 
 # Network input size (H, W) per source dataset (paper, Implementation Details).
 INPUT_SIZE = {"nuscenes": (256, 704), "waymo": (320, 704), "lyft": (384, 704)}
-# Random-resize half-range around W_in / W (paper: [W_in/W - 0.04, W_in/W + 0.18] nuScenes and Lyft, ±0.08 Waymo).
+# Random-resize offsets around W_in / W (paper: [W_in/W - 0.04, W_in/W + 0.18] nuScenes and Lyft, ±0.08 Waymo), W the
+# dataset's native image width and W_in = REFERENCE_WIDTH.
 RESIZE_DELTA = {"nuscenes": (-0.04, 0.18), "lyft": (-0.04, 0.18), "waymo": (-0.08, 0.08)}
+# Native image widths of the paper's datasets (supplement, Table 6), the W of the offsets above.
+NATIVE_WIDTH = {"nuscenes": 1600, "lyft": 1224, "waymo": 1920}
+# The paper's input width: focal lengths, the IDD reference focal and the DIFL thresholds are in pixels of this width.
+REFERENCE_WIDTH = 704
+
+
+def resize_range(dataset: str, resize_delta: tuple[float, float] | None = None) -> tuple[float, float]:
+    """The paper's additive resize offsets as a multiplicative range around ``W_in / W``.
+
+    ``s ∈ [W_in/W + lo, W_in/W + hi]`` at the paper's ``W_in = 704`` and the dataset's native ``W`` is ``(W_in / W) ·
+    [1 + lo·W/704, 1 + hi·W/704]``; the multiplicative form holds at any input scale and any stored image resolution
+    (a synthetic set rendered at half resolution sees the same input focal lengths as one rendered at full size).
+    """
+    lo, hi = resize_delta if resize_delta is not None else RESIZE_DELTA[dataset]
+    k = NATIVE_WIDTH[dataset] / REFERENCE_WIDTH
+    return (1.0 + lo * k, 1.0 + hi * k)
 @dataclass
 class DataConfig:
     source: str = "lyft"  # dataset (and synthetic rig) trained on
@@ -33,7 +50,8 @@ class DataConfig:
     synth_device: str = "auto"  # renderer device: auto = the training device
     input_size: tuple[int, int] | None = None  # (H, W); None = the paper's size for the source dataset
     input_scale: float = 1.0  # multiplies input_size (CPU presets train on small inputs)
-    resize_delta: tuple[float, float] | None = None  # None = the paper's range for the source dataset
+    resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (config.resize_range);
+    #                                                  None = the paper's range for the dataset
     rot_range_deg: float = 5.4
     flip: bool = True
     bev_rot_range_deg: float = 22.5
@@ -53,7 +71,11 @@ class ModelConfig:
     grid_xbound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
     grid_ybound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
     grid_zbound: tuple[float, float, float] = (-5.0, 3.0, 8.0)
-    bev_channels: int = 0  # 0 = the detector's default
+    bev_channels: int = 0  # BEV encoder base channels; 0 = the detector's default (and for the four below)
+    neck_channels: int = 0  # stride-16 image feature channels
+    depthnet_channels: int = 0  # DepthNet mid channels
+    bev_neck_channels: int = 0  # BEV encoder output = 4 x this
+    head_channels: int = 0  # detection head conv channels
     ops_backend: str = "warp"  # "warp" | "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
     depth_loss_weight: float = 3.0
     freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
@@ -62,7 +84,8 @@ class ModelConfig:
 @dataclass
 class IDDConfig:
     enabled: bool = False
-    f_ref: float = 0.0  # reference focal length in pixels; 0 = the documented default (docs/method.md)
+    f_ref: float = 0.0  # reference focal length in pixels of a 704-wide input; 0 = the documented default
+    #                     (dgbev_warp.dg.idd.DEFAULT_F_REF, docs/method.md)
 
 
 @dataclass
@@ -71,13 +94,14 @@ class DPAOptions:
     yaw_range: float = 0.0  # radians, sampled uniformly in [-range, range]
     pitch_range: float = 0.02
     roll_range: float = 0.0
+    mode: str = "points"  # "points": the paper's homography fit on GT box points | "closed_form": K R' R^-1 K^-1
 
 
 @dataclass
 class DIFLOptions:
     enabled: bool = False
     loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
-    thresholds: tuple[float, ...] | None = None  # None = the paper's thresholds for the source dataset
+    thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the paper's for the source
     # (dgbev_warp.dg.difl.DIFL_THRESHOLD_PRESETS; the IDD bin ranges are dgbev_warp.dg.idd.DEPTH_BIN_PRESETS)
     grl_lambda: float = 0.1
     lambda_schedule: str = "constant"  # "constant" | "ganin"
@@ -129,9 +153,16 @@ class ExperimentConfig:
         return self.data.target if self.method == "oracle" else self.data.source
 
     def resolved_input_size(self) -> tuple[int, int]:
-        h, w = self.data.input_size or INPUT_SIZE[self.train_dataset]
+        """The training input (H, W)."""
+        return self.input_size_for(self.train_dataset)
+
+    def input_size_for(self, dataset: str) -> tuple[int, int]:
+        """Network input (H, W) for ``dataset``'s images: ``data.input_size`` when given, else the paper's size for
+        that dataset's aspect ratio (a target is evaluated at its own geometry), times ``data.input_scale``, rounded
+        to multiples of 16."""
+        h, w = self.data.input_size or INPUT_SIZE[dataset]
         s = self.data.input_scale
-        return (int(round(h * s / 16)) * 16, int(round(w * s / 16)) * 16)
+        return (max(16, int(round(h * s / 16)) * 16), max(16, int(round(w * s / 16)) * 16))
 
     def validate(self) -> "ExperimentConfig":
         if self.method not in METHODS:
@@ -144,6 +175,8 @@ class ExperimentConfig:
             raise ValueError(f"model.ops_backend must be 'warp' or 'torch', got {self.model.ops_backend!r}")
         if self.difl.loss not in ("ordinal", "ce", "focal"):
             raise ValueError(f"difl.loss must be 'ordinal', 'ce' or 'focal', got {self.difl.loss!r}")
+        if self.dpa.mode not in ("points", "closed_form"):
+            raise ValueError(f"dpa.mode must be 'points' or 'closed_form', got {self.dpa.mode!r}")
         if self.train.schedule not in ("cosine", "step"):
             raise ValueError(f"train.schedule must be 'cosine' or 'step', got {self.train.schedule!r}")
         if self.train.steps < 1 or self.train.batch_size < 1:

@@ -15,7 +15,7 @@ def test_resize_about_pixel_centres_maps_image_extent_to_image_extent():
 
 
 def test_test_time_aug_keeps_bottom_and_centre():
-    p = sample_image_aug(None, (900, 1600), (256, 704), (-0.04, 0.18), 5.4, True)
+    p = sample_image_aug(None, (900, 1600), (256, 704), (0.9, 1.4), 5.4, True)
     a = p.matrix((256, 704))
     bottom_centre = a @ np.array([799.5, 899.5, 1.0])
     assert bottom_centre[0] == pytest.approx(351.5) and bottom_centre[1] == pytest.approx(255.5)
@@ -24,12 +24,13 @@ def test_test_time_aug_keeps_bottom_and_centre():
 
 def test_random_aug_stays_in_range_and_is_seeded():
     rng = np.random.default_rng(3)
-    ps = [sample_image_aug(rng, (900, 1600), (256, 704), (-0.04, 0.18), 5.4, True) for _ in range(200)]
+    ps = [sample_image_aug(rng, (900, 1600), (256, 704), (0.9, 1.4), 5.4, True) for _ in range(200)]
     base = 704 / 1600
-    assert all(base - 0.04 <= p.resize <= base + 0.18 for p in ps)
+    assert all(base * 0.9 <= p.resize <= base * 1.4 for p in ps)
+    assert min(p.resize for p in ps) < base * 0.95 and max(p.resize for p in ps) > base * 1.35
     assert all(abs(p.rotate_deg) <= 5.4 for p in ps)
     assert 40 < sum(p.flip for p in ps) < 160
-    again = sample_image_aug(np.random.default_rng(3), (900, 1600), (256, 704), (-0.04, 0.18), 5.4, True)
+    again = sample_image_aug(np.random.default_rng(3), (900, 1600), (256, 704), (0.9, 1.4), 5.4, True)
     assert again == ps[0]
 
 

@@ -43,8 +43,8 @@ def test_lyft_table():
     assert [c.name for c in r.cameras] == NUS
     want = {"CAM_FRONT": 0, "CAM_FRONT_RIGHT": -60, "CAM_FRONT_LEFT": 60, "CAM_BACK": 180, "CAM_BACK_LEFT": 120, "CAM_BACK_RIGHT": -120}
     for c in r.cameras:
-        assert (c.width, c.height) == (1920, 1080)
-        assert 1109 <= c.intrinsics[0, 0] <= 1113
+        assert (c.width, c.height) == (1224, 1024)  # the paper's Lyft resolution (supplement, Table 6)
+        assert 875 <= c.intrinsics[0, 0] <= 885
         assert 1.64 <= c.mount_height <= 1.69
         assert _angdiff(_yaw_deg(c), want[c.name]) < 3.0
 

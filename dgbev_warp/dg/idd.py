@@ -8,9 +8,12 @@ Convention:
     * ``c = sqrt(2) / f_ref`` — the pixel size of a square-pixel camera of focal length ``f_ref`` — so that for
       ``fx = fy = f`` the scale is ``depth_scale = f / f_ref``: a camera with twice the reference focal length sees an
       object at 2·d metres as large as the reference camera sees it at d.
-    * ``f_ref`` defaults to :data:`DEFAULT_F_REF` = 760 px (network-input pixels), reasoned in ``docs/method.md``:
-      with 704-wide inputs the paper's bin ranges ([1, 60] Waymo, [1, 90] Lyft, [2, 90] nuScenes) then all cover the
-      BEV detection range (≈ 60 m, BEVDet's metric [1, 60]) at each dataset's nominal post-resize focal length.
+    * Focal lengths are measured in pixels of the paper's 704-wide input (:data:`REFERENCE_WIDTH`): a network input
+      ``W_in`` pixels wide has its focal lengths multiplied by ``704 / W_in`` (:func:`reference_focal`), so ``f_ref``,
+      the bins and DIFL's thresholds mean the same at any input scale.
+    * ``f_ref`` defaults to :data:`DEFAULT_F_REF` = 400 px (704-wide pixels), reasoned in ``docs/method.md``: with it
+      every preset's bins ([1, 60] Waymo, [1, 90] Lyft, [2, 90] nuScenes) reach beyond the 50 m evaluation range for
+      every camera of the three rigs, the widest (nuScenes CAM_BACK, 356 px at 704 wide) included.
     * ``s`` is computed from the effective projection of the network input, ``P = img_aug @ K`` (``img_aug``: original
       → network-input pixels). Any invertible ``P`` equals ``U · Q`` (RQ decomposition: ``U`` upper triangular
       intrinsics, ``Q`` a rotation), i.e. the network input is *exactly* the image of a pinhole camera with intrinsics
@@ -35,6 +38,8 @@ from dgbev_warp.ops.validate import FLOATS, check_tensor, raise_first
 
 __all__ = [
     "DEFAULT_F_REF",
+    "REFERENCE_WIDTH",
+    "reference_focal",
     "DepthBins",
     "DEPTH_BIN_PRESETS",
     "depth_bins_for",
@@ -43,7 +48,8 @@ __all__ = [
     "depth_scale_from_intrinsics",
 ]
 
-DEFAULT_F_REF = 760.0  # reference focal length, network-input pixels (docs/method.md, "IDD: c and f_ref")
+DEFAULT_F_REF = 400.0  # reference focal length, pixels of a 704-wide input (docs/method.md, "IDD: c and f_ref")
+REFERENCE_WIDTH = 704  # the paper's input width: f_ref and DIFL's thresholds are in its pixels
 
 
 @dataclass(frozen=True)
@@ -127,19 +133,39 @@ def equivalent_focal(intrinsics: torch.Tensor, img_aug: torch.Tensor | None = No
     return math.sqrt(2.0) / effective_pixel_size(intrinsics, img_aug)
 
 
+def _check_input_width(input_width) -> float:
+    if isinstance(input_width, bool) or not isinstance(input_width, (int, float)) or not math.isfinite(input_width) \
+            or input_width <= 0:
+        raise ValueError(f"input_width must be a positive number of pixels, got {input_width!r}")
+    return float(input_width)
+
+
+def reference_focal(intrinsics: torch.Tensor, img_aug: torch.Tensor | None = None,
+                    input_width: float = REFERENCE_WIDTH) -> torch.Tensor:
+    """:func:`equivalent_focal` in pixels of the paper's 704-wide input: ``f · 704 / input_width`` ``[...]``.
+
+    ``input_width`` is the width of the network input that ``img_aug`` maps to. DIFL's thresholds and IDD's ``f_ref``
+    are compared with this value, so a preset at half the paper's input size labels and scales like the paper's.
+    """
+    return equivalent_focal(intrinsics, img_aug) * (REFERENCE_WIDTH / _check_input_width(input_width))
+
+
 def depth_scale_from_intrinsics(intrinsics: torch.Tensor, img_aug: torch.Tensor | None = None,
-                                f_ref: float = DEFAULT_F_REF) -> torch.Tensor:
+                                f_ref: float = DEFAULT_F_REF, input_width: float = REFERENCE_WIDTH) -> torch.Tensor:
     """Metric depth per scale-invariant unit, ``depth_scale = c / s`` with ``c = sqrt(2)/f_ref``: ``[B, N]``.
 
     Args:
         intrinsics: ``[B, N, 3, 3]`` original-image intrinsics (or already-effective ones with ``img_aug=None``).
         img_aug: ``[B, N, 3, 3]`` original → network-input pixels, or ``None``.
-        f_ref: reference focal length in network-input pixels (> 0).
+        f_ref: reference focal length in pixels of a :data:`REFERENCE_WIDTH` (704) wide input (> 0).
+        input_width: width of the network input in pixels; ``f_ref`` is ``f_ref · input_width / 704`` of its pixels.
 
     Convention: metric depth = bin value × depth_scale (what the frustum op lifts); the inverse (metric → bin) is
-    :func:`dgbev_warp.model.depth_target.lidar_depth_targets`.
+    :func:`dgbev_warp.model.depth_target.lidar_depth_targets`. ``depth_scale = reference_focal / f_ref`` for square
+    pixels.
     """
     if isinstance(f_ref, bool) or not isinstance(f_ref, (int, float)) or not math.isfinite(f_ref) or f_ref <= 0:
         raise ValueError(f"f_ref must be a positive finite number of pixels, got {f_ref!r}")
+    f_in = float(f_ref) * _check_input_width(input_width) / REFERENCE_WIDTH  # f_ref in network-input pixels
     s = effective_pixel_size(intrinsics, img_aug)
-    return (math.sqrt(2.0) / float(f_ref)) / s
+    return (math.sqrt(2.0) / f_in) / s

@@ -1,7 +1,7 @@
 """BEVDepth-style multi-view 3D detector composed of the model modules and the Warp geometry ops.
 
 Convention:
-    images ``[B, N, 3, H, W]`` ImageNet-normalised at ``input_size``; ``intrinsics [B, N, 3, 3]`` of the ORIGINAL
+    images ``[B, N, 3, H, W]`` ImageNet-normalised, ``H, W`` multiples of 16 (``input_size`` is the training size); ``intrinsics [B, N, 3, 3]`` of the ORIGINAL
     images; ``img_aug [B, N, 3, 3]`` original px → input px; ``sensor2ego [B, N, 4, 4]`` camera (OpenCV) → ego;
     ``bev_aug [B, 4, 4]`` ego → augmented ego; ``depth_scale [B, N]`` or None (DG-BEV: metric depth = bin × scale).
     Ground truth and detections live in the augmented ego frame (boxes as in ``docs/conventions.md``). Image features
@@ -99,8 +99,9 @@ class BEVDepthDetector(nn.Module):
 
     def _check_inputs(self, images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale):
         dims: dict[str, int] = {}
-        H, W = self.cfg.input_size
-        check_tensor("images", images, ("B", "N", 3, H, W), dtypes=(torch.float32, torch.float16, torch.bfloat16), contiguous=False, dims=dims)
+        check_tensor("images", images, ("B", "N", 3, "H", "W"), dtypes=(torch.float32, torch.float16, torch.bfloat16), contiguous=False, dims=dims)
+        if dims["H"] % STRIDE or dims["W"] % STRIDE:
+            raise ValueError(f"images: height and width must be multiples of {STRIDE}, got {dims['H']} x {dims['W']}")
         dev = images.device
         check_tensor("intrinsics", intrinsics, ("B", "N", 3, 3), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
         check_tensor("sensor2ego", sensor2ego, ("B", "N", 4, 4), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
@@ -112,8 +113,8 @@ class BEVDepthDetector(nn.Module):
 
     def forward(self, images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale=None, fixed_cameras: bool = False) -> dict:
         B, N = self._check_inputs(images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale)
-        H, W = self.cfg.input_size
-        fH, fW = self.cfg.feat_size
+        H, W = images.shape[-2:]  # any multiple of 16 (a target domain is evaluated at its own input geometry)
+        fH, fW = H // STRIDE, W // STRIDE
         # the pooling plan first: its host reads (camera comparison, singularity check, plan sizes) then wait only for
         # the batch's image warp on the GPU, not for the image backbone queued after it
         plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras)

@@ -55,9 +55,14 @@ class ImageAugParams:
 
 
 def sample_image_aug(rng: np.random.Generator | None, orig_hw: tuple[int, int], input_hw: tuple[int, int],
-                     resize_delta: tuple[float, float], rot_range_deg: float, flip: bool) -> ImageAugParams:
+                     resize_range: tuple[float, float], rot_range_deg: float, flip: bool) -> ImageAugParams:
     """BEVDet/BEVDepth-style augmentation. ``rng=None`` gives the deterministic test-time transform: resize to the
-    input width, keep the bottom of the image (where the road is), centre horizontally."""
+    input width, keep the bottom of the image (where the road is), centre horizontally.
+
+    ``resize_range = (lo, hi)`` is multiplicative: the resize is ``(W_in / W) · U(lo, hi)`` of the stored image's width
+    ``W``, so the distribution of the network-input focal length does not depend on the resolution the images are
+    stored at (:func:`dgbev_warp.config.resize_range` turns the paper's additive offsets into this range).
+    """
     h, w = orig_hw
     h_in, w_in = input_hw
     base = w_in / w
@@ -65,7 +70,7 @@ def sample_image_aug(rng: np.random.Generator | None, orig_hw: tuple[int, int], 
         r = base
         new_w, new_h = w * r, h * r
         return ImageAugParams(r, ((new_w - w_in) / 2.0, new_h - h_in), False, 0.0)
-    r = base + rng.uniform(*resize_delta)
+    r = base * rng.uniform(*resize_range)
     new_w, new_h = w * r, h * r
     crop_x = rng.uniform(0.0, max(0.0, new_w - w_in))
     crop_y = max(0.0, new_h - h_in)  # bottom kept, as BEVDet (bot_pct_lim = (0, 0))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import ExperimentConfig, RESIZE_DELTA
+from ..config import ExperimentConfig, resize_range
 from ..transfer import to_device
 from .augment import sample_bev_aug, sample_image_aug
 
@@ -60,8 +60,8 @@ class BatchBuilder:
     def __init__(self, cfg: ExperimentConfig, dataset_name: str, device: torch.device, dg):
         self.cfg = cfg
         self.device = device
-        self.input_hw = cfg.resolved_input_size()
-        self.resize_delta = cfg.data.resize_delta or RESIZE_DELTA[dataset_name]
+        self.input_hw = cfg.input_size_for(dataset_name)  # this dataset's own input geometry
+        self.resize_range = resize_range(dataset_name, cfg.data.resize_delta)  # multiplicative, around W_in / W
         self.dg = dg  # dgbev_warp.training.dg_hooks.DGHooks
         self.mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1) * 255.0
         self.std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1) * 255.0
@@ -91,7 +91,7 @@ class BatchBuilder:
         dpa_deltas = []
         for b, it in enumerate(items):
             for n, img in enumerate(it["images"]):
-                p = sample_image_aug(rngs[b], tuple(img.shape[1:]), self.input_hw, self.resize_delta,
+                p = sample_image_aug(rngs[b], tuple(img.shape[1:]), self.input_hw, self.resize_range,
                                      d.rot_range_deg, d.flip)
                 img_aug[b, n] = p.matrix(self.input_hw)
             if dpa:  # drawn here, between this item's image and BEV augmentation; fitted for all items below
@@ -106,7 +106,7 @@ class BatchBuilder:
             gts[-1]["labels"] = torch.as_tensor(it["gt_labels"], dtype=torch.int64)
             metas.append({"sample_token": it["token"], "cameras": it["cameras"],
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
-                                                "gt_num_lidar_pts", "gt_attributes")}})
+                                                "gt_num_lidar_pts", "gt_num_radar_pts", "gt_attributes")}})
         if dpa:  # one homography fit over every camera of the batch
             warp_mat, s2e = self.dg.perspective(K, s2e, img_aug, items, dpa_deltas)
         else:
@@ -137,11 +137,11 @@ class BatchBuilder:
         t_K = to_device(host.K, self.device, torch.float32)
         t_s2e = to_device(host.s2e, self.device, torch.float32)
         t_bev = to_device(host.bev_aug, self.device, torch.float32)
-        depth_scale = self.dg.depth_scale(t_K, t_img_aug)  # None without IDD
+        depth_scale = self.dg.depth_scale(t_K, t_img_aug, w_in)  # None without IDD
         depth_targets = None
         if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
                                                   stride, depth_scale, self.device)
-        domain_labels = self.dg.domain_labels(t_K, t_img_aug) if host.train else None
+        domain_labels = self.dg.domain_labels(t_K, t_img_aug, w_in) if host.train else None
         return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, host.gts,
                           [it["token"] for it in items], host.metas)

@@ -28,6 +28,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                                  "--resume continues on the same schedule)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-eval", action="store_true", help="train (and checkpoint) only; skip the evaluation")
+    p.add_argument("--table1", action="store_true",
+                   help="run the paper's Table 1 (source-only, DG-BEV, Oracle per pair; dgbev_warp.training.table1)")
+    p.add_argument("--scale", choices=("cpu", "gpu"), default="cpu", help="--table1: the CPU or the GPU setting")
+    p.add_argument("--pairs", help="--table1: comma-separated pairs (lyft2nus,nus2lyft,nus2waymo,waymo2nus)")
+    p.add_argument("--seeds", help="--table1: comma-separated training seeds (default 0)")
+    p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,dgbev)")
+    p.add_argument("--budget-s", type=float, help="--table1: stop (checkpointed) after this many seconds; the same "
+                                                  "command continues")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.steps=100 (repeatable); bare KEY=VALUE "
                         "arguments work too")
@@ -64,6 +72,10 @@ def main(argv=None) -> int:
     from .trainer import NonFiniteLossError, Trainer
 
     args = parse_args(argv)
+    if args.table1:
+        from .table1 import main as table1_main
+
+        return table1_main(args)
     try:
         cfg = build_config(args)
     except (ValueError, FileNotFoundError) as exc:

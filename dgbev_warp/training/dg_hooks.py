@@ -18,6 +18,11 @@ from ..config import ExperimentConfig
 from ..grid import BEVGrid
 
 
+def _dpa_mode(d) -> dict:
+    """``DPAConfig`` keyword for the fit mode (``dpa.mode``): "points" (the paper's fit) or "closed_form"."""
+    return {} if d.mode == "points" else {"mode": d.mode}
+
+
 class DGHooks:
     def __init__(self, cfg: ExperimentConfig, train_dataset: str, device: torch.device):
         from ..dg.difl import DIFL_THRESHOLD_PRESETS
@@ -26,6 +31,7 @@ class DGHooks:
 
         self.cfg = cfg
         self.device = device
+        self.input_width = cfg.resolved_input_size()[1]  # focal lengths are compared in 704-wide pixels
         m = cfg.model
         if cfg.idd.enabled:
             b = depth_bins_for(train_dataset, m.depth_step)
@@ -36,9 +42,11 @@ class DGHooks:
             self.f_ref = None
         d = cfg.dpa
         self.dpa = DynamicPerspectiveAugmentation(DPAConfig(yaw_range=d.yaw_range, pitch_range=d.pitch_range,
-                                                            roll_range=d.roll_range)) if d.enabled else None
+                                                            roll_range=d.roll_range, **_dpa_mode(d))) \
+            if d.enabled else None
         self.difl_thresholds = cfg.difl.thresholds or DIFL_THRESHOLD_PRESETS[train_dataset]
         self._bin_values = None
+        self.label_counts: torch.Tensor | None = None  # [K+2] training cameras per pseudo-domain (count_labels)
 
     # ---- model -------------------------------------------------------------------------------------------------
     def build_model(self, train_data, cfg: ExperimentConfig):
@@ -47,8 +55,11 @@ class DGHooks:
 
         m = cfg.model
         kw = {}
-        if m.bev_channels:
-            kw["bev_base_channels"] = m.bev_channels
+        for src, dst in (("bev_channels", "bev_base_channels"), ("neck_channels", "neck_channels"),
+                         ("depthnet_channels", "depthnet_channels"), ("bev_neck_channels", "bev_neck_channels"),
+                         ("head_channels", "head_channels")):
+            if getattr(m, src):  # 0 = the detector's default
+                kw[dst] = getattr(m, src)
         det_cfg = DetectorConfig(
             backbone=m.backbone, backbone_weights=m.backbone_weights, backbone_width=m.backbone_width,
             input_size=cfg.resolved_input_size(), depth_bins=self.depth_bins, context_channels=m.context_channels,
@@ -74,12 +85,14 @@ class DGHooks:
         res = self.dpa.apply_many(samples, deltas)
         return np.stack([np.asarray(r.image_aug) for r in res]), np.stack([np.asarray(r.sensor2ego) for r in res])
 
-    def depth_scale(self, K: torch.Tensor, img_aug: torch.Tensor) -> torch.Tensor | None:
+    def depth_scale(self, K: torch.Tensor, img_aug: torch.Tensor, input_width: int | None = None) -> torch.Tensor | None:
+        """``[B, N]`` metric depth per bin unit (IDD) of cameras whose network input is ``input_width`` pixels wide
+        (default: the training input), or None with metric bins."""
         if self.f_ref is None:
             return None
         from ..dg.idd import depth_scale_from_intrinsics
 
-        return depth_scale_from_intrinsics(K, img_aug, self.f_ref)
+        return depth_scale_from_intrinsics(K, img_aug, self.f_ref, input_width or self.input_width)
 
     def bin_values(self) -> torch.Tensor:
         if self._bin_values is None:
@@ -102,14 +115,24 @@ class DGHooks:
         return lidar_depth_targets(pts.to(device, non_blocking=True), valid.to(device, non_blocking=True), K, s2e,
                                    img_aug, feat_size, stride, self.bin_values(), depth_scale)
 
-    def domain_labels(self, K: torch.Tensor, img_aug: torch.Tensor) -> torch.Tensor | None:
+    def domain_labels(self, K: torch.Tensor, img_aug: torch.Tensor, input_width: int | None = None) -> torch.Tensor | None:
         if not self.cfg.difl.enabled:
             return None
-        from ..dg.difl import pseudo_domain_labels
-        from ..dg.idd import equivalent_focal
+        return self.pseudo_domains(K, img_aug, input_width)
 
-        focal = equivalent_focal(K, img_aug).reshape(-1)  # [B*N] post-augmentation focal length, input pixels
-        return pseudo_domain_labels(focal, self.difl_thresholds)
+    def pseudo_domains(self, K: torch.Tensor, img_aug: torch.Tensor, input_width: int | None = None) -> torch.Tensor:
+        """``[B*N]`` focal-length pseudo-domain of each camera (the source's DIFL thresholds), with or without DIFL."""
+        from ..dg.difl import pseudo_domain_labels
+        from ..dg.idd import reference_focal
+
+        # post-augmentation focal length in pixels of a 704-wide input (the thresholds' unit)
+        return pseudo_domain_labels(reference_focal(K, img_aug, input_width or self.input_width).reshape(-1),
+                                    self.difl_thresholds)
+
+    def count_labels(self, K: torch.Tensor, img_aug: torch.Tensor) -> None:
+        """Add a training batch's cameras to :attr:`label_counts` (stays on the device: no host read)."""
+        c = torch.bincount(self.pseudo_domains(K, img_aug), minlength=len(self.difl_thresholds) + 1)
+        self.label_counts = c if self.label_counts is None else self.label_counts + c
 
     def extra_losses(self, model, out: dict, batch, step: int) -> dict:
         if not self.cfg.difl.enabled or batch.domain_labels is None:

@@ -15,6 +15,7 @@ from ..config import ExperimentConfig, save_config, to_dict
 from .batch import BatchBuilder
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .data_setup import DomainData, build_domain
+from .depth_error import DepthErrorBands
 from .dg_hooks import DGHooks
 from .distributed import (DistInfo, barrier, freeze_batchnorm, gather_objects, global_batch_indices,
                           mean_over_ranks, shard, state_hash, wrap_model)
@@ -152,6 +153,7 @@ class Trainer:
         if self._use_prefetch and self.step + 1 < self._end:  # the next step's host part, while this step's GPU work runs
             self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
         batch = self.builder.finish(host, self.model.stride)
+        self.dg.count_labels(batch.intrinsics, batch.img_aug)  # the run's pseudo-domain histogram (any method)
         self.model.train()
         if cfg.model.freeze_bn:
             freeze_batchnorm(self.model)
@@ -263,30 +265,37 @@ class Trainer:
 
     # ---- evaluation --------------------------------------------------------------------------------------------
     @torch.no_grad()
-    def evaluate(self, dataset_name: str, save_predictions: bool = True) -> dict:
+    def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None) -> dict:
+        """Detection metrics of ``dataset_name``'s validation split (at most ``max_samples`` of it, else
+        ``data.max_val_samples``), plus the depth error by distance band."""
         from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
         from ..eval.metrics import EvalConfig, evaluate_detections
 
         data = build_domain(self.cfg, dataset_name, "val", self.device, self.log, self.progress)
         self.model.eval()
-        n = len(data.dataset)
+        # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
+        # training domain's
+        builder = BatchBuilder(self.cfg, dataset_name, self.device, self.dg)
+        n = len(data.dataset) if max_samples is None else min(len(data.dataset), int(max_samples))
         mine = np.arange(n)[self.info.rank::self.info.world_size]
         preds, gts, metas = [], [], []
+        depth_err = DepthErrorBands()
         bs = max(1, self.cfg.train.batch_size)
         for s in range(0, len(mine), bs):
             items = [data.dataset[int(i)] for i in mine[s: s + bs]]
-            batch = self.builder(items, None, self.model.stride, with_depth_targets=False)
+            batch = builder(items, None, self.model.stride, with_depth_targets=True)
             with self._autocast():
                 out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                                  depth_scale=batch.depth_scale)
+            depth_err.add(out["depth_logits"], batch.depth_targets, self.dg.bin_values(), batch.depth_scale)
             dets = self.model.decode(out, score_threshold=self.cfg.train.eval_score_threshold)
             for det, meta in zip(dets, batch.meta):
                 preds.append({"sample_token": meta["sample_token"], **{k: v.float().cpu().numpy() for k, v in det.items()}})
                 gts.append({"sample_token": meta["sample_token"], "centers": meta["gt_centers"], "sizes": meta["gt_sizes"],
                             "yaws": meta["gt_yaws"], "velocities": meta["gt_velocities"], "labels": meta["gt_labels"],
                             "attributes": meta["gt_attributes"],
-                            **({"num_lidar_pts": meta["gt_num_lidar_pts"]}
-                               if meta["gt_num_lidar_pts"] is not None else {})})
+                            **{k: meta[f"gt_{k}"] for k in ("num_lidar_pts", "num_radar_pts")
+                               if meta.get(f"gt_{k}") is not None}})
                 metas.append(meta)
         parts = gather_objects((preds, gts, metas), self.info)
         if not self.info.is_main:
@@ -307,6 +316,8 @@ class Trainer:
         report = evaluate_detections(preds, gts, class_names=data.class_names,
                                      cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))
         report["num_samples"] = len(preds)
+        report["input_size"] = list(builder.input_hw)
+        report["depth_abs_rel"] = depth_err.result()  # this process's samples (all of them without DDP)
         if save_predictions:
             from ..viz.io import save_predictions as save
 

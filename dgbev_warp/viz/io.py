@@ -7,7 +7,7 @@ Format (a plain ``torch.save`` of builtins and tensors, so ``torch.load(..., wei
                   "pred": {centers [K,3] f32, sizes [K,3] f32 (l,w,h), yaws [K] f32, velocities [K,2] f32,
                            scores [K] f32, labels [K] i64, (attributes: list[str])},
                   "gt":   {centers [M,3], sizes [M,3], yaws [M], velocities [M,2], labels [M] i64 (-1 = ignored),
-                           (num_lidar_pts [M] i64), (attributes: list[str])},
+                           (num_lidar_pts [M] i64) (num_radar_pts [M] i64), (attributes: list[str])},
                   "cameras": [{name: str, image_path: str, intrinsics [3,3] f64, sensor2ego [4,4] f64,
                                width: int, height: int}, ...]}, ...]}
 
@@ -25,7 +25,7 @@ import torch
 FORMAT = "dgbev_warp.predictions"
 VERSION = 1
 _FLOAT_KEYS = {"centers": (3,), "sizes": (3,), "yaws": (), "velocities": (2,), "scores": ()}
-_INT_KEYS = ("labels", "num_lidar_pts")
+_INT_KEYS = ("labels", "num_lidar_pts", "num_radar_pts")
 
 
 def _tensor(v, dtype, where: str) -> torch.Tensor:

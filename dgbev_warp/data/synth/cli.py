@@ -112,8 +112,11 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
         raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     out = Path(out)
+    from dgbev_warp.data.synth.rigs import rig_digest
+
     args = {"rig": rig, "format": RIG_FORMATS[rig], "scenes": scenes, "val_scenes": val_scenes,
-            "samples_per_scene": samples_per_scene, "scale": float(scale), "seed": int(seed)}
+            "samples_per_scene": samples_per_scene, "scale": float(scale), "seed": int(seed),
+            "rig_digest": rig_digest(rig)}  # a set rendered with other camera specs is not reused
     mpath = out / MANIFEST
     if out.exists() and any(out.iterdir()):
         old = json.loads(mpath.read_text()) if mpath.is_file() else None

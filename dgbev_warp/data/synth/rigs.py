@@ -153,20 +153,20 @@ def _nuscenes() -> Rig:
 
 
 def _lyft() -> Rig:
-    # host-a101 wide cameras (1920x1080), undistorted pinhole.
-    # CAM_FRONT intrinsics: the real record (fx = fy = 1109.05239567, cx = 957.849065461, cy = 539.672710373), as
-    # printed in a public Lyft lidar-camera calibration script (see docs/rigs.md). No public copy of host-a101's
-    # calibrated_sensor records (poses, other intrinsics) was found: those values remain SYNTHESISED, consistent with
-    # the published facts (fx 1109-1113 px, mounts 1.65-1.68 m, yaws 0/+-60/+-120/180 deg).
+    # Lyft Level 5 cameras of the resolution the DG-BEV paper lists for Lyft (supplement, Table 6: 1224 x 1024), with
+    # focal lengths near 880 px (f ~ 507 px at the paper's 704-wide input, which the paper's Lyft pseudo-domain
+    # thresholds 500-650 bracket under its random resize). Undistorted pinhole. No public copy of the
+    # calibrated_sensor records was found: intrinsics and poses are SYNTHESISED within the published facts
+    # (mounts 1.65-1.68 m, yaws 0/+-60/+-120/180 deg); docs/rigs.md says how they were chosen.
     rec = [
-        ("CAM_FRONT", (1.62, 0.01, 1.675), 0.0, -0.3, (1109.05239567, 1109.05239567, 957.849065461, 539.672710373)),
-        ("CAM_FRONT_RIGHT", (1.50, -0.46, 1.666), -60.0, -0.2, (1111.46, 1111.46, 959.32, 545.03)),
-        ("CAM_FRONT_LEFT", (1.50, 0.47, 1.668), 60.0, -0.1, (1112.58, 1112.58, 962.11, 541.29)),
-        ("CAM_BACK", (0.10, 0.00, 1.652), 180.0, -0.4, (1110.24, 1110.24, 955.40, 537.81)),
-        ("CAM_BACK_LEFT", (1.10, 0.48, 1.660), 120.0, 0.1, (1109.87, 1109.87, 963.75, 542.66)),
-        ("CAM_BACK_RIGHT", (1.10, -0.48, 1.658), -120.0, 0.2, (1112.93, 1112.93, 958.06, 536.44)),
+        ("CAM_FRONT", (1.62, 0.01, 1.675), 0.0, -0.3, (881.2, 881.2, 612.4, 511.7)),
+        ("CAM_FRONT_RIGHT", (1.50, -0.46, 1.666), -60.0, -0.2, (879.6, 879.6, 614.1, 515.2)),
+        ("CAM_FRONT_LEFT", (1.50, 0.47, 1.668), 60.0, -0.1, (883.0, 883.0, 609.8, 509.9)),
+        ("CAM_BACK", (0.10, 0.00, 1.652), 180.0, -0.4, (880.4, 880.4, 611.0, 512.8)),
+        ("CAM_BACK_LEFT", (1.10, 0.48, 1.660), 120.0, 0.1, (878.9, 878.9, 615.6, 510.4)),
+        ("CAM_BACK_RIGHT", (1.10, -0.48, 1.658), -120.0, 0.2, (882.5, 882.5, 610.3, 513.6)),
     ]
-    cams = [CameraSpec(n, 1920, 1080, K_of(fx, fy, cx, cy), pose(camera_rotation(yaw, pitch), t)) for n, t, yaw, pitch, (fx, fy, cx, cy) in rec]
+    cams = [CameraSpec(n, 1224, 1024, K_of(fx, fy, cx, cy), pose(camera_rotation(yaw, pitch), t)) for n, t, yaw, pitch, (fx, fy, cx, cy) in rec]
     return Rig("lyft", cams, _lidar(*_LIDAR_TOP))
 
 
@@ -216,3 +216,18 @@ def get_rig(name: str) -> Rig:
     if not isinstance(name, str) or name not in _BUILDERS:
         raise ValueError(f"unknown rig {name!r}; known rigs: {', '.join(RIGS)}")
     return _BUILDERS[name]()
+
+
+def rig_digest(name: str) -> str:
+    """A short digest of rig ``name``'s camera and LiDAR specs (sizes, intrinsics, poses): names a rendered set."""
+    import hashlib
+
+    r = get_rig(name)
+    h = hashlib.sha256()
+    for cam in r.cameras:
+        h.update(f"{cam.name}:{cam.width}x{cam.height}".encode())
+        h.update(np.ascontiguousarray(cam.intrinsics, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(cam.sensor2ego, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(r.lidar.sensor2ego, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(r.lidar.inclinations, dtype=np.float64).tobytes())
+    return h.hexdigest()[:12]

@@ -1,0 +1,260 @@
+"""The paper's Table 1 on the synthetic cross-rig benchmark: source-only, DG-BEV and Oracle per source → target pair,
+each evaluated on source and target, with the target's NDS* along training, the depth error by distance band and the
+pseudo-domain label histogram of each run.
+
+``python train/run.py --table1 --scale cpu|gpu [--pairs lyft2nus,...] [--seeds 0,1] [--methods ...] [--out DIR]
+[--budget-s S]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method, seed, domain)), ``table1.md``
+and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its own run folder with
+checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
+resumes from its last checkpoint).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ExperimentConfig, apply_method, get_preset, save_config, to_dict
+
+PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
+TABLE_METHODS = ("oracle", "source_only", "dgbev")
+SCALES = ("cpu", "gpu")
+
+
+@dataclass(frozen=True)
+class Schedule:
+    curve_every: int  # steps between target evaluations for the learning curve
+    curve_samples: int  # target validation samples of a curve point (the final evaluation uses all of them)
+
+
+def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[ExperimentConfig, Schedule]:
+    """The experiment of one table cell at ``scale``; ``docs/results.md`` says why each knob is where it is."""
+    if pair not in PAIRS:
+        raise ValueError(f"--pairs: unknown pair {pair!r}; expected some of {', '.join(PAIRS)}")
+    if method not in TABLE_METHODS:
+        raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(TABLE_METHODS)}")
+    if scale not in SCALES:
+        raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
+    cfg = apply_method(get_preset(pair), method)
+    cfg.name = f"table1_{scale}_{pair}"
+    cfg.train.seed = int(seed)
+    d, m, t = cfg.data, cfg.model, cfg.train
+    if scale == "cpu":
+        # 2 CPU cores, <= 30 min a cell: small inputs and a narrow network, more steps rather than more width
+        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 24, 4, 8, 0.25
+        d.input_scale = 0.5
+        d.max_val_samples = 32
+        m.backbone, m.backbone_width, m.context_channels = "resnet18", 16, 32
+        m.neck_channels = m.depthnet_channels = m.bev_channels = 64
+        m.bev_neck_channels = m.head_channels = 32
+        m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 1.6)
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 360, 4, 30, 45, 15
+        t.lr, t.lr_reference_batch = 1e-3, 4
+        t.amp = "none"
+        t.device = "cpu"
+        sched = Schedule(curve_every=90, curve_samples=16)
+    else:
+        # one H100, each command <= 9 min (resumable): the paper's input sizes, ResNet-50
+        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 60, 8, 10, 0.5
+        d.max_val_samples = 80
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 3000, 8, 200, 250, 50
+        t.lr, t.lr_reference_batch = 4e-4, 8
+        t.device = "cuda"
+        sched = Schedule(curve_every=500, curve_samples=40)
+    return cfg.validate(), sched
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _row(pair, method, seed, domain, report, steps, wall_s, device, commit) -> dict:
+    return {"pair": pair, "method": method, "seed": int(seed), "domain": domain, "map": report["mAP"],
+            "mate": report["mATE"], "mase": report["mASE"], "maoe": report["mAOE"], "nds_star": report["NDS_star"],
+            "steps": int(steps), "wall_s": float(wall_s), "device": device, "commit": commit,
+            "depth_abs_rel": report.get("depth_abs_rel"), "input_size": report.get("input_size")}
+
+
+class BudgetExhausted(Exception):
+    """The table run's time budget ran out; the cell was checkpointed and resumes on the next call."""
+
+
+def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, deadline: float | None,
+             progress: bool = False, log=print) -> list[dict]:
+    """Train and evaluate one cell (resuming a stopped one); returns its rows (source and target)."""
+    import torch
+
+    from .trainer import Trainer
+
+    cell_dir = out_root / f"{pair}-{method}-s{seed}"
+    done = cell_dir / "cell.json"
+    if done.is_file():
+        return json.loads(done.read_text())["rows"]
+    cfg, sched = scale_config(pair, method, seed, scale)
+    if scale == "cpu":
+        torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    state_path = cell_dir / "cell_state.json"
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {"wall_s": 0.0, "curve": [],
+                                                                               "labels": None}
+    trainer = Trainer(cfg, cell_dir, log=log)
+    last = cell_dir / "checkpoints" / "last.pt"
+    if last.is_file():
+        trainer.resume(last)
+    src, tgt = cfg.data.source, cfg.data.target
+    label_hist = np.asarray(state["labels"], dtype=np.int64) if state["labels"] is not None else None
+
+    def save_state():
+        state["labels"] = label_hist.tolist() if label_hist is not None else None
+        state_path.write_text(json.dumps(state, indent=1))
+
+    while trainer.step < cfg.train.steps:
+        if deadline is not None and time.time() > deadline:
+            save_state()
+            raise BudgetExhausted(f"{cell_dir.name} stopped at step {trainer.step}")
+        stop = min(cfg.train.steps, (trainer.step // sched.curve_every + 1) * sched.curve_every)
+            t0 = time.perf_counter()
+        trainer.train(progress=progress, stop_at=stop)
+        state["wall_s"] += time.perf_counter() - t0
+        if trainer.dg.label_counts is not None:  # this chunk's training cameras per pseudo-domain
+            h = trainer.dg.label_counts.cpu().numpy().astype(np.int64)
+            trainer.dg.label_counts = None
+            label_hist = h if label_hist is None else label_hist + h
+        if stop < cfg.train.steps:  # the last point is the final evaluation below
+            rep = trainer.evaluate(tgt, save_predictions=False, max_samples=sched.curve_samples)
+            state["curve"].append({"step": trainer.step, "target_nds_star": rep["NDS_star"], "target_map": rep["mAP"],
+                                   "samples": rep["num_samples"]})
+        save_state()
+    reports = {dom: trainer.evaluate(dom) for dom in ([src, tgt] if src != tgt else [src])}
+    state["curve"].append({"step": trainer.step, "target_nds_star": reports[tgt]["NDS_star"],
+                           "target_map": reports[tgt]["mAP"], "samples": reports[tgt]["num_samples"]})
+    save_state()
+    device, commit = str(trainer.device), _commit()
+    rows = [_row(pair, method, seed, "source" if dom == src else "target", rep, trainer.step, state["wall_s"], device,
+                 commit) for dom, rep in reports.items()]
+    if src == tgt:  # not a cross-rig pair; kept for completeness
+        rows.append({**rows[0], "domain": "target"})
+    cell = {"rows": rows, "curve": state["curve"], "pseudo_domain_histogram": state["labels"],
+            "difl_thresholds": list(trainer.dg.difl_thresholds), "config": to_dict(cfg)}
+    done.write_text(json.dumps(cell, indent=1, default=float))
+    return rows
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
+    (out_root / "table1.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
+    lines = [f"# Table 1 on the synthetic cross-rig benchmark ({scale} scale)", "",
+             "| pair | method | seed | domain | mAP | mATE | mASE | mAOE | NDS* | steps | wall (min) | device | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | {r['domain']} | {_fmt(r['map'])} | "
+                     f"{_fmt(r['mate'])} | {_fmt(r['mase'])} | {_fmt(r['maoe'])} | {_fmt(r['nds_star'])} | "
+                     f"{r['steps']} | {r['wall_s'] / 60:.1f} | {r['device']} | {r['commit']} |")
+    # target NDS* relative to Oracle, per pair and seed
+    lines += ["", "Target NDS* relative to Oracle (same pair and seed):", ""]
+    for pair in sorted({r["pair"] for r in rows}):
+        for seed in sorted({r["seed"] for r in rows if r["pair"] == pair}):
+            tgt = {r["method"]: r["nds_star"] for r in rows if r["pair"] == pair and r["seed"] == seed
+                   and r["domain"] == "target"}
+            if tgt.get("oracle"):
+                rel = ", ".join(f"{m} {tgt[m] / tgt['oracle']:.2f}" for m in TABLE_METHODS if m in tgt)
+                lines.append(f"* {pair}, seed {seed}: {rel}")
+    lines += ["", "Depth abs-rel on the target by distance band (expected depth at LiDAR cells):", "",
+              "| pair | method | seed | " + " | ".join(_bands(rows)) + " |",
+              "|---|---|---|" + "---|" * len(_bands(rows))]
+    for r in rows:
+        if r["domain"] != "target" or not r.get("depth_abs_rel"):
+            continue
+        d = r["depth_abs_rel"]
+        lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | " +
+                     " | ".join(_fmt(d[b]["abs_rel"]) if b in d else "-" for b in _bands(rows)) + " |")
+    (out_root / "table1.md").write_text("\n".join(lines) + "\n")
+
+
+def _bands(rows) -> list[str]:
+    for r in rows:
+        if r.get("depth_abs_rel"):
+            return list(r["depth_abs_rel"])
+    return []
+
+
+def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = sorted({c[0] for c in cells})
+    if not pairs:
+        return None
+    fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
+    colors = {"oracle": "tab:green", "source_only": "tab:red", "dgbev": "tab:blue"}
+    for ax, pair in zip(axes[0], pairs):
+        for p, method, seed in cells:
+            f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
+            if p != pair or not f.is_file():
+                continue
+            curve = json.loads(f.read_text())["curve"]
+            if curve:
+                ax.plot([c["step"] for c in curve], [c["target_nds_star"] for c in curve], marker="o",
+                        color=colors.get(method), linestyle="-" if seed == 0 else "--", label=f"{method} s{seed}")
+        ax.set_title(f"{pair}: target NDS*")
+        ax.set_xlabel("training step")
+        ax.set_ylabel("NDS*")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out_root / "table1_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_table(scale: str, pairs: list[str], seeds: list[int], methods: list[str], out_root: Path,
+              budget_s: float | None = None, progress: bool = False, log=print) -> int:
+    out_root.mkdir(parents=True, exist_ok=True)
+    deadline = time.time() + budget_s if budget_s else None
+    cells = [(p, m, s) for p in pairs for s in seeds for m in methods]
+    for p, m, s in cells:  # every argument checked before anything trains
+        scale_config(p, m, s, scale)
+    rows: list[dict] = []
+    finished = True
+    for p, m, s in cells:
+        log(f"table1: {p} / {m} / seed {s}")
+        try:
+            rows += run_cell(p, m, s, scale, out_root, deadline, progress, log)
+        except BudgetExhausted as exc:
+            log(f"table1: time budget used up ({exc}); the same command continues from here")
+            finished = False
+            break
+    write_table(out_root, rows, scale)
+    plot_curves(out_root, cells)
+    log((out_root / "table1.md").read_text())
+    return 0 if finished else 4
+
+
+def main(args) -> int:
+    try:
+        pairs = [p.strip() for p in (args.pairs or "lyft2nus").split(",") if p.strip()]
+        seeds = [int(s) for s in (args.seeds or "0").split(",") if s.strip()]
+        methods = [m.strip() for m in (args.methods or ",".join(TABLE_METHODS)).split(",") if m.strip()]
+    except ValueError as exc:
+        print(f"error: --seeds must be comma-separated integers ({exc})", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/table1_{args.scale}")
+    try:
+        return run_table(args.scale, pairs, seeds, methods, out, args.budget_s, progress=not args.no_progress)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
