@@ -121,7 +121,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
             save_state()
             raise BudgetExhausted(f"{cell_dir.name} stopped at step {trainer.step}")
         stop = min(cfg.train.steps, (trainer.step // sched.curve_every + 1) * sched.curve_every)
-            t0 = time.perf_counter()
+        t0 = time.perf_counter()
         trainer.train(progress=progress, stop_at=stop)
         state["wall_s"] += time.perf_counter() - t0
         if trainer.dg.label_counts is not None:  # this chunk's training cameras per pseudo-domain
