@@ -8,7 +8,7 @@ import torch
 
 from dgbev_warp.dg.homography import R_CAM2BODY, rotation_from_euler
 from dgbev_warp.dg.idd import (DEFAULT_F_REF, DepthBins, depth_bins_for, depth_scale_from_intrinsics,
-                               effective_pixel_size, equivalent_focal)
+                               effective_pixel_size, equivalent_focal, reference_focal)
 
 
 def _k(fx, fy, cx, cy, dtype=torch.float64, device="cpu"):
@@ -82,15 +82,36 @@ def test_pixel_size_of_projective_aug_is_that_of_its_rq_intrinsics():
 
 
 def test_equivalent_focal_and_documented_f_ref():
-    # nominal post-resize focal lengths of the three source datasets at 704-wide inputs (docs/method.md)
-    nominal = {"nuscenes": 1266.4 * 704 / 1600, "waymo": 2060.0 * 704 / 1920, "lyft": 881.0 * 704 / 1224}
-    for name, f in nominal.items():
+    # nominal focal lengths at a 704-wide input of the three rigs' cameras (docs/method.md): the narrowest-angle one
+    # (Waymo) and the widest-angle one (nuScenes CAM_BACK)
+    nominal = {"waymo": 2060.0 * 704 / 1920, "nuscenes_back": 809.2 * 704 / 1600}
+    for f in nominal.values():
         k = _k(f, f, 352.0, 128.0)
         assert abs(float(equivalent_focal(k)) - f) < 1e-9 * f
+    for name in ("nuscenes", "waymo", "lyft"):  # every source's bins reach past 50 m on the widest camera
         bins = depth_bins_for(name)
-        metric_max = (bins.lo + bins.num_bins * bins.step) * float(depth_scale_from_intrinsics(k[None, None]))
-        assert 55.0 < metric_max < 70.0, (name, metric_max)  # covers the ±51.2 m BEV range like BEVDet's [1, 60] m
-    assert DEFAULT_F_REF == 760.0
+        last = bins.lo + (bins.num_bins - 1) * bins.step
+        k = _k(nominal["nuscenes_back"], nominal["nuscenes_back"], 352.0, 128.0)
+        assert last * float(depth_scale_from_intrinsics(k[None, None])) > 50.0, name
+        k = _k(nominal["waymo"], nominal["waymo"], 352.0, 128.0)  # and start within 4 m on the narrowest
+        assert bins.lo * float(depth_scale_from_intrinsics(k[None, None])) < 4.0, name
+    assert DEFAULT_F_REF == 400.0
+
+
+def test_reference_focal_is_in_704_wide_pixels():
+    """At half the paper's input width the focal length in input pixels halves; in 704-wide pixels it does not."""
+    k = _k(1266.4, 1266.4, 800.0, 450.0)
+    a_full = torch.tensor([[704 / 1600, 0, 0], [0, 704 / 1600, 0], [0, 0, 1.0]], dtype=torch.float64)
+    a_half = torch.tensor([[352 / 1600, 0, 0], [0, 352 / 1600, 0], [0, 0, 1.0]], dtype=torch.float64)
+    f_full = float(reference_focal(k, a_full, 704))
+    assert abs(f_full - 1266.4 * 0.44) < 1e-9 * f_full
+    assert abs(float(reference_focal(k, a_half, 352)) - f_full) < 1e-9 * f_full
+    assert abs(float(equivalent_focal(k, a_half)) - f_full / 2) < 1e-9 * f_full
+    s_full = float(depth_scale_from_intrinsics(k[None, None], a_full[None, None], 400.0, 704))
+    s_half = float(depth_scale_from_intrinsics(k[None, None], a_half[None, None], 400.0, 352))
+    assert abs(s_full - f_full / 400.0) < 1e-12 and abs(s_half - s_full) < 1e-12
+    with pytest.raises(ValueError, match="input_width"):
+        reference_focal(k, a_half, 0)
 
 
 def test_depth_bins_values_and_presets():

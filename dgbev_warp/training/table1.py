@@ -105,7 +105,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     state_path = cell_dir / "cell_state.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() else {"wall_s": 0.0, "curve": [],
                                                                                "labels": None}
-    trainer = Trainer(cfg, cell_dir, log=log)
+    trainer = Trainer(cfg, cell_dir, log=log, progress=progress)
     last = cell_dir / "checkpoints" / "last.pt"
     if last.is_file():
         trainer.resume(last)

@@ -73,7 +73,7 @@ class Trainer:
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
         if use_channels_last(cfg.train.memory_format, self.device):
-            # NHWC convolutions and batch norms (cuDNN's native layout under bf16: the session-6 H100 profile spent
+            # NHWC convolutions and batch norms (cuDNN's native layout under bf16: an H100 profile of a training step spent
             # ≈ 10 ms a step converting NCHW <-> NHWC and ≈ 16 ms in NCHW bf16 batch-norm backward kernels)
             self.model = self.model.to(memory_format=torch.channels_last)
         if cfg.train.compile != "off":
