@@ -23,7 +23,12 @@ from ..config import ExperimentConfig, apply_method, get_preset, save_config, to
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
 TABLE_METHODS = ("oracle", "source_only", "dgbev")
-SCALES = ("cpu", "gpu")
+# The paper's Table 2 steps (none = source_only, then IDD, + DPA, + DIFL = dgbev) and DPA's closed form
+# (docs/method.md): (IDD, DPA, DIFL, DPA mode) on the source, as "dgbev" runs with components switched
+ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, True, False, "points"),
+                    "dgbev_closed_form": (True, True, True, "closed_form")}
+ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS)
+SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 
 
 @dataclass(frozen=True)
@@ -36,11 +41,13 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
     """The experiment of one table cell at ``scale``; ``docs/results.md`` says why each knob is where it is."""
     if pair not in PAIRS:
         raise ValueError(f"--pairs: unknown pair {pair!r}; expected some of {', '.join(PAIRS)}")
-    if method not in TABLE_METHODS:
-        raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(TABLE_METHODS)}")
+    if method not in ALL_METHODS:
+        raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(ALL_METHODS)}")
     if scale not in SCALES:
         raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
-    cfg = apply_method(get_preset(pair), method)
+    cfg = apply_method(get_preset(pair), "dgbev" if method in ABLATION_METHODS else method)
+    if method in ABLATION_METHODS:
+        cfg.idd.enabled, cfg.dpa.enabled, cfg.difl.enabled, cfg.dpa.mode = ABLATION_METHODS[method]
     cfg.name = f"table1_{scale}_{pair}"
     cfg.train.seed = int(seed)
     d, m, t = cfg.data, cfg.model, cfg.train
@@ -58,6 +65,16 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
         t.amp = "none"
         t.device = "cpu"
         sched = Schedule(curve_every=90, curve_samples=16)
+    elif scale == "tiny":
+        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 1, 1, 2, 0.0625
+        d.input_scale, d.max_val_samples = 0.25, 2
+        m.backbone, m.backbone_width, m.context_channels = "resnet18", 8, 8
+        m.neck_channels = m.depthnet_channels = m.bev_channels = 16
+        m.bev_neck_channels = m.head_channels = 8
+        m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 3.2)
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 2, 1, 1, 1, 1
+        t.amp, t.device = "none", "cpu"
+        sched = Schedule(curve_every=1, curve_samples=1)
     else:
         # one H100, each command <= 9 min (resumable): the paper's input sizes, ResNet-50
         d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 60, 8, 10, 0.5
@@ -114,6 +131,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
 
     def save_state():
         state["labels"] = label_hist.tolist() if label_hist is not None else None
+        cell_dir.mkdir(parents=True, exist_ok=True)
         state_path.write_text(json.dumps(state, indent=1))
 
     while trainer.step < cfg.train.steps:
@@ -153,8 +171,24 @@ def _fmt(v) -> str:
 
 
 def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
-    (out_root / "table1.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
-    lines = [f"# Table 1 on the synthetic cross-rig benchmark ({scale} scale)", "",
+    """``table1.json`` / ``table1.md`` (source-only, DG-BEV, Oracle) and, when ablation cells ran,
+    ``table2.json`` / ``table2.md`` (none → IDD → +DPA → +DIFL, and DPA's closed form)."""
+    main = [r for r in rows if r["method"] in TABLE_METHODS]
+    _write(out_root, "table1", main, f"Table 1 on the synthetic cross-rig benchmark ({scale} scale)")
+    abl = [r for r in rows if r["method"] in ABLATION_METHODS]
+    if abl:
+        keys = {(r["pair"], r["seed"]) for r in abl}
+        steps = [r for r in rows if (r["pair"], r["seed"]) in keys and r["method"] in ("source_only", "dgbev")] + abl
+        order = {m: i for i, m in enumerate(("source_only", "idd", "idd_dpa", "dgbev", "dgbev_closed_form"))}
+        steps.sort(key=lambda r: (r["pair"], r["seed"], r["domain"], order[r["method"]]))
+        _write(out_root, "table2", steps, f"Table 2 ablation on the synthetic cross-rig benchmark ({scale} scale): "
+               "source_only = none, idd, idd_dpa = IDD + DPA, dgbev = IDD + DPA + DIFL, dgbev_closed_form = dgbev "
+               "with DPA's closed form")
+
+
+def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
+    (out_root / f"{stem}.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
+    lines = [f"# {title}", "",
              "| pair | method | seed | domain | mAP | mATE | mASE | mAOE | NDS* | steps | wall (min) | device | commit |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -168,7 +202,7 @@ def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
             tgt = {r["method"]: r["nds_star"] for r in rows if r["pair"] == pair and r["seed"] == seed
                    and r["domain"] == "target"}
             if tgt.get("oracle"):
-                rel = ", ".join(f"{m} {tgt[m] / tgt['oracle']:.2f}" for m in TABLE_METHODS if m in tgt)
+                rel = ", ".join(f"{m} {tgt[m] / tgt['oracle']:.2f}" for m in ALL_METHODS if m in tgt)
                 lines.append(f"* {pair}, seed {seed}: {rel}")
     lines += ["", "Depth abs-rel on the target by distance band (expected depth at LiDAR cells):", "",
               "| pair | method | seed | " + " | ".join(_bands(rows)) + " |",
@@ -179,7 +213,7 @@ def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
         d = r["depth_abs_rel"]
         lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | " +
                      " | ".join(_fmt(d[b]["abs_rel"]) if b in d else "-" for b in _bands(rows)) + " |")
-    (out_root / "table1.md").write_text("\n".join(lines) + "\n")
+    (out_root / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 
 def _bands(rows) -> list[str]:
@@ -199,7 +233,8 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     if not pairs:
         return None
     fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
-    colors = {"oracle": "tab:green", "source_only": "tab:red", "dgbev": "tab:blue"}
+    colors = {"oracle": "tab:green", "source_only": "tab:red", "dgbev": "tab:blue", "idd": "tab:orange",
+              "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:
             f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
@@ -213,7 +248,8 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
         ax.set_xlabel("training step")
         ax.set_ylabel("NDS*")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     path = out_root / "table1_curves.png"
     fig.savefig(path, dpi=110)

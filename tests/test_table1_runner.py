@@ -1,0 +1,54 @@
+"""The Table 1 runner: cells train, evaluate on source and target, write the table files, and a stopped run
+continues where it stopped (finished cells are not re-run)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from dgbev_warp.training import table1
+
+KEYS = {"pair", "method", "seed", "domain", "map", "mate", "mase", "maoe", "nds_star", "steps", "wall_s", "device",
+        "commit"}
+
+
+@pytest.fixture()
+def synth_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the synthetic sets go to ./data_cache of the test's folder
+    return tmp_path
+
+
+def test_table_runs_resumes_and_writes_its_files(synth_dir):
+    out = synth_dir / "t1"
+    # a budget already spent: the first cell stops at its first check, checkpoint-free, and the run says so
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only", "dgbev"], out, budget_s=1e-9,
+                            log=lambda *a: None) == 4
+    assert not (out / "lyft2nus-source_only-s0" / "cell.json").exists()
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only"], out, log=lambda *a: None) == 0
+    first = out / "lyft2nus-source_only-s0" / "cell.json"
+    stamp = first.stat().st_mtime_ns
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only", "dgbev"], out, log=lambda *a: None) == 0
+    assert first.stat().st_mtime_ns == stamp  # the finished cell was read back, not trained again
+    rows = json.loads((out / "table1.json").read_text())["rows"]
+    assert [(r["method"], r["domain"]) for r in rows] == [("source_only", "source"), ("source_only", "target"),
+                                                         ("dgbev", "source"), ("dgbev", "target")]
+    for r in rows:
+        assert KEYS <= set(r) and r["steps"] == 2 and r["device"] == "cpu" and 0.0 <= r["nds_star"] <= 1.0
+    cell = json.loads((out / "lyft2nus-dgbev-s0" / "cell.json").read_text())
+    assert [c["step"] for c in cell["curve"]] == [1, 2]
+    hist = cell["pseudo_domain_histogram"]
+    assert len(hist) == len(cell["difl_thresholds"]) + 1 and sum(hist) == 2 * 6  # 2 steps x 1 sample x 6 cameras
+    assert (out / "table1.md").read_text().count("| lyft2nus |") >= 4
+    assert (out / "table1_curves.png").stat().st_size > 1000
+
+
+def test_unknown_arguments_are_rejected_before_training(synth_dir):
+    with pytest.raises(ValueError, match="pairs"):
+        table1.run_table("tiny", ["lyft2kitti"], [0], ["dgbev"], synth_dir / "x", log=lambda *a: None)
+    with pytest.raises(ValueError, match="methods"):
+        table1.run_table("tiny", ["lyft2nus"], [0], ["best"], synth_dir / "x", log=lambda *a: None)
+    with pytest.raises(ValueError, match="scale"):
+        table1.scale_config("lyft2nus", "dgbev", 0, "huge")
+    assert not (synth_dir / "x").exists() or not any((synth_dir / "x").iterdir())
