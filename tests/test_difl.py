@@ -98,14 +98,27 @@ def test_ce_and_focal_variants(device):
     fl = [(1 - math.exp(-v)) ** 2 * v for v in nll]
     assert abs(float(focal_domain_loss(logits, labels, 2.0)) - sum(fl) / 2) < 1e-6
     assert abs(float(focal_domain_loss(logits, labels, 0.0)) - sum(nll) / 2) < 1e-6  # γ = 0 is CE
-    for loss in ("ce", "focal", "ordinal"):
-        cfg = DIFLConfig(in_channels=4, hidden_channels=8, loss=loss, loss_weight=2.0)
-        head = DIFLHead(cfg).to(device)
+    # the head applies the configured loss (each checked by hand above) to its classifier's outputs, times loss_weight
+    # (not compared with its own .loss/.logits: that would hold for any loss it picked)
+    thresholds = DIFL_THRESHOLD_PRESETS["nuscenes"]  # 500 ... 750, 6 thresholds
+    standalone = {"ce": ce_domain_loss, "focal": lambda y, l: focal_domain_loss(y, l, 2.0),
+                  "ordinal": ordinal_domain_loss}
+    for loss, outputs in (("ce", len(thresholds) + 1), ("focal", len(thresholds) + 1),
+                          ("ordinal", 2 * len(thresholds))):
+        cfg = DIFLConfig(in_channels=4, hidden_channels=8, loss=loss, loss_weight=2.0, thresholds=thresholds)
+        head = DIFLHead(cfg).to(device).eval()
         feats = torch.randn(3, 4, 8, 8, device=device, requires_grad=True)
         lab = head.labels(torch.tensor([480.0, 610.0, 800.0], device=device))
+        assert lab.tolist() == [0, 3, 6]  # #{t <= f}: none, 500/550/600, all six
         out = head(feats, lab, progress=0.5)
         assert out.dim() == 0 and torch.isfinite(out)
-        assert torch.allclose(out, 2.0 * head.loss(head.logits(feats), lab))
+        with torch.no_grad():
+            y = head.classifier(feats)  # the GRL is the identity forward
+        assert y.shape == (3, outputs)
+        assert torch.allclose(out, 2.0 * standalone[loss](y, lab), rtol=1e-5, atol=1e-6)
+        if loss != "ordinal":  # ce and focal take the same K+2 logits: the check tells them apart
+            other = standalone["focal" if loss == "ce" else "ce"](y, lab)
+            assert not torch.allclose(out, 2.0 * other, rtol=1e-3)
 
 
 def test_bad_input():

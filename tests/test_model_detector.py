@@ -4,7 +4,6 @@ import torch
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.model.detector import BEVDepthDetector, DetectorConfig
-from test_model_ops_standin import use_ops
 from test_model_view_transform import rig
 
 GRID = BEVGrid((-16.0, 16.0, 1.0), (-16.0, 16.0, 1.0), (-5.0, 3.0, 8.0))
@@ -32,8 +31,7 @@ def batch(device, B=1):
     return (images, K, E, A, bev), gt, depth_t
 
 
-def test_forward_shapes_and_loss(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_forward_shapes_and_loss(device):
     model = BEVDepthDetector(tiny_cfg()).to(device)
     inputs, gt, depth_t = batch(device, B=2)
     out = model(*inputs)
@@ -51,8 +49,7 @@ def test_forward_shapes_and_loss(device, monkeypatch):
     assert model.backbone.conv1.weight.grad.abs().sum() > 0  # gradient reaches the image backbone through the BEV
 
 
-def test_overfit_one_batch(monkeypatch):
-    use_ops(monkeypatch)
+def test_overfit_one_batch():
     torch.manual_seed(0)
     model = BEVDepthDetector(tiny_cfg())
     inputs, gt, depth_t = batch(torch.device("cpu"))
@@ -75,8 +72,7 @@ def test_overfit_one_batch(monkeypatch):
     assert dets[0]["centers"].shape == (5, 3) and dets[0]["velocities"].shape == (5, 2)
 
 
-def test_bf16_autocast_forward_loss_backward(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_bf16_autocast_forward_loss_backward(device):
     model = BEVDepthDetector(tiny_cfg()).to(device)
     inputs, gt, depth_t = batch(device)
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
@@ -89,8 +85,7 @@ def test_bf16_autocast_forward_loss_backward(device, monkeypatch):
     assert len(model.decode(out)) == 1
 
 
-def test_config_and_input_validation(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_config_and_input_validation(device):
     with pytest.raises(ValueError, match="input_size"):
         tiny_cfg(input_size=(60, 176))
     with pytest.raises(ValueError, match="ops_backend"):
@@ -99,8 +94,8 @@ def test_config_and_input_validation(device, monkeypatch):
         tiny_cfg(backbone="vgg")
     model = BEVDepthDetector(tiny_cfg(with_velocity=False)).to(device)
     (images, K, E, A, bev), gt, depth_t = batch(device)
-    with pytest.raises(ValueError, match="images"):
-        model(images[..., :64, :160], K, E, A, bev)
+    with pytest.raises(ValueError, match="images: height and width must be multiples of 16"):
+        model(images[..., :60, :160], K, E, A, bev)  # (any multiple of 16 is accepted: targets keep their geometry)
     with pytest.raises(ValueError, match="sensor2ego"):
         model(images, K, E[:, :1], A, bev)
     with pytest.raises(TypeError, match="intrinsics"):
@@ -114,8 +109,7 @@ def test_config_and_input_validation(device, monkeypatch):
         model.loss(out, gt * 2, depth_t)
 
 
-def test_backbone_weights_from_config(tmp_path, monkeypatch):
-    use_ops(monkeypatch)
+def test_backbone_weights_from_config(tmp_path):
     src = BEVDepthDetector(tiny_cfg()).backbone
     torch.nn.init.constant_(src.conv1.weight, 0.125)
     torch.save(src.state_dict(), tmp_path / "r18.pth")

@@ -6,7 +6,6 @@ import torch
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.model.view_transform import ViewTransform, depth_bin_values
-from test_model_ops_standin import real_ops_available, use_ops
 
 GRID = BEVGrid((-16.0, 16.0, 1.0), (-16.0, 16.0, 1.0), (-5.0, 3.0, 8.0))
 BINS = (1.0, 33.0, 2.0)
@@ -38,8 +37,6 @@ def test_depth_bin_values():
 
 
 def test_warp_and_torch_backends_give_same_bev(device):
-    if not real_ops_available():
-        pytest.skip("the geometry ops (dgbev_warp.ops.frustum/pool_plan/bev_pool) are not importable yet")
     K, E, A, bev_aug = rig(device=device)
     depth = torch.randn(2, 2, 16, 4, 11, device=device).softmax(2)
     ctx = torch.randn(2, 2, 4, 11, 8, device=device)
@@ -57,8 +54,7 @@ def test_warp_and_torch_backends_give_same_bev(device):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_bev_mass_matches_points_inside(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_bev_mass_matches_points_inside(device):
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="torch").to(device)
     depth = torch.ones(2, 2, 16, 4, 11, device=device)
@@ -71,8 +67,7 @@ def test_bev_mass_matches_points_inside(device, monkeypatch):
     assert torch.allclose(pts[0, 0, 4, :, :, 0].mean(), torch.tensor(10.5, device=device), atol=1e-4)
 
 
-def test_plan_cache(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_plan_cache(device):
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="torch").to(device)
     depth = torch.rand(2, 2, 16, 4, 11, device=device)
@@ -103,8 +98,7 @@ def test_plan_cache(device, monkeypatch):
     assert vt.plan_builds == 5
 
 
-def test_view_transform_validates(device, monkeypatch):
-    use_ops(monkeypatch)
+def test_view_transform_validates(device):
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="torch").to(device)
     with pytest.raises(ValueError, match="depth must be"):
@@ -113,10 +107,9 @@ def test_view_transform_validates(device, monkeypatch):
         vt(torch.rand(2, 2, 16, 4, 11, device=device), torch.rand(2, 2, 4, 10, 3, device=device), K, E, A, bev_aug)
 
 
-def test_plan_passed_in(device, monkeypatch):
+def test_plan_passed_in(device):
     """The detector gets the plan before its backbone and passes it in: same BEV, no second build; a plan of
     another depth shape is rejected."""
-    use_ops(monkeypatch)
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="torch").to(device)
     depth = torch.rand(2, 2, 16, 4, 11, device=device)

@@ -94,7 +94,7 @@ def test_matches_reference(device, in_dtype, out_dtype, padding):
     else:
         assert diff.max() <= TOLERANCES[out_dtype] * _value_range(in_dtype)
     assert out.double().abs().sum() > 0
-    assert torch.equal(warp_perspective(imgs, hom, (HO, WO), padding, out_dtype, backend="torch"), ref)
+    # (backend="torch" is this very reference call; it is checked against OpenCV in the cv2 tests below)
 
 
 def _interior_mask(hom, src_hw, dst_hw, margin=1.0):
@@ -107,14 +107,15 @@ def _interior_mask(hom, src_hw, dst_hw, margin=1.0):
 
 @pytest.mark.parametrize("padding,border_mode", [("zeros", cv2.BORDER_CONSTANT), ("border", cv2.BORDER_REPLICATE)])
 @pytest.mark.parametrize("channels", [3, 1])
-def test_uint8_matches_cv2(device, padding, border_mode, channels):
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_uint8_matches_cv2(device, padding, border_mode, channels, backend):
     B, H, W, HO, WO = 4, 48, 64, 40, 56
     imgs = smooth_images(B, channels, H, W, seed=3)  # [B, H, W, C]
     slope = max(np.abs(np.diff(imgs.astype(int), axis=1)).max(), np.abs(np.diff(imgs.astype(int), axis=2)).max())
     assert slope < 32  # cv2's 1/64-px rounding of the sample point then moves a value by < 1 grey level
     hom = random_homographies(B, (H, W), (HO, WO), seed=4)
     out = warp_perspective(to_bchw(imgs, device=device), torch.from_numpy(hom).to(device), (HO, WO), padding=padding,
-                           out_dtype=torch.uint8).cpu().permute(0, 2, 3, 1).numpy()  # [B, HO, WO, C]
+                           out_dtype=torch.uint8, backend=backend).cpu().permute(0, 2, 3, 1).numpy()  # [B, HO, WO, C]
     mask = _interior_mask(hom, (H, W), (HO, WO))
     assert mask.mean() > 0.5
     for b in range(B):
@@ -126,12 +127,14 @@ def test_uint8_matches_cv2(device, padding, border_mode, channels):
             assert diff.max() <= CV2_GREY_LEVELS, f"image {b}: max diff {diff.max()}"
 
 
-def test_float_matches_cv2(device):
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_float_matches_cv2(device, backend):
     B, C, H, W, HO, WO = 3, 3, 48, 64, 40, 56
     imgs = smooth_images(B, C, H, W, seed=5).astype(np.float32) / 255.0
     hom = random_homographies(B, (H, W), (HO, WO), seed=6)
     t = torch.from_numpy(imgs).permute(0, 3, 1, 2).contiguous().to(device)
-    out = warp_perspective(t, torch.from_numpy(hom).to(device), (HO, WO)).cpu().permute(0, 2, 3, 1).numpy()
+    out = warp_perspective(t, torch.from_numpy(hom).to(device), (HO, WO), backend=backend)
+    out = out.cpu().permute(0, 2, 3, 1).numpy()
     gx = np.abs(np.diff(imgs, axis=2)).max()
     gy = np.abs(np.diff(imgs, axis=1)).max()
     tol = (gx + gy) / 64 + 1e-5  # cv2 samples at the nearest 1/32 px
