@@ -52,19 +52,20 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
     cfg.train.seed = int(seed)
     d, m, t = cfg.data, cfg.model, cfg.train
     if scale == "cpu":
-        # 2 CPU cores, <= 30 min a cell: small inputs and a narrow network, more steps rather than more width
+        # 2 CPU cores, <= 30 min a cell (docs/results.md): half the paper's input size, a ResNet-18 of a quarter
+        # width, half-width neck, DepthNet and BEV encoder, 1.6 m BEV cells, 700 steps of batch 4
         d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 24, 4, 8, 0.25
         d.input_scale = 0.5
         d.max_val_samples = 32
         m.backbone, m.backbone_width, m.context_channels = "resnet18", 16, 32
-        m.neck_channels = m.depthnet_channels = m.bev_channels = 64
-        m.bev_neck_channels = m.head_channels = 32
+        m.neck_channels = m.depthnet_channels = m.bev_channels = 128
+        m.bev_neck_channels = m.head_channels = 64
         m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 1.6)
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 360, 4, 30, 45, 15
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 700, 4, 50, 50, 25
         t.lr, t.lr_reference_batch = 1e-3, 4
         t.amp = "none"
         t.device = "cpu"
-        sched = Schedule(curve_every=90, curve_samples=16)
+        sched = Schedule(curve_every=175, curve_samples=16)
     elif scale == "tiny":
         d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 1, 1, 2, 0.0625
         d.input_scale, d.max_val_samples = 0.25, 2
@@ -114,9 +115,13 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
 
     cell_dir = out_root / f"{pair}-{method}-s{seed}"
     done = cell_dir / "cell.json"
-    if done.is_file():
-        return json.loads(done.read_text())["rows"]
     cfg, sched = scale_config(pair, method, seed, scale)
+    if done.is_file():
+        cell = json.loads(done.read_text())
+        if cell.get("config") != json.loads(json.dumps(to_dict(cfg))):
+            raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
+                             "now; use another --out")
+        return cell["rows"]
     if scale == "cpu":
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     state_path = cell_dir / "cell_state.json"
