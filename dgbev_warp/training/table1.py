@@ -77,13 +77,15 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
         t.amp, t.device = "none", "cpu"
         sched = Schedule(curve_every=1, curve_samples=1)
     else:
-        # one H100, each command <= 9 min (resumable): the paper's input sizes, ResNet-50
-        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 60, 8, 10, 0.5
-        d.max_val_samples = 80
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 3000, 8, 200, 250, 50
+        # one H100, a trio in about 15 min of GPU time (resumable across <= 9 min commands with --budget-s): the
+        # paper's input sizes, a full-width ResNet-18, the detector's default widths, 0.8 m BEV cells
+        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 30, 5, 10, 0.5
+        d.max_val_samples = 50
+        m.backbone = "resnet18"
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1000, 8, 100, 250, 50
         t.lr, t.lr_reference_batch = 4e-4, 8
         t.device = "cuda"
-        sched = Schedule(curve_every=500, curve_samples=40)
+        sched = Schedule(curve_every=250, curve_samples=25)
     return cfg.validate(), sched
 
 
