@@ -3,7 +3,8 @@
 #
 #   bash scripts/gpu.sh tests [PYTEST ARGS]       # the CUDA tests (default: -k cuda tests)        -> pytest_cuda.txt
 #   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling-kernel sweep and the renderer
-#                                                 # -> bench_cuda.json/.txt, pool_sweep.txt, render_cuda.txt
+#                                                 # -> bench_cuda.json/.txt, pool_sweep.txt, render_cuda.txt; pool
+#                                                 # builds its BEVPoolv2 baseline with nvcc (cached in ~/.cache)
 #   bash scripts/gpu.sh train-throughput [ARGS]   # lyft2nus training samples/s, Warp ops vs torch reference ops, with a
 #                                                 # torch-profiler table of 5 steps per backend; ARGS go to the bench,
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
@@ -81,6 +82,10 @@ bench)
   esac
   timeout "${T_RENDER:-60}" python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda \
     --samples 40 > "$out/render_cuda.txt" 2>&1; tail -9 "$out/render_cuda.txt"
+  case ",$only," in *,pool,*)  # last, so that the tail of the output holds them: the baseline's checks and ratios
+    grep "^bevpoolv2 \|^skipped: op=" "$out/bench_cuda.txt" | cut -c1-200
+    sed -n '/^project\/baseline/,/^$/p' "$out/bench_cuda.txt" ;;
+  esac
   ;;
 train-throughput)
   describe "$@"

@@ -87,3 +87,66 @@ def test_measure_budget_caps_slow_calls():
     assert 5 <= slow["iters"] <= 12 and slow["median_us"] >= 19_000
     fast = measure(lambda: None, torch.device("cpu"), warmup=1, iters=50, budget_s=0.2)
     assert fast["iters"] == 50
+
+
+def test_timing_modes_cpu():
+    import time
+
+    import pytest
+
+    from dgbev_warp.bench import modes
+
+    cpu = torch.device("cpu")
+    lat = modes.latency(lambda: time.sleep(0.002), cpu, warmup=1, iters=5)
+    assert lat["iters"] == 5 and lat["median_us"] >= 1_900 and lat["p10_us"] <= lat["median_us"] <= lat["p90_us"]
+    assert lat["peak_extra_mb"] is None
+    thr = modes.throughput(lambda: time.sleep(0.002), cpu, warmup=1, n=4, reps=3)
+    assert thr["iters"] == 12 and thr["median_us"] >= 1_900
+    capped = modes.throughput(lambda: time.sleep(0.02), cpu, warmup=1, n=20, reps=10, budget_s=0.2)
+    assert 6 <= capped["iters"] <= 12 and capped["median_us"] >= 19_000  # 3 windows of 3 calls
+    with pytest.raises(ValueError, match="device must be a CUDA device"):
+        modes.capture(lambda: None, cpu)
+
+
+def test_pool_ratio_table():
+    from dgbev_warp.bench.bench_pool import ratio_table
+
+    def row(impl, mode, us, dtype="float16"):
+        return {"op": "bev_pool", "impl": impl, "B": 4, "pass": "fwd", "dtype": dtype, "mode": mode, "median_us": us}
+
+    rows = [row("warp", "throughput", 100.0), row("warp", "latency", 300.0), row("warp", "graph", 50.0),
+            row("bevpoolv2", "throughput", 200.0), row("bevpoolv2", "latency", 250.0),
+            row("warp", "throughput", 1.0, "float32"), {"op": "bev_pool", "impl": "bevpoolv2", "skipped": "why"}]
+    (entry,) = ratio_table(rows)  # float32 has no baseline row: no entry
+    assert entry == {"B": 4, "pass": "fwd", "dtype": "float16", "throughput": 0.5, "latency": 1.2, "graph": None,
+                     "graph_vs_throughput": 0.25}
+
+
+def test_pool_baseline_check_cpu():
+    """The bench's correctness check of the BEVPoolv2 baseline (host build on the CPU) against the reference."""
+    import pytest
+
+    from dgbev_warp.bench import bevpoolv2_baseline as bp
+    from dgbev_warp.bench.bench_pool import check_baseline
+    from dgbev_warp.grid import BEVGrid
+    from dgbev_warp.ops.pool_plan import build_pool_plan
+
+    if bp._host_cxx() is None:
+        pytest.skip("no host C++ compiler for the baseline's CPU build")
+    grid = BEVGrid((-4.0, 4.0, 1.0), (-3.0, 3.0, 1.0), (-5.0, 3.0, 8.0))  # nz = 1, as the bench's grid
+    geom = torch.tensor([-4.0, -3.0, -5.0]) + torch.tensor([8.0, 6.0, 8.0]) * torch.rand(2, 2, 5, 3, 4, 3)
+    plan = build_pool_plan(geom, grid)
+    depth, feat = torch.rand(2, 2, 5, 3, 4).half(), torch.randn(2, 2, 3, 4, 6).half()
+    grad = torch.randn(2, 6, grid.ny, grid.nx)
+    errs = check_baseline(depth, feat, plan, bp.plan_args(plan, 6), grad)
+    assert set(errs) == {"out", "grad_depth", "grad_feat"}
+    assert errs["out"] < 1e-5 and errs["grad_feat"] < 1e-2 and errs["grad_depth"] < 1e-2, errs
+
+
+def test_print_table_lists_skipped(capsys):
+    from dgbev_warp.bench.__main__ import print_table
+
+    print_table([{"op": "x", "impl": "a", "B": 1, "pass": "fwd", "dtype": "float32", "mode": "throughput",
+                  "median_us": 5.0}, {"op": "x", "impl": "b", "skipped": "needs CUDA"}])
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "skipped: op=x impl=b: needs CUDA" and "throughput" in out[2] and len(out) == 4

@@ -2,7 +2,9 @@
 
 Runs each benchmark module's ``run(device, quick) -> list[dict]`` (modules ``dgbev_warp.bench.bench_<name>``),
 prints one table and writes JSON (``--json``, default ``runs/bench/bench_<device>[_quick].json``) with the rows and the environment (device name, versions, git commit,
-command line). A module that does not exist yet is skipped with a printed note.
+command line). A module that does not exist yet is skipped with a printed note. An entry with a ``skipped`` key (the
+reason rows were not measured, e.g. a baseline that needs CUDA) goes to the JSON's ``skipped`` list and is printed
+after the table instead of as a row.
 """
 from __future__ import annotations
 
@@ -20,8 +22,8 @@ import torch
 from dgbev_warp.bench.timing import device_name
 
 MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
-COLUMNS = ("op", "impl", "B", "pass", "dtype", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup", "vs_cv2",
-           "vs_cv2_interleaved", "hom")
+COLUMNS = ("op", "impl", "B", "pass", "dtype", "mode", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup",
+           "vs_bevpoolv2", "vs_cv2", "vs_cv2_interleaved", "hom")
 
 
 def git_commit() -> str | None:
@@ -40,13 +42,22 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def split_skipped(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+    """``(measured rows, skipped entries)``."""
+    return [r for r in rows if "skipped" not in r], [r for r in rows if "skipped" in r]
+
+
 def print_table(rows: list[dict]) -> None:
+    rows, skipped = split_skipped(rows)
     cells = [[_fmt(r.get(c)) for c in COLUMNS] for r in rows]
     widths = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(COLUMNS)]
     print(" | ".join(c.ljust(w) for c, w in zip(COLUMNS, widths)))
     print("-+-".join("-" * w for w in widths))
     for x in cells:
         print(" | ".join(v.ljust(w) for v, w in zip(x, widths)))
+    for r in skipped:
+        where = " ".join(f"{k}={v}" for k, v in r.items() if k != "skipped")
+        print(f"skipped: {where}: {r['skipped']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,7 +111,8 @@ def write_json(args, device: torch.device, rows: list[dict]) -> None:
             "quick": args.quick,
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        measured, skipped = split_skipped(rows)
+        args.json.write_text(json.dumps({"meta": meta, "rows": measured, "skipped": skipped}, indent=2))
         print(f"wrote {args.json}", flush=True)
 
 

@@ -1,13 +1,31 @@
-"""BEV pooling benchmark: Warp op vs the pure-torch reference vs LSS's cumsum trick, plus plan building.
+"""BEV pooling benchmark: Warp op vs the pure-torch reference, LSS's cumsum trick and BEVDet's BEVPoolv2, plus plan
+building.
 
 Setting (BEVDet-like nuScenes): N=6 cameras around the car (1600×900 images, fx≈1260, resized ×0.44 and cropped to a
 704×256 network input), stride 16 → fH×fW = 16×44, D=112 depth bins 2..58 m step 0.5, C=80, 128×128 BEV grid
 (the default :class:`~dgbev_warp.grid.BEVGrid`). Geometry from :func:`dgbev_warp.ops.frustum.frustum_points` with a
 small random yaw/offset per sample so that samples differ.
 
-Convention: rows are dicts ``op, impl, B, pass, dtype, median_us, p10_us, p90_us, peak_extra_mb`` plus ``speedup``
-(reference median / this median, same B and pass), ``iters``, ``inputs_mb`` (depth + feat) and ``result_mb`` (the
-output, plus the two input gradients for ``fwd+bwd``), so that ``peak_extra_mb - result_mb`` is the op's scratch.
+Implementations (``impl``): ``torch_reference`` (``index_add`` of the ``[points, C]`` products), ``lss_cumsum``,
+``warp`` (:func:`~dgbev_warp.ops.bev_pool.bev_pool`, the project's op, per dtype), ``warp_one_pass`` (the same with
+``max_chunk = 0``) and ``bevpoolv2`` (:mod:`dgbev_warp.bench.bevpoolv2_baseline`: BEVDet's CUDA algorithm, built
+here at run time with nvcc, on the same plan's arrays; float16/bfloat16 inputs are converted to float32 as BEVDet's
+op does, and its result is float32). Before it is timed, the baseline's output (and, for ``fwd+bwd``, both
+gradients) is checked against the reference: the ``max|diff|`` is printed and kept as ``max_abs_err``. The
+baseline needs CUDA and nvcc: elsewhere its rows are left out and one ``skipped`` entry says why.
+
+Modes (``mode``, :mod:`dgbev_warp.bench.modes`): ``throughput`` (back-to-back calls, one sync per window),
+``latency`` (one call, then a sync; CUDA only: on the CPU the two are one measurement) and ``graph`` (replays of
+the call captured into a CUDA graph; the Warp rows, and the baseline's forward; its backward reads a count on the
+host and cannot be captured). Each mode is its own row; ``median_us`` is that mode's number, so the throughput rows
+carry what the rows of earlier trees called ``median_us``.
+
+Convention: rows are dicts ``op, impl, B, pass, dtype, mode, median_us, p10_us, p90_us, peak_extra_mb`` plus
+``speedup`` (reference median / this median, same B, pass and mode), ``iters``, ``inputs_mb`` (depth + feat) and
+``result_mb`` (the output, plus the two input gradients for ``fwd+bwd``), so that ``peak_extra_mb - result_mb`` is
+the op's scratch. Warp rows also carry ``vs_bevpoolv2`` (this median / the baseline's median, same B, pass, dtype
+and mode: below 1 the project's op is faster), graph rows ``max_abs_diff`` (replay against an eager call) and
+baseline rows ``max_abs_err``. An entry with ``skipped`` (a reason) instead of timings stands for rows not measured.
 """
 from __future__ import annotations
 
@@ -15,7 +33,7 @@ import math
 
 import torch
 
-from dgbev_warp.bench.timing import measure
+from dgbev_warp.bench import bevpoolv2_baseline, modes
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.ops.bev_pool import bev_pool
 from dgbev_warp.ops.pool_plan import build_pool_plan
@@ -72,61 +90,200 @@ def _mb(*ts) -> float:
     return sum(t.numel() * t.element_size() for t in ts) / 2**20
 
 
+def _dt(dtype: torch.dtype) -> str:
+    return str(dtype).replace("torch.", "")
+
+
+def _cells(x: torch.Tensor) -> torch.Tensor:
+    """BEVDet's ``[B, C, Z, Y, X]`` as ``bev_pool``'s ``[B, Z*C, Y, X]`` (channel ``z*C + c``)."""
+    return torch.cat(x.unbind(2), 1)
+
+
+def _max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.detach().float() - b.detach().float()).abs().max()) if a.numel() else 0.0
+
+
+def check_baseline(depth: torch.Tensor, feat: torch.Tensor, plan, args: tuple, grad: torch.Tensor | None) -> dict:
+    """``max|diff|`` of the BEVPoolv2 baseline against the torch reference on the same inputs: the output, and with
+    ``grad`` both input gradients. The reference sums in float32 from the inputs as given (rounded to their dtype),
+    which is what the baseline computes."""
+    d_ref = depth.detach().float().requires_grad_(grad is not None)
+    f_ref = feat.detach().float().requires_grad_(grad is not None)
+    d = depth.detach().requires_grad_(grad is not None)
+    f = feat.detach().requires_grad_(grad is not None)
+    with torch.set_grad_enabled(grad is not None):
+        ref = bev_pool_plan_reference(d_ref, f_ref, plan)
+        out = _cells(bevpoolv2_baseline.bevpoolv2(d, f, *args))
+    errs = {"out": _max_diff(out, ref)}
+    if grad is not None:
+        g_ref = torch.autograd.grad(ref, (d_ref, f_ref), grad.float())
+        g = torch.autograd.grad(out, (d, f), grad.float())
+        errs["grad_depth"] = _max_diff(g[0], g_ref[0])
+        errs["grad_feat"] = _max_diff(g[1], g_ref[1])
+    return errs
+
+
+GRAPH_IMPLS = ("warp", "warp_one_pass", "bevpoolv2")  # timed as CUDA-graph replays too (bevpoolv2: forward only)
+BASELINE_BWD_NOT_CAPTURABLE = ("bevpoolv2's backward finds the feature intervals with torch.where on every call (a "
+                               "host read of their count): not capturable into a CUDA graph")
+
+
 def run(device: torch.device, quick: bool) -> list[dict]:
     device = torch.device(device)
+    cuda = device.type == "cuda"
     batches = (1,) if quick else (1, 4, 8)
-    iters, warmup = (10, 2) if quick else (50, 5)
+    # warm-up calls, latency calls, throughput windows (calls x windows), seconds at most per (impl, pass, mode)
+    warmup, lat_iters, (n, reps), budget = (2, 10, (3, 3), 1.0) if quick else (5, 50, (20, 10), 2.0)
+    timed_modes = ("throughput", "latency") if cuda else ("throughput",)  # the CPU: latency = throughput
     dtypes = [torch.float32, torch.float16, torch.bfloat16]
     rows: list[dict] = []
 
-    def add(op, impl, B, pas, dtype, stats, inputs_mb, result_mb, ref=None):
-        row = {"op": op, "impl": impl, "B": B, "pass": pas, "dtype": str(dtype).replace("torch.", ""), **stats,
-               "inputs_mb": round(inputs_mb, 2), "result_mb": round(result_mb, 2)}
+    def add(op, impl, B, pas, dtype, mode, stats, inputs_mb, result_mb, ref=None, **extra):
+        row = {"op": op, "impl": impl, "B": B, "pass": pas, "dtype": _dt(dtype), "mode": mode, **stats,
+               "inputs_mb": round(inputs_mb, 2), "result_mb": round(result_mb, 2), **extra}
         row["speedup"] = (ref / stats["median_us"]) if ref else None
         rows.append(row)
-        return stats["median_us"]
+        return row
 
+    def skip(impl, reason, **where):
+        print(" ".join(["skipped: bev_pool", impl, *(f"{k}={v}" for k, v in where.items())]) + f": {reason}", flush=True)
+        rows.append({"op": "bev_pool", "impl": impl, **where, "skipped": reason})
+
+    def timed(mode, fn):
+        if mode == "latency":
+            return modes.latency(fn, device, warmup=warmup, iters=lat_iters, budget_s=budget)
+        return modes.throughput(fn, device, warmup=warmup, n=n, reps=reps, budget_s=budget)
+
+    base_reason = bevpoolv2_baseline.unavailable_reason(device)
+    if base_reason is not None:
+        skip("bevpoolv2", base_reason)
+    elif cuda:
+        print(f"bevpoolv2 baseline built with {bevpoolv2_baseline.nvcc_version()}", flush=True)
+        skip("bevpoolv2", BASELINE_BWD_NOT_CAPTURABLE, **{"pass": "fwd+bwd", "mode": "graph"})
     grid = BEVGrid()
     for B in batches:
         geom = geometry(B, device)
         plan = build_pool_plan(geom, grid)
         # the plan with what a forward needs (the sort, its runs and their schedule), then the backward's runs
-        st = measure(lambda: build_pool_plan(geom, grid).schedule(), device, warmup=warmup, iters=iters)
-        add("pool_plan", "torch-sort", B, "build", torch.float32, st, _mb(geom), _mb(plan.ranks, plan.runs()))
+        st = modes.latency(lambda: build_pool_plan(geom, grid).schedule(), device, warmup=warmup, iters=lat_iters)
+        add("pool_plan", "torch-sort", B, "build", torch.float32, "latency", st, _mb(geom),
+            _mb(plan.ranks, plan.runs()))
         rows[-1].update(points_in_grid=plan.num_points, cells_hit=plan.num_intervals, points_total=geom[..., 0].numel(),
                         runs=int(plan.runs().shape[1]))
-        st = measure(lambda: plan._cache.pop("feat_runs", None) or plan.feat_runs(), device, warmup=warmup, iters=iters)
-        add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, st, _mb(geom), _mb(plan.feat_runs()[0]))
+
+        def rebuild_feat_runs():
+            plan._cache.pop("feat_runs", None)
+            return plan.feat_runs()
+
+        st = modes.latency(rebuild_feat_runs, device, warmup=warmup, iters=lat_iters)
+        add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, "latency", st, _mb(geom),
+            _mb(plan.feat_runs()[0]))
         plan.schedule()
         plan_one_pass = build_pool_plan(geom, grid, max_chunk=0)
         g = torch.Generator(device=device).manual_seed(B)
         depth32 = torch.rand(B, N_CAM, len(torch.arange(*D_BINS)), FH, FW, device=device, generator=g).softmax(2)
         feat32 = torch.randn(B, N_CAM, FH, FW, C, device=device, generator=g)
+        base_args = bevpoolv2_baseline.plan_args(plan, C) if base_reason is None else None
+
+        def baseline(d, f, _p):  # BEVDet's [B, C, Z, Y, X] viewed [B, C*Z, Y, X] (a view; Z = 1 here)
+            return bevpoolv2_baseline.bevpoolv2(d, f, *base_args).flatten(1, 2)
+
         for pas in ("fwd", "fwd+bwd"):
-            impls = [("torch_reference", torch.float32, bev_pool_plan_reference), ("lss_cumsum", torch.float32, bev_pool_cumsum)]
+            impls = [("torch_reference", torch.float32, bev_pool_plan_reference),
+                     ("lss_cumsum", torch.float32, bev_pool_cumsum)]
             impls += [("warp", dt, bev_pool) for dt in dtypes]
             # the same op with every cell's runs summed in one pass (max_chunk=0), against the default chunked one
             impls += [("warp_one_pass", torch.float32, lambda d, f, _p: bev_pool(d, f, plan_one_pass))]
-            ref_us = None
+            if base_args is not None:
+                impls += [("bevpoolv2", dt, baseline) for dt in dtypes]
+            ref_us: dict[str, float] = {}
+            first = len(rows)
             for impl, dt, fn in impls:
                 depth = depth32.to(dt).requires_grad_(pas == "fwd+bwd")
                 feat = feat32.to(dt).requires_grad_(pas == "fwd+bwd")
-                out_mb = B * C * grid.ny * grid.nx * depth.element_size() / 2**20
+                out_dt = torch.float32 if impl == "bevpoolv2" else dt
+                out_mb = B * C * grid.ny * grid.nx * out_dt.itemsize / 2**20
+                grad = None
                 if pas == "fwd":
                     def call(fn=fn, depth=depth, feat=feat):
                         with torch.no_grad():
                             return fn(depth, feat, plan)
                     res_mb = out_mb
                 else:
-                    grad = torch.randn(B, C, grid.ny, grid.nx, device=device).to(dt)
+                    grad = torch.randn(B, C, grid.ny, grid.nx, device=device).to(out_dt)
 
                     def call(fn=fn, depth=depth, feat=feat, grad=grad):
                         return torch.autograd.grad(fn(depth, feat, plan), (depth, feat), grad)
                     res_mb = out_mb + _mb(depth, feat)
-                # the LSS cumsum baseline may take seconds per call on some devices: at most ~3 s of timed runs each
-                st = measure(call, device, warmup=warmup, iters=iters, budget_s=3.0 if impl == "lss_cumsum" else None)
-                us = add("bev_pool", impl, B, pas, dt, st, _mb(depth, feat), res_mb, ref=ref_us)
-                if impl == "torch_reference":
-                    ref_us = us
-                    rows[-1]["speedup"] = 1.0
+                extra = {}
+                if impl == "bevpoolv2":
+                    errs = check_baseline(depth, feat, plan, base_args, grad)
+                    print(f"bevpoolv2 check B={B} {pas} {_dt(dt)}: max|diff| against the reference: "
+                          + ", ".join(f"{k} {v:.3g}" for k, v in errs.items()), flush=True)
+                    extra = {"max_abs_err": max(errs.values()), "compute_dtype": "float32"}
+                for mode in timed_modes:
+                    st = timed(mode, call)
+                    row = add("bev_pool", impl, B, pas, dt, mode, st, _mb(depth, feat), res_mb, ref=ref_us.get(mode),
+                              **extra)
+                    if impl == "torch_reference":
+                        ref_us[mode] = st["median_us"]
+                        row["speedup"] = 1.0
+                if cuda and impl in GRAPH_IMPLS and not (impl == "bevpoolv2" and pas == "fwd+bwd"):
+                    try:
+                        cap = modes.capture(call, device, warmup=warmup)
+                    except Exception as e:  # noqa: BLE001 - not capturable on this tree/device: say why, go on
+                        skip(impl, f"CUDA graph capture failed: {type(e).__name__}: {e}", B=B, **{"pass": pas},
+                             dtype=_dt(dt), mode="graph")
+                        continue
+                    outs = cap.output if isinstance(cap.output, tuple) else (cap.output,)
+                    for o in outs:  # a replay must write them: what the capture left there is not the answer
+                        o.detach().zero_()
+                    cap.graph.replay()
+                    eager = call()
+                    eager = eager if isinstance(eager, tuple) else (eager,)
+                    diff = max(_max_diff(a, b) for a, b in zip(outs, eager))
+                    st = modes.graph_replay(cap, device, n=n, reps=reps, budget_s=budget)
+                    add("bev_pool", impl, B, pas, dt, "graph", st, _mb(depth, feat), res_mb, max_abs_diff=diff,
+                        **extra)
+                    del cap, outs, eager
+            # the project's op against the baseline: same B, pass, dtype and mode
+            base = {(r["dtype"], r["mode"]): r["median_us"] for r in rows[first:]
+                    if r.get("impl") == "bevpoolv2" and "median_us" in r}
+            for r in rows[first:]:
+                if r["impl"].startswith("warp") and "median_us" in r and (r["dtype"], r["mode"]) in base:
+                    r["vs_bevpoolv2"] = r["median_us"] / base[(r["dtype"], r["mode"])]
+    print_ratios(rows)
     return rows
+
+
+def ratio_table(rows: list[dict]) -> list[dict]:
+    """Per (B, pass, dtype): the project's op (``warp``) over the baseline (``bevpoolv2``), median time ratios per
+    mode, and the project's graph replay over the baseline's throughput (what a training step runs today)."""
+    med = {(r["impl"], r["B"], r["pass"], r["dtype"], r["mode"]): r["median_us"] for r in rows
+           if r.get("op") == "bev_pool" and "median_us" in r}
+    out = []
+    for (impl, B, pas, dt, mode), us in med.items():
+        if impl != "bevpoolv2" or mode != "throughput":
+            continue
+        entry = {"B": B, "pass": pas, "dtype": dt}
+        for m in ("throughput", "latency", "graph"):
+            w, b = med.get(("warp", B, pas, dt, m)), med.get(("bevpoolv2", B, pas, dt, m))
+            entry[m] = w / b if w and b else None
+        w = med.get(("warp", B, pas, dt, "graph"))
+        entry["graph_vs_throughput"] = w / us if w else None
+        out.append(entry)
+    return out
+
+
+def print_ratios(rows: list[dict]) -> None:
+    table = ratio_table(rows)
+    if not table:
+        return
+    cols = ("B", "pass", "dtype", "throughput", "latency", "graph", "graph_vs_throughput")
+    print("project/baseline: warp median / bevpoolv2 median, same card and process (below 1: the project's op is "
+          "faster; graph_vs_throughput: warp graph replay / bevpoolv2 back-to-back calls)")
+    print(" | ".join(cols))
+    for e in table:
+        print(" | ".join(f"{e[c]:.2f}" if isinstance(e[c], float) else str(e[c] if e[c] is not None else "-")
+                         for c in cols))
+    print(flush=True)

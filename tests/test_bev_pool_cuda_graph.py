@@ -1,0 +1,102 @@
+"""``bev_pool`` with a fixed plan captured into a CUDA graph: replays with new depth/feat (and output-gradient) values
+copied into the static inputs give exactly the eager op's results.
+
+Capture records the kernels of one call on torch's current stream; a replay runs them again on whatever the static
+tensors hold. It works only if nothing in the call reads device values on the host (``.item()``, ``nonzero``, a
+shape that depends on data), allocates outside torch's graph pool, or launches on another stream. The plan's
+derived arrays (its runs, their schedule, the pixel-sorted runs of the backward) are built on first use with host
+reads, so warm-up calls before the capture build them; the capture then holds only launches and torch ops on fixed
+shapes. The kernels are deterministic (no float atomics), so a replay must equal an eager call bit for bit.
+
+CUDA graphs exist on CUDA devices only: the CPU has no stream to capture, and these tests are skipped there with
+that reason (``bash scripts/gpu.sh tests`` runs them on the GPU machine).
+"""
+import pytest
+import torch
+
+from dgbev_warp.grid import BEVGrid
+from dgbev_warp.ops.bev_pool import bev_pool
+from dgbev_warp.ops.pool_plan import build_pool_plan
+
+CUDA_ONLY = [pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="CUDA graphs capture CUDA streams: needs a CUDA device"))]
+GRID = BEVGrid((-8.0, 8.0, 1.0), (-6.0, 6.0, 1.0), (-2.0, 2.0, 2.0))  # nz=2, ny=12, nx=16
+SHAPE = (2, 3, 16, 4, 6)  # B, N, D, fH, fW: ~6 points per cell, so some cells have more than 4 runs
+C = 8
+
+
+def make_plan(device: torch.device, max_chunk: int):
+    B, N, D, fH, fW = SHAPE
+    gen = torch.Generator(device=device).manual_seed(0)
+    lo = torch.tensor([-8.0, -6.0, -2.0], device=device)
+    hi = torch.tensor([8.0, 6.0, 2.0], device=device)
+    u = torch.rand(B, N, D, fH, fW, 3, device=device, generator=gen)
+    return build_pool_plan(lo + (hi - lo) * (u * 1.2 - 0.1), GRID, max_chunk=max_chunk)  # some points outside
+
+
+def inputs(device, dtype, gen):
+    B, N, D, fH, fW = SHAPE
+    depth = torch.rand(SHAPE, device=device, generator=gen).to(dtype)
+    feat = torch.randn(B, N, fH, fW, C, device=device, generator=gen).to(dtype)
+    grad = torch.randn(B, GRID.nz * C, GRID.ny, GRID.nx, device=device, generator=gen).to(dtype)
+    return depth, feat, grad
+
+
+def pool(depth, feat, grad, plan, backward: bool):
+    """The call that is captured: ``(out,)`` or ``(out, grad_depth, grad_feat)``."""
+    if not backward:
+        with torch.no_grad():
+            return (bev_pool(depth, feat, plan),)
+    out = bev_pool(depth, feat, plan)
+    return (out.detach(), *torch.autograd.grad(out, (depth, feat), grad))
+
+
+@pytest.mark.parametrize("backward", [False, True], ids=["fwd", "fwd+bwd"])
+@pytest.mark.parametrize("max_chunk", [0, 4])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16], ids=str)
+@pytest.mark.parametrize("dev", CUDA_ONLY)
+def test_graph_replay_matches_eager(dev, dtype, max_chunk, backward):
+    device = torch.device(dev)
+    plan = make_plan(device, max_chunk)
+    if max_chunk == 4:
+        assert plan.schedule()[1].shape[1] > 0  # chunked cells (partial sums, then the chunk reduction) are captured
+    gen = torch.Generator(device=device).manual_seed(1)
+    d0, f0, g0 = inputs(device, dtype, gen)
+    static_depth = d0.clone().requires_grad_(backward)
+    static_feat = f0.clone().requires_grad_(backward)
+    static_grad = g0.clone()
+
+    # warm-up on the capture stream: builds the plan's cached arrays, loads the Warp modules, registers the stream
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        for _ in range(3):
+            pool(static_depth, static_feat, static_grad, plan, backward)
+    torch.cuda.current_stream(device).wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=stream):
+        static_out = pool(static_depth, static_feat, static_grad, plan, backward)
+
+    previous = None
+    for _ in range(3):
+        depth, feat, grad = inputs(device, dtype, gen)
+        with torch.no_grad():
+            static_depth.copy_(depth)
+            static_feat.copy_(feat)
+            static_grad.copy_(grad)
+        for t in static_out:
+            t.zero_()  # what the replay leaves there must be its own
+        graph.replay()
+        torch.cuda.synchronize(device)
+        d, f = depth.requires_grad_(backward), feat.requires_grad_(backward)
+        eager = pool(d, f, grad, plan, backward)
+        for name, got, want in zip(("out", "grad_depth", "grad_feat"), static_out, eager):
+            assert got.shape == want.shape and got.dtype == want.dtype, name
+            assert torch.equal(got, want), f"{name}: replay differs from eager by {(got - want).abs().max()}"
+        ref = bev_pool(depth.detach(), feat.detach(), plan, backend="torch")
+        tol = 1e-5 if dtype == torch.float32 else 2e-2
+        torch.testing.assert_close(static_out[0], ref, rtol=tol, atol=tol)
+        assert static_out[0].abs().max() > 0.1
+        if previous is not None:  # new inputs, new result: the replay reads the static inputs
+            assert not torch.equal(static_out[0], previous)
+        previous = static_out[0].clone()
