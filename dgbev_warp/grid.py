@@ -23,8 +23,12 @@ class BEVGrid:
     def __post_init__(self):
         for name in ("xbound", "ybound", "zbound"):
             lo, hi, step = getattr(self, name)
+            if not all(math.isfinite(v) for v in (lo, hi, step)):
+                raise ValueError(f"BEVGrid.{name} must be (min, max, step) of finite numbers, got {(lo, hi, step)}")
             if not (hi > lo and step > 0):
                 raise ValueError(f"BEVGrid.{name} must be (min, max, step) with max > min and step > 0, got {(lo, hi, step)}")
+            if not math.isfinite((hi - lo) / step):
+                raise ValueError(f"BEVGrid.{name} must have a finite cell count (max - min) / step, got {(lo, hi, step)}")
 
     @staticmethod
     def _count(bound) -> int:

@@ -342,6 +342,20 @@ def test_bad_geometry(device):
     assert build_pool_plan(nan, GRID).num_points == geom[..., 0].numel() - 1  # NaN points are dropped
 
 
+@pytest.mark.parametrize("axis", ["xbound", "ybound", "zbound"])
+@pytest.mark.parametrize("bound,match", [
+    ((-4.0, float("inf"), 1.0), "finite numbers"),
+    ((float("-inf"), 4.0, 1.0), "finite numbers"),
+    ((-4.0, 4.0, float("inf")), "finite numbers"),
+    ((float("nan"), 4.0, 1.0), "finite numbers"),
+    ((-4.0, 4.0, float("nan")), "finite numbers"),
+    ((-1e308, 1e308, 1e-300), "finite cell count"),  # finite bounds, but (max - min) / step overflows
+], ids=["max-inf", "min-inf", "step-inf", "min-nan", "step-nan", "count-overflow"])
+def test_grid_rejects_non_finite_bounds(axis, bound, match):
+    with pytest.raises(ValueError, match=rf"BEVGrid\.{axis} must .*{match}"):
+        BEVGrid(**{axis: bound})
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("mode,shape,grid", [(c[0], c[1], c[3]) for c in CASES], ids=[f"{c[0]}-nz{c[3].nz}" for c in CASES])
 def test_vec4_kernels_match_scalar_kernels(device, monkeypatch, mode, shape, grid, dtype):

@@ -111,10 +111,20 @@ def test_bad_inputs(device):
         (ValueError, "C=", dict(bev_feat_shape=shape5[:4] + (6,))),
         (ValueError, "ranks_bev", dict(bev_feat_shape=(1,) + shape5[1:])),  # cells now out of range
         (TypeError, "bev_feat_shape", dict(bev_feat_shape=None)),
+        # integers only: a float is not truncated (5.7 -> 5 would give a shape that silently fits), bools refused
+        (TypeError, "bev_feat_shape", dict(bev_feat_shape=shape5[:4] + (5.7,))),
+        (TypeError, "bev_feat_shape", dict(bev_feat_shape=(2.0,) + shape5[1:])),
+        (TypeError, "bev_feat_shape", dict(bev_feat_shape=(True,) + shape5[1:])),
+        (TypeError, "bev_feat_shape", dict(bev_feat_shape=(torch.tensor(True),) + shape5[1:])),
     ]
     for exc, msg, over in cases:
         with pytest.raises(exc, match=msg):
             _call(depth, feat, ranks, **over)
+    # integer types other than int are fine: 0-d int tensors, torch.Size
+    B, Z, Y, X, C = shape5
+    want = _call(depth, feat, ranks)
+    assert torch.equal(_call(depth, feat, ranks, bev_feat_shape=(torch.tensor(B),) + shape5[1:]), want)
+    assert torch.equal(_call(depth, feat, ranks, bev_feat_shape=torch.Size(shape5)), want)
     with pytest.raises(TypeError, match="feat"):
         _call(depth, feat.double(), ranks)
     with pytest.raises(TypeError, match="depth"):

@@ -275,6 +275,25 @@ def test_bad_input(arg, make, exc, match):
         frustum_points(**args, backend=backend)
 
 
+# one entry of each tensor input made non-finite: [B=2, N=3, ...] cameras, [D=4] bins, [B, N] scales
+NON_FINITE = [("intrinsics", (1, 2, 0, 0)), ("intrinsics", (0, 1, 0, 2)), ("sensor2ego", (1, 0, 2, 3)),
+              ("sensor2ego", (0, 2, 0, 1)), ("img_aug", (0, 0, 1, 1)), ("img_aug", (1, 1, 0, 2)),
+              ("bev_aug", (1, 0, 3)), ("bev_aug", (0, 2, 2)), ("depth_bins", (2,)), ("depth_scale", (1, 1))]
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("-inf"), float("nan")], ids=["inf", "-inf", "nan"])
+@pytest.mark.parametrize("arg,index", NON_FINITE, ids=[f"{a}{list(i)}" for a, i in NON_FINITE])
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_non_finite_input_rejected(device, backend, arg, index, value):
+    args = _good(device)
+    t = args[arg].clone()
+    t[index] = value
+    args[arg] = t
+    with pytest.raises(ValueError, match=f"^{arg} must be finite"):
+        frustum_points(**args, backend=backend)
+    assert torch.isfinite(frustum_points(**_good(device), backend=backend)).all()  # the same call, finite: fine
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device type (cuda) to mix devices")
 def test_bad_input_device_mismatch():
     args = _good(torch.device("cuda"))

@@ -30,6 +30,8 @@ Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp
 """
 from __future__ import annotations
 
+import operator
+
 import torch
 import warp as wp
 
@@ -232,6 +234,12 @@ def _check_index(name: str, t, device: torch.device) -> None:
         raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
 
 
+def _mismatch(letters: str, got, want) -> str:
+    """Which named sizes differ, e.g. ``"D is 2, not 3"`` (``letters``: one per dim, ``H``/``W`` mean fH/fW)."""
+    names = {"H": "fH", "W": "fW"}
+    return ", ".join(f"{names.get(k, k)} is {g}, not {w}" for k, g, w in zip(letters, got, want) if g != w)
+
+
 def _check_range(name: str, t: torch.Tensor, upper: int, what: str) -> None:
     if t.numel() == 0:
         return
@@ -250,13 +258,21 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     Args:
         depth: ``[B, N, D, fH, fW]`` float16/bfloat16/float32/float64, contiguous, on the plan's device.
         feat: ``[B, N, fH, fW, C]``, same dtype and device, contiguous.
-        plan: from :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` for exactly this ``(B, N, D, fH, fW)``.
+        plan: from :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` for exactly this ``(B, N, D, fH, fW)``. Any
+            other plan (built by hand, a ``dataclasses.replace`` copy, one whose ``ranks`` were written in place) is
+            checked in full once (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.validate`: a few device syncs) before
+            its indices reach a kernel; a sealed, unchanged plan costs host reads only.
         backend: ``"warp"`` (the Warp kernels) or ``"torch"`` (the pure-torch reference).
+
+    Raises ``TypeError``/``ValueError`` naming the argument (``depth``, ``feat``, ``plan.<field>``) and what was
+    expected: a bad plan, or inputs whose dtype, device or ``(B, N, D, fH, fW)`` do not match it.
     """
     if backend not in ("warp", "torch"):
         raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
     if not isinstance(plan, PoolPlan):
         raise TypeError(f"plan must be a PoolPlan (from build_pool_plan), got {type(plan).__name__}")
+    # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
+    plan.ensure_valid()
     _check_float("depth", depth, 5)
     _check_float("feat", feat, 5)
     if feat.dtype != depth.dtype:
@@ -265,15 +281,18 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
         raise ValueError(f"depth must be on the plan's device {plan.device}, got {depth.device}")
     if feat.device != plan.device:
         raise ValueError(f"feat must be on the plan's device {plan.device}, got {feat.device}")
-    if tuple(depth.shape) != plan.input_shape:
-        raise ValueError(f"depth must have shape {plan.input_shape} (B, N, D, fH, fW) of the plan, got {tuple(depth.shape)}")
     B, N, D, fH, fW = plan.input_shape
+    if tuple(depth.shape) != plan.input_shape:
+        raise ValueError(f"depth must have the plan's shape [B, N, D, fH, fW] = {list(plan.input_shape)}, got "
+                         f"{list(depth.shape)} ({_mismatch('BNDHW', depth.shape, plan.input_shape)})")
     if tuple(feat.shape[:4]) != (B, N, fH, fW):
-        raise ValueError(f"feat must have shape {(B, N, fH, fW)} + (C,) to match the plan, got {tuple(feat.shape)}")
+        raise ValueError(f"feat must have shape [B, N, fH, fW, C] = [{B}, {N}, {fH}, {fW}, C] to match the plan, got "
+                         f"{list(feat.shape)} ({_mismatch('BNHW', feat.shape[:4], (B, N, fH, fW))})")
     C = int(feat.shape[-1])
     b, nz, ny, nx = plan.bev_shape
     if b * nz * C * ny * nx > _INT32_MAX:
-        raise ValueError(f"output {plan.output_shape(C)} has more than 2**31-1 elements")
+        raise ValueError(f"feat has C={C} channels: the output {list(plan.output_shape(C))} would have more than "
+                         "2**31-1 elements")
     if backend == "torch":
         return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
@@ -322,7 +341,8 @@ def bev_pool_v2(
     Convention: point ``p`` adds ``depth.flatten()[ranks_depth[p]] * feat.view(-1, C)[ranks_feat[p]]`` to cell
     ``ranks_bev[p]`` of ``bev_feat_shape = (B, Z, Y, X, C)``; the result is permuted ``(0, 4, 1, 2, 3)``.
 
-    Requirements (checked, ``ValueError``/``TypeError`` naming the argument otherwise): ``depth`` and ``feat``
+    Requirements (checked, ``ValueError``/``TypeError`` naming the argument otherwise): ``bev_feat_shape`` 5 positive
+    integers (ints or other integer types; floats and bools are refused, not truncated); ``depth`` and ``feat``
     contiguous, same float dtype and device, ``feat.shape[-1] == C``; ranks and intervals 1-D contiguous int32 on
     that device; ranks in range; the intervals partition ``[0, len(ranks))`` in order (as BEVDet's
     ``voxel_pooling_prepare_v2`` builds them), each interval's points share one ``ranks_bev`` and no cell appears in two
@@ -335,10 +355,12 @@ def bev_pool_v2(
         raise TypeError(f"feat must have depth's dtype {depth.dtype}, got {feat.dtype}")
     if feat.device != depth.device:
         raise ValueError(f"feat must be on depth's device {depth.device}, got {feat.device}")
-    try:
-        shape = tuple(int(s) for s in bev_feat_shape)
+    try:  # integers only: operator.index refuses floats (5.7 is not truncated to 5); bools are refused below
+        shape = tuple(operator.index(s) for s in bev_feat_shape)
     except (TypeError, ValueError):
         raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), got {bev_feat_shape!r}") from None
+    if any(isinstance(s, bool) or (isinstance(s, torch.Tensor) and s.dtype == torch.bool) for s in bev_feat_shape):
+        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), not bools, got {bev_feat_shape!r}")
     if len(shape) != 5 or min(shape) <= 0:
         raise ValueError(f"bev_feat_shape must be 5 positive ints (B, Z, Y, X, C), got {shape}")
     B, Z, Y, X, C = shape

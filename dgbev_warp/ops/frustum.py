@@ -171,7 +171,8 @@ def frustum_points(
     All tensors share one float dtype (float32 or float64) and one device; they must be contiguous. Gradients reach
     every tensor input. ``backend="torch"`` runs the pure-torch reference instead of the Warp kernel.
     Raises ``TypeError``/``ValueError`` naming the bad argument (wrong type, dtype, shape, device, layout, a non-positive
-    size or stride, an unknown backend, a singular ``intrinsics``/``img_aug``).
+    size or stride, an unknown backend, a NaN or inf in a tensor input, a singular ``intrinsics``/``img_aug``). The
+    value checks cost one host read (on CUDA one sync); they are skipped while ``torch.compile`` traces.
     """
     feat_size, stride = _check_inputs(
         intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
@@ -179,11 +180,21 @@ def frustum_points(
     k_inv, k_det = inverse_3x3(intrinsics)  # [B, N, 3, 3], [B, N]: closed form, differentiable
     a_inv, a_det = inverse_3x3(img_aug)
     if not torch.compiler.is_compiling() and intrinsics.numel():
-        # singular matrices would silently produce inf/NaN geometry; one host read (on CUDA one sync) for both
-        ok_k = (k_det.detach().abs() > 0).all()
-        if not bool(ok_k & (a_det.detach().abs() > 0).all()):
-            name = "intrinsics" if not bool(ok_k) else "img_aug"
-            raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
+        # non-finite or singular matrices would silently produce inf/NaN geometry. One batched check, one host read
+        # (on CUDA one sync): every input entry and 1 / det of intrinsics and img_aug must be finite (1 / det is inf
+        # or NaN for a singular or non-finite matrix, and inf where det is so small that the inverse overflows);
+        # only when that fails, a look at each argument to name the bad one
+        named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
+                                           ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
+                 if t is not None]
+        with torch.no_grad():
+            inv_det = torch.reciprocal(torch.stack((k_det, a_det)))  # [2, B, N]
+            if not bool(torch.isfinite(torch.cat([t.reshape(-1) for _, t in named] + [inv_det.reshape(-1)])).all()):
+                for name, t in named:
+                    if not bool(torch.isfinite(t).all()):
+                        raise ValueError(f"{name} must be finite, got a tensor with NaN or inf entries")
+                name = "intrinsics" if not bool(torch.isfinite(inv_det[0]).all()) else "img_aug"
+                raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
     if backend == "torch":
         return frustum_points_reference(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale

@@ -12,6 +12,18 @@ The kernels work on *runs* (:func:`runs_of`): stretches of a cell's points that 
 depth bins of one camera ray inside one cell. Their depths are summed once and their feature row is read once.
 Cameras that do not move between calls can reuse one plan and skip the sort. The runs, their schedule and the
 pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan.
+
+Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
+known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
+:meth:`PoolPlan.validate` checks every invariant of any other plan (built by hand, or a copy made with
+``dataclasses.replace``, which starts with an empty cache and no seal), reading the index values back a few times,
+and seals it. The seal records the identity, storage pointer, shape and in-place version counter of ``ranks`` and
+``intervals`` and the plan's ``input_shape``, ``bev_shape`` and ``max_chunk``; :meth:`PoolPlan.ensure_valid` (called
+by :func:`~dgbev_warp.ops.bev_pool.bev_pool` on every call) compares it with the plan's current state on the host (no
+device sync) and validates again when anything changed, e.g. ``plan.ranks`` written in place or given a new storage
+through ``.data =``. The cached derived arrays carry their version counters too: one written in place is rebuilt from
+the sealed ranks. Writes into the same storage that bypass torch's version counter (``plan.ranks.data[...] = ...``, a
+NumPy view) are not seen.
 """
 from __future__ import annotations
 
@@ -118,7 +130,9 @@ def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> list[torch.
 class PoolPlan:
     """Device-resident pooling plan built by :func:`build_pool_plan`.
 
-    Convention: see the module docstring. All index tensors are int32 and live on the plan's device.
+    Convention: see the module docstring. All index tensors are int32 and live on the plan's device. A plan made any
+    other way is checked in full (:meth:`validate`) the first time :func:`~dgbev_warp.ops.bev_pool.bev_pool` sees it
+    (see "Trust" in the module docstring).
     """
 
     ranks: torch.Tensor  # [3, P] int32: rows ranks_depth, ranks_feat, ranks_bev; points sorted by BEV cell, within a
@@ -127,7 +141,9 @@ class PoolPlan:
     input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
     bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
     max_chunk: int = MAX_CHUNK  # longest chain of runs one thread sums for a cell (see interval_schedule)
-    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+    # derived arrays, their version counters and the seal; not an __init__ argument, so that a copy made with
+    # dataclasses.replace starts empty (unsealed) instead of sharing the original's
+    _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     # the rows as 1-D views (BEVDet's names); packed so that the custom op takes few arguments (torch's autograd
     # wrapper of a custom op costs time quadratic in its argument count)
@@ -171,22 +187,181 @@ class PoolPlan:
     def runs(self) -> torch.Tensor:
         """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order; built once, cached)."""
         if "runs" not in self._cache:
-            self._cache["runs"] = runs_of(self.ranks)
+            self._store("runs", runs_of(self.ranks))
         return self._cache["runs"]
 
     def schedule(self) -> list[torch.Tensor]:
         """:func:`interval_schedule` of the runs grouped by cell (output rows: the cells; chunks of at most
         ``max_chunk`` runs). Built on first call, cached."""
         if "schedule" not in self._cache:
-            self._cache["schedule"] = cell_schedule(self.runs(), self.max_chunk)
+            self._store("schedule", cell_schedule(self.runs(), self.max_chunk))
         return self._cache["schedule"]
 
     def feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The runs in pixel order and their groups by pixel (:func:`runs_by_pixel`), for the backward of ``feat``.
         Built on first call, cached: inference never builds them."""
         if "feat_runs" not in self._cache:
-            self._cache["feat_runs"] = runs_by_pixel(self.runs())
+            self._store("feat_runs", runs_by_pixel(self.runs()))
         return self._cache["feat_runs"]
+
+    # ------------------------------------------------------------------------------------------------ seal / checks
+    def _store(self, key: str, value) -> None:
+        """Cache a derived array (a tensor or a sequence of tensors) with its version counters."""
+        tensors = (value,) if isinstance(value, torch.Tensor) else tuple(value)
+        self._cache[key] = value
+        self._cache.setdefault("versions", {})[key] = (tensors, tuple(t._version for t in tensors))
+
+    def _fingerprint(self) -> tuple:
+        """What the seal records, read on the host: ``(static, dynamic)``. ``static``: ids and shapes of ``ranks`` and
+        ``intervals``, ``input_shape``, ``bev_shape``, ``max_chunk`` (the seal keeps ``ranks`` and ``intervals``
+        alive, so their ids cannot be reused while it holds); ``dynamic``: their in-place version counters and
+        storage pointers."""
+        r, iv = self.ranks, self.intervals
+        return self._static_fingerprint(), (r._version, r.data_ptr(), iv._version, iv.data_ptr())
+
+    def _static_fingerprint(self) -> tuple:
+        """The ``static`` part of :meth:`_fingerprint` (what ``torch.compile`` can evaluate while tracing)."""
+        r, iv = self.ranks, self.intervals
+        return (id(r), r.shape, id(iv), iv.shape, self.input_shape, self.bev_shape, self.max_chunk)
+
+    def _seal(self) -> None:
+        """Mark the current state as valid; derived arrays built before are dropped."""
+        for key in ("runs", "schedule", "feat_runs", "versions"):
+            self._cache.pop(key, None)
+        self._cache["seal"] = (self._fingerprint(), (self.ranks, self.intervals))
+
+    def ensure_valid(self) -> None:
+        """The per-call check of :func:`~dgbev_warp.ops.bev_pool.bev_pool`: host reads only (no device sync) when the
+        plan is sealed and unchanged; otherwise the full :meth:`validate` (which raises on a bad plan, and seals a
+        good one). A cached derived array that was written in place is dropped, to be rebuilt from the ranks.
+
+        While ``torch.compile`` traces, only the ``static`` part of the seal is compared (the tracer cannot read
+        version counters or storage pointers as constants): in-place writes to a sealed plan's index tensors between
+        calls of a compiled function are not seen there."""
+        cache = self._cache
+        seal = cache.get("seal")
+        tracing = torch.compiler.is_compiling()
+        try:
+            if seal is None:
+                sealed = False
+            elif tracing:
+                sealed = seal[0][0] == self._static_fingerprint()
+            else:
+                sealed = seal[0] == self._fingerprint()
+        except (AttributeError, TypeError, RuntimeError):  # a field replaced by something that is not a tensor
+            sealed = False
+        if not sealed:
+            self.validate()
+            return
+        versions = cache.get("versions")
+        if versions and not tracing:
+            for tensors, vs in versions.values():
+                if tuple(t._version for t in tensors) != vs:
+                    for key in ("runs", "schedule", "feat_runs", "versions"):
+                        cache.pop(key, None)
+                    break
+
+    def validate(self) -> None:
+        """Check every invariant the kernels of :func:`~dgbev_warp.ops.bev_pool.bev_pool` rely on, then seal the plan.
+
+        Checked (``TypeError`` for a wrong type or dtype, ``ValueError`` otherwise, naming the field and the
+        expectation): ``input_shape`` 5 and ``bev_shape`` 4 positive ints with the same B; ``max_chunk`` an int >= 0;
+        ``ranks`` ``[3, P]`` and ``intervals`` ``[2, M]`` contiguous int32 on one cpu/cuda device; ``ranks_depth`` in
+        ``[0, B*N*D*fH*fW)`` without repeats, ``ranks_feat`` the feature row of each ``ranks_depth`` (same b, n, h,
+        w), ``ranks_bev`` in ``[0, B*nz*ny*nx)``, sorted, each point in its own sample's cells; ``intervals`` exactly
+        the runs of equal ``ranks_bev`` (:func:`intervals_of`). Reads values back to the host a few times (on CUDA: a
+        few device syncs), once per plan object and state.
+        """
+        B, N, D, fH, fW = _check_shape_field("input_shape", self.input_shape, "(B, N, D, fH, fW)")
+        b, nz, ny, nx = _check_shape_field("bev_shape", self.bev_shape, "(B, nz, ny, nx)")
+        if b != B:
+            raise ValueError(f"plan.bev_shape[0] must be the batch size B={B} of plan.input_shape {self.input_shape}, "
+                             f"got bev_shape {self.bev_shape}")
+        mc = self.max_chunk
+        if isinstance(mc, bool) or not isinstance(mc, int) or mc < 0:
+            raise ValueError(f"plan.max_chunk must be an int >= 0 (0: never split a cell's runs), got {mc!r}")
+        HW = fH * fW
+        n_depth, n_pixels, cells = B * N * D * HW, B * N * HW, nz * ny * nx
+        if n_depth > _INT32_MAX or B * cells > _INT32_MAX:
+            raise ValueError(f"plan.input_shape {self.input_shape} / plan.bev_shape {self.bev_shape}: point and cell "
+                             "counts must fit int32")
+        ranks, intervals = self.ranks, self.intervals
+        _check_index_field("ranks", ranks, 3, "[3, P] (rows ranks_depth, ranks_feat, ranks_bev)")
+        _check_index_field("intervals", intervals, 2, "[2, M] (rows interval_starts, interval_lengths)")
+        if intervals.device != ranks.device:
+            raise ValueError(f"plan.intervals must be on plan.ranks' device {ranks.device}, got {intervals.device}")
+        P, M = int(ranks.shape[1]), int(intervals.shape[1])
+        if P > n_depth:
+            raise ValueError(f"plan.ranks has {P} points but plan.input_shape {self.input_shape} holds only {n_depth} "
+                             "depth entries (each at most once)")
+        if P == 0:
+            if M != 0:
+                raise ValueError(f"plan.intervals must be [2, 0] for a plan without points, got {list(intervals.shape)}")
+            self._seal()
+            return
+        r = ranks.long()
+        rd, rf, rb = r[0], r[1], r[2]
+        lo, hi = torch.aminmax(r, dim=1)  # [3], [3]
+        flags = torch.stack((
+            (rb[1:] < rb[:-1]).any(),  # not sorted by cell
+            (rf != (rd // (D * HW)) * HW + rd % HW).any(),  # feature row is not the depth index's pixel
+            (rb // cells != rd // (N * D * HW)).any(),  # point in another sample's cells
+        )).long()
+        vals = torch.cat((lo, hi, flags)).tolist()  # one host read
+        lo, hi, flags = vals[0:3], vals[3:6], vals[6:]
+        bounds = (
+            ("ranks_depth", n_depth, f"the flat indices into depth of plan.input_shape {self.input_shape}"),
+            ("ranks_feat", n_pixels, f"the rows of feat [B, N, fH, fW, C] of plan.input_shape {self.input_shape}"),
+            ("ranks_bev", B * cells, f"the flat cells of plan.bev_shape {self.bev_shape}"),
+        )
+        for row, (name, upper, what) in enumerate(bounds):
+            if lo[row] < 0 or hi[row] >= upper:
+                raise ValueError(f"plan.{name} must lie in [0, {upper}), {what}, got values in [{lo[row]}, {hi[row]}]")
+        if flags[0]:
+            raise ValueError("plan.ranks_bev must be sorted (non-decreasing): the points are grouped by BEV cell")
+        if flags[1]:
+            raise ValueError(f"plan.ranks_feat must be the feature row (b, n, h, w) of each plan.ranks_depth under "
+                             f"plan.input_shape {self.input_shape}")
+        if flags[2]:
+            raise ValueError(f"plan.ranks_bev must put each point into its own sample's cells: sample b's cells are "
+                             f"[b*{cells}, (b+1)*{cells}) under plan.bev_shape {self.bev_shape}")
+        # the values are in range now: checks that index with them
+        seen = torch.zeros(n_depth, dtype=torch.bool, device=ranks.device)
+        seen[rd] = True
+        expected = torch.stack(intervals_of(ranks[2]))  # [2, M']
+        same = tuple(expected.shape) == tuple(intervals.shape)
+        dup, differ = torch.stack((seen.sum() != P, (expected != intervals).any() if same else seen[:0].any())).tolist()
+        if dup:
+            raise ValueError("plan.ranks_depth must not repeat a value (each depth entry is one point at most once)")
+        if not same or differ:
+            raise ValueError(f"plan.intervals must be the runs of equal plan.ranks_bev ([2, {expected.shape[1]}] "
+                             f"rows start, length), got a different [2, {M}] tensor")
+        self._seal()
+
+
+def _check_shape_field(name: str, value, names: str) -> tuple[int, ...]:
+    n = names.count(",") + 1
+    if not isinstance(value, tuple) or len(value) != n:
+        raise ValueError(f"plan.{name} must be a tuple of {n} positive ints {names}, got {value!r}")
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise TypeError(f"plan.{name} must be a tuple of {n} positive ints {names}, got {value!r}")
+        if v <= 0:
+            raise ValueError(f"plan.{name} must be a tuple of {n} positive ints {names}, got {value!r}")
+    return value
+
+
+def _check_index_field(name: str, t, rows: int, shape: str) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"plan.{name} must be a torch.Tensor {shape}, got {type(t).__name__}")
+    if t.dtype != torch.int32:
+        raise TypeError(f"plan.{name} must be int32, got {t.dtype}")
+    if t.ndim != 2 or t.shape[0] != rows:
+        raise ValueError(f"plan.{name} must have shape {shape}, got {list(t.shape)}")
+    if t.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"plan.{name} must be on a cpu or cuda device, got {t.device}")
+    if not t.is_contiguous():
+        raise ValueError(f"plan.{name} must be contiguous, got strides {t.stride()}")
 
 
 def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
@@ -239,10 +414,12 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
     ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
     order = torch.argsort(ranks_bev, stable=True)
     ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
-    return PoolPlan(
+    plan = PoolPlan(
         ranks=ranks,
         intervals=torch.stack(intervals_of(ranks[2])),
         input_shape=(B, N, D, fH, fW),
         bev_shape=(B, nz, ny, nx),
         max_chunk=max_chunk,
     )
+    plan._seal()  # in range by construction: kept points only, cells clamped to the grid
+    return plan
