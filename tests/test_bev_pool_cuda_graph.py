@@ -5,17 +5,22 @@ Capture records the kernels of one call on torch's current stream; a replay runs
 tensors hold. It works only if nothing in the call reads device values on the host (``.item()``, ``nonzero``, a
 shape that depends on data), allocates outside torch's graph pool, or launches on another stream. The plan's
 derived arrays (its runs, their schedule, the pixel-sorted runs of the backward) are built on first use with host
-reads, so warm-up calls before the capture build them; the capture then holds only launches and torch ops on fixed
-shapes. The kernels are deterministic (no float atomics), so a replay must equal an eager call bit for bit.
+reads, so warm-up calls (or ``plan.prepare()``) before the capture build them; the capture then holds only launches
+and torch ops on fixed shapes. Inside a capture, an unprepared plan (and ``bev_pool_v2``, which plans on every call)
+is refused with a RuntimeError that says what to do. The kernels are deterministic (no float atomics), so a replay
+must equal an eager call bit for bit.
 
-CUDA graphs exist on CUDA devices only: the CPU has no stream to capture, and these tests are skipped there with
-that reason (``bash scripts/gpu.sh tests`` runs them on the GPU machine).
+CUDA graphs exist on CUDA devices only: the CPU has no stream to capture, and the capture tests are skipped there with
+that reason (``bash scripts/gpu.sh tests`` runs them on the GPU machine); what ``prepare`` builds is checked on
+every device.
 """
+import dataclasses
+
 import pytest
 import torch
 
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.ops.bev_pool import bev_pool
+from dgbev_warp.ops.bev_pool import _check_capturable, bev_pool, bev_pool_v2
 from dgbev_warp.ops.pool_plan import build_pool_plan
 
 CUDA_ONLY = [pytest.param("cuda", marks=pytest.mark.skipif(
@@ -100,3 +105,67 @@ def test_graph_replay_matches_eager(dev, dtype, max_chunk, backward):
         if previous is not None:  # new inputs, new result: the replay reads the static inputs
             assert not torch.equal(static_out[0], previous)
         previous = static_out[0].clone()
+
+
+@pytest.mark.parametrize("dev", CUDA_ONLY)
+def test_capture_needs_a_prepared_plan(dev):
+    """Inside a capture, a plan whose derived arrays are not built yet is refused with a RuntimeError that says what
+    to do (the arrays need host reads, which would break the capture); after ``plan.prepare()`` the same capture
+    works and replays as eager. ``bev_pool_v2``, which checks and plans on the host on every call, is refused too."""
+    device = torch.device(dev)
+    gen = torch.Generator(device=device).manual_seed(2)
+    depth, feat, grad = inputs(device, torch.float32, gen)
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):  # Warp modules loaded and the stream registered, with another plan object
+        pool(depth, feat, grad, make_plan(device, 4), False)
+    torch.cuda.current_stream(device).wait_stream(stream)
+    plan = make_plan(device, 4)
+    assert plan.unprepared(backward=False) == ["runs", "schedule"]
+    with pytest.raises(RuntimeError, match=r"plan\.prepare\(backward=False\)"):
+        with torch.cuda.graph(torch.cuda.CUDAGraph(), stream=stream):
+            pool(depth, feat, grad, plan, False)
+    ranks = (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, (2, GRID.nz, GRID.ny, GRID.nx, C),
+             plan.interval_starts, plan.interval_lengths)
+    with pytest.raises(RuntimeError, match="bev_pool_v2 .* CUDA graph"):
+        with torch.cuda.graph(torch.cuda.CUDAGraph(), stream=stream):
+            with torch.no_grad():
+                bev_pool_v2(depth, feat, *ranks)
+    assert plan.prepare(backward=False) is plan and plan.unprepared(backward=False) == []
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=stream):
+        (static_out,) = pool(depth, feat, grad, plan, False)
+    static_out.zero_()
+    graph.replay()
+    torch.cuda.synchronize(device)
+    assert torch.equal(static_out, pool(depth, feat, grad, plan, False)[0]) and static_out.abs().max() > 0.1
+
+
+def test_prepare_builds_what_a_call_needs(device):
+    """``PoolPlan.unprepared`` names what a ``bev_pool`` call would still build or check with host reads (any
+    device); ``prepare`` builds it."""
+    plan = make_plan(device, 4)
+    assert plan.unprepared(backward=True) == ["runs", "schedule", "feat_runs"]
+    depth, feat, _ = inputs(device, torch.float32, torch.Generator(device=device).manual_seed(3))
+    # what bev_pool checks when it runs inside a capture (on a CUDA stream; the check itself reads the host only)
+    with pytest.raises(RuntimeError, match=r"^plan: .* still needs runs, schedule \(.* plan\.prepare\(backward=False\)"):
+        _check_capturable(plan, depth, feat, "warp")
+    _check_capturable(plan, depth, feat, "torch")  # the reference reads the sealed ranks only
+    with pytest.raises(RuntimeError, match=r"runs, schedule, feat_runs .* plan\.prepare\(backward=True\)"):
+        _check_capturable(plan, depth, feat.requires_grad_(True), "warp")
+    with torch.no_grad():
+        _check_capturable(plan, depth, feat, "torch")
+    plan.prepare(backward=False)
+    assert plan.unprepared(backward=False) == [] and plan.unprepared(backward=True) == ["feat_runs"]
+    plan.prepare()
+    assert plan.unprepared(backward=True) == []
+    copy = dataclasses.replace(plan)  # a copy is unsealed: it is validated on first use
+    assert copy.unprepared(backward=False) == ["validation", "runs", "schedule"]
+    assert copy.prepare().unprepared(backward=True) == []
+    plan.ranks[2, :1] = plan.ranks[2, :1]  # an in-place write: the seal no longer holds
+    assert plan.unprepared(backward=False)[0] == "validation"
+    plan.prepare()
+    assert plan.unprepared(backward=True) == []
+    runs = plan.runs()
+    runs[0, :1] = runs[0, :1]  # a derived array written in place is rebuilt from the ranks
+    assert plan.unprepared(backward=False) == ["runs", "schedule"]  # all are dropped and rebuilt

@@ -24,6 +24,14 @@ bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the b
 are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
 ``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows.
 
+CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
+call that built what the capture's calls need), a :func:`bev_pool` call is only launches on torch's current stream and
+torch ops of fixed shapes, so the forward and the backward can be captured with ``torch.cuda.graph`` and replayed
+with new values in the same input tensors. Inside a capture an unprepared plan is refused with a ``RuntimeError``
+(its host reads would break the capture); so is :func:`bev_pool_v2`, which checks and plans on the host on every
+call. Warm up (one eager call per dtype and stream) before capturing, as for any op: the first call of a kernel
+signature records its launch and loads the Warp module.
+
 Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_fwd`` /
 ``dgbev_warp::bev_pool_bwd`` (plain tensors + ints, ``ranks_depth``, runs packed ``[4, R]`` / ``[3, R]`` plus interval schedules as in
 :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, no validation); public functions here (all validation).
@@ -240,6 +248,24 @@ def _mismatch(letters: str, got, want) -> str:
     return ", ".join(f"{names.get(k, k)} is {g}, not {w}" for k, g, w in zip(letters, got, want) if g != w)
 
 
+def _capturing(t) -> bool:
+    """True when ``t`` is a CUDA tensor and torch's current stream is capturing a CUDA graph (eager mode only)."""
+    return (isinstance(t, torch.Tensor) and t.is_cuda and not torch.compiler.is_compiling()
+            and torch.cuda.is_current_stream_capturing())
+
+
+def _check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
+    """Inside a CUDA graph capture: refuse a plan that a call would still validate or build arrays for (host reads)."""
+    needs_grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (depth, feat))
+    missing = plan.unprepared(backward=needs_grad)
+    if backend == "torch":  # the reference reads the ranks only
+        missing = [m for m in missing if m == "validation"]
+    if missing:
+        raise RuntimeError(f"plan: bev_pool is being captured into a CUDA graph, but the plan still needs "
+                           f"{', '.join(missing)} (host reads, which a capture cannot hold): call "
+                           f"plan.prepare(backward={needs_grad}) before the capture (or run the call once eagerly)")
+
+
 def _check_range(name: str, t: torch.Tensor, upper: int, what: str) -> None:
     if t.numel() == 0:
         return
@@ -271,6 +297,8 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
         raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
     if not isinstance(plan, PoolPlan):
         raise TypeError(f"plan must be a PoolPlan (from build_pool_plan), got {type(plan).__name__}")
+    if _capturing(depth):
+        _check_capturable(plan, depth, feat, backend)
     # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
     plan.ensure_valid()
     _check_float("depth", depth, 5)
@@ -348,7 +376,13 @@ def bev_pool_v2(
     ``voxel_pooling_prepare_v2`` builds them), each interval's points share one ``ranks_bev`` and no cell appears in two
     intervals; when ``depth`` needs a gradient, no ``ranks_depth`` value repeats. The feature-sorted backward arrays
     are rebuilt on each call that needs a gradient of ``feat`` (use :func:`bev_pool` with a plan to reuse them).
+    These checks and the runs read values back to the host on every call, so a call cannot be captured into a CUDA
+    graph (``RuntimeError`` inside a capture): capture :func:`bev_pool` with a prepared plan instead.
     """
+    if _capturing(depth):
+        raise RuntimeError("bev_pool_v2 checks its index arrays and builds its runs with host reads on every call, "
+                           "which a CUDA graph capture cannot hold: build a PoolPlan once, call plan.prepare() and "
+                           "capture bev_pool(depth, feat, plan)")
     _check_float("depth", depth)
     _check_float("feat", feat)
     if feat.dtype != depth.dtype:

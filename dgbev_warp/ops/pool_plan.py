@@ -11,7 +11,10 @@ Convention:
 The kernels work on *runs* (:func:`runs_of`): stretches of a cell's points that share one feature pixel, i.e. the
 depth bins of one camera ray inside one cell. Their depths are summed once and their feature row is read once.
 Cameras that do not move between calls can reuse one plan and skip the sort. The runs, their schedule and the
-pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan.
+pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan. Building them
+(and validating an unsealed plan) reads values back to the host; :meth:`PoolPlan.prepare` does it up front, after
+which a call reads nothing from the device and can be captured into a CUDA graph (:meth:`PoolPlan.unprepared` says
+what is still missing).
 
 Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
 known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
@@ -203,6 +206,37 @@ class PoolPlan:
         if "feat_runs" not in self._cache:
             self._store("feat_runs", runs_by_pixel(self.runs()))
         return self._cache["feat_runs"]
+
+    def prepare(self, backward: bool = True) -> PoolPlan:
+        """Do now what :func:`~dgbev_warp.ops.bev_pool.bev_pool` does on first use with host reads (device syncs):
+        validate an unsealed or changed plan (:meth:`ensure_valid`), build the runs and their schedule and, with
+        ``backward``, the pixel-sorted runs of the backward of ``feat``. Afterwards a call with this plan reads
+        nothing from the device, so it can be captured into a CUDA graph. Returns the plan."""
+        self.ensure_valid()
+        self.runs()
+        self.schedule()
+        if backward:
+            self.feat_runs()
+        return self
+
+    def unprepared(self, backward: bool = True) -> list[str]:
+        """What a call of :func:`~dgbev_warp.ops.bev_pool.bev_pool` would still check or build with host reads, in
+        order: ``"validation"`` (not sealed, or changed since), ``"runs"``, ``"schedule"`` and, with ``backward``,
+        ``"feat_runs"``. Empty after :meth:`prepare`, until the plan's tensors are written in place. Host reads
+        only."""
+        cache = self._cache
+        keys = ["runs", "schedule"] + (["feat_runs"] if backward else [])
+        seal = cache.get("seal")
+        try:
+            sealed = seal is not None and seal[0] == self._fingerprint()
+        except (AttributeError, TypeError, RuntimeError):  # a field replaced by something that is not a tensor
+            sealed = False
+        if not sealed:
+            return ["validation", *keys]  # validation (re)seals the plan, which drops the derived arrays
+        for tensors, vs in cache.get("versions", {}).values():
+            if tuple(t._version for t in tensors) != vs:
+                return keys  # ensure_valid drops every derived array when one was written in place
+        return [k for k in keys if k not in cache]
 
     # ------------------------------------------------------------------------------------------------ seal / checks
     def _store(self, key: str, value) -> None:
