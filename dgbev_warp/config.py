@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
+import types
 import typing
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
@@ -165,6 +167,8 @@ class ExperimentConfig:
         return (max(16, int(round(h * s / 16)) * 16), max(16, int(round(w * s / 16)) * 16))
 
     def validate(self) -> "ExperimentConfig":
+        """Check every field's type (as :func:`from_dict` does) and value; a ``ValueError`` names the key."""
+        _check_types(self)
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("source", "target"):
@@ -209,6 +213,7 @@ class ExperimentConfig:
                        "train.warmup_steps": self.train.warmup_steps}.items():
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
+        _check_values(self)
         return self
 
 
@@ -300,19 +305,50 @@ def get_preset(name: str) -> ExperimentConfig:
 
 
 # ---- overrides and (de)serialisation ---------------------------------------------------------------------------
+_TRUE = ("1", "true", "yes", "on")
+_FALSE = ("0", "false", "no", "off")
+_UNION = (typing.Union, types.UnionType)
+
+
+def _type_name(typ) -> str:
+    """``typ`` as the error messages write it: ``a boolean``, ``an integer``, ``a list of 2 numbers``, ..."""
+    origin, args = typing.get_origin(typ), typing.get_args(typ)
+    if origin in _UNION:
+        non_none = [a for a in args if a is not type(None)]
+        return " or ".join(_type_name(a) for a in non_none) + (" or null" if type(None) in args else "")
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0]).split(' ', 1)[1]}s"
+        kinds = {_type_name(a).split(" ", 1)[1] for a in args}
+        return f"a list of {len(args)} {kinds.pop() if len(kinds) == 1 else 'values'}s"
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(typ, str(typ))
+
+
+def _tuple_types(typ, n: int, key: str) -> tuple:
+    """Element types of a ``tuple[...]`` annotation for a value of ``n`` elements (fixed lengths checked)."""
+    args = typing.get_args(typ)
+    if len(args) == 2 and args[1] is Ellipsis:
+        return (args[0],) * n
+    if n != len(args):
+        raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {n} value{'s' if n != 1 else ''}")
+    return args
+
+
 def _coerce(value: str, typ, key: str):
+    """A command-line string as the field type ``typ``: booleans from 1/true/yes/on and 0/false/no/off, numbers as
+    Python parses them (``int`` refuses ``2.5``), tuples as ``a,b`` or ``(a,b)`` with the annotation's length."""
     origin = typing.get_origin(typ)
     args = typing.get_args(typ)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", typing.Union)):
+    if origin in _UNION:
         if value.lower() in ("none", "null", ""):
             if type(None) in args:
                 return None
         non_none = [a for a in args if a is not type(None)]
         return _coerce(value, non_none[0], key)
     if typ is bool:
-        if value.lower() in ("1", "true", "yes", "on"):
+        if value.lower() in _TRUE:
             return True
-        if value.lower() in ("0", "false", "no", "off"):
+        if value.lower() in _FALSE:
             return False
         raise ValueError(f"config key {key}: expected a boolean, got {value!r}")
     if typ in (int, float, str):
@@ -321,10 +357,123 @@ def _coerce(value: str, typ, key: str):
         except ValueError:
             raise ValueError(f"config key {key}: expected {typ.__name__}, got {value!r}") from None
     if origin is tuple:
-        parts = [p for p in value.strip("()[] ").split(",") if p.strip()]
-        elem = args[0] if args else float
-        return tuple(_coerce(p.strip(), elem, key) for p in parts)
+        parts = [p.strip() for p in value.strip("()[] ").split(",") if p.strip()]
+        return tuple(_coerce(p, t, key) for p, t in zip(parts, _tuple_types(typ, len(parts), key)))
     raise ValueError(f"config key {key}: cannot parse {value!r} as {typ}")
+
+
+def _typed(value, typ, key: str, bool_strings: bool = True):
+    """A value from a config file (or a config object) checked against the field type ``typ``, strictly:
+
+    * ``bool``: ``true``/``false``, or (``bool_strings``: a file's values) the strings the command line takes
+      (1/true/yes/on, 0/false/no/off);
+    * ``int``: integers only (``2.5``, ``2.0`` and ``"2"`` are refused; booleans are not integers);
+    * ``float``: integers or floats (``"1e-3"`` is refused: YAML reads ``1e-3`` without a dot as a string);
+    * ``str``: strings only; ``X | None``: ``null`` or an ``X``;
+    * ``tuple[...]``: a list (or tuple) with the annotation's length (``tuple[float, ...]``: any length), each
+      element of its type.
+
+    Returns the value as the field holds it (floats as ``float``, lists as tuples); a ``ValueError`` names the key.
+    """
+    origin, args = typing.get_origin(typ), typing.get_args(typ)
+    if origin in _UNION:
+        if value is None and type(None) in args:
+            return None
+        return _typed(value, [a for a in args if a is not type(None)][0], key, bool_strings)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if bool_strings and isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+            return value.strip().lower() in _TRUE
+        raise ValueError(f"config key {key}: expected a boolean (true/false"
+                         + (f", or one of the strings {'/'.join(_TRUE)} and {'/'.join(_FALSE)}" if bool_strings else "")
+                         + f"), got {value!r}")
+    if typ is int:
+        if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+            return int(value)
+        raise ValueError(f"config key {key}: expected an integer (integers only, no floats or strings), got {value!r}")
+    if typ is float:
+        if isinstance(value, numbers.Real) and not isinstance(value, bool):
+            return float(value)
+        hint = " (YAML reads a number in e-notation without a dot, such as 1e-3, as a string: write 1.0e-3)" \
+            if isinstance(value, str) else ""
+        raise ValueError(f"config key {key}: expected a number, got {value!r}{hint}")
+    if typ is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"config key {key}: expected a string, got {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {value!r}")
+        return tuple(_typed(v, t, f"{key}[{i}]", bool_strings)
+                     for i, (v, t) in enumerate(zip(value, _tuple_types(typ, len(value), key))))
+    raise ValueError(f"config key {key}: unsupported field type {typ}")
+
+
+def _check_types(cfg: ExperimentConfig) -> None:
+    """Every field of ``cfg`` against its declared type (:func:`_typed`; a boolean field must hold a real ``bool``);
+    a ``ValueError`` names the key."""
+    def walk(obj, prefix: str) -> None:
+        hints = typing.get_type_hints(type(obj))
+        for f in fields(obj):
+            v, key = getattr(obj, f.name), prefix + f.name
+            if is_dataclass(hints[f.name]):
+                if not isinstance(v, hints[f.name]):
+                    raise ValueError(f"config key {key}: expected a {hints[f.name].__name__}, got {v!r}")
+                walk(v, key + ".")
+            else:
+                _typed(v, hints[f.name], key, bool_strings=False)
+
+    walk(cfg, "")
+
+
+def _check_values(cfg: ExperimentConfig) -> None:
+    """Ranges and orders of the numeric fields (after :func:`_check_types`); a ``ValueError`` names the key."""
+    d, m, t = cfg.data, cfg.model, cfg.train
+    finite_nonneg = {"model.depth_loss_weight": m.depth_loss_weight, "difl.loss_weight": cfg.difl.loss_weight,
+                     "difl.grl_lambda": cfg.difl.grl_lambda, "dpa.yaw_range": cfg.dpa.yaw_range,
+                     "dpa.pitch_range": cfg.dpa.pitch_range, "dpa.roll_range": cfg.dpa.roll_range,
+                     "data.rot_range_deg": d.rot_range_deg, "data.bev_rot_range_deg": d.bev_rot_range_deg}
+    for key, v in finite_nonneg.items():
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
+    for k in ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels"):
+        if getattr(m, k) < 0:
+            raise ValueError(f"model.{k} must be an integer >= 0 (0 = the detector's default), got {getattr(m, k)!r}")
+    if not (0.0 <= t.eval_score_threshold < 1.0):
+        raise ValueError(f"train.eval_score_threshold must be in [0, 1), got {t.eval_score_threshold!r}")
+    if d.max_val_samples is not None and d.max_val_samples < 1:
+        raise ValueError(f"data.max_val_samples must be null (all samples) or >= 1, got {d.max_val_samples!r}")
+    if not (cfg.idd.f_ref == 0 or (math.isfinite(cfg.idd.f_ref) and cfg.idd.f_ref > 0)):
+        raise ValueError(f"idd.f_ref must be 0 (the documented default) or a positive finite focal length in "
+                         f"pixels, got {cfg.idd.f_ref!r}")
+    th = cfg.difl.thresholds
+    if th is not None and (len(th) < 1 or not all(math.isfinite(v) for v in th)
+                           or any(b <= a for a, b in zip(th, th[1:]))):
+        raise ValueError(f"difl.thresholds must be null (the paper's) or at least one finite number, strictly "
+                         f"increasing, got {th!r}")
+    if d.input_size is not None and min(d.input_size) < 1:
+        raise ValueError(f"data.input_size must be (H, W) of positive integers, got {d.input_size!r}")
+    for key, (lo, hi, step) in (("model.grid_xbound", m.grid_xbound), ("model.grid_ybound", m.grid_ybound),
+                                ("model.grid_zbound", m.grid_zbound)):
+        if not (all(math.isfinite(v) for v in (lo, hi, step)) and hi > lo and step > 0):
+            raise ValueError(f"{key} must be (min, max, step) of finite numbers with max > min and step > 0, "
+                             f"got {(lo, hi, step)!r}")
+    lo, hi = m.metric_depth_range
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo and hi - lo >= m.depth_step):
+        raise ValueError(f"model.metric_depth_range must be (min, max) in metres, finite, 0 <= min and max - min >= "
+                         f"model.depth_step ({m.depth_step}: at least two bins), got {(lo, hi)!r}")
+    lo, hi = d.bev_scale_range
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"data.bev_scale_range must be (min, max), finite, 0 < min <= max, got {(lo, hi)!r}")
+    if d.resize_delta is not None:
+        lo, hi = d.resize_delta
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ValueError(f"data.resize_delta must be (lo, hi), finite, lo <= hi, got {(lo, hi)!r}")
+        if resize_range(cfg.train_dataset, d.resize_delta)[0] <= 0:
+            raise ValueError(f"data.resize_delta {(lo, hi)!r} gives a resize factor <= 0 at {cfg.train_dataset}'s "
+                             f"native width ({NATIVE_WIDTH[cfg.train_dataset]}): lo must be > "
+                             f"{-REFERENCE_WIDTH / NATIVE_WIDTH[cfg.train_dataset]:.4f}")
 
 
 def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
@@ -339,10 +488,14 @@ def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
             raise ValueError(f"unknown config key {key!r} (no section {p!r}); sections: "
                              f"{[f.name for f in fields(ExperimentConfig) if is_dataclass(getattr(cfg, f.name))]}")
         obj = getattr(obj, p)
+    if not is_dataclass(obj):
+        raise ValueError(f"unknown config key {key!r}: {'.'.join(parts[:-1])} is a field, not a section")
     hints = typing.get_type_hints(type(obj))
     name = parts[-1]
     if name not in hints or name not in {f.name for f in fields(obj)}:
         raise ValueError(f"unknown config key {key!r}; {type(obj).__name__} has {[f.name for f in fields(obj)]}")
+    if is_dataclass(hints[name]):
+        raise ValueError(f"config key {key!r} is a section; set its fields ({key}.<field>=value)")
     coerced = _coerce(value, hints[name], key)
     if obj is cfg and name == "method":  # `method=` switches the DG-BEV components like --method does
         if coerced not in METHODS:
@@ -357,25 +510,28 @@ def to_dict(cfg: ExperimentConfig) -> dict:
 
 
 def from_dict(d: dict) -> ExperimentConfig:
-    def build(cls, values: dict):
+    """An :class:`ExperimentConfig` from nested mappings (a parsed config file): every value is checked against its
+    field's declared type (:func:`_typed`: strict, no silent conversions), unknown keys are refused; a
+    ``ValueError`` names the key. Missing keys take the dataclass defaults."""
+    def build(cls, values, prefix: str):
+        if not isinstance(values, dict):
+            where = f"config key {prefix[:-1]}" if prefix else "the config"
+            raise ValueError(f"{where}: expected a mapping of {cls.__name__} fields, got {values!r}")
+        unknown = set(values) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown config keys for {cls.__name__}"
+                             f"{f' (section {prefix[:-1]})' if prefix else ''}: {sorted(map(str, unknown))}")
         hints = typing.get_type_hints(cls)
         kwargs = {}
         for f in fields(cls):
             if f.name not in values:
                 continue
-            v = values[f.name]
             t = hints[f.name]
-            if is_dataclass(t):
-                v = build(t, v)
-            elif isinstance(v, list):
-                v = tuple(v)
-            kwargs[f.name] = v
-        unknown = set(values) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(unknown)}")
+            key = prefix + f.name
+            kwargs[f.name] = build(t, values[f.name], key + ".") if is_dataclass(t) else _typed(values[f.name], t, key)
         return cls(**kwargs)
 
-    return build(ExperimentConfig, d)
+    return build(ExperimentConfig, d, "")
 
 
 def save_config(cfg: ExperimentConfig, path: Path) -> None:
@@ -383,14 +539,24 @@ def save_config(cfg: ExperimentConfig, path: Path) -> None:
 
 
 def load_config(path: Path) -> ExperimentConfig:
-    """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.safe_load``: no code runs)."""
+    """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.safe_load``: no code runs; a tag
+    that would construct a Python object is refused). Every error is a ``ValueError`` naming the file (and the key)."""
     text = Path(path).read_text()
     if str(path).endswith((".yaml", ".yml")):
         import yaml
 
-        data = yaml.safe_load(text)
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:  # a python/* tag (ConstructorError) or a syntax error
+            raise ValueError(f"config file {path} is not a plain YAML mapping: {exc}") from None
     else:
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
-    return from_dict(data)
+    try:
+        return from_dict(data)
+    except ValueError as exc:
+        raise ValueError(f"config file {path}: {exc}") from None

@@ -58,11 +58,11 @@ def test_config_file_with_unknown_key_is_rejected(tmp_path):
 
 
 def test_yaml_config_is_loaded_with_safe_load(tmp_path):
-    (tmp_path / "evil.yaml").write_text("!!python/object/apply:os.system ['echo hacked']\n")
-    import yaml
-
-    with pytest.raises(yaml.constructor.ConstructorError):
+    marker = tmp_path / "hacked"
+    (tmp_path / "evil.yaml").write_text(f"!!python/object/apply:os.system ['touch {marker}']\n")
+    with pytest.raises(ValueError, match=r"config file .*evil\.yaml"):  # a clean error naming the file
         load_config(tmp_path / "evil.yaml")
+    assert not marker.exists()  # no code ran
     (tmp_path / "ok.yaml").write_text("name: x\ntrain:\n  steps: 3\n")
     assert load_config(tmp_path / "ok.yaml").train.steps == 3
 
@@ -96,3 +96,132 @@ def test_validate_rejects_bad_values_naming_the_key(assignment, key):
     apply_override(cfg, assignment)  # parses: the value has the right type
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
         cfg.validate()
+
+
+def test_truncated_json_config_names_the_file(tmp_path):
+    (tmp_path / "cut.json").write_text(json.dumps(to_dict(get_preset("lyft2nus")))[:200])
+    with pytest.raises(ValueError, match=r"cut\.json"):
+        load_config(tmp_path / "cut.json")
+
+
+def _file_config(tmp_path, section, key, value, suffix="json"):
+    d = to_dict(get_preset("lyft2nus"))
+    if key is None:
+        d[section] = value
+    else:
+        d[section][key] = value
+    path = tmp_path / f"c.{suffix}"
+    if suffix == "json":
+        path.write_text(json.dumps(d))
+    else:
+        import yaml
+
+        path.write_text(yaml.safe_dump(json.loads(json.dumps(d))))
+    return path
+
+
+@pytest.mark.parametrize("suffix", ["json", "yaml"])
+@pytest.mark.parametrize("value, expected", [(False, False), (True, True), ("no", False), ("off", False),
+                                             ("yes", True), ("TRUE", True)])
+def test_config_file_booleans_are_real_booleans(tmp_path, suffix, value, expected):
+    assert load_config(_file_config(tmp_path, "data", "flip", value, suffix)).data.flip is expected
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("data", "flip", "nope", "data.flip: expected a boolean"),
+    ("data", "flip", 1, "data.flip: expected a boolean"),  # ints are not booleans
+    ("train", "batch_size", 2.5, "train.batch_size: expected an integer"),
+    ("train", "batch_size", 2.0, "train.batch_size: expected an integer"),  # strict: integral floats too
+    ("train", "batch_size", "2", "train.batch_size: expected an integer"),
+    ("train", "batch_size", True, "train.batch_size: expected an integer"),
+    ("train", "lr", "1e-3", "train.lr: expected a number"),
+    ("train", "lr", [1.0], "train.lr: expected a number"),
+    ("name", None, 5, "name: expected a string"),
+    ("model", "grid_xbound", [-51.2, 51.2], "model.grid_xbound: expected a list of 3 numbers, got 2 values"),
+    ("model", "metric_depth_range", [2.0, 30.0, 58.0], "model.metric_depth_range: expected a list of 2 numbers"),
+    ("model", "metric_depth_range", 58.0, "model.metric_depth_range: expected a list of 2 numbers"),
+    ("data", "input_size", [256, "704"], r"data.input_size\[1\]: expected an integer"),
+    ("data", "input_size", [256.0, 704.0], r"data.input_size\[0\]: expected an integer"),
+    ("difl", "thresholds", ["a"], r"difl.thresholds\[0\]: expected a number"),
+    ("train", None, 5, "config key train: expected a mapping of TrainConfig fields"),
+    ("data", "source_root", 3, "data.source_root: expected a string"),
+])
+def test_config_file_values_are_checked_against_their_types(tmp_path, section, key, value, message):
+    with pytest.raises(ValueError, match=r"c\.json: .*" + message.replace(".", r"\.")):
+        load_config(_file_config(tmp_path, section, key, value))
+
+
+def test_config_file_types_are_normalised(tmp_path):
+    cfg = load_config(_file_config(tmp_path, "train", "lr", 1))  # an integer where a float is declared: 1.0
+    assert isinstance(cfg.train.lr, float) and cfg.train.lr == 1.0
+    cfg = from_dict({"data": {"input_size": [128, 352]}, "difl": {"thresholds": [300, 600]}})
+    assert cfg.data.input_size == (128, 352) and cfg.difl.thresholds == (300.0, 600.0)
+    assert all(isinstance(v, float) for v in cfg.difl.thresholds)
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("model.grid_xbound=-51.2,51.2", "model.grid_xbound: expected a list of 3 numbers"),
+    ("model.metric_depth_range=2", "model.metric_depth_range: expected a list of 2 numbers"),
+    ("data.bev_scale_range=1,2,3", "data.bev_scale_range: expected a list of 2 numbers"),
+    ("data.input_size=(128,)", "data.input_size: expected a list of 2 integers"),
+    ("train.batch_size=2.5", "train.batch_size: expected int"),
+])
+def test_override_tuple_lengths_and_integers_are_checked(assignment, message):
+    with pytest.raises(ValueError, match=message.replace(".", r"\.")):
+        apply_override(get_preset("lyft2nus"), assignment)
+
+
+def test_validate_checks_types_of_fields_set_in_code():
+    cfg = get_preset("lyft2nus")
+    cfg.model.grid_xbound = (-51.2, 51.2)
+    with pytest.raises(ValueError, match=r"model\.grid_xbound"):
+        cfg.validate()
+    cfg = get_preset("lyft2nus")
+    cfg.data.flip = "no"
+    with pytest.raises(ValueError, match=r"data\.flip: expected a boolean"):
+        cfg.validate()
+
+
+@pytest.mark.parametrize("assignment, key", [
+    ("model.depth_loss_weight=nan", "model.depth_loss_weight"), ("model.depth_loss_weight=-1", "model.depth_loss_weight"),
+    ("model.depth_loss_weight=inf", "model.depth_loss_weight"), ("difl.loss_weight=-0.5", "difl.loss_weight"),
+    ("difl.loss_weight=nan", "difl.loss_weight"), ("difl.grl_lambda=inf", "difl.grl_lambda"),
+    ("difl.grl_lambda=-0.1", "difl.grl_lambda"), ("dpa.yaw_range=-0.1", "dpa.yaw_range"),
+    ("dpa.pitch_range=nan", "dpa.pitch_range"), ("dpa.roll_range=inf", "dpa.roll_range"),
+    ("data.rot_range_deg=-5", "data.rot_range_deg"), ("data.bev_rot_range_deg=nan", "data.bev_rot_range_deg"),
+    ("train.eval_score_threshold=1", "train.eval_score_threshold"),
+    ("train.eval_score_threshold=-0.1", "train.eval_score_threshold"),
+    ("train.eval_score_threshold=nan", "train.eval_score_threshold"),
+    ("model.metric_depth_range=58,2", "model.metric_depth_range"),
+    ("model.metric_depth_range=-1,58", "model.metric_depth_range"),
+    ("model.metric_depth_range=2,2.2", "model.metric_depth_range"),  # fewer than two bins of depth_step 0.5
+    ("model.metric_depth_range=2,inf", "model.metric_depth_range"),
+    ("data.bev_scale_range=2,1", "data.bev_scale_range"), ("data.bev_scale_range=0,1", "data.bev_scale_range"),
+    ("data.resize_delta=0.2,-0.1", "data.resize_delta"), ("data.resize_delta=-0.9,0.1", "data.resize_delta"),
+    ("data.resize_delta=nan,0.1", "data.resize_delta"),
+    ("model.grid_xbound=51.2,-51.2,0.8", "model.grid_xbound"), ("model.grid_ybound=-51.2,51.2,0", "model.grid_ybound"),
+    ("model.grid_zbound=-5,nan,8", "model.grid_zbound"),
+    ("data.max_val_samples=0", "data.max_val_samples"), ("data.max_val_samples=-3", "data.max_val_samples"),
+    ("idd.f_ref=-100", "idd.f_ref"), ("idd.f_ref=nan", "idd.f_ref"), ("idd.f_ref=inf", "idd.f_ref"),
+    ("difl.thresholds=600,300", "difl.thresholds"), ("difl.thresholds=300,300", "difl.thresholds"),
+    ("difl.thresholds=300,inf", "difl.thresholds"),
+    ("model.bev_channels=-1", "model.bev_channels"), ("model.neck_channels=-8", "model.neck_channels"),
+    ("model.depthnet_channels=-1", "model.depthnet_channels"),
+    ("model.bev_neck_channels=-1", "model.bev_neck_channels"), ("model.head_channels=-2", "model.head_channels"),
+    ("data.input_size=0,704", "data.input_size"),
+])
+def test_validate_rejects_bad_ranges_naming_the_key(assignment, key):
+    cfg = get_preset("lyft2nus")
+    apply_override(cfg, assignment)  # parses: the value has the right type
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        cfg.validate()
+
+
+@pytest.mark.parametrize("assignment", ["idd.f_ref=0", "idd.f_ref=1200", "data.max_val_samples=1",
+                                        "data.max_val_samples=none", "difl.thresholds=300,600",
+                                        "data.bev_scale_range=1,1", "model.bev_channels=0",
+                                        "train.eval_score_threshold=0", "data.resize_delta=-0.1,0.1"])
+def test_validate_accepts_edge_values(assignment):
+    cfg = get_preset("lyft2nus")
+    apply_override(cfg, assignment)
+    cfg.validate()

@@ -256,3 +256,61 @@ def test_no_progress_silences_every_bar(tmp_path, capfd):
     assert "(target)" in printed.out  # the run went through evaluation on the target
     for bar in ("lyft synth", "nuscenes synth", "sample/s", "it/s", "train:"):
         assert bar not in text, bar
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_refused_resume_or_eval_leaves_the_run_as_it_was(synth_dir, tmp_path, capsys):
+    from dgbev_warp.training.cli import build_config, parse_args
+    from dgbev_warp.training.trainer import Trainer
+
+    out = tmp_path / "run"
+    assert main(tiny(synth_dir, "--out", str(out), "--no-eval")) == 0
+    before = snapshot(out)
+    capsys.readouterr()
+    # another config: refused before anything is written, naming the keys that differ and the run's own config
+    assert main(tiny(synth_dir, "--out", str(out), "--no-eval", "--resume", "auto", "--set", "train.lr=0.005",
+                     "--set", "model.context_channels=16")) == 2
+    err = capsys.readouterr().err
+    assert "train.lr (checkpoint 0.001, this run 0.005)" in err and "model.context_channels" in err
+    assert f"--cfg {out / 'config.json'}" in err and "Traceback" not in err
+    assert snapshot(out) == before
+    # the API table1 uses (Trainer, then resume) writes nothing either
+    cfg = build_config(parse_args(tiny(synth_dir, "--set", "train.lr=0.005")))
+    trainer = Trainer(cfg, tmp_path / "cell", log=lambda *a, **k: None)
+    with pytest.raises(ValueError, match=r"train\.lr"):
+        trainer.resume(out / "checkpoints" / "last.pt")
+    assert not (tmp_path / "cell").exists()
+    # --eval-only with another architecture's weights: a clear error, nothing written
+    assert main(tiny(synth_dir, "--out", str(tmp_path / "eval"), "--eval-only", str(out / "checkpoints" / "last.pt"),
+                     "--set", "model.context_channels=16")) == 2
+    err = capsys.readouterr().err
+    assert "another architecture" in err and "model.context_channels (checkpoint 8, this run 16)" in err
+    assert "load_state_dict" not in err and not (tmp_path / "eval").exists()
+
+
+def test_resume_after_a_crash_does_not_repeat_logged_steps(synth_dir, tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "crash"
+    patch_loss_from_call(monkeypatch, 4, lambda model, loss: loss * float("nan"))  # step 4 diverges
+    assert main(tiny(synth_dir, "--out", str(out), "--no-eval", "--set", "train.steps=4")) == 3  # ckpt_every=2
+    assert load_checkpoint(out / "checkpoints" / "last.pt")["step"] == 2
+    steps = lambda: [json.loads(x)["step"] for x in (out / "train_log.jsonl").read_text().splitlines()]
+    assert steps() == [1, 2, 3]  # step 3 was logged after the last checkpoint
+    monkeypatch.undo()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = out / "checkpoints" / f".last.pt.tmp-{dead.pid}"  # a checkpoint write that died
+    stale.write_bytes(b"partial")
+    assert main(tiny(synth_dir, "--out", str(out), "--no-eval", "--set", "train.steps=4", "--resume", "auto")) == 0
+    assert steps() == [1, 2, 3, 4]  # not 1, 2, 3, 3, 4
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("train/total")] == [1, 2, 3, 4]
+    assert not stale.exists()

@@ -1,14 +1,21 @@
-"""Atomic, code-free checkpoints.
+"""Atomic, durable, code-free and checked checkpoints.
 
 A checkpoint is a ``torch.save`` of plain containers and tensors (model, optimizer and scheduler state, step, RNG
-states, the resolved config as a dict), written to a temporary file in the same folder and renamed over the target,
-so a crash never leaves a half-written file. It is loaded with ``torch.load(weights_only=True)``: a checkpoint from
-elsewhere cannot run code.
+states, the resolved config as a dict) plus a SHA-256 digest of that content (:func:`payload_digest`, key
+``payload_sha256``). It is written to a temporary file in the same folder, fsynced and renamed over the target, so a
+crash never leaves a half-written checkpoint (a dead writer's temporary file is removed by the next write, or by
+:func:`remove_stale_temp_files`). It is loaded with ``torch.load(weights_only=True)``, so a checkpoint from elsewhere
+cannot run code, and its content is checked against the digest, so a damaged file is an error rather than wrong
+weights. Checkpoints without a digest (written before digests were stored, or bare state dicts) load with a warning.
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
 import random
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -40,19 +47,210 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+DIGEST_KEY = "payload_sha256"
+_TMP = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)$")
+
+
+def payload_digest(content) -> str:
+    """SHA-256 over a checkpoint's content: its structure (container kinds, keys, order), every leaf value, and each
+    tensor's dtype, shape and bytes (in row-major order, whatever its strides or device). The same content gives the
+    same digest after a ``torch.save`` / ``torch.load`` round trip; a changed byte of any tensor changes it."""
+    h = hashlib.sha256()
+
+    def feed(obj) -> None:
+        if isinstance(obj, torch.Tensor):
+            t = obj.detach()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            if t.numel():
+                h.update(t.cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+        elif isinstance(obj, dict):
+            h.update(f"D{len(obj)}".encode())
+            for k, v in obj.items():
+                feed(k)
+                feed(v)
+        elif isinstance(obj, (list, tuple)):
+            h.update(f"{'L' if isinstance(obj, list) else 'U'}{len(obj)}".encode())
+            for v in obj:
+                feed(v)
+        elif obj is None or isinstance(obj, (bool, int, str, bytes)):
+            h.update(f"{type(obj).__name__}:{obj!r}".encode())
+        elif isinstance(obj, float):
+            h.update(f"float:{obj.hex()}".encode())
+        else:
+            raise TypeError(f"checkpoint content holds a {type(obj).__name__} ({obj!r}); a checkpoint holds tensors, "
+                            "numbers, strings, None and dicts/lists/tuples of them only")
+
+    feed(content)
+    return h.hexdigest()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def remove_stale_temp_files(folder: Path) -> list[Path]:
+    """Delete the ``.<name>.tmp-<pid>`` files in ``folder`` left by a checkpoint write that never finished (its
+    process ``pid`` is no longer alive on this host; this process's own pid counts as alive). Returns the removed
+    paths."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TMP.match(p.name)
+        if m is None or not p.is_file():
+            continue
+        pid = int(m["pid"])
+        if pid == os.getpid() or _alive(pid):
+            continue
+        try:
+            p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # a platform without directory file descriptors
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def save_checkpoint(path: Path, **content) -> None:
+    """``torch.save`` of ``content`` plus its :func:`payload_digest` (key ``payload_sha256``): written to
+    ``.<name>.tmp-<pid>`` in the same folder, flushed to disk (``fsync``), renamed over ``path`` and the rename made
+    durable (``fsync`` of the folder). Stale temp files of dead writers in the folder are removed first; a failed
+    write removes its own."""
     path = Path(path)
+    if DIGEST_KEY in content:
+        raise ValueError(f"save_checkpoint: {DIGEST_KEY!r} is reserved for the payload digest")
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(path.parent)
+    payload = {**content, DIGEST_KEY: payload_digest(content)}
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(content, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+# torch's advice in its load errors: re-running with weights_only=False or allow-listing globals runs the file's code
+_UNSAFE_ADVICE = re.compile(r"weights_only[`'\"]?\s*(set to|=)\s*[`'\"]?False|safe_globals|file an issue|"
+                            r"trusted source|trust this|Weights only load failed|Check the documentation", re.I)
+
+
+def _reason(exc: BaseException) -> str:
+    """``exc``'s message without torch's advice on how to load the file unsafely; never empty."""
+    text = str(exc)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    parts = [p.strip() for p in re.split(r"(?<=[.!?])\s+|\n+", text) if p.strip()]
+    text = " ".join(p for p in parts if not _UNSAFE_ADVICE.search(p))
+    return text or type(exc).__name__
 
 
 def load_checkpoint(path: Path, map_location="cpu") -> dict:
+    """The content of a checkpoint written by :func:`save_checkpoint`, loaded with ``torch.load(weights_only=True)``
+    (no code in the file can run) and checked against its stored payload digest; the digest key is not returned.
+
+    Errors (each names the file): a missing file (``FileNotFoundError``); an empty file, a file that is not a
+    checkpoint or is damaged, one that needs code to load, or content that does not match its digest
+    (``ValueError``). A file without a digest (an older checkpoint or a bare ``torch.save`` of a state dict) loads
+    with a ``UserWarning`` that it could not be checked.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.stat().st_size == 0:
+        raise ValueError(f"checkpoint {path} cannot be loaded: the file is empty (0 bytes)")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # pickle with code, or not a checkpoint at all
-        raise ValueError(f"checkpoint {path} could not be loaded safely (weights_only=True): {exc}") from exc
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:  # weights_only refused a global or an opcode: the file needs code to load
+        raise ValueError(f"checkpoint {path} was refused by the safe loader (weights_only=True): it holds more than "
+                         f"tensors and plain containers ({_reason(exc)})") from None
+    except Exception as exc:  # not a checkpoint at all, truncated or damaged
+        raise ValueError(f"checkpoint {path} could not be read: the file is not a checkpoint, or is damaged or "
+                         f"truncated ({_reason(exc)})") from None
+    if not isinstance(ck, dict) or DIGEST_KEY not in ck:
+        warnings.warn(f"checkpoint {path} holds no payload digest (written without one): loaded without an "
+                      "integrity check", UserWarning, stacklevel=2)
+        return ck
+    stored = ck.pop(DIGEST_KEY)
+    try:
+        actual = payload_digest(ck)
+    except TypeError as exc:
+        raise ValueError(f"checkpoint {path} is damaged: {exc}") from None
+    if actual != stored:
+        raise ValueError(f"checkpoint {path} is damaged: its content does not match the digest stored with it "
+                         f"(sha256 {str(stored)[:16]}..., content {actual[:16]}...); use another checkpoint")
+    return ck
+
+
+# Config keys a run may be continued (--resume) with other values of: how long it trains, where and how the same
+# computation runs, how often it logs and checkpoints, and how it is evaluated. Every other key must equal the
+# checkpoint's config (``config=to_dict(cfg)`` in the checkpoint), so a resumed run is the run it continues.
+RESUME_MAY_DIFFER = {
+    "train.steps": "extends (or shortens) the run; the schedule follows the new value",
+    "train.batch_size": "per-process batch: may change with the number of processes, the global batch may not "
+                        "(checked separately)",
+    "train.device": "where the run continues",
+    "train.compile": "the same modules, compiled or eager",
+    "train.memory_format": "the same weights in another layout",
+    "train.prefetch": "the same batches, built ahead or not",
+    "train.log_every": "logging cadence",
+    "train.ckpt_every": "checkpoint cadence",
+    "train.eval_score_threshold": "evaluation only",
+    "data.max_val_samples": "evaluation only",
+    "note": "text printed with the results",
+}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def config_differences(saved: dict, requested: dict, defaults: dict | None = None,
+                       may_differ=RESUME_MAY_DIFFER) -> list[tuple[str, object, object]]:
+    """``(key, saved value, requested value)`` for each config key (dotted, e.g. ``train.lr``) whose values differ,
+    except the keys of ``may_differ``. Both configs are nested dicts as :func:`dgbev_warp.config.to_dict` gives; a
+    key that ``saved`` lacks (a config written before the key existed) counts as its value in ``defaults``; a key
+    that ``requested`` lacks is not compared."""
+    s, r = _flatten(saved), _flatten(requested)
+    d = _flatten(defaults) if defaults is not None else {}
+    missing = object()
+    diffs = []
+    for key, want in r.items():
+        if key in may_differ:
+            continue
+        have = s.get(key, d.get(key, missing))
+        if have is missing or have != want:
+            diffs.append((key, "(absent)" if have is missing else have, want))
+    return diffs

@@ -13,7 +13,8 @@ import torch
 
 from ..config import ExperimentConfig, save_config, to_dict
 from .batch import BatchBuilder
-from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import (RESUME_MAY_DIFFER, config_differences, load_checkpoint, remove_stale_temp_files, rng_state,
+                         save_checkpoint, set_rng_state)
 from .data_setup import DomainData, build_domain
 from .depth_error import DepthErrorBands
 from .dg_hooks import DGHooks
@@ -65,9 +66,9 @@ class Trainer:
         self.device = resolve_device(cfg.train.device, self.info)
         torch.manual_seed(cfg.train.seed)
         np.random.seed(cfg.train.seed)
-        if self.info.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, self.out / "config.json")
+        # the run folder (and its config.json) is written by _open_run_folder: only once a checkpoint to continue
+        # from (resume, load_weights) was checked against this config, so a refused command leaves the folder as it was
+        self._folder_open = False
         self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log,
                                                    progress)
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
@@ -100,9 +101,43 @@ class Trainer:
         self.history: list[dict] = []
 
     # ---- checkpoints -------------------------------------------------------------------------------------------
+    def _open_run_folder(self) -> None:
+        """Rank 0, once: create the run folder, write ``config.json`` and remove the temp files of checkpoint writes
+        that died (:func:`remove_stale_temp_files`)."""
+        if self._folder_open or not self.info.is_main:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_config(self.cfg, self.out / "config.json")
+        remove_stale_temp_files(self.out / "checkpoints")
+        self._folder_open = True
+
+    def _check_fits(self, state, path: Path, saved_config) -> None:
+        """``state`` (a model state dict) has exactly this model's tensors and shapes, else a ``ValueError`` that
+        says which differ (and how the checkpoint's config differs from this run's, when it has one)."""
+        mine = self.model.state_dict()
+        if not isinstance(state, dict):
+            raise ValueError(f"checkpoint {path} holds no model state dict (found a {type(state).__name__})")
+        missing = [k for k in mine if k not in state]
+        extra = [k for k in state if k not in mine]
+        shapes = [f"{k} {list(state[k].shape)} (this model: {list(v.shape)})" for k, v in mine.items()
+                  if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != v.shape]
+        if not (missing or extra or shapes):
+            return
+        parts = [f"{len(shapes)} tensors of another shape, e.g. {', '.join(shapes[:3])}" if shapes else "",
+                 f"{len(missing)} of this model's tensors missing, e.g. {', '.join(missing[:3])}" if missing else "",
+                 f"{len(extra)} tensors this model does not have, e.g. {', '.join(extra[:3])}" if extra else ""]
+        msg = f"checkpoint {path} was written by another architecture: " + "; ".join(p for p in parts if p)
+        if isinstance(saved_config, dict):
+            diffs = [d for d in config_differences(saved_config, to_dict(self.cfg), to_dict(ExperimentConfig()))
+                     if d[0].startswith(ARCHITECTURE_KEYS)]
+            if diffs:
+                msg += ". Its config differs from this run's in " + _format_diffs(diffs)
+        raise ValueError(msg + f". {_own_config_hint(path)}")
+
     def save(self, name: str = "last.pt") -> Path | None:
         if not self.info.is_main:
             return None
+        self._open_run_folder()
         path = self.out / "checkpoints" / name
         save_checkpoint(path, model=self.model.state_dict(), optimizer=self.optimizer.state_dict(),
                         scheduler=self.scheduler.state_dict(), step=self.step, rng=rng_state(),
@@ -118,13 +153,27 @@ class Trainer:
         return "no checkpoint was written yet (the first comes at train.ckpt_every steps)"
 
     def resume(self, path: Path) -> None:
+        """Continue the run of checkpoint ``path``: its config must equal this run's except the keys of
+        :data:`~dgbev_warp.training.checkpoint.RESUME_MAY_DIFFER`, its global batch must be this run's, and its model
+        must be this model; otherwise a ``ValueError`` says what differs, and the run folder is not touched."""
         ck = load_checkpoint(path, map_location=self.device)
+        if not isinstance(ck, dict) or not {"model", "optimizer", "scheduler", "step", "rng"} <= set(ck):
+            raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step "
+                             f"or RNG state); --eval-only evaluates bare weights")
         g = int(ck.get("global_batch", self.global_batch))
         if g != self.global_batch:
             raise ValueError(
                 f"resume: checkpoint {path} was trained with a global batch of {g} ({ck.get('world_size', '?')} "
                 f"processes); this run has {self.cfg.train.batch_size} x {self.info.world_size} = {self.global_batch}. "
                 f"An exact resume needs the same global batch: set train.batch_size so that batch_size x processes = {g}")
+        if isinstance(ck.get("config"), dict):
+            diffs = config_differences(ck["config"], to_dict(self.cfg), to_dict(ExperimentConfig()))
+            if diffs:
+                raise ValueError(
+                    f"resume: checkpoint {path} belongs to a run with another config; it differs from this one in "
+                    f"{_format_diffs(diffs)}. Only {', '.join(RESUME_MAY_DIFFER)} may differ on resume. "
+                    f"{_own_config_hint(path)} ({self.out} was left as it was)")
+        self._check_fits(ck["model"], path, ck.get("config"))
         self.model.load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
         self.scheduler.load_state_dict(ck["scheduler"])
@@ -133,13 +182,18 @@ class Trainer:
             group["lr"] = base * f(self.scheduler.last_epoch)
         self.step = int(ck["step"])
         set_rng_state(ck["rng"])
+        self._open_run_folder()
         self.log(f"resumed from {path} at step {self.step}")
 
     def load_weights(self, path: Path) -> None:
-        """Model weights only (for ``--eval-only``): a trainer checkpoint or a bare state dict."""
+        """Model weights only (for ``--eval-only``): a trainer checkpoint or a bare state dict. Weights of another
+        architecture are a ``ValueError`` naming the tensors (and config keys) that differ."""
         ck = load_checkpoint(path, map_location=self.device)
-        self.model.load_state_dict(ck["model"] if "model" in ck else ck)
-        self.step = int(ck.get("step", 0))
+        trainer_ck = isinstance(ck, dict) and "model" in ck
+        self._check_fits(ck["model"] if trainer_ck else ck, path, ck.get("config") if trainer_ck else None)
+        self.model.load_state_dict(ck["model"] if trainer_ck else ck)
+        self.step = int(ck.get("step", 0)) if trainer_ck else 0
+        self._open_run_folder()
 
     # ---- training ----------------------------------------------------------------------------------------------
     def _autocast(self):
@@ -228,9 +282,14 @@ class Trainer:
         end = cfg.steps if stop_at is None else min(cfg.steps, int(stop_at))
         self._end = end
         if self.info.is_main:
+            self._open_run_folder()
+        if self.info.is_main and self.writer is None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(self.out / "tensorboard"))
+            # the log holds this run's steps up to self.step: records a crashed run wrote after its last checkpoint
+            # are dropped (they are trained again), and TensorBoard drops its events after self.step likewise
+            _truncate_log(self.out / "train_log.jsonl", self.step)
+            self.writer = SummaryWriter(str(self.out / "tensorboard"), purge_step=self.step + 1)
         bar = tqdm(total=cfg.steps, initial=self.step, disable=not (progress and self.info.is_main), desc="train",
                    file=sys.stdout, dynamic_ncols=True)
         t0, n0 = time.perf_counter(), self.step
@@ -253,6 +312,8 @@ class Trainer:
                     self.save()
         finally:
             bar.close()
+            if self.writer:
+                self.writer.flush()
         elapsed = time.perf_counter() - t0
         # one hash of the parameters per rank: DDP keeps them bit-identical (BN running statistics are per rank on CPU)
         self.replica_hashes = gather_objects(state_hash(dict(self.model.named_parameters())), self.info)
@@ -324,6 +385,42 @@ class Trainer:
             save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
         barrier(self.info)
         return report
+
+
+# config keys (prefixes) that shape the network or its outputs: named when a checkpoint does not fit the model
+ARCHITECTURE_KEYS = ("method", "model.", "idd.", "difl.", "data.source", "data.target", "data.input_size",
+                     "data.input_scale")
+
+
+def _format_diffs(diffs, limit: int = 8) -> str:
+    text = ", ".join(f"{k} (checkpoint {a!r}, this run {b!r})" for k, a, b in diffs[:limit])
+    return text + (f" and {len(diffs) - limit} more" if len(diffs) > limit else "")
+
+
+def _own_config_hint(path: Path) -> str:
+    own = Path(path).parent.parent / "config.json"
+    if own.is_file():
+        return f"To use it, give its own config: --cfg {own}"
+    return "To use it, give the config it was trained with"
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the records of ``train_log.jsonl`` up to ``step`` (and drop a partly written last line)."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    keep = []
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if line.endswith("\n") and isinstance(rec, dict) and isinstance(rec.get("step"), int) and rec["step"] <= step:
+            keep.append(line)
+    if keep != lines:
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(keep))
+        tmp.replace(path)
 
 
 DENSE_MODULES = ("backbone", "neck", "depthnet", "bev_encoder", "head")

@@ -16,6 +16,7 @@ Convention:
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Callable
 
@@ -28,6 +29,28 @@ from .common import quaternion_yaw, tq_to_pose
 
 CAMERA_ORDER = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
                 "CAM_FRONT_ZOOMED"]
+
+
+def open_devkit_db(factory: Callable[[], object], table_dir: Path, what: str):
+    """``factory()``: the devkit's database (``NuScenes`` / ``LyftDataset``), which parses every ``*.json`` table of
+    ``table_dir``. A table that is not valid JSON (e.g. truncated) is a ``ValueError`` naming its file (the devkit's
+    own error names none); ``what`` names the dataset root in the message."""
+    try:
+        return factory()
+    except json.JSONDecodeError as exc:
+        tables = sorted(Path(table_dir).glob("*.json"))
+        for path in tables:  # the document the devkit failed on is one table's whole text
+            try:
+                if path.read_text() == exc.doc:
+                    raise ValueError(f"{what}: table file {path} is not valid JSON ({exc})") from None
+            except (OSError, UnicodeDecodeError):
+                continue
+        for path in tables:
+            try:
+                json.loads(path.read_text())
+            except (ValueError, OSError) as e:
+                raise ValueError(f"{what}: table file {path} is not valid JSON ({e})") from None
+        raise ValueError(f"{what}: a table file in {table_dir} is not valid JSON ({exc})") from None
 
 
 class SchemaReader:

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from .classes import get_class_map
-from .devkit_reader import SchemaReader
+from .devkit_reader import SchemaReader, open_devkit_db
 from .devkit_tables import TABLES
 
 OPTIONAL_TABLES = ("instance", "sample_annotation")  # the SDK treats these as optional (test set)
@@ -48,8 +48,10 @@ class LyftReader(SchemaReader):
                 raise FileNotFoundError(f"Lyft root {root}: table file {path} is missing")
         split_file = root / "split.json"
         if split_file.is_file():
-            with open(split_file) as f:
-                split_def = json.load(f)
+            try:
+                split_def = json.loads(split_file.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{split_file} is not valid JSON ({exc})") from None
             if not isinstance(split_def, dict) or not all(isinstance(v, list) for v in split_def.values()):
                 raise ValueError(f"{split_file}: expected {{split name: [scene names]}}")
         else:
@@ -59,7 +61,8 @@ class LyftReader(SchemaReader):
         if split not in ("train", "all") and split_def is None:
             raise ValueError(f"Lyft has no official {split!r} split and {split_file} does not exist; use split='train'"
                              f" or 'all', or write {split_file} as {{\"train\": [...], \"val\": [...]}}")
-        db = LyftDataset(data_path=str(root), json_path=str(json_dir), verbose=verbose)
+        db = open_devkit_db(lambda: LyftDataset(data_path=str(root), json_path=str(json_dir), verbose=verbose),
+                            json_dir, f"Lyft root {root}")
         if split == "all" or split_def is None:
             names = [s["name"] for s in db.scene]
         else:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .classes import get_class_map
-from .devkit_reader import SchemaReader
+from .devkit_reader import SchemaReader, open_devkit_db
 from .devkit_tables import TABLES
 
 
@@ -47,7 +47,8 @@ class NuScenesReader(SchemaReader):
             key = f"mini_{split}"
         if key != "all" and key not in splits:
             raise ValueError(f"split={split!r} is not a nuScenes split; expected one of {sorted(splits) + ['all']}")
-        db = NuScenes(version=version, dataroot=str(root), verbose=verbose)
+        db = open_devkit_db(lambda: NuScenes(version=version, dataroot=str(root), verbose=verbose), root / version,
+                            f"nuScenes root {root}")
         names = [s["name"] for s in db.scene] if key == "all" else splits[key]
         self.version = version
         self.split = split
