@@ -72,11 +72,11 @@ def train_each(synth_dir, tmp_path, key, values, *extra):
     return runs, first
 
 
-def assert_same_first_step(a: dict, b: dict) -> None:
-    """Step 1 from the same weights: the same losses (rel 1e-4) and gradient norm (rel 1e-3)."""
+def assert_same_first_step(a: dict, b: dict, grad_rel: float = 1e-3) -> None:
+    """Step 1 from the same weights: the same losses (rel 1e-4) and gradient norm (rel ``grad_rel``)."""
     for key in ("total", "heatmap", "bbox", "depth"):
         assert a[key] == pytest.approx(b[key], rel=1e-4), key
-    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-3)
+    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=grad_rel)
 
 
 def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
@@ -84,7 +84,9 @@ def test_channels_last_training_matches_contiguous(synth_dir, tmp_path):
     runs, first = train_each(synth_dir, tmp_path, "train.memory_format", ("contiguous", "channels_last"))
     assert any(v.dim() == 4 and v.is_contiguous(memory_format=torch.channels_last) and not v.is_contiguous()
                for v in runs["channels_last"].values())  # conv weights were stored NHWC
-    assert_same_first_step(first["channels_last"], first["contiguous"])
+    # the gradient norm within 1 %: NHWC and NCHW convolutions sum in other orders, and the smoke preset's batch
+    # norms over 2 samples of tiny images amplify those last-bit differences in the backward (measured: 0.44 %)
+    assert_same_first_step(first["channels_last"], first["contiguous"], grad_rel=1e-2)
     # (the trained weights are not compared: AdamW's first steps move every weight by ≈ lr whatever the gradient's
     # size, so last-bit gradient differences from another conv algorithm become lr-sized weight differences)
     assert runs["contiguous"].keys() == runs["channels_last"].keys()
