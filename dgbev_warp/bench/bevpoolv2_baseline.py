@@ -42,6 +42,8 @@ from pathlib import Path
 
 import torch
 
+from dgbev_warp.ops.bev_pool import _check_index  # the op's own index checks
+
 __all__ = ["SOURCE", "bevpoolv2", "plan_args", "unavailable_reason", "load_library", "find_nvcc", "nvcc_version",
            "BuildError"]
 
@@ -369,19 +371,6 @@ class _QuickCumsum(torch.autograd.Function):
                 _ptr(ranks_depth), _ptr(ranks_feat), _ptr(ranks_bev),
                 _ptr(starts), _ptr(lengths), _ptr(depth_grad), _ptr(feat_grad))
         return depth_grad, feat_grad, None, None, None, None, None, None
-
-
-def _check_index(name: str, t, device: torch.device) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype != torch.int32:
-        raise TypeError(f"{name} must be int32, got {t.dtype}")
-    if t.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {list(t.shape)}")
-    if t.device != device:
-        raise ValueError(f"{name} must be on depth's device {device}, got {t.device}")
-    if not t.is_contiguous():
-        raise ValueError(f"{name} must be contiguous")
 
 
 def bevpoolv2(depth: torch.Tensor, feat: torch.Tensor, ranks_depth: torch.Tensor, ranks_feat: torch.Tensor,
