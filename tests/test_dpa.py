@@ -74,23 +74,30 @@ def test_pure_rotation_homography_matches_closed_form():
     assert dpa.stats.counts["applied"] == 3
 
 
+def _assert_camera_matches_warp(res, e, rng, min_points: int = 0) -> None:
+    """3D points projected with each DPA camera (perturbed sensor2ego, its img_aug) land where the image warp
+    (image_aug) puts their projection in the original image."""
+    pts = box_bottom_points(*_boxes_around((0.0, -55.0, 180.0), rng, 20)).reshape(-1, 3) + [0, 0, 1.0]  # any 3D points
+
+    def proj(s2e, aug):
+        cam = (pts - s2e[:3, 3]) @ s2e[:3, :3]
+        q = cam @ (aug @ K).T
+        return q[:, :2] / q[:, 2:3], cam[:, 2] > 0
+
+    for n in range(3):
+        q_new, front = proj(res.sensor2ego[n], res.img_aug[n])  # perturbed camera, camera's img_aug
+        q_old, _ = proj(e[n], np.eye(3))  # original camera, original image
+        q_warp = apply_homography(res.image_aug[n], q_old)  # where the image warp puts that pixel
+        assert front.sum() > min_points and np.abs(q_new - q_warp)[front].max() < 1e-6
+
+
 def test_new_camera_is_consistent_with_the_warp():
     k, e, a = _cams()
     rng = np.random.default_rng(3)
     boxes = _boxes_around((0.0, -55.0, 180.0), rng)
     res = DynamicPerspectiveAugmentation(DPAConfig(0.06, 0.04, 0.06)).apply(k, e, a, HW, boxes, rng)
     assert res.applied.all()
-    pts = box_bottom_points(*_boxes_around((0.0, -55.0, 180.0), rng, 20)).reshape(-1, 3) + [0, 0, 1.0]  # any 3D points
-    for n in range(3):
-        def proj(s2e, aug):
-            cam = (pts - s2e[:3, 3]) @ s2e[:3, :3]
-            q = cam @ (aug @ K).T
-            return q[:, :2] / q[:, 2:3], cam[:, 2] > 0
-
-        q_new, front = proj(res.sensor2ego[n], res.img_aug[n])  # perturbed camera, camera's img_aug
-        q_old, _ = proj(e[n], np.eye(3))  # original camera, original image
-        q_warp = apply_homography(res.image_aug[n], q_old)  # where the image warp puts that pixel
-        assert np.abs(q_new - q_warp)[front].max() < 1e-6
+    _assert_camera_matches_warp(res, e, rng)
     # both camera descriptions lift the same rays (the 'do not mix' pairing does not)
     t = lambda x: torch.tensor(x)[None]
     eye = torch.eye(4, dtype=torch.float64)[None]
@@ -164,17 +171,7 @@ def test_closed_form_camera_is_consistent_with_the_warp_without_boxes():
     res = DynamicPerspectiveAugmentation(DPAConfig(0.06, 0.04, 0.06, mode="closed_form")).apply(
         k, e, a, HW, empty, rng)
     assert res.applied.all()
-    pts = box_bottom_points(*_boxes_around((0.0, -55.0, 180.0), rng, 20)).reshape(-1, 3) + [0, 0, 1.0]  # any 3D points
-    for n in range(3):
-        def proj(s2e, aug):
-            cam = (pts - s2e[:3, 3]) @ s2e[:3, :3]
-            q = cam @ (aug @ K).T
-            return q[:, :2] / q[:, 2:3], cam[:, 2] > 0
-
-        q_new, front = proj(res.sensor2ego[n], res.img_aug[n])  # perturbed camera, camera's img_aug
-        q_old, _ = proj(e[n], np.eye(3))  # original camera, original image
-        q_warp = apply_homography(res.image_aug[n], q_old)  # where the image warp puts that pixel
-        assert front.sum() > 20 and np.abs(q_new - q_warp)[front].max() < 1e-6
+    _assert_camera_matches_warp(res, e, rng, min_points=20)
 
 
 def test_bad_mode_raises():
