@@ -52,3 +52,19 @@ def test_unknown_arguments_are_rejected_before_training(synth_dir):
     with pytest.raises(ValueError, match="scale"):
         table1.scale_config("lyft2nus", "dgbev", 0, "huge")
     assert not (synth_dir / "x").exists() or not any((synth_dir / "x").iterdir())
+
+
+def test_rows_carry_the_heading_diagnostic_and_old_cells_get_it_from_their_predictions(synth_dir):
+    out = synth_dir / "t1"
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only"], out, log=lambda *a: None) == 0
+    done = out / "lyft2nus-source_only-s0" / "cell.json"
+    cell = json.loads(done.read_text())
+    fresh = [r["heading"] for r in cell["rows"]]
+    assert all(set(h) == {"tp", "flip_rate", "axis_err", "yaw_err"} for h in fresh)
+    for r in cell["rows"]:  # a cell finished before the diagnostic existed
+        del r["heading"]
+    done.write_text(json.dumps(cell))
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only"], out, log=lambda *a: None) == 0
+    again = [r["heading"] for r in json.loads(done.read_text())["rows"]]
+    assert json.dumps(again) == json.dumps(fresh)  # the same numbers, recomputed from predictions/*.pt
+    assert "heading swapped" in (out / "table1.md").read_text()

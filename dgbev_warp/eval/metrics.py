@@ -32,12 +32,15 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from dgbev_warp.eval.boxes import class_eval_boxes, normalize_boxes
+from dgbev_warp.eval.heading import heading_stats, merge_heading_stats
 from dgbev_warp.eval.nds_star import nds, nds_star
 
 # TP metric names of the devkit → our short names.
 _TP = (("trans_err", "ATE"), ("scale_err", "ASE"), ("orient_err", "AOE"), ("vel_err", "AVE"), ("attr_err", "AAE"))
 # DetectionEval.evaluate: metrics that are undefined for these classes.
 _NAN_TP = {"traffic_cone": {"attr_err", "vel_err", "orient_err"}, "barrier": {"attr_err", "vel_err"}}
+# devkit names whose yaw has a π period (barrier) or no AOE (traffic_cone): left out of the heading diagnostic
+_PI_OR_NO_YAW_PERIOD = ("barrier", "traffic_cone")
 
 
 @dataclass(frozen=True)
@@ -150,8 +153,8 @@ def evaluate_detections(predictions: list[dict], ground_truth: list[dict], class
     The two lists must cover the same sample tokens (devkit rule).
 
     Returns dict: mAP, mATE, mASE, mAOE, (mAVE, mAAE when enabled), NDS (both enabled, else None), NDS_star,
-    per_class {name: {AP: {dist_th: ap}, mAP, ATE, ASE, AOE, (AVE, AAE), num_gt, num_pred}}, counts, class_names,
-    config.
+    heading (:mod:`dgbev_warp.eval.heading`'s diagnostic over the 2π-period classes), per_class {name: {AP: {dist_th:
+    ap}, mAP, ATE, ASE, AOE, (AVE, AAE), heading, num_gt, num_pred}}, counts, class_names, config.
     """
     from nuscenes.eval.common.utils import center_distance
     from nuscenes.eval.detection.algo import accumulate, calc_ap, calc_tp
@@ -203,6 +206,8 @@ def evaluate_detections(predictions: list[dict], ground_truth: list[dict], class
         for metric, short in tp_used:
             undefined = metric in _NAN_TP.get(name, ())
             entry[short] = math.nan if undefined else float(calc_tp(md_tp, cfg.min_recall, metric))
+        if surrogate_name(name) not in _PI_OR_NO_YAW_PERIOD:
+            entry["heading"] = heading_stats(gt_boxes, pred_boxes, cfg.dist_th_tp)
         per_class[name] = entry
 
     report = dict(mAP=float(np.mean([per_class[c]["mAP"] for c in class_names])))
@@ -212,6 +217,8 @@ def evaluate_detections(predictions: list[dict], ground_truth: list[dict], class
     report["NDS"] = (nds(report["mAP"], report["mATE"], report["mASE"], report["mAOE"], report["mAVE"],
                          report["mAAE"], mean_ap_weight=cfg.mean_ap_weight)
                      if cfg.with_velocity and cfg.with_attributes else None)
+    # diagnostic, not a devkit metric: front/back swaps and the axis error (dgbev_warp.eval.heading)
+    report["heading"] = merge_heading_stats([e["heading"] for e in per_class.values() if "heading" in e])
     report["per_class"] = per_class
     report["counts"] = counts
     report["class_names"] = class_names

@@ -101,7 +101,27 @@ def _row(pair, method, seed, domain, report, steps, wall_s, device, commit) -> d
     return {"pair": pair, "method": method, "seed": int(seed), "domain": domain, "map": report["mAP"],
             "mate": report["mATE"], "mase": report["mASE"], "maoe": report["mAOE"], "nds_star": report["NDS_star"],
             "steps": int(steps), "wall_s": float(wall_s), "device": device, "commit": commit,
-            "depth_abs_rel": report.get("depth_abs_rel"), "input_size": report.get("input_size")}
+            "depth_abs_rel": report.get("depth_abs_rel"), "input_size": report.get("input_size"),
+            "heading": report.get("heading")}
+
+
+def _heading_from_predictions(cell_dir: Path, cell: dict) -> bool:
+    """Fill in the heading diagnostic of a finished cell's rows that lack it, from the cell's saved predictions
+    (a cell evaluated before the diagnostic existed); returns whether anything changed."""
+    from ..eval.metrics import EvalConfig, evaluate_detections
+    from ..viz.io import load_predictions
+
+    changed = False
+    datasets = {"source": cell["config"]["data"]["source"], "target": cell["config"]["data"]["target"]}
+    for row in cell["rows"]:
+        f = cell_dir / "predictions" / f"{datasets[row['domain']]}.pt"
+        if row.get("heading") is None and f.is_file():
+            saved = load_predictions(f)
+            rep = evaluate_detections(saved["predictions"], saved["ground_truth"], saved["class_names"],
+                                      EvalConfig(max_range=50.0))
+            row["heading"] = rep["heading"]
+            changed = True
+    return changed
 
 
 class BudgetExhausted(Exception):
@@ -123,6 +143,8 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
         if cell.get("config") != json.loads(json.dumps(to_dict(cfg))):
             raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
                              "now; use another --out")
+        if _heading_from_predictions(cell_dir, cell):
+            done.write_text(json.dumps(cell, indent=1, default=float))
         return cell["rows"]
     if scale == "cpu":
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
@@ -220,6 +242,14 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
         d = r["depth_abs_rel"]
         lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | " +
                      " | ".join(_fmt(d[b]["abs_rel"]) if b in d else "-" for b in _bands(rows)) + " |")
+    lines += ["", "Orientation on the target (true positives at 2 m; `dgbev_warp.eval.heading`): the fraction with front "
+              "and back swapped, and the axis error in radians:", "",
+              "| pair | method | seed | TPs | heading swapped | axis error |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        h = r.get("heading")
+        if r["domain"] == "target" and h:
+            lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | {h['tp']} | {_fmt(h['flip_rate'])} | "
+                         f"{_fmt(h['axis_err'])} |")
     (out_root / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 
