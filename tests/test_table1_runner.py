@@ -68,3 +68,21 @@ def test_rows_carry_the_heading_diagnostic_and_old_cells_get_it_from_their_predi
     again = [r["heading"] for r in json.loads(done.read_text())["rows"]]
     assert json.dumps(again) == json.dumps(fresh)  # the same numbers, recomputed from predictions/*.pt
     assert "heading swapped" in (out / "table1.md").read_text()
+
+
+def test_collect_writes_the_tables_of_finished_cells_and_trains_nothing(synth_dir):
+    out = synth_dir / "t1"
+    with pytest.raises(ValueError, match="no finished cell"):
+        table1.collect_table("tiny", out, log=lambda *a: None)
+    assert table1.run_table("tiny", ["lyft2nus"], [1], ["source_only"], out, log=lambda *a: None) == 0
+    (out / "table1.json").unlink()
+    (out / "lyft2nus-dgbev-s0").mkdir()  # a cell that never finished: left alone
+    (out / "notes").mkdir()
+    (out / "notes" / "cell.json").write_text("{}")  # not a cell folder: left out
+    assert table1.collect_table("tiny", out, log=lambda *a: None) == 0
+    rows = json.loads((out / "table1.json").read_text())["rows"]
+    assert [(r["method"], r["seed"], r["domain"]) for r in rows] == [("source_only", 1, "source"),
+                                                                     ("source_only", 1, "target")]
+    assert not any((out / "lyft2nus-dgbev-s0").iterdir())
+    with pytest.raises(ValueError, match="another configuration"):  # the cells are checked against the scale
+        table1.collect_table("cpu", out, log=lambda *a: None)

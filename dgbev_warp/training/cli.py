@@ -34,6 +34,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pairs", help="--table1: comma-separated pairs (lyft2nus,nus2lyft,nus2waymo,waymo2nus)")
     p.add_argument("--seeds", help="--table1: comma-separated training seeds (default 0)")
     p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,dgbev)")
+    p.add_argument("--collect", action="store_true", help="--table1: write the tables from every finished cell in "
+                                                          "--out; train nothing")
     p.add_argument("--budget-s", type=float, help="--table1: stop (checkpointed) after this many seconds; the same "
                                                   "command continues")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

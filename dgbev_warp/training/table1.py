@@ -6,7 +6,8 @@ pseudo-domain label histogram of each run.
 [--budget-s S]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method, seed, domain)), ``table1.md``
 and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its own run folder with
 checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
-resumes from its last checkpoint).
+resumes from its last checkpoint). ``--collect`` trains nothing: it writes the same files from every finished cell in
+``--out``, so that cells run by separate commands (other pairs, seeds or methods) end up in one table.
 """
 from __future__ import annotations
 
@@ -317,6 +318,32 @@ def run_table(scale: str, pairs: list[str], seeds: list[int], methods: list[str]
     return 0 if finished else 4
 
 
+def collect_table(scale: str, out_root: Path, log=print) -> int:
+    """Write the table files from every finished cell (``<pair>-<method>-s<seed>/cell.json``) in ``out_root``;
+    trains nothing. Each cell's configuration is checked against ``scale`` as a table run does."""
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    order = {m: i for i, m in enumerate(ALL_METHODS)}
+    cells = []
+    for done in sorted(Path(out_root).glob("*/cell.json")):
+        parts = done.parent.name.split("-")
+        if len(parts) != 3 or parts[0] not in PAIRS or parts[1] not in order or not parts[2][1:].isdigit() \
+                or parts[2][0] != "s":
+            log(f"table1: {done.parent} is not a <pair>-<method>-s<seed> cell folder; left out")
+            continue
+        cells.append((parts[0], parts[1], int(parts[2][1:])))
+    if not cells:
+        raise ValueError(f"{out_root} holds no finished cell (<pair>-<method>-s<seed>/cell.json)")
+    cells.sort(key=lambda c: (PAIRS.index(c[0]), c[2], order[c[1]]))
+    rows = []
+    for p, m, s in cells:
+        rows += run_cell(p, m, s, scale, Path(out_root), None, False, log)
+    write_table(Path(out_root), rows, scale)
+    plot_curves(Path(out_root), cells)
+    log((Path(out_root) / "table1.md").read_text())
+    return 0
+
+
 def main(args) -> int:
     try:
         pairs = [p.strip() for p in (args.pairs or "lyft2nus").split(",") if p.strip()]
@@ -327,6 +354,8 @@ def main(args) -> int:
         return 2
     out = Path(args.out or f"runs/table1_{args.scale}")
     try:
+        if getattr(args, "collect", False):
+            return collect_table(args.scale, out)
         return run_table(args.scale, pairs, seeds, methods, out, args.budget_s, progress=not args.no_progress)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
