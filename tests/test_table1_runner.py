@@ -86,3 +86,25 @@ def test_collect_writes_the_tables_of_finished_cells_and_trains_nothing(synth_di
     assert not any((out / "lyft2nus-dgbev-s0").iterdir())
     with pytest.raises(ValueError, match="another configuration"):  # the cells are checked against the scale
         table1.collect_table("cpu", out, log=lambda *a: None)
+
+
+def test_a_model_two_cells_share_is_trained_once_and_evaluates_as_if_trained(synth_dir):
+    key = lambda p, m: table1.training_key(table1.scale_config(p, m, 0, "tiny")[0])
+    assert key("nus2lyft", "oracle") == key("lyft2nus", "source_only")  # both train on the Lyft rig, no DG
+    assert key("nus2waymo", "dgbev") == key("nus2lyft", "dgbev")
+    assert key("lyft2nus", "oracle") != key("lyft2nus", "source_only")
+    assert key("lyft2nus", "dgbev") != key("lyft2nus", "source_only")
+    assert table1.training_key(table1.scale_config("nus2lyft", "oracle", 1, "tiny")[0]) != key("nus2lyft", "oracle")
+    shared, alone = synth_dir / "shared", synth_dir / "alone"
+    assert table1.run_table("tiny", ["lyft2nus"], [0], ["source_only"], shared, log=lambda *a: None) == 0
+    assert table1.run_table("tiny", ["nus2lyft"], [0], ["oracle"], shared, log=lambda *a: None) == 0
+    reused = json.loads((shared / "nus2lyft-oracle-s0" / "cell.json").read_text())
+    assert reused["model_from"] == "lyft2nus-source_only-s0"
+    assert not (shared / "nus2lyft-oracle-s0" / "checkpoints" / "last.pt").exists()  # nothing trained
+    assert table1.run_table("tiny", ["nus2lyft"], [0], ["oracle"], alone, log=lambda *a: None) == 0
+    trained = json.loads((alone / "nus2lyft-oracle-s0" / "cell.json").read_text())
+    assert trained["model_from"] is None
+    for a, b in zip(reused["rows"], trained["rows"]):
+        assert (a["domain"], a["map"], a["mate"], a["nds_star"]) == (b["domain"], b["map"], b["mate"], b["nds_star"])
+    assert reused["pseudo_domain_histogram"] == trained["pseudo_domain_histogram"]
+    assert "the model of lyft2nus-source_only-s0" in (shared / "table1.md").read_text()

@@ -6,7 +6,8 @@ pseudo-domain label histogram of each run.
 [--budget-s S]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method, seed, domain)), ``table1.md``
 and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its own run folder with
 checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
-resumes from its last checkpoint). ``--collect`` trains nothing: it writes the same files from every finished cell in
+resumes from its last checkpoint). A cell whose model another finished cell of ``--out`` already trained (same
+:func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing: it writes the same files from every finished cell in
 ``--out``, so that cells run by separate commands (other pairs, seeds or methods) end up in one table.
 """
 from __future__ import annotations
@@ -106,6 +107,39 @@ def _row(pair, method, seed, domain, report, steps, wall_s, device, commit) -> d
             "heading": report.get("heading")}
 
 
+def training_key(config: ExperimentConfig | dict) -> str:
+    """What a cell's training depends on: its config (an ``ExperimentConfig`` or its stored dict) without the names
+    of the evaluated domains, with the one dataset it trains on. Two cells with one key train the same model (the
+    Oracle of A→B is the source-only model of B→A; DG-BEV of A→B and of A→C are one model), so a table trains each
+    model once."""
+    d = json.loads(json.dumps(to_dict(config) if isinstance(config, ExperimentConfig) else config))
+    oracle = d.pop("method") == "oracle"
+    d.pop("name")
+    data = d["data"]
+    d["train_dataset"] = data["target"] if oracle else data["source"]
+    d["train_root"] = data["target_root"] if oracle else data["source_root"]
+    for k in ("source", "target", "source_root", "target_root"):
+        data.pop(k)
+    return json.dumps(d, sort_keys=True)
+
+
+def _donor(out_root: Path, cfg: ExperimentConfig, cell_dir: Path) -> Path | None:
+    """A finished cell of ``out_root`` that trained this cell's model itself (same :func:`training_key`) and kept
+    its final checkpoint; None if there is none."""
+    key = training_key(cfg)
+    for done in sorted(out_root.glob("*/cell.json")):
+        if done.parent == cell_dir:
+            continue
+        try:
+            cell = json.loads(done.read_text())
+            same = training_key(cell["config"]) == key
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue
+        if same and not cell.get("model_from") and (done.parent / "checkpoints" / "last.pt").is_file():
+            return done.parent
+    return None
+
+
 def _heading_from_predictions(cell_dir: Path, cell: dict) -> bool:
     """Fill in the heading diagnostic of a finished cell's rows that lack it, from the cell's saved predictions
     (a cell evaluated before the diagnostic existed); returns whether anything changed."""
@@ -154,7 +188,15 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
                                                                                "labels": None}
     trainer = Trainer(cfg, cell_dir, log=log, progress=progress)
     last = cell_dir / "checkpoints" / "last.pt"
-    if last.is_file():
+    donor = None if last.is_file() else _donor(out_root, cfg, cell_dir)
+    if donor is not None:  # another cell trained this model: evaluate it on this cell's domains
+        trainer.load_weights(donor / "checkpoints" / "last.pt")
+        if trainer.step != cfg.train.steps:
+            raise ValueError(f"{donor}/checkpoints/last.pt is at step {trainer.step}, not {cfg.train.steps}")
+        given = json.loads((donor / "cell.json").read_text())
+        state = {"wall_s": float(given["rows"][0]["wall_s"]), "curve": [], "labels": given["pseudo_domain_histogram"]}
+        log(f"table1: {cell_dir.name} trains the model {donor.name} trained; evaluating that model")
+    elif last.is_file():
         trainer.resume(last)
     src, tgt = cfg.data.source, cfg.data.target
     label_hist = np.asarray(state["labels"], dtype=np.int64) if state["labels"] is not None else None
@@ -190,7 +232,10 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
                  commit) for dom, rep in reports.items()]
     if src == tgt:  # not a cross-rig pair; kept for completeness
         rows.append({**rows[0], "domain": "target"})
-    cell = {"rows": rows, "curve": state["curve"], "pseudo_domain_histogram": state["labels"],
+    for r in rows:
+        r["model_from"] = donor.name if donor is not None else None
+    cell = {"rows": rows, "model_from": donor.name if donor is not None else None, "curve": state["curve"],
+            "pseudo_domain_histogram": state["labels"],
             "difl_thresholds": list(trainer.dg.difl_thresholds), "config": to_dict(cfg)}
     done.write_text(json.dumps(cell, indent=1, default=float))
     return rows
@@ -225,6 +270,11 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
         lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | {r['domain']} | {_fmt(r['map'])} | "
                      f"{_fmt(r['mate'])} | {_fmt(r['mase'])} | {_fmt(r['maoe'])} | {_fmt(r['nds_star'])} | "
                      f"{r['steps']} | {r['wall_s'] / 60:.1f} | {r['device']} | {r['commit']} |")
+    shared = sorted({(r["pair"], r["method"], r["seed"], r["model_from"]) for r in rows if r.get("model_from")})
+    if shared:
+        lines += ["", "Cells that evaluate a model another cell trained (the same training config; "
+                  "`table1.training_key`):", ""]
+        lines += [f"* {p} / {m} / seed {sd}: the model of {d}" for p, m, sd, d in shared]
     # target NDS* relative to Oracle, per pair and seed
     lines += ["", "Target NDS* relative to Oracle (same pair and seed):", ""]
     for pair in sorted({r["pair"] for r in rows}):
