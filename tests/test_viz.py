@@ -141,3 +141,14 @@ def test_save_predictions_validates(tmp_path):
     with pytest.raises(ValueError, match="not a dgbev_warp predictions file"):
         torch.save({"a": 1}, tmp_path / "y.pt")
         load_predictions(tmp_path / "y.pt")
+
+
+def test_predictions_of_a_dataset_without_attributes_are_saved(tmp_path):
+    # Waymo has no attributes: the trainer passes attributes=None for its GT (and predictions get none)
+    meta = [dict(sample_token="a", cameras=[])]
+    pred = dict(sample_token="a", **{k: torch.tensor(v) for k, v in PRED.items()}, attributes=None)
+    gt = dict(sample_token="a", **GT, attributes=None)
+    path = save_predictions(tmp_path / "waymo.pt", [pred], [gt], meta, class_names=["vehicle"])
+    data = load_predictions(path)
+    assert "attributes" not in data["ground_truth"][0] and "attributes" not in data["predictions"][0]
+    assert torch.allclose(data["ground_truth"][0]["centers"], torch.tensor(GT["centers"]))

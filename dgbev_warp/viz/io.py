@@ -63,7 +63,7 @@ def _boxes(d: dict, where: str, is_gt: bool) -> dict:
             if t.shape[0] != n:
                 raise ValueError(f"{where}[{k!r}] must have shape [{n}], got {list(t.shape)}")
             out[k] = t
-    if "attributes" in d:
+    if d.get("attributes") is not None:  # None: a dataset without attributes (Waymo)
         attrs = [str(a) for a in d["attributes"]]
         if len(attrs) != n:
             raise ValueError(f"{where}['attributes'] must have {n} entries, got {len(attrs)}")
