@@ -74,15 +74,16 @@ def test_collect_writes_the_tables_of_finished_cells_and_trains_nothing(synth_di
     out = synth_dir / "t1"
     with pytest.raises(ValueError, match="no finished cell"):
         table1.collect_table("tiny", out, log=lambda *a: None)
-    assert table1.run_table("tiny", ["lyft2nus"], [1], ["source_only"], out, log=lambda *a: None) == 0
+    # a pair with the Waymo rig (no attributes, five cameras) end to end
+    assert table1.run_table("tiny", ["nus2waymo"], [1], ["source_only"], out, log=lambda *a: None) == 0
     (out / "table1.json").unlink()
     (out / "lyft2nus-dgbev-s0").mkdir()  # a cell that never finished: left alone
     (out / "notes").mkdir()
     (out / "notes" / "cell.json").write_text("{}")  # not a cell folder: left out
     assert table1.collect_table("tiny", out, log=lambda *a: None) == 0
     rows = json.loads((out / "table1.json").read_text())["rows"]
-    assert [(r["method"], r["seed"], r["domain"]) for r in rows] == [("source_only", 1, "source"),
-                                                                     ("source_only", 1, "target")]
+    assert [(r["pair"], r["method"], r["seed"], r["domain"]) for r in rows] == [
+        ("nus2waymo", "source_only", 1, "source"), ("nus2waymo", "source_only", 1, "target")]
     assert not any((out / "lyft2nus-dgbev-s0").iterdir())
     with pytest.raises(ValueError, match="another configuration"):  # the cells are checked against the scale
         table1.collect_table("cpu", out, log=lambda *a: None)
