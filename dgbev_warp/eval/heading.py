@@ -53,7 +53,7 @@ def merge_heading_stats(per_class: list[dict]) -> dict:
     per_class = [s for s in per_class if s["tp"] > 0]
     n = sum(s["tp"] for s in per_class)
     if n == 0:
-        return {"tp": 0, "flip_rate": math.nan, "axis_err": math.nan, "yaw_err": math.nan}
+        return _summary(np.zeros(0))
     return {"tp": int(n), **{k: float(sum(s[k] * s["tp"] for s in per_class) / n)
                             for k in ("flip_rate", "axis_err", "yaw_err")}}
 

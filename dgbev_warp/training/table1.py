@@ -7,8 +7,9 @@ pseudo-domain label histogram of each run.
 and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its own run folder with
 checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
 resumes from its last checkpoint). A cell whose model another finished cell of ``--out`` already trained (same
-:func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing: it writes the same files from every finished cell in
-``--out``, so that cells run by separate commands (other pairs, seeds or methods) end up in one table.
+:func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing: it writes the
+same files from every finished cell in ``--out``, so that cells run by separate commands (other pairs, seeds or
+methods) end up in one table.
 """
 from __future__ import annotations
 
@@ -194,7 +195,8 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
         if trainer.step != cfg.train.steps:
             raise ValueError(f"{donor}/checkpoints/last.pt is at step {trainer.step}, not {cfg.train.steps}")
         given = json.loads((donor / "cell.json").read_text())
-        state = {"wall_s": float(given["rows"][0]["wall_s"]), "curve": [], "labels": given["pseudo_domain_histogram"]}
+        state = {"wall_s": float(given["rows"][0]["wall_s"]), "curve": [],
+                 "labels": given["pseudo_domain_histogram"]}
         log(f"table1: {cell_dir.name} trains the model {donor.name} trained; evaluating that model")
     elif last.is_file():
         trainer.resume(last)
@@ -293,8 +295,8 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
         d = r["depth_abs_rel"]
         lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | " +
                      " | ".join(_fmt(d[b]["abs_rel"]) if b in d else "-" for b in _bands(rows)) + " |")
-    lines += ["", "Orientation on the target (true positives at 2 m; `dgbev_warp.eval.heading`): the fraction with front "
-              "and back swapped, and the axis error in radians:", "",
+    lines += ["", "Orientation on the target (true positives at 2 m; `dgbev_warp.eval.heading`): the fraction with "
+              "front and back swapped, and the axis error in radians:", "",
               "| pair | method | seed | TPs | heading swapped | axis error |", "|---|---|---|---|---|---|"]
     for r in rows:
         h = r.get("heading")
@@ -373,9 +375,10 @@ def collect_table(scale: str, out_root: Path, log=print) -> int:
     trains nothing. Each cell's configuration is checked against ``scale`` as a table run does."""
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    out_root = Path(out_root)
     order = {m: i for i, m in enumerate(ALL_METHODS)}
     cells = []
-    for done in sorted(Path(out_root).glob("*/cell.json")):
+    for done in sorted(out_root.glob("*/cell.json")):
         parts = done.parent.name.split("-")
         if len(parts) != 3 or parts[0] not in PAIRS or parts[1] not in order or not parts[2][1:].isdigit() \
                 or parts[2][0] != "s":
@@ -387,10 +390,10 @@ def collect_table(scale: str, out_root: Path, log=print) -> int:
     cells.sort(key=lambda c: (PAIRS.index(c[0]), c[2], order[c[1]]))
     rows = []
     for p, m, s in cells:
-        rows += run_cell(p, m, s, scale, Path(out_root), None, False, log)
-    write_table(Path(out_root), rows, scale)
-    plot_curves(Path(out_root), cells)
-    log((Path(out_root) / "table1.md").read_text())
+        rows += run_cell(p, m, s, scale, out_root, None, False, log)
+    write_table(out_root, rows, scale)
+    plot_curves(out_root, cells)
+    log((out_root / "table1.md").read_text())
     return 0
 
 
@@ -404,7 +407,7 @@ def main(args) -> int:
         return 2
     out = Path(args.out or f"runs/table1_{args.scale}")
     try:
-        if getattr(args, "collect", False):
+        if args.collect:
             return collect_table(args.scale, out)
         return run_table(args.scale, pairs, seeds, methods, out, args.budget_s, progress=not args.no_progress)
     except ValueError as exc:
