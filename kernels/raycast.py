@@ -18,6 +18,7 @@ MAT_GRASS = wp.constant(4)
 MAT_FOLIAGE = wp.constant(5)
 MAT_GLASS = wp.constant(6)
 MAT_BUILDING = wp.constant(8)
+MAT_LAMP = wp.constant(10)  # lit lamps: their albedo is emitted, whatever the sun and shadows
 
 
 @wp.kernel
@@ -237,6 +238,8 @@ def render_rays(
                         vis = 0.0
                 amb = sky_hor * (ambient * (0.65 + 0.35 * n[2]))
                 col = wp.cw_mul(alb, amb + sun_col * (wp.max(ndl, 0.0) * vis))
+                if h.mat == MAT_LAMP:
+                    col = alb + col * 0.25
                 fog = 1.0 - wp.exp(-h.t / 700.0)
                 col = wp.lerp(col, sky_hor, fog)
             else:

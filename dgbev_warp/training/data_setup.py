@@ -39,9 +39,10 @@ def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, lo
     if synth_device == "auto":
         synth_device = "cuda" if device.type == "cuda" else "cpu"
     from ..data.synth.rigs import rig_digest
+    from ..data.synth.world import WORLD_VERSION
 
     tag = f"{dataset_name}-s{d.synth_scenes}v{d.synth_val_scenes}k{d.synth_samples_per_scene}" \
-          f"-x{d.synth_scale:g}-seed{d.synth_seed}-{rig_digest(dataset_name)[:8]}"
+          f"-x{d.synth_scale:g}-seed{d.synth_seed}-w{WORLD_VERSION}-{rig_digest(dataset_name)[:8]}"
     out = Path(d.synth_dir) / tag
     log(f"synthetic {dataset_name} data: {out}")
     with main_process_first():  # under torchrun rank 0 generates; the others wait, then find the finished set

@@ -113,10 +113,11 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
         raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     out = Path(out)
     from dgbev_warp.data.synth.rigs import rig_digest
+    from dgbev_warp.data.synth.world import WORLD_VERSION
 
     args = {"rig": rig, "format": RIG_FORMATS[rig], "scenes": scenes, "val_scenes": val_scenes,
             "samples_per_scene": samples_per_scene, "scale": float(scale), "seed": int(seed),
-            "rig_digest": rig_digest(rig)}  # a set rendered with other camera specs is not reused
+            "rig_digest": rig_digest(rig), "world": WORLD_VERSION}  # a set of other cameras or world is not reused
     mpath = out / MANIFEST
     if out.exists() and any(out.iterdir()):
         old = json.loads(mpath.read_text()) if mpath.is_file() else None

@@ -23,6 +23,9 @@ import numpy as np
 
 from . import meshes as M
 
+# The version of what a scene (seed, index) renders to: object templates, palettes, layout rules. It names rendered
+# sets (with the rig digest), so a set rendered from another world is never reused.
+WORLD_VERSION = 2
 SCENE_DURATION_S = 20.0  # nuScenes-like 20 s scenes: 40 keyframes at 2 Hz
 SAMPLE_PERIOD_US = 500_000
 ROAD_X = (-150.0, 450.0)  # local extent of the main road (and the wrap-around range of its traffic)
