@@ -60,6 +60,8 @@ class DataConfig:
     bev_scale_range: tuple[float, float] = (0.95, 1.05)
     bev_flip: bool = True
     max_val_samples: int | None = None  # evaluate on at most this many validation samples per domain
+    camera_visible_gt: bool = True  # GT boxes that no camera of the rig sees are neither training targets nor
+    #                                 evaluated, and predictions no camera sees are dropped (docs/evaluation.md)
 
 
 @dataclass

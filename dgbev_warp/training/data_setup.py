@@ -62,7 +62,8 @@ def build_domain(cfg: ExperimentConfig, dataset_name: str, split: str, device: t
     if reader.dataset != dataset_name:
         raise ValueError(f"data root {root} holds a {reader.dataset} dataset, but it was given for {dataset_name}")
     max_n = cfg.data.max_val_samples if split == "val" else None
-    ds = DetectionDataset(reader, max_samples=max_n, pin_memory=device.type == "cuda")
+    ds = DetectionDataset(reader, max_samples=max_n, pin_memory=device.type == "cuda",
+                          camera_visible_only=cfg.data.camera_visible_gt)
     has_vel = False
     probe = reader[0].boxes.velocities
     if probe.size:

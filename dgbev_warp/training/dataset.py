@@ -22,14 +22,17 @@ class DetectionDataset(torch.utils.data.Dataset):
         max_samples: use only the first ``max_samples`` samples.
         pin_memory: decode images into page-locked host memory (training on CUDA): their copies to the device are
             then DMA transfers that do not block the host, instead of a host-side copy through a staging buffer.
+        camera_visible_only: keep only the GT boxes that at least one of the sample's cameras sees
+            (:func:`dgbev_warp.eval.visibility.boxes_visible`); they are the training targets and the evaluated GT.
     """
 
     def __init__(self, reader, camera_names: list[str] | None = None, cache_items: bool = True,
-                 max_samples: int | None = None, pin_memory: bool = False):
+                 max_samples: int | None = None, pin_memory: bool = False, camera_visible_only: bool = False):
         self.reader = reader
         self.camera_names = list(camera_names or reader.camera_names)
         self.cache_items = cache_items
         self.pin_memory = bool(pin_memory)
+        self.camera_visible_only = bool(camera_visible_only)
         self.has_attributes = bool(getattr(reader, "has_attributes", False))  # per-box attribute labels (nuScenes, Lyft)
         self._items: dict[int, dict] = {}
         self._n = len(reader) if max_samples is None else min(len(reader), int(max_samples))
@@ -57,13 +60,18 @@ class DetectionDataset(torch.utils.data.Dataset):
         cams = [sample.camera(name) for name in self.camera_names]
         boxes = sample.boxes
         keep = boxes.labels >= 0
+        cameras = [{"name": c.name, "image_path": str(c.image_path), "intrinsics": c.intrinsics,
+                    "sensor2ego": c.sensor2ego, "width": c.width, "height": c.height} for c in cams]
+        if self.camera_visible_only:
+            from ..eval.visibility import boxes_visible
+
+            keep = keep & boxes_visible(boxes.centers, boxes.sizes, boxes.yaws, cameras)
         return {
             "token": sample.token,
             "images": self._images(sample),
             "intrinsics": np.stack([c.intrinsics for c in cams]).astype(np.float64),  # [N, 3, 3]
             "sensor2ego": np.stack([c.sensor2ego for c in cams]).astype(np.float64),  # [N, 4, 4]
-            "cameras": [{"name": c.name, "image_path": str(c.image_path), "intrinsics": c.intrinsics,
-                         "sensor2ego": c.sensor2ego, "width": c.width, "height": c.height} for c in cams],
+            "cameras": cameras,
             "gt_centers": boxes.centers[keep].astype(np.float64),
             "gt_sizes": boxes.sizes[keep].astype(np.float64),
             "gt_yaws": boxes.yaws[keep].astype(np.float64),

@@ -350,6 +350,10 @@ class Trainer:
                                  depth_scale=batch.depth_scale)
             depth_err.add(out["depth_logits"], batch.depth_targets, self.dg.bin_values(), batch.depth_scale)
             dets = self.model.decode(out, score_threshold=self.cfg.train.eval_score_threshold)
+            if self.cfg.data.camera_visible_gt:  # predictions no camera sees count neither way (docs/evaluation.md)
+                from ..eval.visibility import keep_visible
+
+                dets = [keep_visible(det, meta["cameras"]) for det, meta in zip(dets, batch.meta)]
             for det, meta in zip(dets, batch.meta):
                 preds.append({"sample_token": meta["sample_token"], **{k: v.float().cpu().numpy() for k, v in det.items()}})
                 gts.append({"sample_token": meta["sample_token"], "centers": meta["gt_centers"], "sizes": meta["gt_sizes"],
