@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 DATASETS = ("nuscenes", "lyft", "waymo")
-METHODS = ("source_only", "oracle", "dgbev")
+METHODS = ("source_only", "oracle", "dgbev", "camconvs")
 
 # Network input size (H, W) per source dataset (paper, Implementation Details).
 INPUT_SIZE = {"nuscenes": (256, 704), "waymo": (320, 704), "lyft": (384, 704)}
@@ -83,6 +83,7 @@ class ModelConfig:
     ops_backend: str = "warp"  # "warp" | "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
     depth_loss_weight: float = 3.0
     freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
+    cam_convs: bool = False  # CAM-Convs: camera maps into the DepthNet (the camconvs method; model/cam_convs.py)
 
 
 @dataclass
@@ -142,7 +143,7 @@ class TrainConfig:
 @dataclass
 class ExperimentConfig:
     name: str = "lyft2nus"
-    method: str = "dgbev"  # "source_only" | "oracle" | "dgbev"
+    method: str = "dgbev"  # "source_only" | "oracle" | "dgbev" | "camconvs"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     idd: IDDConfig = field(default_factory=IDDConfig)
@@ -231,12 +232,14 @@ def _task(name: str, method: str = "dgbev") -> ExperimentConfig:
 
 
 def apply_method(cfg: ExperimentConfig, method: str) -> ExperimentConfig:
-    """Switch the DG-BEV components on (``dgbev``) or off (``source_only`` / ``oracle``)."""
+    """Switch the DG-BEV components on (``dgbev``) or off (``source_only`` / ``oracle`` / ``camconvs``), and the
+    CAM-Convs maps on for ``camconvs`` only (trained on the source, like source only)."""
     cfg.method = method
     on = method == "dgbev"
     cfg.idd.enabled = on
     cfg.dpa.enabled = on
     cfg.difl.enabled = on
+    cfg.model.cam_convs = method == "camconvs"
     return cfg
 
 

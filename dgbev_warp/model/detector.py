@@ -16,6 +16,7 @@ from torch import nn
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.model.bev_encoder import BEVEncoder
+from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
 from dgbev_warp.model.center_decode import decode_heads
 from dgbev_warp.model.center_head import CenterHead
 from dgbev_warp.model.center_targets import CODE_SIZE, assign_targets
@@ -57,6 +58,7 @@ class DetectorConfig:
     gaussian_min_radius: int = 2
     nms_radius: float | tuple[float, ...] = 1.0  # metres, one or per class
     pre_max: int = 500  # top-k candidates per sample before NMS
+    cam_convs: bool = False  # CAM-Convs baseline: camera maps concatenated to the DepthNet input (model/cam_convs.py)
 
     def __post_init__(self):
         if self.backbone not in ("resnet18", "resnet50"):
@@ -91,7 +93,8 @@ class BEVDepthDetector(nn.Module):
         if cfg.backbone_weights:
             load_backbone_weights(self.backbone, cfg.backbone_weights)
         self.neck = FPNNeck(self.backbone.out_channels, [8, 16, 32], cfg.neck_channels, out_stride=STRIDE)
-        self.depthnet = DepthNet(cfg.neck_channels, cfg.depthnet_channels, cfg.context_channels, cfg.num_depth_bins)
+        self.depthnet = DepthNet(cfg.neck_channels + (CAM_CONV_CHANNELS if cfg.cam_convs else 0), cfg.depthnet_channels,
+                                 cfg.context_channels, cfg.num_depth_bins)
         self.view_transform = ViewTransform(cfg.grid, cfg.depth_bins, stride=STRIDE, backend=cfg.ops_backend)
         self.bev_encoder = BEVEncoder(cfg.context_channels * cfg.grid.nz, cfg.bev_base_channels, neck_channels=cfg.bev_neck_channels)
         self.head = CenterHead(self.bev_encoder.out_channels, cfg.num_classes, cfg.with_velocity, head_conv=cfg.head_channels)
@@ -121,7 +124,12 @@ class BEVDepthDetector(nn.Module):
         feats = self.backbone(images.reshape(B * N, 3, H, W))
         img_feats = self.neck(feats, input_hw=(H, W))  # [B*N, C_img, fH, fW]
         cam = camera_params(intrinsics, sensor2ego, img_aug, bev_aug).reshape(B * N, -1)  # [B*N, P]
-        depth_logits, ctx = self.depthnet(img_feats, cam)  # [B*N, D, fH, fW], [B*N, C, fH, fW]
+        depth_in = img_feats
+        if self.cfg.cam_convs:  # [B*N, C_img + 6, fH, fW]
+            maps = cam_conv_maps(intrinsics, img_aug, (fH, fW), STRIDE).to(img_feats.dtype)
+            depth_in = torch.cat([img_feats, maps.to(memory_format=torch.channels_last)
+                                  if img_feats.is_contiguous(memory_format=torch.channels_last) else maps], 1)
+        depth_logits, ctx = self.depthnet(depth_in, cam)  # [B*N, D, fH, fW], [B*N, C, fH, fW]
         D, C = depth_logits.shape[1], ctx.shape[1]
         depth_logits = depth_logits.reshape(B, N, D, fH, fW)
         depth_prob = depth_logits.float().softmax(2)  # [B, N, D, fH, fW]

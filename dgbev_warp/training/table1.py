@@ -22,16 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ExperimentConfig, apply_method, get_preset, save_config, to_dict
+from ..config import ExperimentConfig, apply_method, from_dict, get_preset, save_config, to_dict
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
-TABLE_METHODS = ("oracle", "source_only", "dgbev")
+TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
 # The paper's Table 2 steps (none = source_only, then IDD, + DPA, + DIFL = dgbev) and DPA's closed form
 # (docs/method.md): (IDD, DPA, DIFL, DPA mode) on the source, as "dgbev" runs with components switched
 ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, True, False, "points"),
                     "dgbev_closed_form": (True, True, True, "closed_form")}
 ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS)
 SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
+TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
     d, m, t = cfg.data, cfg.model, cfg.train
     if scale == "cpu":
         # 2 CPU cores, <= 30 min a cell (docs/results.md): half the paper's input size, a ResNet-18 of a quarter
-        # width, half-width neck, DepthNet and BEV encoder, 1.6 m BEV cells, 700 steps of batch 4
+        # width, half-width neck, DepthNet and BEV encoder, 1.6 m BEV cells, 1200 steps of batch 4
         d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 24, 4, 8, 0.25
         d.input_scale = 0.5
         d.max_val_samples = 32
@@ -64,11 +65,11 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
         m.neck_channels = m.depthnet_channels = m.bev_channels = 128
         m.bev_neck_channels = m.head_channels = 64
         m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 1.6)
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 700, 4, 50, 50, 25
+        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1200, 4, 50, 100, 25
         t.lr, t.lr_reference_batch = 1e-3, 4
         t.amp = "none"
         t.device = "cpu"
-        sched = Schedule(curve_every=175, curve_samples=16)
+        sched = Schedule(curve_every=300, curve_samples=16)
     elif scale == "tiny":
         d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 1, 1, 2, 0.0625
         d.input_scale, d.max_val_samples = 0.25, 2
@@ -108,12 +109,18 @@ def _row(pair, method, seed, domain, report, steps, wall_s, device, commit) -> d
             "heading": report.get("heading")}
 
 
+def normalised_config(config: dict) -> dict:
+    """A stored config dict as this code's :func:`to_dict` gives it: keys added since it was written take their
+    defaults, so a cell stays comparable when the config gains a field with a default that keeps its behaviour."""
+    return json.loads(json.dumps(to_dict(from_dict(config))))
+
+
 def training_key(config: ExperimentConfig | dict) -> str:
     """What a cell's training depends on: its config (an ``ExperimentConfig`` or its stored dict) without the names
     of the evaluated domains, with the one dataset it trains on. Two cells with one key train the same model (the
     Oracle of A→B is the source-only model of B→A; DG-BEV of A→B and of A→C are one model), so a table trains each
     model once."""
-    d = json.loads(json.dumps(to_dict(config) if isinstance(config, ExperimentConfig) else config))
+    d = json.loads(json.dumps(to_dict(config))) if isinstance(config, ExperimentConfig) else normalised_config(config)
     oracle = d.pop("method") == "oracle"
     d.pop("name")
     data = d["data"]
@@ -176,7 +183,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     cfg, sched = scale_config(pair, method, seed, scale)
     if done.is_file():
         cell = json.loads(done.read_text())
-        if cell.get("config") != json.loads(json.dumps(to_dict(cfg))):
+        if normalised_config(cell.get("config") or {}) != json.loads(json.dumps(to_dict(cfg))):
             raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
                              "now; use another --out")
         if _heading_from_predictions(cell_dir, cell):
@@ -229,9 +236,14 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     state["curve"].append({"step": trainer.step, "target_nds_star": reports[tgt]["NDS_star"],
                            "target_map": reports[tgt]["mAP"], "samples": reports[tgt]["num_samples"]})
     save_state()
+    # can the world be learned at all: the heading of the model's own training samples (unaugmented)
+    train_heading = trainer.evaluate(cfg.train_dataset, save_predictions=False, max_samples=TRAIN_SPLIT_SAMPLES,
+                                     split="train")["heading"]
     device, commit = str(trainer.device), _commit()
     rows = [_row(pair, method, seed, "source" if dom == src else "target", rep, trainer.step, state["wall_s"], device,
                  commit) for dom, rep in reports.items()]
+    for r in rows:
+        r["train_heading"] = train_heading
     if src == tgt:  # not a cross-rig pair; kept for completeness
         rows.append({**rows[0], "domain": "target"})
     for r in rows:
@@ -264,7 +276,8 @@ def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
 
 
 def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
-    (out_root / f"{stem}.json").write_text(json.dumps({"rows": rows}, indent=1, default=float))
+    (out_root / f"{stem}.json").write_text(json.dumps({"rows": rows, "spread": seed_spread(rows)}, indent=1,
+                                                      default=float))
     lines = [f"# {title}", "",
              "| pair | method | seed | domain | mAP | mATE | mASE | mAOE | NDS* | steps | wall (min) | device | commit |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -296,14 +309,42 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
         lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | " +
                      " | ".join(_fmt(d[b]["abs_rel"]) if b in d else "-" for b in _bands(rows)) + " |")
     lines += ["", "Orientation on the target (true positives at 2 m; `dgbev_warp.eval.heading`): the fraction with "
-              "front and back swapped, and the axis error in radians:", "",
-              "| pair | method | seed | TPs | heading swapped | axis error |", "|---|---|---|---|---|---|"]
+              "front and back swapped, and the axis error in radians; and the swapped fraction on the model's own "
+              f"training split (first {TRAIN_SPLIT_SAMPLES} samples, unaugmented):", "",
+              "| pair | method | seed | TPs | heading swapped | axis error | swapped on its training split |",
+              "|---|---|---|---|---|---|---|"]
     for r in rows:
-        h = r.get("heading")
+        h, th = r.get("heading"), r.get("train_heading")
         if r["domain"] == "target" and h:
             lines.append(f"| {r['pair']} | {r['method']} | {r['seed']} | {h['tp']} | {_fmt(h['flip_rate'])} | "
-                         f"{_fmt(h['axis_err'])} |")
+                         f"{_fmt(h['axis_err'])} | {_fmt(th['flip_rate']) if th else '-'} |")
+    lines += spread_lines(rows)
     (out_root / f"{stem}.md").write_text("\n".join(lines) + "\n")
+
+
+def seed_spread(rows: list[dict]) -> list[dict]:
+    """Per (pair, method, domain): the number of seeds, the mean, min and max of NDS* and mAP over them."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["pair"], r["method"], r["domain"]), []).append(r)
+    out = []
+    for (pair, method, domain), rs in groups.items():
+        nds, mp = [r["nds_star"] for r in rs], [r["map"] for r in rs]
+        out.append({"pair": pair, "method": method, "domain": domain, "seeds": sorted(r["seed"] for r in rs),
+                    "nds_star_mean": float(np.mean(nds)), "nds_star_min": min(nds), "nds_star_max": max(nds),
+                    "map_mean": float(np.mean(mp)), "map_min": min(mp), "map_max": max(mp)})
+    return out
+
+
+def spread_lines(rows: list[dict]) -> list[str]:
+    lines = ["", "Mean over seeds with the spread (min–max) per cell:", "",
+             "| pair | method | domain | seeds | NDS* mean | NDS* min–max | mAP mean | mAP min–max |",
+             "|---|---|---|---|---|---|---|---|"]
+    for g in seed_spread(rows):
+        lines.append(f"| {g['pair']} | {g['method']} | {g['domain']} | {','.join(map(str, g['seeds']))} | "
+                     f"{_fmt(g['nds_star_mean'])} | {_fmt(g['nds_star_min'])}–{_fmt(g['nds_star_max'])} | "
+                     f"{_fmt(g['map_mean'])} | {_fmt(g['map_min'])}–{_fmt(g['map_max'])} |")
+    return lines
 
 
 def _bands(rows) -> list[str]:
@@ -323,7 +364,7 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     if not pairs:
         return None
     fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
-    colors = {"oracle": "tab:green", "source_only": "tab:red", "dgbev": "tab:blue", "idd": "tab:orange",
+    colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue", "idd": "tab:orange",
               "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:

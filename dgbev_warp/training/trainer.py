@@ -326,13 +326,17 @@ class Trainer:
 
     # ---- evaluation --------------------------------------------------------------------------------------------
     @torch.no_grad()
-    def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None) -> dict:
+    def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None,
+                 split: str = "val") -> dict:
         """Detection metrics of ``dataset_name``'s validation split (at most ``max_samples`` of it, else
-        ``data.max_val_samples``), plus the depth error by distance band."""
+        ``data.max_val_samples``), plus the depth error by distance band. ``split="train"``: its training split,
+        unaugmented (what the model was fitted to: a diagnostic)."""
         from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
         from ..eval.metrics import EvalConfig, evaluate_detections
 
-        data = build_domain(self.cfg, dataset_name, "val", self.device, self.log, self.progress)
+        if split not in ("val", "train"):
+            raise ValueError(f"split must be 'val' or 'train', got {split!r}")
+        data = build_domain(self.cfg, dataset_name, split, self.device, self.log, self.progress)
         self.model.eval()
         # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
         # training domain's
