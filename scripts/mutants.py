@@ -3,7 +3,7 @@
 Usage (from the repository root, with the project's Python)::
 
     python scripts/mutants.py [--list scripts/mutants.txt] [--only SUBSTRING] [--exclude-tests GLOB] [--timeout S]
-                              [--json OUT]
+                              [--json OUT] [--check]
 
 The list (``scripts/mutants.txt``) holds one mutant per line::
 
@@ -72,7 +72,7 @@ def check(m: Mutant) -> None:
     if m.old == m.new:
         raise SystemExit(f"mutant list line {m.line}: old and new text are the same")
     for t in m.tests:
-        if not (ROOT / t).is_file():
+        if not (ROOT / t.split("::")[0]).is_file():
             raise SystemExit(f"mutant list line {m.line}: test file {t} does not exist")
 
 
@@ -96,6 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--exclude-tests", default=None, help="glob of test files left out of every entry")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per mutant")
     ap.add_argument("--json", default=None, help="write the per-mutant results here")
+    ap.add_argument("--check", action="store_true", help="only check the list (each old text once in its file)")
     args = ap.parse_args(argv)
 
     mutants = parse(Path(args.list))
@@ -103,8 +104,11 @@ def main(argv=None) -> int:
         mutants = [m for m in mutants if args.only in m.module or args.only in m.path]
     for m in mutants:
         if args.exclude_tests:
-            m.tests = [t for t in m.tests if not fnmatch.fnmatch(t, args.exclude_tests)]
+            m.tests = [t for t in m.tests if not fnmatch.fnmatch(t.split("::")[0], args.exclude_tests)]
         check(m)
+    if args.check:
+        print(f"{len(mutants)} mutants, each old text found once")
+        return 0
     scored = [m for m in mutants if m.tests and not m.equivalent]
     baseline = sorted({t for m in scored for t in m.tests})
     print(f"baseline: {len(baseline)} test files", flush=True)

@@ -124,3 +124,47 @@ def test_nds_with_velocities_and_attributes_equals_the_devkit_nd_score(seed):
     scores = dk.tp_scores
     want = (3 * dk.mean_ap + scores["trans_err"] + scores["scale_err"] + scores["orient_err"]) / 6
     assert rep["NDS_star"] == pytest.approx(want, abs=1e-12)
+
+
+def _devkit_boxes(samples, name: str, with_scores: bool):
+    """Our per-sample dicts of class ``name`` as the devkit's ``EvalBoxes`` (ego frame as global; centre distance
+    and AP do not depend on the frame), built here from the devkit's own classes."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    boxes = EvalBoxes()
+    for s in samples:
+        sel = [i for i, lab in enumerate(s["labels"]) if NAMES[lab] == name
+               and math.hypot(s["centers"][i][0], s["centers"][i][1]) < 30.0]
+        boxes.add_boxes(s["sample_token"], [DetectionBox(
+            sample_token=s["sample_token"], translation=tuple(map(float, s["centers"][i])),
+            size=(float(s["sizes"][i][1]), float(s["sizes"][i][0]), float(s["sizes"][i][2])),
+            rotation=(math.cos(s["yaws"][i] / 2), 0.0, 0.0, math.sin(s["yaws"][i] / 2)), detection_name=name,
+            detection_score=float(s["scores"][i]) if with_scores else -1.0) for i in sel])
+    return boxes
+
+
+def test_ap_with_other_min_recall_and_min_precision_equals_the_devkit_calc_ap():
+    """min_recall and min_precision apart (0.2 and 0.05): each enters the AP in its own place."""
+    from nuscenes.eval.common.utils import center_distance
+    from nuscenes.eval.detection.algo import accumulate, calc_ap
+
+    preds, gts = _set(*SETS[0])
+    cfg = EvalConfig(max_range=30.0, min_recall=0.2, min_precision=0.05)
+    rep = evaluate_detections(preds, gts, NAMES, cfg)
+    for name in ("car", "pedestrian", "barrier"):
+        g, p = _devkit_boxes(gts, name, False), _devkit_boxes(preds, name, True)
+        for th in cfg.dist_ths:
+            want = calc_ap(accumulate(g, p, name, center_distance, th), 0.2, 0.05)
+            assert rep["per_class"][name]["AP"][th] == pytest.approx(want, abs=1e-12), (name, th)
+
+
+def test_a_box_exactly_at_the_range_is_out_of_range():
+    """The devkit keeps a box iff its xy distance is < the class range (``filter_eval_boxes``: strictly)."""
+    g = [dict(sample_token="s", centers=np.array([[30.0, 0.0, 0.5], [0.0, -29.999, 0.5]]),
+              sizes=np.ones((2, 3)), yaws=np.zeros(2), labels=np.zeros(2, np.int64))]
+    p = [dict(sample_token="s", centers=np.array([[30.0, 0.0, 0.5]]), sizes=np.ones((1, 3)), yaws=np.zeros(1),
+              labels=np.zeros(1, np.int64), scores=np.ones(1))]
+    rep = evaluate_detections(p, g, NAMES, EvalConfig(max_range=30.0))
+    assert rep["counts"]["gt_out_of_range"] == 1 and rep["counts"]["gt_evaluated"] == 1
+    assert rep["counts"]["pred_out_of_range"] == 1
