@@ -55,7 +55,7 @@ def parse(list_path: Path) -> list[Mutant]:
         if s.startswith("#"):
             equivalent = equivalent or s.startswith("# equivalent:")
             continue
-        parts = [p.strip() for p in s.split(" | ")]
+        parts = [p.strip() for p in (s + " " if s.endswith(" |") else s).split(" | ")]  # (an empty test list)
         if len(parts) != 5:
             raise SystemExit(f"{list_path}:{i}: expected 'module | file | old | new | tests', got {s!r}")
         module, path, old, new, tests = parts
