@@ -95,14 +95,13 @@ def _wrong(typ):
     elif inner is str:
         bad += [3, True, ["a"], 1.5]
     elif origin is tuple:
-        elem = args[0]
-        ok = [7 if elem is int else 7.5]
-        bad += [ok[0], "1,2", [True] * max(1, len(args) if args[-1] is not Ellipsis else 1), [("a")] * (
-            len(args) if args[-1] is not Ellipsis else 2)]
+        elem, n = args[0], (2 if args[-1] is Ellipsis else len(args))
+        ok = 7 if elem is int else 7.5
+        bad += [ok, "1,2", [True] * n, ["a"] * n]  # a scalar, a string, booleans, strings
         if args[-1] is not Ellipsis:
-            bad += [ok * (len(args) + 1), ok * (len(args) - 1)]
+            bad += [[ok] * (n + 1), [ok] * (n - 1)]  # wrong lengths
         if elem is int:
-            bad += [[2.5] * len(args)]
+            bad += [[2.5] * n]
     else:
         raise AssertionError(f"no rule for {typ}")
     return bad
