@@ -4,9 +4,9 @@ draws), read back from what the builder outputs: the image matrices, the DPA cam
 Ranges are written here from the config's own fields (every range a different value, so that one passed in place of
 another shows): the image resize is ``(W_in / W) · U(1 + lo · W_native / 704, 1 + hi · W_native / 704)`` with the
 paper's additive offsets ``data.resize_delta`` (docs/method.md), the crop keeps the bottom and lies inside the
-resized image (where it is wider than the input), rotation within ±``data.rot_range_deg``; DPA's Δyaw, Δpitch, Δroll within ±``dpa.*_range``; BEV
-rotation within ±``data.bev_rot_range_deg``, scale within ``data.bev_scale_range``. Each range is also nearly
-filled (a draw from half the range, or from one side, fails).
+resized image (where it is wider than the input), rotation within ±``data.rot_range_deg``; DPA's Δyaw, Δpitch, Δroll
+within ±``dpa.*_range``; BEV rotation within ±``data.bev_rot_range_deg``, scale within ``data.bev_scale_range``.
+Each range is also nearly filled (a draw from half the range, or from one side, fails).
 """
 import math
 

@@ -4,9 +4,9 @@ For every combination of flip, resize, crop, rotation and DPA (off, the paper's 
 synthetic image holds Gaussian markers at the analytic pixels of known 3D points (pinhole projection of the stored
 camera, pixel centres at integers). The batch builder warps the image (``warp_mat``) and describes the warped image
 by ``(intrinsics, sensor2ego, img_aug)``; each point, projected through that description,
-``img_aug · K · [R | t]⁻¹ · X``, must land on the centroid of its marker in the warped image (within 0.2 px; the measured worst case is 0.06 px). A composition in
-another order (flip before resize, rotation before flip, the crop in resized pixels applied as original pixels, DPA
-on one side only) moves the markers by pixels.
+``img_aug · K · [R | t]⁻¹ · X``, must land on the centroid of its marker in the warped image, within 0.2 px. A
+composition in another order (flip before resize, rotation before flip, the crop in resized pixels applied as
+original pixels, DPA on one side only) moves the markers by pixels.
 The parameters of each combination are set, not drawn: ``sample_image_aug`` is replaced by a function returning them
 (its draws are checked against the config in ``test_oracle_aug_ranges.py``).
 """
@@ -69,7 +69,8 @@ def _item(token: str) -> dict:
     n = len(centers)
     return {"token": token, "images": [_marker_image(0), _marker_image(1)],
             "intrinsics": np.stack([K, K]), "sensor2ego": np.stack(S2E), "cameras": [{}, {}],
-            "gt_centers": centers, "gt_sizes": np.tile([4.2, 1.9, 1.6], (n, 1)), "gt_yaws": np.array([0.1, -0.3, 2.9, 3.0]),
+            "gt_centers": centers, "gt_sizes": np.tile([4.2, 1.9, 1.6], (n, 1)),
+            "gt_yaws": np.array([0.1, -0.3, 2.9, 3.0]),
             "gt_velocities": np.zeros((n, 2)), "gt_labels": np.zeros(n, np.int64), "gt_num_lidar_pts": None,
             "gt_num_radar_pts": None, "gt_attributes": None, "lidar": np.zeros((0, 3), np.float32)}
 

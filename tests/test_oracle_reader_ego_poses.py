@@ -26,8 +26,8 @@ CAMS = ("CAM_FRONT", "CAM_BACK", "CAM_FRONT_LEFT")
 def _offset(k: int) -> np.ndarray:
     """A different rigid motion for the k-th camera sample_data: 1-3 m of travel, a turn of 0.1-0.3 rad, pitch
     and roll of a few hundredths of a radian."""
-    q = (Quaternion(axis=[0, 0, 1], angle=0.1 + 0.07 * (k % 3)) * Quaternion(axis=[0, 1, 0], angle=0.02 + 0.01 * (k % 2))
-         * Quaternion(axis=[1, 0, 0], angle=-0.03))
+    q = (Quaternion(axis=[0, 0, 1], angle=0.1 + 0.07 * (k % 3))
+         * Quaternion(axis=[0, 1, 0], angle=0.02 + 0.01 * (k % 2)) * Quaternion(axis=[1, 0, 0], angle=-0.03))
     T = q.transformation_matrix
     T[:3, 3] = [1.0 + 0.7 * (k % 4), -0.4 * (k % 3), 0.05]
     return T
