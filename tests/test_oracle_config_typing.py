@@ -4,7 +4,7 @@ For each leaf field, from its annotation alone: values of the right type (each d
 through a JSON and a YAML config file and through ``--set``; values of a wrong type (a float or a boolean for an
 integer, a string for a number, a number for a string, a wrong tuple length or element, null where null is not
 allowed) are refused with a ``ValueError`` that names the key, from a file and from ``validate()`` of a config set
-in code.
+in code; a boolean spelt as a string (``yes`` / ``off``) is read from a file, refused in code.
 """
 import dataclasses
 import json
@@ -155,3 +155,13 @@ def test_wrong_types_are_refused_naming_the_key(key, typ, tmp_path):
         with pytest.raises(ValueError) as err:
             cfg.validate()
         assert key in str(err.value), (key, value, str(err.value))
+    if _split(typ)[0] is bool:  # a file may spell a boolean "yes" / "off"; a config set in code must hold a bool
+        for text, want in (("yes", True), ("off", False)):
+            path = tmp_path / "c.yaml"
+            path.write_text(f"{key.split('.')[0]}:\n  {key.split('.')[1]}: '{text}'\n" if "." in key else
+                            f"{key}: '{text}'\n")
+            assert _get(dataclasses.asdict(load_config(path)), key) is want, (key, text)
+            cfg = ExperimentConfig()
+            setattr(getattr(cfg, key.split(".")[0]), key.split(".")[1], text)
+            with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+                cfg.validate()
