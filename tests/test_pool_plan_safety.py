@@ -269,6 +269,37 @@ def case_cached_feat_runs_written_in_place(dev):
     return bool(torch.allclose(g, want, rtol=1e-12, atol=1e-12))
 
 
+def case_schedule_item_replaced(dev):
+    # what a plan hands out cannot change it: an item of its schedule cannot be swapped for out-of-range rows
+    depth, feat, geom = inputs(dev)
+    plan = build_pool_plan(geom, GRID)
+    bev_pool(depth, feat, plan)
+    s = plan.schedule()
+    bad = s[0].clone()
+    bad[2].fill_(FAR)
+    s[0] = bad
+    bev_pool(depth, feat, plan)
+
+
+def case_schedule_item_replaced_valid_but_wrong(dev):
+    # a well-formed replacement that pools only the first cells does not reach the kernels either
+    depth, feat, geom = inputs(dev)
+    plan = build_pool_plan(geom, GRID)
+    s = plan.schedule()
+    try:
+        s[0] = s[0][:, :3].contiguous()
+    except TypeError:
+        pass
+    return plan.unprepared() == ["feat_runs"] and same_as_reference(bev_pool(depth, feat, plan), depth, feat, geom)
+
+
+def case_feat_runs_item_replaced(dev):
+    depth, feat, geom = inputs(dev)
+    plan = build_pool_plan(geom, GRID)
+    fr = plan.feat_runs()
+    fr[0] = torch.full_like(fr[0], FAR)
+
+
 def case_ranks_repaired_in_place(dev):
     # a plan written to a bad state and back is validated again and pools correctly
     depth, feat, geom = inputs(dev)
@@ -322,6 +353,9 @@ EXPECT = {
     "cached_schedule_written_in_place": (None, []),
     "cached_feat_runs_written_in_place": (None, []),
     "ranks_repaired_in_place": (None, []),
+    "schedule_item_replaced": ("TypeError", ["does not support item assignment"]),
+    "schedule_item_replaced_valid_but_wrong": (None, []),
+    "feat_runs_item_replaced": ("TypeError", ["does not support item assignment"]),
 }
 
 

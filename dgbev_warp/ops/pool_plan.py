@@ -18,15 +18,29 @@ what is still missing).
 
 Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
 known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
-:meth:`PoolPlan.validate` checks every invariant of any other plan (built by hand, or a copy made with
-``dataclasses.replace``, which starts with an empty cache and no seal), reading the index values back a few times,
-and seals it. The seal records the identity, storage pointer, shape and in-place version counter of ``ranks`` and
+:meth:`PoolPlan.validate` checks every invariant of any other plan, reading the index values back a few times, and
+seals it. The seal records the identity, storage pointer, shape and in-place version counter of ``ranks`` and
 ``intervals`` and the plan's ``input_shape``, ``bev_shape`` and ``max_chunk``; :meth:`PoolPlan.ensure_valid` (called
 by :func:`~dgbev_warp.ops.bev_pool.bev_pool` on every call) compares it with the plan's current state on the host (no
-device sync) and validates again when anything changed, e.g. ``plan.ranks`` written in place or given a new storage
-through ``.data =``. The cached derived arrays carry their version counters too: one written in place is rebuilt from
-the sealed ranks. Writes into the same storage that bypass torch's version counter (``plan.ranks.data[...] = ...``, a
-NumPy view) are not seen.
+device sync) and validates again when anything changed.
+
+What is and is not detected (the one list; :class:`PoolPlan` points here):
+
+* Detected, raised as ``TypeError`` / ``ValueError`` naming the field: a plan built by hand or copied with
+  ``dataclasses.replace`` (no seal: validated in full on first use); ``ranks`` / ``intervals`` written in place by a
+  torch op (version counter) or given a new storage through ``.data =`` (storage pointer) — validated again; a field
+  replaced by something else (``object.__setattr__``).
+* Repaired: a cached derived array (:meth:`PoolPlan.runs`, the tensors of :meth:`PoolPlan.schedule` and
+  :meth:`PoolPlan.feat_runs`) written in place by a torch op is rebuilt from the sealed ranks before the kernels run.
+* Cannot happen: replacing an item of what a plan hands out — :meth:`PoolPlan.schedule` and
+  :meth:`PoolPlan.feat_runs` are tuples, and the plan keeps its own references, so a caller's container never
+  reaches the kernels.
+* Not detected (memory-unsafe; the kernels may read or write out of bounds and crash the process): writes into the
+  same storage that bypass torch's version counter (``plan.ranks.data[...] = ...``, a NumPy view from ``.numpy()``,
+  DLPack or Warp aliases, writes into the cached arrays the same ways); the raw custom-op layer
+  ``torch.ops.dgbev_warp.*`` (no checks at all: it trusts its caller); in-place writes between calls of a
+  ``torch.compile``d caller (the tracer compares only the static part of the seal, see :meth:`PoolPlan.ensure_valid`);
+  anything written into the private ``_cache``.
 """
 from __future__ import annotations
 
@@ -93,8 +107,8 @@ MAX_CHUNK = 64  # runs per thread chain in the cell sums (see ``interval_schedul
 
 
 def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.Tensor,
-                      max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
-    """How the kernels sum a set of intervals: ``[direct [3, Md], chunks [3, Mc], long [3, Ml]]`` (int32).
+                      max_chunk: int = MAX_CHUNK) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """How the kernels sum a set of intervals: ``(direct [3, Md], chunks [3, Mc], long [3, Ml])`` (int32).
 
     An interval is ``lengths[i]`` consecutive items (runs, in the op) from ``starts[i]``; ``keys`` (one per item,
     constant within an interval) is the row the interval's sum goes to: ``out_row = keys[start]``. ``direct`` rows
@@ -107,7 +121,7 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
     out_rows = keys[starts.long()]  # [M]
     empty = torch.zeros(3, 0, dtype=torch.int32, device=dev)
     if max_chunk <= 0 or starts.numel() == 0:
-        return [torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()]
+        return torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()
     is_long = lengths > max_chunk  # [M]
     short = ~is_long
     direct = torch.stack((starts[short], lengths[short], out_rows[short])).to(torch.int32)
@@ -119,10 +133,10 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
     chunks = torch.stack((ls[owner] + off, torch.clamp(ll[owner] - off, max=max_chunk),
                           torch.arange(owner.shape[0], device=dev))).to(torch.int32)
     long = torch.stack((out_rows[is_long].long(), first, n)).to(torch.int32)
-    return [direct.contiguous(), chunks.contiguous(), long.contiguous()]
+    return direct.contiguous(), chunks.contiguous(), long.contiguous()
 
 
-def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> list[torch.Tensor]:
+def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`interval_schedule` of cell-sorted ``runs [4, R]`` grouped by cell (output rows: the cells)."""
     cells = runs[2]
     starts, lengths = intervals_of(cells)
@@ -134,8 +148,9 @@ class PoolPlan:
     """Device-resident pooling plan built by :func:`build_pool_plan`.
 
     Convention: see the module docstring. All index tensors are int32 and live on the plan's device. A plan made any
-    other way is checked in full (:meth:`validate`) the first time :func:`~dgbev_warp.ops.bev_pool.bev_pool` sees it
-    (see "Trust" in the module docstring).
+    other way is checked in full (:meth:`validate`) the first time :func:`~dgbev_warp.ops.bev_pool.bev_pool` sees it.
+    What is and is not detected after that (in-place writes, ``.data`` swaps, NumPy views, the raw op layer,
+    ``torch.compile``): the list under "Trust" in the module docstring.
     """
 
     ranks: torch.Tensor  # [3, P] int32: rows ranks_depth, ranks_feat, ranks_bev; points sorted by BEV cell, within a
@@ -193,18 +208,19 @@ class PoolPlan:
             self._store("runs", runs_of(self.ranks))
         return self._cache["runs"]
 
-    def schedule(self) -> list[torch.Tensor]:
+    def schedule(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:func:`interval_schedule` of the runs grouped by cell (output rows: the cells; chunks of at most
-        ``max_chunk`` runs). Built on first call, cached."""
+        ``max_chunk`` runs): a tuple, so that a caller cannot swap one of the plan's arrays. Built on first call,
+        cached."""
         if "schedule" not in self._cache:
-            self._store("schedule", cell_schedule(self.runs(), self.max_chunk))
+            self._store("schedule", tuple(cell_schedule(self.runs(), self.max_chunk)))
         return self._cache["schedule"]
 
     def feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The runs in pixel order and their groups by pixel (:func:`runs_by_pixel`), for the backward of ``feat``.
         Built on first call, cached: inference never builds them."""
         if "feat_runs" not in self._cache:
-            self._store("feat_runs", runs_by_pixel(self.runs()))
+            self._store("feat_runs", tuple(runs_by_pixel(self.runs())))
         return self._cache["feat_runs"]
 
     def prepare(self, backward: bool = True) -> PoolPlan:
