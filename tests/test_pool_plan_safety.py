@@ -489,3 +489,19 @@ def test_sealed_plan_calls_do_not_sync():
             bev_pool(d, f, p)
     finally:
         torch.cuda.set_sync_debug_mode("default")
+
+
+def test_plans_built_and_used_under_inference_mode(device):
+    depth, feat, geom = inputs(device)
+    with torch.inference_mode():
+        plan = build_pool_plan(geom, GRID)  # its arrays keep version counters: the seal still sees in-place writes
+        assert same_as_reference(bev_pool(depth, feat, plan), depth, feat, geom)
+        plan.ranks[2, -1] = FAR
+        with pytest.raises(ValueError, match=r"plan.ranks_bev must lie in \[0, 192\)"):
+            bev_pool(depth, feat, plan)
+    plan = build_pool_plan(geom, GRID)
+    with torch.inference_mode():  # a plan built outside, its derived arrays first built inside
+        assert same_as_reference(bev_pool(depth, feat, plan), depth, feat, geom)
+        hand = hand_built(plan)  # its tensors made here are inference tensors: refused by name
+        with pytest.raises(ValueError, match="plan.ranks must not be an inference tensor"):
+            bev_pool(depth, feat, hand)

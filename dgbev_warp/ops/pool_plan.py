@@ -44,6 +44,7 @@ What is and is not detected (the one list; :class:`PoolPlan` points here):
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import torch
@@ -51,6 +52,14 @@ import torch
 from dgbev_warp.grid import BEVGrid
 
 _INT32_MAX = 2**31 - 1
+
+
+def _tracked_tensors():
+    """A context in which new tensors get version counters: under ``torch.inference_mode()`` torch makes inference
+    tensors, whose in-place writes the seal could not see, so a plan's arrays are made with inference mode off."""
+    if not torch.compiler.is_compiling() and torch.is_inference_mode_enabled():
+        return torch.inference_mode(False)
+    return contextlib.nullcontext()
 
 
 def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -205,7 +214,8 @@ class PoolPlan:
     def runs(self) -> torch.Tensor:
         """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order; built once, cached)."""
         if "runs" not in self._cache:
-            self._store("runs", runs_of(self.ranks))
+            with _tracked_tensors():
+                self._store("runs", runs_of(self.ranks))
         return self._cache["runs"]
 
     def schedule(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -213,14 +223,18 @@ class PoolPlan:
         ``max_chunk`` runs): a tuple, so that a caller cannot swap one of the plan's arrays. Built on first call,
         cached."""
         if "schedule" not in self._cache:
-            self._store("schedule", tuple(cell_schedule(self.runs(), self.max_chunk)))
+            runs = self.runs()
+            with _tracked_tensors():
+                self._store("schedule", tuple(cell_schedule(runs, self.max_chunk)))
         return self._cache["schedule"]
 
     def feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The runs in pixel order and their groups by pixel (:func:`runs_by_pixel`), for the backward of ``feat``.
         Built on first call, cached: inference never builds them."""
         if "feat_runs" not in self._cache:
-            self._store("feat_runs", tuple(runs_by_pixel(self.runs())))
+            runs = self.runs()
+            with _tracked_tensors():
+                self._store("feat_runs", tuple(runs_by_pixel(runs)))
         return self._cache["feat_runs"]
 
     def prepare(self, backward: bool = True) -> PoolPlan:
@@ -412,6 +426,10 @@ def _check_index_field(name: str, t, rows: int, shape: str) -> None:
         raise ValueError(f"plan.{name} must be on a cpu or cuda device, got {t.device}")
     if not t.is_contiguous():
         raise ValueError(f"plan.{name} must be contiguous, got strides {t.stride()}")
+    if t.is_inference():
+        raise ValueError(f"plan.{name} must not be an inference tensor (one made under torch.inference_mode()): its "
+                         "in-place writes have no version counter, so the plan's seal could not see them; make it "
+                         "outside inference mode (build_pool_plan does so itself) or clone it there")
 
 
 def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
@@ -441,35 +459,36 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
         raise ValueError(
             f"geometry {tuple(geometry.shape)} / grid {grid.shape_zyx} too large: point and cell counts must fit int32"
         )
-    dev = geometry.device
-    cdt = torch.float64 if geometry.dtype == torch.float64 else torch.float32
-    # enumerate points ray by ray: (b, n, h, w, d), so that after the stable sort by cell the depth bins of one ray
-    # that share a cell are consecutive (the kernels then read that pixel's feature row once per run)
-    HW = fH * fW
-    pts = geometry.detach().reshape(B * N, D, HW, 3).transpose(1, 2).reshape(-1, 3).to(cdt)  # [P0, 3] (b, n, hw, d)
-    lo = torch.tensor([grid.xbound[0], grid.ybound[0], grid.zbound[0]], dtype=cdt, device=dev)
-    hi = torch.tensor([grid.xbound[1], grid.ybound[1], grid.zbound[1]], dtype=cdt, device=dev)
-    step = torch.tensor([grid.xbound[2], grid.ybound[2], grid.zbound[2]], dtype=cdt, device=dev)
-    inside = ((pts >= lo) & (pts < hi)).all(dim=1)  # [P0]; NaN compares False
-    kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
-    cell = torch.floor((pts[kept] - lo) / step).long()  # [P, 3] (x, y, z)
-    upper = torch.tensor([nx - 1, ny - 1, nz - 1], device=dev)
-    cell = torch.minimum(cell.clamp_min(0), upper)  # guard against rounding at max
-    ray = kept // D  # (b*N + n) * HW + hw: the feature row
-    bn = ray // HW
-    b = bn // N
-    ranks_feat = ray.to(torch.int32)
-    ranks_depth = (bn * D + kept % D) * HW + ray % HW  # flat index into depth [B, N, D, fH, fW]
-    # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
-    ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
-    order = torch.argsort(ranks_bev, stable=True)
-    ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
-    plan = PoolPlan(
-        ranks=ranks,
-        intervals=torch.stack(intervals_of(ranks[2])),
-        input_shape=(B, N, D, fH, fW),
-        bev_shape=(B, nz, ny, nx),
-        max_chunk=max_chunk,
-    )
-    plan._seal()  # in range by construction: kept points only, cells clamped to the grid
+    with _tracked_tensors():  # the plan's arrays get version counters even under torch.inference_mode()
+        dev = geometry.device
+        cdt = torch.float64 if geometry.dtype == torch.float64 else torch.float32
+        # enumerate points ray by ray: (b, n, h, w, d), so that after the stable sort by cell the depth bins of one ray
+        # that share a cell are consecutive (the kernels then read that pixel's feature row once per run)
+        HW = fH * fW
+        pts = geometry.detach().reshape(B * N, D, HW, 3).transpose(1, 2).reshape(-1, 3).to(cdt)  # [P0, 3] (b, n, hw, d)
+        lo = torch.tensor([grid.xbound[0], grid.ybound[0], grid.zbound[0]], dtype=cdt, device=dev)
+        hi = torch.tensor([grid.xbound[1], grid.ybound[1], grid.zbound[1]], dtype=cdt, device=dev)
+        step = torch.tensor([grid.xbound[2], grid.ybound[2], grid.zbound[2]], dtype=cdt, device=dev)
+        inside = ((pts >= lo) & (pts < hi)).all(dim=1)  # [P0]; NaN compares False
+        kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
+        cell = torch.floor((pts[kept] - lo) / step).long()  # [P, 3] (x, y, z)
+        upper = torch.tensor([nx - 1, ny - 1, nz - 1], device=dev)
+        cell = torch.minimum(cell.clamp_min(0), upper)  # guard against rounding at max
+        ray = kept // D  # (b*N + n) * HW + hw: the feature row
+        bn = ray // HW
+        b = bn // N
+        ranks_feat = ray.to(torch.int32)
+        ranks_depth = (bn * D + kept % D) * HW + ray % HW  # flat index into depth [B, N, D, fH, fW]
+        # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
+        ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
+        order = torch.argsort(ranks_bev, stable=True)
+        ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
+        plan = PoolPlan(
+            ranks=ranks,
+            intervals=torch.stack(intervals_of(ranks[2])),
+            input_shape=(B, N, D, fH, fW),
+            bev_shape=(B, nz, ny, nx),
+            max_chunk=max_chunk,
+        )
+        plan._seal()  # in range by construction: kept points only, cells clamped to the grid
     return plan
