@@ -244,6 +244,11 @@ BAD = [
     ("img_aug", lambda a: a["img_aug"][:, :2], ValueError, "img_aug"),
     ("img_aug", lambda a: a["img_aug"].to(torch.int64), TypeError, "img_aug"),
     ("img_aug", lambda a: torch.zeros_like(a["img_aug"]), ValueError, "img_aug must be invertible"),
+    # finite entries whose inverse is not finite in float32 (det and adjugate overflow): named, not NaN geometry
+    ("intrinsics", lambda a: a["intrinsics"] * torch.tensor([1e20, 1e20, 1.0]).view(3, 1),
+     ValueError, r"intrinsics must be invertible with a finite inverse in float32.*\[0, 0\]"),
+    ("img_aug", lambda a: a["img_aug"] * torch.tensor([1e20, 1e20, 1.0]).view(3, 1),
+     ValueError, r"img_aug must be invertible with a finite inverse in float32"),
     ("bev_aug", lambda a: a["bev_aug"][:, None], ValueError, "bev_aug"),
     ("bev_aug", lambda a: a["bev_aug"][:1], ValueError, "bev_aug"),
     ("bev_aug", lambda a: a["bev_aug"].double(), TypeError, "bev_aug"),
@@ -292,6 +297,22 @@ def test_non_finite_input_rejected(device, backend, arg, index, value):
     with pytest.raises(ValueError, match=f"^{arg} must be finite"):
         frustum_points(**args, backend=backend)
     assert torch.isfinite(frustum_points(**_good(device), backend=backend)).all()  # the same call, finite: fine
+
+
+def test_custom_op_checks_dtypes_and_shapes():
+    # the custom op indexes depth and mat with the sizes of rays: mixed dtypes and disagreeing shapes are refused
+    rays, depth, mat = torch.rand(1, 2, 2, 3, 3), torch.rand(1, 2, 4), torch.rand(1, 2, 3, 4)
+    with pytest.raises(TypeError, match="frustum_lift: depth has dtype float64 but rays has float32"):
+        frustum_lift(rays, depth.double(), mat)
+    with pytest.raises(TypeError, match="frustum_lift: mat has dtype float64"):
+        frustum_lift(rays, depth, mat.double())
+    with pytest.raises(ValueError, match=r"depth must have shape \[B, N, D\] with N=2"):
+        frustum_lift(rays, depth[:, :1], mat)
+    with pytest.raises(ValueError, match=r"mat must have shape \[B, N, 3, 4\]"):
+        frustum_lift(rays, depth, mat[..., :3])
+    with pytest.raises(ValueError, match=r"grad must have shape \[B, N, D, fH, fW, 3\] with D=4"):
+        frustum_lift_backward(torch.rand(1, 2, 3, 2, 3, 3), rays, depth, mat)
+    assert frustum_lift(rays, depth, mat).shape == (1, 2, 4, 2, 3, 3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device type (cuda) to mix devices")

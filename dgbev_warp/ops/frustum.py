@@ -33,8 +33,10 @@ def frustum_lift(rays: torch.Tensor, depth: torch.Tensor, mat: torch.Tensor) -> 
     """``out[b,n,k,i,j] = mat[b,n,:,:3] @ (depth[b,n,k] * rays[b,n,i,j]) + mat[b,n,:,3]``.
 
     Convention: see ``dgbev_warp.kernels.frustum``. rays ``[B, N, fH, fW, 3]``, depth ``[B, N, D]``, mat ``[B, N, 3, 4]``
-    (one float dtype, one device, no validation here) → ``[B, N, D, fH, fW, 3]``.
+    (one float dtype, one device) → ``[B, N, D, fH, fW, 3]``. Types, shapes and devices are checked (host metadata
+    only, :func:`_check_lift`), values are not: :func:`frustum_points` is the checked public function.
     """
+    _check_lift(rays=rays, depth=depth, mat=mat)
     init()  # to_warp needs an initialised Warp runtime
     rays, depth, mat = rays.contiguous(), depth.contiguous(), mat.contiguous()
     b, n, fh, fw, _ = rays.shape
@@ -56,6 +58,22 @@ def frustum_lift(rays: torch.Tensor, depth: torch.Tensor, mat: torch.Tensor) -> 
     return out
 
 
+def _check_lift(rays, depth, mat, grad=None) -> None:
+    """The kernels index ``depth``, ``mat`` and ``grad`` with the sizes of ``rays``: the shapes must agree, and the
+    kernels are compiled for one float dtype (``TypeError`` / ``ValueError`` naming the argument)."""
+    dims: dict[str, int] = {}
+    check_tensor("rays", rays, ("B", "N", "fH", "fW", 3), dtypes=FLOATS, contiguous=False, dims=dims)
+    kw = dict(device=rays.device, contiguous=False, dims=dims)
+    for name, t in (("depth", depth), ("mat", mat), ("grad", grad)):
+        if isinstance(t, torch.Tensor) and t.dtype != rays.dtype:
+            raise TypeError(f"frustum_lift: {name} has dtype {str(t.dtype).replace('torch.', '')} but rays has "
+                            f"{str(rays.dtype).replace('torch.', '')}: rays, depth and mat must share one float dtype")
+    check_tensor("depth", depth, ("B", "N", "D"), **kw)
+    check_tensor("mat", mat, ("B", "N", 3, 4), **kw)
+    if grad is not None:
+        check_tensor("grad", grad, ("B", "N", "D", "fH", "fW", 3), **kw)
+
+
 @frustum_lift.register_fake
 def _frustum_lift_fake(rays, depth, mat):
     b, n, fh, fw, _ = rays.shape
@@ -71,6 +89,7 @@ def frustum_lift_backward(
     Deterministic: the ray gradient is a gather over bins; depth/matrix gradients come from per-row partial sums
     (Warp) reduced in torch. No atomics.
     """
+    _check_lift(rays=rays, depth=depth, mat=mat, grad=grad)
     init()  # to_warp needs an initialised Warp runtime
     grad, rays, depth, mat = grad.contiguous(), rays.contiguous(), depth.contiguous(), mat.contiguous()
     b, n, fh, fw, _ = rays.shape
@@ -187,14 +206,23 @@ def frustum_points(
         named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
                                            ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
                  if t is not None]
+        # The inverses themselves must be finite too: entries so large that det or the adjugate overflow (f = 1e20 in
+        # float32) give a finite 1 / det of 0 but an inverse of inf / NaN.
         with torch.no_grad():
             inv_det = torch.reciprocal(torch.stack((k_det, a_det)))  # [2, B, N]
-            if not bool(torch.isfinite(torch.cat([t.reshape(-1) for _, t in named] + [inv_det.reshape(-1)])).all()):
+            inv = torch.stack((k_inv, a_inv))  # [2, B, N, 3, 3]
+            if not bool(torch.isfinite(torch.cat([t.reshape(-1) for _, t in named] + [inv_det.reshape(-1),
+                                                                                      inv.reshape(-1)])).all()):
                 for name, t in named:
                     if not bool(torch.isfinite(t).all()):
                         raise ValueError(f"{name} must be finite, got a tensor with NaN or inf entries")
-                name = "intrinsics" if not bool(torch.isfinite(inv_det[0]).all()) else "img_aug"
-                raise ValueError(f"{name} must be invertible, got a singular 3×3 matrix")
+                bad = ~(torch.isfinite(inv_det) & torch.isfinite(inv).flatten(3).all(dim=3))  # [2, B, N]
+                which = 0 if bool(bad[0].any()) else 1
+                name = ("intrinsics", "img_aug")[which]
+                b_i, n_i = (int(i) for i in torch.nonzero(bad[which])[0])
+                det = float((k_det, a_det)[which][b_i, n_i])
+                raise ValueError(f"{name} must be invertible with a finite inverse in {str(intrinsics.dtype)[6:]}, "
+                                 f"got a singular or badly scaled 3×3 matrix at [{b_i}, {n_i}] (determinant {det:.3g})")
     if backend == "torch":
         return frustum_points_reference(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale
