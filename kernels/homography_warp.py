@@ -164,15 +164,28 @@ for _c in (wp.float32, wp.float64):
 @wp.kernel
 def invert_homographies(
     h: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] source -> destination
-    hinv: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] destination -> source
+    hinv: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] destination -> source, scaled to max |entry| = 1
     bad: wp.array(dtype=wp.int32),  # [1], set to 1 if any matrix is non-finite or singular
 ):
-    # closed-form adjugate / determinant, one thread per matrix (a single launch instead of ~30 tiny torch ops);
-    # singular: |det| <= 1e-12 * (max |entry|)^3
+    # closed-form adjugate / determinant, one thread per matrix (a single launch instead of ~30 tiny torch ops).
+    # A homography is defined up to scale: the matrix is divided by its largest |entry| first and the inverse is
+    # returned scaled to largest |entry| 1 (sign of 1 / det kept), so that H * 1e50 or H * 1e-40 warp like H and the
+    # inverse fits float32. Singular: |det| <= 1e-12 * |row 0| |row 1| |row 2| (Hadamard's bound, so a large
+    # translation is not mistaken for a singular matrix), or a zero or non-finite matrix.
     b = wp.tid()
-    a00, a01, a02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
-    a10, a11, a12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
-    a20, a21, a22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
+    h00, h01, h02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
+    h10, h11, h12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
+    h20, h21, h22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
+    scale = wp.max(wp.max(wp.max(wp.abs(h00), wp.abs(h01)), wp.max(wp.abs(h02), wp.abs(h10))),
+                   wp.max(wp.max(wp.abs(h11), wp.abs(h12)), wp.max(wp.max(wp.abs(h20), wp.abs(h21)), wp.abs(h22))))
+    total = h00 + h01 + h02 + h10 + h11 + h12 + h20 + h21 + h22
+    ok = wp.isfinite(total) and wp.isfinite(scale) and scale > wp.float64(0.0)
+    s = wp.float64(1.0)
+    if ok:
+        s = wp.float64(1.0) / scale
+    a00, a01, a02 = h00 * s, h01 * s, h02 * s
+    a10, a11, a12 = h10 * s, h11 * s, h12 * s
+    a20, a21, a22 = h20 * s, h21 * s, h22 * s
     c00 = a11 * a22 - a12 * a21
     c01 = a02 * a21 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -183,19 +196,25 @@ def invert_homographies(
     c21 = a01 * a20 - a00 * a21
     c22 = a00 * a11 - a01 * a10
     det = a00 * c00 + a01 * c10 + a02 * c20
-    scale = wp.max(wp.max(wp.max(wp.abs(a00), wp.abs(a01)), wp.max(wp.abs(a02), wp.abs(a10))),
-                   wp.max(wp.max(wp.abs(a11), wp.abs(a12)), wp.max(wp.max(wp.abs(a20), wp.abs(a21)), wp.abs(a22))))
-    total = a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22
-    ok = wp.isfinite(total) and wp.isfinite(det) and wp.abs(det) > wp.float64(1e-12) * scale * scale * scale
-    if not ok:
-        bad[0] = 1
-        det = wp.float64(1.0)  # keep the output finite; the caller raises
-    hinv[b, 0, 0] = c00 / det
-    hinv[b, 0, 1] = c01 / det
-    hinv[b, 0, 2] = c02 / det
-    hinv[b, 1, 0] = c10 / det
-    hinv[b, 1, 1] = c11 / det
-    hinv[b, 1, 2] = c12 / det
-    hinv[b, 2, 0] = c20 / det
-    hinv[b, 2, 1] = c21 / det
-    hinv[b, 2, 2] = c22 / det
+    n0 = wp.sqrt(a00 * a00 + a01 * a01 + a02 * a02)
+    n1 = wp.sqrt(a10 * a10 + a11 * a11 + a12 * a12)
+    n2 = wp.sqrt(a20 * a20 + a21 * a21 + a22 * a22)
+    ok = ok and wp.isfinite(det) and wp.abs(det) > wp.float64(1e-12) * n0 * n1 * n2
+    cmax = wp.max(wp.max(wp.max(wp.abs(c00), wp.abs(c01)), wp.max(wp.abs(c02), wp.abs(c10))),
+                  wp.max(wp.max(wp.abs(c11), wp.abs(c12)), wp.max(wp.max(wp.abs(c20), wp.abs(c21)), wp.abs(c22))))
+    k = wp.float64(1.0)
+    if ok and cmax > wp.float64(0.0):
+        k = wp.float64(1.0) / cmax
+        if det < wp.float64(0.0):
+            k = -k
+    else:
+        bad[0] = 1  # the output stays finite (k = 1); the caller raises
+    hinv[b, 0, 0] = c00 * k
+    hinv[b, 0, 1] = c01 * k
+    hinv[b, 0, 2] = c02 * k
+    hinv[b, 1, 0] = c10 * k
+    hinv[b, 1, 1] = c11 * k
+    hinv[b, 1, 2] = c12 * k
+    hinv[b, 2, 0] = c20 * k
+    hinv[b, 2, 1] = c21 * k
+    hinv[b, 2, 2] = c22 * k

@@ -232,7 +232,7 @@ def test_direct_call_without_graph_equals_custom_op(device):
     # that require grad go through the custom op. Both must equal the custom op called explicitly.
     hom = torch.from_numpy(random_homographies(2, (8, 10), (6, 9), seed=5)).float().to(device)
     img = torch.randint(0, 256, (2, 3, 8, 10), dtype=torch.uint8, device=device)
-    hinv = torch.linalg.inv(hom.double()).float()
+    hinv = _op._inverse(hom).float()  # the inverse the public function passes on (up to scale)
     for out_dtype in (torch.uint8, torch.float32):
         direct = warp_perspective(img, hom, (6, 9), out_dtype=out_dtype)
         via_op = torch.ops.dgbev_warp.warp_perspective_fwd(img, hinv, 6, 9, 0, out_dtype)
@@ -433,9 +433,9 @@ BAD = [
     ("homographies", lambda a: a["homographies"][:, :2], ValueError, "homographies must have shape"),
     ("homographies", lambda a: a["homographies"].half(), TypeError, "homographies must have dtype"),
     ("homographies", lambda a: a["homographies"].transpose(1, 2), ValueError, "homographies must be contiguous"),
-    ("homographies", _singular, ValueError, "homographies must be finite and invertible"),
-    ("homographies", lambda a: torch.zeros(2, 3, 3), ValueError, "homographies must be finite and invertible"),
-    ("homographies", _nan, ValueError, "homographies must be finite and invertible"),
+    ("homographies", _singular, ValueError, r"homographies\[1\] must be invertible"),
+    ("homographies", lambda a: torch.zeros(2, 3, 3), ValueError, r"homographies\[0\] must be invertible"),
+    ("homographies", _nan, ValueError, r"homographies\[0\] must be finite"),
     ("out_size", lambda a: (0, 7), ValueError, "out_size must be positive"),
     ("out_size", lambda a: (6, -1), ValueError, "out_size must be positive"),
     ("out_size", lambda a: (6,), TypeError, "out_size"),
@@ -469,11 +469,14 @@ def test_homographies_on_the_cpu_or_the_images_device():
 
 def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
     hom = torch.from_numpy(random_homographies(5, (40, 50), (64, 30), seed=21)).to(device)  # [5, 3, 3]
-    hinv = _op._inverse(hom)
+    hinv = _op._inverse(hom)  # the inverse up to scale, largest |entry| 1
     assert hinv.dtype == torch.float64 and hinv.device.type == device.type
-    torch.testing.assert_close(hinv, inverse_3x3(hom.double())[0], rtol=1e-12, atol=1e-12)
+    want = inverse_3x3(hom.double())[0]
+    torch.testing.assert_close(hinv, want / want.abs().amax(dim=(1, 2), keepdim=True), rtol=1e-12, atol=1e-12)
+    prod = hom.double() @ hinv  # c·I with c > 0
+    assert bool((prod[:, 0, 0] > 0).all())
     eye = torch.eye(3, dtype=torch.float64, device=device).expand(5, 3, 3)
-    torch.testing.assert_close(hom.double() @ hinv, eye, rtol=0, atol=1e-9)
+    torch.testing.assert_close(prod / prod[:, :1, :1], eye, rtol=0, atol=1e-9)
     for b in range(5):  # any one bad matrix of the batch is caught
         for bad in (torch.zeros(3, 3), torch.full((3, 3), float("nan")), torch.tensor([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])):
             h = hom.clone()
@@ -481,3 +484,27 @@ def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
             with pytest.raises(ValueError, match="homographies"):
                 _op._inverse(h)
     assert _op._inverse(hom[:0]).shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+@pytest.mark.parametrize("factor", [1e50, 1e-40, -3.0])
+def test_homography_scale_does_not_matter(device, backend, factor):
+    # a homography is defined up to scale: s·H warps like H in float32 too (its inverse no longer under/overflows)
+    images = torch.rand(2, 3, 20, 24, device=device)
+    hom = torch.from_numpy(random_homographies(2, (20, 24), (16, 18), seed=5)).float()  # [2, 3, 3]
+    want = warp_perspective(images, hom, (16, 18), backend=backend)
+    assert want.abs().sum() > 0
+    got = warp_perspective(images, hom.double() * factor, (16, 18), backend=backend)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_large_translation_is_not_singular(device, backend):
+    # entries of 10,000 px next to entries of 1 are a well-conditioned matrix: translating by 10,000 px and back
+    images = torch.rand(1, 1, 8, 9, device=device, dtype=torch.float64)
+    far = torch.tensor([[1.0, 0, 1e4], [0, 1, -1e4], [0, 0, 1]]).view(1, 3, 3)
+    out = warp_perspective(images, far, (8, 9), out_dtype=torch.float64, backend=backend)
+    assert out.abs().max() == 0  # the image moved out of view: all padding
+    shifted = torch.tensor([[1.0, 0, 1e4], [0, 1, 0], [0, 0, 1]]).view(1, 3, 3)
+    out = warp_perspective(images, shifted, (8, 10_010), out_dtype=torch.float64, backend=backend)  # a wide output
+    torch.testing.assert_close(out[..., 10_000:10_009], images, rtol=1e-9, atol=1e-9)

@@ -17,3 +17,17 @@ def inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     cof = torch.linalg.cross(m.roll(-1, dims=-2), m.roll(-2, dims=-2), dim=-1)  # [..., 3, 3]
     det = (m[..., 0, :] * cof[..., 0, :]).sum(-1)  # [...]
     return cof.transpose(-1, -2) / det[..., None, None], det
+
+
+def scaled_inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of ``m [..., 3, 3]`` up to scale, for homographies (``H`` and ``s·H`` act alike): ``m`` is divided by its
+    largest ``|entry|`` before the inversion and the inverse is returned with largest ``|entry|`` 1 (the sign of
+    ``1 / det`` kept). Returns ``(inverse [..., 3, 3], ok [...])``: ``ok`` is False for a zero, non-finite or singular
+    matrix (``|det| <= 1e-12 · |row 0| |row 1| |row 2|`` after the scaling, Hadamard's bound), whose inverse is not
+    meaningful."""
+    s = m.abs().amax(dim=(-1, -2), keepdim=True)  # [..., 1, 1]
+    a = m / s
+    inv, det = inverse_3x3(a)
+    bound = 1e-12 * torch.linalg.vector_norm(a, dim=-1).prod(dim=-1)  # [...]
+    ok = torch.isfinite(s[..., 0, 0]) & (s[..., 0, 0] > 0) & torch.isfinite(det) & (det.abs() > bound)
+    return inv / inv.abs().amax(dim=(-1, -2), keepdim=True), ok

@@ -20,7 +20,7 @@ import torch
 
 from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
-from dgbev_warp.ops.mat3 import inverse_3x3
+from dgbev_warp.ops.mat3 import scaled_inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
@@ -191,8 +191,10 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
 
 
 def _inverse(homographies: torch.Tensor) -> torch.Tensor:
-    """float64 inverse of ``[B, 3, 3]`` by the adjugate; raises ``ValueError`` for a non-finite or singular homography
-    (``|det| <= 1e-12 · max|entry|³``).
+    """float64 inverse of ``[B, 3, 3]`` by the adjugate, up to scale (a homography is: ``H`` and ``s·H`` warp alike),
+    returned with largest ``|entry|`` 1 so that it fits float32 for any scale of ``H``; raises ``ValueError`` naming
+    the first bad matrix for a zero, non-finite or singular homography (``|det| <= 1e-12 · |row 0| |row 1| |row 2|``
+    after scaling ``H`` to largest ``|entry|`` 1).
 
     Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
     instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP
@@ -201,14 +203,20 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     """
     h = homographies.detach().to(torch.float64).contiguous()  # [B, 3, 3]
     if torch.compiler.is_compiling():
-        return inverse_3x3(h)[0]
+        return scaled_inverse_3x3(h)[0]
     hinv = torch.empty_like(h)
     if h.shape[0]:
         bad = torch.zeros(1, dtype=torch.int32, device=h.device)
         init()
         launch(_k.invert_homographies, dim=h.shape[0], inputs=[h, hinv, bad], device=h.device)
         if bool(bad):
-            raise ValueError("homographies must be finite and invertible, got a singular or non-finite 3×3 matrix")
+            finite = torch.isfinite(h).flatten(1).all(dim=1)  # [B]
+            b = int(torch.nonzero(~finite)[0]) if not bool(finite.all()) else None
+            if b is not None:
+                raise ValueError(f"homographies[{b}] must be finite, got a matrix with NaN or inf entries")
+            b = int(torch.nonzero(~scaled_inverse_3x3(h)[1])[0])
+            raise ValueError(f"homographies[{b}] must be invertible, got a zero or singular 3×3 matrix (rows linearly "
+                             "dependent to within 1e-12 of their lengths)")
     return hinv
 
 

@@ -52,7 +52,10 @@ def warp_perspective_reference(
     b, c, h, w = images.shape
     ho, wo = out_size
     ct = compute_dtype(images.dtype, out_dtype)
-    hinv = torch.linalg.inv(homographies.to(torch.float64)).to(ct)  # [B, 3, 3] destination -> source
+    # [B, 3, 3] destination -> source, up to scale: H scaled to largest |entry| 1, its inverse too (fits float32)
+    h64 = homographies.to(torch.float64)
+    hinv = torch.linalg.inv(h64 / h64.abs().amax(dim=(1, 2), keepdim=True))
+    hinv = (hinv / hinv.abs().amax(dim=(1, 2), keepdim=True)).to(ct)
     sx, sy = sample_points(hinv, out_size)  # [B, H_out, W_out]
     sx = sx.clamp(-2.0, w + 1.0)
     sy = sy.clamp(-2.0, h + 1.0)
