@@ -39,7 +39,8 @@ class CameraFrame:
         """Decode the image as ``[H, W, 3]`` uint8 RGB.
 
         Raises ``FileNotFoundError`` / ``ValueError`` naming the camera and the file (and ``source`` when set) if the
-        file is missing / unreadable.
+        file is missing / unreadable, or holds an image of another size than ``width`` x ``height`` (the size the
+        intrinsics are for: the geometry would be off by the ratio; 0 = unknown, not checked).
         """
         import cv2
 
@@ -52,6 +53,9 @@ class CameraFrame:
         if img is None:
             raise ValueError(f"camera {self.name}: image file {path} could not be decoded (corrupt or not an image)"
                              f"{origin}")
+        if self.width > 0 and self.height > 0 and (img.shape[0] != self.height or img.shape[1] != self.width):
+            raise ValueError(f"camera {self.name}: image file {path} is {img.shape[1]}x{img.shape[0]} pixels but its "
+                             f"record says {self.width}x{self.height} (the intrinsics are for that size){origin}")
         return img[:, :, ::-1].copy()
 
 

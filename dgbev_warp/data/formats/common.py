@@ -35,12 +35,54 @@ def pose_to_tq(T: np.ndarray) -> tuple[list[float], list[float]]:
     return [float(v) for v in T[:3, 3]], [float(v) for v in q.elements]
 
 
-def tq_to_pose(translation, rotation) -> np.ndarray:
-    """(translation [3], quaternion [w, x, y, z]) -> 4x4 pose."""
+def tq_to_pose(translation, rotation, what: str = "pose") -> np.ndarray:
+    """(translation [3], quaternion [w, x, y, z]) -> 4x4 pose.
+
+    Raises ``ValueError`` starting with ``what`` for anything but 3 finite numbers and a finite quaternion of unit
+    norm (to within 1 %: a zero or badly scaled quaternion is corrupt data, not a rotation)."""
+    t = _floats(translation, 3, f"{what}: translation")
+    q = _floats(rotation, 4, f"{what}: rotation quaternion [w, x, y, z]")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > 1e-2:
+        raise ValueError(f"{what}: rotation quaternion [w, x, y, z] must have unit norm, got {q.tolist()} "
+                         f"(norm {norm:.6g})")
     T = np.eye(4)
-    T[:3, :3] = Quaternion(rotation).rotation_matrix
-    T[:3, 3] = np.asarray(translation, dtype=np.float64)
+    T[:3, :3] = Quaternion(q / norm).rotation_matrix
+    T[:3, 3] = t
     return T
+
+
+def _floats(values, n: int, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be {n} numbers, got {values!r}") from None
+    if a.shape != (n,):
+        raise ValueError(f"{what} must be {n} numbers, got {values!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be finite, got {a.tolist()}")
+    return a
+
+
+def camera_matrix(values, what: str) -> np.ndarray:
+    """A camera intrinsic matrix from a dataset table: ``[3, 3]`` float64, finite, invertible with a finite inverse.
+    Raises ``ValueError`` starting with ``what`` (which names the sample, camera and file) otherwise."""
+    if values is None:
+        raise ValueError(f"{what}: camera_intrinsic is missing (expected a 3x3 matrix)")
+    try:
+        K = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: camera_intrinsic must be a 3x3 matrix of numbers, got {values!r}") from None
+    if K.shape != (3, 3):
+        raise ValueError(f"{what}: camera_intrinsic must be a 3x3 matrix, got shape {list(K.shape)}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{what}: camera_intrinsic must be finite, got {K.tolist()}")
+    with np.errstate(all="ignore"):  # singular: |det| <= 1e-12 * |row 0| |row 1| |row 2| (Hadamard's bound)
+        ok = abs(np.linalg.det(K)) > 1e-12 * np.prod(np.linalg.norm(K, axis=1))
+        ok = ok and bool(np.all(np.isfinite(np.linalg.inv(K))))
+    if not ok:
+        raise ValueError(f"{what}: camera_intrinsic must be invertible, got the singular matrix {K.tolist()}")
+    return K
 
 
 def yaw_quaternion(yaw: float) -> Quaternion:

@@ -25,7 +25,7 @@ from pyquaternion import Quaternion
 
 from ..sample import Boxes, CameraFrame, Sample
 from .classes import ClassMap
-from .common import quaternion_yaw, tq_to_pose
+from .common import camera_matrix, quaternion_yaw, tq_to_pose
 
 CAMERA_ORDER = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
                 "CAM_FRONT_ZOOMED"]
@@ -58,9 +58,11 @@ class SchemaReader:
     has_attributes = True  # sample_annotation.attribute_tokens (nuScenes and Lyft schema)
 
     def __init__(self, db, data_root: Path, scene_names, class_map: ClassMap, point_cloud_cls,
-                 resolve: Callable[[str], Path] | None = None, lidar_channel: str = "LIDAR_TOP"):
+                 resolve: Callable[[str], Path] | None = None, lidar_channel: str = "LIDAR_TOP",
+                 table_dir: Path | None = None):
         self.db = db
         self.data_root = Path(data_root)
+        self.table_dir = Path(table_dir) if table_dir is not None else self.data_root
         self.class_map = class_map
         self._pc_cls = point_cloud_cls
         self._resolve = resolve or (lambda fn: self.data_root / fn)
@@ -70,12 +72,33 @@ class SchemaReader:
         for scene in db.scene:
             if scene["name"] not in wanted:
                 continue
-            tok = scene["first_sample_token"]
-            while tok:
-                self._tokens.append(tok)
-                tok = db.get("sample", tok)["next"]
+            self._tokens.extend(self._scene_samples(scene))
         cams = [s["channel"] for s in db.sensor if s["modality"] == "camera"]
         self.camera_names = [c for c in CAMERA_ORDER if c in cams] + sorted(c for c in cams if c not in CAMERA_ORDER)
+
+    def _table(self, name: str) -> Path:
+        return self.table_dir / f"{name}.json"
+
+    def _scene_samples(self, scene: dict) -> list[str]:
+        """The sample tokens of ``scene`` in ``next`` order. A ``next`` chain that comes back to a sample (a cycle)
+        or names a sample that does not exist is a ``ValueError`` naming the scene, the sample and the file."""
+        out: list[str] = []
+        seen: set[str] = set()
+        tok, came_from = scene["first_sample_token"], None
+        while tok:
+            where = (f"{self.dataset} scene {scene['name']!r}: " +
+                     (f"sample {came_from} has next={tok!r}" if came_from else f"first_sample_token={tok!r}"))
+            if tok in seen:
+                raise ValueError(f"{where}, a sample already in the scene: the next chain of {self._table('sample')} "
+                                 "is a cycle")
+            try:
+                rec = self.db.get("sample", tok)
+            except KeyError:
+                raise ValueError(f"{where}, which is not a sample token of {self._table('sample')}") from None
+            seen.add(tok)
+            out.append(tok)
+            tok, came_from = rec["next"], tok
+        return out
 
     @property
     def classes(self) -> list[str]:
@@ -92,10 +115,16 @@ class SchemaReader:
             raise IndexError(f"{self.dataset} reader index {i} out of range for {n} samples")
         return self._load(self._tokens[int(i)])
 
-    def _pose(self, sd) -> tuple[np.ndarray, np.ndarray, dict]:
+    def _pose(self, sd, what: str) -> tuple[np.ndarray, np.ndarray, dict]:
+        """(sensor2ego, ego2global, calibrated_sensor record) of sample_data ``sd``; ``what`` names the sample and
+        sensor in errors."""
         cs = self.db.get("calibrated_sensor", sd["calibrated_sensor_token"])
         ep = self.db.get("ego_pose", sd["ego_pose_token"])
-        return tq_to_pose(cs["translation"], cs["rotation"]), tq_to_pose(ep["translation"], ep["rotation"]), cs
+        s2e = tq_to_pose(cs["translation"], cs["rotation"],
+                         f"{what}: calibrated_sensor {cs['token']} of {self._table('calibrated_sensor')}")
+        e2g = tq_to_pose(ep["translation"], ep["rotation"],
+                         f"{what}: ego_pose {ep['token']} of {self._table('ego_pose')}")
+        return s2e, e2g, cs
 
     @staticmethod
     def _lidar_arg(path: Path):
@@ -114,7 +143,7 @@ class SchemaReader:
         data = rec["data"]
         ref_channel = self.lidar_channel if self.lidar_channel in data else next(iter(data))
         lidar_sd = db.get("sample_data", data[ref_channel])
-        ref_s2e, e2g, _ = self._pose(lidar_sd)
+        ref_s2e, e2g, _ = self._pose(lidar_sd, f"{self.dataset} sample {token} {ref_channel}")
         g2e = np.linalg.inv(e2g)
 
         cameras = []
@@ -122,15 +151,22 @@ class SchemaReader:
             if name not in data:
                 continue
             sd = db.get("sample_data", data[name])
-            s2e, cam_e2g, cs = self._pose(sd)
+            what = f"{self.dataset} sample {token} camera {name}"
+            s2e, cam_e2g, cs = self._pose(sd, what)
+            K = camera_matrix(cs.get("camera_intrinsic"),
+                              f"{what}: calibrated_sensor {cs['token']} of {self._table('calibrated_sensor')}")
             cameras.append(CameraFrame(
-                name=name, image_path=self._file(sd, f"camera {name} image"),
-                intrinsics=np.asarray(cs["camera_intrinsic"], np.float64).reshape(3, 3),
+                name=name, image_path=self._file(sd, f"camera {name} image"), intrinsics=K,
                 sensor2ego=g2e @ cam_e2g @ s2e, timestamp=int(sd["timestamp"]), width=int(sd["width"]),
                 height=int(sd["height"])))
 
         if ref_channel == self.lidar_channel:
-            pc = self._pc_cls.from_file(self._lidar_arg(self._file(lidar_sd, "LiDAR")))
+            path = self._file(lidar_sd, "LiDAR")
+            size = path.stat().st_size
+            if size % 20:  # the devkits read 5 float32 per point: (x, y, z, intensity, ring)
+                raise ValueError(f"{self.dataset} sample {token} {ref_channel}: LiDAR file {path} has {size} bytes, "
+                                 "not a whole number of 5-float32 points (20 bytes each): truncated or not a .bin scan")
+            pc = self._pc_cls.from_file(self._lidar_arg(path))
             p = pc.points[:4].T.astype(np.float64)  # [P, 4] sensor frame
             xyz = p[:, :3] @ ref_s2e[:3, :3].T + ref_s2e[:3, 3]
             lidar = np.concatenate([xyz, p[:, 3:4]], axis=1).astype(np.float32)

@@ -78,4 +78,5 @@ class LyftReader(SchemaReader):
                     return alt
             return p
 
-        super().__init__(db, root, names, get_class_map(classes, "lyft"), LidarPointCloud, resolve=resolve)
+        super().__init__(db, root, names, get_class_map(classes, "lyft"), LidarPointCloud, resolve=resolve,
+                         table_dir=json_dir)

@@ -52,4 +52,5 @@ class NuScenesReader(SchemaReader):
         names = [s["name"] for s in db.scene] if key == "all" else splits[key]
         self.version = version
         self.split = split
-        super().__init__(db, root, names, get_class_map(classes, "nuscenes"), LidarPointCloud)
+        super().__init__(db, root, names, get_class_map(classes, "nuscenes"), LidarPointCloud,
+                         table_dir=root / version)
