@@ -4,6 +4,7 @@ The stream comes from the hand-built toy generator (``generator=``) so these tes
 ``test_cli_with_world_generator`` runs the real world generator once it exists.
 """
 import json
+import shutil
 import subprocess
 import sys
 
@@ -11,7 +12,7 @@ import pytest
 
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
-from dgbev_warp.data.synth.cli import MANIFEST, ensure_synthetic_dataset, prefetch
+from dgbev_warp.data.synth.cli import MANIFEST, RENDERED, RIG_FORMATS, ensure_synthetic_dataset, main, prefetch
 
 CAMS = {"nuscenes": ("CAM_FRONT", "CAM_BACK"), "lyft": ("CAM_FRONT", "CAM_BACK"), "waymo": ("FRONT", "SIDE_LEFT")}
 
@@ -58,6 +59,66 @@ def test_refuses_foreign_dir_and_bad_args(tmp_path):
         ensure_synthetic_dataset("nuscenes", tmp_path / "x", 0, 1, 1, 0.05)
     with pytest.raises(ValueError, match="scale"):
         ensure_synthetic_dataset("nuscenes", tmp_path / "x", 1, 1, 1, -1.0)
+
+
+@pytest.mark.parametrize("rig", ["nuscenes", "lyft", "waymo"])
+def test_incomplete_run_is_replaced_without_touching_user_files(rig, tmp_path):
+    out = tmp_path / rig
+    args = dict(rig=rig, out=out, scenes=1, val_scenes=1, samples_per_scene=1, scale=0.05, progress=False)
+    ensure_synthetic_dataset(**args, generator=toy_generator([]))
+    # RENDERED lists everything the writer put there: a re-render may delete exactly these entries
+    assert {p.name for p in out.iterdir()} <= set(RENDERED[RIG_FORMATS[rig]]) | {MANIFEST}
+    manifest = json.loads((out / MANIFEST).read_text())
+    (out / MANIFEST).write_text(json.dumps({**manifest, "complete": False}))  # as if the earlier run was killed
+    (out / "my_notes.txt").write_text("the user's own file")
+    (out / "my_results").mkdir()
+    (out / "my_results" / "table.csv").write_text("1,2")
+    with pytest.raises(ValueError, match=r"entries the renderer does not write \(my_notes.txt, my_results\); "
+                                         "refusing to delete anything"):
+        ensure_synthetic_dataset(**args, generator=toy_generator([]))
+    assert (out / "my_notes.txt").read_text() == "the user's own file" and (out / "my_results" / "table.csv").is_file()
+    assert (out / MANIFEST).is_file()  # nothing was deleted
+    (out / "my_notes.txt").unlink()
+    shutil.rmtree(out / "my_results")
+    calls = []
+    ensure_synthetic_dataset(**args, generator=toy_generator(calls))  # only ours left: rendered again
+    assert calls == [rig] and json.loads((out / MANIFEST).read_text())["complete"] is True
+
+
+def test_overwrite_keeps_user_files(tmp_path):
+    out = tmp_path / "nus"
+    args = dict(rig="nuscenes", out=out, scenes=1, val_scenes=1, samples_per_scene=1, scale=0.05, progress=False)
+    ensure_synthetic_dataset(**args, generator=toy_generator([]))
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"\(keep.txt\); refusing to delete anything"):
+        ensure_synthetic_dataset(**{**args, "seed": 1}, overwrite=True, generator=toy_generator([]))
+    assert (out / "keep.txt").is_file() and (out / "samples").is_dir()
+
+
+@pytest.mark.parametrize("content,match", [
+    ("[1, 2]", "must hold a JSON object .* got a list"),
+    ('{"args": ', "is not a valid JSON manifest"),
+    (b"\xff\xfe", "is not a valid JSON manifest"),
+    ('{"args": {"format": "kitti"}, "complete": false}', "names no known dataset format"),
+])
+def test_bad_manifest_is_named(tmp_path, content, match):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    m = out / MANIFEST
+    m.write_bytes(content) if isinstance(content, bytes) else m.write_text(content)
+    with pytest.raises(ValueError, match=match) as info:
+        ensure_synthetic_dataset("nuscenes", out, 1, 1, 1, 0.05, generator=toy_generator([]), progress=False)
+    assert str(m) in str(info.value) and (out / "keep.txt").is_file()
+
+
+def test_out_that_is_a_file(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("mine")
+    for out in (f, f / "sub"):
+        with pytest.raises(SystemExit, match=f"error: --out {out}.* is a file|error: --out {out} is not a directory"):
+            main(["--rig", "nuscenes", "--out", str(out), "--scenes", "1", "--samples-per-scene", "1"])
+    assert f.read_text() == "mine"
 
 
 def test_cli_unknown_rig_exits_with_message(tmp_path):

@@ -5,7 +5,9 @@
 
 The nuscenes rig writes nuScenes format, lyft -> Lyft, waymo -> Waymo v2. ``DIR/dgbev_synth_manifest.json`` records
 the arguments; re-running with the same arguments on a complete dataset does nothing; different arguments into a
-non-empty DIR is an error unless ``--overwrite`` (which only deletes a directory that holds a manifest).
+non-empty DIR is an error unless ``--overwrite``. Replacing a dataset (``--overwrite``, or an incomplete earlier run)
+removes only what the renderer writes (:data:`RENDERED`: the format's table, image and LiDAR folders, and the
+manifest); a DIR that holds anything else is refused and left untouched.
 """
 from __future__ import annotations
 
@@ -18,6 +20,50 @@ from pathlib import Path
 
 MANIFEST = "dgbev_synth_manifest.json"
 RIG_FORMATS = {"nuscenes": "nuscenes", "lyft": "lyft", "waymo": "waymo"}
+# the top-level entries each format's writer creates in DIR (besides the manifest): all a re-render may delete
+RENDERED = {"nuscenes": ("v1.0-trainval", "samples", "maps"),
+            "lyft": ("train_data", "train_images", "train_lidar", "maps", "split.json"),
+            "waymo": ("training", "validation", "testing")}
+
+
+def read_manifest(mpath: Path) -> dict | None:
+    """The manifest at ``mpath`` (None if there is none); ``ValueError`` naming the file if it is not a JSON object."""
+    if not mpath.exists():
+        return None
+    if not mpath.is_file():
+        raise ValueError(f"{mpath} is not a regular file: expected the JSON manifest of a synthetic dataset")
+    try:
+        old = json.loads(mpath.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{mpath} is not a valid JSON manifest ({e}); delete it if the folder is a synthetic "
+                         "dataset to render again") from None
+    if not isinstance(old, dict):
+        raise ValueError(f"{mpath} must hold a JSON object (the manifest of a synthetic dataset), got a "
+                         f"{type(old).__name__}")
+    return old
+
+
+def _remove_rendered(out: Path, old: dict, mpath: Path) -> None:
+    """Delete what the renderer wrote into ``out`` (by the format in the old manifest), nothing else: refuse (before
+    deleting anything) if ``out`` holds other entries."""
+    fmt = old.get("args", {}).get("format") if isinstance(old.get("args"), dict) else None
+    if fmt not in RENDERED:
+        raise ValueError(f"{mpath} names no known dataset format (args.format={fmt!r}, expected one of "
+                         f"{sorted(RENDERED)}): cannot tell which files in {out} the renderer wrote; refusing to "
+                         "delete anything")
+    owned = set(RENDERED[fmt]) | {MANIFEST}
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in owned)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ValueError(f"--out {out} holds a {fmt} synthetic dataset to replace but also entries the renderer "
+                         f"does not write ({shown}); refusing to delete anything: move them or use another --out")
+    for name in RENDERED[fmt]:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+    mpath.unlink()
 
 
 class _SplitByOrder(Mapping):
@@ -118,17 +164,24 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
             "samples_per_scene": samples_per_scene, "scale": float(scale), "seed": int(seed),
             "rig_digest": rig_digest(rig)}  # a set rendered with other camera specs is not reused
     mpath = out / MANIFEST
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is not a directory (a file of that name exists)")
     if out.exists() and any(out.iterdir()):
-        old = json.loads(mpath.read_text()) if mpath.is_file() else None
-        if old is not None and old.get("args") == args and old.get("complete"):
+        old = read_manifest(mpath)
+        if old is not None and old.get("args") == args and old.get("complete") is True:
             print(f"synthetic dataset in {out} already matches {args}; reusing it")
             return out
         if old is None:
             raise ValueError(f"--out {out} is not empty and holds no {MANIFEST}: refusing to write into it")
-        if not overwrite and old.get("complete"):
+        if not overwrite and old.get("complete") is True:
             raise ValueError(f"--out {out} holds a synthetic dataset made with {old.get('args')}, not {args}; "
                              f"use another directory or --overwrite")
-        shutil.rmtree(out)  # ours: different arguments with overwrite, or an incomplete earlier run
+        _remove_rendered(out, old, mpath)  # different arguments with overwrite, or an incomplete earlier run
+    for parent in out.parents:  # mkdir would fail with a bare errno if a parent is a file
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--out {out}: {parent} is a file, not a directory")
+            break
     out.mkdir(parents=True, exist_ok=True)
     manifest = {"args": args, "device": str(device), "complete": False}
     mpath.write_text(json.dumps(manifest, indent=1))
@@ -173,6 +226,6 @@ def main(argv=None) -> int:
     try:
         ensure_synthetic_dataset(a.rig, a.out, a.scenes, a.val_scenes, a.samples_per_scene, a.scale, a.seed,
                                  a.device, overwrite=a.overwrite, progress=not a.no_progress)
-    except ValueError as e:
+    except (ValueError, OSError) as e:  # OSError: a read-only or full disk, named by its file
         raise SystemExit(f"error: {e}")
     return 0
