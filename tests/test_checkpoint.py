@@ -186,3 +186,104 @@ def test_config_differences_skip_the_keys_a_resume_may_change():
     req["model"]["freeze_bn"] = True
     assert config_differences(saved, req, to_dict(ExperimentConfig())) == [("model.freeze_bn", False, True)]
     assert "train.steps" in RESUME_MAY_DIFFER and "train.lr" not in RESUME_MAY_DIFFER
+
+
+# ------------------------------------------------------------------------------------------- hostile files, named
+def _raw_save(path, content, digest="0" * 64):
+    """A file as torch.save writes it, with a (wrong) digest key, so that the loader goes on to check the content."""
+    from dgbev_warp.training.checkpoint import DIGEST_KEY
+
+    torch.save({**content, DIGEST_KEY: digest}, path)
+    return path
+
+
+def test_directory_and_fifo_are_not_reported_missing(tmp_path):
+    import os
+
+    (tmp_path / "d.pt").mkdir()
+    with pytest.raises(ValueError, match=r"d\.pt is a directory, not a checkpoint file"):
+        load_checkpoint(tmp_path / "d.pt")
+    os.mkfifo(tmp_path / "f.pt")  # opening it to read would block until a writer comes
+    with pytest.raises(ValueError, match=r"f\.pt is not a regular file \(a FIFO"):
+        load_checkpoint(tmp_path / "f.pt")
+
+
+def test_sparse_expanded_and_deep_content_is_named(tmp_path):
+    import sys
+
+    with pytest.raises(ValueError, match=r"sparse\.pt is damaged: .*sparse_coo tensor"):
+        load_checkpoint(_raw_save(tmp_path / "sparse.pt", {"m": torch.eye(3).to_sparse()}))
+    # 4 bytes of storage seen as 2**40 floats: digesting it would allocate 4 TiB
+    with pytest.raises(ValueError, match=r"expanded\.pt is damaged: .*larger than its storage"):
+        load_checkpoint(_raw_save(tmp_path / "expanded.pt", {"m": torch.zeros(1).expand(2**40)}))
+    deep = []
+    for _ in range(5000):
+        deep = [deep]
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(50_000)
+    try:
+        _raw_save(tmp_path / "deep.pt", {"m": deep})
+    finally:
+        sys.setrecursionlimit(limit)
+    with pytest.raises(ValueError, match=r"deep\.pt .*nested too deeply"):
+        load_checkpoint(tmp_path / "deep.pt")
+
+
+def _training(**over):
+    c = {"model": {"w": torch.ones(2)}, "optimizer": {}, "scheduler": {}, "step": 3, "rng": rng_state()}
+    c.update(over)
+    return c
+
+
+@pytest.mark.parametrize("over,match", [
+    ({"step": "abc"}, r"has step='abc'; expected an int >= 0"),
+    ({"step": -3}, r"has step=-3; expected an int >= 0"),
+    ({"step": 2.5}, r"has step=2.5"),
+    ({"rng": {"torch": torch.get_rng_state()}}, r"entry 'rng' lacks the entries \['python', 'python_version'"),
+    ({"rng": {**rng_state(), "torch": torch.zeros(3)}}, r"entry 'torch' must be a 1-D uint8 tensor"),
+    ({"rng": {**rng_state(), "python": [1, 2]}}, r"entry 'python' must be the 625 ints"),
+    ({"optimizer": [1]}, r"entry 'optimizer' must be a state dict"),
+])
+def test_training_checkpoint_entries_are_checked(tmp_path, over, match):
+    from dgbev_warp.training.checkpoint import load_training_checkpoint
+
+    save_checkpoint(tmp_path / "last.pt", **_training(**over))
+    with pytest.raises(ValueError, match=r"resume: checkpoint .*last\.pt .*" + match):
+        load_training_checkpoint(tmp_path / "last.pt")
+    save_checkpoint(tmp_path / "good.pt", **_training())
+    assert load_training_checkpoint(tmp_path / "good.pt")["step"] == 3
+
+
+def test_set_rng_state_names_a_missing_entry_before_touching_a_generator():
+    state = rng_state()
+    del state["numpy"]
+    before = torch.get_rng_state()
+    with pytest.raises(ValueError, match=r"rng state lacks the entries \['numpy'\]"):
+        set_rng_state(state)
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_write_failures_name_the_checkpoint(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    save_checkpoint(tmp_path / "last.pt", step=1)
+
+    def full(*a, **k):  # what torch's zip writer raises when the disk is full
+        raise RuntimeError("[enforce fail at inline_container.cc:783] . PytorchStreamWriter failed writing file "
+                           "data/0: file write failed")
+    monkeypatch.setattr(torch, "save", full)
+    with pytest.raises(OSError, match=r"checkpoint .*last\.pt could not be written \(the write failed: disk full"):
+        save_checkpoint(tmp_path / "last.pt", step=2)
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 1 and not list(tmp_path.glob(".*tmp*"))
+    if os.geteuid() != 0:  # root writes into read-only folders
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        try:
+            with pytest.raises(OSError, match=r"checkpoint .*ro/last\.pt could not be written") as info:
+                save_checkpoint(ro / "last.pt", step=1)
+            assert info.value.errno == errno.EACCES
+        finally:
+            ro.chmod(0o700)

@@ -37,7 +37,43 @@ def _np_state() -> dict:
             "gauss": float(gauss)}
 
 
-def set_rng_state(state: dict) -> None:
+def check_rng_state(state, what: str = "rng state") -> None:
+    """``ValueError`` naming ``what`` and the entry unless ``state`` is what :func:`rng_state` returns (the
+    entries :func:`set_rng_state` restores, of the right types and sizes)."""
+    if not isinstance(state, dict):
+        raise ValueError(f"{what} must be a dict of RNG states (torch, python, numpy), got a {type(state).__name__}")
+    missing = [k for k in ("torch", "python", "python_version", "python_gauss", "numpy") if k not in state]
+    if missing:
+        raise ValueError(f"{what} lacks the entries {missing} (it has {sorted(map(str, state))})")
+    t = state["torch"]
+    if not isinstance(t, torch.Tensor) or t.dtype != torch.uint8 or t.ndim != 1 or t.layout != torch.strided:
+        raise ValueError(f"{what}: entry 'torch' must be a 1-D uint8 tensor (torch.get_rng_state()), got "
+                         f"{type(t).__name__} {getattr(t, 'dtype', '')} {list(getattr(t, 'shape', []))}")
+    py = state["python"]
+    if (not isinstance(py, (list, tuple)) or len(py) != 625
+            or not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32 for v in py)):
+        raise ValueError(f"{what}: entry 'python' must be the 625 ints of random.getstate()[1]")
+    if not isinstance(state["python_version"], int) or isinstance(state["python_version"], bool):
+        raise ValueError(f"{what}: entry 'python_version' must be an int, got {state['python_version']!r}")
+    if state["python_gauss"] is not None and not isinstance(state["python_gauss"], float):
+        raise ValueError(f"{what}: entry 'python_gauss' must be None or a float, got {state['python_gauss']!r}")
+    npy = state["numpy"]
+    ok = (isinstance(npy, dict) and isinstance(npy.get("keys"), torch.Tensor) and npy["keys"].shape == (624,)
+          and npy["keys"].dtype == torch.int64 and npy["keys"].layout == torch.strided
+          and isinstance(npy.get("pos"), int) and isinstance(npy.get("has_gauss"), int)
+          and isinstance(npy.get("gauss"), float))
+    if not ok:
+        raise ValueError(f"{what}: entry 'numpy' must be {{keys: int64 tensor [624], pos: int, has_gauss: int, "
+                         "gauss: float}} (numpy.random.get_state())")
+    if "cuda" in state and not (isinstance(state["cuda"], (list, tuple))
+                                and all(isinstance(c, torch.Tensor) and c.dtype == torch.uint8 for c in state["cuda"])):
+        raise ValueError(f"{what}: entry 'cuda' must be a list of uint8 tensors (torch.cuda.get_rng_state_all())")
+
+
+def set_rng_state(state: dict, what: str = "rng state") -> None:
+    """Restore what :func:`rng_state` returned; ``ValueError`` naming ``what`` for anything else (checked before any
+    generator is touched)."""
+    check_rng_state(state, what)
     torch.set_rng_state(state["torch"])
     random.setstate((state["python_version"], tuple(state["python"]), state["python_gauss"]))
     np_s = state["numpy"]
@@ -60,6 +96,13 @@ def payload_digest(content) -> str:
     def feed(obj) -> None:
         if isinstance(obj, torch.Tensor):
             t = obj.detach()
+            if t.layout != torch.strided:
+                raise TypeError(f"checkpoint content holds a {t.layout} tensor of shape {list(t.shape)}; a checkpoint "
+                                "holds dense (strided) tensors only")
+            if t.numel() * t.element_size() > t.untyped_storage().nbytes():
+                raise TypeError(f"checkpoint content holds a tensor of shape {list(t.shape)} larger than its "
+                                f"storage ({t.untyped_storage().nbytes()} bytes: an expanded or overlapping view); "
+                                "a checkpoint holds plain tensors only")
             h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
             if t.numel():
                 h.update(t.cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
@@ -150,6 +193,15 @@ def save_checkpoint(path: Path, **content) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # a read-only folder, a full disk: named, the old checkpoint left as it was
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, f"checkpoint {path} could not be written ({exc.strerror or exc}); the previous "
+                                 "checkpoint of that name, if any, is unchanged") from None
+    except RuntimeError as exc:  # torch's writer reports a failed write (e.g. a full disk) as an "enforce fail"
+        tmp.unlink(missing_ok=True)
+        raise OSError(f"checkpoint {path} could not be written (the write failed: disk full or an I/O error; "
+                      f"{_reason(exc).splitlines()[0][:200]}); the previous checkpoint of that name, if any, is "
+                      "unchanged") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -181,8 +233,13 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
     with a ``UserWarning`` that it could not be checked.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if path.is_dir():
+        raise ValueError(f"checkpoint {path} is a directory, not a checkpoint file")
+    if not path.is_file():  # a FIFO, socket or device: reading it could block or never end
+        raise ValueError(f"checkpoint {path} is not a regular file (a FIFO, socket or device); expected a checkpoint "
+                         "file")
     if path.stat().st_size == 0:
         raise ValueError(f"checkpoint {path} cannot be loaded: the file is empty (0 bytes)")
     try:
@@ -190,6 +247,12 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
     except pickle.UnpicklingError as exc:  # weights_only refused a global or an opcode: the file needs code to load
         raise ValueError(f"checkpoint {path} was refused by the safe loader (weights_only=True): it holds more than "
                          f"tensors and plain containers ({_reason(exc)})") from None
+    except MemoryError:
+        raise ValueError(f"checkpoint {path} could not be read: it asks for more memory than there is (damaged, or "
+                         "not a checkpoint)") from None
+    except RecursionError:
+        raise ValueError(f"checkpoint {path} could not be read: its content is nested too deeply (not a checkpoint "
+                         "written by save_checkpoint)") from None
     except Exception as exc:  # not a checkpoint at all, truncated or damaged
         raise ValueError(f"checkpoint {path} could not be read: the file is not a checkpoint, or is damaged or "
                          f"truncated ({_reason(exc)})") from None
@@ -200,11 +263,36 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
     stored = ck.pop(DIGEST_KEY)
     try:
         actual = payload_digest(ck)
-    except TypeError as exc:
-        raise ValueError(f"checkpoint {path} is damaged: {exc}") from None
+    except RecursionError:  # (a RuntimeError: caught first)
+        raise ValueError(f"checkpoint {path} is damaged: its content is nested too deeply") from None
+    except (TypeError, RuntimeError, MemoryError) as exc:  # RuntimeError: torch's own (e.g. an allocation failure)
+        raise ValueError(f"checkpoint {path} is damaged: {_reason(exc) if str(exc) else type(exc).__name__}") from None
     if actual != stored:
         raise ValueError(f"checkpoint {path} is damaged: its content does not match the digest stored with it "
                          f"(sha256 {str(stored)[:16]}..., content {actual[:16]}...); use another checkpoint")
+    return ck
+
+
+TRAINING_KEYS = ("model", "optimizer", "scheduler", "step", "rng")
+
+
+def load_training_checkpoint(path: Path, map_location="cpu") -> dict:
+    """:func:`load_checkpoint` of a trainer checkpoint (what ``--resume`` continues), checked before anything uses
+    it: the entries :data:`TRAINING_KEYS` present, ``step`` an int >= 0, ``rng`` what :func:`rng_state` returns,
+    ``model`` / ``optimizer`` / ``scheduler`` dicts. A ``ValueError`` names the file and the entry."""
+    ck = load_checkpoint(path, map_location=map_location)
+    if not isinstance(ck, dict) or not set(TRAINING_KEYS) <= set(ck):
+        have = sorted(map(str, ck)) if isinstance(ck, dict) else type(ck).__name__
+        raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step or "
+                         f"RNG state; it has {have}); --eval-only evaluates bare weights")
+    step = ck["step"]
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise ValueError(f"resume: checkpoint {path} has step={step!r}; expected an int >= 0 (the steps it trained)")
+    for key in ("model", "optimizer", "scheduler"):
+        if not isinstance(ck[key], dict):
+            raise ValueError(f"resume: checkpoint {path} entry {key!r} must be a state dict, got a "
+                             f"{type(ck[key]).__name__}")
+    check_rng_state(ck["rng"], f"resume: checkpoint {path} entry 'rng'")
     return ck
 
 

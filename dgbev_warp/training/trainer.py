@@ -13,8 +13,8 @@ import torch
 
 from ..config import ExperimentConfig, save_config, to_dict
 from .batch import BatchBuilder
-from .checkpoint import (RESUME_MAY_DIFFER, config_differences, load_checkpoint, remove_stale_temp_files, rng_state,
-                         save_checkpoint, set_rng_state)
+from .checkpoint import (RESUME_MAY_DIFFER, config_differences, load_checkpoint, load_training_checkpoint,
+                         remove_stale_temp_files, rng_state, save_checkpoint, set_rng_state)
 from .data_setup import DomainData, build_domain
 from .depth_error import DepthErrorBands
 from .dg_hooks import DGHooks
@@ -156,10 +156,7 @@ class Trainer:
         """Continue the run of checkpoint ``path``: its config must equal this run's except the keys of
         :data:`~dgbev_warp.training.checkpoint.RESUME_MAY_DIFFER`, its global batch must be this run's, and its model
         must be this model; otherwise a ``ValueError`` says what differs, and the run folder is not touched."""
-        ck = load_checkpoint(path, map_location=self.device)
-        if not isinstance(ck, dict) or not {"model", "optimizer", "scheduler", "step", "rng"} <= set(ck):
-            raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step "
-                             f"or RNG state); --eval-only evaluates bare weights")
+        ck = load_training_checkpoint(path, map_location=self.device)  # step, rng, ... checked: nothing written yet
         g = int(ck.get("global_batch", self.global_batch))
         if g != self.global_batch:
             raise ValueError(
