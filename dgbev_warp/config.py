@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import numbers
 import types
 import typing
@@ -209,7 +210,10 @@ class ExperimentConfig:
         for key, v in positive.items():
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{key} must be a positive finite number, got {v!r}")
-        for key, v in {"train.weight_decay": self.train.weight_decay, "train.grad_clip": self.train.grad_clip,
+        if not (self.train.grad_clip > 0 and math.isfinite(self.train.grad_clip)):
+            raise ValueError(f"train.grad_clip must be a positive finite number (the largest gradient norm kept; 0 "
+                             f"would scale every gradient to zero), got {self.train.grad_clip!r}")
+        for key, v in {"train.weight_decay": self.train.weight_decay,
                        "train.warmup_steps": self.train.warmup_steps}.items():
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
@@ -300,6 +304,9 @@ PRESETS: dict[str, typing.Callable[[], ExperimentConfig]] = {
 
 def get_preset(name: str) -> ExperimentConfig:
     if name not in PRESETS:
+        if str(name).endswith((".json", ".yaml", ".yml")) or "/" in str(name):
+            raise ValueError(f"config file --cfg {name} does not exist (nor is it a preset name; known presets: "
+                             f"{', '.join(sorted(PRESETS))})")
         raise ValueError(f"unknown preset --cfg {name!r}; known presets: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
 
@@ -395,8 +402,13 @@ def _typed(value, typ, key: str, bool_strings: bool = True):
     if typ is float:
         if isinstance(value, numbers.Real) and not isinstance(value, bool):
             return float(value)
-        hint = " (YAML reads a number in e-notation without a dot, such as 1e-3, as a string: write 1.0e-3)" \
-            if isinstance(value, str) else ""
+        hint = ""
+        if isinstance(value, str):
+            try:
+                float(value)
+                hint = " (a number in quotes is a string: write it without quotes)"
+            except ValueError:
+                pass
         raise ValueError(f"config key {key}: expected a number, got {value!r}{hint}")
     if typ is str:
         if isinstance(value, str):
@@ -440,6 +452,17 @@ def _check_values(cfg: ExperimentConfig) -> None:
     for k in ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels"):
         if getattr(m, k) < 0:
             raise ValueError(f"model.{k} must be an integer >= 0 (0 = the detector's default), got {getattr(m, k)!r}")
+    ms = t.step_milestones
+    if not all(math.isfinite(v) and 0 < v <= 1 for v in ms) or any(b <= a for a, b in zip(ms, ms[1:])):
+        raise ValueError(f"train.step_milestones must be fractions of train.steps in (0, 1], strictly increasing, "
+                         f"got {ms!r}")
+    for key, v in (("train.seed", t.seed), ("data.synth_seed", d.synth_seed)):
+        if not 0 <= v < 2**32:
+            raise ValueError(f"{key} must be an integer in [0, 2**32) (numpy's seed range), got {v!r}")
+    for key in ("synth_scenes", "synth_val_scenes", "synth_samples_per_scene"):
+        if getattr(d, key) < 1:
+            raise ValueError(f"data.{key} must be an integer >= 1 (the evaluation needs validation scenes of both "
+                             f"domains), got {getattr(d, key)!r}")
     if not (0.0 <= t.eval_score_threshold < 1.0):
         raise ValueError(f"train.eval_score_threshold must be in [0, 1), got {t.eval_score_threshold!r}")
     if d.max_val_samples is not None and d.max_val_samples < 1:
@@ -474,6 +497,21 @@ def _check_values(cfg: ExperimentConfig) -> None:
             raise ValueError(f"data.resize_delta {(lo, hi)!r} gives a resize factor <= 0 at {cfg.train_dataset}'s "
                              f"native width ({NATIVE_WIDTH[cfg.train_dataset]}): lo must be > "
                              f"{-REFERENCE_WIDTH / NATIVE_WIDTH[cfg.train_dataset]:.4f}")
+    for key, v in _float_leaves(cfg):  # whatever the checks above do not cover: no NaN or infinity anywhere
+        if not math.isfinite(v):
+            raise ValueError(f"{key} must be a finite number, got {v!r}")
+
+
+def _float_leaves(obj, prefix: str = ""):
+    """``(dotted key, value)`` of every float in ``obj`` (a config dataclass), tuples element by element."""
+    for f in fields(obj):
+        v, key = getattr(obj, f.name), prefix + f.name
+        if is_dataclass(v):
+            yield from _float_leaves(v, key + ".")
+        elif isinstance(v, float):
+            yield key, v
+        elif isinstance(v, tuple):
+            yield from ((f"{key}[{i}]", x) for i, x in enumerate(v) if isinstance(x, float))
 
 
 def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
@@ -535,25 +573,87 @@ def from_dict(d: dict) -> ExperimentConfig:
 
 
 def save_config(cfg: ExperimentConfig, path: Path) -> None:
-    Path(path).write_text(json.dumps(to_dict(cfg), indent=2))
+    """Write ``cfg`` as JSON to ``path`` atomically: a temporary file in the same folder, flushed to disk and renamed
+    over ``path``, so a failed write (a full disk) leaves the old file whole. An ``OSError`` names ``path``."""
+    path = Path(path)
+    text = json.dumps(to_dict(cfg), indent=2)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise OSError(exc.errno, f"config file {path} could not be written ({exc.strerror or exc}); an earlier "
+                                 "file of that name, if any, is unchanged") from None
+
+
+def _yaml_loader():
+    """``yaml.SafeLoader`` with YAML 1.2's numbers: PyYAML follows YAML 1.1, which reads ``1:30`` as the base-60
+    integer 90, ``012`` as octal 10, and ``1e-3`` or ``1.0e400`` (no dot or no exponent sign) as strings."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    int_tag, float_tag = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+    Loader.yaml_implicit_resolvers = {k: [(tag, rx) for tag, rx in v if tag not in (int_tag, float_tag)]
+                                      for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(int_tag, re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$"),
+                                 list("-+0123456789"))
+    Loader.add_implicit_resolver(
+        float_tag, re.compile(r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
+                              r"|\.(?:nan|NaN|NAN))$"), list("-+0123456789."))
+
+    def to_int(loader, node):
+        v = loader.construct_scalar(node)
+        return int(v[2:], 8) if v.startswith("0o") else int(v[2:], 16) if v.startswith("0x") else int(v, 10)
+
+    def to_float(loader, node):
+        v = loader.construct_scalar(node).lower()
+        return float(v.replace(".inf", "inf").replace(".nan", "nan"))
+
+    Loader.add_constructor(int_tag, to_int)
+    Loader.add_constructor(float_tag, to_float)
+    return Loader
 
 
 def load_config(path: Path) -> ExperimentConfig:
-    """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.safe_load``: no code runs; a tag
-    that would construct a Python object is refused). Every error is a ``ValueError`` naming the file (and the key)."""
-    text = Path(path).read_text()
-    if str(path).endswith((".yaml", ".yml")):
-        import yaml
+    """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.load`` with a safe loader: no code
+    runs, a tag that would construct a Python object is refused; numbers as YAML 1.2 reads them, so ``1:30`` is a
+    string, not 90). Every error is a ``ValueError`` naming the file (and the key); a missing file is a
+    ``FileNotFoundError`` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        if path.exists():
+            raise ValueError(f"config file {path} is not a regular file")
+        raise FileNotFoundError(f"config file {path} does not exist")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"config file {path} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    try:
+        if str(path).endswith((".yaml", ".yml")):
+            import yaml
 
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:  # a python/* tag (ConstructorError) or a syntax error
-            raise ValueError(f"config file {path} is not a plain YAML mapping: {exc}") from None
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+            try:
+                data = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
+            except yaml.YAMLError as exc:  # a python/* tag (ConstructorError) or a syntax error
+                raise ValueError(f"config file {path} is not a plain YAML mapping: {exc}") from None
+        else:
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"config file {path} is nested too deeply to be a config") from None
     if not isinstance(data, dict):
         raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
     try:

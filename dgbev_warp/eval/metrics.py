@@ -78,7 +78,7 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.min_recall must be in [0, 1], got {self.min_recall}")
         if not (0 <= self.min_precision < 1):
             raise ValueError(f"EvalConfig.min_precision must be in [0, 1), got {self.min_precision}")
-        if self.max_boxes_per_sample < 1:
+        if not (self.max_boxes_per_sample >= 1):  # (NaN compares False: it would turn the limit off)
             raise ValueError(f"EvalConfig.max_boxes_per_sample must be >= 1, got {self.max_boxes_per_sample}")
 
     def range_of(self, class_name: str) -> float:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ExperimentConfig, apply_method, get_preset, save_config, to_dict
+from .checkpoint import load_checkpoint
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
 TABLE_METHODS = ("oracle", "source_only", "dgbev")
@@ -160,6 +161,85 @@ def _heading_from_predictions(cell_dir: Path, cell: dict) -> bool:
     return changed
 
 
+def _read_json(path: Path, what: str) -> dict:
+    """``path`` parsed as a JSON object; a ``ValueError`` naming the file (``what`` says what it should be) if it is
+    not one (truncated by a kill, edited by hand)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc.__class__.__name__}: {exc}); it should hold {what}; "
+                         "delete it to redo this cell") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a JSON object ({what}), got a {type(data).__name__}; delete it to redo "
+                         "this cell")
+    return data
+
+
+def _write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON atomically (a temporary file renamed over ``path``): a kill never leaves half a file."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(json.dumps(obj, indent=1, default=float))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+ROW_NUMBERS = ("map", "mate", "mase", "maoe", "nds_star")  # may be null (e.g. no true positives)
+
+
+def _check_cell(cell: dict, path: Path, pair: str, method: str, seed: int) -> None:
+    """A finished cell's ``cell.json`` has the rows the tables print, of this cell: ``ValueError`` naming the file,
+    the row and the key otherwise."""
+    rows = cell.get("rows")
+    if not isinstance(rows, list) or not rows:
+        raise ValueError(f"{path}: 'rows' must be a non-empty list of result rows, got {rows!r:.80}")
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict):
+            raise ValueError(f"{path}: rows[{i}] must be an object, got {r!r:.80}")
+        want = {"pair": pair, "method": method, "seed": seed}
+        for k, v in want.items():
+            if r.get(k) != v:
+                raise ValueError(f"{path}: rows[{i}].{k} is {r.get(k)!r}, but the cell folder is "
+                                 f"{pair}-{method}-s{seed}")
+        if r.get("domain") not in ("source", "target"):
+            raise ValueError(f"{path}: rows[{i}].domain must be 'source' or 'target', got {r.get('domain')!r}")
+        for k in ROW_NUMBERS:
+            if k not in r or not (r[k] is None or (_is_num(r[k]) and np.isfinite(r[k]))):
+                raise ValueError(f"{path}: rows[{i}].{k} must be a finite number or null, got {r.get(k, '(absent)')!r}")
+        if not (isinstance(r.get("steps"), int) and not isinstance(r["steps"], bool) and r["steps"] >= 0):
+            raise ValueError(f"{path}: rows[{i}].steps must be an int >= 0, got {r.get('steps')!r}")
+        if not (_is_num(r.get("wall_s")) and np.isfinite(r["wall_s"]) and r["wall_s"] >= 0):
+            raise ValueError(f"{path}: rows[{i}].wall_s must be a finite number >= 0, got {r.get('wall_s')!r}")
+        for k in ("device", "commit"):
+            if not isinstance(r.get(k), str):
+                raise ValueError(f"{path}: rows[{i}].{k} must be a string, got {r.get(k)!r}")
+
+
+def _check_state(state: dict, path: Path) -> None:
+    """``cell_state.json`` of an unfinished cell: ``wall_s``, the ``curve`` points, the ``labels`` histogram and the
+    ``step`` they count up to; ``ValueError`` naming the file and the key otherwise."""
+    if not (_is_num(state.get("wall_s")) and np.isfinite(state["wall_s"]) and state["wall_s"] >= 0):
+        raise ValueError(f"{path}: wall_s must be a finite number >= 0, got {state.get('wall_s')!r}")
+    curve = state.get("curve")
+    if not isinstance(curve, list) or not all(isinstance(c, dict) and isinstance(c.get("step"), int)
+                                              and _is_num(c.get("target_nds_star")) for c in curve):
+        raise ValueError(f"{path}: curve must be a list of {{step, target_nds_star, ...}} points, got {curve!r:.80}")
+    labels = state.get("labels")
+    if labels is not None and not (isinstance(labels, list) and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                      and v >= 0 for v in labels)):
+        raise ValueError(f"{path}: labels must be null or a list of counts (ints >= 0), got {labels!r:.80}")
+    step = state.get("step", None)
+    if step is not None and not (isinstance(step, int) and not isinstance(step, bool) and step >= 0):
+        raise ValueError(f"{path}: step must be an int >= 0, got {step!r}")
+
+
 class BudgetExhausted(Exception):
     """The table run's time budget ran out; the cell was checkpointed and resumes on the next call."""
 
@@ -175,55 +255,89 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     done = cell_dir / "cell.json"
     cfg, sched = scale_config(pair, method, seed, scale)
     if done.is_file():
-        cell = json.loads(done.read_text())
+        cell = _read_json(done, "a finished cell's rows and config")
         if cell.get("config") != json.loads(json.dumps(to_dict(cfg))):
             raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
                              "now; use another --out")
+        _check_cell(cell, done, pair, method, seed)
         if _heading_from_predictions(cell_dir, cell):
-            done.write_text(json.dumps(cell, indent=1, default=float))
+            _write_json(done, cell)
         return cell["rows"]
     if scale == "cpu":
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     state_path = cell_dir / "cell_state.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {"wall_s": 0.0, "curve": [],
-                                                                               "labels": None}
+    if state_path.is_file():
+        state = _read_json(state_path, "an unfinished cell's wall time, curve and label histogram")
+        _check_state(state, state_path)
+    else:
+        state = {"wall_s": 0.0, "curve": [], "labels": None, "step": 0}
     trainer = Trainer(cfg, cell_dir, log=log, progress=progress)
     last = cell_dir / "checkpoints" / "last.pt"
+    # The state (label histogram, curve) counts the steps up to state["step"], a chunk boundary; chunk.pt is the
+    # checkpoint of that step. The trainer's own checkpoints (last.pt) also come mid-chunk: a run killed after one
+    # resumes from chunk.pt, so that no step's labels are lost or counted twice (the steps after it train again,
+    # with the same batches).
+    chunk = cell_dir / "checkpoints" / "chunk.pt"
     donor = None if last.is_file() else _donor(out_root, cfg, cell_dir)
     if donor is not None:  # another cell trained this model: evaluate it on this cell's domains
         trainer.load_weights(donor / "checkpoints" / "last.pt")
         if trainer.step != cfg.train.steps:
             raise ValueError(f"{donor}/checkpoints/last.pt is at step {trainer.step}, not {cfg.train.steps}")
-        given = json.loads((donor / "cell.json").read_text())
+        given = _read_json(donor / "cell.json", "a finished cell's rows and config")
+        _check_cell(given, donor / "cell.json", *_cell_of(donor))
         state = {"wall_s": float(given["rows"][0]["wall_s"]), "curve": [],
-                 "labels": given["pseudo_domain_histogram"]}
+                 "labels": given.get("pseudo_domain_histogram"), "step": trainer.step}
+        _check_state(state, donor / "cell.json")
         log(f"table1: {cell_dir.name} trains the model {donor.name} trained; evaluating that model")
     elif last.is_file():
-        trainer.resume(last)
+        at = state.get("step")
+        src_ck = last
+        if at is not None and int(load_checkpoint(last)["step"]) != at:
+            if at == 0 and not chunk.is_file():
+                src_ck = None  # killed inside the first chunk: start again
+            elif not chunk.is_file():
+                raise ValueError(f"{state_path} counts the steps up to {at} but {last} is at another step and "
+                                 f"{chunk} is missing; delete {cell_dir} to redo this cell")
+            else:
+                src_ck = chunk
+            log(f"table1: {cell_dir.name}: {last} is past the last chunk boundary (step {at}); continuing from "
+                f"there, the steps after it train again")
+        if src_ck is not None:
+            trainer.resume(src_ck)
+            if at is not None and trainer.step != at:
+                raise ValueError(f"{src_ck} is at step {trainer.step} but {state_path} counts the steps up to {at}; "
+                                 f"delete {cell_dir} to redo this cell")
     src, tgt = cfg.data.source, cfg.data.target
     label_hist = np.asarray(state["labels"], dtype=np.int64) if state["labels"] is not None else None
 
     def save_state():
         state["labels"] = label_hist.tolist() if label_hist is not None else None
+        state["step"] = trainer.step
         cell_dir.mkdir(parents=True, exist_ok=True)
-        state_path.write_text(json.dumps(state, indent=1))
+        _write_json(state_path, state)
 
     while trainer.step < cfg.train.steps:
         if deadline is not None and time.time() > deadline:
             save_state()
             raise BudgetExhausted(f"{cell_dir.name} stopped at step {trainer.step}")
         stop = min(cfg.train.steps, (trainer.step // sched.curve_every + 1) * sched.curve_every)
+        if trainer.step == 0 and not chunk.is_file():
+            trainer.save("chunk.pt")  # where a run killed inside the first chunk starts again
         t0 = time.perf_counter()
         trainer.train(progress=progress, stop_at=stop)
         state["wall_s"] += time.perf_counter() - t0
         if trainer.dg.label_counts is not None:  # this chunk's training cameras per pseudo-domain
             h = trainer.dg.label_counts.cpu().numpy().astype(np.int64)
             trainer.dg.label_counts = None
+            if label_hist is not None and label_hist.shape != h.shape:
+                raise ValueError(f"{state_path}: labels has {label_hist.shape[0]} counts but the run has {h.shape[0]} "
+                                 f"pseudo-domains; delete {cell_dir} to redo this cell")
             label_hist = h if label_hist is None else label_hist + h
         if stop < cfg.train.steps:  # the last point is the final evaluation below
             rep = trainer.evaluate(tgt, save_predictions=False, max_samples=sched.curve_samples)
             state["curve"].append({"step": trainer.step, "target_nds_star": rep["NDS_star"], "target_map": rep["mAP"],
                                    "samples": rep["num_samples"]})
+        trainer.save("chunk.pt")  # the checkpoint of the step the state now counts up to (before the state)
         save_state()
     reports = {dom: trainer.evaluate(dom) for dom in ([src, tgt] if src != tgt else [src])}
     state["curve"].append({"step": trainer.step, "target_nds_star": reports[tgt]["NDS_star"],
@@ -239,8 +353,14 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     cell = {"rows": rows, "model_from": donor.name if donor is not None else None, "curve": state["curve"],
             "pseudo_domain_histogram": state["labels"],
             "difl_thresholds": list(trainer.dg.difl_thresholds), "config": to_dict(cfg)}
-    done.write_text(json.dumps(cell, indent=1, default=float))
+    _write_json(done, cell)
     return rows
+
+
+def _cell_of(cell_dir: Path) -> tuple[str, str, int]:
+    """(pair, method, seed) of a ``<pair>-<method>-s<seed>`` cell folder."""
+    pair, method, seed = cell_dir.name.split("-")
+    return pair, method, int(seed[1:])
 
 
 def _fmt(v) -> str:
@@ -330,7 +450,9 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
             f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
             if p != pair or not f.is_file():
                 continue
-            curve = json.loads(f.read_text())["curve"]
+            curve = _read_json(f, "an unfinished cell's wall time, curve and label histogram")
+            _check_state(curve, f)
+            curve = curve["curve"]
             if curve:
                 ax.plot([c["step"] for c in curve], [c["target_nds_star"] for c in curve], marker="o",
                         color=colors.get(method), linestyle="-" if seed == 0 else "--", label=f"{method} s{seed}")
@@ -349,11 +471,15 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
 
 def run_table(scale: str, pairs: list[str], seeds: list[int], methods: list[str], out_root: Path,
               budget_s: float | None = None, progress: bool = False, log=print) -> int:
-    out_root.mkdir(parents=True, exist_ok=True)
-    deadline = time.time() + budget_s if budget_s else None
+    if budget_s is not None and not (_is_num(budget_s) and np.isfinite(budget_s) and budget_s > 0):
+        raise ValueError(f"--budget-s must be a positive number of seconds (or absent: no budget), got {budget_s!r}")
     cells = [(p, m, s) for p in pairs for s in seeds for m in methods]
-    for p, m, s in cells:  # every argument checked before anything trains
+    for p, m, s in cells:  # every argument checked before anything trains (or is written)
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise ValueError(f"--seeds: a seed must be an int >= 0, got {s!r}")
         scale_config(p, m, s, scale)
+    out_root.mkdir(parents=True, exist_ok=True)
+    deadline = time.time() + budget_s if budget_s is not None else None
     rows: list[dict] = []
     finished = True
     for p, m, s in cells:
