@@ -225,3 +225,110 @@ def test_validate_accepts_edge_values(assignment):
     cfg = get_preset("lyft2nus")
     apply_override(cfg, assignment)
     cfg.validate()
+
+
+# ------------------------------------------------------------------ values that used to break training silently
+@pytest.mark.parametrize("assignment, message", [
+    ("train.grad_clip=0", r"train\.grad_clip must be a positive finite number .*0 would scale every gradient"),
+    ("train.step_milestones=nan,0.9", r"train\.step_milestones must be fractions of train\.steps in \(0, 1\]"),
+    ("train.step_milestones=-0.2,0.9", r"train\.step_milestones"),
+    ("train.step_milestones=0.9,0.7", r"train\.step_milestones .*strictly increasing"),
+    ("train.step_milestones=0.5,1.5", r"train\.step_milestones"),
+    ("train.seed=-1", r"train\.seed must be an integer in \[0, 2\*\*32\)"),
+    ("train.seed=4294967296", r"train\.seed must be an integer in \[0, 2\*\*32\)"),
+    ("data.synth_seed=-3", r"data\.synth_seed must be an integer in \[0, 2\*\*32\)"),
+    ("data.synth_val_scenes=0", r"data\.synth_val_scenes must be an integer >= 1"),
+    ("data.synth_scale=inf", r"data\.synth_scale must be a positive finite number"),
+    ("difl.thresholds=300,inf", r"difl\.thresholds"),
+    ("data.bev_scale_range=0.9,inf", r"data\.bev_scale_range"),
+    ("idd.f_ref=nan", r"idd\.f_ref"),
+])
+def test_values_that_break_training_silently_are_refused(assignment, message):
+    cfg = get_preset("lyft2nus")
+    apply_override(cfg, assignment)
+    with pytest.raises(ValueError, match=message):
+        cfg.validate()
+
+
+def test_every_float_of_the_config_must_be_finite():
+    # a property over all float fields: NaN in any of them (in a tuple too) is refused naming that key
+    from dataclasses import fields, is_dataclass
+
+    def floats(obj, prefix=""):
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if is_dataclass(v):
+                yield from floats(v, prefix + f.name + ".")
+            elif isinstance(v, float):
+                yield prefix + f.name, None
+            elif isinstance(v, tuple) and v and all(isinstance(x, float) for x in v):
+                yield prefix + f.name, len(v)
+
+    keys = list(floats(get_preset("lyft2nus")))
+    assert len(keys) > 20
+    for key, n in keys:
+        cfg = get_preset("lyft2nus")
+        value = "nan" if n is None else ",".join(["nan"] * n)
+        apply_override(cfg, f"{key}={value}")
+        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+            cfg.validate()
+
+
+def test_eval_config_refuses_a_nan_box_limit():
+    from dgbev_warp.eval.metrics import EvalConfig
+
+    with pytest.raises(ValueError, match="max_boxes_per_sample must be >= 1"):
+        EvalConfig(max_boxes_per_sample=float("nan"))
+
+
+# ------------------------------------------------------------------ config files: YAML numbers, errors that name the file
+@pytest.mark.parametrize("text, check", [
+    ("train:\n  steps: 1:30\n", r"train\.steps: expected an integer .*got '1:30'"),  # YAML 1.1: the integer 90
+    ("train:\n  lr: 1e-3\n", None),  # YAML 1.1: the string '1e-3'
+    ("train:\n  steps: 012\n", None),  # YAML 1.1: octal, 10
+    ("train:\n  lr: 1.0e400\n", r"train\.lr must be a positive finite number, got inf"),
+    ("train:\n  lr: '0.001'\n", r"train\.lr: expected a number, got '0\.001' \(a number in quotes is a string"),
+])
+def test_yaml_numbers_are_read_as_yaml_1_2_reads_them(tmp_path, text, check):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    if check is None:
+        cfg = load_config(path).validate()
+        assert (cfg.train.lr, cfg.train.steps) in ((1e-3, 2000), (2e-4, 12))
+        return
+    with pytest.raises(ValueError, match=check):
+        load_config(path).validate()
+
+
+def test_config_file_errors_name_the_file(tmp_path):
+    with pytest.raises(ValueError, match=r"config file --cfg .*nope\.yaml does not exist \(nor is it a preset"):
+        get_preset(str(tmp_path / "nope.yaml"))
+    with pytest.raises(FileNotFoundError, match=r"config file .*gone\.json does not exist"):
+        load_config(tmp_path / "gone.json")
+    (tmp_path / "bad.json").write_bytes(b'{"name": "\xff\xfe"}')
+    with pytest.raises(ValueError, match=r"config file .*bad\.json is not UTF-8 text"):
+        load_config(tmp_path / "bad.json")
+    (tmp_path / "deep.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=r"config file .*deep\.json is nested too deeply"):
+        load_config(tmp_path / "deep.json")
+    (tmp_path / "deep.yaml").write_text("a: " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ValueError, match=r"config file .*deep\.yaml is nested too deeply"):
+        load_config(tmp_path / "deep.yaml")
+
+
+def test_save_config_is_atomic(tmp_path, monkeypatch):
+    import os
+
+    path = tmp_path / "config.json"
+    save_config(get_preset("lyft2nus"), path)
+    before = path.read_text()
+
+    def disk_full(*a, **k):  # the write fails half way (ENOSPC)
+        raise OSError(28, "No space left on device")
+    real_replace = os.replace
+    monkeypatch.setattr(os, "replace", disk_full)
+    with pytest.raises(OSError, match=r"config file .*config\.json could not be written \(No space left on device\)"):
+        save_config(get_preset("nus2lyft"), path)
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert path.read_text() == before and json.loads(before)["name"] == "lyft2nus"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]  # no temporary file left
