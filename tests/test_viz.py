@@ -152,3 +152,46 @@ def test_predictions_of_a_dataset_without_attributes_are_saved(tmp_path):
     data = load_predictions(path)
     assert "attributes" not in data["ground_truth"][0] and "attributes" not in data["predictions"][0]
     assert torch.allclose(data["ground_truth"][0]["centers"], torch.tensor(GT["centers"]))
+
+
+def _edited(tmp_path, edit):
+    """A predictions file written by save_predictions, then edited by ``edit(raw)`` and saved with torch.save."""
+    _, image_path = _image(tmp_path)
+    path = _write_run(tmp_path, image_path)
+    raw = torch.load(path, weights_only=True)
+    edit(raw)
+    torch.save(raw, path)
+    return path
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda r: r["samples"][0].pop("pred"), r"sample tok/0 \(samples\[0\]\) has no 'pred' boxes \(a sample without "
+                                            r"predictions\)"),
+    (lambda r: r["samples"][0]["pred"].update(scores=torch.ones(5)), r"sample tok/0 .*\['pred'\]\['scores'\] must "
+                                                                     r"have shape \[2\]"),
+    (lambda r: r["samples"][0]["cameras"][0].update(intrinsics=torch.eye(2)), r"\['cameras'\]\[0\]: intrinsics must "
+                                                                               r"be \[3, 3\]"),
+    (lambda r: r["samples"][0]["cameras"][0].update(width="wide"), r"\['cameras'\]\[0\]\['width'\] must be an int"),
+    (lambda r: r["samples"][0]["gt"].update(centers="here"), r"sample tok/0 .*\['gt'\]\['centers'\] must be a tensor"),
+    (lambda r: r["samples"].append(7), r"samples\[1\] must be a dict"),
+    (lambda r: r.update(samples={"a": 1}), r"samples must be a list"),
+    (lambda r: r["samples"][0].update(sample_token=None), r"samples\[0\]\['sample_token'\] must be a non-empty"),
+])
+def test_hostile_predictions_file_is_named(tmp_path, capsys, edit, match):
+    path = _edited(tmp_path, edit)
+    with pytest.raises(ValueError, match=match) as info:
+        load_predictions(path)
+    assert str(path) in str(info.value)
+    assert main([str(tmp_path / "run"), "--out", str(tmp_path / "viz")]) == 2  # the CLI: one line, no traceback
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and str(path) in err and "Traceback" not in err
+
+
+def test_truncated_predictions_file_is_named(tmp_path, capsys):
+    _, image_path = _image(tmp_path)
+    path = _write_run(tmp_path, image_path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=r"predictions file .*nuscenes\.pt could not be read: .*damaged or truncated"):
+        load_predictions(path)
+    assert main([str(tmp_path / "run")]) == 2 and "nuscenes.pt" in capsys.readouterr().err

@@ -95,7 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"no predictions files found in {pred_dir}" + (f" for domains {args.domain}" if args.domain else ""))
     out = args.out if args.out is not None else args.run_dir / "viz"
     for f in files:
-        written = render_file(f, out / f.stem, args.samples, args.score_thr)
+        try:
+            written = render_file(f, out / f.stem, args.samples, args.score_thr)
+        except (ValueError, OSError) as exc:  # a damaged or hand-edited predictions file, named by load_predictions
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         print(f"{f.stem}: wrote {len(written)} images to {out / f.stem}")
     return 0
 

@@ -73,6 +73,8 @@ def _boxes(d: dict, where: str, is_gt: bool) -> dict:
 
 def _camera(c, where: str) -> dict:
     if not isinstance(c, dict):  # a dgbev_warp.data.sample.CameraFrame
+        if not hasattr(c, "intrinsics"):
+            raise TypeError(f"{where} must be a camera dict or a CameraFrame, got {type(c).__name__}")
         c = dict(name=c.name, image_path=c.image_path, intrinsics=c.intrinsics, sensor2ego=c.sensor2ego,
                  width=c.width, height=c.height)
     for k in ("name", "image_path", "intrinsics", "sensor2ego"):
@@ -82,8 +84,14 @@ def _camera(c, where: str) -> dict:
     T = _tensor(c["sensor2ego"], torch.float64, f"{where}['sensor2ego']")
     if tuple(K.shape) != (3, 3) or tuple(T.shape) != (4, 4):
         raise ValueError(f"{where}: intrinsics must be [3, 3] and sensor2ego [4, 4], got {list(K.shape)}, {list(T.shape)}")
+    size = []
+    for k in ("width", "height"):
+        v = c.get(k, 0) or 0
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{where}[{k!r}] must be an int >= 0 (0 = unknown), got {v!r:.80}")
+        size.append(int(v))
     return dict(name=str(c["name"]), image_path=str(c["image_path"]), intrinsics=K, sensor2ego=T,
-                width=int(c.get("width", 0) or 0), height=int(c.get("height", 0) or 0))
+                width=size[0], height=size[1])
 
 
 def save_predictions(path, preds: list[dict], gts: list[dict], samples_meta: list[dict],
@@ -120,19 +128,63 @@ def load_predictions(path) -> dict:
     """Read a predictions file; returns dict(class_names, predictions, ground_truth, samples_meta).
 
     ``predictions`` / ``ground_truth`` are lists of box dicts with ``sample_token`` (ready for
-    ``evaluate_detections``); ``samples_meta`` holds ``sample_token`` and ``cameras`` per sample.
+    ``evaluate_detections``); ``samples_meta`` holds ``sample_token`` and ``cameras`` per sample. Everything is
+    checked as :func:`save_predictions` checks it: a truncated, damaged or hand-edited file (a sample without
+    ``pred``, boxes of disagreeing lengths, a 2x2 intrinsic, ...) is a ``ValueError`` naming the file, the sample and
+    the key; a file that needs code to load is refused (``weights_only=True``).
     """
+    import pickle
+
     path = Path(path)
     if not path.is_file():
+        if path.exists():
+            raise ValueError(f"predictions file {path} is not a regular file")
         raise FileNotFoundError(f"predictions file {path} does not exist")
-    data = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise ValueError(f"predictions file {path} was refused by the safe loader (weights_only=True): it holds more "
+                         f"than tensors and plain containers ({str(exc).splitlines()[0][:200]})") from None
+    except (MemoryError, RecursionError) as exc:
+        raise ValueError(f"predictions file {path} could not be read ({type(exc).__name__}): damaged, or not a "
+                         "predictions file") from None
+    except Exception as exc:  # noqa: BLE001 - truncated, damaged, not a torch file at all
+        reason = str(exc).splitlines()[0][:200] if str(exc) else ""
+        raise ValueError(f"predictions file {path} could not be read: the file is not a predictions file, or is "
+                         f"damaged or truncated ({type(exc).__name__}: {reason})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ValueError(f"{path} is not a dgbev_warp predictions file (expected format {FORMAT!r})")
     if data.get("version") != VERSION:
         raise ValueError(f"{path}: unsupported predictions-file version {data.get('version')!r} (expected {VERSION})")
+    names = data.get("class_names", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{path}: class_names must be a list of strings, got {names!r:.80}")
+    samples = data.get("samples")
+    if not isinstance(samples, list):
+        raise ValueError(f"{path}: samples must be a list of per-sample dicts, got {type(samples).__name__}")
     preds, gts, meta = [], [], []
-    for s in data["samples"]:
-        preds.append(dict(sample_token=s["sample_token"], **s["pred"]))
-        gts.append(dict(sample_token=s["sample_token"], **s["gt"]))
-        meta.append(dict(sample_token=s["sample_token"], cameras=s["cameras"]))
-    return dict(class_names=list(data.get("class_names", [])), predictions=preds, ground_truth=gts, samples_meta=meta)
+    for i, s in enumerate(samples):
+        where = f"{path}: samples[{i}]"
+        if not isinstance(s, dict):
+            raise ValueError(f"{where} must be a dict (sample_token, pred, gt, cameras), got {type(s).__name__}")
+        token = s.get("sample_token")
+        if not isinstance(token, str) or not token:
+            raise ValueError(f"{where}['sample_token'] must be a non-empty string, got {token!r:.80}")
+        where = f"{path}: sample {token} (samples[{i}])"
+        for k in ("pred", "gt"):
+            if k not in s:
+                raise ValueError(f"{where} has no {k!r} boxes (a sample without "
+                                 f"{'predictions' if k == 'pred' else 'ground truth'})")
+        cams = s.get("cameras", [])
+        if not isinstance(cams, list):
+            raise ValueError(f"{where}['cameras'] must be a list of camera dicts, got {type(cams).__name__}")
+        try:
+            pred = _boxes(s["pred"], f"{where}['pred']", False)
+            gt = _boxes(s["gt"], f"{where}['gt']", True)
+            cams = [_camera(c, f"{where}['cameras'][{j}]") for j, c in enumerate(cams)]
+        except (TypeError, AttributeError, RuntimeError, OverflowError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        preds.append(dict(sample_token=token, **pred))
+        gts.append(dict(sample_token=token, **gt))
+        meta.append(dict(sample_token=token, cameras=cams))
+    return dict(class_names=list(names), predictions=preds, ground_truth=gts, samples_meta=meta)
