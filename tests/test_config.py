@@ -332,3 +332,18 @@ def test_save_config_is_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "replace", real_replace)
     assert path.read_text() == before and json.loads(before)["name"] == "lyft2nus"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]  # no temporary file left
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--stop-at", "-1"], "--stop-at: must be a step >= 1, got -1"),  # trained 0 steps, wrote results, rc 0
+    (["--stop-at", "0"], "--stop-at: must be a step >= 1, got 0"),
+    (["--table1", "--budget-s", "0"], "--budget-s: must be a positive number of seconds"),  # meant: no budget
+    (["--table1", "--budget-s", "nan"], "--budget-s: must be a positive number of seconds"),
+])
+def test_command_line_values_that_meant_something_else(argv, message, capsys):
+    from dgbev_warp.training.cli import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(argv)
+    assert message in capsys.readouterr().err
+    assert parse_args(["--stop-at", "3", "--budget-s", "1.5"]).stop_at == 3

@@ -10,6 +10,22 @@ from pathlib import Path
 from ..config import METHODS, PRESETS, apply_method, apply_override, get_preset, load_config
 
 
+def _step_arg(text: str) -> int:
+    """--stop-at: a step >= 1 (0 or less would write an untrained model's results)."""
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a step >= 1, got {v}")
+    return v
+
+
+def _seconds_arg(text: str) -> float:
+    """--budget-s: a positive finite number of seconds (0 or NaN used to mean no budget at all)."""
+    v = float(text)
+    if not (0 < v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="train/run.py",
@@ -24,7 +40,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", help="run folder (default runs/<cfg>-<method>-<time>)")
     p.add_argument("--resume", help="checkpoint to continue from, or 'auto' = <out>/checkpoints/last.pt")
     p.add_argument("--eval-only", metavar="CKPT", help="skip training; evaluate this checkpoint")
-    p.add_argument("--stop-at", type=int, metavar="STEP", help="stop training at this step (checkpointed; "
+    p.add_argument("--stop-at", type=_step_arg, metavar="STEP", help="stop training at this step (checkpointed; "
                                                                  "--resume continues on the same schedule)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-eval", action="store_true", help="train (and checkpoint) only; skip the evaluation")
@@ -36,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,dgbev)")
     p.add_argument("--collect", action="store_true", help="--table1: write the tables from every finished cell in "
                                                           "--out; train nothing")
-    p.add_argument("--budget-s", type=float, help="--table1: stop (checkpointed) after this many seconds; the same "
+    p.add_argument("--budget-s", type=_seconds_arg, help="--table1: stop (checkpointed) after this many seconds; the same "
                                                   "command continues")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.steps=100 (repeatable); bare KEY=VALUE "
