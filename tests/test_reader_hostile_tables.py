@@ -167,3 +167,17 @@ def test_good_tables_still_read(reader):
     # the fixtures restored every edit: the copy reads as written
     s = reader[0]
     assert len(s.cameras) == 2 and all(c.load_image().shape == (c.height, c.width, 3) for c in s.cameras)
+
+
+def test_an_empty_split_is_named_not_an_index_error(tmp_path):
+    import torch
+
+    from dgbev_warp.config import get_preset
+    from dgbev_warp.training.data_setup import build_domain
+
+    rig = toy_rig(("CAM_FRONT", "CAM_BACK"))
+    write_lyft(tmp_path, toy_samples(rig), {"toy-a": "train", "toy-b": "train"}, rig)  # split.json: "val": []
+    cfg = get_preset("nus2lyft")
+    cfg.data.target_root = str(tmp_path)
+    with pytest.raises(ValueError, match=rf"the val split of the lyft data at {tmp_path} holds no samples"):
+        build_domain(cfg, "lyft", "val", torch.device("cpu"), log=lambda *a: None)

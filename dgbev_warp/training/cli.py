@@ -121,7 +121,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         cleanup(info)
         return 3
-    except (ValueError, FileNotFoundError, KeyError) as exc:
+    except (ValueError, OSError, KeyError) as exc:  # OSError: a full disk or read-only run folder, named by its file
         print(f"error: {exc}", file=sys.stderr)
         cleanup(info)
         return 2

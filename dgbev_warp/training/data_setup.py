@@ -60,6 +60,9 @@ def build_domain(cfg: ExperimentConfig, dataset_name: str, split: str, device: t
     reader = open_dataset(root, split=split)
     if reader.dataset != dataset_name:
         raise ValueError(f"data root {root} holds a {reader.dataset} dataset, but it was given for {dataset_name}")
+    if len(reader) == 0:
+        raise ValueError(f"the {split} split of the {dataset_name} data at {root} holds no samples (no scene of "
+                         f"that split); the {'training' if split == 'train' else 'evaluation'} needs at least one")
     max_n = cfg.data.max_val_samples if split == "val" else None
     ds = DetectionDataset(reader, max_samples=max_n, pin_memory=device.type == "cuda")
     has_vel = False
