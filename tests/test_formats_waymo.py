@@ -185,3 +185,27 @@ def test_bad_images(written, tmp_path):
     with pytest.raises(FileNotFoundError, match=re.escape(ok.image_path.name)) as err:
         ok.load_image()
     assert re.search(rf"camera_image[/\\]toy-a\.parquet, frame {ts}, camera {ok.name}", str(err.value))
+
+
+@pytest.mark.parametrize("value, match", [(float("nan"), "camera_intrinsic must be finite"),
+                                          (0.0, "camera_intrinsic must be invertible")])
+def test_bad_focal_length_names_context_camera_and_file(written, tmp_path, value, match):
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = written[0]
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("_dgbev_image_cache"))
+    p = copy / "training" / "camera_calibration" / "toy-a.parquet"
+    t = pq.read_table(p)
+    col = wc.CAM_CAL + "intrinsic.f_u"
+    vals = t.column(col).to_pylist()
+    vals[0] = value
+    i = t.column_names.index(col)
+    pq.write_table(t.set_column(i, t.schema.field(i), pa.array(vals, type=t.schema.field(i).type)), p)
+    name = wc.CAMERA_NAMES[t.column(wc.K + "camera_name")[0].as_py()]
+    with pytest.raises(ValueError, match=rf"waymo context toy-a camera {name}: .*camera_calibration.toy-a\.parquet: "
+                                         rf"{match}"):
+        open_dataset(copy, "train")[0]

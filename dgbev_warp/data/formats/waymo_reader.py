@@ -23,6 +23,7 @@ import numpy as np
 
 from ..sample import Boxes, CameraFrame, Sample
 from .classes import WAYMO_TYPES, get_class_map
+from .common import camera_matrix
 from .waymo_common import (BOX, CAM_CAL, CAM_IMG, CAMERA_NAMES, LIDAR, LIDAR_CAL, POSE, SPLIT_DIRS, TOP_LASER, K,
                            range_image_to_points, sensor2ego_from_extrinsic, unflat)
 
@@ -103,8 +104,10 @@ class WaymoReader:
         t = _read(p).to_pylist()
         cameras = {}
         for r in t:
-            Km = np.array([[r[CAM_CAL + "intrinsic.f_u"], 0.0, r[CAM_CAL + "intrinsic.c_u"]],
-                           [0.0, r[CAM_CAL + "intrinsic.f_v"], r[CAM_CAL + "intrinsic.c_v"]], [0.0, 0.0, 1.0]])
+            enum = r[K + "camera_name"]
+            Km = camera_matrix([[r[CAM_CAL + "intrinsic.f_u"], 0.0, r[CAM_CAL + "intrinsic.c_u"]],
+                                [0.0, r[CAM_CAL + "intrinsic.f_v"], r[CAM_CAL + "intrinsic.c_v"]], [0.0, 0.0, 1.0]],
+                               f"waymo context {ctx} camera {CAMERA_NAMES.get(enum, enum)}: {p}")
             s2e = sensor2ego_from_extrinsic(unflat(r[CAM_CAL + "extrinsic.transform"], f"{p} extrinsic.transform"))
             cameras[int(r[K + "camera_name"])] = (Km, s2e, int(r[CAM_CAL + "width"]), int(r[CAM_CAL + "height"]))
         p = self._path("lidar_calibration", ctx)
