@@ -104,6 +104,7 @@ def test_unknown_next_token_names_scene_and_sample(written, tmp_path):
     ([[1000.0, 0, 50], [0, 1000, 40], [0, 0, float("nan")]], "camera_intrinsic must be finite"),
     ([[1000.0, 0, 50], [2000.0, 0, 100], [0, 0, 1]], "camera_intrinsic must be invertible"),
     ([[0.0] * 3] * 3, "camera_intrinsic must be invertible"),
+    ([[1e20, 0, 50], [0, 1e20, 40], [0, 0, 1]], "is out of float32's range"),  # all-NaN geometry in training
 ])
 def test_bad_intrinsic_names_sample_camera_and_file(reader, cam_front_cs, value, match):
     if value is KeyError:

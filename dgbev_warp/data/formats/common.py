@@ -82,6 +82,12 @@ def camera_matrix(values, what: str) -> np.ndarray:
         ok = ok and bool(np.all(np.isfinite(np.linalg.inv(K))))
     if not ok:
         raise ValueError(f"{what}: camera_intrinsic must be invertible, got the singular matrix {K.tolist()}")
+    with np.errstate(all="ignore"):  # training runs in float32: its determinant and inverse must fit there too
+        k32 = K.astype(np.float32)
+        fits = bool(np.isfinite(np.linalg.det(k32))) and bool(np.all(np.isfinite(np.linalg.inv(k32))))
+    if not fits:
+        raise ValueError(f"{what}: camera_intrinsic {K.tolist()} is out of float32's range (the training precision): "
+                         "its determinant or inverse overflows")
     return K
 
 
