@@ -164,28 +164,45 @@ for _c in (wp.float32, wp.float64):
 @wp.kernel
 def invert_homographies(
     h: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] source -> destination
-    hinv: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] destination -> source, scaled to max |entry| = 1
+    hinv: wp.array(dtype=wp.float64, ndim=3),  # [B, 3, 3] destination -> source (up to scale, see below)
     bad: wp.array(dtype=wp.int32),  # [1], set to 1 if any matrix is non-finite or singular
 ):
     # closed-form adjugate / determinant, one thread per matrix (a single launch instead of ~30 tiny torch ops).
-    # A homography is defined up to scale: the matrix is divided by its largest |entry| first and the inverse is
-    # returned scaled to largest |entry| 1 (sign of 1 / det kept), so that H * 1e50 or H * 1e-40 warp like H and the
-    # inverse fits float32. Singular: |det| <= 1e-12 * |row 0| |row 1| |row 2| (Hadamard's bound, so a large
-    # translation is not mistaken for a singular matrix), or a zero or non-finite matrix.
+    # Singular: |det| <= 1e-12 * |row 0| |row 1| |row 2| (Hadamard's bound: invariant to the scale of H, so a large
+    # translation is not mistaken for a singular matrix), or a zero or non-finite matrix. The inverse is adj / det;
+    # a homography is defined up to scale, and where the largest |entry| of adj / det lies outside [1e-12, 1e12]
+    # (H * 1e50, H * 1e-40: it would under- or overflow float32) the inverse of H / max|H| scaled to largest
+    # |entry| 1 (sign of det kept) is returned instead.
     b = wp.tid()
-    h00, h01, h02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
-    h10, h11, h12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
-    h20, h21, h22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
-    scale = wp.max(wp.max(wp.max(wp.abs(h00), wp.abs(h01)), wp.max(wp.abs(h02), wp.abs(h10))),
-                   wp.max(wp.max(wp.abs(h11), wp.abs(h12)), wp.max(wp.max(wp.abs(h20), wp.abs(h21)), wp.abs(h22))))
-    total = h00 + h01 + h02 + h10 + h11 + h12 + h20 + h21 + h22
+    a00, a01, a02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
+    a10, a11, a12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
+    a20, a21, a22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
+    scale = wp.max(wp.max(wp.max(wp.abs(a00), wp.abs(a01)), wp.max(wp.abs(a02), wp.abs(a10))),
+                   wp.max(wp.max(wp.abs(a11), wp.abs(a12)), wp.max(wp.max(wp.abs(a20), wp.abs(a21)), wp.abs(a22))))
+    total = a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22
     ok = wp.isfinite(total) and wp.isfinite(scale) and scale > wp.float64(0.0)
     s = wp.float64(1.0)
     if ok:
         s = wp.float64(1.0) / scale
-    a00, a01, a02 = h00 * s, h01 * s, h02 * s
-    a10, a11, a12 = h10 * s, h11 * s, h12 * s
-    a20, a21, a22 = h20 * s, h21 * s, h22 * s
+    # the matrix scaled to largest |entry| 1: the singularity test and the fallback inverse
+    n00, n01, n02 = a00 * s, a01 * s, a02 * s
+    n10, n11, n12 = a10 * s, a11 * s, a12 * s
+    n20, n21, n22 = a20 * s, a21 * s, a22 * s
+    d00 = n11 * n22 - n12 * n21
+    d01 = n02 * n21 - n01 * n22
+    d02 = n01 * n12 - n02 * n11
+    d10 = n12 * n20 - n10 * n22
+    d11 = n00 * n22 - n02 * n20
+    d12 = n02 * n10 - n00 * n12
+    d20 = n10 * n21 - n11 * n20
+    d21 = n01 * n20 - n00 * n21
+    d22 = n00 * n11 - n01 * n10
+    ndet = n00 * d00 + n01 * d10 + n02 * d20
+    r0 = wp.sqrt(n00 * n00 + n01 * n01 + n02 * n02)
+    r1 = wp.sqrt(n10 * n10 + n11 * n11 + n12 * n12)
+    r2 = wp.sqrt(n20 * n20 + n21 * n21 + n22 * n22)
+    ok = ok and wp.isfinite(ndet) and wp.abs(ndet) > wp.float64(1e-12) * r0 * r1 * r2
+    # the plain inverse of H
     c00 = a11 * a22 - a12 * a21
     c01 = a02 * a21 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -196,19 +213,28 @@ def invert_homographies(
     c21 = a01 * a20 - a00 * a21
     c22 = a00 * a11 - a01 * a10
     det = a00 * c00 + a01 * c10 + a02 * c20
-    n0 = wp.sqrt(a00 * a00 + a01 * a01 + a02 * a02)
-    n1 = wp.sqrt(a10 * a10 + a11 * a11 + a12 * a12)
-    n2 = wp.sqrt(a20 * a20 + a21 * a21 + a22 * a22)
-    ok = ok and wp.isfinite(det) and wp.abs(det) > wp.float64(1e-12) * n0 * n1 * n2
-    cmax = wp.max(wp.max(wp.max(wp.abs(c00), wp.abs(c01)), wp.max(wp.abs(c02), wp.abs(c10))),
-                  wp.max(wp.max(wp.abs(c11), wp.abs(c12)), wp.max(wp.max(wp.abs(c20), wp.abs(c21)), wp.abs(c22))))
+    plain = wp.isfinite(det) and det != wp.float64(0.0)
     k = wp.float64(1.0)
-    if ok and cmax > wp.float64(0.0):
-        k = wp.float64(1.0) / cmax
-        if det < wp.float64(0.0):
+    if plain:
+        k = wp.float64(1.0) / det
+        big = wp.max(wp.max(wp.max(wp.abs(c00), wp.abs(c01)), wp.max(wp.abs(c02), wp.abs(c10))),
+                     wp.max(wp.max(wp.abs(c11), wp.abs(c12)), wp.max(wp.max(wp.abs(c20), wp.abs(c21)), wp.abs(c22))))
+        big = big * wp.abs(k)
+        plain = wp.isfinite(big) and big >= wp.float64(1e-12) and big <= wp.float64(1e12)
+    if not plain:
+        c00, c01, c02 = d00, d01, d02
+        c10, c11, c12 = d10, d11, d12
+        c20, c21, c22 = d20, d21, d22
+        dmax = wp.max(wp.max(wp.max(wp.abs(d00), wp.abs(d01)), wp.max(wp.abs(d02), wp.abs(d10))),
+                      wp.max(wp.max(wp.abs(d11), wp.abs(d12)), wp.max(wp.max(wp.abs(d20), wp.abs(d21)), wp.abs(d22))))
+        k = wp.float64(1.0)
+        if dmax > wp.float64(0.0) and wp.isfinite(dmax):
+            k = wp.float64(1.0) / dmax
+        if ndet < wp.float64(0.0):
             k = -k
-    else:
-        bad[0] = 1  # the output stays finite (k = 1); the caller raises
+    if not ok:
+        bad[0] = 1  # the caller raises
+        k = wp.float64(0.0)
     hinv[b, 0, 0] = c00 * k
     hinv[b, 0, 1] = c01 * k
     hinv[b, 0, 2] = c02 * k

@@ -232,7 +232,7 @@ def test_direct_call_without_graph_equals_custom_op(device):
     # that require grad go through the custom op. Both must equal the custom op called explicitly.
     hom = torch.from_numpy(random_homographies(2, (8, 10), (6, 9), seed=5)).float().to(device)
     img = torch.randint(0, 256, (2, 3, 8, 10), dtype=torch.uint8, device=device)
-    hinv = _op._inverse(hom).float()  # the inverse the public function passes on (up to scale)
+    hinv = torch.linalg.inv(hom.double()).float()
     for out_dtype in (torch.uint8, torch.float32):
         direct = warp_perspective(img, hom, (6, 9), out_dtype=out_dtype)
         via_op = torch.ops.dgbev_warp.warp_perspective_fwd(img, hinv, 6, 9, 0, out_dtype)
@@ -469,14 +469,17 @@ def test_homographies_on_the_cpu_or_the_images_device():
 
 def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
     hom = torch.from_numpy(random_homographies(5, (40, 50), (64, 30), seed=21)).to(device)  # [5, 3, 3]
-    hinv = _op._inverse(hom)  # the inverse up to scale, largest |entry| 1
+    hinv = _op._inverse(hom)
     assert hinv.dtype == torch.float64 and hinv.device.type == device.type
-    want = inverse_3x3(hom.double())[0]
-    torch.testing.assert_close(hinv, want / want.abs().amax(dim=(1, 2), keepdim=True), rtol=1e-12, atol=1e-12)
-    prod = hom.double() @ hinv  # c·I with c > 0
-    assert bool((prod[:, 0, 0] > 0).all())
+    torch.testing.assert_close(hinv, inverse_3x3(hom.double())[0], rtol=1e-12, atol=1e-12)
     eye = torch.eye(3, dtype=torch.float64, device=device).expand(5, 3, 3)
-    torch.testing.assert_close(prod / prod[:, :1, :1], eye, rtol=0, atol=1e-9)
+    torch.testing.assert_close(hom.double() @ hinv, eye, rtol=0, atol=1e-9)
+    for factor in (1e50, 1e-40, -1e30):  # scaled out of float32's reach: the inverse up to scale, largest |entry| 1
+        h = _op._inverse(hom * factor)
+        torch.testing.assert_close(h.abs().amax(dim=(1, 2)), torch.ones(5, dtype=torch.float64, device=device))
+        prod = hom.double() @ h  # c·I with c of the factor's sign
+        assert bool(((prod[:, 0, 0] > 0) == (factor > 0)).all())
+        torch.testing.assert_close(prod / prod[:, :1, :1], eye, rtol=0, atol=1e-9)
     for b in range(5):  # any one bad matrix of the batch is caught
         for bad in (torch.zeros(3, 3), torch.full((3, 3), float("nan")), torch.tensor([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])):
             h = hom.clone()

@@ -20,14 +20,19 @@ def inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def scaled_inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse of ``m [..., 3, 3]`` up to scale, for homographies (``H`` and ``s·H`` act alike): ``m`` is divided by its
-    largest ``|entry|`` before the inversion and the inverse is returned with largest ``|entry|`` 1 (the sign of
-    ``1 / det`` kept). Returns ``(inverse [..., 3, 3], ok [...])``: ``ok`` is False for a zero, non-finite or singular
-    matrix (``|det| <= 1e-12 · |row 0| |row 1| |row 2|`` after the scaling, Hadamard's bound), whose inverse is not
-    meaningful."""
+    """Inverse of ``m [..., 3, 3]`` up to scale, for homographies (``H`` and ``s·H`` act alike): the plain inverse
+    (:func:`inverse_3x3`) where its largest ``|entry|`` lies in ``[1e-12, 1e12]``, else the inverse of ``m`` divided
+    by its largest ``|entry|``, scaled to largest ``|entry|`` 1 (the sign of ``1 / det`` kept), so that it fits
+    float32 for any scale of ``m``. Returns ``(inverse [..., 3, 3], ok [...])``: ``ok`` is False for a zero,
+    non-finite or singular matrix (``|det| <= 1e-12 · |row 0| |row 1| |row 2|``, Hadamard's bound, invariant to the
+    scale), whose inverse is not meaningful."""
+    plain, _ = inverse_3x3(m)
     s = m.abs().amax(dim=(-1, -2), keepdim=True)  # [..., 1, 1]
     a = m / s
     inv, det = inverse_3x3(a)
     bound = 1e-12 * torch.linalg.vector_norm(a, dim=-1).prod(dim=-1)  # [...]
     ok = torch.isfinite(s[..., 0, 0]) & (s[..., 0, 0] > 0) & torch.isfinite(det) & (det.abs() > bound)
-    return inv / inv.abs().amax(dim=(-1, -2), keepdim=True), ok
+    big = plain.abs().amax(dim=(-1, -2))  # [...]
+    use_plain = torch.isfinite(big) & (big >= 1e-12) & (big <= 1e12)
+    scaled = inv / inv.abs().amax(dim=(-1, -2), keepdim=True)
+    return torch.where(use_plain[..., None, None], plain, scaled), ok

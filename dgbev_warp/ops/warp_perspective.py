@@ -191,10 +191,11 @@ def _check_inputs(images, homographies, out_size, padding, out_dtype, backend):
 
 
 def _inverse(homographies: torch.Tensor) -> torch.Tensor:
-    """float64 inverse of ``[B, 3, 3]`` by the adjugate, up to scale (a homography is: ``H`` and ``s·H`` warp alike),
-    returned with largest ``|entry|`` 1 so that it fits float32 for any scale of ``H``; raises ``ValueError`` naming
-    the first bad matrix for a zero, non-finite or singular homography (``|det| <= 1e-12 · |row 0| |row 1| |row 2|``
-    after scaling ``H`` to largest ``|entry|`` 1).
+    """float64 inverse of ``[B, 3, 3]`` by the adjugate; where its largest ``|entry|`` would lie outside
+    ``[1e-12, 1e12]`` (``H · 1e50``, ``H · 1e-40``: under- or overflow in float32) the inverse up to scale instead (a
+    homography is: ``H`` and ``s·H`` warp alike), with largest ``|entry|`` 1 (:func:`scaled_inverse_3x3`). Raises
+    ``ValueError`` naming the first bad matrix for a zero, non-finite or singular homography (``|det| <= 1e-12 ·
+    |row 0| |row 1| |row 2|``, Hadamard's bound: invariant to the scale of ``H``, and a large translation passes).
 
     Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
     instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP

@@ -52,10 +52,15 @@ def warp_perspective_reference(
     b, c, h, w = images.shape
     ho, wo = out_size
     ct = compute_dtype(images.dtype, out_dtype)
-    # [B, 3, 3] destination -> source, up to scale: H scaled to largest |entry| 1, its inverse too (fits float32)
+    # [B, 3, 3] destination -> source; up to scale where the plain inverse would under- or overflow float32 (largest
+    # |entry| outside [1e-12, 1e12]: H * 1e50, H * 1e-40): then the inverse of H / max|H|, scaled to largest |entry| 1
     h64 = homographies.to(torch.float64)
-    hinv = torch.linalg.inv(h64 / h64.abs().amax(dim=(1, 2), keepdim=True))
-    hinv = (hinv / hinv.abs().amax(dim=(1, 2), keepdim=True)).to(ct)
+    plain = torch.linalg.inv(h64)
+    scaled = torch.linalg.inv(h64 / h64.abs().amax(dim=(1, 2), keepdim=True))
+    scaled = scaled / scaled.abs().amax(dim=(1, 2), keepdim=True)
+    big = plain.abs().amax(dim=(1, 2))
+    use_plain = (torch.isfinite(big) & (big >= 1e-12) & (big <= 1e12))[:, None, None]
+    hinv = torch.where(use_plain, plain, scaled).to(ct)
     sx, sy = sample_points(hinv, out_size)  # [B, H_out, W_out]
     sx = sx.clamp(-2.0, w + 1.0)
     sy = sy.clamp(-2.0, h + 1.0)
