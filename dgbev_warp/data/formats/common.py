@@ -47,7 +47,7 @@ def tq_to_pose(translation, rotation, what: str = "pose") -> np.ndarray:
         raise ValueError(f"{what}: rotation quaternion [w, x, y, z] must have unit norm, got {q.tolist()} "
                          f"(norm {norm:.6g})")
     T = np.eye(4)
-    T[:3, :3] = Quaternion(q / norm).rotation_matrix
+    T[:3, :3] = Quaternion(q).rotation_matrix  # (normalised by pyquaternion)
     T[:3, 3] = t
     return T
 
