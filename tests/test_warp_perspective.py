@@ -433,9 +433,9 @@ BAD = [
     ("homographies", lambda a: a["homographies"][:, :2], ValueError, "homographies must have shape"),
     ("homographies", lambda a: a["homographies"].half(), TypeError, "homographies must have dtype"),
     ("homographies", lambda a: a["homographies"].transpose(1, 2), ValueError, "homographies must be contiguous"),
-    ("homographies", _singular, ValueError, "homographies must be finite and invertible"),
-    ("homographies", lambda a: torch.zeros(2, 3, 3), ValueError, "homographies must be finite and invertible"),
-    ("homographies", _nan, ValueError, "homographies must be finite and invertible"),
+    ("homographies", _singular, ValueError, r"homographies\[1\] must be invertible"),
+    ("homographies", lambda a: torch.zeros(2, 3, 3), ValueError, r"homographies\[0\] must be invertible"),
+    ("homographies", _nan, ValueError, r"homographies\[0\] must be finite"),
     ("out_size", lambda a: (0, 7), ValueError, "out_size must be positive"),
     ("out_size", lambda a: (6, -1), ValueError, "out_size must be positive"),
     ("out_size", lambda a: (6,), TypeError, "out_size"),
@@ -474,6 +474,12 @@ def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
     torch.testing.assert_close(hinv, inverse_3x3(hom.double())[0], rtol=1e-12, atol=1e-12)
     eye = torch.eye(3, dtype=torch.float64, device=device).expand(5, 3, 3)
     torch.testing.assert_close(hom.double() @ hinv, eye, rtol=0, atol=1e-9)
+    for factor in (1e50, 1e-40, -1e30):  # scaled out of float32's reach: the inverse up to scale, largest |entry| 1
+        h = _op._inverse(hom * factor)
+        torch.testing.assert_close(h.abs().amax(dim=(1, 2)), torch.ones(5, dtype=torch.float64, device=device))
+        prod = hom.double() @ h  # c·I with c of the factor's sign
+        assert bool(((prod[:, 0, 0] > 0) == (factor > 0)).all())
+        torch.testing.assert_close(prod / prod[:, :1, :1], eye, rtol=0, atol=1e-9)
     for b in range(5):  # any one bad matrix of the batch is caught
         for bad in (torch.zeros(3, 3), torch.full((3, 3), float("nan")), torch.tensor([[1.0, 2, 3], [2, 4, 6], [0, 0, 1]])):
             h = hom.clone()
@@ -481,3 +487,27 @@ def test_homography_inverse_kernel_matches_torch_and_flags_bad_matrices(device):
             with pytest.raises(ValueError, match="homographies"):
                 _op._inverse(h)
     assert _op._inverse(hom[:0]).shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+@pytest.mark.parametrize("factor", [1e50, 1e-40, -3.0])
+def test_homography_scale_does_not_matter(device, backend, factor):
+    # a homography is defined up to scale: s·H warps like H in float32 too (its inverse no longer under/overflows)
+    images = torch.rand(2, 3, 20, 24, device=device)
+    hom = torch.from_numpy(random_homographies(2, (20, 24), (16, 18), seed=5)).float()  # [2, 3, 3]
+    want = warp_perspective(images, hom, (16, 18), backend=backend)
+    assert want.abs().sum() > 0
+    got = warp_perspective(images, hom.double() * factor, (16, 18), backend=backend)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_large_translation_is_not_singular(device, backend):
+    # entries of 10,000 px next to entries of 1 are a well-conditioned matrix: translating by 10,000 px and back
+    images = torch.rand(1, 1, 8, 9, device=device, dtype=torch.float64)
+    far = torch.tensor([[1.0, 0, 1e4], [0, 1, -1e4], [0, 0, 1]]).view(1, 3, 3)
+    out = warp_perspective(images, far, (8, 9), out_dtype=torch.float64, backend=backend)
+    assert out.abs().max() == 0  # the image moved out of view: all padding
+    shifted = torch.tensor([[1.0, 0, 1e4], [0, 1, 0], [0, 0, 1]]).view(1, 3, 3)
+    out = warp_perspective(images, shifted, (8, 10_010), out_dtype=torch.float64, backend=backend)  # a wide output
+    torch.testing.assert_close(out[..., 10_000:10_009], images, rtol=1e-9, atol=1e-9)
