@@ -16,31 +16,37 @@ from pathlib import Path
 DATASETS = ("nuscenes", "lyft", "waymo")
 METHODS = ("source_only", "oracle", "dgbev")
 
-# Network input size (H, W) per source dataset (paper, Implementation Details).
-INPUT_SIZE = {"nuscenes": (256, 704), "waymo": (320, 704), "lyft": (384, 704)}
-# Random-resize offsets around W_in / W (paper: [W_in/W - 0.04, W_in/W + 0.18] nuScenes and Lyft, ±0.08 Waymo), W the
-# dataset's native image width and W_in = REFERENCE_WIDTH.
-RESIZE_DELTA = {"nuscenes": (-0.04, 0.18), "lyft": (-0.04, 0.18), "waymo": (-0.08, 0.08)}
-# Native image widths of the paper's datasets (supplement, Table 6), the W of the offsets above.
-NATIVE_WIDTH = {"nuscenes": 1600, "lyft": 1224, "waymo": 1920}
 # The paper's input width: focal lengths, the IDD reference focal and the DIFL thresholds are in pixels of this width.
 REFERENCE_WIDTH = 704
+
+
+def rig_of(domain: str):
+    """The rig of a domain (``data.source`` / ``data.target``): a built-in rig name or a rig file path. Its
+    ``training`` settings (input size, resize offsets, IDD bins, DIFL thresholds) and ``native_width`` are the
+    rig-keyed values of a run (``docs/rigs.md``)."""
+    from .data.synth.rigs import get_rig
+
+    return get_rig(domain)
 
 
 def resize_range(dataset: str, resize_delta: tuple[float, float] | None = None) -> tuple[float, float]:
     """The paper's additive resize offsets as a multiplicative range around ``W_in / W``.
 
-    ``s ∈ [W_in/W + lo, W_in/W + hi]`` at the paper's ``W_in = 704`` and the dataset's native ``W`` is ``(W_in / W) ·
-    [1 + lo·W/704, 1 + hi·W/704]``; the multiplicative form holds at any input scale and any stored image resolution
-    (a synthetic set rendered at half resolution sees the same input focal lengths as one rendered at full size).
+    ``s ∈ [W_in/W + lo, W_in/W + hi]`` at the paper's ``W_in = 704`` and the rig's native ``W`` (its widest camera)
+    is ``(W_in / W) · [1 + lo·W/704, 1 + hi·W/704]``; the multiplicative form holds at any input scale and any stored
+    image resolution (a synthetic set rendered at half resolution sees the same input focal lengths as one rendered
+    at full size). ``resize_delta=None``: the rig's own offsets (``training.resize_delta`` of its rig file).
     """
-    lo, hi = resize_delta if resize_delta is not None else RESIZE_DELTA[dataset]
-    k = NATIVE_WIDTH[dataset] / REFERENCE_WIDTH
+    rig = rig_of(dataset)
+    lo, hi = resize_delta if resize_delta is not None else rig.training.resize_delta
+    k = rig.native_width / REFERENCE_WIDTH
     return (1.0 + lo * k, 1.0 + hi * k)
+
+
 @dataclass
 class DataConfig:
-    source: str = "lyft"  # dataset (and synthetic rig) trained on
-    target: str = "nuscenes"  # dataset evaluated as the unseen domain
+    source: str = "lyft"  # dataset (and synthetic rig) trained on: nuscenes | lyft | waymo or a rig file (.yaml/.json)
+    target: str = "nuscenes"  # dataset evaluated as the unseen domain (same choices)
     source_root: str | None = None  # real (or pre-generated) data in any of the three formats; None = synthetic
     target_root: str | None = None
     synth_dir: str = "data_cache/synth"  # where synthetic sets are generated (or reused)
@@ -50,10 +56,10 @@ class DataConfig:
     synth_scale: float = 0.5  # render resolution as a fraction of the rig's native resolution
     synth_seed: int = 0
     synth_device: str = "auto"  # renderer device: auto = the training device
-    input_size: tuple[int, int] | None = None  # (H, W); None = the paper's size for the source dataset
+    input_size: tuple[int, int] | None = None  # (H, W); None = the rig's input size (training.input_size)
     input_scale: float = 1.0  # multiplies input_size (CPU presets train on small inputs)
     resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (config.resize_range);
-    #                                                  None = the paper's range for the dataset
+    #                                                  None = the rig's offsets (training.resize_delta)
     rot_range_deg: float = 5.4
     flip: bool = True
     bev_rot_range_deg: float = 22.5
@@ -103,8 +109,9 @@ class DPAOptions:
 class DIFLOptions:
     enabled: bool = False
     loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
-    thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the paper's for the source
-    # (dgbev_warp.dg.difl.DIFL_THRESHOLD_PRESETS; the IDD bin ranges are dgbev_warp.dg.idd.DEPTH_BIN_PRESETS)
+    thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the training rig's
+    # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rigs carry
+    # the paper's: dgbev_warp.dg.difl.DIFL_THRESHOLD_PRESETS and dgbev_warp.dg.idd.DEPTH_BIN_PRESETS)
     grl_lambda: float = 0.1
     lambda_schedule: str = "constant"  # "constant" | "ganin"
     loss_weight: float = 1.0
@@ -159,10 +166,10 @@ class ExperimentConfig:
         return self.input_size_for(self.train_dataset)
 
     def input_size_for(self, dataset: str) -> tuple[int, int]:
-        """Network input (H, W) for ``dataset``'s images: ``data.input_size`` when given, else the paper's size for
-        that dataset's aspect ratio (a target is evaluated at its own geometry), times ``data.input_scale``, rounded
-        to multiples of 16."""
-        h, w = self.data.input_size or INPUT_SIZE[dataset]
+        """Network input (H, W) for ``dataset``'s images: ``data.input_size`` when given, else the rig's input size
+        (``training.input_size`` of its rig file: the paper's size for the built-in rigs; a target is evaluated at its
+        own geometry), times ``data.input_scale``, rounded to multiples of 16."""
+        h, w = self.data.input_size or rig_of(dataset).training.input_size
         s = self.data.input_scale
         return (max(16, int(round(h * s / 16)) * 16), max(16, int(round(w * s / 16)) * 16))
 
@@ -173,8 +180,13 @@ class ExperimentConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for name in ("source", "target"):
             v = getattr(self.data, name)
-            if v not in DATASETS:
-                raise ValueError(f"data.{name} must be one of {DATASETS}, got {v!r}")
+            if v not in DATASETS and not str(v).endswith((".yaml", ".yml", ".json")):
+                raise ValueError(f"data.{name} must be one of {DATASETS} or a rig file (.yaml / .yml / .json), "
+                                 f"got {v!r}")
+            try:
+                rig_of(v)
+            except ValueError as exc:
+                raise ValueError(f"data.{name}: {exc}") from None
         if self.model.ops_backend not in ("warp", "torch"):
             raise ValueError(f"model.ops_backend must be 'warp' or 'torch', got {self.model.ops_backend!r}")
         if self.difl.loss not in ("ordinal", "ce", "focal"):
@@ -471,9 +483,9 @@ def _check_values(cfg: ExperimentConfig) -> None:
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ValueError(f"data.resize_delta must be (lo, hi), finite, lo <= hi, got {(lo, hi)!r}")
         if resize_range(cfg.train_dataset, d.resize_delta)[0] <= 0:
+            native = rig_of(cfg.train_dataset).native_width
             raise ValueError(f"data.resize_delta {(lo, hi)!r} gives a resize factor <= 0 at {cfg.train_dataset}'s "
-                             f"native width ({NATIVE_WIDTH[cfg.train_dataset]}): lo must be > "
-                             f"{-REFERENCE_WIDTH / NATIVE_WIDTH[cfg.train_dataset]:.4f}")
+                             f"native width ({native}): lo must be > {-REFERENCE_WIDTH / native:.4f}")
 
 
 def apply_override(cfg: ExperimentConfig, assignment: str) -> None:

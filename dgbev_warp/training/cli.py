@@ -118,8 +118,10 @@ def main(argv=None) -> int:
                    "dpa_branches": trainer.dg.dpa.stats.as_dict() if trainer.dg.dpa is not None else None}
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
         title = f"{cfg.name}: train on {cfg.train_dataset} ({cfg.method}), {trainer.step} steps"
-        table = format_table({f"{cfg.method} / {dom}" + (" (source)" if dom == cfg.data.source else " (target)"): r
-                              for dom, r in reports.items()})
+        from ..data.synth.rigs import rig_label
+
+        table = format_table({f"{cfg.method} / {rig_label(dom)}" + (" (source)" if dom == cfg.data.source
+                                                                    else " (target)"): r for dom, r in reports.items()})
         text = f"{title}\n{table}\n"
         if cfg.note:
             text += f"\nNote: {cfg.note}\n"

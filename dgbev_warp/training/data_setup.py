@@ -13,12 +13,14 @@ from .dataset import DetectionDataset
 
 @dataclass
 class DomainData:
-    name: str  # "nuscenes" | "lyft" | "waymo"
+    name: str  # the domain as the config names it: "nuscenes" | "lyft" | "waymo" | a rig file path
     root: Path
     dataset: DetectionDataset
     class_names: list[str]
     has_velocity: bool
     synthetic: bool
+    format: str = ""  # dataset format of root: "nuscenes" | "lyft" | "waymo"
+    label: str = ""  # the rig's name (tables, file names)
 
 
 def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, log=print,
@@ -38,9 +40,9 @@ def data_root(cfg: ExperimentConfig, dataset_name: str, device: torch.device, lo
     synth_device = d.synth_device
     if synth_device == "auto":
         synth_device = "cuda" if device.type == "cuda" else "cpu"
-    from ..data.synth.rigs import rig_digest
+    from ..data.synth.rigs import rig_digest, rig_label
 
-    tag = f"{dataset_name}-s{d.synth_scenes}v{d.synth_val_scenes}k{d.synth_samples_per_scene}" \
+    tag = f"{rig_label(dataset_name)}-s{d.synth_scenes}v{d.synth_val_scenes}k{d.synth_samples_per_scene}" \
           f"-x{d.synth_scale:g}-seed{d.synth_seed}-{rig_digest(dataset_name)[:8]}"
     out = Path(d.synth_dir) / tag
     log(f"synthetic {dataset_name} data: {out}")
@@ -56,14 +58,18 @@ def build_domain(cfg: ExperimentConfig, dataset_name: str, split: str, device: t
                  progress: bool = True) -> DomainData:
     from ..data.readers import open_dataset
 
+    from ..config import rig_of
+
+    rig = rig_of(dataset_name)
     root, synthetic = data_root(cfg, dataset_name, device, log, progress)
     reader = open_dataset(root, split=split)
-    if reader.dataset != dataset_name:
-        raise ValueError(f"data root {root} holds a {reader.dataset} dataset, but it was given for {dataset_name}")
+    if reader.dataset != rig.format:
+        raise ValueError(f"data root {root} holds a {reader.dataset} dataset, but it was given for {dataset_name} "
+                         f"(a {rig.format} rig)")
     max_n = cfg.data.max_val_samples if split == "val" else None
     ds = DetectionDataset(reader, max_samples=max_n, pin_memory=device.type == "cuda")
     has_vel = False
     probe = reader[0].boxes.velocities
     if probe.size:
         has_vel = bool(np.isfinite(probe).any())
-    return DomainData(dataset_name, root, ds, list(reader.classes), has_vel, synthetic)
+    return DomainData(dataset_name, root, ds, list(reader.classes), has_vel, synthetic, rig.format, rig.name)

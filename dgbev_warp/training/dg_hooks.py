@@ -25,16 +25,17 @@ def _dpa_mode(d) -> dict:
 
 class DGHooks:
     def __init__(self, cfg: ExperimentConfig, train_dataset: str, device: torch.device):
-        from ..dg.difl import DIFL_THRESHOLD_PRESETS
+        from ..config import rig_of
         from ..dg.dpa import DPAConfig, DynamicPerspectiveAugmentation
-        from ..dg.idd import DEFAULT_F_REF, depth_bins_for
+        from ..dg.idd import DEFAULT_F_REF, DepthBins
 
         self.cfg = cfg
         self.device = device
         self.input_width = cfg.resolved_input_size()[1]  # focal lengths are compared in 704-wide pixels
         m = cfg.model
+        rig = rig_of(train_dataset).training  # the training rig's IDD bins and DIFL thresholds (docs/rigs.md)
         if cfg.idd.enabled:
-            b = depth_bins_for(train_dataset, m.depth_step)
+            b = DepthBins(*rig.idd_depth_range, m.depth_step)
             self.depth_bins = (b.lo, b.hi, b.step)
             self.f_ref = cfg.idd.f_ref or DEFAULT_F_REF
         else:
@@ -44,7 +45,7 @@ class DGHooks:
         self.dpa = DynamicPerspectiveAugmentation(DPAConfig(yaw_range=d.yaw_range, pitch_range=d.pitch_range,
                                                             roll_range=d.roll_range, **_dpa_mode(d))) \
             if d.enabled else None
-        self.difl_thresholds = cfg.difl.thresholds or DIFL_THRESHOLD_PRESETS[train_dataset]
+        self.difl_thresholds = cfg.difl.thresholds or rig.difl_thresholds
         self._bin_values = None
         self.label_counts: torch.Tensor | None = None  # [K+2] training cameras per pseudo-domain (count_labels)
 

@@ -368,12 +368,12 @@ class Trainer:
         # velocity where the model predicts it and the GT has it; attributes (and so the official NDS) where the GT
         # has them, the predicted ones chosen from the predicted speed (dgbev_warp.eval.attributes)
         with_vel = bool(data.has_velocity and self.model.cfg.with_velocity)
-        with_attr = bool(data.dataset.has_attributes and dataset_name in VEHICLE_ATTRIBUTES and gts
+        with_attr = bool(data.dataset.has_attributes and data.format in VEHICLE_ATTRIBUTES and gts
                          and all(g["attributes"] is not None for g in gts))
         if with_attr:
             for p in preds:
                 vel = p.get("velocities") if self.model.cfg.with_velocity else None
-                p["attributes"] = vehicle_attributes(dataset_name, vel, len(p["scores"]))
+                p["attributes"] = vehicle_attributes(data.format, vel, len(p["scores"]))
         report = evaluate_detections(preds, gts, class_names=data.class_names,
                                      cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))
         report["num_samples"] = len(preds)
@@ -382,7 +382,7 @@ class Trainer:
         if save_predictions:
             from ..viz.io import save_predictions as save
 
-            save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
+            save(self.out / "predictions" / f"{data.label}.pt", preds, gts, metas, data.class_names)
         barrier(self.info)
         return report
 

@@ -1,11 +1,14 @@
 """Command line / trainer entry point: render synthetic train+val splits in the rig's own dataset format.
 
-``python -m dgbev_warp.data.synth --rig nuscenes --out DIR --scenes S [--val-scenes V] --samples-per-scene K
---scale 0.5 [--seed 0] [--device cpu|cuda] [--overwrite] [--no-progress]``
+``python -m dgbev_warp.data.synth --rig nuscenes|lyft|waymo|RIG_FILE --out DIR --scenes S [--val-scenes V]
+--samples-per-scene K --scale 0.5 [--format nuscenes|lyft|waymo] [--seed 0] [--device cpu|cuda] [--overwrite]
+[--no-progress]``
 
-The nuscenes rig writes nuScenes format, lyft -> Lyft, waymo -> Waymo v2. ``DIR/dgbev_synth_manifest.json`` records
-the arguments; re-running with the same arguments on a complete dataset does nothing; different arguments into a
-non-empty DIR is an error unless ``--overwrite`` (which only deletes a directory that holds a manifest).
+A rig is a built-in name or a rig file (``docs/rigs.md``). The nuscenes rig writes nuScenes format, lyft -> Lyft,
+waymo -> Waymo v2, a rig file the ``format`` it names (nuScenes when it names none); ``--format`` overrides.
+``DIR/dgbev_synth_manifest.json`` records the arguments (with the rig's name and camera digest, not the file's path);
+re-running with the same arguments on a complete dataset does nothing; different arguments into a non-empty DIR is an
+error unless ``--overwrite`` (which only deletes a directory that holds a manifest).
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 MANIFEST = "dgbev_synth_manifest.json"
-RIG_FORMATS = {"nuscenes": "nuscenes", "lyft": "lyft", "waymo": "waymo"}
+FORMATS = ("nuscenes", "lyft", "waymo")
 
 
 class _SplitByOrder(Mapping):
@@ -92,16 +95,26 @@ def _progress(items, total: int, desc: str, enabled: bool = True):
 
 def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, samples_per_scene: int, scale: float,
                              seed: int = 0, device: str = "cpu", overwrite: bool = False, generator=None,
-                             progress: bool = True) -> Path:
+                             progress: bool = True, format: str | None = None) -> Path:
     """Make sure ``out`` holds the synthetic dataset for these arguments; generate it if needed. Returns ``out``.
 
-    ``progress=False`` turns the rendering progress bar off.
+    ``rig``: a built-in rig name or a rig file path. ``format``: the dataset format to write (default: the rig's,
+    ``Rig.format``). ``progress=False`` turns the rendering progress bar off.
 
     ``generator`` (default :func:`dgbev_warp.data.synth.generate.generate_samples`) is called as
     ``generator(rig=, scenes=, samples_per_scene=, scale=, seed=, device=)`` and yields ``(Sample, images)``.
     """
-    if rig not in RIG_FORMATS:
-        raise ValueError(f"unknown rig {rig!r}; expected one of {sorted(RIG_FORMATS)}")
+    from dgbev_warp.data.synth.rigs import get_rig, rig_digest
+
+    rig_spec = get_rig(rig)  # a ValueError names an unknown rig, or the file / camera / field of a bad rig file
+    fmt = rig_spec.format if format is None else format
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fmt == "waymo" and rig_spec.format != "waymo":
+        from dgbev_warp.data.formats.waymo_common import camera_enum
+
+        for c in rig_spec.cameras:
+            camera_enum(c.name)  # the Waymo format knows five camera names only
     for name, v in (("scenes", scenes), ("samples_per_scene", samples_per_scene)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -112,11 +125,9 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
         raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
     out = Path(out)
-    from dgbev_warp.data.synth.rigs import rig_digest
-
-    args = {"rig": rig, "format": RIG_FORMATS[rig], "scenes": scenes, "val_scenes": val_scenes,
+    args = {"rig": rig_spec.name, "format": fmt, "scenes": scenes, "val_scenes": val_scenes,
             "samples_per_scene": samples_per_scene, "scale": float(scale), "seed": int(seed),
-            "rig_digest": rig_digest(rig)}  # a set rendered with other camera specs is not reused
+            "rig_digest": rig_digest(rig_spec)}  # a set rendered with other camera specs is not reused
     mpath = out / MANIFEST
     if out.exists() and any(out.iterdir()):
         old = json.loads(mpath.read_text()) if mpath.is_file() else None
@@ -134,17 +145,16 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     mpath.write_text(json.dumps(manifest, indent=1))
 
     from dgbev_warp.data.formats import get_writer
-    from dgbev_warp.data.synth.rigs import get_rig
 
     if generator is None:
         from dgbev_warp.data.synth.generate import generate_samples as generator
-    rig_obj = get_rig(rig).scaled(scale)
+    rig_obj = rig_spec.scaled(scale)
     total = scenes + val_scenes
     stream = generator(rig=rig, scenes=total, samples_per_scene=samples_per_scene, scale=scale, seed=seed,
                        device=device)
     splits = _SplitByOrder(scenes)
-    samples = _progress(prefetch(stream), total * samples_per_scene, f"{rig} synth", progress)
-    get_writer(RIG_FORMATS[rig])(out, samples, splits, rig_obj)
+    samples = _progress(prefetch(stream), total * samples_per_scene, f"{rig_spec.name} synth", progress)
+    get_writer(fmt)(out, samples, splits, rig_obj)
     manifest.update(complete=True, splits={k: [s for s, v in splits.items() if v == k] for k in ("train", "val")})
     mpath.write_text(json.dumps(manifest, indent=1))
     return out
@@ -152,7 +162,10 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dgbev_warp.data.synth", description=__doc__.splitlines()[0])
-    p.add_argument("--rig", required=True, choices=sorted(RIG_FORMATS))
+    p.add_argument("--rig", required=True, metavar="RIG",
+                   help="a built-in rig (nuscenes, lyft, waymo) or a rig file (.yaml / .json; docs/rigs.md)")
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="dataset format to write (default: the rig's; nuScenes for a rig file that names none)")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--scenes", required=True, type=int, help="train scenes")
     p.add_argument("--val-scenes", type=int, default=None,
@@ -172,7 +185,7 @@ def main(argv=None) -> int:
         a.val_scenes = max(1, math.ceil(a.scenes / 8))
     try:
         ensure_synthetic_dataset(a.rig, a.out, a.scenes, a.val_scenes, a.samples_per_scene, a.scale, a.seed,
-                                 a.device, overwrite=a.overwrite, progress=not a.no_progress)
+                                 a.device, overwrite=a.overwrite, progress=not a.no_progress, format=a.format)
     except ValueError as e:
         raise SystemExit(f"error: {e}")
     return 0

@@ -10,14 +10,18 @@ Convention:
     * intrinsics map camera coordinates to pixels of the (native or scaled) image; integer pixel coordinates are
       pixel centres.
 
-Calibration sources are listed in ``docs/rigs.md``.
+The built-in rigs (``nuscenes``, ``lyft``, ``waymo``) are rig files shipped in ``rig_files/`` and read like any
+user rig (``rig_file``); ``docs/rigs.md`` gives the schema and the calibration sources.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
+
+from .rig_settings import RigSettings, resolve_settings
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,19 @@ class Rig:
     cameras: list[CameraSpec]
     lidar: LidarSpec
     scale: float = 1.0  # scale relative to the native resolution
+    format: str = "nuscenes"  # dataset format its synthetic sets are written in
+    settings: RigSettings | None = None  # training settings, resolved (rig_settings); None = derived from the cameras
+    given_settings: tuple[str, ...] = ()  # the settings its rig file gave (the others are derived defaults)
+
+    @property
+    def training(self) -> RigSettings:
+        """The rig's training settings, every field filled (``rig_settings`` derives what the rig file left out)."""
+        return self.settings if self.settings is not None else resolve_settings(RigSettings(), self.cameras)
+
+    @property
+    def native_width(self) -> int:
+        """The widest camera's native width: the ``W`` of the paper's resize offsets."""
+        return int(round(max(c.width for c in self.cameras) / self.scale))
 
     def camera(self, name: str) -> CameraSpec:
         for cam in self.cameras:
@@ -129,100 +146,63 @@ def K_of(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 # Velodyne HDL-32E (nuScenes LIDAR_TOP): 32 beams from +10.67 deg to -30.67 deg, 1.33 deg apart.
 HDL32E_INCLINATIONS = np.radians(np.linspace(10.67, -30.67, 32))
 
-
-def _lidar(translation, quat_wxyz) -> LidarSpec:
-    return LidarSpec("LIDAR_TOP", pose(quat_to_rot(quat_wxyz), translation), HDL32E_INCLINATIONS.copy(), 1024, 70.0, 1.0)
-
-
-# The same LIDAR_TOP (nuScenes n015 calibration) on every rig: the camera rig is the only domain shift.
-_LIDAR_TOP = ((0.943713, 0.0, 1.84023), (0.7077955119163518, -0.006492242056004365, 0.010646214713995808, -0.7063073142877817))
+RIG_FILES_DIR = Path(__file__).resolve().parent / "rig_files"  # the built-in rigs, shipped with the package
+EXAMPLES_DIR = RIG_FILES_DIR / "examples"
+RIGS: tuple[str, ...] = ("nuscenes", "lyft", "waymo")
+RIG_FILE_SUFFIXES = (".yaml", ".yml", ".json")
 
 
-def _nuscenes() -> Rig:
-    # calibrated_sensor records of nuScenes log n015-2018-07-24 (v1.0-mini scene-0061): translation, rotation (w,x,y,z), K.
-    rec = [
-        ("CAM_FRONT", (1.70079118954, 0.0159456324149, 1.51095763913), (0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755), (1266.417203046554, 816.2670197447984, 491.50706579294757)),
-        ("CAM_FRONT_RIGHT", (1.5508477543, -0.493404796419, 1.49574800619), (0.2060347966337182, -0.2026940577919598, 0.6824507824531167, -0.6713610884174485), (1260.8474446004698, 807.968244525554, 495.3344268742088)),
-        ("CAM_FRONT_LEFT", (1.52387798135, 0.494631336551, 1.50932822144), (0.6757265034669446, -0.6736266522251881, 0.21214015046209478, -0.21122827103904068), (1272.5979470598488, 826.6154927353808, 479.75165386361925)),
-        ("CAM_BACK", (0.0283260309358, 0.00345136761476, 1.57910346144), (0.5037872666382278, -0.49740249788611096, -0.4941850223835201, 0.5045496097725578), (809.2209905677063, 829.2196003259838, 481.77842384512485)),
-        ("CAM_BACK_LEFT", (1.03569100218, 0.484795032713, 1.59097014818), (0.6924185592174665, -0.7031619420114925, -0.11648342771943819, 0.11203317912370753), (1256.7414812095406, 792.1125740759628, 492.7757465151356)),
-        ("CAM_BACK_RIGHT", (1.0148780988, -0.480568219723, 1.56239545128), (0.12280980120078765, -0.132400842670559, -0.7004305821388234, 0.690496031265798), (1259.5137405846733, 807.2529053838625, 501.19579884916527)),
-    ]
-    cams = [CameraSpec(n, 1600, 900, K_of(f, f, cx, cy), pose(quat_to_rot(q), t)) for n, t, q, (f, cx, cy) in rec]
-    return Rig("nuscenes", cams, _lidar(*_LIDAR_TOP))
+def builtin_rig_file(name: str) -> Path:
+    """The shipped rig file of built-in rig ``name`` (one of :data:`RIGS`)."""
+    if name not in RIGS:
+        raise ValueError(f"unknown rig {name!r}; known rigs: {', '.join(RIGS)}, or a rig file "
+                         f"({', '.join(RIG_FILE_SUFFIXES)})")
+    return RIG_FILES_DIR / f"{name}.yaml"
 
 
-def _lyft() -> Rig:
-    # Lyft Level 5 cameras of the resolution the DG-BEV paper lists for Lyft (supplement, Table 6: 1224 x 1024), with
-    # focal lengths near 880 px (f ~ 507 px at the paper's 704-wide input, which the paper's Lyft pseudo-domain
-    # thresholds 500-650 bracket under its random resize). Undistorted pinhole. No public copy of the
-    # calibrated_sensor records was found: intrinsics and poses are SYNTHESISED within the published facts
-    # (mounts 1.65-1.68 m, yaws 0/+-60/+-120/180 deg); docs/rigs.md says how they were chosen.
-    rec = [
-        ("CAM_FRONT", (1.62, 0.01, 1.675), 0.0, -0.3, (881.2, 881.2, 612.4, 511.7)),
-        ("CAM_FRONT_RIGHT", (1.50, -0.46, 1.666), -60.0, -0.2, (879.6, 879.6, 614.1, 515.2)),
-        ("CAM_FRONT_LEFT", (1.50, 0.47, 1.668), 60.0, -0.1, (883.0, 883.0, 609.8, 509.9)),
-        ("CAM_BACK", (0.10, 0.00, 1.652), 180.0, -0.4, (880.4, 880.4, 611.0, 512.8)),
-        ("CAM_BACK_LEFT", (1.10, 0.48, 1.660), 120.0, 0.1, (878.9, 878.9, 615.6, 510.4)),
-        ("CAM_BACK_RIGHT", (1.10, -0.48, 1.658), -120.0, 0.2, (882.5, 882.5, 610.3, 513.6)),
-    ]
-    cams = [CameraSpec(n, 1224, 1024, K_of(fx, fy, cx, cy), pose(camera_rotation(yaw, pitch), t)) for n, t, yaw, pitch, (fx, fy, cx, cy) in rec]
-    return Rig("lyft", cams, _lidar(*_LIDAR_TOP))
+def is_rig_file(spec) -> bool:
+    """Whether ``spec`` names a rig file (by its suffix) rather than a built-in rig."""
+    return isinstance(spec, (str, Path)) and str(spec).endswith(RIG_FILE_SUFFIXES)
 
 
-def _waymo() -> Rig:
-    # Waymo Open Dataset v1 camera_calibrations of segment 11004685739714500220_2300_000_2320_000 (the official
-    # tutorial frame), used verbatim: intrinsic (f_u, f_v, c_u, c_v) and the top three rows of the row-major
-    # extrinsic.transform (see docs/rigs.md for the sources). Lens distortion (k1, k2, p1, p2, k3) is not modelled.
-    # Waymo's extrinsic maps the Waymo camera frame (x forward = optical axis, y left, z up) to the vehicle frame,
-    # whose origin is the rear-axle centre on the ground -- the same as our ego frame, so translations (and the
-    # ~2.115 m mount heights) are used as they are. The OpenCV camera -> Waymo camera axes map is _CAM_FORWARD_X
-    # (cv x right = -y, cv y down = -z, cv z forward = +x), hence R_cv->ego = R_waymo @ _CAM_FORWARD_X.
-    rec = [
-        ("FRONT", 1920, 1280, (2055.556149361639, 2055.556149361639, 939.6574698861468, 641.0721821943271),
-         (0.9998926849887427, -0.005993208400016058, 0.0133678704017097, 1.5389142447125008,
-          0.006042236521329663, 0.9999751560547995, -0.003630241176497072, -0.02363394083934774,
-          -0.013345781499156929, 0.003710623431877962, 0.999904056092345, 2.115270572975561)),
-        ("FRONT_LEFT", 1920, 1280, (2063.7008688972, 2063.7008688972, 970.7315379934879, 639.9082229848484),
-         (0.7163508489464225, -0.6976495294008019, 0.011251459486630241, 1.492930189258495,
-          0.6976096514642995, 0.7164356249377603, 0.007795479709391459, 0.09192224912318936,
-          -0.01349945915947628, 0.0022648282231656253, 0.9999063131891514, 2.1152105284507554)),
-        ("FRONT_RIGHT", 1920, 1280, (2056.0892196793116, 2056.0892196793116, 935.743715862858, 624.4064324983569),
-         (0.716582596758835, 0.6975019454936628, -0.000646571666883216, 1.490324906589904,
-          -0.6974986018023605, 0.71657554968999, -0.0038964176163232226, -0.09385927001229258,
-          -0.002254441420230414, 0.003243087887177829, 0.9999921999069986, 2.1154927516413125)),
-        ("SIDE_LEFT", 1920, 886, (2066.834902319412, 2066.834902319412, 952.8608233319966, 249.49859488407833),
-         (0.0012964074354981448, -0.9999536359093453, 0.009541769198720481, 1.4314958432756546,
-          0.9997854749192748, 0.0014933173193322094, 0.020658512623705133, 0.11128578863910166,
-          -0.020671803699754576, 0.009512940400541162, 0.9997410567225569, 2.115330824237742)),
-        ("SIDE_RIGHT", 1920, 886, (2054.797701053215, 2054.797701053215, 972.7435431831157, 242.4987260630087),
-         (-0.00192725729868321, 0.9999977777956348, -0.000854449001917361, 1.428371747589099,
-          -0.9999943442124861, -0.0019296044058050511, -0.00275466329645372, -0.11149205023810704,
-          -0.002756305923587554, 0.0008491352243918596, 0.9999958408648639, 2.1156692490324467)),
-    ]
-    cams = []
-    for n, w, h, (fu, fv, cu, cv), ext in rec:
-        T = np.asarray(ext, dtype=np.float64).reshape(3, 4)  # [3, 4] Waymo camera -> vehicle
-        cams.append(CameraSpec(n, w, h, K_of(fu, fv, cu, cv), pose(T[:, :3] @ _CAM_FORWARD_X, T[:, 3])))
-    return Rig("waymo", cams, _lidar(*_LIDAR_TOP))
+_CACHE: dict = {}
 
 
-_BUILDERS = {"nuscenes": _nuscenes, "lyft": _lyft, "waymo": _waymo}
-RIGS: tuple[str, ...] = tuple(_BUILDERS)
+def get_rig(spec) -> Rig:
+    """The native-resolution rig ``spec``: a built-in name (one of :data:`RIGS`, read from its shipped rig file) or
+    the path of a rig file (``rig_file``); use ``.scaled(s)`` for smaller images. A ``ValueError`` names the file,
+    camera and field of a bad rig file."""
+    if isinstance(spec, Rig):
+        return spec
+    if not isinstance(spec, (str, Path)) or not str(spec):
+        raise ValueError(f"a rig is a name ({', '.join(RIGS)}) or a rig file path, got {spec!r}")
+    path = Path(spec) if is_rig_file(spec) else builtin_rig_file(str(spec))
+    if not path.is_file():
+        raise ValueError(f"rig file {path} does not exist (a rig is one of {', '.join(RIGS)} or a rig file)")
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _CACHE:
+        from .rig_file import load_rig_file
+
+        rig = load_rig_file(path)
+        if is_rig_file(spec) and rig.name in RIGS and rig_digest(rig) != rig_digest(rig.name):
+            raise ValueError(f"rig file {path}, field name: {rig.name!r} is a built-in rig's name, but the cameras "
+                             f"differ from the built-in {rig.name} rig; give your rig its own name")
+        _CACHE[key] = rig
+    return _CACHE[key]
 
 
-def get_rig(name: str) -> Rig:
-    """The native-resolution rig ``name`` (one of :data:`RIGS`); use ``.scaled(s)`` for smaller images."""
-    if not isinstance(name, str) or name not in _BUILDERS:
-        raise ValueError(f"unknown rig {name!r}; known rigs: {', '.join(RIGS)}")
-    return _BUILDERS[name]()
+def rig_label(spec) -> str:
+    """The rig's name: what tables, folder names and prediction files call a domain given as ``spec``."""
+    return get_rig(spec).name
 
 
-def rig_digest(name: str) -> str:
-    """A short digest of rig ``name``'s camera and LiDAR specs (sizes, intrinsics, poses): names a rendered set."""
+def rig_digest(spec) -> str:
+    """A short digest of a rig's camera and LiDAR specs (sizes, intrinsics, poses): names a rendered set. ``spec``: a
+    built-in name, a rig file path or a :class:`Rig` (hashed as it is, at its own scale)."""
     import hashlib
 
-    r = get_rig(name)
+    r = get_rig(spec)
     h = hashlib.sha256()
     for cam in r.cameras:
         h.update(f"{cam.name}:{cam.width}x{cam.height}".encode())
@@ -231,3 +211,11 @@ def rig_digest(name: str) -> str:
     h.update(np.ascontiguousarray(r.lidar.sensor2ego, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(r.lidar.inclinations, dtype=np.float64).tobytes())
     return h.hexdigest()[:12]
+
+
+if __name__ == "__main__":  # python -m dgbev_warp.data.synth.rigs show RIG [--against RIG]
+    import sys
+
+    from dgbev_warp.data.synth.rig_report import main
+
+    sys.exit(main())

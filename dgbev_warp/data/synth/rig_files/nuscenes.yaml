@@ -1,0 +1,58 @@
+# nuScenes rig: the calibrated_sensor records of log n015-2018-07-24 (v1.0-mini scene-0061), used verbatim
+# (translation, rotation quaternion w, x, y, z of camera (OpenCV axes) -> ego, camera_intrinsic). docs/rigs.md.
+# Training settings: the paper's nuScenes input size 704 x 256, resize offsets [-0.04, 0.18] at 1600 wide,
+# IDD bins [2, 90] and DIFL thresholds 500-750 px (supplement C).
+name: nuscenes
+format: nuscenes
+cameras:
+- name: CAM_FRONT
+  width: 1600
+  height: 900
+  intrinsics: {fx: 1266.417203046554, fy: 1266.417203046554, cx: 816.2670197447984, cy: 491.50706579294757}
+  translation: [1.70079118954, 0.0159456324149, 1.51095763913]
+  quaternion: [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755]
+- name: CAM_FRONT_RIGHT
+  width: 1600
+  height: 900
+  intrinsics: {fx: 1260.8474446004698, fy: 1260.8474446004698, cx: 807.968244525554, cy: 495.3344268742088}
+  translation: [1.5508477543, -0.493404796419, 1.49574800619]
+  quaternion: [0.2060347966337182, -0.2026940577919598, 0.6824507824531167, -0.6713610884174485]
+- name: CAM_FRONT_LEFT
+  width: 1600
+  height: 900
+  intrinsics: {fx: 1272.5979470598488, fy: 1272.5979470598488, cx: 826.6154927353808, cy: 479.75165386361925}
+  translation: [1.52387798135, 0.494631336551, 1.50932822144]
+  quaternion: [0.6757265034669446, -0.6736266522251881, 0.21214015046209478, -0.21122827103904068]
+- name: CAM_BACK
+  width: 1600
+  height: 900
+  intrinsics: {fx: 809.2209905677063, fy: 809.2209905677063, cx: 829.2196003259838, cy: 481.77842384512485}
+  translation: [0.0283260309358, 0.00345136761476, 1.57910346144]
+  quaternion: [0.5037872666382278, -0.49740249788611096, -0.4941850223835201, 0.5045496097725578]
+- name: CAM_BACK_LEFT
+  width: 1600
+  height: 900
+  intrinsics: {fx: 1256.7414812095406, fy: 1256.7414812095406, cx: 792.1125740759628, cy: 492.7757465151356}
+  translation: [1.03569100218, 0.484795032713, 1.59097014818]
+  quaternion: [0.6924185592174665, -0.7031619420114925, -0.11648342771943819, 0.11203317912370753]
+- name: CAM_BACK_RIGHT
+  width: 1600
+  height: 900
+  intrinsics: {fx: 1259.5137405846733, fy: 1259.5137405846733, cx: 807.2529053838625, cy: 501.19579884916527}
+  translation: [1.0148780988, -0.480568219723, 1.56239545128]
+  quaternion: [0.12280980120078765, -0.132400842670559, -0.7004305821388234, 0.690496031265798]
+lidar:
+  name: LIDAR_TOP
+  translation: [0.943713, 0.0, 1.84023]
+  quaternion: [0.7077955119163518, -0.006492242056004365, 0.010646214713995808, -0.7063073142877817]
+  beams: 32
+  upper_deg: 10.67
+  lower_deg: -30.67
+  azimuth_steps: 1024
+  min_range: 1.0
+  max_range: 70.0
+training:
+  input_size: [256, 704]
+  resize_delta: [-0.04, 0.18]
+  idd_depth_range: [2.0, 90.0]
+  difl_thresholds: [500.0, 550.0, 600.0, 650.0, 700.0, 750.0]

@@ -1,0 +1,96 @@
+"""The training settings that belong to a camera rig, and their defaults derived from the rig's cameras.
+
+Convention:
+    * focal lengths and DIFL thresholds are in pixels of the paper's 704-wide network input
+      (:data:`REFERENCE_WIDTH`): a camera of width ``W`` and focal ``fx`` has ``f704 = fx · 704 / W``.
+    * ``input_size`` is the network input ``(H, W)`` before ``data.input_scale``; the test-time transform resizes
+      each camera to the input width and keeps the bottom of the image (``training.augment``).
+    * ``resize_delta`` are the paper's additive offsets around ``W_in / W`` at the rig's native width ``W`` (the
+      widest camera); :func:`multiplicative_resize` turns them into the multiplicative range the batch builder draws.
+    * ``idd_depth_range`` is the scale-invariant bin range ``(lo, hi)`` of IDD (``dg.idd``).
+
+Defaults when a rig file leaves a setting out (``docs/rigs.md``):
+    * ``input_size``: ``W = 704``, ``H = 16 · round(0.65 · 704 · a / 16)`` with ``a`` the largest ``height / width``
+      of the rig's cameras (the paper's three input heights are 0.65, 0.65 and 0.68 of the full image height at
+      704 wide: 256 of 396 nuScenes, 384 of 589 Lyft, 320 of 469 Waymo).
+    * ``resize_delta``: ``(-0.04, 0.18)``, the paper's offsets for nuScenes and Lyft.
+    * ``difl_thresholds``: every 50 px (the paper's spacing) from ``ceil50(a)`` to ``floor50(b)``, where
+      ``[a, b]`` is the median camera's ``f704`` under the resize range; one threshold at ``round(f704)`` when the
+      range holds no multiple of 50.
+    * ``idd_depth_range``: ``(1, hi)``, ``hi = max(60, 10 · ceil(58 · f_ref / (10 · f_min)))`` with ``f_min`` the
+      smallest camera ``f704`` at the low end of the resize range and ``f_ref`` = ``dg.idd.DEFAULT_F_REF``: every
+      camera's bins reach BEVDepth's 58 m at every resize.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+REFERENCE_WIDTH = 704  # the paper's input width (dg.idd.REFERENCE_WIDTH)
+STRIDE = 16  # the network's image-feature stride: input sizes are multiples of it
+DEFAULT_RESIZE_DELTA = (-0.04, 0.18)
+INPUT_HEIGHT_FRACTION = 0.65
+THRESHOLD_SPACING = 50.0
+DEFAULT_F_REF = 400.0  # equals dg.idd.DEFAULT_F_REF (tests/test_rig_files.py checks it); no torch import here
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """Training settings of one rig; ``None`` in a rig file's own settings = the derived default."""
+
+    input_size: tuple[int, int] | None = None  # (H, W) network input, multiples of 16
+    resize_delta: tuple[float, float] | None = None  # additive offsets around W_in / W at the native width
+    idd_depth_range: tuple[float, float] | None = None  # scale-invariant IDD bins (lo, hi)
+    difl_thresholds: tuple[float, ...] | None = None  # pseudo-domain thresholds, 704-wide pixels
+
+
+SETTING_NAMES = tuple(f.name for f in fields(RigSettings))
+
+
+def multiplicative_resize(resize_delta: tuple[float, float], native_width: int) -> tuple[float, float]:
+    """``s ∈ [W_in/W + lo, W_in/W + hi]`` at ``W_in = 704`` as ``(W_in / W) · [1 + lo·W/704, 1 + hi·W/704]``."""
+    k = native_width / REFERENCE_WIDTH
+    lo, hi = resize_delta
+    return (1.0 + lo * k, 1.0 + hi * k)
+
+
+def _cams(cameras):
+    """``[(width, height, fx)]`` of camera specs (anything with ``width``, ``height``, ``intrinsics``)."""
+    return [(int(c.width), int(c.height), float(c.intrinsics[0, 0])) for c in cameras]
+
+
+def default_input_size(cameras) -> tuple[int, int]:
+    a = max(h / w for w, h, _ in _cams(cameras))
+    return (max(STRIDE, STRIDE * int(round(INPUT_HEIGHT_FRACTION * REFERENCE_WIDTH * a / STRIDE))), REFERENCE_WIDTH)
+
+
+def default_difl_thresholds(cameras, resize_delta: tuple[float, float]) -> tuple[float, ...]:
+    cams = _cams(cameras)
+    f704 = sorted(f * REFERENCE_WIDTH / w for w, _, f in cams)
+    med = f704[len(f704) // 2] if len(f704) % 2 else 0.5 * (f704[len(f704) // 2 - 1] + f704[len(f704) // 2])
+    lo_m, hi_m = multiplicative_resize(resize_delta, max(w for w, _, _ in cams))
+    a, b = med * lo_m, med * hi_m
+    first, last = math.ceil(a / THRESHOLD_SPACING), math.floor(b / THRESHOLD_SPACING)
+    if last < first:
+        return (float(round(med)),)
+    return tuple(float(THRESHOLD_SPACING * k) for k in range(first, last + 1))
+
+
+def default_idd_depth_range(cameras, resize_delta: tuple[float, float]) -> tuple[float, float]:
+    cams = _cams(cameras)
+    lo_m, _ = multiplicative_resize(resize_delta, max(w for w, _, _ in cams))
+    f_min = min(f * REFERENCE_WIDTH / w for w, _, f in cams) * lo_m
+    return (1.0, float(max(60, 10 * math.ceil(58.0 * DEFAULT_F_REF / (10.0 * f_min)))))
+
+
+def resolve_settings(given: RigSettings, cameras) -> RigSettings:
+    """``given`` with every ``None`` replaced by its default derived from ``cameras`` (module docstring)."""
+    delta = given.resize_delta if given.resize_delta is not None else DEFAULT_RESIZE_DELTA
+    return RigSettings(
+        input_size=given.input_size if given.input_size is not None else default_input_size(cameras),
+        resize_delta=delta,
+        idd_depth_range=given.idd_depth_range if given.idd_depth_range is not None
+        else default_idd_depth_range(cameras, delta),
+        difl_thresholds=given.difl_thresholds if given.difl_thresholds is not None
+        else default_difl_thresholds(cameras, delta),
+    )
