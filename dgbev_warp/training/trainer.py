@@ -57,7 +57,7 @@ def lr_lambda(cfg: ExperimentConfig):
 
 class Trainer:
     def __init__(self, cfg: ExperimentConfig, out_dir: Path, info: DistInfo | None = None, log=print,
-                 progress: bool = True):
+                 progress: bool = True, train_data: DomainData | None = None):
         self.cfg = cfg.validate()
         self.out = Path(out_dir)
         self.info = info or DistInfo()
@@ -69,8 +69,10 @@ class Trainer:
         # the run folder (and its config.json) is written by _open_run_folder: only once a checkpoint to continue
         # from (resume, load_weights) was checked against this config, so a refused command leaves the folder as it was
         self._folder_open = False
-        self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log,
-                                                   progress)
+        # train_data: given by an evaluation-only caller (python -m dgbev_warp.eval), which needs the training
+        # domain's class names and velocity flag but not its images
+        self.train_data: DomainData = train_data or build_domain(cfg, cfg.train_dataset, "train", self.device,
+                                                                 self.log, progress)
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
         if use_channels_last(cfg.train.memory_format, self.device):

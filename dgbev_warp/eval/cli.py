@@ -1,0 +1,112 @@
+"""``python -m dgbev_warp.eval CKPT --rig RIG [--samples N]``: how does a trained model do on this rig?
+
+Reads the training checkpoint ``CKPT`` (its config comes with it), renders the synthetic world for ``RIG`` (a
+built-in rig or a rig file, ``docs/rigs.md``) with the checkpoint's world settings if that set does not exist yet
+(the same set a training run with ``data.target=RIG`` uses), evaluates the validation split at the rig's own input
+geometry and prints the table training prints, then the per-camera numbers (:mod:`dgbev_warp.eval.per_camera`).
+The run folder (``--out``) receives ``config.json``, ``metrics.json``, ``results.txt`` and
+``predictions/<rig name>.pt``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m dgbev_warp.eval", description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint", type=Path, help="a checkpoint written by train/run.py (checkpoints/*.pt)")
+    p.add_argument("--rig", required=True, help="a built-in rig (nuscenes, lyft, waymo) or a rig file (.yaml/.json)")
+    p.add_argument("--samples", type=int, default=None, help="evaluate at most this many validation samples "
+                                                             "(default: the checkpoint's data.max_val_samples)")
+    p.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: the checkpoint's)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/eval-<rig>-<time>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field of the checkpoint's config (e.g. data.synth_dir=DIR); repeatable")
+    return p
+
+
+def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str | None, overrides=()):
+    """The config that evaluates checkpoint ``ck`` on ``rig``, and the method it was trained with.
+
+    The training rig stays the checkpoint's (it fixes the input size, IDD bins and DIFL head the model was built
+    with): ``data.source`` becomes the rig trained on and ``data.target`` the rig evaluated; an Oracle model (trained
+    on its target, every DG-BEV part off) is evaluated as the source-only model of its training rig, which it is."""
+    from ..config import apply_method, apply_override, from_dict
+
+    saved = ck.get("config") if isinstance(ck, dict) else None
+    if not isinstance(saved, dict):
+        raise ValueError(f"checkpoint {path} holds no config: python -m dgbev_warp.eval needs a checkpoint written "
+                         f"by train/run.py (checkpoints/*.pt)")
+    cfg = from_dict(saved)
+    method = cfg.method
+    train_rig = cfg.train_dataset
+    if method == "oracle":
+        apply_method(cfg, "source_only")
+    cfg.data.source, cfg.data.target = train_rig, rig
+    cfg.data.source_root = cfg.data.target_root = None
+    if samples is not None:
+        if samples < 1:
+            raise ValueError(f"--samples must be >= 1, got {samples}")
+        cfg.data.max_val_samples = samples
+    if device is not None:
+        cfg.train.device = device
+    for o in overrides:
+        apply_override(cfg, o)
+    return cfg.validate(), method
+
+
+def main(argv=None) -> int:
+    from ..config import rig_of
+    from ..data.formats.classes import CLASS_MAPS
+    from ..data.synth.rigs import rig_label
+    from ..training.checkpoint import load_checkpoint
+    from ..training.data_setup import DomainData
+    from ..training.distributed import DistInfo
+    from ..training.trainer import Trainer, resolve_device
+    from ..viz.io import load_predictions
+    from .metrics import format_table
+    from .per_camera import per_camera_reports
+
+    a = build_parser().parse_args(argv)
+    try:
+        ck = load_checkpoint(a.checkpoint, map_location="cpu")
+        cfg, method = eval_config(ck, a.checkpoint, a.rig, a.samples, a.device, a.overrides)
+        label, train_label = rig_label(cfg.data.target), rig_label(cfg.data.source)
+        out = a.out or Path(f"runs/eval-{label}-{time.strftime('%Y%m%d-%H%M%S')}")
+        state = ck["model"]
+        info = DistInfo()
+        device = resolve_device(cfg.train.device, info)
+        # the training domain's class names and velocity flag, without its images: the model's head has one output
+        # channel group per class (the readers' default vehicle class map) and a velocity branch or not
+        fmt = rig_of(cfg.data.source).format
+        class_names = list(CLASS_MAPS["vehicle"][fmt].classes)
+        with_vel = any(".vel." in k for k in state)
+        stub = DomainData(cfg.data.source, Path(), None, class_names, with_vel, True, fmt, train_label)
+        trainer = Trainer(cfg, out, info, progress=not a.no_progress, train_data=stub)
+        trainer.load_weights(a.checkpoint)
+        report = trainer.evaluate(cfg.data.target)
+        saved = load_predictions(out / "predictions" / f"{label}.pt")
+        cams = per_camera_reports(saved["predictions"], saved["ground_truth"], saved["samples_meta"],
+                                  saved["class_names"])
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    role = "source" if cfg.data.target == cfg.data.source or label == train_label else "target"
+    title = (f"{a.checkpoint}: trained on {train_label} ({method}), {trainer.step} steps; evaluated on {label}, "
+             f"{report['num_samples']} samples at input {report['input_size'][1]}x{report['input_size'][0]}")
+    table = format_table({f"{method} / {label} ({role})": report})
+    cam_table = format_table({f"camera {n} ({r['num_gt']} GT)": r for n, r in cams.items()})
+    text = f"{title}\n{table}\n\nPer camera (boxes whose centre projects into the camera's image):\n{cam_table}\n"
+    metrics = {"checkpoint": str(a.checkpoint), "method": method, "trained_on": train_label, "rig": label,
+               "rig_spec": cfg.data.target, "steps": trainer.step, "device": str(device), "report": report,
+               "per_camera": cams}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    (out / "results.txt").write_text(text)
+    print(text)
+    print(f"run folder: {out}")
+    return 0
