@@ -43,6 +43,10 @@ def test_blind_sectors_by_hand():
     # the back camera alone: one sector across 0 deg, from 210 round to 150, reported whole (first > last)
     (c0, c1, cw), = blind_sectors(rig_from_document({**HAND, "cameras": HAND["cameras"][1:]}))
     assert 210.0 <= c0 <= 210.5 and 149.5 <= c1 <= 150.0 and 299.0 <= cw <= 301.0
+    # coverage is horizontal: 3 m high cameras with a 11 deg vertical field of view have the same blind sectors
+    high = [{**c, "height": 100, "translation": [0.0, 0.0, 3.0], "intrinsics": {**c["intrinsics"], "cy": 49.5}}
+            for c in HAND["cameras"]]
+    assert blind_sectors(rig_from_document({**HAND, "cameras": high})) == sec
     front_only = rig_from_document({**HAND, "cameras": HAND["cameras"][:1]})
     (d0, d1, dw), = blind_sectors(front_only)
     assert 45.0 <= d0 <= 45.5 and 314.5 <= d1 <= 315.0 and 269.0 <= dw <= 271.0
