@@ -280,3 +280,14 @@ def test_dg_settings_come_from_the_training_rig(tmp_path):
     assert hooks.depth_bins == (1.5, 40.0, cfg.model.depth_step)
     assert tuple(hooks.difl_thresholds) == (450.0, 520.0)
     assert math.isclose(get_rig(p).training.idd_depth_range[1], 40.0)
+
+
+def test_the_schema_example_in_docs_rigs_md_is_a_valid_rig_file(tmp_path):
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "rigs.md").read_text()
+    block = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "doc.yaml").write_text(block)
+    rig = load_rig_file(tmp_path / "doc.yaml")
+    assert rig.name == "my_car" and [c.name for c in rig.cameras] == ["CAM_FRONT"]
+    assert rig.training.input_size == (256, 704) and rig.lidar.inclinations.shape == (32,)

@@ -58,7 +58,8 @@ _TOP_KEYS = ("name", "format", "cameras", "lidar", "training")
 _CAM_KEYS = ("name", "width", "height", "intrinsics", "translation") + ROTATION_KEYS
 _LIDAR_KEYS = ("name", "translation", "quaternion", "beams", "upper_deg", "lower_deg", "azimuth_steps", "min_range",
                "max_range")
-ORTHONORMAL_TOL = 1e-6
+ORTHONORMAL_TOL = 1e-4  # max |R^T R - I| of a rotation matrix (used as given: 1e-4 is 0.006 deg)
+QUATERNION_TOL = 1e-3  # max |‖q‖ - 1| of a quaternion (normalised before use)
 
 # The LiDAR every built-in rig carries (nuScenes n015 LIDAR_TOP calibration, Velodyne HDL-32E beams).
 DEFAULT_LIDAR = {"name": "LIDAR_TOP", "translation": [0.943713, 0.0, 1.84023],
@@ -120,8 +121,9 @@ def _rotation(cam: dict, where: _Where) -> tuple[str, list]:
     if key == "quaternion":
         q = _numbers(cam[key], 4, where, key)
         n = math.sqrt(sum(x * x for x in q))
-        if abs(n - 1.0) > ORTHONORMAL_TOL:
-            raise where.err(key, f"not a unit quaternion (norm {n:.9g}): its rotation would not be orthonormal")
+        if abs(n - 1.0) > QUATERNION_TOL:
+            raise where.err(key, f"not a unit quaternion (norm {n:.9g}, tolerance {QUATERNION_TOL:g}): not a "
+                                 "rotation")
         return key, q
     if key == "yaw_pitch_roll_deg":
         return key, _numbers(cam[key], 3, where, key)
@@ -190,8 +192,8 @@ def _lidar(lid, path) -> dict:
         elif k == "quaternion":
             q = _numbers(v, 4, where, f)
             n = math.sqrt(sum(x * x for x in q))
-            if abs(n - 1.0) > ORTHONORMAL_TOL:
-                raise where.err(f, f"not a unit quaternion (norm {n:.9g})")
+            if abs(n - 1.0) > QUATERNION_TOL:
+                raise where.err(f, f"not a unit quaternion (norm {n:.9g}, tolerance {QUATERNION_TOL:g})")
             out[k] = q
         elif k in ("beams", "azimuth_steps"):
             out[k] = _integer(v, where, f, 1, 4096)
