@@ -143,9 +143,6 @@ def K_of(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-# Velodyne HDL-32E (nuScenes LIDAR_TOP): 32 beams from +10.67 deg to -30.67 deg, 1.33 deg apart.
-HDL32E_INCLINATIONS = np.radians(np.linspace(10.67, -30.67, 32))
-
 RIG_FILES_DIR = Path(__file__).resolve().parent / "rig_files"  # the built-in rigs, shipped with the package
 EXAMPLES_DIR = RIG_FILES_DIR / "examples"
 RIGS: tuple[str, ...] = ("nuscenes", "lyft", "waymo")
