@@ -15,6 +15,7 @@ user rig (``rig_file``); ``docs/rigs.md`` gives the schema and the calibration s
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -186,7 +187,7 @@ def get_rig(spec) -> Rig:
             raise ValueError(f"rig file {path}, field name: {rig.name!r} is a built-in rig's name, but the cameras "
                              f"differ from the built-in {rig.name} rig; give your rig its own name")
         _CACHE[key] = rig
-    return _CACHE[key]
+    return copy.deepcopy(_CACHE[key])  # a fresh rig per call: a caller may change its arrays
 
 
 def rig_label(spec) -> str:
