@@ -57,7 +57,7 @@ def lr_lambda(cfg: ExperimentConfig):
 
 class Trainer:
     def __init__(self, cfg: ExperimentConfig, out_dir: Path, info: DistInfo | None = None, log=print,
-                 progress: bool = True):
+                 progress: bool = True, train_data: DomainData | None = None):
         self.cfg = cfg.validate()
         self.out = Path(out_dir)
         self.info = info or DistInfo()
@@ -69,8 +69,10 @@ class Trainer:
         # the run folder (and its config.json) is written by _open_run_folder: only once a checkpoint to continue
         # from (resume, load_weights) was checked against this config, so a refused command leaves the folder as it was
         self._folder_open = False
-        self.train_data: DomainData = build_domain(cfg, cfg.train_dataset, "train", self.device, self.log,
-                                                   progress)
+        # train_data: given by an evaluation-only caller (python -m dgbev_warp.eval), which needs the training
+        # domain's class names and velocity flag but not its images
+        self.train_data: DomainData = train_data or build_domain(cfg, cfg.train_dataset, "train", self.device,
+                                                                 self.log, progress)
         self.dg = DGHooks(cfg, self.train_data.name, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
         if use_channels_last(cfg.train.memory_format, self.device):
@@ -373,12 +375,12 @@ class Trainer:
         # velocity where the model predicts it and the GT has it; attributes (and so the official NDS) where the GT
         # has them, the predicted ones chosen from the predicted speed (dgbev_warp.eval.attributes)
         with_vel = bool(data.has_velocity and self.model.cfg.with_velocity)
-        with_attr = bool(data.dataset.has_attributes and dataset_name in VEHICLE_ATTRIBUTES and gts
+        with_attr = bool(data.dataset.has_attributes and data.format in VEHICLE_ATTRIBUTES and gts
                          and all(g["attributes"] is not None for g in gts))
         if with_attr:
             for p in preds:
                 vel = p.get("velocities") if self.model.cfg.with_velocity else None
-                p["attributes"] = vehicle_attributes(dataset_name, vel, len(p["scores"]))
+                p["attributes"] = vehicle_attributes(data.format, vel, len(p["scores"]))
         report = evaluate_detections(preds, gts, class_names=data.class_names,
                                      cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))
         report["num_samples"] = len(preds)
@@ -387,7 +389,7 @@ class Trainer:
         if save_predictions:
             from ..viz.io import save_predictions as save
 
-            save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
+            save(self.out / "predictions" / f"{data.label}.pt", preds, gts, metas, data.class_names)
         barrier(self.info)
         return report
 
