@@ -135,6 +135,9 @@ class TrainConfig:
     log_every: int = 10
     eval_score_threshold: float = 0.05
     sync_bn: bool = True  # SyncBatchNorm under DDP on CUDA (on CPU/gloo each rank uses its own BN statistics)
+    ckpt_keep: int = 0  # also keep the newest k checkpoints of ckpt_every as checkpoints/step-<step>.pt; 0 = none
+    eval_every: int = 0  # evaluate the training domain's validation set every N steps (TensorBoard eval/*) and keep
+    #                      the best NDS* as checkpoints/best.pt; 0 = only the final evaluation
 
 
 @dataclass
@@ -249,6 +252,9 @@ def _cpu_smoke() -> ExperimentConfig:
     d.max_val_samples = 8
     m = cfg.model
     m.backbone, m.backbone_width, m.context_channels = "resnet18", 16, 32
+    # every stage at a width that fits the quarter-width backbone (the detector's defaults are those of a full
+    # ResNet: a 110 MB model, 330 MB checkpoints); about 2.3 M parameters, a checkpoint of about 30 MB
+    m.neck_channels, m.depthnet_channels, m.bev_channels, m.bev_neck_channels, m.head_channels = 64, 64, 32, 16, 32
     m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 1.6)
     t = cfg.train
     t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 60, 2, 10, 30, 5
@@ -440,6 +446,9 @@ def _check_values(cfg: ExperimentConfig) -> None:
     for k in ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels"):
         if getattr(m, k) < 0:
             raise ValueError(f"model.{k} must be an integer >= 0 (0 = the detector's default), got {getattr(m, k)!r}")
+    for k in ("ckpt_keep", "eval_every"):
+        if getattr(t, k) < 0:
+            raise ValueError(f"train.{k} must be an integer >= 0 (0 = off), got {getattr(t, k)!r}")
     if not (0.0 <= t.eval_score_threshold < 1.0):
         raise ValueError(f"train.eval_score_threshold must be in [0, 1), got {t.eval_score_threshold!r}")
     if d.max_val_samples is not None and d.max_val_samples < 1:

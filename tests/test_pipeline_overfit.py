@@ -12,7 +12,10 @@ from dgbev_warp.training.trainer import Trainer
 def test_overfitting_two_samples_gives_near_perfect_metrics(tmp_path):
     cfg = apply_method(get_preset("cpu_smoke"), "source_only")
     for o in (f"data.synth_dir={tmp_path / 'synth'}", "data.synth_scenes=1", "data.synth_val_scenes=1",
-              "data.synth_samples_per_scene=2", "data.input_scale=0.25", "model.context_channels=16"):
+              "data.synth_samples_per_scene=2", "data.input_scale=0.25", "model.context_channels=16",
+              # the detector's default widths (cpu_smoke trains narrower ones)
+              "model.neck_channels=0", "model.depthnet_channels=0", "model.bev_channels=0",
+              "model.bev_neck_channels=0", "model.head_channels=0"):
         apply_override(cfg, o)
     torch.manual_seed(0)
     tr = Trainer(cfg, tmp_path / "run", log=lambda *a, **k: None)

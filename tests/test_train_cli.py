@@ -1,5 +1,6 @@
 """End-to-end: `python train/run.py` on a tiny synthetic world — run folder, exact resume, and clear errors."""
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -26,13 +27,29 @@ def tiny(synth_dir: Path, *extra: str) -> list[str]:
     return args + list(extra)
 
 
+def strict_load(path: Path):
+    """JSON as a strict parser reads it: bare NaN / Infinity are an error."""
+    def refuse(token):
+        raise ValueError(f"{path} holds the non-JSON number {token}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
 def test_run_folder_holds_config_metrics_checkpoint_and_table(synth_dir, tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     out = tmp_path / "run"
-    assert main(tiny(synth_dir, "--out", str(out))) == 0
+    for stale in ("predictions/nuscenes.pt", "viz/old.png", "checkpoints/last.pt", "config.json"):  # an earlier run
+        (out / stale).parent.mkdir(parents=True, exist_ok=True)
+        (out / stale).write_text("old run")
+    (out / "notes.txt").write_text("mine")
+    assert main(tiny(synth_dir, "--out", str(out), "--overwrite", "--set", "train.ckpt_every=1",
+                     "--set", "train.ckpt_keep=1", "--set", "train.eval_every=1")) == 0
     printed = capsys.readouterr().out
     for name in ("config.json", "metrics.json", "results.txt", "train_log.jsonl", "checkpoints/last.pt"):
         assert (out / name).is_file(), name
-    metrics = json.loads((out / "metrics.json").read_text())
+    assert not (out / "viz").exists() and (out / "notes.txt").read_text() == "mine"  # only the old run's outputs went
+    metrics = strict_load(out / "metrics.json")
     assert set(metrics["reports"]) == {"lyft", "nuscenes"}
     for rep in metrics["reports"].values():
         assert 0.0 <= rep["mAP"] <= 1.0 and 0.0 <= rep["NDS_star"] <= 1.0
@@ -46,14 +63,69 @@ def test_run_folder_holds_config_metrics_checkpoint_and_table(synth_dir, tmp_pat
                                                                  "rank_deficient", "ill_conditioned", "residual", "disabled"}
     assert branches["disabled"] == 0
     assert (out / "predictions" / "nuscenes.pt").is_file()
+    # checkpoints: last, the newest step checkpoint (keep limit 1) and the best of the evaluations every step
+    names = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert names == ["best.pt", "last.pt", "step-0000002.pt"], names
+    best = load_checkpoint(out / "checkpoints" / "best.pt")
+    assert best["best"]["metric"] == "NDS_star" and best["best"]["step"] == best["step"] in (1, 2)
+    assert load_checkpoint(out / "checkpoints" / "step-0000002.pt")["step"] == 2
+    # the evaluations are TensorBoard scalars: the training domain's every step, both domains at the end
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert [e.step for e in acc.Scalars("eval/lyft/NDS_star")] == [1, 2, 2]
+    assert [e.step for e in acc.Scalars("eval/nuscenes/mAP")] == [2] and "train/total" in tags
+    check_nuscenes_submission(out, synth_dir)
+
+
+def check_nuscenes_submission(out: Path, synth_dir: Path) -> None:
+    """The submission JSON is read by the devkit's own loader, and its boxes are the ego-frame predictions moved to
+    the global frame by the devkit's own ego pose and Box transform."""
+    from nuscenes import NuScenes
+    from nuscenes.eval.common.loaders import load_prediction
+    from nuscenes.eval.detection.data_classes import DetectionBox
+    from nuscenes.utils.data_classes import Box
+    from pyquaternion import Quaternion
+
+    from dgbev_warp.viz.io import load_predictions
+
+    path = out / "predictions" / "nuscenes_nuscenes_submission.json"
+    boxes, meta = load_prediction(str(path), 500, DetectionBox)
+    assert meta["use_camera"] and not meta["use_lidar"]
+    pt = load_predictions(out / "predictions" / "nuscenes.pt")
+    assert set(boxes.sample_tokens) == {p["sample_token"] for p in pt["predictions"]}
+    nusc = NuScenes("v1.0-trainval", str(next(p for p in synth_dir.iterdir() if p.name.startswith("nuscenes"))),
+                    verbose=False)
+    checked = 0
+    for p in pt["predictions"]:
+        got = boxes.boxes[p["sample_token"]]
+        assert len(got) == len(p["scores"])
+        sample = nusc.get("sample", p["sample_token"])
+        pose = nusc.get("ego_pose", nusc.get("sample_data", sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+        for i, b in enumerate(got):
+            c, (l, w, h) = p["centers"][i].double().numpy(), p["sizes"][i].double().tolist()
+            ref = Box(c, [w, l, h], Quaternion(axis=[0, 0, 1], radians=float(p["yaws"][i])))
+            ref.rotate(Quaternion(pose["rotation"]))
+            ref.translate(pose["translation"])
+            assert b.translation == pytest.approx(tuple(ref.center), abs=1e-3)
+            assert b.size == pytest.approx((w, l, h), abs=1e-5)
+            q = Quaternion(b.rotation)
+            assert abs(float((q.conjugate * ref.orientation).w)) == pytest.approx(1.0, abs=1e-5)
+            assert b.detection_name == "car" and b.detection_score == pytest.approx(float(p["scores"][i]), abs=1e-6)
+            checked += 1
+    assert checked > 0
 
 
 def test_resume_continues_exactly(synth_dir, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    assert main(tiny(synth_dir, "--out", str(straight), "--set", "train.steps=4")) == 0
+    # --resume auto where there is no run yet starts one
+    assert main(tiny(synth_dir, "--out", str(straight), "--set", "train.steps=4", "--resume", "auto")) == 0
     assert main(tiny(synth_dir, "--out", str(resumed), "--set", "train.steps=4", "--stop-at", "2")) == 0
     assert load_checkpoint(resumed / "checkpoints" / "last.pt")["step"] == 2
-    assert main(tiny(synth_dir, "--out", str(resumed), "--set", "train.steps=4", "--resume", "auto")) == 0
+    # the continuation needs no --cfg (the checkpoint's config), and the data may have moved
+    moved = tmp_path / "moved"
+    moved.symlink_to(synth_dir, target_is_directory=True)
+    assert main(["--out", str(resumed), "--resume", "auto", "--no-progress", "--set", f"data.synth_dir={moved}"]) == 0
     a = load_checkpoint(straight / "checkpoints" / "last.pt")
     b = load_checkpoint(resumed / "checkpoints" / "last.pt")
     assert a["step"] == b["step"] == 4
@@ -209,10 +281,14 @@ def test_missing_camera_is_named(synth_dir, tmp_path):
 def test_eval_only_reproduces_the_metrics_of_the_run(synth_dir, tmp_path):
     out = tmp_path / "run"
     assert main(tiny(synth_dir, "--out", str(out))) == 0
-    again = tmp_path / "eval"
-    assert main(tiny(synth_dir, "--out", str(again), "--eval-only", str(out / "checkpoints" / "last.pt"))) == 0
     a = json.loads((out / "metrics.json").read_text())
-    b = json.loads((again / "metrics.json").read_text())
+    config = (out / "config.json").read_bytes()
+    # into the run's own folder, without --cfg (the checkpoint's config) and with an evaluation override
+    assert main(["--out", str(out), "--eval-only", str(out / "checkpoints" / "last.pt"), "--no-progress",
+                 "--set", "note=evaluated"]) == 0
+    assert (out / "config.json").read_bytes() == config  # the training's config stays
+    assert json.loads((out / "eval_config.json").read_text())["note"] == "evaluated"
+    b = json.loads((out / "metrics.json").read_text())
     assert b["steps"] == a["steps"] == 2
     for dom in ("lyft", "nuscenes"):
         for key in ("mAP", "mATE", "mASE", "mAOE", "NDS_star"):
@@ -256,6 +332,9 @@ def test_no_progress_silences_every_bar(tmp_path, capfd):
     printed = capfd.readouterr()
     text = printed.out + printed.err
     assert "(target)" in printed.out  # the run went through evaluation on the target
+    # a plain line every train.log_every (1) steps instead of the bar
+    assert re.search(r"^step 1/2 \(50%\) loss \d+\.\d{3} lr \S+ \d+\.\d{2} s/step eta 0:00:\d\d$", printed.out, re.M)
+    assert re.search(r"^step 2/2 \(100%\) ", printed.out, re.M)
     for bar in ("lyft synth", "nuscenes synth", "sample/s", "it/s", "train:"):
         assert bar not in text, bar
 

@@ -104,7 +104,7 @@ class BatchBuilder:
             gts.append({k: torch.as_tensor(val, dtype=torch.float32)
                         for k, val in (("centers", c), ("sizes", s), ("yaws", y), ("velocities", v))})
             gts[-1]["labels"] = torch.as_tensor(it["gt_labels"], dtype=torch.int64)
-            metas.append({"sample_token": it["token"], "cameras": it["cameras"],
+            metas.append({"sample_token": it["token"], "cameras": it["cameras"], "ego2global": it.get("ego2global"),
                           **{k: it[k] for k in ("gt_centers", "gt_sizes", "gt_yaws", "gt_velocities", "gt_labels",
                                                 "gt_num_lidar_pts", "gt_num_radar_pts", "gt_attributes")}})
         if dpa:  # one homography fit over every camera of the batch

@@ -222,7 +222,13 @@ RESUME_MAY_DIFFER = {
     "train.log_every": "logging cadence",
     "train.ckpt_every": "checkpoint cadence",
     "train.eval_score_threshold": "evaluation only",
+    "train.eval_every": "evaluation cadence",
+    "train.ckpt_keep": "how many step checkpoints are kept",
     "data.max_val_samples": "evaluation only",
+    "data.synth_dir": "where the (same) data lies: a moved dataset",
+    "data.source_root": "where the (same) data lies: a moved dataset",
+    "data.target_root": "where the (same) data lies: a moved dataset",
+    "data.synth_device": "the device that renders the (same) synthetic data",
     "note": "text printed with the results",
 }
 

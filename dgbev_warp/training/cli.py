@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import METHODS, PRESETS, apply_method, apply_override, get_preset, load_config
+from ..config import METHODS, PRESETS, apply_method, apply_override, from_dict, get_preset, load_config
+from .run_folder import RunFolderError, acquire_lock, check_name, clear_run, holds_run, release_lock
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -15,15 +16,20 @@ def parse_args(argv=None) -> argparse.Namespace:
         prog="train/run.py",
         description="Train a BEVDepth-style detector on a source camera rig and evaluate it on source and target "
                     "(DG-BEV, source-only or oracle). Without --data-root the synthetic multi-rig world is used.")
-    p.add_argument("--cfg", default="lyft2nus", help=f"preset name ({', '.join(sorted(PRESETS))}) or a config file "
-                                                     "(.json / .yaml) written by an earlier run")
+    p.add_argument("--cfg", help=f"preset name ({', '.join(sorted(PRESETS))}) or a config file (.json / .yaml) "
+                                 "written by an earlier run. Default: with --resume / --eval-only the checkpoint's own "
+                                 "config, else lyft2nus")
     p.add_argument("--method", choices=METHODS, help="source_only | oracle (train on the target) | dgbev")
     p.add_argument("--data-root", help="source-domain data (nuScenes, Lyft or Waymo-v2 format)")
     p.add_argument("--target-root", help="target-domain data (nuScenes, Lyft or Waymo-v2 format)")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--out", help="run folder (default runs/<cfg>-<method>-<time>)")
-    p.add_argument("--resume", help="checkpoint to continue from, or 'auto' = <out>/checkpoints/last.pt")
-    p.add_argument("--eval-only", metavar="CKPT", help="skip training; evaluate this checkpoint")
+    p.add_argument("--resume", help="checkpoint to continue from, or 'auto' = <out>/checkpoints/last.pt (a new run "
+                                    "when there is none)")
+    p.add_argument("--eval-only", metavar="CKPT", help="skip training; evaluate this checkpoint (into a run folder: "
+                                                       "its config.json stays, the evaluation's is eval_config.json)")
+    p.add_argument("--overwrite", action="store_true", help="replace the run an existing --out holds (without it, "
+                                                            "such a folder is refused unless --resume continues it)")
     p.add_argument("--stop-at", type=int, metavar="STEP", help="stop training at this step (checkpointed; "
                                                                  "--resume continues on the same schedule)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -50,9 +56,32 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def build_config(args: argparse.Namespace):
-    path = Path(args.cfg)
-    cfg = load_config(path) if path.suffix in (".json", ".yaml", ".yml") and path.exists() else get_preset(args.cfg)
+DEFAULT_PRESET = "lyft2nus"
+
+
+def base_config(spec: str):
+    """``--cfg``: a config file (a path ending in .json / .yaml / .yml, or naming a folder) or a preset name."""
+    path = Path(spec)
+    if path.suffix in (".json", ".yaml", ".yml") or "/" in spec or "\\" in spec:
+        if not path.is_file():
+            raise FileNotFoundError(f"--cfg {spec}: config file {path} does not exist"
+                                    + (" (it is not a preset name either)" if spec not in PRESETS else ""))
+        return load_config(path)
+    return get_preset(spec)
+
+
+def build_config(args: argparse.Namespace, saved: dict | None = None):
+    """The run's config: ``--cfg`` (else the checkpoint's config ``saved``, else the default preset), then
+    ``--method``, ``--data-root``, ``--target-root``, ``--device`` and the ``--set`` overrides, validated."""
+    if args.cfg:
+        cfg = base_config(args.cfg)
+    elif saved is not None:
+        try:
+            cfg = from_dict(saved)
+        except ValueError as exc:
+            raise ValueError(f"the checkpoint's config cannot be used ({exc}); give --cfg") from None
+    else:
+        cfg = get_preset(DEFAULT_PRESET)
     if args.method:
         apply_method(cfg, args.method)
     if args.data_root:
@@ -63,14 +92,104 @@ def build_config(args: argparse.Namespace):
         cfg.train.device = args.device
     for o in args.overrides:
         apply_override(cfg, o)
+    check_name(cfg.name)
     return cfg.validate()
+
+
+@dataclass
+class RunPlan:
+    """What ``train/run.py`` does, decided before any data, model or run-folder file exists."""
+    cfg: object  # ExperimentConfig
+    mode: str  # "train" | "resume" | "eval"
+    checkpoint: Path | None = None
+    content: dict | None = None  # the loaded checkpoint
+    note: str = ""  # printed before the run starts
+
+
+def plan_run(args: argparse.Namespace, out: Path | None) -> RunPlan:
+    """Read the checkpoint of ``--resume`` / ``--eval-only`` first and build the config from it (unless ``--cfg``),
+    then check what can be checked without data: the resume rule (:func:`~dgbev_warp.training.trainer.check_resume`
+    without the global batch, which needs the process count), the evaluation's network
+    (:func:`~dgbev_warp.training.trainer.check_eval`). ``out``: the ``--out`` folder (``--resume auto`` reads its
+    ``checkpoints/last.pt``; none there: a new run). Errors are ``ValueError`` / ``FileNotFoundError``."""
+    from .checkpoint import load_checkpoint
+    from .trainer import check_eval
+
+    if args.eval_only and args.resume:
+        raise ValueError("--eval-only and --resume exclude each other: --eval-only evaluates a checkpoint, --resume "
+                         "continues training it")
+    mode, ck_path, note = "train", None, ""
+    if args.eval_only:
+        mode, ck_path = "eval", Path(args.eval_only)
+    elif args.resume:
+        if args.resume == "auto":
+            if out is None:
+                raise ValueError("--resume auto continues the run in --out: give --out (or a checkpoint path)")
+            ck_path = out / "checkpoints" / "last.pt"
+            if ck_path.is_file():
+                mode = "resume"
+            else:
+                note = f"--resume auto: no checkpoint {ck_path} yet, starting a new run"
+                ck_path = None
+        else:
+            mode, ck_path = "resume", Path(args.resume)
+    content = saved = None
+    if ck_path is not None:
+        content = load_checkpoint(ck_path, map_location="cpu")
+        trainer_ck = isinstance(content, dict) and "model" in content
+        saved = content.get("config") if trainer_ck and isinstance(content.get("config"), dict) else None
+        if saved is None and not args.cfg:
+            what = "--resume" if mode == "resume" else "--eval-only"
+            raise ValueError(f"{what}: checkpoint {ck_path} holds no config (its 'config' entry is missing): "
+                             + ("it is not resumed under any config" if mode == "resume" else
+                                "give --cfg with the config it was trained with"))
+    cfg = build_config(args, saved)
+    if mode == "resume":
+        _check_resume_config(content, cfg, ck_path, out)
+    elif mode == "eval":
+        check_eval(saved, cfg, ck_path)
+    return RunPlan(cfg, mode, ck_path, content, note)
+
+
+def _check_resume_config(ck, cfg, path: Path, out) -> None:
+    """:func:`~dgbev_warp.training.trainer.check_resume` with the checkpoint's own global batch (the process count
+    is not known yet; Trainer.resume checks it)."""
+    from .trainer import check_resume
+
+    g = ck.get("global_batch") if isinstance(ck, dict) else None
+    if isinstance(g, int) and g % cfg.train.batch_size == 0:
+        world = g // cfg.train.batch_size
+    else:
+        world = 1
+    check_resume(ck, cfg, world, path, out)
+
+
+def check_out(plan: RunPlan, out: Path, overwrite: bool) -> bool:
+    """May this command write run folder ``out``? A folder that holds a run (:func:`holds_run`) is refused for a
+    new run unless ``overwrite``; ``--resume`` may write into it only to continue a checkpoint of that folder (or
+    with ``overwrite``). ``--eval-only`` always may (it keeps the run's config.json). Returns whether the old run's
+    outputs are to be removed first."""
+    have = holds_run(out)
+    if not have or plan.mode == "eval":
+        return False
+    if plan.mode == "resume":
+        inside = plan.checkpoint.resolve().parent == (out / "checkpoints").resolve()
+        if inside:
+            return False
+    if overwrite:
+        return True
+    what = "continue it with --resume auto, " if plan.mode == "train" else ""
+    raise RunFolderError(f"run folder {out} already holds a run ({', '.join(have)}); {what}evaluate it with "
+                         f"--eval-only {out / 'checkpoints' / 'last.pt'}, use another --out, or replace that run "
+                         f"with --overwrite")
 
 
 def main(argv=None) -> int:
     import torch
 
     from ..eval.metrics import format_table
-    from .distributed import broadcast_object, cleanup, init_distributed
+    from .distributed import barrier, broadcast_object, cleanup, init_distributed
+    from .exports import strict_json
     from .trainer import NonFiniteLossError, Trainer
 
     args = parse_args(argv)
@@ -79,23 +198,40 @@ def main(argv=None) -> int:
 
         return table1_main(args)
     try:
-        cfg = build_config(args)
+        plan = plan_run(args, Path(args.out) if args.out else None)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    cfg = plan.cfg
     dev_kind = "cuda" if (cfg.train.device.startswith("cuda") or
                           (cfg.train.device == "auto" and torch.cuda.is_available())) else "cpu"
     info = init_distributed(dev_kind)
     # rank 0 names the run folder (the default holds the time, which may differ by a second between ranks)
     out = Path(broadcast_object(args.out or f"runs/{cfg.name}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}", info))
     try:
+        clear = check_out(plan, out, args.overwrite)  # every rank checks before rank 0 changes anything
+    except RunFolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        cleanup(info)
+        return 2
+    barrier(info)
+    lock, created = None, not out.exists()
+    try:
+        if info.is_main:
+            lock = acquire_lock(out)
+            if clear:
+                print(f"--overwrite: removed the earlier run's {', '.join(clear_run(out))} from {out}")
+        if plan.note and info.is_main:
+            print(plan.note)
         trainer = Trainer(cfg, out, info, progress=not args.no_progress)
-        if args.eval_only:
-            trainer.load_weights(Path(args.eval_only))
+        if plan.mode == "eval":
+            if (out / "config.json").exists():  # a run folder: its config.json is the training's, kept
+                trainer.config_file = "eval_config.json"
+            trainer.load_weights(plan.checkpoint, ck=plan.content)
         else:
-            if args.resume:
-                ck = out / "checkpoints" / "last.pt" if args.resume == "auto" else Path(args.resume)
-                trainer.resume(ck)
+            if plan.mode == "resume":
+                trainer.resume(plan.checkpoint, ck=plan.content)
+            plan.content = None  # (not kept in memory while training)
             trainer.train(progress=not args.no_progress, stop_at=args.stop_at)
         reports = {}
         domains = [cfg.data.source, cfg.data.target] if cfg.data.source != cfg.data.target else [cfg.data.source]
@@ -103,10 +239,12 @@ def main(argv=None) -> int:
             reports[dom] = trainer.evaluate(dom)
     except NonFiniteLossError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        _release(lock, out, created)
         cleanup(info)
         return 3
     except (ValueError, FileNotFoundError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        _release(lock, out, created)
         cleanup(info)
         return 2
     if info.is_main:
@@ -116,7 +254,7 @@ def main(argv=None) -> int:
                    "replica_state_sha256": getattr(trainer, "replica_hashes", None),
                    # how often each branch of DG-BEV's perspective augmentation was taken (this process)
                    "dpa_branches": trainer.dg.dpa.stats.as_dict() if trainer.dg.dpa is not None else None}
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+        (out / "metrics.json").write_text(strict_json(metrics, indent=2))  # NaN -> null: any JSON parser reads it
         title = f"{cfg.name}: train on {cfg.train_dataset} ({cfg.method}), {trainer.step} steps"
         table = format_table({f"{cfg.method} / {dom}" + (" (source)" if dom == cfg.data.source else " (target)"): r
                               for dom, r in reports.items()})
@@ -126,5 +264,15 @@ def main(argv=None) -> int:
         (out / "results.txt").write_text(text)
         print(text)
         print(f"run folder: {out}")
+    _release(lock, out, created)
     cleanup(info)
     return 0
+
+
+def _release(lock, out: Path, created: bool) -> None:
+    """Release the run folder's lock; a folder this command created and left empty is removed again."""
+    if lock is None:
+        return
+    release_lock(lock)
+    if created and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()

@@ -59,6 +59,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         keep = boxes.labels >= 0
         return {
             "token": sample.token,
+            "ego2global": np.asarray(sample.ego2global, np.float64),  # [4, 4] (exports to the global frame)
             "images": self._images(sample),
             "intrinsics": np.stack([c.intrinsics for c in cams]).astype(np.float64),  # [N, 3, 3]
             "sensor2ego": np.stack([c.sensor2ego for c in cams]).astype(np.float64),  # [N, 4, 4]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -99,6 +101,9 @@ class Trainer:
         self._saved_step: int | None = None  # step of the last checkpoint this process wrote
         self.writer = None
         self.history: list[dict] = []
+        self.config_file = "config.json"  # --eval-only into a run folder writes eval_config.json (cli)
+        self._val_data: dict[str, DomainData] = {}  # validation sets, built once per run
+        self.best: dict | None = None  # {"metric", "value", "step", "domain"} of checkpoints/best.pt
 
     # ---- checkpoints -------------------------------------------------------------------------------------------
     def _open_run_folder(self) -> None:
@@ -107,7 +112,7 @@ class Trainer:
         if self._folder_open or not self.info.is_main:
             return
         self.out.mkdir(parents=True, exist_ok=True)
-        save_config(self.cfg, self.out / "config.json")
+        save_config(self.cfg, self.out / self.config_file)
         remove_stale_temp_files(self.out / "checkpoints")
         self._folder_open = True
 
@@ -132,18 +137,58 @@ class Trainer:
                      if d[0].startswith(ARCHITECTURE_KEYS)]
             if diffs:
                 msg += ". Its config differs from this run's in " + _format_diffs(diffs)
-        raise ValueError(msg + f". {_own_config_hint(path)}")
+        raise ValueError(msg + f". {_own_config_hint(path, isinstance(saved_config, dict))}")
 
     def save(self, name: str = "last.pt") -> Path | None:
+        """Write ``checkpoints/<name>`` (rank 0). Besides the training state it holds the config and what
+        :mod:`dgbev_warp.infer` needs to rebuild the model without data (``model_meta``: class names, velocity
+        head, training dataset) and the best evaluation so far (``best``)."""
         if not self.info.is_main:
             return None
         self._open_run_folder()
         path = self.out / "checkpoints" / name
         save_checkpoint(path, model=self.model.state_dict(), optimizer=self.optimizer.state_dict(),
                         scheduler=self.scheduler.state_dict(), step=self.step, rng=rng_state(),
-                        config=to_dict(self.cfg), global_batch=self.global_batch, world_size=self.info.world_size)
-        self._saved_step = self.step
+                        config=to_dict(self.cfg), global_batch=self.global_batch, world_size=self.info.world_size,
+                        model_meta=self.model_meta(), best=self.best)
+        if name == "last.pt":
+            self._saved_step = self.step
         return path
+
+    def model_meta(self) -> dict:
+        return {"class_names": list(self.train_data.class_names), "with_velocity": bool(self.model.cfg.with_velocity),
+                "train_dataset": self.train_data.name}
+
+    def _save_periodic(self) -> None:
+        """``last.pt`` and, with ``train.ckpt_keep = k > 0``, ``step-<step>.pt`` (the same file, hard-linked when the
+        file system allows), keeping the newest ``k`` of those."""
+        last = self.save()
+        keep = self.cfg.train.ckpt_keep
+        if last is None or keep <= 0:
+            return
+        step_ck = last.with_name(f"step-{self.step:07d}.pt")
+        step_ck.unlink(missing_ok=True)
+        try:
+            os.link(last, step_ck)
+        except OSError:
+            shutil.copyfile(last, step_ck)
+        for old in sorted(last.parent.glob("step-*.pt"))[:-keep]:
+            old.unlink(missing_ok=True)
+
+    def _evaluate_for_best(self) -> None:
+        """``train.eval_every``: evaluate the training domain's validation set, log it to TensorBoard and write
+        ``checkpoints/best.pt`` when its NDS* is the best so far (ties keep the earlier checkpoint)."""
+        rep = self.evaluate(self.train_data.name, save_predictions=False)
+        if not self.info.is_main:
+            return
+        value = rep.get("NDS_star")
+        if value is None or not math.isfinite(value):
+            return
+        if self.best is None or value > self.best["value"]:
+            self.best = {"metric": "NDS_star", "value": float(value), "step": self.step,
+                         "domain": self.train_data.name}
+            self.save("best.pt")
+            self.log(f"step {self.step}: best {self.train_data.name} NDS* {value:.4f} -> checkpoints/best.pt")
 
     def _last_good(self) -> str:
         path = self.out / "checkpoints" / "last.pt"
@@ -152,27 +197,13 @@ class Trainer:
             return f"the last good checkpoint is {path} ({when})"
         return "no checkpoint was written yet (the first comes at train.ckpt_every steps)"
 
-    def resume(self, path: Path) -> None:
-        """Continue the run of checkpoint ``path``: its config must equal this run's except the keys of
-        :data:`~dgbev_warp.training.checkpoint.RESUME_MAY_DIFFER`, its global batch must be this run's, and its model
-        must be this model; otherwise a ``ValueError`` says what differs, and the run folder is not touched."""
-        ck = load_checkpoint(path, map_location=self.device)
-        if not isinstance(ck, dict) or not {"model", "optimizer", "scheduler", "step", "rng"} <= set(ck):
-            raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step "
-                             f"or RNG state); --eval-only evaluates bare weights")
-        g = int(ck.get("global_batch", self.global_batch))
-        if g != self.global_batch:
-            raise ValueError(
-                f"resume: checkpoint {path} was trained with a global batch of {g} ({ck.get('world_size', '?')} "
-                f"processes); this run has {self.cfg.train.batch_size} x {self.info.world_size} = {self.global_batch}. "
-                f"An exact resume needs the same global batch: set train.batch_size so that batch_size x processes = {g}")
-        if isinstance(ck.get("config"), dict):
-            diffs = config_differences(ck["config"], to_dict(self.cfg), to_dict(ExperimentConfig()))
-            if diffs:
-                raise ValueError(
-                    f"resume: checkpoint {path} belongs to a run with another config; it differs from this one in "
-                    f"{_format_diffs(diffs)}. Only {', '.join(RESUME_MAY_DIFFER)} may differ on resume. "
-                    f"{_own_config_hint(path)} ({self.out} was left as it was)")
+    def resume(self, path: Path, ck: dict | None = None) -> None:
+        """Continue the run of checkpoint ``path`` (``ck``: its content, when already loaded): its config must equal
+        this run's except the keys of :data:`~dgbev_warp.training.checkpoint.RESUME_MAY_DIFFER`, its global batch
+        must be this run's, and its model must be this model; otherwise a ``ValueError`` says what differs, and the
+        run folder is not touched (:func:`check_resume`)."""
+        ck = load_checkpoint(path, map_location=self.device) if ck is None else ck
+        check_resume(ck, self.cfg, self.info.world_size, path, self.out)
         self._check_fits(ck["model"], path, ck.get("config"))
         self.model.load_state_dict(ck["model"])
         self.optimizer.load_state_dict(ck["optimizer"])
@@ -181,14 +212,16 @@ class Trainer:
         for group, base, f in zip(self.optimizer.param_groups, self.scheduler.base_lrs, self.scheduler.lr_lambdas):
             group["lr"] = base * f(self.scheduler.last_epoch)
         self.step = int(ck["step"])
+        self.best = ck.get("best") if isinstance(ck.get("best"), dict) else None
         set_rng_state(ck["rng"])
         self._open_run_folder()
         self.log(f"resumed from {path} at step {self.step}")
 
-    def load_weights(self, path: Path) -> None:
-        """Model weights only (for ``--eval-only``): a trainer checkpoint or a bare state dict. Weights of another
-        architecture are a ``ValueError`` naming the tensors (and config keys) that differ."""
-        ck = load_checkpoint(path, map_location=self.device)
+    def load_weights(self, path: Path, ck: dict | None = None) -> None:
+        """Model weights only (for ``--eval-only``): a trainer checkpoint or a bare state dict (``ck``: its content,
+        when already loaded). Weights of another architecture are a ``ValueError`` naming the tensors (and config
+        keys) that differ."""
+        ck = load_checkpoint(path, map_location=self.device) if ck is None else ck
         trainer_ck = isinstance(ck, dict) and "model" in ck
         self._check_fits(ck["model"] if trainer_ck else ck, path, ck.get("config") if trainer_ck else None)
         self.model.load_state_dict(ck["model"] if trainer_ck else ck)
@@ -293,6 +326,7 @@ class Trainer:
         bar = tqdm(total=cfg.steps, initial=self.step, disable=not (progress and self.info.is_main), desc="train",
                    file=sys.stdout, dynamic_ncols=True)
         t0, n0 = time.perf_counter(), self.step
+        plain = not progress and self.info.is_main  # --no-progress: a plain line every train.log_every steps
         try:
             while self.step < end:
                 rec = self.train_step()
@@ -301,6 +335,9 @@ class Trainer:
                 bar.update(1)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     bar.set_postfix(loss=f"{rec['total']:.3f}", lr=f"{rec['lr']:.2e}")
+                    if plain:
+                        print(progress_line(self.step, cfg.steps, rec, time.perf_counter() - t0, self.step - n0),
+                              flush=True)
                     if self.writer:
                         for k, v in rec.items():
                             if k != "step":
@@ -309,7 +346,9 @@ class Trainer:
                         with open(self.out / "train_log.jsonl", "a") as f:
                             f.write(json.dumps(rec) + "\n")
                 if self.step % cfg.ckpt_every == 0 or self.step == end:
-                    self.save()
+                    self._save_periodic()
+                if cfg.eval_every and (self.step % cfg.eval_every == 0 or self.step == cfg.steps):
+                    self._evaluate_for_best()
         finally:
             bar.close()
             if self.writer:
@@ -332,7 +371,10 @@ class Trainer:
         from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
         from ..eval.metrics import EvalConfig, evaluate_detections
 
-        data = build_domain(self.cfg, dataset_name, "val", self.device, self.log, self.progress)
+        data = self._val_data.get(dataset_name)
+        if data is None:
+            data = self._val_data[dataset_name] = build_domain(self.cfg, dataset_name, "val", self.device, self.log,
+                                                               self.progress)
         self.model.eval()
         # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
         # training domain's
@@ -381,10 +423,27 @@ class Trainer:
         report["depth_abs_rel"] = depth_err.result()  # this process's samples (all of them without DDP)
         if save_predictions:
             from ..viz.io import save_predictions as save
+            from .exports import write_nuscenes_submission
 
             save(self.out / "predictions" / f"{dataset_name}.pt", preds, gts, metas, data.class_names)
+            write_nuscenes_submission(self.out / "predictions" / f"{dataset_name}_nuscenes_submission.json", preds,
+                                      metas, data.class_names, with_velocity=bool(self.model.cfg.with_velocity))
+        self._log_eval(dataset_name, report)
         barrier(self.info)
         return report
+
+    def _log_eval(self, dataset_name: str, report: dict) -> None:
+        """Scalars ``eval/<dataset>/<metric>`` (mAP, NDS*, the TP errors, NDS where defined) at this step."""
+        if self.writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._open_run_folder()
+            self.writer = SummaryWriter(str(self.out / "tensorboard"))
+        for key in ("mAP", "NDS_star", "NDS", "mATE", "mASE", "mAOE", "mAVE", "mAAE"):
+            v = report.get(key)
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                self.writer.add_scalar(f"eval/{dataset_name}/{key}", float(v), self.step)
+        self.writer.flush()
 
 
 # config keys (prefixes) that shape the network or its outputs: named when a checkpoint does not fit the model
@@ -392,16 +451,73 @@ ARCHITECTURE_KEYS = ("method", "model.", "idd.", "difl.", "data.source", "data.t
                      "data.input_scale")
 
 
+# model config keys an evaluation may set differently from the checkpoint's: how the same network runs or trains
+EVAL_MAY_DIFFER = ("model.ops_backend", "model.backbone_weights", "model.freeze_bn", "model.depth_loss_weight")
+
+
+def check_resume(ck, cfg: ExperimentConfig, world_size: int, path: Path, out: Path) -> None:
+    """``--resume``'s checks of checkpoint content ``ck`` against the run ``cfg`` on ``world_size`` processes, before
+    any data or model exists: a training checkpoint (optimizer, scheduler, step, RNG state), with its config (a
+    checkpoint without one cannot show that it belongs to this run), equal to ``cfg`` except
+    :data:`~dgbev_warp.training.checkpoint.RESUME_MAY_DIFFER`, and the same global batch. A ``ValueError`` says
+    what differs; ``out`` is named as left untouched."""
+    if not isinstance(ck, dict) or not {"model", "optimizer", "scheduler", "step", "rng"} <= set(ck):
+        raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step "
+                         f"or RNG state); --eval-only evaluates bare weights")
+    if not isinstance(ck.get("config"), dict):
+        raise ValueError(f"resume: checkpoint {path} holds no config (its 'config' entry is missing), so nothing "
+                         f"shows which run it continues; it is not resumed under any config. Evaluate it with "
+                         f"--eval-only {path} --cfg CONFIG, or start a new run ({out} was left as it was)")
+    g_now = cfg.train.batch_size * world_size
+    g = int(ck.get("global_batch", g_now))
+    if g != g_now:
+        raise ValueError(
+            f"resume: checkpoint {path} was trained with a global batch of {g} ({ck.get('world_size', '?')} "
+            f"processes); this run has {cfg.train.batch_size} x {world_size} = {g_now}. "
+            f"An exact resume needs the same global batch: set train.batch_size so that batch_size x processes = {g}")
+    diffs = config_differences(ck["config"], to_dict(cfg), to_dict(ExperimentConfig()))
+    if diffs:
+        raise ValueError(
+            f"resume: checkpoint {path} belongs to a run with another config; it differs from this one in "
+            f"{_format_diffs(diffs)}. Only {', '.join(RESUME_MAY_DIFFER)} may differ on resume. "
+            f"{_own_config_hint(path)} ({out} was left as it was)")
+
+
+def check_eval(saved_config, cfg: ExperimentConfig, path: Path) -> None:
+    """``--eval-only``'s check, before any data or model exists: the evaluation's network (``model.*`` except
+    :data:`EVAL_MAY_DIFFER`, and ``idd.*``: the BEV grid, the depth bins and their range, the widths) is the one the
+    checkpoint's config ``saved_config`` trained. A grid or depth range of the same tensor shapes would load and
+    give wrong boxes, so it is refused like another architecture: a ``ValueError`` naming the keys. A checkpoint
+    without a config (bare weights) is checked by its tensors only."""
+    if not isinstance(saved_config, dict):
+        return
+    diffs = [d for d in config_differences(saved_config, to_dict(cfg), to_dict(ExperimentConfig()), may_differ=())
+             if d[0].startswith(("model.", "idd.")) and d[0] not in EVAL_MAY_DIFFER]
+    if diffs:
+        raise ValueError(f"checkpoint {path} was trained with another architecture or geometry than this evaluation "
+                         f"asks for: its config differs in {_format_diffs(diffs)}. {_own_config_hint(path)}")
+
+
 def _format_diffs(diffs, limit: int = 8) -> str:
     text = ", ".join(f"{k} (checkpoint {a!r}, this run {b!r})" for k, a, b in diffs[:limit])
     return text + (f" and {len(diffs) - limit} more" if len(diffs) > limit else "")
 
 
-def _own_config_hint(path: Path) -> str:
+def _own_config_hint(path: Path, has_config: bool = True) -> str:
+    if not has_config:
+        return "It holds no config: give --cfg with the config it was trained with"
     own = Path(path).parent.parent / "config.json"
-    if own.is_file():
-        return f"To use it, give its own config: --cfg {own}"
-    return "To use it, give the config it was trained with"
+    where = f" (also in --cfg {own})" if own.is_file() else ""
+    return (f"Without --cfg and without --set overrides of those keys, the checkpoint's own config{where} is "
+            f"used")
+
+
+def progress_line(step: int, total: int, rec: dict, elapsed: float, done: int) -> str:
+    """The ``--no-progress`` line: ``step 40/60 (67%) loss 3.214 lr 1.00e-03 1.52 s/step eta 0:00:30``."""
+    per = elapsed / max(done, 1)
+    eta = int(round(per * max(total - step, 0)))
+    return (f"step {step}/{total} ({100 * step // max(total, 1)}%) loss {rec['total']:.3f} lr {rec['lr']:.2e} "
+            f"{per:.2f} s/step eta {eta // 3600}:{eta // 60 % 60:02d}:{eta % 60:02d}")
 
 
 def _truncate_log(path: Path, step: int) -> None:
