@@ -103,10 +103,12 @@ def test_bad_inputs(device):
         (ValueError, "interval_lengths", dict(interval_lengths=bad(l, 0, 0))),
         (ValueError, "interval_lengths", dict(interval_lengths=l[:-1])),
         (ValueError, "ranks_depth, ranks_feat", dict(ranks_feat=rf[:-1])),
-        (TypeError, "ranks_bev", dict(ranks_bev=rb.long())),
+        (TypeError, "ranks_bev", dict(ranks_bev=rb.float())),
         (TypeError, "interval_starts", dict(interval_starts=s.float())),
+        (TypeError, "ranks_depth", dict(ranks_depth=rd.short())),
         (ValueError, "ranks_feat", dict(ranks_feat=rf.view(1, -1))),
-        (ValueError, "ranks_depth", dict(ranks_depth=torch.stack([rd, rd], 1)[:, 0])),  # non-contiguous
+        # int64 values that int32 would wrap into range are refused before any conversion
+        (ValueError, "ranks_depth", dict(ranks_depth=bad(rd.long(), 0, 2**32 + 1))),
         (ValueError, "bev_feat_shape", dict(bev_feat_shape=shape5[:4])),
         (ValueError, "C=", dict(bev_feat_shape=shape5[:4] + (6,))),
         (ValueError, "ranks_bev", dict(bev_feat_shape=(1,) + shape5[1:])),  # cells now out of range
@@ -125,12 +127,10 @@ def test_bad_inputs(device):
     want = _call(depth, feat, ranks)
     assert torch.equal(_call(depth, feat, ranks, bev_feat_shape=(torch.tensor(B),) + shape5[1:]), want)
     assert torch.equal(_call(depth, feat, ranks, bev_feat_shape=torch.Size(shape5)), want)
-    with pytest.raises(TypeError, match="feat"):
-        _call(depth, feat.double(), ranks)
     with pytest.raises(TypeError, match="depth"):
         _call(depth.long(), feat, ranks)
-    with pytest.raises(ValueError, match="feat must be contiguous"):
-        _call(depth, feat.transpose(2, 3).contiguous().transpose(2, 3), ranks)
+    with pytest.raises(TypeError, match="feat"):
+        _call(depth, feat.int(), ranks)
     if device.type == "cuda":
         with pytest.raises(ValueError, match="device"):
             _call(depth, feat, ranks, ranks_bev=rb.cpu())
@@ -161,3 +161,48 @@ def test_inconsistent_intervals_rejected(device):
     _call(depth, feat, ranks, ranks_depth=rd2)  # fine without grad
     with pytest.raises(ValueError, match="ranks_depth must not repeat"):
         _call(depth.requires_grad_(True), feat, ranks, ranks_depth=rd2)
+
+
+def test_takes_what_bevdet_passes(device):
+    """BEVDet's voxel_pooling_v2 passes feat.permute(0, 1, 3, 4, 2) (non-contiguous), features of the autocast dtype
+    with float32 depth, and int64 or int32 ranks; its op casts to float32 and int32 itself and returns float32."""
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    rd, rf, rb, shape5, s, l = ranks
+    want = loop_bev_pool_v2(depth, feat, *ranks).float()  # [B, C, Z, Y, X]
+    feat_nchw = feat.permute(0, 1, 4, 2, 3).contiguous()  # [B, N, C, fH, fW], BEVDet's image features
+    passed = feat_nchw.permute(0, 1, 3, 4, 2)  # what voxel_pooling_v2 passes: [B, N, fH, fW, C], not contiguous
+    assert not passed.is_contiguous()
+    depth_strided = depth.transpose(3, 4).contiguous().transpose(3, 4)  # the same values, other strides
+    longs = tuple(t.long() for t in (rd, rf, rb)) + (shape5, s.long(), l.long())
+    for d, f, r, tol in ((depth, passed, ranks, 1e-6), (depth_strided, passed, longs, 1e-6),
+                         (depth, passed.half(), ranks, 2e-3), (depth.half(), passed.half(), longs, 2e-3),
+                         (depth, passed.bfloat16(), ranks, 2e-2), (depth.double(), passed, ranks, 1e-6)):
+        out = _call(d, f, r)
+        assert out.dtype == torch.float32 and out.is_contiguous(), (d.dtype, f.dtype)
+        ref = loop_bev_pool_v2(d, f, *ranks).float()
+        torch.testing.assert_close(out.cpu(), ref, rtol=tol, atol=tol)
+        if tol == 1e-6:
+            torch.testing.assert_close(out.cpu(), want, rtol=1e-5, atol=1e-5)
+    # gradients come back in each input's dtype, equal to the float32 gradients
+    d16 = depth.half().requires_grad_(True)
+    f32 = passed.detach().clone().requires_grad_(True)
+    g = torch.randn(shape5[0], shape5[4], *shape5[1:4], device=device)
+    gd, gf = torch.autograd.grad(_call(d16, f32, longs), (d16, f32), g)
+    assert gd.dtype == torch.float16 and gf.dtype == torch.float32 and gf.shape == passed.shape
+    d32 = d16.detach().float().requires_grad_(True)
+    rgd, rgf = torch.autograd.grad(_call(d32, f32, ranks), (d32, f32), g)
+    torch.testing.assert_close(gd.float(), rgd, rtol=2e-3, atol=2e-3)
+    torch.testing.assert_close(gf, rgf, rtol=1e-6, atol=1e-6)
+
+
+def test_plan_from_bevdet_is_the_same_pooling(device):
+    from dgbev_warp.ops.bev_pool import plan_from_bevdet
+
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    rd, rf, rb, shape5, s, l = ranks
+    fast = plan_from_bevdet(depth.shape, rd.long(), rf.long(), rb.long(), shape5, s.long(), l.long())
+    out = bev_pool_v2(depth, feat, *ranks)  # [B, C, Z, Y, X]
+    torch.testing.assert_close(bev_pool(depth, feat, fast), torch.cat(out.unbind(2), 1), rtol=1e-6, atol=1e-6)
+    wrong = plan_from_bevdet((2, 2, 4, 3, 2), rd, rf, rb, shape5, s, l)  # not the depth these arrays index
+    with pytest.raises(ValueError, match="ranks_depth|ranks_feat|input_shape"):
+        bev_pool(depth[..., :2].contiguous(), feat[..., :2, :].contiguous(), wrong)

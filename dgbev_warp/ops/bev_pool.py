@@ -49,7 +49,7 @@ from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, cell_schedule, r
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
 
-__all__ = ["bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
+__all__ = ["bev_pool", "bev_pool_v2", "plan_from_bevdet", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
 
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 _INT32_MAX = 2**31 - 1
@@ -214,7 +214,7 @@ _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
-def _check_float(name: str, t, ndim: int | None = None) -> None:
+def _check_float(name: str, t, ndim: int | None = None, contiguous: bool = True) -> None:
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if t.dtype not in SUPPORTED_DTYPES:
@@ -223,22 +223,23 @@ def _check_float(name: str, t, ndim: int | None = None) -> None:
         raise ValueError(f"{name} must be {ndim}-D, got shape {tuple(t.shape)}")
     if t.device.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} must be on a cpu or cuda device, got {t.device}")
-    if not t.is_contiguous():
+    if contiguous and not t.is_contiguous():
         raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
     if t.numel() > _INT32_MAX:
         raise ValueError(f"{name} has {t.numel()} elements; at most 2**31-1 are supported")
 
 
-def _check_index(name: str, t, device: torch.device) -> None:
+def _check_index(name: str, t, device: torch.device, int64: bool = False) -> None:
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype != torch.int32:
-        raise TypeError(f"{name} must be int32, got {t.dtype} (call .int() first)")
+    if t.dtype != torch.int32 and not (int64 and t.dtype == torch.int64):
+        want = "int32 or int64" if int64 else "int32"
+        raise TypeError(f"{name} must be {want}, got {t.dtype} (call .int() first)")
     if t.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
     if t.device != device:
         raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
-    if not t.is_contiguous():
+    if not int64 and not t.is_contiguous():
         raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
 
 
@@ -369,13 +370,22 @@ def bev_pool_v2(
     Convention: point ``p`` adds ``depth.flatten()[ranks_depth[p]] * feat.view(-1, C)[ranks_feat[p]]`` to cell
     ``ranks_bev[p]`` of ``bev_feat_shape = (B, Z, Y, X, C)``; the result is permuted ``(0, 4, 1, 2, 3)``.
 
-    Requirements (checked, ``ValueError``/``TypeError`` naming the argument otherwise): ``bev_feat_shape`` 5 positive
-    integers (ints or other integer types; floats and bools are refused, not truncated); ``depth`` and ``feat``
-    contiguous, same float dtype and device, ``feat.shape[-1] == C``; ranks and intervals 1-D contiguous int32 on
-    that device; ranks in range; the intervals partition ``[0, len(ranks))`` in order (as BEVDet's
+    Takes what BEVDet's ``voxel_pooling_v2`` passes, as BEVDet's op does: ``depth`` and ``feat`` of any strides
+    (``feat.permute(0, 1, 3, 4, 2)`` included) and any float dtype, mixed or not (float16, bfloat16, float32,
+    float64); ranks and intervals int32 or int64 of any strides. Like BEVDet's op it computes in float32 and returns
+    float32, except that two float64 inputs stay float64 (gradcheck); gradients come back in each input's own dtype.
+
+    Checked (``ValueError``/``TypeError`` naming the argument otherwise): ``bev_feat_shape`` 5 positive integers (ints
+    or other integer types; floats and bools are refused, not truncated); ``depth`` and ``feat`` on one device,
+    ``feat.shape[-1] == C``; ranks and intervals 1-D integer tensors on that device; ranks in range (checked before
+    any int64 → int32 conversion); the intervals partition ``[0, len(ranks))`` in order (as BEVDet's
     ``voxel_pooling_prepare_v2`` builds them), each interval's points share one ``ranks_bev`` and no cell appears in two
-    intervals; when ``depth`` needs a gradient, no ``ranks_depth`` value repeats. The feature-sorted backward arrays
-    are rebuilt on each call that needs a gradient of ``feat`` (use :func:`bev_pool` with a plan to reuse them).
+    intervals; when ``depth`` needs a gradient, no ``ranks_depth`` value repeats.
+
+    Cost: every call checks the arrays, builds the runs and, for a gradient of ``feat``, the feature-sorted backward
+    arrays again. For cameras that do not move between calls (or to reuse them for forward and backward), wrap the
+    arrays once in a plan, :func:`plan_from_bevdet`, and call :func:`bev_pool` (``[B, Z*C, Y, X]``, which is BEVDet's
+    ``torch.cat(bev_feat.unbind(2), 1)`` that follows its ``bev_pool_v2`` call) — ``docs/benchmarks.md`` times both.
     These checks and the runs read values back to the host on every call, so a call cannot be captured into a CUDA
     graph (``RuntimeError`` inside a capture): capture :func:`bev_pool` with a prepared plan instead.
     """
@@ -383,12 +393,13 @@ def bev_pool_v2(
         raise RuntimeError("bev_pool_v2 checks its index arrays and builds its runs with host reads on every call, "
                            "which a CUDA graph capture cannot hold: build a PoolPlan once, call plan.prepare() and "
                            "capture bev_pool(depth, feat, plan)")
-    _check_float("depth", depth)
-    _check_float("feat", feat)
-    if feat.dtype != depth.dtype:
-        raise TypeError(f"feat must have depth's dtype {depth.dtype}, got {feat.dtype}")
+    _check_float("depth", depth, contiguous=False)
+    _check_float("feat", feat, contiguous=False)
     if feat.device != depth.device:
         raise ValueError(f"feat must be on depth's device {depth.device}, got {feat.device}")
+    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
+    depth = depth.to(work).contiguous()  # (differentiable: the gradient returns in the input's dtype and strides)
+    feat = feat.to(work).contiguous()
     try:  # integers only: operator.index refuses floats (5.7 is not truncated to 5); bools are refused below
         shape = tuple(operator.index(s) for s in bev_feat_shape)
     except (TypeError, ValueError):
@@ -406,7 +417,7 @@ def bev_pool_v2(
     dev = depth.device
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
-        _check_index(name, t, dev)
+        _check_index(name, t, dev, int64=True)
     n = ranks_bev.shape[0]
     if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
         raise ValueError(
@@ -421,6 +432,8 @@ def bev_pool_v2(
     _check_range("ranks_feat", ranks_feat, feat.numel() // C, "rows of feat.view(-1, C)")
     _check_range("ranks_bev", ranks_bev, n_cells, "flat cells of bev_feat_shape[:4]")
     _check_intervals(ranks_bev, interval_starts, interval_lengths, n_cells)
+    # in range now (so below 2**31): the kernels' int32, contiguous
+    ranks_depth, ranks_feat, ranks_bev = (t.to(torch.int32).contiguous() for t in (ranks_depth, ranks_feat, ranks_bev))
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     if needs_grad and depth.requires_grad and n > 0:
         seen = torch.zeros(depth.numel(), dtype=torch.bool, device=dev)
@@ -435,6 +448,30 @@ def bev_pool_v2(
         bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
         out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
+
+
+def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.Tensor, ranks_bev: torch.Tensor,
+                     bev_feat_shape, interval_starts: torch.Tensor, interval_lengths: torch.Tensor) -> PoolPlan:
+    """BEVDet's ``voxel_pooling_prepare_v2`` arrays as a :class:`PoolPlan` for :func:`bev_pool` (the fast path of
+    :func:`bev_pool_v2`: checked once, on its first use, then reused with its runs and backward arrays).
+
+    Convention: ``depth_shape`` is ``(B, N, D, fH, fW)`` of the depth the arrays index, ``bev_feat_shape`` BEVDet's
+    ``(B, Z, Y, X, C)``; ranks and intervals as BEVDet builds them (int32 or int64; points sorted by ``ranks_bev``).
+    ``bev_pool(depth, feat, plan)`` with ``feat [B, N, fH, fW, C]`` then returns ``[B, Z*C, Y, X]``, i.e.
+    ``torch.cat(bev_pool_v2(...).unbind(2), 1)``. A plan whose arrays do not fit ``depth_shape`` is refused by
+    :meth:`PoolPlan.validate` on first use, naming the array.
+    """
+    B, Z, Y, X, _ = (operator.index(v) for v in bev_feat_shape)
+    for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
+                    ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
+        _check_index(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
+                     int64=True)
+        if t.numel() and int(t.max()) > _INT32_MAX:
+            raise ValueError(f"{name} holds values above 2**31-1")
+    ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev)).to(torch.int32).contiguous()  # [3, P]
+    intervals = torch.stack((interval_starts, interval_lengths)).to(torch.int32).contiguous()  # [2, M]
+    return PoolPlan(ranks=ranks, intervals=intervals, input_shape=tuple(operator.index(v) for v in depth_shape),
+                    bev_shape=(B, Z, Y, X))
 
 
 def _check_intervals(ranks_bev, starts, lengths, n_cells: int) -> None:
