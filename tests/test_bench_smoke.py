@@ -150,3 +150,21 @@ def test_print_table_lists_skipped(capsys):
                   "median_us": 5.0}, {"op": "x", "impl": "b", "skipped": "needs CUDA"}])
     out = capsys.readouterr().out.splitlines()
     assert out[-1] == "skipped: op=x impl=b: needs CUDA" and "throughput" in out[2] and len(out) == 4
+
+
+def test_table_names_each_speedup_baseline_and_keeps_microsecond_decimals(capsys):
+    from dgbev_warp.bench.__main__ import print_table
+
+    print_table([{"op": "bev_pool", "impl": "warp", "B": 1, "pass": "fwd", "dtype": "float32", "mode": "throughput",
+                  "median_us": 433.25, "p10_us": 12.34, "speedup": 7.9, "baseline": "torch_reference"},
+                 {"op": "warp_perspective", "impl": "warp", "B": 1, "pass": "fwd", "dtype": "u8->f32",
+                  "mode": "throughput", "median_us": 1559.0, "speedup": 1.98, "baseline": "torch_grid_sample"},
+                 {"op": "bev_pool", "impl": "warp_bev_pool_v2", "B": 1, "pass": "fwd", "dtype": "float32",
+                  "mode": "throughput", "median_us": 1200.0, "vs_plan": 2.77}])
+    head, _, *lines = capsys.readouterr().out.splitlines()
+    cols = [c.strip() for c in head.split("|")]
+    cells = [dict(zip(cols, (v.strip() for v in line.split("|")))) for line in lines]
+    assert cells[0]["median_us"] == "433.2" and cells[0]["p10_us"] == "12.3" and cells[1]["median_us"] == "1559.0"
+    assert cells[0]["baseline"] == "torch_reference" and cells[1]["baseline"] == "torch_grid_sample"
+    assert cells[2]["vs_plan"] == "2.77"
+

@@ -3,6 +3,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -293,6 +294,41 @@ def test_eval_only_reproduces_the_metrics_of_the_run(synth_dir, tmp_path):
     for dom in ("lyft", "nuscenes"):
         for key in ("mAP", "mATE", "mASE", "mAOE", "NDS_star"):
             assert b["reports"][dom][key] == pytest.approx(a["reports"][dom][key], abs=1e-6), (dom, key)
+    check_inference(out, synth_dir)
+
+
+def check_inference(out: Path, synth_dir: Path) -> None:
+    """dgbev_warp.infer on a sample's images, intrinsics and camera poses gives the boxes the evaluation scored for
+    it (predictions/<domain>.pt); the README's inference snippet runs with this run's checkpoint and data."""
+    from dgbev_warp.data.readers import open_dataset
+    from dgbev_warp.infer import Inference
+    from dgbev_warp.viz.io import load_predictions
+
+    det = Inference.from_checkpoint(out / "checkpoints" / "last.pt")
+    for dom in ("nuscenes", "lyft"):
+        root = next(p for p in synth_dir.iterdir() if p.name.startswith(dom))
+        reader = open_dataset(root, split="val")
+        evaluated = {p["sample_token"]: p for p in load_predictions(out / "predictions" / f"{dom}.pt")["predictions"]}
+        sample = reader[0]
+        cams = [sample.camera(n) for n in reader.camera_names]
+        got = det([c.load_image() for c in cams], [c.intrinsics for c in cams], [c.sensor2ego for c in cams],
+                  dataset=dom)
+        want = evaluated[sample.token]
+        assert len(got) == len(want["scores"]) > 0, dom
+        for key in ("centers", "sizes", "yaws", "scores"):
+            np.testing.assert_allclose(getattr(got, key), want[key].numpy(), rtol=1e-4, atol=1e-4, err_msg=key)
+        assert got.names == ["vehicle"] * len(got)
+    with pytest.raises(ValueError, match=r"cam2ego\[1\]"):
+        bad = [c.sensor2ego.copy() for c in cams]
+        bad[1][:3, :3] *= 2.0
+        det([c.load_image() for c in cams], [c.intrinsics for c in cams], bad)
+    from test_readme import use_blocks  # the README's snippet, with this run's checkpoint and data
+
+    code = use_blocks()[1].replace("runs/cpu_smoke/checkpoints/last.pt", str(out / "checkpoints" / "last.pt"))
+    code = code.replace('Path("data_cache/synth")', f"Path({str(synth_dir)!r})")
+    scope = {}
+    exec(compile(code, "README.md (Use: inference)", "exec"), scope)
+    assert len(scope["boxes"]) > 0 and scope["boxes"].centers.shape[1] == 3
 
 
 def test_dataset_reads_each_sample_once_when_caching(synth_dir, tmp_path):

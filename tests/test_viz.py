@@ -152,3 +152,21 @@ def test_predictions_of_a_dataset_without_attributes_are_saved(tmp_path):
     data = load_predictions(path)
     assert "attributes" not in data["ground_truth"][0] and "attributes" not in data["predictions"][0]
     assert torch.allclose(data["ground_truth"][0]["centers"], torch.tensor(GT["centers"]))
+
+
+def test_default_draws_a_weak_models_best_boxes(tmp_path):
+    """A smoke model scores below any fixed threshold: by default the sample's best K (K = GT boxes) are drawn."""
+    global PRED
+    orig, image_path = _image(tmp_path)
+    strong = PRED
+    try:
+        PRED = dict(strong, scores=[0.12, 0.05])  # both below the old fixed default of 0.3
+        _write_run(tmp_path, image_path)
+    finally:
+        PRED = strong
+    assert main([str(tmp_path / "run"), "--out", str(tmp_path / "viz")]) == 0
+    cam = cv2.imread(str(tmp_path / "viz" / "nuscenes" / "0000_tok_0_CAM_FRONT.png"))
+    assert tuple(cam[PRED_EDGE_PIXEL]) == (0, 0, 255)  # the 0.12 box (the best of 1 = the GT count) is drawn
+    assert main([str(tmp_path / "run"), "--out", str(tmp_path / "viz3"), "--score-thr", "0.3"]) == 0
+    cam3 = cv2.imread(str(tmp_path / "viz3" / "nuscenes" / "0000_tok_0_CAM_FRONT.png"))
+    assert tuple(cam3[PRED_EDGE_PIXEL]) != (0, 0, 255)  # an explicit threshold still applies

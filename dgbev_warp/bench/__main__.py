@@ -22,8 +22,11 @@ import torch
 from dgbev_warp.bench.timing import device_name
 
 MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
+# ``speedup`` is always "baseline median / this median" against the row named in ``baseline`` (each op has its own:
+# the torch reference for pooling and frustum, grid_sample for the warp); the ``vs_*`` columns are "this median /
+# that one's" (below 1: this row is faster)
 COLUMNS = ("op", "impl", "B", "pass", "dtype", "mode", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup",
-           "vs_bevpoolv2", "vs_cv2", "vs_cv2_interleaved", "hom")
+           "baseline", "vs_plan", "vs_bevpoolv2", "vs_cv2", "vs_cv2_interleaved", "hom")
 
 
 def git_commit() -> str | None:
@@ -34,11 +37,14 @@ def git_commit() -> str | None:
         return None
 
 
-def _fmt(v) -> str:
+def _fmt(v, column: str = "") -> str:
+    """A cell: times (``*_us``) with one decimal (µs to 0.1), other floats with 3 significant digits."""
     if v is None:
         return "-"
     if isinstance(v, float):
-        return f"{v:.2f}" if abs(v) < 100 else f"{v:.0f}"
+        if column.endswith("_us"):
+            return f"{v:.1f}"
+        return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
     return str(v)
 
 
@@ -49,7 +55,7 @@ def split_skipped(rows: list[dict]) -> tuple[list[dict], list[dict]]:
 
 def print_table(rows: list[dict]) -> None:
     rows, skipped = split_skipped(rows)
-    cells = [[_fmt(r.get(c)) for c in COLUMNS] for r in rows]
+    cells = [[_fmt(r.get(c), c) for c in COLUMNS] for r in rows]
     widths = [max(len(c), *(len(x[i]) for x in cells)) if cells else len(c) for i, c in enumerate(COLUMNS)]
     print(" | ".join(c.ljust(w) for c, w in zip(COLUMNS, widths)))
     print("-+-".join("-" * w for w in widths))

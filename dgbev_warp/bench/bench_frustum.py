@@ -51,5 +51,5 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                     ref_us = stats["median_us"]
                 rows.append({"op": "frustum", "impl": "warp" if impl == "warp" else "torch_reference", "B": B,
                              "pass": pas, "dtype": "float32", **stats, "speedup": ref_us / stats["median_us"],
-                             "result_mb": round(res_mb, 2)})
+                             "baseline": "torch_reference", "result_mb": round(res_mb, 2)})
     return rows

@@ -8,7 +8,8 @@ small random yaw/offset per sample so that samples differ.
 
 Implementations (``impl``): ``torch_reference`` (``index_add`` of the ``[points, C]`` products), ``lss_cumsum``,
 ``warp`` (:func:`~dgbev_warp.ops.bev_pool.bev_pool`, the project's op, per dtype), ``warp_one_pass`` (the same with
-``max_chunk = 0``) and ``bevpoolv2`` (:mod:`dgbev_warp.bench.bevpoolv2_baseline`: BEVDet's CUDA algorithm, built
+``max_chunk = 0``), ``warp_bev_pool_v2`` (the project's drop-in :func:`~dgbev_warp.ops.bev_pool.bev_pool_v2` on
+BEVDet's arrays, which checks them and builds its runs on every call; float32) and ``bevpoolv2`` (:mod:`dgbev_warp.bench.bevpoolv2_baseline`: BEVDet's CUDA algorithm, built
 here at run time with nvcc, on the same plan's arrays; float16/bfloat16 inputs are converted to float32 as BEVDet's
 op does, and its result is float32). Before it is timed, the baseline's output (and, for ``fwd+bwd``, both
 gradients) is checked against the reference: the ``max|diff|`` is printed and kept as ``max_abs_err``. The
@@ -21,9 +22,11 @@ host and cannot be captured). Each mode is its own row; ``median_us`` is that mo
 carry what the rows of earlier trees called ``median_us``.
 
 Convention: rows are dicts ``op, impl, B, pass, dtype, mode, median_us, p10_us, p90_us, peak_extra_mb`` plus
-``speedup`` (reference median / this median, same B, pass and mode), ``iters``, ``inputs_mb`` (depth + feat) and
+``speedup`` (reference median / this median, same B, pass and mode; ``baseline`` names that reference,
+``torch_reference``), ``iters``, ``inputs_mb`` (depth + feat) and
 ``result_mb`` (the output, plus the two input gradients for ``fwd+bwd``), so that ``peak_extra_mb - result_mb`` is
-the op's scratch. Warp rows also carry ``vs_bevpoolv2`` (this median / the baseline's median, same B, pass, dtype
+the op's scratch. ``warp_bev_pool_v2`` rows carry ``vs_plan`` (this median / the float32 ``warp`` row's: what the
+drop-in's per-call checks and run building cost over the plan path). Warp rows also carry ``vs_bevpoolv2`` (this median / the baseline's median, same B, pass, dtype
 and mode: below 1 the project's op is faster), graph rows ``max_abs_diff`` (replay against an eager call) and
 baseline rows ``max_abs_err``. An entry with ``skipped`` (a reason) instead of timings stands for rows not measured.
 """
@@ -35,7 +38,7 @@ import torch
 
 from dgbev_warp.bench import bevpoolv2_baseline, modes
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.ops.bev_pool import bev_pool
+from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_v2
 from dgbev_warp.ops.pool_plan import build_pool_plan
 from dgbev_warp.reference.bev_pool import bev_pool_cumsum, bev_pool_plan_reference
 
@@ -142,6 +145,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         row = {"op": op, "impl": impl, "B": B, "pass": pas, "dtype": _dt(dtype), "mode": mode, **stats,
                "inputs_mb": round(inputs_mb, 2), "result_mb": round(result_mb, 2), **extra}
         row["speedup"] = (ref / stats["median_us"]) if ref else None
+        row["baseline"] = "torch_reference" if op == "bev_pool" else None
         rows.append(row)
         return row
 
@@ -194,6 +198,10 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             impls += [("warp", dt, bev_pool) for dt in dtypes]
             # the same op with every cell's runs summed in one pass (max_chunk=0), against the default chunked one
             impls += [("warp_one_pass", torch.float32, lambda d, f, _p: bev_pool(d, f, plan_one_pass))]
+            # the drop-in on BEVDet's arrays: [B, C, Z, Y, X] viewed [B, C*Z, Y, X] (Z = 1 here)
+            v2_args = bevpoolv2_baseline.plan_args(plan, C)
+            impls += [("warp_bev_pool_v2", torch.float32,
+                       lambda d, f, _p, a=v2_args: bev_pool_v2(d, f, *a).flatten(1, 2))]
             if base_args is not None:
                 impls += [("bevpoolv2", dt, baseline) for dt in dtypes]
             ref_us: dict[str, float] = {}
@@ -252,6 +260,11 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             for r in rows[first:]:
                 if r["impl"].startswith("warp") and "median_us" in r and (r["dtype"], r["mode"]) in base:
                     r["vs_bevpoolv2"] = r["median_us"] / base[(r["dtype"], r["mode"])]
+            plan_us = {r["mode"]: r["median_us"] for r in rows[first:]
+                       if r.get("impl") == "warp" and r.get("dtype") == "float32" and "median_us" in r}
+            for r in rows[first:]:
+                if r.get("impl") == "warp_bev_pool_v2" and r.get("mode") in plan_us:
+                    r["vs_plan"] = r["median_us"] / plan_us[r["mode"]]
     print_ratios(rows)
     return rows
 

@@ -197,6 +197,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
     for r in rows:
         ref = base.get((r["B"], r["pass"], r["hom"]))
         r["speedup"] = ref / r["median_us"] if ref else None
+        r["baseline"] = "torch_grid_sample" if ref else None
         if r["pass"] == "fwd" and r["B"] in cv:
             r["vs_cv2"] = r["median_us"] / cv[r["B"]]
     return rows

@@ -1,8 +1,10 @@
-"""``python -m dgbev_warp.viz RUN_DIR [--samples 4] [--out DIR] [--score-thr 0.3] [--domain NAME]``
+"""``python -m dgbev_warp.viz RUN_DIR [--samples 4] [--out DIR] [--score-thr S] [--domain NAME]``
 
 Reads every ``RUN_DIR/predictions/<domain>.pt`` (see :mod:`dgbev_warp.viz.io`) and writes, for the first ``--samples``
-samples of each domain, one PNG per camera (original image with projected GT boxes in green and predictions with
-score >= ``--score-thr`` in red) and one BEV PNG, under ``OUT/<domain>/`` (default ``OUT = RUN_DIR/viz``).
+samples of each domain, one PNG per camera (original image with projected GT boxes in green and predictions in red)
+and one BEV PNG, under ``OUT/<domain>/`` (default ``OUT = RUN_DIR/viz``). Which predictions: with ``--score-thr S``
+those with score >= S; by default the sample's K highest-scoring ones, K = its number of GT boxes (at least 1), so
+that a weak model's boxes (a smoke run scores below any fixed threshold) are shown too; the BEV title says which.
 A camera whose image file is missing is skipped with a message; the BEV plot is still written.
 
 Convention: boxes in the ego frame; intrinsics refer to the original image (see dgbev_warp.viz.draw).
@@ -33,15 +35,28 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
-def render_sample(pred: dict, gt: dict, meta: dict, out_dir: Path, prefix: str, score_thr: float = 0.3,
+def select_predictions(pred: dict, gt: dict, score_thr: float | None) -> tuple[dict, str]:
+    """The predictions to draw (module docstring) and a caption saying which."""
+    p, n_gt = _np(pred), len(np.asarray(gt["centers"]).reshape(-1, 3))
+    if "scores" not in p:
+        return p, "all predictions"
+    if score_thr is not None:
+        return _np(pred, p["scores"] >= score_thr), f"score >= {score_thr}"
+    k = max(1, n_gt)
+    keep = np.argsort(-p["scores"], kind="stable")[:k]
+    low = f", lowest {p['scores'][keep].min():.2f}" if keep.size else ""
+    return _np(pred, keep), f"top {k} by score{low}"
+
+
+def render_sample(pred: dict, gt: dict, meta: dict, out_dir: Path, prefix: str, score_thr: float | None = None,
                   max_range: float = 50.0) -> list[Path]:
-    """Camera PNGs and a BEV PNG for one sample; returns the written paths."""
+    """Camera PNGs and a BEV PNG for one sample; returns the written paths. ``score_thr``: see the module
+    docstring (None: the top K by score)."""
     import cv2
 
     from dgbev_warp.data.sample import CameraFrame
 
-    p = _np(pred)
-    p = _np(pred, p["scores"] >= score_thr) if "scores" in p else p
+    p, which = select_predictions(pred, gt, score_thr)
     g = _np(gt)
     written = []
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -62,11 +77,11 @@ def render_sample(pred: dict, gt: dict, meta: dict, out_dir: Path, prefix: str, 
             raise OSError(f"could not write {path}")
         written.append(path)
     written.append(draw_bev(out_dir / f"{prefix}_bev.png", g, p, max_range=max_range,
-                            title=f"{meta['sample_token']}  (GT green, pred red, score >= {score_thr})"))
+                            title=f"{meta['sample_token']}  (GT green, pred red: {which})"))
     return written
 
 
-def render_file(pred_file: Path, out_dir: Path, samples: int = 4, score_thr: float = 0.3) -> list[Path]:
+def render_file(pred_file: Path, out_dir: Path, samples: int = 4, score_thr: float | None = None) -> list[Path]:
     data = load_predictions(pred_file)
     written = []
     n = min(samples, len(data["samples_meta"]))
@@ -82,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run_dir", type=Path, help="training run directory holding predictions/<domain>.pt")
     ap.add_argument("--samples", type=int, default=4, help="samples to draw per domain (default 4)")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default RUN_DIR/viz)")
-    ap.add_argument("--score-thr", type=float, default=0.3, help="draw predictions with score >= this (default 0.3)")
+    ap.add_argument("--score-thr", type=float, default=None,
+                    help="draw predictions with score >= this (default: each sample's K best, K = its GT box count)")
     ap.add_argument("--domain", action="append", default=None, help="only these domains (repeatable)")
     args = ap.parse_args(argv)
     if args.samples < 1:

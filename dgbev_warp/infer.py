@@ -1,0 +1,170 @@
+"""Inference from a checkpoint: images + intrinsics + camera poses as a user has them -> 3D boxes in the ego frame.
+
+Convention:
+    * ``images``: one RGB image per camera, ``[H, W, 3]`` uint8 (numpy, as ``cv2.imread(...)[..., ::-1]`` or
+      :meth:`~dgbev_warp.data.sample.CameraFrame.load_image` give them), or one uint8 tensor ``[N, 3, H, W]``;
+      the cameras may differ in size.
+    * ``intrinsics``: ``[N, 3, 3]`` pixels of those images (OpenCV camera: x right, y down, z forward; pixel centres
+      at integer coordinates).
+    * ``cam2ego``: ``[N, 4, 4]`` camera → ego (``p_ego = T[:3, :3] @ p_cam + T[:3, 3]``), the ego frame x forward,
+      y left, z up (metres) — nuScenes' ``calibrated_sensor`` of each camera as a matrix.
+    * boxes come back in that ego frame: centre ``(x, y, z)`` (the box's geometric centre), size ``(l, w, h)``, yaw
+      about +z from +x, velocity ``(vx, vy)`` m/s (NaN without a velocity head), sorted by score.
+
+The images go through the evaluation's own preprocessing (:class:`~dgbev_warp.training.batch.BatchBuilder` without
+augmentation: resize and crop to the paper's input geometry of ``dataset``, one homography warp), so a sample of a
+dataset gives the boxes ``train/run.py --eval-only`` scores for it.
+
+Example (after ``bash scripts/main.sh``; README "Use")::
+
+    det = Inference.from_checkpoint("runs/cpu_smoke/checkpoints/last.pt")
+    boxes = det(images, intrinsics, cam2ego, dataset="nuscenes")   # boxes.centers [M, 3], boxes.scores [M]
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from .config import DATASETS, ExperimentConfig, from_dict
+
+__all__ = ["Detections", "Inference"]
+
+
+@dataclass
+class Detections:
+    """One sample's boxes in the ego frame (module docstring), as numpy arrays sorted by descending score."""
+
+    centers: np.ndarray  # [M, 3]
+    sizes: np.ndarray  # [M, 3] (l, w, h)
+    yaws: np.ndarray  # [M]
+    velocities: np.ndarray  # [M, 2] (NaN without a velocity head)
+    scores: np.ndarray  # [M]
+    labels: np.ndarray  # [M] int64 indices into class_names
+    class_names: list[str]
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+    @property
+    def names(self) -> list[str]:
+        return [self.class_names[i] for i in self.labels]
+
+
+class Inference:
+    """A trained detector, rebuilt from a checkpoint written by ``train/run.py`` (its config and model metadata are
+    stored in it: no dataset is needed)."""
+
+    def __init__(self, cfg: ExperimentConfig, state: dict, class_names: list[str], with_velocity: bool,
+                 train_dataset: str, device: str | torch.device = "cpu"):
+        from .training.dg_hooks import DGHooks
+
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.train_dataset = train_dataset
+        self.class_names = list(class_names)
+        self.dg = DGHooks(cfg, train_dataset, self.device)
+        info = SimpleNamespace(class_names=self.class_names, has_velocity=bool(with_velocity))
+        self.model = self.dg.build_model(info, cfg).to(self.device).eval()
+        missing, extra = self.model.load_state_dict(state, strict=False)
+        if missing or [k for k in extra if not k.startswith("domain_head.")]:
+            raise ValueError(f"the checkpoint's weights do not fit the model its config describes: {len(missing)} "
+                             f"tensors missing (e.g. {missing[:3]}), unexpected {extra[:3]}")
+        self._builders = {}
+
+    @classmethod
+    def from_checkpoint(cls, path, device: str | torch.device = "cpu") -> "Inference":
+        """Load ``path`` (a ``train/run.py`` checkpoint: ``last.pt``, ``best.pt``, ``step-*.pt``). A file without a
+        config (bare weights) is a ``ValueError``: the network cannot be rebuilt from tensors alone."""
+        from .training.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(Path(path), map_location=device)
+        if not (isinstance(ck, dict) and isinstance(ck.get("model"), dict) and isinstance(ck.get("config"), dict)):
+            raise ValueError(f"checkpoint {path} is not a train/run.py checkpoint with its config (it needs the "
+                             f"'model' and 'config' entries)")
+        cfg = from_dict(ck["config"]).validate()
+        cfg.train.device = str(device)
+        meta = ck.get("model_meta") if isinstance(ck.get("model_meta"), dict) else {}
+        state = ck["model"]
+        # checkpoints without model_meta: the default benchmark class, the velocity head as the weights show
+        with_vel = meta.get("with_velocity", any(k.startswith("head.") and ".vel." in k for k in state))
+        return cls(cfg, state, meta.get("class_names", ["vehicle"]), with_vel,
+                   meta.get("train_dataset", cfg.train_dataset), device)
+
+    # ---------------------------------------------------------------------------------------------------------------
+    def _builder(self, dataset: str):
+        from .training.batch import BatchBuilder
+
+        if dataset not in self._builders:
+            self._builders[dataset] = BatchBuilder(self.cfg, dataset, self.device, self.dg)
+        return self._builders[dataset]
+
+    @torch.no_grad()
+    def __call__(self, images, intrinsics, cam2ego, dataset: str | None = None,
+                 score_threshold: float | None = None, max_boxes: int = 100) -> Detections:
+        """Boxes of one sample (module docstring for the conventions). ``dataset``: the rig the images come from
+        (``nuscenes``, ``lyft``, ``waymo``), which picks the paper's input geometry for them; default: the training
+        dataset's. ``score_threshold``: default the config's ``train.eval_score_threshold`` (what the evaluation
+        keeps)."""
+        dataset = dataset or self.train_dataset
+        if dataset not in DATASETS:
+            raise ValueError(f"dataset must be one of {DATASETS} (it picks the input geometry), got {dataset!r}")
+        imgs = _images(images)
+        n = len(imgs)
+        K = _matrices(intrinsics, n, (3, 3), "intrinsics")
+        T = _matrices(cam2ego, n, (4, 4), "cam2ego")
+        for i in range(n):
+            if not (K[i, 0, 0] > 0 and K[i, 1, 1] > 0 and K[i, 2, 2] == 1 and not K[i, 2, :2].any()):
+                raise ValueError(f"intrinsics[{i}] must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                                 f"with fx, fy > 0, got {K[i].tolist()}")
+            R = T[i, :3, :3]
+            if not (np.allclose(R @ R.T, np.eye(3), atol=1e-4) and np.linalg.det(R) > 0
+                    and np.allclose(T[i, 3], [0, 0, 0, 1])):
+                raise ValueError(f"cam2ego[{i}] must be a rigid 4x4 pose (rotation, translation, last row 0 0 0 1), "
+                                 f"got {T[i].tolist()}")
+        empty = np.zeros((0, 3))
+        item = {"token": "input", "images": imgs, "intrinsics": K, "sensor2ego": T, "ego2global": None,
+                "cameras": [{"name": f"cam{i}", "image_path": "", "intrinsics": K[i], "sensor2ego": T[i],
+                             "width": int(im.shape[2]), "height": int(im.shape[1])} for i, im in enumerate(imgs)],
+                "gt_centers": empty, "gt_sizes": empty, "gt_yaws": np.zeros(0), "gt_velocities": np.zeros((0, 2)),
+                "gt_labels": np.zeros(0, np.int64), "gt_num_lidar_pts": None, "gt_num_radar_pts": None,
+                "gt_attributes": None}
+        batch = self._builder(dataset)([item], None, self.model.stride, with_depth_targets=False)
+        out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
+                         depth_scale=batch.depth_scale)
+        thr = self.cfg.train.eval_score_threshold if score_threshold is None else float(score_threshold)
+        det = self.model.decode(out, score_threshold=thr, max_per_sample=max_boxes)[0]
+        a = {k: v.float().cpu().numpy() for k, v in det.items()}
+        return Detections(a["centers"], a["sizes"], a["yaws"], a["velocities"], a["scores"],
+                          a["labels"].astype(np.int64), self.class_names)
+
+
+def _images(images) -> list[torch.Tensor]:
+    """``images`` as N uint8 ``[3, H, W]`` tensors (the dataset's item layout)."""
+    if isinstance(images, torch.Tensor):
+        if images.ndim != 4 or images.shape[1] != 3 or images.dtype != torch.uint8:
+            raise ValueError(f"images as a tensor must be [N, 3, H, W] uint8, got {list(images.shape)} {images.dtype}")
+        return [im.cpu().contiguous() for im in images]
+    if not isinstance(images, (list, tuple)) or not images:
+        raise ValueError(f"images must be a non-empty list of [H, W, 3] uint8 RGB arrays (one per camera) or a "
+                         f"uint8 tensor [N, 3, H, W], got {type(images).__name__}")
+    out = []
+    for i, im in enumerate(images):
+        a = np.asarray(im)
+        if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8 or min(a.shape[:2]) < 1:
+            raise ValueError(f"images[{i}] must be [H, W, 3] uint8 RGB, got shape {list(a.shape)} {a.dtype}")
+        out.append(torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).contiguous())
+    return out
+
+
+def _matrices(m, n: int, shape: tuple[int, int], name: str) -> np.ndarray:
+    a = np.asarray(m.cpu() if isinstance(m, torch.Tensor) else m, dtype=np.float64)
+    if a.shape != (n, *shape):
+        raise ValueError(f"{name} must be [{n}, {shape[0]}, {shape[1]}] (one per image), got {list(a.shape)}")
+    if not np.isfinite(a).all():
+        bad = int(np.where(~np.isfinite(a).reshape(n, -1).all(1))[0][0])
+        raise ValueError(f"{name}[{bad}] holds non-finite values")
+    return a
