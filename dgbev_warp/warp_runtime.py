@@ -20,15 +20,50 @@ import torch
 import warp as wp
 
 
+# printed by Warp's native library (to file descriptor 2) on every machine without an NVIDIA driver
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+
+
 @functools.lru_cache(maxsize=1)
 def init() -> None:
-    if os.environ.get("DGBEV_WARP_VERBOSE", "0") != "1":
-        # Warp >= 1.10 uses log_level (older releases: quiet); keep warnings, drop the banner and module-load lines.
-        if hasattr(wp, "LOG_WARNING") and hasattr(wp.config, "log_level"):
-            wp.config.log_level = wp.LOG_WARNING
-        else:
-            wp.config.quiet = True
-    wp.init()
+    """Initialise Warp once, quietly: no banner or module-load lines, and without an NVIDIA driver no
+    "could not find the CUDA driver" line (CPU execution is what such a machine is for). Other warnings stay;
+    ``DGBEV_WARP_VERBOSE=1`` shows everything."""
+    if os.environ.get("DGBEV_WARP_VERBOSE", "0") == "1":
+        wp.init()
+        return
+    # Warp >= 1.10 uses log_level (older releases: quiet); keep warnings, drop the banner and module-load lines.
+    if hasattr(wp, "LOG_WARNING") and hasattr(wp.config, "log_level"):
+        wp.config.log_level = wp.LOG_WARNING
+    else:
+        wp.config.quiet = True
+    _without_driver_warning(wp.init)
+
+
+def _without_driver_warning(fn) -> None:
+    """Run ``fn`` with file descriptor 2 captured, then pass on what it wrote except the no-driver line."""
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no real stderr descriptor (an embedded interpreter): nothing to filter
+        fn()
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+            kept = "".join(line for line in text.splitlines(keepends=True) if _NO_DRIVER not in line)
+            if kept:
+                sys.stderr.write(kept)
+                sys.stderr.flush()
 
 
 def warp_device(device: torch.device) -> str:

@@ -72,3 +72,18 @@ def test_first_launches_from_several_threads():
     for t in threads:
         t.join()
     assert not errors
+
+
+def test_no_cuda_driver_line_on_a_machine_without_one():
+    """Warp's native "could not find the CUDA driver" line is not printed by every command (stderr of a fresh
+    process that initialises Warp the way every op does)."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import dgbev_warp.warp_runtime as r; r.init(); print('ran')"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env.pop("DGBEV_WARP_VERBOSE", None)
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert quiet.returncode == 0 and "ran" in quiet.stdout, quiet.stderr
+    assert "NVIDIA CUDA driver" not in quiet.stderr, quiet.stderr

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ExperimentConfig, apply_method, get_preset, save_config, to_dict
+from ..config import ExperimentConfig, apply_method, from_dict, get_preset, save_config, to_dict
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
 TABLE_METHODS = ("oracle", "source_only", "dgbev")
@@ -113,7 +113,8 @@ def training_key(config: ExperimentConfig | dict) -> str:
     of the evaluated domains, with the one dataset it trains on. Two cells with one key train the same model (the
     Oracle of A→B is the source-only model of B→A; DG-BEV of A→B and of A→C are one model), so a table trains each
     model once."""
-    d = json.loads(json.dumps(to_dict(config) if isinstance(config, ExperimentConfig) else config))
+    # a stored dict through from_dict: keys added to the config since the cell was written take their defaults
+    d = json.loads(json.dumps(to_dict(config if isinstance(config, ExperimentConfig) else from_dict(config))))
     oracle = d.pop("method") == "oracle"
     d.pop("name")
     data = d["data"]
@@ -122,6 +123,14 @@ def training_key(config: ExperimentConfig | dict) -> str:
     for k in ("source", "target", "source_root", "target_root"):
         data.pop(k)
     return json.dumps(d, sort_keys=True)
+
+
+def _stored(config) -> dict | None:
+    """A cell's stored config as :func:`to_dict` gives it today (keys added since then at their defaults)."""
+    try:
+        return json.loads(json.dumps(to_dict(from_dict(config))))
+    except (ValueError, TypeError):
+        return config
 
 
 def _donor(out_root: Path, cfg: ExperimentConfig, cell_dir: Path) -> Path | None:
@@ -176,7 +185,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     cfg, sched = scale_config(pair, method, seed, scale)
     if done.is_file():
         cell = json.loads(done.read_text())
-        if cell.get("config") != json.loads(json.dumps(to_dict(cfg))):
+        if _stored(cell.get("config")) != json.loads(json.dumps(to_dict(cfg))):
             raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
                              "now; use another --out")
         if _heading_from_predictions(cell_dir, cell):
