@@ -59,6 +59,11 @@ def test_resume_auto_in_an_empty_folder_starts_a_new_run(tmp_path):
     plan = plan_run(parse_args(["--cfg", "cpu_smoke", "--resume", "auto", "--out", str(tmp_path / "new")]),
                     tmp_path / "new")
     assert plan.mode == "train" and plan.checkpoint is None and "new run" in plan.note
+    # a folder holding a run without a checkpoint is not silently replaced
+    (tmp_path / "crashed").mkdir()
+    (tmp_path / "crashed" / "config.json").write_text("{}")
+    assert main(["--cfg", "cpu_smoke", "--resume", "auto", "--out", str(tmp_path / "crashed")]) == 2
+    assert (tmp_path / "crashed" / "config.json").read_text() == "{}"
 
 
 @pytest.mark.parametrize("extra, message", [

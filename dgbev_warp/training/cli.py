@@ -108,8 +108,9 @@ class RunPlan:
 
 def plan_run(args: argparse.Namespace, out: Path | None) -> RunPlan:
     """Read the checkpoint of ``--resume`` / ``--eval-only`` first and build the config from it (unless ``--cfg``),
-    then check what can be checked without data: the resume rule (:func:`~dgbev_warp.training.trainer.check_resume`
-    without the global batch, which needs the process count), the evaluation's network
+    then check what can be checked without data: the resume rule (:func:`~dgbev_warp.training.trainer.check_resume`;
+    the global batch with the checkpoint's process count, Trainer.resume checks it again with this run's), the
+    evaluation's network
     (:func:`~dgbev_warp.training.trainer.check_eval`). ``out``: the ``--out`` folder (``--resume auto`` reads its
     ``checkpoints/last.pt``; none there: a new run). Errors are ``ValueError`` / ``FileNotFoundError``."""
     from .checkpoint import load_checkpoint
@@ -178,6 +179,9 @@ def check_out(plan: RunPlan, out: Path, overwrite: bool) -> bool:
             return False
     if overwrite:
         return True
+    if plan.mode == "train" and plan.note:  # --resume auto found no checkpoint there
+        raise RunFolderError(f"run folder {out} holds a run ({', '.join(have)}) but no checkpoints/last.pt to "
+                             f"resume from: replace that run with --overwrite, or use another --out")
     what = "continue it with --resume auto, " if plan.mode == "train" else ""
     raise RunFolderError(f"run folder {out} already holds a run ({', '.join(have)}); {what}evaluate it with "
                          f"--eval-only {out / 'checkpoints' / 'last.pt'}, use another --out, or replace that run "
