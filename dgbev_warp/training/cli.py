@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     import torch
 
     from ..eval.metrics import format_table
-    from .distributed import barrier, broadcast_object, cleanup, init_distributed
+    from .distributed import broadcast_object, cleanup, init_distributed
     from .exports import strict_json
     from .trainer import NonFiniteLossError, Trainer
 
@@ -218,15 +218,24 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         cleanup(info)
         return 2
-    barrier(info)
-    lock, created = None, not out.exists()
+    lock, created, refused = None, not out.exists(), None
+    if info.is_main:
+        try:
+            lock = acquire_lock(out)
+        except RunFolderError as exc:
+            refused = str(exc)
+    refused = broadcast_object(refused, info)  # every rank stops when rank 0 could not take the folder
+    if refused is not None:
+        print(f"error: {refused}", file=sys.stderr)
+        _release(None, out, created)
+        cleanup(info)
+        return 2
     try:
         if info.is_main:
-            lock = acquire_lock(out)
             if clear:
                 print(f"--overwrite: removed the earlier run's {', '.join(clear_run(out))} from {out}")
-        if plan.note and info.is_main:
-            print(plan.note)
+            if plan.note:
+                print(plan.note)
         trainer = Trainer(cfg, out, info, progress=not args.no_progress)
         if plan.mode == "eval":
             if (out / "config.json").exists():  # a run folder: its config.json is the training's, kept
