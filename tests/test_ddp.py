@@ -25,7 +25,10 @@ TINY = ["data.synth_scenes=1", "data.synth_val_scenes=1", "data.synth_samples_pe
         "data.input_scale=0.125", "data.max_val_samples=1", "model.grid_xbound=-51.2,51.2,3.2",
         "model.grid_ybound=-51.2,51.2,3.2", "model.bev_channels=16", "model.context_channels=8",
         "model.backbone_width=8", "model.freeze_bn=true", "train.warmup_steps=1", "train.log_every=1",
-        "train.schedule=step"]
+        "train.schedule=step",
+        # the detector's default neck, DepthNet, BEV-neck and head widths (cpu_smoke trains narrower ones), the model
+        # the tolerances below were set on
+        "model.neck_channels=0", "model.depthnet_channels=0", "model.bev_neck_channels=0", "model.head_channels=0"]
 
 
 def cli_args(synth: Path, out: Path, *sets: str, extra=()) -> list[str]:
