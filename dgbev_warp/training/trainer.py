@@ -1,5 +1,7 @@
 """The training loop: AdamW, warm-up + cosine/step schedule, gradient clipping, bf16 autocast on CUDA, atomic
-checkpoints, exact resume, TensorBoard scalars, DDP through torchrun, and evaluation on source and target domains."""
+checkpoints (``last.pt``, the newest ``step-<step>.pt``, ``best.pt``; each with its config), exact resume, TensorBoard
+scalars (training and evaluation), DDP through torchrun, and evaluation on source and target domains (metrics,
+predictions files and the nuScenes submission JSON)."""
 from __future__ import annotations
 
 import json
