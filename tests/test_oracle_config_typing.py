@@ -91,7 +91,7 @@ def _wrong(typ):
     elif inner is int:
         bad += [2.5, 2.0, True, "2", [2]]
     elif inner is float:
-        bad += [True, "1e-3", "x", [1.0]]
+        bad += [True, "x", "1.0 m", [1.0]]
     elif inner is str:
         bad += [3, True, ["a"], 1.5]
     elif origin is tuple:

@@ -63,6 +63,7 @@ def test_curve_points_and_rows_are_the_evaluations_they_claim(roots, monkeypatch
         cfg, sched = real_scale_config(*a, **kw)
         cfg.data.source_root, cfg.data.target_root = str(lyft), str(nus)
         cfg.data.input_scale = 0.125  # half the tiny scale's input: the evaluations below take half the time
+        cfg.data.camera_visible_gt = False  # every hand-written box counts: the curve's values, not visibility
         return cfg.validate(), sched
 
     monkeypatch.setattr(table1, "scale_config", scale_config)
