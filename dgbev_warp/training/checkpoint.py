@@ -280,7 +280,11 @@ def load_training_checkpoint(path: Path, map_location="cpu") -> dict:
     """:func:`load_checkpoint` of a trainer checkpoint (what ``--resume`` continues), checked before anything uses
     it: the entries :data:`TRAINING_KEYS` present, ``step`` an int >= 0, ``rng`` what :func:`rng_state` returns,
     ``model`` / ``optimizer`` / ``scheduler`` dicts. A ``ValueError`` names the file and the entry."""
-    ck = load_checkpoint(path, map_location=map_location)
+    return check_training_checkpoint(load_checkpoint(path, map_location=map_location), path)
+
+
+def check_training_checkpoint(ck, path: Path) -> dict:
+    """The checks of :func:`load_training_checkpoint` on checkpoint content ``ck`` already loaded from ``path``."""
     if not isinstance(ck, dict) or not set(TRAINING_KEYS) <= set(ck):
         have = sorted(map(str, ck)) if isinstance(ck, dict) else type(ck).__name__
         raise ValueError(f"resume: {path} is not a training checkpoint (it lacks the optimizer, scheduler, step or "

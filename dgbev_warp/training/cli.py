@@ -129,7 +129,7 @@ def plan_run(args: argparse.Namespace, out: Path | None) -> RunPlan:
     evaluation's network
     (:func:`~dgbev_warp.training.trainer.check_eval`). ``out``: the ``--out`` folder (``--resume auto`` reads its
     ``checkpoints/last.pt``; none there: a new run). Errors are ``ValueError`` / ``FileNotFoundError``."""
-    from .checkpoint import load_checkpoint, load_training_checkpoint
+    from .checkpoint import load_checkpoint
     from .trainer import check_eval
 
     if args.eval_only and args.resume:
@@ -152,7 +152,7 @@ def plan_run(args: argparse.Namespace, out: Path | None) -> RunPlan:
             mode, ck_path = "resume", Path(args.resume)
     content = saved = None
     if ck_path is not None:
-        content = (load_training_checkpoint if mode == "resume" else load_checkpoint)(ck_path, map_location="cpu")
+        content = load_checkpoint(ck_path, map_location="cpu")
         trainer_ck = isinstance(content, dict) and "model" in content
         saved = content.get("config") if trainer_ck and isinstance(content.get("config"), dict) else None
         if saved is None and not args.cfg:

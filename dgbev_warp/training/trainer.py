@@ -17,7 +17,8 @@ import torch
 
 from ..config import ExperimentConfig, save_config, to_dict
 from .batch import BatchBuilder
-from .checkpoint import (RESUME_MAY_DIFFER, config_differences, load_checkpoint, load_training_checkpoint,
+from .checkpoint import (RESUME_MAY_DIFFER, check_training_checkpoint, config_differences, load_checkpoint,
+                         load_training_checkpoint,
                          remove_stale_temp_files, rng_state, save_checkpoint, set_rng_state)
 from .data_setup import DomainData, build_domain
 from .depth_error import DepthErrorBands
@@ -207,7 +208,8 @@ class Trainer:
         must be this run's, and its model must be this model; otherwise a ``ValueError`` says what differs, and the
         run folder is not touched (:func:`check_resume`)."""
         # step, rng, ... checked before anything is written
-        ck = load_training_checkpoint(path, map_location=self.device) if ck is None else ck
+        ck = load_training_checkpoint(path, map_location=self.device) if ck is None else \
+            check_training_checkpoint(ck, path)
         check_resume(ck, self.cfg, self.info.world_size, path, self.out)
         self._check_fits(ck["model"], path, ck.get("config"))
         self.model.load_state_dict(ck["model"])
