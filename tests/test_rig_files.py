@@ -62,11 +62,12 @@ def test_builtin_rig_files_reproduce_the_rigs_and_the_papers_settings(name):
 def test_sets_rendered_before_rig_files_are_reused(tmp_path):
     """A complete set whose manifest was written by the code that built rigs in Python is reused as it is."""
     from dgbev_warp.data.synth.cli import MANIFEST, ensure_synthetic_dataset
+    from dgbev_warp.data.synth.world import WORLD_VERSION
 
     out = tmp_path / "set"
     out.mkdir()
     args = {"rig": "nuscenes", "format": "nuscenes", "scenes": 1, "val_scenes": 1, "samples_per_scene": 2,
-            "scale": 0.05, "seed": 0, "rig_digest": DIGESTS_BEFORE_RIG_FILES["nuscenes"]}
+            "scale": 0.05, "seed": 0, "rig_digest": DIGESTS_BEFORE_RIG_FILES["nuscenes"], "world": WORLD_VERSION}
     (out / MANIFEST).write_text(json.dumps({"args": args, "device": "cpu", "complete": True}))
 
     def generator(**kw):
