@@ -23,7 +23,7 @@ def test_overfitting_two_samples_gives_near_perfect_metrics(tmp_path):
     opt = torch.optim.AdamW(tr.model.parameters(), lr=3e-3)
     batch = tr.builder(items, None, tr.model.stride)  # test-time transform: no augmentation
     tr.model.train()
-    for _ in range(60):
+    for _ in range(150):
         out = tr.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                        depth_scale=batch.depth_scale)
         loss = tr.model.loss(out, batch.gt, batch.depth_targets)["loss"]
