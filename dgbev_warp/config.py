@@ -91,6 +91,8 @@ class ModelConfig:
     depth_loss_weight: float = 3.0
     freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
     cam_convs: bool = False  # CAM-Convs: camera maps into the DepthNet (the camconvs method; model/cam_convs.py)
+    heading_frame: str = "ray"  # the head regresses yaw relative to the ego→box ray ("ray") or as is ("ego");
+    #                             docs/method.md, model/center_targets.py
 
 
 @dataclass
@@ -218,6 +220,8 @@ class ExperimentConfig:
                              f"got {self.train.memory_format!r}")
         if self.train.prefetch not in ("auto", "on", "off"):
             raise ValueError(f"train.prefetch must be 'auto', 'on' or 'off', got {self.train.prefetch!r}")
+        if self.model.heading_frame not in ("ray", "ego"):
+            raise ValueError(f"model.heading_frame must be 'ray' or 'ego', got {self.model.heading_frame!r}")
         if self.model.backbone not in ("resnet18", "resnet50"):
             raise ValueError(f"model.backbone must be 'resnet18' or 'resnet50', got {self.model.backbone!r}")
         positive = {"train.lr": self.train.lr, "train.lr_reference_batch": self.train.lr_reference_batch,
@@ -573,10 +577,21 @@ def to_dict(cfg: ExperimentConfig) -> dict:
     return asdict(cfg)
 
 
-def from_dict(d: dict) -> ExperimentConfig:
+# A stored config (a run folder's config.json, a checkpoint's "config") written before a field existed was trained
+# with the behaviour it had then: those keys take these values instead of today's defaults when absent.
+STORED_DEFAULTS = {("model", "heading_frame"): "ego"}
+
+
+def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
     """An :class:`ExperimentConfig` from nested mappings (a parsed config file): every value is checked against its
     field's declared type (:func:`_typed`: strict, no silent conversions), unknown keys are refused; a
-    ``ValueError`` names the key. Missing keys take the dataclass defaults."""
+    ``ValueError`` names the key. Missing keys take the dataclass defaults, or with ``stored=True`` (the config a
+    run or checkpoint was trained with) the behaviour of the code before the key existed (``STORED_DEFAULTS``)."""
+    if stored and isinstance(d, dict):
+        d = dict(d)
+        for (section, key), value in STORED_DEFAULTS.items():
+            if isinstance(d.get(section), dict) and key not in d[section]:
+                d[section] = {**d[section], key: value}
     def build(cls, values, prefix: str):
         if not isinstance(values, dict):
             where = f"config key {prefix[:-1]}" if prefix else "the config"

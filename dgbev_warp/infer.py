@@ -85,7 +85,7 @@ class Inference:
         if not (isinstance(ck, dict) and isinstance(ck.get("model"), dict) and isinstance(ck.get("config"), dict)):
             raise ValueError(f"checkpoint {path} is not a train/run.py checkpoint with its config (it needs the "
                              f"'model' and 'config' entries)")
-        cfg = from_dict(ck["config"]).validate()
+        cfg = from_dict(ck["config"], stored=True).validate()
         cfg.train.device = str(device)
         meta = ck.get("model_meta") if isinstance(ck.get("model_meta"), dict) else {}
         state = ck["model"]

@@ -30,9 +30,10 @@ def test_head_shapes(device):
     assert "vel" not in CenterHead(16, 1, with_velocity=False).to(device)(torch.randn(1, 16, 4, 4, device=device))
 
 
-def test_targets_decode_round_trip(device):
+@pytest.mark.parametrize("heading_frame", ["ray", "ego"])
+def test_targets_decode_round_trip(device, heading_frame):
     gt = _gt()
-    t = assign_targets([gt], GRID, num_classes=2, device=device)
+    t = assign_targets([gt], GRID, num_classes=2, device=device, heading_frame=heading_frame)
     assert t["heatmap"].shape == (1, 2, GRID.ny, GRID.nx)
     assert t["batch"].tolist() == [0, 0, 0]  # only the three boxes in the grid with a known class
     assert int((t["heatmap"] == 1).sum()) == 3
@@ -45,7 +46,8 @@ def test_targets_decode_round_trip(device):
         m[0, :, t["index"]] = t["boxes"][:, sl].T
         heads[name] = m
     heads = {k: v.reshape(1, -1, Y, X) for k, v in heads.items()}
-    dets = decode_heads(heads, GRID, score_threshold=0.5, max_per_sample=10, nms_radius=0.5)[0]
+    dets = decode_heads(heads, GRID, score_threshold=0.5, max_per_sample=10, nms_radius=0.5,
+                        heading_frame=heading_frame)[0]
     assert len(dets["scores"]) == 3
     keep = [0, 1, 2]
     order = [int(torch.argmin((gt["centers"][keep, :2].to(device) - c[:2]).norm(dim=1))) for c in dets["centers"]]

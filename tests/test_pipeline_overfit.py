@@ -42,3 +42,6 @@ def test_overfitting_two_samples_gives_near_perfect_metrics(tmp_path):
     assert sum(len(g["labels"]) for g in gts) >= 5  # the scene has vehicles to find
     rep = evaluate_detections(preds, gts, class_names=tr.train_data.class_names, cfg=EvalConfig())
     assert rep["mAP"] > 0.8 and rep["mATE"] < 0.3 and rep["NDS_star"] > 0.75, rep
+    # the heading too, front and back included: a sign or frame slip between targets, decode and the devkit's yaw
+    # shows here (mAOE ≈ 0.01 rad when the chain is right; a mirrored yaw gives ≈ π/2)
+    assert rep["mAOE"] < 0.3 and rep["heading"]["flip_rate"] < 0.1, rep

@@ -42,7 +42,7 @@ def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str
     if not isinstance(saved, dict):
         raise ValueError(f"checkpoint {path} holds no config: python -m dgbev_warp.eval needs a checkpoint written "
                          f"by train/run.py (checkpoints/*.pt)")
-    cfg = from_dict(saved)
+    cfg = from_dict(saved, stored=True)
     method = cfg.method
     train_rig = cfg.train_dataset
     if method == "oracle":

@@ -2,7 +2,8 @@
 
 Convention:
     inverse of :mod:`center_targets`: ``x = (ix + reg_x)·dx + xmin``, ``y = (iy + reg_y)·dy + ymin``, ``z = height``,
-    ``(l, w, h) = exp(dim)``, ``yaw = atan2(sin, cos)``; boxes come out in the augmented ego frame of the BEV grid.
+    ``(l, w, h) = exp(dim)``, ``yaw = atan2(sin, cos)`` plus, for ``heading_frame="ray"``, the azimuth
+    ``atan2(y, x)`` of the decoded centre (:func:`~dgbev_warp.model.center_targets.heading_from_code`); boxes come out in the augmented ego frame of the BEV grid.
     Circle NMS: in descending score order, a box is dropped if the BEV (x, y) distance to an already kept box of the
     same class is ``< radius`` metres.
 """
@@ -12,6 +13,7 @@ import numpy as np
 import torch
 
 from dgbev_warp.grid import BEVGrid
+from dgbev_warp.model.center_targets import check_heading_frame, heading_from_code
 
 __all__ = ["circle_nms", "decode_heads"]
 
@@ -33,9 +35,12 @@ def circle_nms(centers_xy: torch.Tensor, scores: torch.Tensor, radius: float) ->
 
 
 def decode_heads(heads: dict[str, torch.Tensor], grid: BEVGrid, score_threshold: float = 0.1, max_per_sample: int = 100,
-                 pre_max: int = 500, nms_radius: float | list[float] = 1.0) -> list[dict[str, torch.Tensor]]:
+                 pre_max: int = 500, nms_radius: float | list[float] = 1.0,
+                 heading_frame: str = "ray") -> list[dict[str, torch.Tensor]]:
     """Per sample dict ``centers [M, 3], sizes [M, 3], yaws [M], velocities [M, 2] (NaN without a vel head),
-    scores [M], labels [M]``, sorted by descending score. ``nms_radius`` is metres, one value or one per class."""
+    scores [M], labels [M]``, sorted by descending score. ``nms_radius`` is metres, one value or one per class;
+    ``heading_frame`` must be the one the targets were assigned in (:func:`assign_targets`)."""
+    check_heading_frame(heading_frame)
     heat = heads["heatmap"].detach().float()
     B, K, Y, X = heat.shape
     if (Y, X) != (grid.ny, grid.nx):
@@ -62,7 +67,7 @@ def decode_heads(heads: dict[str, torch.Tensor], grid: BEVGrid, score_threshold:
         cy = (iy.float() + reg[:, 1]) * dy + ymin
         centers = torch.stack([cx, cy, z[:, 0]], -1)
         sizes = torch.exp(dim.clamp(max=10.0))
-        yaws = torch.atan2(rot[:, 0], rot[:, 1])
+        yaws = heading_from_code(torch.atan2(rot[:, 0], rot[:, 1]), cx, cy, heading_frame)
         vel = at("vel") if "vel" in heads else torch.full((len(pix), 2), float("nan"), device=heat.device)
         kept = []
         for k in range(K):

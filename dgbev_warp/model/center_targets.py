@@ -5,7 +5,16 @@ Convention:
     velocity (vx, vy) (NaN = unknown → masked). The centre cell is ``ix = floor((x - xmin)/dx)``,
     ``iy = floor((y - ymin)/dy)``; boxes whose centre lies outside the grid (``min <= p < max`` fails in x or y) or
     whose label is not in ``[0, num_classes)`` get no target. Regression code per object (``CODE_SIZE`` = 10):
-    ``(x/dx - xmin/dx - ix, y/dy - ymin/dy - iy, z, log l, log w, log h, sin yaw, cos yaw, vx, vy)``.
+    ``(x/dx - xmin/dx - ix, y/dy - ymin/dy - iy, z, log l, log w, log h, sin a, cos a, vx, vy)``, where the
+    regressed angle ``a`` depends on ``heading_frame``:
+
+    * ``"ray"`` (the detector's default): ``a = yaw - atan2(y, x)``, the heading relative to the ray from the ego
+      origin to the box centre (KITTI's observation angle, in the BEV plane). It is what the pooled image features
+      show: a car seen from behind looks the same ahead of the car (yaw 0 at (20, 0)) and behind it (yaw π at
+      (-20, 0)), and a translation-equivariant BEV head can only map equal features to equal outputs. Rotating or
+      mirroring the whole scene about the ego (the BEV augmentation) leaves ``a`` unchanged up to the mirror's sign.
+    * ``"ego"``: ``a = yaw`` (CenterPoint's code). The head must then infer the ray direction from position, which a
+      convolution does not see; the front/back of vehicles is left to chance (``docs/method.md``).
 """
 from __future__ import annotations
 
@@ -17,9 +26,35 @@ import torch
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.transfer import to_device
 
-__all__ = ["CODE_SIZE", "gaussian_radius", "draw_gaussian", "assign_targets"]
+__all__ = ["CODE_SIZE", "HEADING_FRAMES", "gaussian_radius", "draw_gaussian", "assign_targets", "heading_code_angle",
+           "heading_from_code", "check_heading_frame"]
 
 CODE_SIZE = 10
+HEADING_FRAMES = ("ray", "ego")
+
+
+def check_heading_frame(heading_frame: str) -> str:
+    if heading_frame not in HEADING_FRAMES:
+        raise ValueError(f"heading_frame must be one of {HEADING_FRAMES}, got {heading_frame!r}")
+    return heading_frame
+
+
+def heading_code_angle(yaw, x, y, heading_frame: str):
+    """The angle whose (sin, cos) the head regresses for yaw ``yaw`` at BEV centre ``(x, y)`` (numpy or torch, any
+    shape): ``yaw - atan2(y, x)`` for ``"ray"``, ``yaw`` for ``"ego"``. Its inverse is :func:`heading_from_code`."""
+    if check_heading_frame(heading_frame) == "ego":
+        return yaw
+    atan2 = torch.atan2 if isinstance(yaw, torch.Tensor) else np.arctan2
+    return yaw - atan2(y, x)
+
+
+def heading_from_code(angle, x, y, heading_frame: str):
+    """Yaw about +z from +x, wrapped to [-π, π), from the regressed angle at BEV centre ``(x, y)``; the inverse of
+    :func:`heading_code_angle`."""
+    if check_heading_frame(heading_frame) == "ego":
+        return angle
+    atan2 = torch.atan2 if isinstance(angle, torch.Tensor) else np.arctan2
+    return (angle + atan2(y, x) + np.pi) % (2 * np.pi) - np.pi
 
 
 def gaussian_radius(height: float, width: float, min_overlap: float = 0.1) -> float:
@@ -87,13 +122,14 @@ def _check_gt(i: int, g: dict) -> None:
 
 
 def assign_targets(gt: list[dict], grid: BEVGrid, num_classes: int, device: torch.device, min_overlap: float = 0.1,
-                   min_radius: int = 2) -> dict[str, torch.Tensor]:
-    """Targets of a batch.
+                   min_radius: int = 2, heading_frame: str = "ray") -> dict[str, torch.Tensor]:
+    """Targets of a batch; ``heading_frame`` picks the regressed angle (module docstring).
 
     Returns ``heatmap [B, K, Y, X]``, and per assigned object (``T`` over the batch) ``batch [T]``, ``index [T]``
     (flattened ``iy * X + ix``), ``labels [T]``, ``boxes [T, CODE_SIZE]`` (NaN velocity replaced by 0) and
     ``vel_valid [T]`` (bool).
     """
+    check_heading_frame(heading_frame)
     (xmin, _, dx), (ymin, _, dy) = grid.xbound[:3], grid.ybound[:3]
     X, Y = grid.nx, grid.ny
     heat = np.zeros((len(gt), num_classes, Y, X), dtype=np.float32)
@@ -114,8 +150,9 @@ def assign_targets(gt: list[dict], grid: BEVGrid, num_classes: int, device: torc
             np.maximum(heat[b, lab[j], hy, hx], _gaussian_patch(r)[py, px], out=heat[b, lab[j], hy, hx])
         vv = np.isfinite(vel[k]).all(axis=1)
         v = np.where(vv[:, None], vel[k], 0.0)
-        boxes.append(np.column_stack([fx[k] - ix[k], fy[k] - iy[k], c[k, 2], np.log(s[k]), np.sin(yaw[k]),
-                                      np.cos(yaw[k]), v]).reshape(-1, CODE_SIZE))
+        a = heading_code_angle(yaw[k], c[k, 0], c[k, 1], heading_frame)
+        boxes.append(np.column_stack([fx[k] - ix[k], fy[k] - iy[k], c[k, 2], np.log(s[k]), np.sin(a), np.cos(a),
+                                      v]).reshape(-1, CODE_SIZE))
         batch.append(np.full(k.shape[0], b, dtype=np.int64))
         index.append(iy[k] * X + ix[k])
         labels.append(lab[k])

@@ -19,7 +19,7 @@ from dgbev_warp.model.bev_encoder import BEVEncoder
 from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
 from dgbev_warp.model.center_decode import decode_heads
 from dgbev_warp.model.center_head import CenterHead
-from dgbev_warp.model.center_targets import CODE_SIZE, assign_targets
+from dgbev_warp.model.center_targets import CODE_SIZE, HEADING_FRAMES, assign_targets
 from dgbev_warp.model.depthnet import DepthNet, camera_params
 from dgbev_warp.model.fpn import FPNNeck
 from dgbev_warp.model.losses import box_l1_loss, depth_loss, gaussian_focal_loss
@@ -59,6 +59,7 @@ class DetectorConfig:
     nms_radius: float | tuple[float, ...] = 1.0  # metres, one or per class
     pre_max: int = 500  # top-k candidates per sample before NMS
     cam_convs: bool = False  # CAM-Convs baseline: camera maps concatenated to the DepthNet input (model/cam_convs.py)
+    heading_frame: str = "ray"  # regressed heading: "ray" (relative to the ego→centre ray) | "ego" (center_targets.py)
 
     def __post_init__(self):
         if self.backbone not in ("resnet18", "resnet50"):
@@ -73,6 +74,8 @@ class DetectorConfig:
         if self.num_classes < 1:
             raise ValueError(f"DetectorConfig.num_classes must be >= 1, got {self.num_classes}")
         depth_bin_values(self.depth_bins)  # validates
+        if self.heading_frame not in HEADING_FRAMES:
+            raise ValueError(f"DetectorConfig.heading_frame must be one of {HEADING_FRAMES}, got {self.heading_frame!r}")
 
     @property
     def feat_size(self) -> tuple[int, int]:
@@ -147,7 +150,8 @@ class BEVDepthDetector(nn.Module):
             raise ValueError(f"gt must be a list of {B} dicts (one per sample), got {type(gt).__name__} of length {len(gt) if hasattr(gt, '__len__') else '?'}")
         cfg = self.cfg
         dev = heads["heatmap"].device
-        t = assign_targets(list(gt), cfg.grid, cfg.num_classes, dev, cfg.gaussian_min_overlap, cfg.gaussian_min_radius)
+        t = assign_targets(list(gt), cfg.grid, cfg.num_classes, dev, cfg.gaussian_min_overlap, cfg.gaussian_min_radius,
+                           cfg.heading_frame)
         heat = gaussian_focal_loss(heads["heatmap"], t["heatmap"]) * cfg.heatmap_loss_weight
         names = [n for n in _REG_ORDER if n in heads]
         pred = torch.cat([heads[n].flatten(2)[t["batch"], :, t["index"]] for n in names], 1)  # [T, code]
@@ -167,4 +171,4 @@ class BEVDepthDetector(nn.Module):
     def decode(self, out: dict, score_threshold: float = 0.1, max_per_sample: int = 100) -> list[dict[str, torch.Tensor]]:
         r = self.cfg.nms_radius
         return decode_heads(out["heads"], self.cfg.grid, score_threshold, max_per_sample, self.cfg.pre_max,
-                            r if isinstance(r, (int, float)) else list(r))
+                            r if isinstance(r, (int, float)) else list(r), self.cfg.heading_frame)

@@ -93,7 +93,7 @@ def build_config(args: argparse.Namespace, saved: dict | None = None):
         cfg = base_config(args.cfg)
     elif saved is not None:
         try:
-            cfg = from_dict(saved)
+            cfg = from_dict(saved, stored=True)
         except ValueError as exc:
             raise ValueError(f"the checkpoint's config cannot be used ({exc}); give --cfg") from None
     else:

@@ -66,7 +66,7 @@ class DGHooks:
             input_size=cfg.resolved_input_size(), depth_bins=self.depth_bins, context_channels=m.context_channels,
             grid=BEVGrid(m.grid_xbound, m.grid_ybound, m.grid_zbound), num_classes=len(train_data.class_names),
             with_velocity=train_data.has_velocity, ops_backend=m.ops_backend, depth_loss_weight=m.depth_loss_weight,
-            cam_convs=m.cam_convs, **kw)
+            cam_convs=m.cam_convs, heading_frame=m.heading_frame, **kw)
         model = BEVDepthDetector(det_cfg)
         if cfg.difl.enabled:
             dc = cfg.difl

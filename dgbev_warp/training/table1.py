@@ -113,7 +113,7 @@ def _row(pair, method, seed, domain, report, steps, wall_s, device, commit) -> d
 def normalised_config(config: dict) -> dict:
     """A stored config dict as this code's :func:`to_dict` gives it: keys added since it was written take their
     defaults, so a cell stays comparable when the config gains a field with a default that keeps its behaviour."""
-    return json.loads(json.dumps(to_dict(from_dict(config))))
+    return json.loads(json.dumps(to_dict(from_dict(config, stored=True))))
 
 
 def training_key(config: ExperimentConfig | dict) -> str:
