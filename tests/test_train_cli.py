@@ -431,3 +431,20 @@ def test_resume_after_a_crash_does_not_repeat_logged_steps(synth_dir, tmp_path, 
     acc.Reload()
     assert [e.step for e in acc.Scalars("train/total")] == [1, 2, 3, 4]
     assert not stale.exists()
+
+
+def test_an_empty_validation_split_stops_the_run_before_it_trains(synth_dir, tmp_path, capsys):
+    """A target root whose val split holds no scene: the error names the split and the root before step 1, so the
+    training is not lost to an evaluation that could never run."""
+    from dgbev_warp.data.formats.nuscenes_writer import write_nuscenes
+    from dgbev_warp.data.formats.toy import toy_rig, toy_samples
+
+    rig = toy_rig(("CAM_FRONT", "CAM_BACK"))
+    root = write_nuscenes(tmp_path / "target", toy_samples(rig), {"toy-a": "train", "toy-b": "train"}, rig)
+    out = tmp_path / "run"
+    assert main(tiny(synth_dir, "--out", str(out), "--target-root", str(root))) == 2
+    err = capsys.readouterr().err
+    assert re.search(rf"the val split of the nuscenes data at {re.escape(str(root))} holds no samples", err), err
+    log = out / "train_log.jsonl"
+    assert not (log.is_file() and log.read_text().strip()), "a step trained before the empty split was found"
+    assert not list((out / "checkpoints").glob("*.pt")) if (out / "checkpoints").is_dir() else True

@@ -253,6 +253,7 @@ def main(argv=None) -> int:
             if plan.note:
                 print(plan.note)
         trainer = Trainer(cfg, out, info, progress=not args.no_progress)
+        domains = [cfg.data.source, cfg.data.target] if cfg.data.source != cfg.data.target else [cfg.data.source]
         if plan.mode == "eval":
             if (out / "config.json").exists():  # a run folder: its config.json is the training's, kept
                 trainer.config_file = "eval_config.json"
@@ -261,9 +262,10 @@ def main(argv=None) -> int:
             if plan.mode == "resume":
                 trainer.resume(plan.checkpoint, ck=plan.content)
             plan.content = None  # (not kept in memory while training)
+            if not args.no_eval:
+                trainer.prepare_evaluation(domains)  # an empty validation split stops the run before it trains
             trainer.train(progress=not args.no_progress, stop_at=args.stop_at)
         reports = {}
-        domains = [cfg.data.source, cfg.data.target] if cfg.data.source != cfg.data.target else [cfg.data.source]
         for dom in ([] if args.no_eval else domains):
             reports[dom] = trainer.evaluate(dom)
     except NonFiniteLossError as exc:

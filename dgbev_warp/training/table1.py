@@ -315,6 +315,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
                 raise ValueError(f"{src_ck} is at step {trainer.step} but {state_path} counts the steps up to {at}; "
                                  f"delete {cell_dir} to redo this cell")
     src, tgt = cfg.data.source, cfg.data.target
+    trainer.prepare_evaluation([src, tgt] if src != tgt else [src])  # an empty validation split: before training
     label_hist = np.asarray(state["labels"], dtype=np.int64) if state["labels"] is not None else None
 
     def save_state():

@@ -372,6 +372,14 @@ class Trainer:
 
     # ---- evaluation --------------------------------------------------------------------------------------------
     @torch.no_grad()
+    def prepare_evaluation(self, dataset_names) -> None:
+        """Open the validation split of every domain the run will evaluate, before a step trains: an empty split,
+        a root of the wrong format or a synthetic set still to render is met now, not after the training. The
+        sets are kept for :meth:`evaluate`."""
+        for name in dataset_names:
+            if name not in self._val_data:
+                self._val_data[name] = build_domain(self.cfg, name, "val", self.device, self.log, self.progress)
+
     def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None,
                  split: str = "val") -> dict:
         """Detection metrics of ``dataset_name``'s validation split (at most ``max_samples`` of it, else
