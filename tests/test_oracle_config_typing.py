@@ -15,21 +15,12 @@ import pytest
 import yaml
 
 from dgbev_warp.config import ExperimentConfig, apply_override, load_config, to_dict
+from config_leaves import config_leaves
 
 UNION = (typing.Union, types.UnionType)
 
 
-def _leaves(cls, prefix=""):
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        t = hints[f.name]
-        if dataclasses.is_dataclass(t):
-            yield from _leaves(t, f"{prefix}{f.name}.")
-        else:
-            yield f"{prefix}{f.name}", t
-
-
-LEAVES = list(_leaves(ExperimentConfig))
+LEAVES = list(config_leaves(ExperimentConfig))
 DEFAULTS = to_dict(ExperimentConfig())
 
 

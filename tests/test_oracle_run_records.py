@@ -8,7 +8,6 @@
   included: the digest of every tampered content must differ from the stored one, and the first tampering of each
   kind, written back with the original digest, must be refused by ``load_checkpoint``.
 """
-import dataclasses
 import typing
 
 import pytest
@@ -17,17 +16,7 @@ import torch
 from dgbev_warp.config import ExperimentConfig, get_preset, to_dict
 from dgbev_warp.training.checkpoint import (DIGEST_KEY, RESUME_MAY_DIFFER, config_differences, load_checkpoint,
                                             payload_digest, rng_state, save_checkpoint)
-
-
-def _leaves(cls, prefix=""):
-    """(dotted key, annotation) of every leaf field of a config dataclass, recursively."""
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        t = hints[f.name]
-        if dataclasses.is_dataclass(t):
-            yield from _leaves(t, f"{prefix}{f.name}.")
-        else:
-            yield f"{prefix}{f.name}", t
+from config_leaves import config_leaves
 
 
 def _other_value(value, typ):
@@ -71,7 +60,7 @@ def _get(d: dict, key: str):
     return d
 
 
-LEAVES = list(_leaves(ExperimentConfig))
+LEAVES = list(config_leaves(ExperimentConfig))
 
 
 def test_every_resume_may_differ_entry_is_a_config_key():
