@@ -202,7 +202,9 @@ def invert_homographies(
     r1 = wp.sqrt(n10 * n10 + n11 * n11 + n12 * n12)
     r2 = wp.sqrt(n20 * n20 + n21 * n21 + n22 * n22)
     ok = ok and wp.isfinite(ndet) and wp.abs(ndet) > wp.float64(1e-12) * r0 * r1 * r2
-    # the plain inverse of H
+    # the plain inverse of H: its own cofactors, not d / s² (adj(sH) = s² adj(H)), so that at ordinary scales the
+    # inverse rounds exactly as adj(H) / det(H) does; the scaled cofactors serve only the singularity test and the
+    # extreme-scale fallback (nine more products per matrix, one thread each)
     c00 = a11 * a22 - a12 * a21
     c01 = a02 * a21 - a01 * a22
     c02 = a01 * a12 - a02 * a11
