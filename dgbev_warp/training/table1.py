@@ -3,13 +3,23 @@ each evaluated on source and target, with the target's NDS* along training, the 
 pseudo-domain label histogram of each run.
 
 ``python train/run.py --table1 --scale cpu|gpu [--pairs lyft2nus,...] [--seeds 0,1] [--methods ...] [--out DIR]
-[--budget-s S]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method, seed, domain)), ``table1.md``
-and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its own run folder with
-checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
+[--budget-s S] [--device cpu|cuda|cuda:N]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method,
+seed, domain)), ``table1.md`` and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its
+own run folder with checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
 resumes from its last checkpoint). A cell whose model another finished cell of ``--out`` already trained (same
 :func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing: it writes the
 same files from every finished cell in ``--out``, so that cells run by separate commands (other pairs, seeds or
 methods) end up in one table.
+
+``--device`` trains a scale's cells on another device than the scale's own (the CPU-scale cells on a GPU, say).
+The device is not part of a cell's experiment (:data:`CELL_MAY_DIFFER`): cells trained on different devices are
+collected into one table, share models, and an unfinished cell resumes on the device asked now; each row records
+the device that ran it.
+
+Several processes can share one ``--out``, each with a disjoint share of the cells (``python -m
+dgbev_warp.training.table1 --cells ... --share I/N``, :func:`worker_shares`: the cells of one model stay in one
+share), after ``--prepare`` rendered the synthetic sets they read (one process renders a set, the others would
+collide on it); ``--collect`` then writes the table.
 """
 from __future__ import annotations
 
@@ -23,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ExperimentConfig, apply_method, from_dict, get_preset, save_config, to_dict
-from .checkpoint import load_checkpoint
+from .checkpoint import load_checkpoint, load_training_checkpoint
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
 TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
@@ -34,6 +44,8 @@ ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, Tru
 ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS)
 SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
+# config keys (dotted) that are not part of a cell's experiment: a cell trained with another value is the same cell
+CELL_MAY_DIFFER = ("train.device",)
 
 
 @dataclass(frozen=True)
@@ -42,8 +54,30 @@ class Schedule:
     curve_samples: int  # target validation samples of a curve point (the final evaluation uses all of them)
 
 
-def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[ExperimentConfig, Schedule]:
-    """The experiment of one table cell at ``scale``; ``docs/results.md`` says why each knob is where it is."""
+def _check_device_name(device) -> None:
+    if not (isinstance(device, str) and (device in ("auto", "cpu", "cuda") or (
+            device.startswith("cuda:") and device[5:].isdigit()))):
+        raise ValueError(f"--device must be auto, cpu, cuda or cuda:N, got {device!r}")
+
+
+def check_device(device: str | None) -> None:
+    """``None`` (the scale's own device), ``auto``, ``cpu``, ``cuda`` or ``cuda:N``; a ``ValueError`` naming
+    ``--device`` otherwise, or for CUDA on a machine without it."""
+    if device is None:
+        return
+    _check_device_name(device)
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device} was requested but CUDA is not available on this machine "
+                             "(torch.cuda.is_available() is False); use --device cpu")
+
+
+def scale_config(pair: str, method: str, seed: int, scale: str,
+                 device: str | None = None) -> tuple[ExperimentConfig, Schedule]:
+    """The experiment of one table cell at ``scale``; ``docs/results.md`` says why each knob is where it is.
+    ``device`` (``auto``, ``cpu``, ``cuda``, ``cuda:N``) replaces the scale's ``train.device`` and nothing else."""
     if pair not in PAIRS:
         raise ValueError(f"--pairs: unknown pair {pair!r}; expected some of {', '.join(PAIRS)}")
     if method not in ALL_METHODS:
@@ -91,7 +125,34 @@ def scale_config(pair: str, method: str, seed: int, scale: str) -> tuple[Experim
         t.lr, t.lr_reference_batch = 4e-4, 8
         t.device = "cuda"
         sched = Schedule(curve_every=250, curve_samples=25)
+    if device is not None:
+        _check_device_name(device)
+        t.device = device
     return cfg.validate(), sched
+
+
+def experiment(config: ExperimentConfig | dict) -> dict:
+    """A cell's config (an ``ExperimentConfig`` or its stored dict, normalised as :func:`normalised_config` does)
+    without the keys of :data:`CELL_MAY_DIFFER`: two cells with equal experiments are the same cell."""
+    d = json.loads(json.dumps(to_dict(config))) if isinstance(config, ExperimentConfig) else normalised_config(config)
+    for key in CELL_MAY_DIFFER:
+        *parents, leaf = key.split(".")
+        node = d
+        for k in parents:
+            node = node.get(k, {})
+        node.pop(leaf, None)
+    return d
+
+
+def _device_label(device) -> str:
+    """The device a row records: ``cpu``, or ``cuda:N (card name)``."""
+    import torch
+
+    device = torch.device(device)
+    if device.type != "cuda":
+        return str(device)
+    index = torch.cuda.current_device() if device.index is None else device.index
+    return f"cuda:{index} ({torch.cuda.get_device_name(index)})"
 
 
 def _commit() -> str:
@@ -120,8 +181,9 @@ def training_key(config: ExperimentConfig | dict) -> str:
     """What a cell's training depends on: its config (an ``ExperimentConfig`` or its stored dict) without the names
     of the evaluated domains, with the one dataset it trains on. Two cells with one key train the same model (the
     Oracle of A→B is the source-only model of B→A; DG-BEV of A→B and of A→C are one model), so a table trains each
-    model once."""
-    d = json.loads(json.dumps(to_dict(config))) if isinstance(config, ExperimentConfig) else normalised_config(config)
+    model once. The keys of :data:`CELL_MAY_DIFFER` (the device) are left out: a model trained on one device serves
+    a cell run on another."""
+    d = experiment(config)
     oracle = d.pop("method") == "oracle"
     d.pop("name")
     data = d["data"]
@@ -251,26 +313,43 @@ class BudgetExhausted(Exception):
     """The table run's time budget ran out; the cell was checkpointed and resumes on the next call."""
 
 
+def _differing_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two nested config dicts (a key one of them lacks counts)."""
+    keys = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k, "(absent)"), b.get(k, "(absent)")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            keys += _differing_keys(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            keys.append(f"{prefix}{k}")
+    return keys
+
+
 def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, deadline: float | None,
-             progress: bool = False, log=print) -> list[dict]:
-    """Train and evaluate one cell (resuming a stopped one); returns its rows (source and target)."""
+             progress: bool = False, log=print, device: str | None = None) -> list[dict]:
+    """Train and evaluate one cell (resuming a stopped one) on ``device`` (default: the scale's); returns its rows
+    (source and target). A finished cell is read back whatever device trained it."""
     import torch
 
-    from .trainer import Trainer
+    from .distributed import DistInfo
+    from .trainer import Trainer, resolve_device
 
     cell_dir = out_root / f"{pair}-{method}-s{seed}"
     done = cell_dir / "cell.json"
-    cfg, sched = scale_config(pair, method, seed, scale)
+    cfg, sched = scale_config(pair, method, seed, scale, device)
     if done.is_file():
         cell = _read_json(done, "a finished cell's rows and config")
-        if normalised_config(cell.get("config") or {}) != json.loads(json.dumps(to_dict(cfg))):
+        stored, want = experiment(cell.get("config") or {}), experiment(cfg)
+        if stored != want:
+            diff = _differing_keys(stored, want)
             raise ValueError(f"{done} holds a cell trained with another configuration than --scale {scale} gives "
-                             "now; use another --out")
+                             f"now ({', '.join(diff[:6])}{', ...' if len(diff) > 6 else ''} differ); use another "
+                             "--out")
         _check_cell(cell, done, pair, method, seed)
         if _heading_from_predictions(cell_dir, cell):
             _write_json(done, cell)
         return cell["rows"]
-    if scale == "cpu":
+    if scale == "cpu" and resolve_device(cfg.train.device, DistInfo()).type == "cpu":  # the CPU setting's 2 cores
         torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     state_path = cell_dir / "cell_state.json"
     if state_path.is_file():
@@ -280,9 +359,10 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
         state = {"wall_s": 0.0, "curve": [], "labels": None, "step": 0}
     trainer = Trainer(cfg, cell_dir, log=log, progress=progress)
     last = cell_dir / "checkpoints" / "last.pt"
-    # The state (label histogram, curve) counts the steps up to state["step"], a chunk boundary; chunk.pt is the
-    # checkpoint of that step. The trainer's own checkpoints (last.pt) also come mid-chunk: a run killed after one
-    # resumes from chunk.pt, so that no step's labels are lost or counted twice (the steps after it train again,
+    # The state (label histogram, curve) counts the steps up to state["step"], where the runner last stopped the
+    # training (a curve point, or a checkpoint step where it looked at the deadline); chunk.pt is the checkpoint of
+    # that step. The trainer's own checkpoints (last.pt) also come between those: a run killed after one resumes
+    # from chunk.pt, so that no step's labels are lost or counted twice (the steps after it train again,
     # with the same batches).
     chunk = cell_dir / "checkpoints" / "chunk.pt"
     donor = None if last.is_file() else _donor(out_root, cfg, cell_dir)
@@ -310,7 +390,9 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
             log(f"table1: {cell_dir.name}: {last} is past the last chunk boundary (step {at}); continuing from "
                 f"there, the steps after it train again")
         if src_ck is not None:
-            trainer.resume(src_ck)
+            # loaded on the CPU whatever device the cell runs on now (the RNG states must be CPU tensors); the
+            # trainer copies the weights and the optimizer state onto its device
+            trainer.resume(src_ck, load_training_checkpoint(src_ck, map_location="cpu"))
             if at is not None and trainer.step != at:
                 raise ValueError(f"{src_ck} is at step {trainer.step} but {state_path} counts the steps up to {at}; "
                                  f"delete {cell_dir} to redo this cell")
@@ -328,7 +410,9 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
         if deadline is not None and time.time() > deadline:
             save_state()
             raise BudgetExhausted(f"{cell_dir.name} stopped at step {trainer.step}")
-        stop = min(cfg.train.steps, (trainer.step // sched.curve_every + 1) * sched.curve_every)
+        point = min(cfg.train.steps, (trainer.step // sched.curve_every + 1) * sched.curve_every)  # next curve point
+        # the deadline is looked at every train.ckpt_every steps (a curve chunk can be long: 300 CPU-scale steps)
+        stop = min(point, (trainer.step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every)
         if trainer.step == 0 and not chunk.is_file():
             trainer.save("chunk.pt")  # where a run killed inside the first chunk starts again
         t0 = time.perf_counter()
@@ -341,7 +425,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
                 raise ValueError(f"{state_path}: labels has {label_hist.shape[0]} counts but the run has {h.shape[0]} "
                                  f"pseudo-domains; delete {cell_dir} to redo this cell")
             label_hist = h if label_hist is None else label_hist + h
-        if stop < cfg.train.steps:  # the last point is the final evaluation below
+        if stop == point < cfg.train.steps:  # the last point is the final evaluation below
             rep = trainer.evaluate(tgt, save_predictions=False, max_samples=sched.curve_samples)
             state["curve"].append({"step": trainer.step, "target_nds_star": rep["NDS_star"], "target_map": rep["mAP"],
                                    "samples": rep["num_samples"]})
@@ -354,7 +438,7 @@ def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, dead
     # can the world be learned at all: the heading of the model's own training samples (unaugmented)
     train_heading = trainer.evaluate(cfg.train_dataset, save_predictions=False, max_samples=TRAIN_SPLIT_SAMPLES,
                                      split="train")["heading"]
-    device, commit = str(trainer.device), _commit()
+    device, commit = _device_label(trainer.device), _commit()
     rows = [_row(pair, method, seed, "source" if dom == src else "target", rep, trainer.step, state["wall_s"], device,
                  commit) for dom, rep in reports.items()]
     for r in rows:
@@ -511,31 +595,122 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     return path
 
 
-def run_table(scale: str, pairs: list[str], seeds: list[int], methods: list[str], out_root: Path,
-              budget_s: float | None = None, progress: bool = False, log=print) -> int:
+def _check_cells(scale: str, cells: list[tuple[str, str, int]], budget_s, device) -> None:
+    """Every argument of a table run, checked before anything trains (or is written): ``ValueError`` naming it."""
     if budget_s is not None and not (_is_num(budget_s) and np.isfinite(budget_s) and budget_s > 0):
         raise ValueError(f"--budget-s must be a positive number of seconds (or absent: no budget), got {budget_s!r}")
-    cells = [(p, m, s) for p in pairs for s in seeds for m in methods]
-    for p, m, s in cells:  # every argument checked before anything trains (or is written)
+    for p, m, s in cells:
         if isinstance(s, bool) or not isinstance(s, int) or s < 0:
             raise ValueError(f"--seeds: a seed must be an int >= 0, got {s!r}")
-        scale_config(p, m, s, scale)
+        scale_config(p, m, s, scale, device)
+    check_device(device)
+
+
+def run_table(scale: str, pairs: list[str], seeds: list[int], methods: list[str], out_root: Path,
+              budget_s: float | None = None, progress: bool = False, log=print, device: str | None = None) -> int:
+    """Every (pair, method, seed) cell, pair by pair and seed by seed, on ``device`` (default: the scale's), then
+    the table files of these cells; 0 when all finished, 4 when ``budget_s`` ran out first (the same call
+    continues)."""
+    cells = [(p, m, s) for p in pairs for s in seeds for m in methods]
+    return run_cells(scale, cells, out_root, budget_s, progress, log, device)
+
+
+def run_cells(scale: str, cells: list[tuple[str, str, int]], out_root: Path, budget_s: float | None = None,
+              progress: bool = False, log=print, device: str | None = None, write: bool = True) -> int:
+    """:func:`run_table` of an explicit list of ``(pair, method, seed)`` cells, in that order; ``write=False``
+    writes no table files (a process that runs a share of the cells while others run the rest into the same
+    ``out_root``: ``--collect`` writes the table afterwards)."""
+    _check_cells(scale, cells, budget_s, device)
+    out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
     deadline = time.time() + budget_s if budget_s is not None else None
     rows: list[dict] = []
     finished = True
     for p, m, s in cells:
         log(f"table1: {p} / {m} / seed {s}")
+        t0 = time.perf_counter()
         try:
-            rows += run_cell(p, m, s, scale, out_root, deadline, progress, log)
+            rows += run_cell(p, m, s, scale, out_root, deadline, progress, log, device)
         except BudgetExhausted as exc:
             log(f"table1: time budget used up ({exc}); the same command continues from here")
             finished = False
             break
-    write_table(out_root, rows, scale)
-    plot_curves(out_root, cells)
-    log((out_root / "table1.md").read_text())
+        log(f"table1: {p}-{m}-s{s} finished ({time.perf_counter() - t0:.0f} s in this call)")
+    if write:
+        write_table(out_root, rows, scale)
+        plot_curves(out_root, cells)
+        log((out_root / "table1.md").read_text())
     return 0 if finished else 4
+
+
+def parse_cells(spec: str) -> list[tuple[str, str, int]]:
+    """``lyft2nus-dgbev-s0,nus2lyft-oracle-s1,...`` (the cell folders' names) as ``(pair, method, seed)``; a
+    ``ValueError`` naming ``--cells`` and the bad entry otherwise."""
+    cells = []
+    for name in (n.strip() for n in str(spec).split(",")):
+        if not name:
+            continue
+        parts = name.split("-")
+        if len(parts) != 3 or parts[0] not in PAIRS or parts[1] not in ALL_METHODS or parts[2][:1] != "s" \
+                or not parts[2][1:].isdigit():
+            raise ValueError(f"--cells: {name!r} is not <pair>-<method>-s<seed> with a pair of {', '.join(PAIRS)} "
+                             f"and a method of {', '.join(ALL_METHODS)}")
+        cell = (parts[0], parts[1], int(parts[2][1:]))
+        if cell in cells:
+            raise ValueError(f"--cells: {name} is named twice")
+        cells.append(cell)
+    if not cells:
+        raise ValueError(f"--cells must name at least one <pair>-<method>-s<seed> cell, got {spec!r}")
+    return cells
+
+
+def worker_shares(scale: str, cells: list[tuple[str, str, int]], workers: int) -> list[list[tuple[str, str, int]]]:
+    """``cells`` split into ``workers`` disjoint shares for processes that run side by side into one ``--out``.
+    The cells of one model (one :func:`training_key`) stay together in one share, one after another, so that the
+    model trains once and the other cells evaluate it; models go, in the order of their first cell, to the share
+    with the fewest models so far. Each share keeps the order of ``cells`` between models (a priority order)."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    models: dict[str, list[tuple[str, str, int]]] = {}
+    for c in cells:
+        models.setdefault(training_key(scale_config(*c, scale)[0]), []).append(c)
+    shares: list[list[tuple[str, str, int]]] = [[] for _ in range(workers)]
+    load = [0] * workers
+    for group in models.values():
+        i = load.index(min(load))
+        shares[i] += group
+        load[i] += 1
+    return shares
+
+
+def prepare_data(scale: str, cells: list[tuple[str, str, int]], device: str | None = None, log=print) -> list[Path]:
+    """Render (or find) every synthetic set that ``cells`` train or evaluate on, one after another, with the
+    renderer the cells would use on ``device``; returns their folders. Processes that then run the cells side by
+    side find the sets complete (two rendering one set at once would collide)."""
+    import torch
+
+    from .data_setup import data_root
+    from .distributed import DistInfo
+    from .trainer import resolve_device
+
+    _check_cells(scale, cells, None, device)
+    roots, seen = [], set()
+    for c in cells:
+        cfg = scale_config(*c, scale, device)[0]
+        dev = resolve_device(cfg.train.device, DistInfo())
+        d = cfg.data
+        for name, given in ((d.source, d.source_root), (d.target, d.target_root)):
+            key = (name, given, d.synth_dir, d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene,
+                   d.synth_scale, d.synth_seed, d.synth_device, dev.type)  # what data_root's folder depends on
+            if key in seen:
+                continue
+            seen.add(key)
+            t0 = time.perf_counter()
+            root, _ = data_root(cfg, name, torch.device(dev), log=log, progress=False)
+            log(f"table1: {name} data ready in {time.perf_counter() - t0:.0f} s: {root}")
+            if root not in roots:
+                roots.append(root)
+    return roots
 
 
 def collect_table(scale: str, out_root: Path, log=print) -> int:
@@ -577,7 +752,73 @@ def main(args) -> int:
     try:
         if args.collect:
             return collect_table(args.scale, out)
-        return run_table(args.scale, pairs, seeds, methods, out, args.budget_s, progress=not args.no_progress)
+        return run_table(args.scale, pairs, seeds, methods, out, args.budget_s, progress=not args.no_progress,
+                         device=getattr(args, "device", None))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+
+
+def _share_arg(text: str) -> tuple[int, int]:
+    import argparse
+
+    i, sep, n = text.partition("/")
+    if not (sep and i.isdigit() and n.isdigit() and 0 <= int(i) < int(n)):
+        raise argparse.ArgumentTypeError(f"must be I/N with 0 <= I < N (the I-th of N shares), got {text!r}")
+    return int(i), int(n)
+
+
+def _budget_arg(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}") from None
+    if not (0 < v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
+def worker_main(argv=None) -> int:
+    """``python -m dgbev_warp.training.table1``: an explicit list of cells, or one share of it, for processes that
+    run side by side into one ``--out`` (``scripts/gpu.sh table1-cpu``); ``--prepare`` renders their data first,
+    ``--collect`` writes the table afterwards. Exit status 0: done, 4: the budget ran out (the same command
+    continues), 2: a bad argument."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m dgbev_warp.training.table1", description=worker_main.__doc__)
+    p.add_argument("--scale", choices=SCALES, required=True, help="the cells' setting (tiny: for tests)")
+    p.add_argument("--out", required=True, type=Path, help="the table folder the cells share")
+    p.add_argument("--cells", help="comma-separated <pair>-<method>-s<seed> cells, in priority order")
+    p.add_argument("--share", type=_share_arg, default=(0, 1), metavar="I/N",
+                   help="run only the I-th of N shares of --cells (worker_shares: a model's cells in one share)")
+    p.add_argument("--device", help="auto | cpu | cuda | cuda:N (default: the scale's)")
+    p.add_argument("--budget-s", type=_budget_arg, help="stop (checkpointed) after this many seconds")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--prepare", action="store_true", help="render the synthetic sets of --cells and stop")
+    mode.add_argument("--collect", action="store_true", help="write the table files from every finished cell")
+    p.add_argument("--progress", action="store_true", help="progress bars (default: a plain line per log step)")
+    args = p.parse_args(argv)
+    try:
+        if args.collect:
+            return collect_table(args.scale, args.out)
+        if not args.cells:
+            p.error("--cells is required (unless --collect)")
+        cells = parse_cells(args.cells)
+        if args.prepare:
+            prepare_data(args.scale, cells, args.device)
+            return 0
+        i, n = args.share
+        mine = worker_shares(args.scale, cells, n)[i]
+        print(f"table1: share {i}/{n}: {', '.join(f'{c[0]}-{c[1]}-s{c[2]}' for c in mine) or '(none)'}", flush=True)
+        if not mine:
+            return 0
+        return run_cells(args.scale, mine, args.out, args.budget_s, args.progress, device=args.device, write=False)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(worker_main())
