@@ -10,6 +10,15 @@
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
+#   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS (6) runner
+#                                                 # processes side by side, each a share of CELLS (default: the four
+#                                                 # pairs x oracle, source_only, camconvs, dgbev, seed 0 then 1, then
+#                                                 # lyft2nus idd, idd_dpa seeds 0, 1), into T1_OUT
+#                                                 # (runs/table1_cpu_cuda); then --collect, and the EVAL_CELLS'
+#                                                 # checkpoints on the EVAL_RIG rig file; ends within BUDGET_S (540) s
+#                                                 # and continues where it stopped when run again (warm machine)
+#                                                 # -> table1_cpu_cuda.tar.gz (the cells' json files and configs, the
+#                                                 # tables, curves, logs and rig evaluations)
 #
 # Every stage also writes gpu.txt (card, driver, torch, warp, commit). Results go to ${OUT:-runs/gpu}; time limits per
 # step in seconds: T_TEST, T_BENCH, T_SWEEP, T_RENDER, T_TRAIN. The device tool brings back at most 8 files a call,
@@ -98,6 +107,68 @@ table1)
   describe "$@"
   python3 train/run.py --table1 --scale gpu "$@" 2>&1 | tee "$out/table1.txt" | tail -40
   ;;
+table1-cpu)
+  describe "$@"
+  budget=${1:-540}
+  case $budget in ''|*[!0-9]*) echo "table1-cpu: BUDGET_S must be whole seconds, got '$budget'" >&2; exit 2 ;; esac
+  py=${PY:-python3}
+  dir=${T1_OUT:-runs/table1_cpu_cuda}
+  scale=${T1_SCALE:-cpu}    # tiny: the runner tests' setting (a check of this stage on any machine)
+  device=${T1_DEVICE:-cuda}
+  workers=${WORKERS:-6}
+  margin=${T1_MARGIN:-100}  # s kept for the checkpoint step past the deadline, the final evaluation, collect, pack
+  if [ -z "${CELLS:-}" ]; then
+    CELLS=""
+    for s in 0 1; do for p in lyft2nus nus2lyft nus2waymo waymo2nus; do for m in oracle source_only camconvs dgbev; do
+      CELLS+="$p-$m-s$s,"; done; done; done
+    CELLS+="lyft2nus-idd-s0,lyft2nus-idd_dpa-s0,lyft2nus-idd-s1,lyft2nus-idd_dpa-s1"
+  fi
+  t1=("$py" -m dgbev_warp.training.table1 --scale "$scale" --out "$dir")
+  mkdir -p "$dir/logs"
+  # the synthetic sets, rendered one after another before the workers read them
+  "${t1[@]}" --prepare --device "$device" --cells "$CELLS" >> "$dir/logs/prepare.log" 2>&1 \
+    || { tail -20 "$dir/logs/prepare.log"; exit 1; }
+  grep "data ready" "$dir/logs/prepare.log" | tail -3
+  left=$((budget - SECONDS - margin))
+  if [ "$left" -gt 20 ]; then
+    threads=$(( $(nproc) / workers )); [ "$threads" -ge 1 ] || threads=1
+    pids=()
+    for ((i = 0; i < workers; i++)); do
+      OMP_NUM_THREADS=$threads "${t1[@]}" --device "$device" --cells "$CELLS" --share "$i/$workers" --budget-s "$left" \
+        >> "$dir/logs/worker$i.log" 2>&1 &
+      pids+=($!)
+    done
+    for ((i = 0; i < workers; i++)); do
+      wait "${pids[$i]}"; rc=$?
+      case $rc in 0) what=done ;; 4) what="budget used up; the same command continues" ;; *) what=failed ;; esac
+      echo "worker $i: exit $rc ($what)"
+    done
+  else
+    echo "table1-cpu: ${left}s left after the data set-up; no worker started"
+  fi
+  "${t1[@]}" --collect > "$dir/logs/collect.log" 2>&1 || tail -5 "$dir/logs/collect.log"
+  # the EVAL_CELLS' models on the EVAL_RIG rig (skipped when EVAL_RIG is empty), each once, while time is left
+  rig=${EVAL_RIG-dgbev_warp/data/synth/rig_files/examples/van4.yaml}
+  if [ -n "$rig" ]; then
+    tag=$(basename "$rig"); tag=eval-${tag%.*}; mkdir -p "$dir/$tag"
+    for c in ${EVAL_CELLS:-lyft2nus-source_only-s0 lyft2nus-dgbev-s0 lyft2nus-oracle-s0}; do
+      ck=$dir/$c/checkpoints/last.pt
+      [ -f "$dir/$c/cell.json" ] && [ -f "$ck" ] && [ ! -s "$dir/$tag/$c.txt" ] || continue
+      [ $((budget - SECONDS)) -gt 60 ] || { echo "table1-cpu: no time left for the $tag evaluations"; break; }
+      timeout $((budget - SECONDS - 30)) "$py" -m dgbev_warp.eval "$ck" --rig "$rig" --device "$device" --no-progress \
+        --out "$dir/$tag/$c" > "$dir/$tag/$c.log" 2>&1 && mv "$dir/$tag/$c.log" "$dir/$tag/$c.txt"
+      echo "$tag $c: $( [ -s "$dir/$tag/$c.txt" ] && echo done || echo "failed (see $tag/$c.log)")"
+    done
+  fi
+  tarball=$(cd "$out" && pwd)/table1_cpu_cuda.tar.gz
+  (cd "$dir" && find . -maxdepth 2 \( -name cell.json -o -name cell_state.json -o -name config.json \
+      -o -name train_log.jsonl -o -name 'table[12].*' -o -name table1_curves.png -o -path './logs/*' \
+      -o -path './eval-*/*.txt' -o -path './eval-*/*.log' \) -type f | sort \
+    | tar czf "$tarball" -T -) || exit
+  echo "finished cells: $(ls "$dir"/*/cell.json 2>/dev/null | wc -l); packed $tarball" \
+    "($(du -k "$tarball" | cut -f1) kB) in ${SECONDS}s"
+  grep -h "finished (\|budget used up\|^error\|Error" "$dir"/logs/worker*.log | tail -40
+  ;;
 *)
-  sed -n 2,22p "$0"; exit 2 ;;
+  sed -n '2,/^set /{/^#/p}' "$0"; exit 2 ;;
 esac
