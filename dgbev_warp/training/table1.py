@@ -5,11 +5,11 @@ pseudo-domain label histogram of each run.
 ``python train/run.py --table1 --scale cpu|gpu [--pairs lyft2nus,...] [--seeds 0,1] [--methods ...] [--out DIR]
 [--budget-s S] [--device cpu|cuda|cuda:N]`` writes ``table1.json`` (``{"rows": [...]}``, one row per (pair, method,
 seed, domain)), ``table1.md`` and ``table1_curves.png`` into ``--out``. Each (pair, method, seed) cell trains in its
-own run folder with checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run, an unfinished one
-resumes from its last checkpoint). A cell whose model another finished cell of ``--out`` already trained (same
-:func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing: it writes the
-same files from every finished cell in ``--out``, so that cells run by separate commands (other pairs, seeds or
-methods) end up in one table.
+own run folder with checkpoints; a stopped table run continues where it stopped (a finished cell is never re-run,
+an unfinished one resumes from its last checkpoint). A cell whose model another finished cell of ``--out`` already
+trained (same :func:`training_key`) evaluates that model instead of training it again. ``--collect`` trains nothing:
+it writes the same files from every finished cell in ``--out``, so that cells run by separate commands (other pairs,
+seeds or methods) end up in one table.
 
 ``--device`` trains a scale's cells on another device than the scale's own (the CPU-scale cells on a GPU, say).
 The device is not part of a cell's experiment (:data:`CELL_MAY_DIFFER`): cells trained on different devices are
@@ -627,6 +627,10 @@ def run_cells(scale: str, cells: list[tuple[str, str, int]], out_root: Path, bud
     rows: list[dict] = []
     finished = True
     for p, m, s in cells:
+        if deadline is not None and time.time() > deadline and not (out_root / f"{p}-{m}-s{s}" / "cell.json").is_file():
+            log(f"table1: time budget used up before {p}-{m}-s{s}; the same command continues from there")
+            finished = False
+            break
         log(f"table1: {p} / {m} / seed {s}")
         t0 = time.perf_counter()
         try:
