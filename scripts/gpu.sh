@@ -134,6 +134,7 @@ table1-cpu)
     threads=$(( $(nproc) / workers )); [ "$threads" -ge 1 ] || threads=1
     pids=()
     for ((i = 0; i < workers; i++)); do
+      echo "== $(date -u +%FT%TZ) share $i/$workers, budget ${left}s" >> "$dir/logs/worker$i.log"
       OMP_NUM_THREADS=$threads "${t1[@]}" --device "$device" --cells "$CELLS" --share "$i/$workers" --budget-s "$left" \
         >> "$dir/logs/worker$i.log" 2>&1 &
       pids+=($!)
