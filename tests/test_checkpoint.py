@@ -287,3 +287,20 @@ def test_write_failures_name_the_checkpoint(tmp_path, monkeypatch):
             assert info.value.errno == errno.EACCES
         finally:
             ro.chmod(0o700)
+
+
+def test_rng_state_restores_from_a_checkpoint_loaded_onto_the_device(device):
+    """``load_checkpoint(map_location=device)`` puts the RNG states where the model goes; restoring them must not
+    depend on that (torch's generators take CPU tensors only)."""
+    import random
+
+    state = rng_state()
+    expect = (torch.rand(3), random.random(), np.random.rand())
+    moved = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in state.items()}
+    moved["numpy"] = {**state["numpy"], "keys": state["numpy"]["keys"].to(device)}
+    if "cuda" in state:
+        moved["cuda"] = [t.to(device) for t in state["cuda"]]
+    torch.rand(5), random.random(), np.random.rand()  # the generators move on
+    set_rng_state(moved)
+    got = (torch.rand(3), random.random(), np.random.rand())
+    assert torch.equal(got[0], expect[0]) and got[1:] == expect[1:]

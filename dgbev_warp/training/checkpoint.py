@@ -74,13 +74,14 @@ def set_rng_state(state: dict, what: str = "rng state") -> None:
     """Restore what :func:`rng_state` returned; ``ValueError`` naming ``what`` for anything else (checked before any
     generator is touched)."""
     check_rng_state(state, what)
-    torch.set_rng_state(state["torch"])
+    # a checkpoint loaded with map_location="cuda" holds the states on the GPU; the generators take CPU tensors
+    torch.set_rng_state(state["torch"].cpu())
     random.setstate((state["python_version"], tuple(state["python"]), state["python_gauss"]))
     np_s = state["numpy"]
-    np.random.set_state(("MT19937", np_s["keys"].numpy().astype(np.uint32), np_s["pos"], np_s["has_gauss"],
+    np.random.set_state(("MT19937", np_s["keys"].cpu().numpy().astype(np.uint32), np_s["pos"], np_s["has_gauss"],
                          np_s["gauss"]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([t.cpu() for t in state["cuda"]])
 
 
 DIGEST_KEY = "payload_sha256"
