@@ -109,3 +109,19 @@ def test_a_model_two_cells_share_is_trained_once_and_evaluates_as_if_trained(syn
         assert (a["domain"], a["map"], a["mate"], a["nds_star"]) == (b["domain"], b["map"], b["mate"], b["nds_star"])
     assert reused["pseudo_domain_histogram"] == trained["pseudo_domain_histogram"]
     assert "the model of lyft2nus-source_only-s0" in (shared / "table1.md").read_text()
+
+
+def test_rows_record_the_commit_the_process_started_with():
+    import re
+    import subprocess
+
+    from dgbev_warp.training.table1 import _commit
+
+    c = _commit()
+    assert re.fullmatch(r"[0-9a-f]{7,40}(\+modified)?|unknown", c), c
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    if head:  # a git checkout (CI's clean clone is one): the short HEAD, marked when tracked files differ
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True).stdout.strip()
+        assert c == head + ("+modified" if dirty else "")
+    assert _commit() is c  # asked once per process

@@ -23,6 +23,7 @@ collide on it); ``--collect`` then writes the table.
 """
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -155,10 +156,20 @@ def _device_label(device) -> str:
     return f"cuda:{index} ({torch.cuda.get_device_name(index)})"
 
 
+@functools.lru_cache(maxsize=1)
 def _commit() -> str:
+    """The commit of the code this process runs: HEAD when it is first asked (a table run asks before its first
+    cell, so a cell that trains for an hour while commits land records the code it trained with), ``+modified``
+    when tracked files differ from it."""
+    here = Path(__file__).resolve().parent
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                              timeout=10).stdout.strip()
+        if not head:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=here, timeout=10).stdout.strip()
+        return head + ("+modified" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -621,6 +632,7 @@ def run_cells(scale: str, cells: list[tuple[str, str, int]], out_root: Path, bud
     writes no table files (a process that runs a share of the cells while others run the rest into the same
     ``out_root``: ``--collect`` writes the table afterwards)."""
     _check_cells(scale, cells, budget_s, device)
+    _commit()  # the code this process trains with, before any cell (commits may land while it runs)
     out_root = Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
     deadline = time.time() + budget_s if budget_s is not None else None
