@@ -582,6 +582,16 @@ def to_dict(cfg: ExperimentConfig) -> dict:
 STORED_DEFAULTS = {("model", "heading_frame"): "ego"}
 
 
+def stored_config_defaults() -> dict:
+    """What a key absent from a stored config stands for (:func:`to_dict`'s layout): today's defaults, except the
+    keys of ``STORED_DEFAULTS``, which take the behaviour of the code before they existed. Comparisons of a stored
+    config with a requested one (resume, ``--eval-only``) fill the gaps from this."""
+    d = to_dict(ExperimentConfig())
+    for (section, key), value in STORED_DEFAULTS.items():
+        d[section][key] = value
+    return d
+
+
 def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
     """An :class:`ExperimentConfig` from nested mappings (a parsed config file): every value is checked against its
     field's declared type (:func:`_typed`: strict, no silent conversions), unknown keys are refused; a

@@ -105,3 +105,22 @@ def test_a_stored_config_without_the_key_keeps_the_ego_frame_it_was_trained_with
     assert normalised_config(d)["model"]["heading_frame"] == "ego"  # Table 1 never mixes the two in one cell
     d["model"]["heading_frame"] = "ray"
     assert from_dict(d, stored=True).model.heading_frame == "ray"
+
+
+def test_resuming_or_evaluating_an_ego_checkpoint_under_a_ray_config_is_refused(tmp_path):
+    """A checkpoint whose config predates the key was trained in the ego frame: resuming or evaluating it with a
+    config that regresses the ray frame would decode every yaw wrongly, so both checks name the key."""
+    from dgbev_warp.training.trainer import check_eval, check_resume
+
+    saved = to_dict(get_preset("lyft2nus"))
+    del saved["model"]["heading_frame"]
+    cfg = get_preset("lyft2nus")  # heading_frame = "ray"
+    with pytest.raises(ValueError, match="model.heading_frame"):
+        check_eval(saved, cfg, tmp_path / "old.pt")
+    ck = {"config": saved, "global_batch": cfg.train.batch_size, "model": {}, "optimizer": {}, "scheduler": {},
+          "step": 1, "rng": {}}
+    with pytest.raises(ValueError, match="model.heading_frame"):
+        check_resume(ck, cfg, 1, tmp_path / "old.pt", tmp_path)
+    cfg.model.heading_frame = "ego"  # the frame it was trained in: accepted
+    check_eval(saved, cfg, tmp_path / "old.pt")
+    check_resume(ck, cfg, 1, tmp_path / "old.pt", tmp_path)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import ExperimentConfig, save_config, to_dict
+from ..config import ExperimentConfig, save_config, stored_config_defaults, to_dict
 from .batch import BatchBuilder
 from .checkpoint import (RESUME_MAY_DIFFER, check_training_checkpoint, config_differences, load_checkpoint,
                          load_training_checkpoint,
@@ -138,7 +138,7 @@ class Trainer:
                  f"{len(extra)} tensors this model does not have, e.g. {', '.join(extra[:3])}" if extra else ""]
         msg = f"checkpoint {path} was written by another architecture: " + "; ".join(p for p in parts if p)
         if isinstance(saved_config, dict):
-            diffs = [d for d in config_differences(saved_config, to_dict(self.cfg), to_dict(ExperimentConfig()))
+            diffs = [d for d in config_differences(saved_config, to_dict(self.cfg), stored_config_defaults())
                      if d[0].startswith(ARCHITECTURE_KEYS)]
             if diffs:
                 msg += ". Its config differs from this run's in " + _format_diffs(diffs)
@@ -501,7 +501,7 @@ def check_resume(ck, cfg: ExperimentConfig, world_size: int, path: Path, out: Pa
             f"resume: checkpoint {path} was trained with a global batch of {g} ({ck.get('world_size', '?')} "
             f"processes); this run has {cfg.train.batch_size} x {world_size} = {g_now}. "
             f"An exact resume needs the same global batch: set train.batch_size so that batch_size x processes = {g}")
-    diffs = config_differences(ck["config"], to_dict(cfg), to_dict(ExperimentConfig()))
+    diffs = config_differences(ck["config"], to_dict(cfg), stored_config_defaults())
     if diffs:
         raise ValueError(
             f"resume: checkpoint {path} belongs to a run with another config; it differs from this one in "
@@ -517,7 +517,7 @@ def check_eval(saved_config, cfg: ExperimentConfig, path: Path) -> None:
     without a config (bare weights) is checked by its tensors only."""
     if not isinstance(saved_config, dict):
         return
-    diffs = [d for d in config_differences(saved_config, to_dict(cfg), to_dict(ExperimentConfig()), may_differ=())
+    diffs = [d for d in config_differences(saved_config, to_dict(cfg), stored_config_defaults(), may_differ=())
              if d[0].startswith(("model.", "idd.")) and d[0] not in EVAL_MAY_DIFFER]
     if diffs:
         raise ValueError(f"checkpoint {path} was trained with another architecture or geometry than this evaluation "
