@@ -45,17 +45,11 @@ def assert_close_states(a: dict, b: dict, atol=3e-5, rtol=1e-4):
             f"{k}: max |diff| {(a[k].double() - b[k].double()).abs().max().item():.3g}"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread, like the OMP_NUM_THREADS=1 workers: 2 threads on a busy 2-core box are many times slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, one_thread):
     """One 2-process DDP run (batch 1 per process, 2 steps) and one in-process run (batch 2, 4 steps straight)."""
     root = tmp_path_factory.mktemp("ddp")
     synth = root / "synth"

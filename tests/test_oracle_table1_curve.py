@@ -37,15 +37,6 @@ def _near(samples, seed):
         yield s, images
 
 
-@pytest.fixture()
-def one_thread():
-    """One intra-op thread, as the CPU table cells use: on a shared 2-core machine more threads only contend."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def roots(tmp_path_factory):
     base = tmp_path_factory.mktemp("t1curve")

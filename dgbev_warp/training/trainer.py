@@ -393,10 +393,8 @@ class Trainer:
         if split == "train":  # a diagnostic: the model's own training samples, unaugmented
             data = build_domain(self.cfg, dataset_name, "train", self.device, self.log, self.progress)
         else:
-            data = self._val_data.get(dataset_name)
-            if data is None:
-                data = self._val_data[dataset_name] = build_domain(self.cfg, dataset_name, "val", self.device,
-                                                                   self.log, self.progress)
+            self.prepare_evaluation([dataset_name])
+            data = self._val_data[dataset_name]
         self.model.eval()
         # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
         # training domain's
