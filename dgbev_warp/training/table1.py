@@ -42,7 +42,10 @@ TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
 # (docs/method.md): (IDD, DPA, DIFL, DPA mode) on the source, as "dgbev" runs with components switched
 ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, True, False, "points"),
                     "dgbev_closed_form": (True, True, True, "closed_form")}
-ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS)
+# The label check of the Oracle (docs/results.md): the Oracle with the image flip and the BEV flip switched,
+# (image flip, BEV flip); a flip that corrupted the yaw label would show in the swap rate on the training split
+FLIP_METHODS = {"oracle_noflip": (False, False), "oracle_imgflip": (True, False), "oracle_bevflip": (False, True)}
+ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS) + tuple(FLIP_METHODS)
 SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
 # config keys (dotted) that are not part of a cell's experiment: a cell trained with another value is the same cell
@@ -85,9 +88,12 @@ def scale_config(pair: str, method: str, seed: int, scale: str,
         raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(ALL_METHODS)}")
     if scale not in SCALES:
         raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
-    cfg = apply_method(get_preset(pair), "dgbev" if method in ABLATION_METHODS else method)
+    base = "dgbev" if method in ABLATION_METHODS else "oracle" if method in FLIP_METHODS else method
+    cfg = apply_method(get_preset(pair), base)
     if method in ABLATION_METHODS:
         cfg.idd.enabled, cfg.dpa.enabled, cfg.difl.enabled, cfg.dpa.mode = ABLATION_METHODS[method]
+    if method in FLIP_METHODS:
+        cfg.data.flip, cfg.data.bev_flip = FLIP_METHODS[method]
     cfg.name = f"table1_{scale}_{pair}"
     cfg.train.seed = int(seed)
     d, m, t = cfg.data, cfg.model, cfg.train
@@ -489,6 +495,15 @@ def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
         _write(out_root, "table2", steps, f"Table 2 ablation on the synthetic cross-rig benchmark ({scale} scale): "
                "source_only = none, idd, idd_dpa = IDD + DPA, dgbev = IDD + DPA + DIFL, dgbev_closed_form = dgbev "
                "with DPA's closed form")
+    flips = [r for r in rows if r["method"] in FLIP_METHODS]
+    if flips:
+        keys = {(r["pair"], r["seed"]) for r in flips}
+        runs = [r for r in rows if (r["pair"], r["seed"]) in keys and r["method"] == "oracle"] + flips
+        order = {m: i for i, m in enumerate(("oracle",) + tuple(FLIP_METHODS))}
+        runs.sort(key=lambda r: (r["pair"], r["seed"], r["domain"], order[r["method"]]))
+        _write(out_root, "flips", runs, f"The Oracle with the image and BEV flips switched ({scale} scale): oracle = "
+               "both flips, oracle_noflip = neither, oracle_imgflip = the image flip alone, oracle_bevflip = the "
+               "BEV flip alone")
 
 
 def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
@@ -507,14 +522,16 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
                   "`table1.training_key`):", ""]
         lines += [f"* {p} / {m} / seed {sd}: the model of {d}" for p, m, sd, d in shared]
     # target NDS* relative to Oracle, per pair and seed
-    lines += ["", "Target NDS* relative to Oracle (same pair and seed):", ""]
+    rel_lines = []
     for pair in sorted({r["pair"] for r in rows}):
         for seed in sorted({r["seed"] for r in rows if r["pair"] == pair}):
             tgt = {r["method"]: r["nds_star"] for r in rows if r["pair"] == pair and r["seed"] == seed
                    and r["domain"] == "target"}
             if tgt.get("oracle"):
                 rel = ", ".join(f"{m} {tgt[m] / tgt['oracle']:.2f}" for m in ALL_METHODS if m in tgt)
-                lines.append(f"* {pair}, seed {seed}: {rel}")
+                rel_lines.append(f"* {pair}, seed {seed}: {rel}")
+    if rel_lines:
+        lines += ["", "Target NDS* relative to Oracle (same pair and seed):", ""] + rel_lines
     lines += ["", "Depth abs-rel on the target by distance band (expected depth at LiDAR cells):", "",
               "| pair | method | seed | " + " | ".join(_bands(rows)) + " |",
               "|---|---|---|" + "---|" * len(_bands(rows))]
@@ -581,7 +598,8 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
         return None
     fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
     colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue", "idd": "tab:orange",
-              "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan"}
+              "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan", "oracle_noflip": "tab:olive",
+              "oracle_imgflip": "tab:pink", "oracle_bevflip": "tab:gray"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:
             f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
