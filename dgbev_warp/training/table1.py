@@ -482,7 +482,7 @@ def _fmt(v) -> str:
 
 
 def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
-    """``table1.json`` / ``table1.md`` (source-only, DG-BEV, Oracle) and, when ablation cells ran,
+    """``table1.json`` / ``table1.md`` (source-only, CAM-Convs, DG-BEV, Oracle) and, when ablation cells ran,
     ``table2.json`` / ``table2.md`` (none → IDD → +DPA → +DIFL, and DPA's closed form)."""
     main = [r for r in rows if r["method"] in TABLE_METHODS]
     _write(out_root, "table1", main, f"Table 1 on the synthetic cross-rig benchmark ({scale} scale)")
@@ -588,11 +588,13 @@ def _bands(rows) -> list[str]:
 
 
 def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | None:
+    """``table1_curves.png``: target NDS* against training steps of the Table 1 cells, one panel per pair."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    cells = [c for c in cells if c[1] in TABLE_METHODS]  # the ablation and flip cells have their own tables
     pairs = sorted({c[0] for c in cells})
     if not pairs:
         return None
