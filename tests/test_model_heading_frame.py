@@ -62,6 +62,25 @@ def test_ray_codes_mirror_with_the_scene(seed):
     np.testing.assert_allclose(b[:, 1], a[:, 1], atol=2e-5)
 
 
+@settings(max_examples=60, deadline=None)
+@given(rot=st.floats(-45.0, 45.0), scale=st.floats(0.9, 1.1), flip_x=st.booleans(), flip_y=st.booleans(),
+       seed=st.integers(0, 2**16))
+def test_the_bev_augmentation_keeps_the_ray_code_or_negates_it_once_per_flip(rot, scale, flip_x, flip_y, seed):
+    """The production BEV augmentation (training/augment.py) on the boxes: rotation and scale move a box and its
+    label together, so the ray code is unchanged; each flip negates it, while the image the features come from is not
+    mirrored. That sign ambiguity is what the flip check of docs/results.md measures (the BEV flip quadruples the
+    Oracle's axis error)."""
+    from dgbev_warp.training.augment import BEVAugParams
+
+    c, yaw = _scene(np.random.default_rng(seed))
+    aug = BEVAugParams(rotate_deg=rot, scale=scale, flip_x=flip_x, flip_y=flip_y)
+    c2, _, yaw2, _ = aug.apply_to_boxes(c, np.ones((len(yaw), 3)), yaw, np.zeros((len(yaw), 2)))
+    a, b = _codes(c, yaw, "ray"), _codes(c2, yaw2, "ray")
+    sign = -1.0 if flip_x != flip_y else 1.0  # two flips are a rotation by pi: the code is kept
+    np.testing.assert_allclose(b[:, 0], sign * a[:, 0], atol=5e-5)
+    np.testing.assert_allclose(b[:, 1], a[:, 1], atol=5e-5)
+
+
 def test_a_car_seen_from_behind_has_one_code_ahead_and_behind():
     """Ahead at (20, 0) heading +x and behind at (-20, 0) heading -x: both show their back to the cameras."""
     ray = _codes([[20.0, 0.0, 0.0], [-20.0, 0.0, 0.0]], [0.0, math.pi], "ray")
