@@ -40,7 +40,8 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                     e = s2e.clone().requires_grad_(True)
                     b_ = bev.clone().requires_grad_(True)
                     sc = scale.clone().requires_grad_(True)
-                    grad = torch.randn(B, N_CAM, bins.numel(), FH, FW, 3, device=device)
+                    grad = torch.randn(B, N_CAM, bins.numel(), FH, FW, 3, device=device,
+                                       generator=torch.Generator(device=device).manual_seed(B))
 
                     def call(impl=impl, e=e, b_=b_, sc=sc, grad=grad):
                         out = frustum_points(K, e, aug, b_, (FH, FW), STRIDE, bins, sc, backend=impl)

@@ -131,6 +131,16 @@ BASELINE_BWD_NOT_CAPTURABLE = ("bevpoolv2's backward finds the feature intervals
                                "host read of their count): not capturable into a CUDA graph")
 
 
+def _recover_after_capture(device: torch.device) -> None:
+    """After a failed capture: wait for the device and say whether it still works (a capture invalidated by an
+    unsafe call leaves the stream usable; a sticky error does not, and the bench should stop here)."""
+    try:
+        torch.cuda.synchronize(device)
+        torch.zeros(1, device=device).add_(1).item()
+    except Exception as e:  # noqa: BLE001
+        raise RuntimeError(f"the CUDA device is unusable after a failed graph capture: {e}") from e
+
+
 def run(device: torch.device, quick: bool) -> list[dict]:
     device = torch.device(device)
     cuda = device.type == "cuda"
@@ -218,7 +228,9 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                             return fn(depth, feat, plan)
                     res_mb = out_mb
                 else:
-                    grad = torch.randn(B, C, grid.ny, grid.nx, device=device).to(out_dt)
+                    # from the bench's own generator: a capture that failed below may leave torch's default
+                    # CUDA generator marked as capturing, and every later draw from it raises
+                    grad = torch.randn(B, C, grid.ny, grid.nx, device=device, generator=g).to(out_dt)
 
                     def call(fn=fn, depth=depth, feat=feat, grad=grad):
                         return torch.autograd.grad(fn(depth, feat, plan), (depth, feat), grad)
@@ -237,12 +249,21 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                         ref_us[mode] = st["median_us"]
                         row["speedup"] = 1.0
                 if cuda and impl in GRAPH_IMPLS and not (impl == "bevpoolv2" and pas == "fwd+bwd"):
-                    try:
-                        cap = modes.capture(call, device, warmup=warmup)
-                    except Exception as e:  # noqa: BLE001 - not capturable on this tree/device: say why, go on
-                        skip(impl, f"CUDA graph capture failed: {type(e).__name__}: {e}", B=B, **{"pass": pas},
+                    cap, failed = None, []
+                    for error_mode in ("global", "relaxed"):  # relaxed: allows e.g. an allocation inside the call
+                        try:
+                            cap = modes.capture(call, device, warmup=warmup, error_mode=error_mode)
+                            break
+                        except Exception as e:  # noqa: BLE001 - not capturable on this tree/device: say why, go on
+                            failed.append(f"{error_mode}: {type(e).__name__}: {str(e).splitlines()[0]}")
+                            _recover_after_capture(device)
+                    if cap is None:
+                        skip(impl, "CUDA graph capture failed (" + "; ".join(failed) + ")", B=B, **{"pass": pas},
                              dtype=_dt(dt), mode="graph")
                         continue
+                    extra_graph = {"capture_error_mode": error_mode}
+                    if failed:
+                        extra_graph["capture_failed"] = failed
                     outs = cap.output if isinstance(cap.output, tuple) else (cap.output,)
                     for o in outs:  # a replay must write them: what the capture left there is not the answer
                         o.detach().zero_()
@@ -252,7 +273,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                     diff = max(_max_diff(a, b) for a, b in zip(outs, eager))
                     st = modes.graph_replay(cap, device, n=n, reps=reps, budget_s=budget)
                     add("bev_pool", impl, B, pas, dt, "graph", st, _mb(depth, feat), res_mb, max_abs_diff=diff,
-                        **extra)
+                        **extra, **extra_graph)
                     del cap, outs, eager
             # the project's op against the baseline: same B, pass, dtype and mode
             base = {(r["dtype"], r["mode"]): r["median_us"] for r in rows[first:]

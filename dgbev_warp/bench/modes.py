@@ -119,12 +119,21 @@ class Captured(typing.NamedTuple):
     peak_extra_mb: float | None
 
 
-def capture(fn: Callable[[], object], device: torch.device, warmup: int = 3) -> Captured:
-    """Warm ``fn`` up on a side stream, then capture one call into a CUDA graph on that stream.
+CAPTURE_ERROR_MODES = ("global", "thread_local", "relaxed")  # torch.cuda.graph's capture_error_mode
+
+
+def capture(fn: Callable[[], object], device: torch.device, warmup: int = 3,
+            error_mode: str = "global") -> Captured:
+    """Warm ``fn`` up on a side stream, then capture one call into a CUDA graph on that stream. ``error_mode`` is
+    ``torch.cuda.graph``'s ``capture_error_mode``: ``"global"`` (any capture-unsafe CUDA call of any thread ends the
+    capture), ``"thread_local"`` or ``"relaxed"`` (unsafe calls such as a ``cudaMalloc`` are allowed; a host sync
+    still fails).
 
     Raises whatever the capture raises (a host sync or another capture-unsafe call inside ``fn``)."""
     if device.type != "cuda":
         raise ValueError(f"device must be a CUDA device for graph capture, got {device}")
+    if error_mode not in CAPTURE_ERROR_MODES:
+        raise ValueError(f"error_mode must be one of {CAPTURE_ERROR_MODES}, got {error_mode!r}")
     stream = torch.cuda.Stream(device)
     stream.wait_stream(torch.cuda.current_stream(device))
     with torch.cuda.stream(stream):
@@ -133,7 +142,7 @@ def capture(fn: Callable[[], object], device: torch.device, warmup: int = 3) -> 
     torch.cuda.current_stream(device).wait_stream(stream)
     graph = torch.cuda.CUDAGraph()
     with _Peak(device) as peak:
-        with torch.cuda.graph(graph, stream=stream):
+        with torch.cuda.graph(graph, stream=stream, capture_error_mode=error_mode):
             out = fn()
     return Captured(graph, out, peak.mb)
 
