@@ -113,6 +113,27 @@ def test_train_as_target_and_as_source_then_evaluate_with_one_command(work, trai
         assert metrics["report"][k] == pytest.approx(trained_report[k], abs=1e-9)
 
 
+def test_eval_asked_for_more_samples_than_the_checkpoints_world_holds_renders_more(work, trained, capsys):
+    """The checkpoint's world has 1 validation scene of 2 samples; asked for 3, the command renders 2 validation
+    scenes (4 samples) of the rig and evaluates 3, not silently 2."""
+    from dgbev_warp.eval.cli import eval_config, main as eval_main
+    from dgbev_warp.training.checkpoint import load_checkpoint
+
+    rig = str(work / "tiny_car.yaml")
+    ck_path = work / "as_source" / "checkpoints" / "last.pt"
+    ck = load_checkpoint(ck_path, map_location="cpu")
+    by_hand = {1: 1, 2: 1, 3: 2, 4: 2, 5: 3}  # ceil(samples / 2 samples per scene), at least the checkpoint's 1
+    assert {n: eval_config(ck, ck_path, rig, n, "cpu")[0].data.synth_val_scenes for n in by_hand} == by_hand
+    assert eval_config(ck, ck_path, rig, None, "cpu")[0].data.synth_val_scenes == 1
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="--samples"):
+            eval_config(ck, ck_path, rig, bad, "cpu")
+    out = work / "eval3"
+    assert eval_main([str(ck_path), "--rig", rig, "--samples", "3", "--out", str(out), "--no-progress"]) == 0
+    assert "3 samples at input" in capsys.readouterr().out
+    assert json.loads((out / "metrics.json").read_text())["report"]["num_samples"] == 3
+
+
 def test_eval_command_errors(work, tmp_path, capsys):
     from dgbev_warp.eval.cli import main as eval_main
 

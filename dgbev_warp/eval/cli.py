@@ -20,8 +20,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dgbev_warp.eval", description=__doc__.splitlines()[0])
     p.add_argument("checkpoint", type=Path, help="a checkpoint written by train/run.py (checkpoints/*.pt)")
     p.add_argument("--rig", required=True, help="a built-in rig (nuscenes, lyft, waymo) or a rig file (.yaml/.json)")
-    p.add_argument("--samples", type=int, default=None, help="evaluate at most this many validation samples "
-                                                             "(default: the checkpoint's data.max_val_samples)")
+    p.add_argument("--samples", type=int, default=None, help="evaluate this many validation samples of the rig: "
+                   "its validation world gets more scenes when the checkpoint's world settings hold fewer "
+                   "(default: the checkpoint's data.max_val_samples of its world)")
     p.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: the checkpoint's)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/eval-<rig>-<time>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -50,9 +51,13 @@ def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str
     cfg.data.source, cfg.data.target = train_rig, rig
     cfg.data.source_root = cfg.data.target_root = None
     if samples is not None:
-        if samples < 1:
-            raise ValueError(f"--samples must be >= 1, got {samples}")
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+            raise ValueError(f"--samples must be an int >= 1, got {samples!r}")
         cfg.data.max_val_samples = samples
+        # the rig's validation world is rendered with the checkpoint's world settings; one too small for the
+        # samples asked gets more validation scenes (they follow the training scenes, so none is a training scene)
+        per_scene = cfg.data.synth_samples_per_scene
+        cfg.data.synth_val_scenes = max(cfg.data.synth_val_scenes, -(-samples // per_scene))
     if device is not None:
         cfg.train.device = device
     for o in overrides:
