@@ -134,6 +134,43 @@ def test_eval_asked_for_more_samples_than_the_checkpoints_world_holds_renders_mo
     assert json.loads((out / "metrics.json").read_text())["report"]["num_samples"] == 3
 
 
+def _ring(name: str, n: int) -> dict:
+    """``n`` cameras on a ring around the roof, facing out, landscape and portrait in turn."""
+    import math
+
+    cams = []
+    for i in range(n):
+        yaw = 360.0 * i / n
+        w, h = (640, 360) if i % 2 == 0 else (360, 640)
+        cams.append({"name": f"CAM_{i}", "width": w, "height": h,
+                     "intrinsics": {"fx": 420.0, "fy": 420.0, "cx": (w - 1) / 2, "cy": (h - 1) / 2},
+                     "translation": [0.8 * math.cos(math.radians(yaw)), 0.8 * math.sin(math.radians(yaw)), 1.7],
+                     "yaw_pitch_roll_deg": [yaw, 1.0, 0.0]})
+    return {"name": name, "cameras": cams}
+
+
+def test_one_camera_and_eight_camera_rigs_train_and_evaluate(work, capsys):
+    """The smallest and the largest rig a file may describe: DG-BEV trains a step on a one-camera rig (DPA's fit,
+    DIFL's labels and the depth targets over N = 1) and its checkpoint is evaluated on an eight-camera rig."""
+    from dgbev_warp.eval.cli import main as eval_main
+    from dgbev_warp.training.cli import main as train_main
+
+    one, eight = work / "one_cam.yaml", work / "eight_cam.yaml"
+    save_rig_file(_ring("one_cam", 1), one)
+    save_rig_file(_ring("eight_cam", 8), eight)
+    assert train_main(_train_args(work, "--set", f"data.source={one}", "--set", f"data.target={eight}",
+                                  "--out", str(work / "one_to_eight"))) == 0
+    out = work / "eval8"
+    assert eval_main([str(work / "one_to_eight" / "checkpoints" / "last.pt"), "--rig", str(eight), "--samples", "2",
+                      "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "trained on one_cam (dgbev)" in printed and "dgbev / eight_cam (target)" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["report"]["num_samples"] == 2
+    seen = {c for c, r in metrics["per_camera"].items() if r["num_gt"] > 0}
+    assert seen <= {f"CAM_{i}" for i in range(8)} and len(seen) >= 4  # boxes all around the car
+
+
 def test_eval_command_errors(work, tmp_path, capsys):
     from dgbev_warp.eval.cli import main as eval_main
 
