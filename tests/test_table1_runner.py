@@ -128,23 +128,25 @@ def test_rows_record_the_commit_the_process_started_with():
 
 
 @pytest.mark.parametrize("method", sorted(table1.FLIP_METHODS))
-def test_a_flip_cell_is_the_oracle_with_only_its_flips_switched(method):
+def test_a_flip_cell_is_its_method_with_only_its_flips_switched(method):
     from dataclasses import asdict
 
     def flat(d, prefix=""):
         for k, v in d.items():
             yield from flat(v, f"{prefix}{k}.") if isinstance(v, dict) else [(f"{prefix}{k}", v)]
 
-    oracle = dict(flat(asdict(table1.scale_config("lyft2nus", "oracle", 0, "cpu")[0])))
+    base, want_flip, want_bev = {"oracle_noflip": ("oracle", False, False), "oracle_imgflip": ("oracle", True, False),
+                                 "oracle_bevflip": ("oracle", False, True),
+                                 "source_only_imgflip": ("source_only", True, False),
+                                 "dgbev_imgflip": ("dgbev", True, False)}[method]  # what the names promise
+    oracle = dict(flat(asdict(table1.scale_config("lyft2nus", base, 0, "cpu")[0])))
     cell = dict(flat(asdict(table1.scale_config("lyft2nus", method, 0, "cpu")[0])))
     assert oracle["data.flip"] is True and oracle["data.bev_flip"] is True
-    want_flip, want_bev = {"oracle_noflip": (False, False), "oracle_imgflip": (True, False),
-                           "oracle_bevflip": (False, True)}[method]  # what the names promise
     assert (cell["data.flip"], cell["data.bev_flip"]) == (want_flip, want_bev)
     assert {k for k in oracle if oracle[k] != cell[k]} == {k for k, v in (("data.flip", want_flip),
                                                                          ("data.bev_flip", want_bev)) if not v}
     key = lambda m: table1.training_key(table1.scale_config("lyft2nus", m, 0, "cpu")[0])
-    assert key(method) != key("oracle")  # a flip cell trains its own model
+    assert key(method) != key(base)  # a flip cell trains its own model
     assert table1.parse_cells(f"lyft2nus-{method}-s1") == [("lyft2nus", method, 1)]
 
 
@@ -156,14 +158,16 @@ def _row(method, domain, nds, seed=0):
 
 def test_the_table_files_name_each_group_of_cells_once(tmp_path):
     rows = [_row(m, d, n) for m, n in (("oracle", 0.4), ("source_only", 0.2), ("dgbev", 0.3), ("idd", 0.25),
-                                       ("oracle_noflip", 0.5)) for d in ("source", "target")]
+                                       ("dgbev_imgflip", 0.35), ("oracle_noflip", 0.5)) for d in ("source", "target")]
     table1.write_table(tmp_path, rows, "tiny")
     methods = lambda stem: [r["method"] for r in json.loads((tmp_path / f"{stem}.json").read_text())["rows"]]
     assert methods("table1") == ["oracle", "oracle", "source_only", "source_only", "dgbev", "dgbev"]
     assert methods("table2") == ["source_only", "idd", "dgbev"] * 2  # source rows, then target rows
-    assert methods("flips") == ["oracle", "oracle_noflip"] * 2
+    # each flip cell beside the method it varies, that method first; source only has no flip cell here
+    assert methods("flips") == ["oracle", "oracle_noflip", "dgbev", "dgbev_imgflip"] * 2
     t1 = (tmp_path / "table1.md").read_text()
     assert "* lyft2nus, seed 0: oracle 1.00, source_only 0.50, dgbev 0.75" in t1
     # Table 2 has no Oracle row: no heading over an empty list of ratios
     assert "relative to Oracle" not in (tmp_path / "table2.md").read_text()
-    assert "* lyft2nus, seed 0: oracle 1.00, oracle_noflip 1.25" in (tmp_path / "flips.md").read_text()
+    assert ("* lyft2nus, seed 0: oracle 1.00, dgbev 0.75, oracle_noflip 1.25, dgbev_imgflip 0.87"
+            in (tmp_path / "flips.md").read_text())

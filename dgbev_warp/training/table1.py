@@ -42,9 +42,12 @@ TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
 # (docs/method.md): (IDD, DPA, DIFL, DPA mode) on the source, as "dgbev" runs with components switched
 ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, True, False, "points"),
                     "dgbev_closed_form": (True, True, True, "closed_form")}
-# The label check of the Oracle (docs/results.md): the Oracle with the image flip and the BEV flip switched,
-# (image flip, BEV flip); a flip that corrupted the yaw label would show in the swap rate on the training split
-FLIP_METHODS = {"oracle_noflip": (False, False), "oracle_imgflip": (True, False), "oracle_bevflip": (False, True)}
+# The flip check (docs/results.md): a method with the image flip and the BEV flip switched, (method, image flip,
+# BEV flip). On the Oracle, a flip that corrupted the yaw label would show in the swap rate on its training split;
+# source only and DG-BEV with the image flip alone ask what the BEV flip costs across rigs
+FLIP_METHODS = {"oracle_noflip": ("oracle", False, False), "oracle_imgflip": ("oracle", True, False),
+                "oracle_bevflip": ("oracle", False, True), "source_only_imgflip": ("source_only", True, False),
+                "dgbev_imgflip": ("dgbev", True, False)}
 ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS) + tuple(FLIP_METHODS)
 SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
@@ -88,12 +91,12 @@ def scale_config(pair: str, method: str, seed: int, scale: str,
         raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(ALL_METHODS)}")
     if scale not in SCALES:
         raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
-    base = "dgbev" if method in ABLATION_METHODS else "oracle" if method in FLIP_METHODS else method
+    base = "dgbev" if method in ABLATION_METHODS else FLIP_METHODS[method][0] if method in FLIP_METHODS else method
     cfg = apply_method(get_preset(pair), base)
     if method in ABLATION_METHODS:
         cfg.idd.enabled, cfg.dpa.enabled, cfg.difl.enabled, cfg.dpa.mode = ABLATION_METHODS[method]
     if method in FLIP_METHODS:
-        cfg.data.flip, cfg.data.bev_flip = FLIP_METHODS[method]
+        cfg.data.flip, cfg.data.bev_flip = FLIP_METHODS[method][1:]
     cfg.name = f"table1_{scale}_{pair}"
     cfg.train.seed = int(seed)
     d, m, t = cfg.data, cfg.model, cfg.train
@@ -497,13 +500,16 @@ def write_table(out_root: Path, rows: list[dict], scale: str) -> None:
                "with DPA's closed form")
     flips = [r for r in rows if r["method"] in FLIP_METHODS]
     if flips:
-        keys = {(r["pair"], r["seed"]) for r in flips}
-        runs = [r for r in rows if (r["pair"], r["seed"]) in keys and r["method"] == "oracle"] + flips
-        order = {m: i for i, m in enumerate(("oracle",) + tuple(FLIP_METHODS))}
-        runs.sort(key=lambda r: (r["pair"], r["seed"], r["domain"], order[r["method"]]))
-        _write(out_root, "flips", runs, f"The Oracle with the image and BEV flips switched ({scale} scale): oracle = "
-               "both flips, oracle_noflip = neither, oracle_imgflip = the image flip alone, oracle_bevflip = the "
-               "BEV flip alone")
+        keys = {(r["pair"], r["seed"], FLIP_METHODS[r["method"]][0]) for r in flips}
+        runs = [r for r in rows if (r["pair"], r["seed"], r["method"]) in keys] + flips
+        order = {m: i for i, m in enumerate(TABLE_METHODS)}
+        variant = {m: i for i, m in enumerate(FLIP_METHODS)}
+        runs.sort(key=lambda r: (r["pair"], r["seed"], r["domain"],
+                                 order[FLIP_METHODS[r["method"]][0] if r["method"] in FLIP_METHODS else r["method"]],
+                                 variant.get(r["method"], -1)))
+        _write(out_root, "flips", runs, f"Methods with the image and BEV flips switched ({scale} scale): oracle, "
+               "source_only, dgbev = both flips (the presets), *_noflip = neither, *_imgflip = the image flip alone, "
+               "*_bevflip = the BEV flip alone")
 
 
 def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
@@ -601,7 +607,8 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
     colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue", "idd": "tab:orange",
               "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan", "oracle_noflip": "tab:olive",
-              "oracle_imgflip": "tab:pink", "oracle_bevflip": "tab:gray"}
+              "oracle_imgflip": "tab:pink", "oracle_bevflip": "tab:gray",
+              "source_only_imgflip": "salmon", "dgbev_imgflip": "lightblue"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:
             f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
