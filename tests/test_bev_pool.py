@@ -277,6 +277,43 @@ def test_direct_call_without_graph_equals_custom_op(device):
     torch.testing.assert_close(direct, bev_pool_reference(depth, feat, geom, GRID), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("wrt", ["both", "depth", "feat"])
+def test_eager_autograd_path_equals_custom_op(device, wrt):
+    """With grad in eager mode bev_pool skips the custom op (``_EagerPool``): output and gradients must be the custom
+    op's bit for bit, for each set of inputs that require grad, on a plan with chunked cells."""
+    depth0, feat0, geom = make_inputs((2, 2, 6, 3, 4), 8, device, "dense", torch.float32)
+    plan = build_pool_plan(geom, GRID, max_chunk=2)
+    b, nz, ny, nx = plan.bev_shape
+    grad = torch.randn(b * nz * ny * nx, 8, device=device, generator=torch.Generator(device).manual_seed(3))
+
+    def run(fn):
+        d = depth0.clone().requires_grad_(wrt in ("both", "depth"))
+        f = feat0.clone().requires_grad_(wrt in ("both", "feat"))
+        out = fn(d, f)  # [cells, C]
+        wanted = [t for t in (d, f) if t.requires_grad]
+        return out.detach(), torch.autograd.grad(out, wanted, grad)
+
+    def via_op(d, f):
+        return torch.ops.dgbev_warp.bev_pool_fwd(d, f, plan.ranks_depth, plan.runs(), *plan.schedule(),
+                                                 *plan.feat_runs(), b * nz * ny * nx)
+
+    def eager(d, f):  # the public function, back in the op's [cells, C] layout
+        out = bev_pool(d, f, plan)
+        nodes, todo = [], [out.grad_fn]
+        while todo:  # the autograd graph of the call: the eager path's node, not the custom op's
+            n = todo.pop()
+            nodes.append(type(n).__name__)
+            todo += [m for m, _ in n.next_functions if m is not None and len(nodes) < 20]
+        assert any("EagerPool" in n for n in nodes), nodes
+        return out.permute(0, 2, 3, 1).reshape(-1, 8)
+
+    (o1, g1), (o2, g2) = run(via_op), run(eager)
+    torch.testing.assert_close(o2, o1, rtol=0, atol=0)
+    assert len(g1) == len(g2) == (2 if wrt == "both" else 1)
+    for a, c in zip(g2, g1):
+        torch.testing.assert_close(a, c, rtol=0, atol=0)
+
+
 def test_torch_compile_matches_eager(device):
     torch._dynamo.reset()
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")

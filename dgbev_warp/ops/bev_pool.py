@@ -167,7 +167,12 @@ def _bev_pool_bwd(
     need_feat: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Backward of ``grad_out [n_cells, C]``: ``(grad_depth, grad_feat)`` shaped like ``depth`` / ``feat`` (zeros where
-    not requested)."""
+    not requested): :func:`_bwd_impl`."""
+    return _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat)
+
+
+def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth: bool, need_feat: bool):
+    """The body of the custom op ``bev_pool_bwd``; :class:`_EagerPool` calls it directly in eager mode."""
     init()
     C = feat.shape[-1]
     grad_depth = torch.zeros_like(depth)
@@ -211,6 +216,35 @@ def _backward(ctx, grad):
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
+
+
+class _EagerPool(torch.autograd.Function):
+    """The forward with autograd in eager mode, without the custom op's dispatch and autograd wrapper (≈ 20 % of the
+    host time of a forward+backward on tiny inputs, measured on the CPU): the same bodies (:func:`_fwd_impl`,
+    :func:`_bwd_impl`) as ``bev_pool_fwd`` / ``bev_pool_bwd``, so the results are those of the custom op bit for bit.
+    The public functions use it only where ``direct_call_ok`` holds; ``torch.compile`` and fake tensors get the
+    custom op. A backward on tensors that are not plain (compiled autograd) goes through ``bev_pool_bwd``."""
+
+    @staticmethod
+    def forward(ctx, depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells: int):
+        ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
+        return _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells)
+
+    @staticmethod
+    def backward(ctx, grad):
+        depth, feat, ranks_depth, runs, feat_runs, pixel_groups = ctx.saved_tensors
+        need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad = grad.contiguous()
+        body = _bwd_impl if direct_call_ok(grad, depth, feat) else _bev_pool_bwd
+        gd, gf = body(grad, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat)
+        return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8  # one entry per input
+
+
+def _pool_with_grad(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells: int):
+    """``[n_cells, C]`` with an autograd graph: :class:`_EagerPool` in eager mode, the custom op otherwise."""
+    if direct_call_ok(depth, feat):
+        return _EagerPool.apply(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells)
+    return _bev_pool_fwd(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells)
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
@@ -327,10 +361,12 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     if not needs_grad and direct_call_ok(depth, feat):
         out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), b * nz * ny * nx)
-    else:
-        bwd = plan.feat_runs() if needs_grad else _empty_feat_runs(plan.device)
-        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), *bwd,
-                            b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    elif needs_grad:
+        out = _pool_with_grad(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), *plan.feat_runs(),
+                              b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    else:  # traced (torch.compile) or a tensor subclass, without grad
+        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(),
+                            *_empty_feat_runs(plan.device), b * nz * ny * nx)
     # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
@@ -444,9 +480,11 @@ def bev_pool_v2(
     schedule = cell_schedule(runs)
     if not needs_grad and direct_call_ok(depth, feat):
         out = _fwd_impl(depth, feat, ranks_depth, runs, *schedule, n_cells)
+    elif needs_grad:
+        out = _pool_with_grad(depth, feat, ranks_depth, runs, *schedule, *runs_by_pixel(runs), n_cells)
     else:
-        bwd = runs_by_pixel(runs) if needs_grad else _empty_feat_runs(dev)
-        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, *bwd, n_cells)  # [B*Z*Y*X, C], BEVDet's layout
+        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, *_empty_feat_runs(dev), n_cells)
+    # out: [B*Z*Y*X, C], BEVDet's layout
     return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 
