@@ -39,6 +39,8 @@ WARP_VERSION=${WARP_VERSION:-1.20.1}
 WHEELS=(trimesh pyquaternion shapely nuscenes-devkit==1.2.0 lyft-dataset-sdk==0.0.8 descartes fire cachetools termcolor)
 if [ -d .devwarp/site ]; then  # on the GPU machine after `setup`: the carried warp and wheels, the sources as they are
   export PYTHONPATH=$root:$root/.devwarp/site:/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+  # the kernels package link (git-ignored): the tree copied in for each call may come without it
+  [ -e dgbev_warp/kernels ] || ln -sfn ../kernels dgbev_warp/kernels
 fi
 export PYTHONUNBUFFERED=1
 out=${OUT:-runs/gpu}
