@@ -207,12 +207,17 @@ def _setup_context(ctx, inputs, output):
     ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
 
 
-def _backward(ctx, grad):
+def _grads(ctx, grad, body):
+    """The inputs' gradients from what :func:`_setup_context` saved, computed by ``body`` (``bev_pool_bwd`` or its
+    implementation): one entry per forward input."""
     depth, feat, ranks_depth, runs, feat_runs, pixel_groups = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth,
-                           need_feat)
-    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8  # one entry per input
+    gd, gf = body(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat)
+    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8
+
+
+def _backward(ctx, grad):
+    return _grads(ctx, grad, _bev_pool_bwd)
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -226,18 +231,14 @@ class _EagerPool(torch.autograd.Function):
     custom op. A backward on tensors that are not plain (compiled autograd) goes through ``bev_pool_bwd``."""
 
     @staticmethod
-    def forward(ctx, depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells: int):
-        ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
+    def forward(ctx, *inputs):  # the inputs of bev_pool_fwd
+        _setup_context(ctx, inputs, None)
+        depth, feat, ranks_depth, runs, direct, chunks, long, _, _, n_cells = inputs
         return _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells)
 
     @staticmethod
     def backward(ctx, grad):
-        depth, feat, ranks_depth, runs, feat_runs, pixel_groups = ctx.saved_tensors
-        need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad = grad.contiguous()
-        body = _bwd_impl if direct_call_ok(grad, depth, feat) else _bev_pool_bwd
-        gd, gf = body(grad, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat)
-        return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8  # one entry per input
+        return _grads(ctx, grad, _bwd_impl if direct_call_ok(grad, *ctx.saved_tensors[:2]) else _bev_pool_bwd)
 
 
 def _pool_with_grad(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells: int):

@@ -605,10 +605,7 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     if not pairs:
         return None
     fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 3.6), squeeze=False)
-    colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue", "idd": "tab:orange",
-              "idd_dpa": "tab:purple", "dgbev_closed_form": "tab:cyan", "oracle_noflip": "tab:olive",
-              "oracle_imgflip": "tab:pink", "oracle_bevflip": "tab:gray",
-              "source_only_imgflip": "salmon", "dgbev_imgflip": "lightblue"}
+    colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:
             f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
