@@ -212,6 +212,64 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)
 
 
+_FLAT: dict[tuple, object] = {}  # (pointer, elements, element bytes) -> the struct of a flat contiguous array
+
+
+def flat_ctype(t: torch.Tensor, per_element: int = 1):
+    """The kernel-side struct of contiguous ``t`` as a flat 1-D array of ``numel / per_element`` elements (a
+    ``per_element``-vector each), without making the ``.view(-1, per_element)``; cached like :func:`_array_ctype`."""
+    size = t.element_size() * per_element
+    key = (t.data_ptr(), t.numel() // per_element, size)
+    struct = _FLAT.get(key)
+    if struct is None:
+        struct = _ArrayT(data=key[0], grad=0, ndim=1, shape=(key[1],), strides=(size,))
+        if len(_FLAT) >= _STRUCTS_MAX:
+            _FLAT.clear()
+        _FLAT[key] = struct
+    return struct
+
+
+class BoundLaunch:
+    """A recorded launch whose fixed arguments (a plan's index arrays, sizes) are set once: a call sets only the
+    arguments that change (flat contiguous tensors, see :func:`flat_ctype`) and launches on torch's current stream.
+
+    ``inputs`` is a full argument list as for :func:`launch` (the changing tensors included, with the dtypes and
+    element types they will have); ``variable`` maps each changing argument's index to its elements per kernel
+    element (1, or 4 for a 4-vector array). The caller keeps the fixed tensors alive as long as the object and uses
+    it from one thread."""
+
+    __slots__ = ("cmd", "slots", "device", "cuda", "_ready")
+
+    def __init__(self, kernel, dim, inputs, device: torch.device, variable: dict[int, int]):
+        self.device = device
+        self.cuda = device.type == "cuda"
+        self._ready = False
+        if (dim if isinstance(dim, int) else math.prod(dim)) == 0 or _ArrayT is None:
+            self.cmd, self.slots = None, ()
+            return
+        wdev = warp_device(device)
+        self.cmd = _record(kernel, dim, inputs, wdev)
+        for i, x in enumerate(inputs):
+            if i in variable:
+                continue
+            if isinstance(x, Typed):
+                self.cmd.set_param_at_index_from_ctype(i, _array_ctype(x.tensor, len(getattr(x.dtype, "_shape_", ()))
+                                                                      or 1))
+            elif isinstance(x, torch.Tensor):
+                self.cmd.set_param_at_index_from_ctype(i, _array_ctype(x, 0))
+            else:
+                self.cmd.set_param_at_index(i, x)
+        self.slots = tuple(variable.items())
+
+    def __call__(self, *tensors: torch.Tensor) -> None:
+        cmd = self.cmd
+        if cmd is None:
+            return
+        for (i, per), t in zip(self.slots, tensors):
+            cmd.set_param_at_index_from_ctype(i, flat_ctype(t, per))
+        cmd.launch(stream=warp_stream(self.device) if self.cuda else None)
+
+
 def direct_call_ok(*tensors: torch.Tensor) -> bool:
     """True when an op may run its implementation directly instead of through its ``torch.library`` custom op:
     eager mode (not traced by ``torch.compile``/``torch.export``) and plain tensors only (no FakeTensor or other

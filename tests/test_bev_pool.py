@@ -104,8 +104,11 @@ def test_plan_is_sorted_and_reusable(device):
     assert bool((plan.ranks_bev[1:] >= plan.ranks_bev[:-1]).all())
     assert int(plan.interval_lengths.sum()) == plan.num_points
     assert torch.unique(plan.ranks_bev).numel() == plan.num_intervals
-    first = plan.feat_runs()
-    assert plan.feat_runs() is first and plan.runs() is plan.runs()  # built once, cached
+    first = plan._feat_runs()
+    assert plan._feat_runs() is first and plan._runs() is plan._runs()  # built once, cached
+    # what the public methods hand out are copies of the cached arrays: equal, but not what the kernels read
+    assert plan.runs() is not plan._runs() and torch.equal(plan.runs(), plan._runs())
+    assert all(a is not b and torch.equal(a, b) for a, b in zip(plan.feat_runs(), first))
     runs = plan.runs()  # [4, R]: start, length, cell, pixel
     assert int(runs[1].sum()) == plan.num_points and bool((runs[1] >= 1).all())
     assert torch.equal(runs[0][1:], (runs[0] + runs[1])[:-1])  # consecutive stretches covering all points
@@ -279,7 +282,7 @@ def test_direct_call_without_graph_equals_custom_op(device):
 
 @pytest.mark.parametrize("wrt", ["both", "depth", "feat"])
 def test_eager_autograd_path_equals_custom_op(device, wrt):
-    """With grad in eager mode bev_pool skips the custom op (``_EagerPool``): output and gradients must be the custom
+    """With grad in eager mode bev_pool skips the custom op (``_EagerProgramPool``): output and gradients must be the custom
     op's bit for bit, for each set of inputs that require grad, on a plan with chunked cells."""
     depth0, feat0, geom = make_inputs((2, 2, 6, 3, 4), 8, device, "dense", torch.float32)
     plan = build_pool_plan(geom, GRID, max_chunk=2)
@@ -304,7 +307,7 @@ def test_eager_autograd_path_equals_custom_op(device, wrt):
             n = todo.pop()
             nodes.append(type(n).__name__)
             todo += [m for m, _ in n.next_functions if m is not None and len(nodes) < 20]
-        assert any("EagerPool" in n for n in nodes), nodes
+        assert any("EagerProgramPool" in n for n in nodes), nodes
         return out.permute(0, 2, 3, 1).reshape(-1, 8)
 
     (o1, g1), (o2, g2) = run(via_op), run(eager)

@@ -111,7 +111,8 @@ def test_graph_replay_matches_eager(dev, dtype, max_chunk, backward):
 def test_capture_needs_a_prepared_plan(dev):
     """Inside a capture, a plan whose derived arrays are not built yet is refused with a RuntimeError that says what
     to do (the arrays need host reads, which would break the capture); after ``plan.prepare()`` the same capture
-    works and replays as eager. ``bev_pool_v2``, which checks and plans on the host on every call, is refused too."""
+    works and replays as eager. ``bev_pool_v2``, which reads nothing back (its index checks run in its kernel), is
+    captured as it is and replays as eager."""
     device = torch.device(dev)
     gen = torch.Generator(device=device).manual_seed(2)
     depth, feat, grad = inputs(device, torch.float32, gen)
@@ -127,10 +128,16 @@ def test_capture_needs_a_prepared_plan(dev):
             pool(depth, feat, grad, plan, False)
     ranks = (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, (2, GRID.nz, GRID.ny, GRID.nx, C),
              plan.interval_starts, plan.interval_lengths)
-    with pytest.raises(RuntimeError, match="bev_pool_v2 .* CUDA graph"):
-        with torch.cuda.graph(torch.cuda.CUDAGraph(), stream=stream):
-            with torch.no_grad():
-                bev_pool_v2(depth, feat, *ranks)
+    with torch.cuda.stream(stream), torch.no_grad():
+        eager_v2 = bev_pool_v2(depth, feat, *ranks)
+    torch.cuda.current_stream(device).wait_stream(stream)
+    v2_graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(v2_graph, stream=stream), torch.no_grad():
+        static_v2 = bev_pool_v2(depth, feat, *ranks)
+    static_v2.zero_()
+    v2_graph.replay()
+    torch.cuda.synchronize(device)
+    assert torch.equal(static_v2, eager_v2) and static_v2.abs().max() > 0.1
     assert plan.prepare(backward=False) is plan and plan.unprepared(backward=False) == []
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph, stream=stream):
@@ -167,5 +174,5 @@ def test_prepare_builds_what_a_call_needs(device):
     plan.prepare()
     assert plan.unprepared(backward=True) == []
     runs = plan.runs()
-    runs[0, :1] = runs[0, :1]  # a derived array written in place is rebuilt from the ranks
-    assert plan.unprepared(backward=False) == ["runs", "schedule"]  # all are dropped and rebuilt
+    runs[0, :1] = runs[0, :1]  # what runs() hands out is a copy: the plan's own arrays are untouched
+    assert plan.unprepared(backward=True) == []

@@ -41,8 +41,8 @@ def test_matches_loop_and_bev_pool(device):
     B, Z, Y, X, C = ranks[3]
     assert out.shape == (B, C, Z, Y, X) and out.dtype == depth.dtype
     torch.testing.assert_close(out.cpu(), loop_bev_pool_v2(depth, feat, *ranks), rtol=1e-12, atol=1e-12)
-    # bev_pool stacks z-major: torch.cat(out.unbind(2), 1)
-    torch.testing.assert_close(bev_pool(depth, feat, plan), torch.cat(out.unbind(2), 1), rtol=0, atol=0)
+    # bev_pool stacks z-major: torch.cat(out.unbind(2), 1) (the same sums, in another order: runs, then points)
+    torch.testing.assert_close(bev_pool(depth, feat, plan), torch.cat(out.unbind(2), 1), rtol=1e-12, atol=1e-12)
 
 
 def test_unsorted_feature_order_and_grads(device):
@@ -155,12 +155,38 @@ def test_inconsistent_intervals_rejected(device):
     sl = torch.cat([l[:i], torch.ones_like(l[:1]), l[i:i + 1] - 1, l[i + 1:]])
     with pytest.raises(ValueError, match="more than one interval"):
         _call(depth, feat, ranks, interval_starts=ss, interval_lengths=sl)
-    # a repeated depth rank would lose gradient
+    # a repeated depth rank: both points' products in the forward, the sum of their gradients in the backward
     rd2 = rd.clone()
     rd2[1] = rd2[0]
-    _call(depth, feat, ranks, ranks_depth=rd2)  # fine without grad
-    with pytest.raises(ValueError, match="ranks_depth must not repeat"):
-        _call(depth.requires_grad_(True), feat, ranks, ranks_depth=rd2)
+    d = depth.detach().double().requires_grad_(True)
+    f = feat.detach().double().requires_grad_(True)
+    out = _call(d, f, ranks, ranks_depth=rd2)
+    torch.testing.assert_close(out.cpu(), loop_bev_pool_v2(d, f, rd2, rf, rb, shape5, s, l))
+    assert torch.autograd.gradcheck(lambda d, f: _call(d, f, ranks, ranks_depth=rd2), (d, f))
+
+
+def test_bad_values_are_flagged_without_a_host_read_and_reported(device):
+    """The default (deferred) check on CUDA: the bad call returns NaN in the cells concerned and the error comes at
+    the next call or at check_bev_pool_v2(); on the CPU at once. check="sync" raises in the call itself."""
+    from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, check_bev_pool_v2
+
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    rd, rf, rb, shape5, s, l = ranks
+    rd_bad = rd.clone()
+    rd_bad[0] = depth.numel() + 7
+    for check in ("sync", "deferred"):
+        with pytest.raises(BevPoolV2IndexError, match="ranks_depth must lie"):
+            out = bev_pool_v2(depth, feat, rd_bad, rf, rb, shape5, s, l, check=check)
+            assert device.type == "cuda" and check == "deferred"  # only there does the call return
+            cell = int(rb[0])
+            B, Z, Y, X, C = shape5
+            assert torch.isnan(out.permute(0, 2, 3, 4, 1).reshape(-1, C)[cell]).all()  # the bad interval's cell
+            assert not torch.isnan(out).all()  # the others are summed
+            check_bev_pool_v2(device)
+        good = bev_pool_v2(depth, feat, *ranks)  # the report is cleared: later calls are fine
+        torch.testing.assert_close(good.cpu(), loop_bev_pool_v2(depth, feat, *ranks).float())
+    with pytest.raises(ValueError, match="check must be one of"):
+        bev_pool_v2(depth, feat, *ranks, check="none")
 
 
 def test_takes_what_bevdet_passes(device):
@@ -206,3 +232,31 @@ def test_plan_from_bevdet_is_the_same_pooling(device):
     wrong = plan_from_bevdet((2, 2, 4, 3, 2), rd, rf, rb, shape5, s, l)  # not the depth these arrays index
     with pytest.raises(ValueError, match="ranks_depth|ranks_feat|input_shape"):
         bev_pool(depth[..., :2].contiguous(), feat[..., :2, :].contiguous(), wrong)
+
+
+def test_opcheck_v2_custom_ops(device):
+    """The drop-in's custom ops (what torch.compile and fake tensors get) pass opcheck, forward and backward."""
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32, shape=(1, 2, 3, 2, 3), C=4)
+    rd, rf, rb, shape5, s, l = ranks
+    B, Z, Y, X, C = shape5
+    args = (depth.requires_grad_(True), feat.requires_grad_(True), rd, rf, rb, s, l, B * Z * Y * X)
+    torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_v2_fwd.default, args)
+    grad = torch.randn(B * Z * Y * X, C, device=device)
+    torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_v2_bwd.default,
+                          (grad, depth.detach(), feat.detach(), rd, rf, rb, True, True))
+
+
+def test_v2_compiled_matches_eager(device):
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    d = depth.clone().requires_grad_(True)
+    f = feat.clone().requires_grad_(True)
+    compiled = torch.compile(lambda a, b: bev_pool_v2(a, b, *ranks), backend="aot_eager", fullgraph=False)
+    out_c = compiled(d, f)
+    out_e = bev_pool_v2(depth, feat, *ranks)
+    torch.testing.assert_close(out_c, out_e, rtol=0, atol=0)
+    g = torch.randn_like(out_c)
+    gd, gf = torch.autograd.grad(out_c, (d, f), g)
+    d2, f2 = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
+    rgd, rgf = torch.autograd.grad(bev_pool_v2(d2, f2, *ranks), (d2, f2), g)
+    torch.testing.assert_close(gd, rgd, rtol=0, atol=0)
+    torch.testing.assert_close(gf, rgf, rtol=0, atol=0)

@@ -241,6 +241,32 @@ def case_sealed_ranks_data_swapped(dev):
     bev_pool(depth, feat, plan)
 
 
+def case_sealed_ranks_written_around_the_version_counter(dev):
+    # writes that torch cannot see (a NumPy view on the CPU, .data elsewhere) after a first call: the kernels read the
+    # plan's sealed copy of its ranks, so they pool what the plan was sealed with and never the written index
+    depth, feat, geom = inputs(dev)
+    plan = build_pool_plan(geom, GRID)
+    bev_pool(depth, feat, plan)
+    if dev.type == "cpu":
+        plan.ranks.numpy()[0, 0] = FAR
+        plan.ranks.numpy()[2, -1] = FAR
+    else:
+        plan.ranks.data[0, 0] = FAR
+        plan.ranks.data[2, -1] = FAR
+    d = depth.clone().requires_grad_(True)
+    out = bev_pool(d, feat, plan)
+    (g,) = torch.autograd.grad(out, (d,), torch.ones_like(out))
+    return same_as_reference(out, depth, feat, geom) and bool(torch.isfinite(g).all())
+
+
+def case_numpy_write_before_the_first_call(dev):
+    # the same before any call: the runs are built later, from the sealed copy as well
+    depth, feat, geom = inputs(dev)
+    plan = build_pool_plan(geom, GRID)
+    (plan.ranks.numpy() if dev.type == "cpu" else plan.ranks.data)[1, :] = FAR
+    return same_as_reference(bev_pool(depth, feat, plan), depth, feat, geom)
+
+
 def case_cached_runs_written_in_place(dev):
     depth, feat, geom = inputs(dev)
     plan = build_pool_plan(geom, GRID)
@@ -349,6 +375,8 @@ EXPECT = {
     "c_overflows_output": ("ValueError", ["feat has C=200 channels", "more than 2**31-1 elements"]),
     "sealed_ranks_written_in_place": ("ValueError", ["plan.ranks_bev must lie in [0, 192)"]),
     "sealed_ranks_data_swapped": ("ValueError", ["plan.ranks_depth must lie in [0, 72)"]),
+    "sealed_ranks_written_around_the_version_counter": (None, []),
+    "numpy_write_before_the_first_call": (None, []),
     "cached_runs_written_in_place": (None, []),
     "cached_schedule_written_in_place": (None, []),
     "cached_feat_runs_written_in_place": (None, []),

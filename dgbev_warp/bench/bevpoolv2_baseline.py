@@ -8,11 +8,11 @@ What the baseline runs, per call (as BEVDet's ``bev_pool_v2`` / ``QuickCumsumCud
   channel) summing ``depth[ranks_depth[p]] * feat[ranks_feat[p], c]`` over the points ``p`` of its interval (a run
   of equal ``ranks_bev`` in the cell-sorted point list) and writing the sum to the interval's cell; finally
   ``permute(0, 4, 1, 2, 3).contiguous()`` to ``[B, C, Z, Y, X]``.
-* backward: the points re-sorted by ``ranks_feat`` on every call (``argsort``), the intervals of equal ``ranks_feat``
-  found with ``torch.where`` (a host read of their count), then one thread per feature interval: for each of its
-  points the depth gradient (a dot product of the output gradient and the feature row over the channels), then for
-  each channel the feature gradient (a sum over the interval's points). No float atomics: every depth entry and
-  every feature row is written by one thread.
+* backward (BEVDet's ``QuickCumsumCuda.backward`` with its ``bev_pool_v2_backward_opt`` kernel): the points
+  re-sorted by ``ranks_feat`` on every call (``argsort``), the intervals of equal ``ranks_feat`` found with
+  ``torch.where`` (a host read of their count), zeroed gradients, then one thread per (feature interval, channel):
+  for each of the interval's points this channel's term of the depth gradient, added with ``atomicAdd`` (so the
+  depth gradient is not bitwise reproducible), and this channel's sum of the feature-row gradient.
 
 The same per-thread code (``bp_fwd_thread`` / ``bp_bwd_thread`` in :data:`SOURCE`) is compiled twice: by ``nvcc``
 into ``__global__`` kernels launched on torch's current CUDA stream (CUDA tensors; CUDA-graph capturable for the
@@ -51,7 +51,7 @@ _INT32_MAX = 2**31 - 1
 _BLOCK = 256  # threads per block, as BEVDet
 
 SOURCE = r"""
-// BEVPoolv2: one thread per (interval, channel) forward, one thread per feature interval backward (float32).
+// BEVPoolv2: one thread per (interval, channel) forward and backward (float32).
 #include <stdint.h>
 
 #ifndef BP_BLOCK
@@ -81,28 +81,31 @@ BP_HD static inline void bp_fwd_thread(long long idx, int c, int n_intervals, co
   out[ranks_bev[start] * c + ch] = sum;
 }
 
-// Backward of thread idx = one interval of equal ranks_feat (points sorted by ranks_feat): the depth gradient of
-// each of its points, then the gradient of its feature row, channel by channel.
+#if defined(__CUDA_ARCH__)
+#define BP_ATOMIC_ADD(p, v) atomicAdd((p), (v))
+#else
+#define BP_ATOMIC_ADD(p, v) (*(p) += (v))
+#endif
+
+// Backward of thread idx = feature interval * c + channel (BEVDet's bev_pool_grad_kernel_opt algorithm; points
+// sorted by ranks_feat): for each point of the interval, this channel's term of the depth gradient added atomically
+// (the c threads of a point add into one entry), and this channel of the interval's feature-row gradient summed.
 BP_HD static inline void bp_bwd_thread(long long idx, int c, int n_intervals, const float* out_grad,
                                        const float* depth, const float* feat, const int* ranks_depth,
                                        const int* ranks_feat, const int* ranks_bev, const int* interval_starts,
                                        const int* interval_lengths, float* depth_grad, float* feat_grad) {
-  if (idx >= n_intervals) return;
-  const int start = interval_starts[idx];
-  const int length = interval_lengths[idx];
+  const int interval = (int)(idx / c);
+  const int ch = (int)(idx % c);
+  if (interval >= n_intervals) return;
+  const int start = interval_starts[interval];
+  const int length = interval_lengths[interval];
+  float sum = 0.0f;
   for (int i = 0; i < length; ++i) {
-    const float* g = out_grad + ranks_bev[start + i] * c;
-    const float* f = feat + ranks_feat[start + i] * c;
-    float dot = 0.0f;
-    for (int ch = 0; ch < c; ++ch) dot += g[ch] * f[ch];
-    depth_grad[ranks_depth[start + i]] = dot;
+    const float g = out_grad[ranks_bev[start + i] * c + ch];
+    BP_ATOMIC_ADD(depth_grad + ranks_depth[start + i], g * feat[ranks_feat[start + i] * c + ch]);
+    sum += g * depth[ranks_depth[start + i]];
   }
-  float* fg = feat_grad + ranks_feat[start] * c;
-  for (int ch = 0; ch < c; ++ch) {
-    float sum = 0.0f;
-    for (int i = 0; i < length; ++i) sum += out_grad[ranks_bev[start + i] * c + ch] * depth[ranks_depth[start + i]];
-    fg[ch] = sum;
-  }
+  feat_grad[ranks_feat[start] * c + ch] = sum;
 }
 
 extern "C" {
@@ -122,7 +125,8 @@ int bevpoolv2_backward_host(int c, int n_intervals, const float* out_grad, const
                             const int* ranks_depth, const int* ranks_feat, const int* ranks_bev,
                             const int* interval_starts, const int* interval_lengths, float* depth_grad,
                             float* feat_grad) {
-  for (long long idx = 0; idx < n_intervals; ++idx)
+  const long long n = (long long)n_intervals * c;
+  for (long long idx = 0; idx < n; ++idx)
     bp_bwd_thread(idx, c, n_intervals, out_grad, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts,
                   interval_lengths, depth_grad, feat_grad);
   return 0;
@@ -178,8 +182,9 @@ int bevpoolv2_backward_cuda(int c, int n_intervals, const float* out_grad, const
                             const int* ranks_depth, const int* ranks_feat, const int* ranks_bev,
                             const int* interval_starts, const int* interval_lengths, float* depth_grad,
                             float* feat_grad, void* stream) {
-  if (n_intervals == 0) return 0;
-  const unsigned int blocks = (unsigned int)((n_intervals + BP_BLOCK - 1) / BP_BLOCK);
+  const long long n = (long long)n_intervals * c;
+  if (n == 0) return 0;
+  const unsigned int blocks = (unsigned int)((n + BP_BLOCK - 1) / BP_BLOCK);
   bevpoolv2_bwd_kernel<<<blocks, BP_BLOCK, 0, (cudaStream_t)stream>>>(
       c, n_intervals, out_grad, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
       depth_grad, feat_grad);

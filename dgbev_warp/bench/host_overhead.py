@@ -29,7 +29,7 @@ def main() -> int:
 
     import dgbev_warp
     from dgbev_warp.grid import BEVGrid
-    from dgbev_warp.ops.bev_pool import bev_pool
+    from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_v2
     from dgbev_warp.ops.mat3 import inverse_3x3
     from dgbev_warp.ops.pool_plan import build_pool_plan
     from dgbev_warp.ops.warp_perspective import warp_perspective
@@ -47,6 +47,14 @@ def main() -> int:
     print(f"bev_pool fwd with grad: {best_us(lambda: bev_pool(dg, fg, plan), 1000):.1f} us/call")
     print(f"bev_pool fwd+bwd: {best_us(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), g), 1000):.1f} "
           f"us/call")
+    B, nz, ny, nx = plan.bev_shape
+    v2 = (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, (B, nz, ny, nx, 4), plan.interval_starts,
+          plan.interval_lengths)
+    g5 = torch.rand(1, 4, nz, ny, nx)
+    with torch.no_grad():
+        print(f"bev_pool_v2 (drop-in), no grad: {best_us(lambda: bev_pool_v2(depth, feat, *v2), 1000):.1f} us/call")
+    print(f"bev_pool_v2 (drop-in) fwd+bwd: "
+          f"{best_us(lambda: torch.autograd.grad(bev_pool_v2(dg, fg, *v2), (dg, fg), g5), 1000):.1f} us/call")
     m = torch.randn(1, 6, 3, 3) + 3 * torch.eye(3)
     print(f"inverse_3x3 [1, 6, 3, 3] (the frustum op's): {best_us(lambda: inverse_3x3(m), 5000):.1f} us/call")
     return 0

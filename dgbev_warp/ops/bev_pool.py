@@ -6,7 +6,8 @@ Convention:
     kept point adds ``depth[b, n, d, h, w] * feat[b, n, h, w, :]`` to its BEV cell. :func:`bev_pool` returns
     ``[B, nz*C, ny, nx]`` (row = y cell, column = x cell, as ``docs/conventions.md``); for ``nz > 1`` channels are
     stacked z-major (channel ``z*C + c``), exactly BEVDet's ``torch.cat(x.unbind(2), 1)`` of ``[B, C, Z, Y, X]``.
-    :func:`bev_pool_v2` is a drop-in for BEVDet/mmdet3d's op: output ``[B, C, Z, Y, X]``.
+    :func:`bev_pool_v2` (:mod:`dgbev_warp.ops.bev_pool_v2`) is a drop-in for BEVDet/mmdet3d's op on its arrays: output
+    ``[B, C, Z, Y, X]``.
 
 Memory layout: the kernels write cell-major, channel-last rows (``[B*nz*ny*nx, C]``, each a contiguous write).
 With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e. a ``[B, C, ny, nx]`` tensor in
@@ -15,21 +16,26 @@ With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e.
 returns a contiguous tensor, as BEVDet's op does.
 
 Determinism: the kernels work on the plan's *runs* (the depth bins of one camera ray inside one cell, see
-:func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward sums each run's depths into a run weight (one thread per
-run), then runs one thread per (cell, channel) over the cell's runs in plan order (cells with more than
-``plan.max_chunk`` runs in chunks, then the chunks in order); the backward of ``depth`` is one thread per run (a dot
-product over channels, written to the run's depth bins), the backward of ``feat`` one thread per (feature pixel,
-channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. float16 /
-bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary), float32 and float64 inputs
-are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
-``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows.
+:func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward is one launch: one thread per (cell, channels) over the
+cell's runs in plan order, each run's depths summed into its weight inside the thread (cells with more than
+``plan.max_chunk`` runs in chunks, then a second launch adds the chunks in order); the backward is one launch for
+both gradients: one thread per run for ``depth`` (a dot product over channels, written to the run's depth bins) and
+one per (feature pixel, channels) for ``feat`` over the runs sorted by pixel. No float atomics anywhere, so results
+are bitwise reproducible. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the
+boundary), float32 and float64 inputs are accepted; sums run in float32 (float64 for float64 inputs) and the output
+has the input dtype. No ``[points, C]`` tensor is materialised; the only scratch is the chunks' partial rows.
+
+Host work per eager call: the plan records its launches once per (dtype, C, device, thread) with its index arrays
+set (``_Program``), so a call checks its inputs, compares the plan's seal, allocates the zeroed output (and, with
+grad, two zeroed gradients) and sets the three or four changing pointers of one or two recorded launches;
+``docs/benchmarks.md`` has the measurements.
 
 CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
 call that built what the capture's calls need), a :func:`bev_pool` call is only launches on torch's current stream and
 torch ops of fixed shapes, so the forward and the backward can be captured with ``torch.cuda.graph`` and replayed
 with new values in the same input tensors. Inside a capture an unprepared plan is refused with a ``RuntimeError``
-(its host reads would break the capture); so is :func:`bev_pool_v2`, which checks and plans on the host on every
-call. Warm up (one eager call per dtype and stream) before capturing, as for any op: the first call of a kernel
+(its host reads would break the capture). :func:`bev_pool_v2` reads nothing back on its default path and can be
+captured as it is. Warm up (one eager call per dtype and stream) before capturing, as for any op: the first call of a kernel
 signature records its launch and loads the Warp module.
 
 Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_fwd`` /
@@ -39,17 +45,24 @@ Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp
 from __future__ import annotations
 
 import operator
+import threading
 
 import torch
 import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan, cell_schedule, runs_by_pixel, runs_of
+from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
+from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
+from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
+from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
+from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_reference
+from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import Typed, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
 
-__all__ = ["bev_pool", "bev_pool_v2", "plan_from_bevdet", "bev_pool_from_geometry", "SUPPORTED_DTYPES"]
+__all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
+           "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]
 
 SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 _INT32_MAX = 2**31 - 1
@@ -71,47 +84,18 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
-    """``w[j] = Σ depth[ranks_depth[p]]`` over the points of run ``j`` (accumulator dtype): ``[R]``."""
-    w = torch.empty(starts.shape[0], dtype=_acc(depth.dtype), device=depth.device)  # [R]
-    launch(K.run_weight_kernel, w.shape[0], [depth.view(-1), ranks_depth, starts, lengths, w], depth.device)
-    return w
+_NO_PARTIAL: dict[tuple, torch.Tensor] = {}  # (device, dtype, C) -> an empty [0, C] partial buffer
 
 
-def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
-    """``out[row_i] = Σ_j w[j] · rows[run_row[j]]`` over the runs ``j`` of each interval ``i`` of the schedule
-    ``direct, chunks, long`` (see :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward
-    (feat → cells) and the backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks
-    through a partial buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in
-    order."""
-    C = rows.shape[-1]
-    if C == 0:
-        return
-    dev = rows.device
-    v4 = _vec4(rows.dtype, C)
-    partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=dev)  # [n_chunks, C]
-    for sched, dst in ((direct, out), (chunks, partial)):
-        m = sched.shape[1]
-        if m == 0:  # (no launch to build: most plans have no long intervals)
-            continue
-        if v4 is not None:
-            # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
-            wide = dev.type == "cpu" and C % 16 == 0
-            kernel, per = (K.run_sum_vec4x4_kernel, C // 16) if wide else (K.run_sum_vec4_kernel, C // 4)
-            launch(kernel, m * per, [w, Typed(rows.view(-1, 4), v4), run_row, sched[0], sched[1], sched[2], C // 4,
-                                     Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], dev)
-        else:
-            launch(K.run_sum_kernel, m * C,
-                   [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], dev)
-    m = long.shape[1]
-    if m == 0:
-        return
-    if v4 is not None:
-        launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
-               [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], C // 4, Typed(out.view(-1, 4), v4)],
-               dev)
-    else:
-        launch(K.chunk_reduce_kernel, m * C, [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)], dev)
+def _partial(n: int, C: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The chunks' partial rows ``[n, C]`` in the accumulator type (an empty buffer, made once, when there are none)."""
+    if n:
+        return torch.empty(n, C, dtype=dtype, device=device)
+    key = (device, dtype, C)
+    empty = _NO_PARTIAL.get(key)
+    if empty is None:
+        empty = _NO_PARTIAL[key] = torch.empty(0, C, dtype=dtype, device=device)
+    return empty
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
@@ -122,13 +106,36 @@ def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
 # ``list[Tensor]`` argument costs more than its tensors passed one by one (a no-op op with this signature, with grad:
 # 69 µs with two lists of three, 45 µs with the same tensors as separate arguments).
 def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int) -> torch.Tensor:
-    """Forward: ``[n_cells, C]``, cell-major and channel-last. The body of the custom op ``bev_pool_fwd``; the public
-    functions call it directly when no autograd graph is needed in eager mode (``direct_call_ok``)."""
+    """Forward: ``[n_cells, C]``, cell-major and channel-last; one launch (two when some cell has more than
+    ``max_chunk`` runs). The body of the custom op ``bev_pool_fwd``; the public functions call it directly when no
+    autograd graph is needed in eager mode (``direct_call_ok``)."""
     init()
-    out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
-    if runs.shape[1] and feat.shape[-1]:
-        w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
-        _run_sum(w, feat, runs[3], direct, chunks, long, out)  # rows of feat per pixel → rows of out per cell
+    C = feat.shape[-1]
+    dev = feat.device
+    out = torch.zeros(n_cells, C, dtype=feat.dtype, device=dev)
+    if runs.shape[1] == 0 or C == 0:
+        return out
+    v4 = _vec4(feat.dtype, C)
+    acc = _acc(feat.dtype)
+    partial = _partial(chunks.shape[1], C, acc, dev)  # [n_chunks, C]
+    m = direct.shape[1] + chunks.shape[1]
+    if v4 is not None:
+        quads = C // 4
+        # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
+        wide = dev.type == "cpu" and C % 16 == 0
+        kernel, per_row = (K.pool_sum_vec4x4_kernel, C // 16) if wide else (K.pool_sum_vec4_kernel, quads)
+        launch(kernel, m * per_row, [depth.view(-1), ranks_depth, runs, Typed(feat.view(-1, 4), v4), direct, chunks,
+                                     quads, Typed(out.view(-1, 4), v4), Typed(partial.view(-1, 4), wp.vec4f)], dev)
+        if long.shape[1]:
+            launch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                   [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], quads,
+                    Typed(out.view(-1, 4), v4)], dev)
+    else:
+        launch(K.pool_sum_kernel, m * C, [depth.view(-1), ranks_depth, runs, feat.view(-1), direct, chunks, C,
+                                         out.view(-1), partial.view(-1)], dev)
+        if long.shape[1]:
+            launch(K.chunk_reduce_kernel, long.shape[1] * C,
+                   [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)], dev)
     return out
 
 
@@ -172,28 +179,30 @@ def _bev_pool_bwd(
 
 
 def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth: bool, need_feat: bool):
-    """The body of the custom op ``bev_pool_bwd``; :class:`_EagerPool` calls it directly in eager mode."""
+    """The body of the custom op ``bev_pool_bwd``: one launch for both gradients (eager calls run the same launch
+    through :class:`_Program`)."""
     init()
     C = feat.shape[-1]
-    grad_depth = torch.zeros_like(depth)
-    grad_feat = torch.zeros_like(feat)
+    grad_depth, grad_feat = torch.zeros_like(depth), torch.zeros_like(feat)
     r = runs.shape[1]
-    if r == 0 or C == 0:
+    if r == 0 or C == 0 or not (need_depth or need_feat):
         return grad_depth, grad_feat
+    dev = feat.device
+    n_depth_threads = r if need_depth else 0
     v4 = _vec4(feat.dtype, C)
-    if need_depth:
-        if v4 is not None:
-            launch(K.run_grad_depth_vec4_kernel, r,
-                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, runs, C // 4,
-                    grad_depth.view(-1)], feat.device)
-        else:
-            launch(K.run_grad_depth_kernel, r,
-                   [grad_out.view(-1), feat.view(-1), ranks_depth, runs, C, _zero(feat.dtype), grad_depth.view(-1)],
-                   feat.device)
-    if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
-        w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
-        no_chunks = pixel_groups[:, :0]  # a pixel has at most D runs: never chunked
-        _run_sum(w, grad_out, feat_runs[2], pixel_groups, no_chunks, no_chunks, grad_feat)
+    if v4 is not None:
+        quads = C // 4
+        per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1  # the CPU: 16 channels per feat thread
+        n_feat_threads = pixel_groups.shape[1] * (quads // per_thread) if need_feat else 0
+        launch(K.pool_grad_vec4_kernel, n_depth_threads + n_feat_threads,
+               [Typed(grad_out.view(-1, 4), v4), depth.view(-1), Typed(feat.view(-1, 4), v4), ranks_depth, runs,
+                feat_runs, pixel_groups, n_depth_threads, quads, per_thread, grad_depth.view(-1),
+                Typed(grad_feat.view(-1, 4), v4)], dev)
+    else:
+        n_feat_threads = pixel_groups.shape[1] * C if need_feat else 0
+        launch(K.pool_grad_kernel, n_depth_threads + n_feat_threads,
+               [grad_out.view(-1), depth.view(-1), feat.view(-1), ranks_depth, runs, feat_runs, pixel_groups,
+                n_depth_threads, C, _zero(feat.dtype), grad_depth.view(-1), grad_feat.view(-1)], dev)
     return grad_depth, grad_feat
 
 
@@ -207,45 +216,131 @@ def _setup_context(ctx, inputs, output):
     ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
 
 
-def _grads(ctx, grad, body):
-    """The inputs' gradients from what :func:`_setup_context` saved, computed by ``body`` (``bev_pool_bwd`` or its
-    implementation): one entry per forward input."""
+def _backward(ctx, grad):
     depth, feat, ranks_depth, runs, feat_runs, pixel_groups = ctx.saved_tensors
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = body(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth, need_feat)
+    gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth,
+                           need_feat)
     return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8
-
-
-def _backward(ctx, grad):
-    return _grads(ctx, grad, _bev_pool_bwd)
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
-class _EagerPool(torch.autograd.Function):
-    """The forward with autograd in eager mode, without the custom op's dispatch and autograd wrapper (≈ 20 % of the
-    host time of a forward+backward on tiny inputs, measured on the CPU): the same bodies (:func:`_fwd_impl`,
-    :func:`_bwd_impl`) as ``bev_pool_fwd`` / ``bev_pool_bwd``, so the results are those of the custom op bit for bit.
-    The public functions use it only where ``direct_call_ok`` holds; ``torch.compile`` and fake tensors get the
-    custom op. A backward on tensors that are not plain (compiled autograd) goes through ``bev_pool_bwd``."""
+class _Program:
+    """The launches of one plan for one (dtype, C, device, thread) in eager mode: recorded once with the plan's arrays
+    set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat and the outputs. The same
+    kernels and arguments as :func:`_fwd_impl` / :func:`_bwd_impl`, so the same results bit for bit."""
+
+    def __init__(self, plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device):
+        init()
+        self.plan, self.dtype, self.C, self.device = plan, dtype, C, device
+        b, nz, ny, nx = plan.bev_shape
+        self.n_cells = b * nz * ny * nx
+        self.ranks_depth = plan._kernel_ranks()[0]
+        self.runs = plan._runs()
+        direct, chunks, long = plan._schedule()
+        self.acc = _acc(dtype)
+        self.n_chunks = chunks.shape[1]
+        self.v4 = _vec4(dtype, C)
+        self.empty = self.runs.shape[1] == 0 or C == 0
+        self._bwd = None
+        if self.empty:
+            return
+        stub = torch.empty(0, dtype=dtype, device=device)
+        acc_stub = torch.empty(0, dtype=self.acc, device=device)
+        m = direct.shape[1] + chunks.shape[1]
+        if self.v4 is not None:
+            quads = C // 4
+            wide = device.type == "cpu" and C % 16 == 0
+            kernel, per_row = (K.pool_sum_vec4x4_kernel, C // 16) if wide else (K.pool_sum_vec4_kernel, quads)
+            v = lambda t, vt: Typed(t.view(-1, 4), vt)  # noqa: E731
+            self.fwd = BoundLaunch(kernel, m * per_row, [stub, self.ranks_depth, self.runs, v(stub, self.v4), direct,
+                                                         chunks, quads, v(stub, self.v4), v(acc_stub, wp.vec4f)],
+                                   device, {0: 1, 3: 4, 7: 4, 8: 4})
+            self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                                      [v(acc_stub, wp.vec4f), long[0], long[1], long[2], quads, v(stub, self.v4)],
+                                      device, {0: 4, 5: 4}) if long.shape[1] else None
+        else:
+            self.fwd = BoundLaunch(K.pool_sum_kernel, m * C, [stub, self.ranks_depth, self.runs, stub, direct, chunks,
+                                                              C, stub, acc_stub], device, {0: 1, 3: 1, 7: 1, 8: 1})
+            self.reduce = BoundLaunch(K.chunk_reduce_kernel, long.shape[1] * C,
+                                      [acc_stub, long[0], long[1], long[2], C, stub], device,
+                                      {0: 1, 5: 1}) if long.shape[1] else None
+
+    def forward(self, depth: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros(self.n_cells, self.C, dtype=self.dtype, device=self.device)
+        if self.empty:
+            return out
+        partial = _partial(self.n_chunks, self.C, self.acc, self.device)
+        self.fwd(depth, feat, out, partial)
+        if self.reduce is not None:
+            self.reduce(partial, out)
+        return out
+
+    def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
+        grad_depth, grad_feat = torch.zeros_like(depth), torch.zeros_like(feat)
+        if self.empty or not (need_depth or need_feat):
+            return grad_depth, grad_feat
+        key = (need_depth, need_feat)
+        if self._bwd is None or self._bwd[0] != key:
+            self._bwd = (key, self._record_bwd(need_depth, need_feat))
+        self._bwd[1](grad_out, depth, feat, grad_depth, grad_feat)
+        return grad_depth, grad_feat
+
+    def _record_bwd(self, need_depth: bool, need_feat: bool) -> BoundLaunch:
+        C, dev = self.C, self.device
+        feat_runs, groups = self.plan._feat_runs()
+        r = self.runs.shape[1]
+        nd = r if need_depth else 0
+        stub = torch.empty(0, dtype=self.dtype, device=dev)
+        if self.v4 is not None:
+            quads = C // 4
+            per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1
+            nf = groups.shape[1] * (quads // per_thread) if need_feat else 0
+            v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
+            return BoundLaunch(K.pool_grad_vec4_kernel, nd + nf,
+                               [v(stub), stub, v(stub), self.ranks_depth, self.runs, feat_runs, groups, nd, quads,
+                                per_thread, stub, v(stub)], dev, {0: 4, 1: 1, 2: 4, 10: 1, 11: 4})
+        nf = groups.shape[1] * C if need_feat else 0
+        return BoundLaunch(K.pool_grad_kernel, nd + nf,
+                           [stub, stub, stub, self.ranks_depth, self.runs, feat_runs, groups, nd, C,
+                            _zero(self.dtype), stub, stub], dev, {0: 1, 1: 1, 2: 1, 10: 1, 11: 1})
+
+
+def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:
+    """The plan's :class:`_Program` for this dtype, C, device and thread (made on first use, dropped with the plan's
+    derived arrays when it is validated again)."""
+    programs = plan._cache.get("programs")
+    if programs is None:
+        programs = plan._cache["programs"] = {}
+    key = (dtype, C, device, threading.get_ident())
+    prog = programs.get(key)
+    if prog is None:
+        prog = programs[key] = _Program(plan, dtype, C, device)
+    return prog
+
+
+class _EagerProgramPool(torch.autograd.Function):
+    """Eager autograd over a :class:`_Program` (the plan path of :func:`bev_pool` with grad)."""
 
     @staticmethod
-    def forward(ctx, *inputs):  # the inputs of bev_pool_fwd
-        _setup_context(ctx, inputs, None)
-        depth, feat, ranks_depth, runs, direct, chunks, long, _, _, n_cells = inputs
-        return _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells)
+    def forward(ctx, depth, feat, prog):
+        ctx.save_for_backward(depth, feat)
+        ctx.prog = prog
+        return prog.forward(depth, feat)
 
     @staticmethod
     def backward(ctx, grad):
-        return _grads(ctx, grad, _bwd_impl if direct_call_ok(grad, *ctx.saved_tensors[:2]) else _bev_pool_bwd)
-
-
-def _pool_with_grad(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells: int):
-    """``[n_cells, C]`` with an autograd graph: :class:`_EagerPool` in eager mode, the custom op otherwise."""
-    if direct_call_ok(depth, feat):
-        return _EagerPool.apply(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells)
-    return _bev_pool_fwd(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells)
+        depth, feat = ctx.saved_tensors
+        need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        prog = ctx.prog
+        if direct_call_ok(grad, depth, feat):
+            gd, gf = prog.backward(grad.contiguous(), depth, feat, need_depth, need_feat)
+        else:
+            gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, prog.ranks_depth, prog.runs,
+                                   *prog.plan._feat_runs(), need_depth, need_feat)
+        return gd if need_depth else None, gf if need_feat else None, None
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
@@ -312,8 +407,10 @@ def _check_range(name: str, t: torch.Tensor, upper: int, what: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------- public API
-def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: str = "warp") -> torch.Tensor:
-    """Pool ``depth ⊗ feat`` into BEV cells with a :class:`PoolPlan`; differentiable w.r.t. ``depth`` and ``feat``.
+def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPlan,
+             backend: str = "warp") -> torch.Tensor:
+    """Pool ``depth ⊗ feat`` into BEV cells with a :class:`PoolPlan` or a
+    :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`; differentiable w.r.t. ``depth`` and ``feat``.
 
     Convention: see the module docstring; output ``[B, nz*C, ny, nx]`` in the input dtype, channel ``z*C + c``.
 
@@ -323,7 +420,9 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
         plan: from :func:`~dgbev_warp.ops.pool_plan.build_pool_plan` for exactly this ``(B, N, D, fH, fW)``. Any
             other plan (built by hand, a ``dataclasses.replace`` copy, one whose ``ranks`` were written in place) is
             checked in full once (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.validate`: a few device syncs) before
-            its indices reach a kernel; a sealed, unchanged plan costs host reads only.
+            its indices reach a kernel; a sealed, unchanged plan costs host reads only. Or from
+            :func:`~dgbev_warp.ops.frustum_plan.build_frustum_plan` (no host read to build or use; the same sums in
+            another order, so results agree to rounding, not bit for bit).
         backend: ``"warp"`` (the Warp kernels) or ``"torch"`` (the pure-torch reference).
 
     Raises ``TypeError``/``ValueError`` naming the argument (``depth``, ``feat``, ``plan.<field>``) and what was
@@ -331,12 +430,17 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     """
     if backend not in ("warp", "torch"):
         raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
-    if not isinstance(plan, PoolPlan):
-        raise TypeError(f"plan must be a PoolPlan (from build_pool_plan), got {type(plan).__name__}")
-    if _capturing(depth):
+    frustum = isinstance(plan, FrustumPlan)
+    if frustum:
+        if plan._token is not _FRUSTUM_TOKEN:
+            raise TypeError("plan: a FrustumPlan must come from build_frustum_plan (its arrays are not checked)")
+    elif not isinstance(plan, PoolPlan):
+        raise TypeError(f"plan must be a PoolPlan (from build_pool_plan) or a FrustumPlan (from build_frustum_plan), "
+                        f"got {type(plan).__name__}")
+    elif _capturing(depth):
         _check_capturable(plan, depth, feat, backend)
-    # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
-    plan.ensure_valid()
+    if not frustum:  # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
+        plan.ensure_valid()
     _check_float("depth", depth, 5)
     _check_float("feat", feat, 5)
     if feat.dtype != depth.dtype:
@@ -357,18 +461,26 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan, backend: s
     if b * nz * C * ny * nx > _INT32_MAX:
         raise ValueError(f"feat has C={C} channels: the output {list(plan.output_shape(C))} would have more than "
                          "2**31-1 elements")
-    if backend == "torch":
-        return bev_pool_plan_reference(depth, feat, plan)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
-    if not needs_grad and direct_call_ok(depth, feat):
-        out = _fwd_impl(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), b * nz * ny * nx)
-    elif needs_grad:
-        out = _pool_with_grad(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), *plan.feat_runs(),
-                              b * nz * ny * nx)  # [B*nz*ny*nx, C]
-    else:  # traced (torch.compile) or a tensor subclass, without grad
-        out = _bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(),
+    if frustum:
+        if backend == "torch":
+            out = frustum_cells_reference(depth, feat, plan).to(depth.dtype)
+        else:
+            out = frustum_cells(depth, feat, plan, needs_grad)
+    elif backend == "torch":
+        return bev_pool_plan_reference(depth, feat, plan)
+    elif direct_call_ok(depth, feat):  # eager: the plan's recorded launches
+        prog = _program(plan, depth.dtype, C, depth.device)
+        out = _EagerProgramPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
+    elif needs_grad:  # traced (torch.compile) or a tensor subclass: the custom ops
+        out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
+                            *plan._feat_runs(), b * nz * ny * nx)  # [B*nz*ny*nx, C]
+    else:
+        out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
                             *_empty_feat_runs(plan.device), b * nz * ny * nx)
-    # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]: a view (channels_last strides) when nz == 1
+    if nz == 1:  # [B, ny, nx, C] -> [B, C, ny, nx]: a view (channels_last strides)
+        return out.view(b, ny, nx, C).permute(0, 3, 1, 2)
+    # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]
     return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
 
 
@@ -392,103 +504,6 @@ def bev_pool_from_geometry(
     return bev_pool(depth, feat, build_pool_plan(geometry, grid), backend=backend)
 
 
-def bev_pool_v2(
-    depth: torch.Tensor,
-    feat: torch.Tensor,
-    ranks_depth: torch.Tensor,
-    ranks_feat: torch.Tensor,
-    ranks_bev: torch.Tensor,
-    bev_feat_shape,
-    interval_starts: torch.Tensor,
-    interval_lengths: torch.Tensor,
-) -> torch.Tensor:
-    """Drop-in for BEVDet/mmdet3d's ``bev_pool_v2``: ``[B, C, Z, Y, X]``, differentiable w.r.t. ``depth`` and ``feat``.
-
-    Convention: point ``p`` adds ``depth.flatten()[ranks_depth[p]] * feat.view(-1, C)[ranks_feat[p]]`` to cell
-    ``ranks_bev[p]`` of ``bev_feat_shape = (B, Z, Y, X, C)``; the result is permuted ``(0, 4, 1, 2, 3)``.
-
-    Takes what BEVDet's ``voxel_pooling_v2`` passes, as BEVDet's op does: ``depth`` and ``feat`` of any strides
-    (``feat.permute(0, 1, 3, 4, 2)`` included) and any float dtype, mixed or not (float16, bfloat16, float32,
-    float64); ranks and intervals int32 or int64 of any strides. Like BEVDet's op it computes in float32 and returns
-    float32, except that two float64 inputs stay float64 (gradcheck); gradients come back in each input's own dtype.
-
-    Checked (``ValueError``/``TypeError`` naming the argument otherwise): ``bev_feat_shape`` 5 positive integers (ints
-    or other integer types; floats and bools are refused, not truncated); ``depth`` and ``feat`` on one device,
-    ``feat.shape[-1] == C``; ranks and intervals 1-D integer tensors on that device; ranks in range (checked before
-    any int64 → int32 conversion); the intervals partition ``[0, len(ranks))`` in order (as BEVDet's
-    ``voxel_pooling_prepare_v2`` builds them), each interval's points share one ``ranks_bev`` and no cell appears in two
-    intervals; when ``depth`` needs a gradient, no ``ranks_depth`` value repeats.
-
-    Cost: every call checks the arrays, builds the runs and, for a gradient of ``feat``, the feature-sorted backward
-    arrays again. For cameras that do not move between calls (or to reuse them for forward and backward), wrap the
-    arrays once in a plan, :func:`plan_from_bevdet`, and call :func:`bev_pool` (``[B, Z*C, Y, X]``, which is BEVDet's
-    ``torch.cat(bev_feat.unbind(2), 1)`` that follows its ``bev_pool_v2`` call) — ``docs/benchmarks.md`` times both.
-    These checks and the runs read values back to the host on every call, so a call cannot be captured into a CUDA
-    graph (``RuntimeError`` inside a capture): capture :func:`bev_pool` with a prepared plan instead.
-    """
-    if _capturing(depth):
-        raise RuntimeError("bev_pool_v2 checks its index arrays and builds its runs with host reads on every call, "
-                           "which a CUDA graph capture cannot hold: build a PoolPlan once, call plan.prepare() and "
-                           "capture bev_pool(depth, feat, plan)")
-    _check_float("depth", depth, contiguous=False)
-    _check_float("feat", feat, contiguous=False)
-    if feat.device != depth.device:
-        raise ValueError(f"feat must be on depth's device {depth.device}, got {feat.device}")
-    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
-    depth = depth.to(work).contiguous()  # (differentiable: the gradient returns in the input's dtype and strides)
-    feat = feat.to(work).contiguous()
-    try:  # integers only: operator.index refuses floats (5.7 is not truncated to 5); bools are refused below
-        shape = tuple(operator.index(s) for s in bev_feat_shape)
-    except (TypeError, ValueError):
-        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), got {bev_feat_shape!r}") from None
-    if any(isinstance(s, bool) or (isinstance(s, torch.Tensor) and s.dtype == torch.bool) for s in bev_feat_shape):
-        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), not bools, got {bev_feat_shape!r}")
-    if len(shape) != 5 or min(shape) <= 0:
-        raise ValueError(f"bev_feat_shape must be 5 positive ints (B, Z, Y, X, C), got {shape}")
-    B, Z, Y, X, C = shape
-    if feat.ndim < 1 or feat.shape[-1] != C:
-        raise ValueError(f"feat's last dimension must be C={C} of bev_feat_shape, got feat shape {tuple(feat.shape)}")
-    n_cells = B * Z * Y * X
-    if n_cells * C > _INT32_MAX:
-        raise ValueError(f"bev_feat_shape {shape} has more than 2**31-1 elements")
-    dev = depth.device
-    for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
-                    ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
-        _check_index(name, t, dev, int64=True)
-    n = ranks_bev.shape[0]
-    if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
-        raise ValueError(
-            f"ranks_depth, ranks_feat and ranks_bev must have one length, got "
-            f"{ranks_depth.shape[0]}, {ranks_feat.shape[0]}, {n}"
-        )
-    if interval_lengths.shape[0] != interval_starts.shape[0]:
-        raise ValueError(
-            f"interval_lengths must have interval_starts' length {interval_starts.shape[0]}, got {interval_lengths.shape[0]}"
-        )
-    _check_range("ranks_depth", ranks_depth, depth.numel(), "flat indices into depth")
-    _check_range("ranks_feat", ranks_feat, feat.numel() // C, "rows of feat.view(-1, C)")
-    _check_range("ranks_bev", ranks_bev, n_cells, "flat cells of bev_feat_shape[:4]")
-    _check_intervals(ranks_bev, interval_starts, interval_lengths, n_cells)
-    # in range now (so below 2**31): the kernels' int32, contiguous
-    ranks_depth, ranks_feat, ranks_bev = (t.to(torch.int32).contiguous() for t in (ranks_depth, ranks_feat, ranks_bev))
-    needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
-    if needs_grad and depth.requires_grad and n > 0:
-        seen = torch.zeros(depth.numel(), dtype=torch.bool, device=dev)
-        seen[ranks_depth.long()] = True
-        if int(seen.sum()) != n:
-            raise ValueError("ranks_depth must not repeat a value when depth requires grad (the gradient would be lost)")
-    runs = runs_of(torch.stack((ranks_depth, ranks_feat, ranks_bev)))  # [4, R]
-    schedule = cell_schedule(runs)
-    if not needs_grad and direct_call_ok(depth, feat):
-        out = _fwd_impl(depth, feat, ranks_depth, runs, *schedule, n_cells)
-    elif needs_grad:
-        out = _pool_with_grad(depth, feat, ranks_depth, runs, *schedule, *runs_by_pixel(runs), n_cells)
-    else:
-        out = _bev_pool_fwd(depth, feat, ranks_depth, runs, *schedule, *_empty_feat_runs(dev), n_cells)
-    # out: [B*Z*Y*X, C], BEVDet's layout
-    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
-
-
 def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.Tensor, ranks_bev: torch.Tensor,
                      bev_feat_shape, interval_starts: torch.Tensor, interval_lengths: torch.Tensor) -> PoolPlan:
     """BEVDet's ``voxel_pooling_prepare_v2`` arrays as a :class:`PoolPlan` for :func:`bev_pool` (the fast path of
@@ -505,36 +520,11 @@ def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.T
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
         _check_index(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
                      int64=True)
-        if t.numel() and int(t.max()) > _INT32_MAX:
-            raise ValueError(f"{name} holds values above 2**31-1")
-    ranks = torch.stack((ranks_depth, ranks_feat, ranks_bev)).to(torch.int32).contiguous()  # [3, P]
-    intervals = torch.stack((interval_starts, interval_lengths)).to(torch.int32).contiguous()  # [2, M]
+    # int64 values clamped to [-1, 2**31-1] before the int32 conversion (both out of range of any plan): nothing
+    # wraps into range, and the plan's validation on first use names the array
+    as32 = lambda *ts: torch.stack([t.clamp(-1, _INT32_MAX) if t.dtype == torch.int64 else t  # noqa: E731
+                                    for t in ts]).to(torch.int32).contiguous()
+    ranks = as32(ranks_depth, ranks_feat, ranks_bev)  # [3, P]
+    intervals = as32(interval_starts, interval_lengths)  # [2, M]
     return PoolPlan(ranks=ranks, intervals=intervals, input_shape=tuple(operator.index(v) for v in depth_shape),
                     bev_shape=(B, Z, Y, X))
-
-
-def _check_intervals(ranks_bev, starts, lengths, n_cells: int) -> None:
-    n, m = ranks_bev.shape[0], starts.shape[0]
-    if m == 0:
-        if n != 0:
-            raise ValueError(f"interval_starts is empty but there are {n} ranks: the intervals must cover every point")
-        return
-    if int(lengths.min()) < 1:
-        raise ValueError("interval_lengths must all be >= 1")
-    s, l = starts.long(), lengths.long()
-    if int(s.min()) < 0:
-        raise ValueError("interval_starts must be >= 0")
-    ends = s + l  # [M]
-    if int(ends.max()) > n:
-        raise ValueError(f"interval_starts + interval_lengths must be <= len(ranks) = {n}, got up to {int(ends.max())}")
-    if int(s[0]) != 0 or int(ends[-1]) != n or not bool((s[1:] == ends[:-1]).all()):
-        raise ValueError("interval_starts/interval_lengths must partition [0, len(ranks)) in order (each start = previous end)")
-    first = ranks_bev[starts.long()]  # [M]
-    is_start = torch.zeros(n, dtype=torch.bool, device=ranks_bev.device)
-    is_start[s] = True
-    if bool(((ranks_bev[1:] != ranks_bev[:-1]) & ~is_start[1:]).any()):
-        raise ValueError("ranks_bev must be constant within each interval (intervals group points of one BEV cell)")
-    seen = torch.zeros(n_cells, dtype=torch.bool, device=ranks_bev.device)
-    seen[first.long()] = True
-    if int(seen.sum()) != m:
-        raise ValueError("ranks_bev: a BEV cell appears in more than one interval (sort the points by ranks_bev)")

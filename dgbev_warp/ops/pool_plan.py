@@ -19,10 +19,12 @@ what is still missing).
 Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
 known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
 :meth:`PoolPlan.validate` checks every invariant of any other plan, reading the index values back a few times, and
-seals it. The seal records the identity, storage pointer, shape and in-place version counter of ``ranks`` and
-``intervals`` and the plan's ``input_shape``, ``bev_shape`` and ``max_chunk``; :meth:`PoolPlan.ensure_valid` (called
-by :func:`~dgbev_warp.ops.bev_pool.bev_pool` on every call) compares it with the plan's current state on the host (no
-device sync) and validates again when anything changed.
+seals it. Sealing takes a private copy of ``ranks``: the kernels, and the runs, schedule and pixel-sorted runs built
+from it, only ever read that copy, and :meth:`PoolPlan.runs`, :meth:`PoolPlan.schedule` and
+:meth:`PoolPlan.feat_runs` hand out copies. The seal records the identity, storage pointer, shape and in-place
+version counter of ``ranks`` and ``intervals`` and the plan's ``input_shape``, ``bev_shape`` and ``max_chunk``;
+:meth:`PoolPlan.ensure_valid` (called by :func:`~dgbev_warp.ops.bev_pool.bev_pool` on every call) compares it with
+the plan's current state on the host (no device sync) and validates again when anything changed.
 
 What is and is not detected (the one list; :class:`PoolPlan` points here):
 
@@ -30,17 +32,12 @@ What is and is not detected (the one list; :class:`PoolPlan` points here):
   ``dataclasses.replace`` (no seal: validated in full on first use); ``ranks`` / ``intervals`` written in place by a
   torch op (version counter) or given a new storage through ``.data =`` (storage pointer) — validated again; a field
   replaced by something else (``object.__setattr__``).
-* Repaired: a cached derived array (:meth:`PoolPlan.runs`, the tensors of :meth:`PoolPlan.schedule` and
-  :meth:`PoolPlan.feat_runs`) written in place by a torch op is rebuilt from the sealed ranks before the kernels run.
-* Cannot happen: replacing an item of what a plan hands out — :meth:`PoolPlan.schedule` and
-  :meth:`PoolPlan.feat_runs` are tuples, and the plan keeps its own references, so a caller's container never
-  reaches the kernels.
-* Not detected (memory-unsafe; the kernels may read or write out of bounds and crash the process): writes into the
-  same storage that bypass torch's version counter (``plan.ranks.data[...] = ...``, a NumPy view from ``.numpy()``,
-  DLPack or Warp aliases, writes into the cached arrays the same ways); the raw custom-op layer
-  ``torch.ops.dgbev_warp.*`` (no checks at all: it trusts its caller); in-place writes between calls of a
-  ``torch.compile``d caller (the tracer compares only the static part of the seal, see :meth:`PoolPlan.ensure_valid`);
-  anything written into the private ``_cache``.
+* Harmless, not detected: writes into ``ranks`` that bypass torch's version counter (``plan.ranks.data[...] = ...``,
+  a NumPy view from ``.numpy()``, DLPack or Warp aliases): the kernels keep pooling the values the plan was sealed
+  with; writes into what ``runs()`` / ``schedule()`` / ``feat_runs()`` returned (copies).
+* Not detected (memory-unsafe; the kernels may read or write out of bounds and crash the process): the raw custom-op
+  layer ``torch.ops.dgbev_warp.*`` (no checks at all: it trusts its caller); anything written into the private
+  ``_cache``.
 """
 from __future__ import annotations
 
@@ -196,7 +193,7 @@ class PoolPlan:
 
     @property
     def device(self) -> torch.device:
-        return self.ranks_bev.device
+        return self.ranks.device
 
     @property
     def num_points(self) -> int:
@@ -211,31 +208,52 @@ class PoolPlan:
         b, nz, ny, nx = self.bev_shape
         return (b, nz * channels, ny, nx)
 
-    def runs(self) -> torch.Tensor:
-        """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order; built once, cached)."""
-        if "runs" not in self._cache:
+    # the arrays the kernels read: built from the plan's private copy of its ranks (taken when it was sealed), so
+    # that no write into ``ranks`` through any alias (a NumPy view, DLPack, ``.data``) reaches a kernel unchecked
+    def _kernel_ranks(self) -> torch.Tensor:  # [3, P], the sealed copy
+        return self._cache["kranks"]
+
+    def _runs(self) -> torch.Tensor:
+        runs = self._cache.get("runs")
+        if runs is None:
             with _tracked_tensors():
-                self._store("runs", runs_of(self.ranks))
-        return self._cache["runs"]
+                runs = self._cache["runs"] = runs_of(self._kernel_ranks())
+        return runs
+
+    def _schedule(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        sched = self._cache.get("schedule")
+        if sched is None:
+            runs = self._runs()
+            with _tracked_tensors():
+                sched = self._cache["schedule"] = tuple(cell_schedule(runs, self.max_chunk))
+        return sched
+
+    def _feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        fr = self._cache.get("feat_runs")
+        if fr is None:
+            runs = self._runs()
+            with _tracked_tensors():
+                fr = self._cache["feat_runs"] = tuple(runs_by_pixel(runs))
+        return fr
+
+    def runs(self) -> torch.Tensor:
+        """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order). Built once and cached
+        inside the plan; this returns a copy (what the kernels read cannot be written through it)."""
+        self.ensure_valid()
+        return self._runs().clone()
 
     def schedule(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:func:`interval_schedule` of the runs grouped by cell (output rows: the cells; chunks of at most
-        ``max_chunk`` runs): a tuple, so that a caller cannot swap one of the plan's arrays. Built on first call,
-        cached."""
-        if "schedule" not in self._cache:
-            runs = self.runs()
-            with _tracked_tensors():
-                self._store("schedule", tuple(cell_schedule(runs, self.max_chunk)))
-        return self._cache["schedule"]
+        ``max_chunk`` runs): ``(direct, chunks, long)``. Built on first use and cached inside the plan; this returns
+        copies."""
+        self.ensure_valid()
+        return tuple(t.clone() for t in self._schedule())
 
     def feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The runs in pixel order and their groups by pixel (:func:`runs_by_pixel`), for the backward of ``feat``.
-        Built on first call, cached: inference never builds them."""
-        if "feat_runs" not in self._cache:
-            runs = self.runs()
-            with _tracked_tensors():
-                self._store("feat_runs", tuple(runs_by_pixel(runs)))
-        return self._cache["feat_runs"]
+        Built on first use and cached inside the plan (inference never builds them); this returns copies."""
+        self.ensure_valid()
+        return tuple(t.clone() for t in self._feat_runs())
 
     def prepare(self, backward: bool = True) -> PoolPlan:
         """Do now what :func:`~dgbev_warp.ops.bev_pool.bev_pool` does on first use with host reads (device syncs):
@@ -243,10 +261,10 @@ class PoolPlan:
         ``backward``, the pixel-sorted runs of the backward of ``feat``. Afterwards a call with this plan reads
         nothing from the device, so it can be captured into a CUDA graph. Returns the plan."""
         self.ensure_valid()
-        self.runs()
-        self.schedule()
+        self._runs()
+        self._schedule()
         if backward:
-            self.feat_runs()
+            self._feat_runs()
         return self
 
     def unprepared(self, backward: bool = True) -> list[str]:
@@ -263,18 +281,9 @@ class PoolPlan:
             sealed = False
         if not sealed:
             return ["validation", *keys]  # validation (re)seals the plan, which drops the derived arrays
-        for tensors, vs in cache.get("versions", {}).values():
-            if tuple(t._version for t in tensors) != vs:
-                return keys  # ensure_valid drops every derived array when one was written in place
         return [k for k in keys if k not in cache]
 
     # ------------------------------------------------------------------------------------------------ seal / checks
-    def _store(self, key: str, value) -> None:
-        """Cache a derived array (a tensor or a sequence of tensors) with its version counters."""
-        tensors = (value,) if isinstance(value, torch.Tensor) else tuple(value)
-        self._cache[key] = value
-        self._cache.setdefault("versions", {})[key] = (tensors, tuple(t._version for t in tensors))
-
     def _fingerprint(self) -> tuple:
         """What the seal records, read on the host: ``(static, dynamic)``. ``static``: ids and shapes of ``ranks`` and
         ``intervals``, ``input_shape``, ``bev_shape``, ``max_chunk`` (the seal keeps ``ranks`` and ``intervals``
@@ -289,41 +298,36 @@ class PoolPlan:
         return (id(r), r.shape, id(iv), iv.shape, self.input_shape, self.bev_shape, self.max_chunk)
 
     def _seal(self) -> None:
-        """Mark the current state as valid; derived arrays built before are dropped."""
-        for key in ("runs", "schedule", "feat_runs", "versions"):
+        """Mark the current state as valid: the kernels' private copy of ``ranks`` is taken now, and derived arrays
+        built before are dropped."""
+        for key in ("runs", "schedule", "feat_runs", "kranks", "programs"):
             self._cache.pop(key, None)
+        with _tracked_tensors():
+            self._cache["kranks"] = self.ranks.clone()
         self._cache["seal"] = (self._fingerprint(), (self.ranks, self.intervals))
 
     def ensure_valid(self) -> None:
         """The per-call check of :func:`~dgbev_warp.ops.bev_pool.bev_pool`: host reads only (no device sync) when the
         plan is sealed and unchanged; otherwise the full :meth:`validate` (which raises on a bad plan, and seals a
-        good one). A cached derived array that was written in place is dropped, to be rebuilt from the ranks.
+        good one).
 
         While ``torch.compile`` traces, only the ``static`` part of the seal is compared (the tracer cannot read
         version counters or storage pointers as constants): in-place writes to a sealed plan's index tensors between
-        calls of a compiled function are not seen there."""
-        cache = self._cache
-        seal = cache.get("seal")
-        tracing = torch.compiler.is_compiling()
+        calls of a compiled function are not seen there (the kernels keep reading the sealed copy)."""
+        seal = self._cache.get("seal")
         try:
             if seal is None:
                 sealed = False
-            elif tracing:
+            elif torch.compiler.is_compiling():
                 sealed = seal[0][0] == self._static_fingerprint()
             else:
-                sealed = seal[0] == self._fingerprint()
+                r, iv = self.ranks, self.intervals
+                sealed = seal[0] == ((id(r), r.shape, id(iv), iv.shape, self.input_shape, self.bev_shape,
+                                      self.max_chunk), (r._version, r.data_ptr(), iv._version, iv.data_ptr()))
         except (AttributeError, TypeError, RuntimeError):  # a field replaced by something that is not a tensor
             sealed = False
         if not sealed:
             self.validate()
-            return
-        versions = cache.get("versions")
-        if versions and not tracing:
-            for tensors, vs in versions.values():
-                if tuple(t._version for t in tensors) != vs:
-                    for key in ("runs", "schedule", "feat_runs", "versions"):
-                        cache.pop(key, None)
-                    break
 
     def validate(self) -> None:
         """Check every invariant the kernels of :func:`~dgbev_warp.ops.bev_pool.bev_pool` rely on, then seal the plan.

@@ -1,0 +1,392 @@
+"""``bev_pool_v2``: BEVDet/mmdet3d's BEV pooling op as a drop-in, computed from BEVDet's arrays as they are passed, with
+no host read on its default path.
+
+Convention:
+    point ``p`` adds ``depth.flatten()[ranks_depth[p]] * feat.view(-1, C)[ranks_feat[p]]`` to cell ``ranks_bev[p]``
+    of ``bev_feat_shape = (B, Z, Y, X, C)``; the intervals ``interval_starts`` / ``interval_lengths`` are the runs of
+    equal ``ranks_bev`` of the cell-sorted points (what BEVDet's ``voxel_pooling_prepare_v2`` builds). The result is
+    ``[B, C, Z, Y, X]``, BEVDet's ``permute(0, 4, 1, 2, 3)`` of the cell-major ``[B, Z, Y, X, C]``.
+
+Checks (see :func:`bev_pool_v2`): shapes, dtypes and devices on the host (no device read); every index value inside
+the kernels, which read nothing out of range and raise flags instead. With ``check="deferred"`` (the default) a
+CUDA call does not wait for its flags: they are copied to pinned host memory behind the kernels and read by a later
+call once the GPU has passed them (or by :func:`check_bev_pool_v2`, which waits), so the call stays free of host
+syncs and can be captured into a CUDA graph. On the CPU the flags are read at once.
+
+Layers: Warp kernels ``v2_*`` in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_v2_fwd`` /
+``dgbev_warp::bev_pool_v2_bwd`` (no validation); :class:`_EagerV2` (eager autograd without the custom op's dispatch);
+:func:`bev_pool_v2` (all validation).
+"""
+from __future__ import annotations
+
+import operator
+import threading
+
+import torch
+
+from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.warp_runtime import direct_call_ok, init, launch
+
+__all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
+
+_INT32_MAX = 2**31 - 1
+_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+CHECK_MODES = ("deferred", "sync")
+
+
+class BevPoolV2IndexError(ValueError):
+    """Index arrays passed to :func:`bev_pool_v2` that break its contract (the message names each array)."""
+
+
+def _message(flags: list[int], where: str) -> str:
+    broken = [name for name, f in zip(K.V2_FLAG_NAMES, flags) if f]
+    return (f"bev_pool_v2 ({where}): " + "; ".join(broken) + ". Out-of-range indices were skipped and the intervals "
+            "concerned hold NaN: pass the arrays of BEVDet's voxel_pooling_prepare_v2 (points sorted by ranks_bev, "
+            "intervals = the runs of equal ranks_bev)")
+
+
+# ------------------------------------------------------------------------------------------ deferred flag reports
+class _FlagRing:
+    """Per CUDA device: ``SLOTS`` rows of device flags (zero unless a call found a violation) and their pinned host
+    copies, each with the event recorded after its copy. A call takes the next slot; slots whose event has passed
+    are read without waiting."""
+
+    SLOTS = 64
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.flags = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, device=device)
+        self.host = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, pin_memory=True)
+        self.events = [None] * self.SLOTS  # the event after each slot's copy, or None (read, or never used)
+        self.next = 0
+        self.lock = threading.Lock()
+
+    def _read(self, k: int) -> None:
+        """Slot ``k``'s copy has arrived: raise what it holds (after clearing it), else free the slot."""
+        self.events[k] = None
+        row = self.host[k].tolist()
+        if any(row):
+            self.flags[k].zero_()
+            self.host[k].zero_()
+            raise BevPoolV2IndexError(_message(row, "an earlier call on " + str(self.device)))
+
+    def poll(self) -> None:
+        """Read every slot whose copy has arrived (no waiting)."""
+        for k, ev in enumerate(self.events):
+            if ev is not None and ev.query():
+                self._read(k)
+
+    def take(self) -> int:
+        with self.lock:
+            k = self.next
+            self.next = (k + 1) % self.SLOTS
+        ev = self.events[k]
+        if ev is not None:  # the GPU is a whole ring behind: wait for that slot (rare)
+            ev.synchronize()
+            self._read(k)
+        return k
+
+    def post(self, k: int) -> None:
+        """After the kernels of slot ``k``: its flags to the host behind them, then the event."""
+        self.host[k].copy_(self.flags[k], non_blocking=True)
+        ev = torch.cuda.Event()
+        ev.record()
+        self.events[k] = ev
+
+    def wait_all(self) -> None:
+        for k, ev in enumerate(self.events):
+            if ev is not None:
+                ev.synchronize()
+                self._read(k)
+        # slots written by replays of captured graphs are not copied by any call: read them directly (a sync)
+        if bool(self.flags.any()):
+            rows = self.flags.amax(0).tolist()
+            self.flags.zero_()
+            raise BevPoolV2IndexError(_message(rows, "a call captured into a CUDA graph on " + str(self.device)))
+
+
+_RINGS: dict[torch.device, _FlagRing] = {}
+
+
+def _ring(device: torch.device) -> _FlagRing:
+    ring = _RINGS.get(device)
+    if ring is None:
+        ring = _RINGS[device] = _FlagRing(device)
+    return ring
+
+
+def check_bev_pool_v2(device=None) -> None:
+    """Wait for the :func:`bev_pool_v2` calls in flight on ``device`` (a CUDA device; default: every device used) and
+    raise :class:`BevPoolV2IndexError` if any of them found an index array that breaks the op's contract (also calls
+    replayed from a CUDA graph). A sync: for tests and for the end of an epoch, not for every step."""
+    devices = list(_RINGS) if device is None else [_cuda_key(torch.device(device))]
+    for d in devices:
+        if d in _RINGS:
+            _RINGS[d].wait_all()
+
+
+def _cuda_key(device: torch.device) -> torch.device:
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", torch.cuda.current_device())
+    return device
+
+
+# ----------------------------------------------------------------------------------------------- kernels' callers
+_ARANGE: dict[tuple, torch.Tensor] = {}  # (device, n) -> arange(n) int32
+
+
+def _arange(n: int, device: torch.device) -> torch.Tensor:
+    key = (device, n)
+    a = _ARANGE.get(key)
+    if a is None:
+        if len(_ARANGE) > 64:
+            _ARANGE.clear()
+        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
+    return a
+
+
+def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells: int,
+              flags: torch.Tensor) -> torch.Tensor:
+    """``[n_cells, C]`` (the inputs' dtype), one launch; violations raise ``flags`` (``[V2_FLAGS]`` int32)."""
+    init()
+    C = feat.shape[-1]
+    out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
+    m = interval_starts.shape[0]
+    if m and C:
+        launch(K.v2_fwd_kernel, m * C, [depth.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev,
+                                        interval_starts, interval_lengths, depth.numel(), feat.numel() // C, n_cells,
+                                        C, flags, out.view(-1)], feat.device)
+    return out
+
+
+def _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_depth: bool, need_feat: bool):
+    """``(grad_depth, grad_feat)`` of ``grad_out [n_cells, C]``: the depth gradient per point (an atomic add per depth
+    entry: a repeated ``ranks_depth`` gets the sum), the feature gradient per (feature row, channel) over the row's
+    points in point order (a stable sort by ``ranks_feat`` on the device; no host read)."""
+    init()
+    C = feat.shape[-1]
+    n_cells = grad_out.shape[0]
+    n_rows = feat.numel() // C if C else 0
+    grad_depth = torch.zeros_like(depth)
+    grad_feat = torch.zeros_like(feat)
+    P = ranks_bev.shape[0]
+    if P == 0 or C == 0:
+        return grad_depth, grad_feat
+    dev = feat.device
+    if need_depth:
+        launch(K.v2_grad_depth_kernel, P, [grad_out.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev,
+                                           depth.numel(), n_rows, n_cells, C, grad_depth.view(-1)], dev)
+    if need_feat:
+        order = torch.argsort(ranks_feat, stable=True)  # [P] int64
+        row_start = torch.searchsorted(ranks_feat[order], _arange(n_rows + 1, dev))  # [n_rows + 1] int64
+        launch(K.v2_grad_feat_kernel, n_rows * C, [grad_out.view(-1), depth.view(-1), ranks_depth, ranks_bev, order,
+                                                   row_start, depth.numel(), n_cells, C, grad_feat.view(-1)], dev)
+    return grad_depth, grad_feat
+
+
+@torch.library.custom_op("dgbev_warp::bev_pool_v2_fwd", mutates_args=())
+def _v2_fwd(depth: torch.Tensor, feat: torch.Tensor, ranks_depth: torch.Tensor, ranks_feat: torch.Tensor,
+            ranks_bev: torch.Tensor, interval_starts: torch.Tensor, interval_lengths: torch.Tensor,
+            n_cells: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(out [n_cells, C], flags [V2_FLAGS])``: :func:`_fwd_impl` with a flags tensor of its own."""
+    flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=feat.device)
+    out = _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells, flags)
+    return out, flags
+
+
+@_v2_fwd.register_fake
+def _(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells):
+    return feat.new_empty((n_cells, feat.shape[-1])), feat.new_empty((K.V2_FLAGS,), dtype=torch.int32)
+
+
+@torch.library.custom_op("dgbev_warp::bev_pool_v2_bwd", mutates_args=())
+def _v2_bwd(grad_out: torch.Tensor, depth: torch.Tensor, feat: torch.Tensor, ranks_depth: torch.Tensor,
+            ranks_feat: torch.Tensor, ranks_bev: torch.Tensor, need_depth: bool,
+            need_feat: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_bwd_impl` as a custom op."""
+    return _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_depth, need_feat)
+
+
+@_v2_bwd.register_fake
+def _(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_depth, need_feat):
+    return torch.empty_like(depth), torch.empty_like(feat)
+
+
+def _v2_setup_context(ctx, inputs, output):
+    depth, feat, ranks_depth, ranks_feat, ranks_bev = inputs[:5]
+    ctx.save_for_backward(depth, feat, ranks_depth, ranks_feat, ranks_bev)
+    ctx.mark_non_differentiable(output[1])
+
+
+def _v2_backward(ctx, grad, _grad_flags):
+    depth, feat, ranks_depth, ranks_feat, ranks_bev = ctx.saved_tensors
+    nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    gd, gf = _v2_bwd(grad.contiguous(), depth, feat, ranks_depth, ranks_feat, ranks_bev, nd, nf)
+    return (gd if nd else None, gf if nf else None) + (None,) * 6
+
+
+_v2_fwd.register_autograd(_v2_backward, setup_context=_v2_setup_context)
+
+
+class _EagerV2(torch.autograd.Function):
+    """Eager autograd over :func:`_fwd_impl` / :func:`_bwd_impl` (the custom ops' bodies), flags written into the
+    caller's slot."""
+
+    @staticmethod
+    def forward(ctx, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells,
+                flags):
+        ctx.save_for_backward(depth, feat, ranks_depth, ranks_feat, ranks_bev)
+        return _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells,
+                         flags)
+
+    @staticmethod
+    def backward(ctx, grad):
+        depth, feat, ranks_depth, ranks_feat, ranks_bev = ctx.saved_tensors
+        nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        body = _bwd_impl if direct_call_ok(grad, depth, feat) else _v2_bwd
+        gd, gf = body(grad.contiguous(), depth, feat, ranks_depth, ranks_feat, ranks_bev, nd, nf)
+        return (gd if nd else None, gf if nf else None) + (None,) * 7
+
+
+# ------------------------------------------------------------------------------------------------------ public op
+def _index(name: str, t, device: torch.device) -> torch.Tensor:
+    """An index array as contiguous int32 whose values are in range exactly when the original's are: int64 values
+    are clamped to [-1, 2**31-1] first (both out of range of any array here), so nothing wraps into range."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in (torch.int32, torch.int64):
+        raise TypeError(f"{name} must be int32 or int64, got {t.dtype} (call .int() first)")
+    if t.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
+    if t.device != device:
+        raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
+    if t.dtype == torch.int64:
+        t = t.clamp(-1, _INT32_MAX).to(torch.int32)
+    return t if t.is_contiguous() else t.contiguous()
+
+
+def _float(name: str, t) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in _FLOATS:
+        raise TypeError(f"{name} must be float16, bfloat16, float32 or float64, got {t.dtype}")
+    if t.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} must be on a cpu or cuda device, got {t.device}")
+    if t.numel() > _INT32_MAX:
+        raise ValueError(f"{name} has {t.numel()} elements; at most 2**31-1 are supported")
+
+
+def _shape5(bev_feat_shape) -> tuple[int, int, int, int, int]:
+    try:  # integers only: operator.index refuses floats (5.7 is not truncated to 5); bools are refused below
+        shape = tuple(operator.index(s) for s in bev_feat_shape)
+    except (TypeError, ValueError):
+        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), got {bev_feat_shape!r}") from None
+    if any(isinstance(s, bool) or (isinstance(s, torch.Tensor) and s.dtype == torch.bool) for s in bev_feat_shape):
+        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), not bools, got {bev_feat_shape!r}")
+    if len(shape) != 5 or min(shape) <= 0:
+        raise ValueError(f"bev_feat_shape must be 5 positive ints (B, Z, Y, X, C), got {shape}")
+    return shape
+
+
+def bev_pool_v2(
+    depth: torch.Tensor,
+    feat: torch.Tensor,
+    ranks_depth: torch.Tensor,
+    ranks_feat: torch.Tensor,
+    ranks_bev: torch.Tensor,
+    bev_feat_shape,
+    interval_starts: torch.Tensor,
+    interval_lengths: torch.Tensor,
+    check: str = "deferred",
+) -> torch.Tensor:
+    """Drop-in for BEVDet/mmdet3d's ``bev_pool_v2``: ``[B, C, Z, Y, X]``, differentiable w.r.t. ``depth`` and ``feat``.
+
+    Convention: see the module docstring. Each interval's sum runs over its points in order (float32; float64 when
+    both inputs are float64); the forward is deterministic, and so is the backward unless ``ranks_depth`` repeats a
+    value (then that entry's gradient is a sum of atomic adds).
+
+    Takes what BEVDet's ``voxel_pooling_v2`` passes, as BEVDet's op does: ``depth`` and ``feat`` of any strides
+    (``feat.permute(0, 1, 3, 4, 2)`` included) and any float dtype, mixed or not (float16, bfloat16, float32,
+    float64); ranks and intervals int32 or int64 of any strides. Like BEVDet's op it computes in float32 and returns
+    float32, except that two float64 inputs stay float64 (gradcheck); gradients come back in each input's own dtype.
+
+    Checked on the host, raising ``TypeError``/``ValueError`` that names the argument (metadata only, no device read):
+    ``bev_feat_shape`` 5 positive integers (floats and bools refused, not truncated); ``depth`` and ``feat`` on one
+    device, ``feat.shape[-1] == C``; ranks and intervals 1-D integer tensors on that device, of matching lengths.
+
+    Checked inside the kernels, for every value (nothing out of range is read or written): ranks in range (int64 values
+    are clamped before the int32 conversion, so nothing wraps into range); the intervals partition
+    ``[0, len(ranks))`` in order; ``ranks_bev`` constant within each interval and increasing from one interval to
+    the next (so no cell is in two intervals). A violation raises :class:`BevPoolV2IndexError` (a ``ValueError``)
+    naming the arrays, and the cells of the intervals concerned hold NaN:
+
+    * ``check="deferred"`` (default): on the CPU at once; on CUDA without waiting for the GPU, by the first later
+      ``bev_pool_v2`` call that finds this call's flags arrived (typically the next one), or by
+      :func:`check_bev_pool_v2`, which waits. No host sync, so the call can be captured into a CUDA graph (replays'
+      violations: :func:`check_bev_pool_v2`). Under ``torch.compile`` violations show only as NaN cells.
+    * ``check="sync"``: this call waits for its flags and raises (one device sync on CUDA).
+
+    For cameras that do not move between calls, a plan (:func:`~dgbev_warp.ops.bev_pool.plan_from_bevdet` +
+    :func:`~dgbev_warp.ops.bev_pool.bev_pool`) skips even the sort of the backward.
+    """
+    if check not in CHECK_MODES:
+        raise ValueError(f"check must be one of {CHECK_MODES}, got {check!r}")
+    _float("depth", depth)
+    _float("feat", feat)
+    if feat.device != depth.device:
+        raise ValueError(f"feat must be on depth's device {depth.device}, got {feat.device}")
+    shape = _shape5(bev_feat_shape)
+    B, Z, Y, X, C = shape
+    if feat.ndim < 1 or feat.shape[-1] != C:
+        raise ValueError(f"feat's last dimension must be C={C} of bev_feat_shape, got feat shape {tuple(feat.shape)}")
+    n_cells = B * Z * Y * X
+    if n_cells * C > _INT32_MAX:
+        raise ValueError(f"bev_feat_shape {shape} has more than 2**31-1 elements")
+    dev = depth.device
+    ranks_depth = _index("ranks_depth", ranks_depth, dev)
+    ranks_feat = _index("ranks_feat", ranks_feat, dev)
+    ranks_bev = _index("ranks_bev", ranks_bev, dev)
+    interval_starts = _index("interval_starts", interval_starts, dev)
+    interval_lengths = _index("interval_lengths", interval_lengths, dev)
+    n = ranks_bev.shape[0]
+    if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
+        raise ValueError(f"ranks_depth, ranks_feat and ranks_bev must have one length, got {ranks_depth.shape[0]}, "
+                         f"{ranks_feat.shape[0]}, {n}")
+    if interval_lengths.shape[0] != interval_starts.shape[0]:
+        raise ValueError(f"interval_lengths must have interval_starts' length {interval_starts.shape[0]}, got "
+                         f"{interval_lengths.shape[0]}")
+    if interval_starts.shape[0] == 0 and n:
+        raise ValueError(f"interval_starts is empty but there are {n} ranks: the intervals must cover every point")
+    if interval_starts.shape[0] > n:
+        raise ValueError(f"interval_starts has {interval_starts.shape[0]} intervals for {n} points: the intervals "
+                         "must partition the points (each at least one long)")
+    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
+    depth = depth.to(work).contiguous()  # (differentiable: the gradient returns in the input's dtype and strides)
+    feat = feat.to(work).contiguous()
+    needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
+    args = (depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells)
+    if direct_call_ok(depth, feat):
+        if dev.type == "cuda":
+            ring = _ring(_cuda_key(dev))
+            ring.poll()  # earlier calls' flags that have arrived: raise now
+            k = ring.take()
+            flags = ring.flags[k]
+        else:
+            flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32)
+        out = _EagerV2.apply(*args, flags) if needs_grad else _fwd_impl(*args, flags)
+        if dev.type == "cuda":
+            if check == "sync":
+                row = flags.tolist()
+                if any(row):
+                    flags.zero_()
+                    raise BevPoolV2IndexError(_message(row, "this call"))
+            elif not torch.cuda.is_current_stream_capturing():
+                ring.post(k)
+        else:
+            row = flags.tolist()
+            if any(row):
+                raise BevPoolV2IndexError(_message(row, "this call"))
+    else:  # traced (torch.compile) or a tensor subclass: the custom op
+        out, _flags = _v2_fwd(*args)
+    # out: [B*Z*Y*X, C], BEVDet's layout
+    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()

@@ -1,0 +1,305 @@
+"""Frustum plan: BEV pooling of a lift-splat frustum with no host read, from the plan's build to the backward.
+
+Convention:
+    ``geometry [B, N, D, fH, fW, 3]`` in the augmented ego frame (x forward, y left, z up, metres), cells as
+    :mod:`~dgbev_warp.ops.pool_plan` (``ix = floor((x - xmin) / dx)``, a point is kept iff ``min <= p < max`` on all
+    axes, NaN is outside). Points are enumerated ray by ray (``p = ray * D + d``, ``ray`` the feature pixel
+    ``(b*N + n)*fH*fW + h*fW + w``); ``keys [P]`` holds each point's flat cell ``((b*nz + iz)*ny + iy)*nx + ix`` or
+    ``B*nz*ny*nx`` outside the grid, ``order [P]`` the points sorted by key (stable), ``cell_start [B*nz*ny*nx + 1]``
+    where each cell's points begin in ``order``.
+
+Unlike :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, which keeps only the points inside the grid (its size, and that
+of its runs and schedule, are read back to the host), this plan keeps every point of the frustum at a fixed size:
+building it is one Warp launch, one stable sort and one ``searchsorted`` on the device, and a call's outputs are
+written in full by the kernels (no zero fill): the forward is one launch, the backward one launch for both
+gradients, and the backward of ``feat`` walks each ray in its natural order (no pixel sort). For cameras that move
+every step (training with augmentation) this is the plan to build; :func:`~dgbev_warp.ops.bev_pool.bev_pool` takes
+either.
+
+Trust: the kernels read the plan's arrays unchecked, so a plan comes only from :func:`build_frustum_plan` (a
+hand-made one is refused by ``bev_pool``); its arrays are private (``_keys``, ``_order``, ``_cell_start``) and in
+range by construction.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import torch
+import warp as wp
+
+from dgbev_warp.grid import BEVGrid
+from dgbev_warp.kernels import frustum_pool as K
+from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
+
+__all__ = ["FrustumPlan", "build_frustum_plan"]
+
+_INT32_MAX = 2**31 - 1
+_TOKEN = object()  # marks the plans build_frustum_plan made
+
+
+@dataclass(frozen=True, eq=False)
+class FrustumPlan:
+    """Every frustum point's BEV cell, in ray order and sorted by cell (see the module docstring). Build it with
+    :func:`build_frustum_plan` and pass it to :func:`~dgbev_warp.ops.bev_pool.bev_pool`."""
+
+    input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
+    bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
+    _keys: torch.Tensor = field(repr=False)  # [P] int32, ray order
+    _order: torch.Tensor = field(repr=False)  # [P] int32, points sorted by cell
+    _cell_start: torch.Tensor = field(repr=False)  # [n_cells + 1] int32
+    _token: object = field(default=None, repr=False, compare=False)
+    _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self._keys.device
+
+    @property
+    def num_cells(self) -> int:
+        b, nz, ny, nx = self.bev_shape
+        return b * nz * ny * nx
+
+    def output_shape(self, channels: int) -> tuple[int, int, int, int]:
+        b, nz, ny, nx = self.bev_shape
+        return (b, nz * channels, ny, nx)
+
+
+def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
+    """The :class:`FrustumPlan` of ``geometry [B, N, D, fH, fW, 3]`` (float32 or float64, augmented-ego-frame points)
+    on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``; no host read."""
+    if not isinstance(geometry, torch.Tensor):
+        raise TypeError(f"geometry must be a torch.Tensor [B, N, D, fH, fW, 3], got {type(geometry).__name__}")
+    if not isinstance(grid, BEVGrid):
+        raise TypeError(f"grid must be a dgbev_warp.grid.BEVGrid, got {type(grid).__name__}")
+    if geometry.ndim != 6 or geometry.shape[-1] != 3:
+        raise ValueError(f"geometry must have shape [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
+    if geometry.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"geometry must be float32 or float64, got {geometry.dtype}")
+    if geometry.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
+    B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
+    nz, ny, nx = grid.shape_zyx
+    P, n_cells = B * N * D * fH * fW, B * nz * ny * nx
+    if min(B, N, D, fH, fW) <= 0:
+        raise ValueError(f"geometry must have no empty dimension, got {tuple(geometry.shape)}")
+    if 3 * P > _INT32_MAX or n_cells + 1 > _INT32_MAX:
+        raise ValueError(f"geometry {tuple(geometry.shape)} / grid {grid.shape_zyx} too large: point and cell counts "
+                         "must fit int32")
+    init()
+    dev = geometry.device
+    g = geometry.detach()
+    g = g if g.is_contiguous() else g.contiguous()
+    vec = wp.vec3d if g.dtype == torch.float64 else wp.vec3f
+    lo = vec(grid.xbound[0], grid.ybound[0], grid.zbound[0])
+    hi = vec(grid.xbound[1], grid.ybound[1], grid.zbound[1])
+    step = vec(grid.xbound[2], grid.ybound[2], grid.zbound[2])
+    with _tracked():
+        keys = torch.empty(P, dtype=torch.int32, device=dev)
+        launch(K.frustum_keys_kernel, P, [g.view(-1), D, fH * fW, N, lo, hi, step, nx, ny, nz, n_cells, keys], dev)
+        sorted_keys, order = torch.sort(keys, stable=True)
+        order = order.to(torch.int32)
+        cell_start = torch.searchsorted(sorted_keys, _arange(n_cells + 1, dev), out_int32=True)
+    return FrustumPlan(input_shape=(B, N, D, fH, fW), bev_shape=(B, nz, ny, nx), _keys=keys, _order=order,
+                       _cell_start=cell_start, _token=_TOKEN)
+
+
+def _tracked():
+    from dgbev_warp.ops.pool_plan import _tracked_tensors
+
+    return _tracked_tensors()
+
+
+_ARANGE: dict[tuple, torch.Tensor] = {}
+
+
+def _arange(n: int, device: torch.device) -> torch.Tensor:
+    key = (device, n)
+    a = _ARANGE.get(key)
+    if a is None:
+        if len(_ARANGE) > 16:
+            _ARANGE.clear()
+        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
+    return a
+
+
+# ---------------------------------------------------------------------------------------------------------- kernels
+def _layout(dtype: torch.dtype, C: int):
+    """``(per, row element type or None, zero, wzero)``: four-vectors when C % 4 == 0 (float16/bfloat16/float32),
+    else scalars; the accumulators' zeros."""
+    from dgbev_warp.ops.bev_pool import _vec4
+
+    v4 = _vec4(dtype, C)
+    wzero = wp.float64(0.0) if dtype == torch.float64 else wp.float32(0.0)
+    if v4 is not None:
+        return C // 4, v4, wp.vec4f(), wzero
+    return C, None, wzero, wzero
+
+
+def _rows(t: torch.Tensor, v4):
+    return Typed(t.view(-1, 4), v4) if v4 is not None else t.view(-1)
+
+
+def _fwd_impl(depth, feat, keys, order, cell_start, n_cells: int) -> torch.Tensor:
+    """``[n_cells, C]`` cell-major, channel-last: one launch, every element written."""
+    init()
+    C = feat.shape[-1]
+    D, HW = depth.shape[2], depth.shape[3] * depth.shape[4]
+    out = torch.empty(n_cells, C, dtype=feat.dtype, device=feat.device)
+    if C == 0 or n_cells == 0:
+        return out
+    per, v4, zero, wzero = _layout(feat.dtype, C)
+    launch(K.frustum_fwd_kernel, n_cells * per, [depth.view(-1), _rows(feat, v4), order, cell_start, D, HW, per, wzero,
+                                                 zero, _rows(out, v4)], feat.device)
+    return out
+
+
+def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
+    """``(grad_depth, grad_feat)``: one launch, every element of a wanted gradient written (zeros otherwise)."""
+    init()
+    C = feat.shape[-1]
+    D, HW = depth.shape[2], depth.shape[3] * depth.shape[4]
+    n_cells = grad_out.shape[0]
+    grad_depth = torch.empty_like(depth) if need_depth else torch.zeros_like(depth)
+    grad_feat = torch.empty_like(feat) if need_feat and C else torch.zeros_like(feat)
+    if C == 0:
+        if need_depth:
+            grad_depth.zero_()
+        return grad_depth, grad_feat
+    per, v4, zero, wzero = _layout(feat.dtype, C)
+    nd = keys.shape[0] if need_depth else 0
+    nf = (feat.numel() // C) * per if need_feat else 0
+    launch(K.frustum_bwd_kernel, nd + nf, [_rows(grad_out, v4), depth.view(-1), _rows(feat, v4), keys, D, HW, per,
+                                           n_cells, nd, wzero, zero, grad_depth.view(-1), _rows(grad_feat, v4)],
+           feat.device)
+    return grad_depth, grad_feat
+
+
+@torch.library.custom_op("dgbev_warp::frustum_pool_fwd", mutates_args=())
+def _frustum_pool_fwd(depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tensor, order: torch.Tensor,
+                      cell_start: torch.Tensor, n_cells: int) -> torch.Tensor:
+    """:func:`_fwd_impl` as a custom op (autograd, ``torch.compile``, ``opcheck``)."""
+    return _fwd_impl(depth, feat, keys, order, cell_start, n_cells)
+
+
+@_frustum_pool_fwd.register_fake
+def _(depth, feat, keys, order, cell_start, n_cells):
+    return feat.new_empty((n_cells, feat.shape[-1]))
+
+
+@torch.library.custom_op("dgbev_warp::frustum_pool_bwd", mutates_args=())
+def _frustum_pool_bwd(grad_out: torch.Tensor, depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tensor,
+                      need_depth: bool, need_feat: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_bwd_impl` as a custom op."""
+    return _bwd_impl(grad_out, depth, feat, keys, need_depth, need_feat)
+
+
+@_frustum_pool_bwd.register_fake
+def _(grad_out, depth, feat, keys, need_depth, need_feat):
+    return torch.empty_like(depth), torch.empty_like(feat)
+
+
+def _setup_context(ctx, inputs, output):
+    depth, feat, keys = inputs[:3]
+    ctx.save_for_backward(depth, feat, keys)
+
+
+def _backward(ctx, grad):
+    depth, feat, keys = ctx.saved_tensors
+    nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    gd, gf = _frustum_pool_bwd(grad.contiguous(), depth, feat, keys, nd, nf)
+    return (gd if nd else None, gf if nf else None) + (None,) * 4
+
+
+_frustum_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
+
+
+class _Program:
+    """The plan's launches for one (dtype, C, device, thread), recorded once (see ``bev_pool``'s ``_Program``)."""
+
+    def __init__(self, plan: FrustumPlan, dtype: torch.dtype, C: int, device: torch.device):
+        init()
+        self.plan, self.dtype, self.C, self.device = plan, dtype, C, device
+        B, N, D, fH, fW = plan.input_shape
+        self.n_cells, self.D, self.HW = plan.num_cells, D, fH * fW
+        self.per, self.v4, self.zero, self.wzero = _layout(dtype, C)
+        self._bwd = None
+        self.empty = C == 0
+        if self.empty:
+            return
+        stub = torch.empty(0, dtype=dtype, device=device)
+        rows = 4 if self.v4 is not None else 1
+        self.fwd = BoundLaunch(K.frustum_fwd_kernel, self.n_cells * self.per,
+                               [stub, _rows(stub, self.v4), plan._order, plan._cell_start, D, self.HW, self.per,
+                                self.wzero, self.zero, _rows(stub, self.v4)], device, {0: 1, 1: rows, 9: rows})
+
+    def forward(self, depth, feat):
+        out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
+        if not self.empty:
+            self.fwd(depth, feat, out)
+        return out
+
+    def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
+        if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
+            return _bwd_impl(grad_out, depth, feat, self.plan._keys, need_depth, need_feat)
+        if self._bwd is None:
+            stub = torch.empty(0, dtype=self.dtype, device=self.device)
+            rows = 4 if self.v4 is not None else 1
+            P = self.plan._keys.shape[0]
+            nf = (self.plan.input_shape[0] * self.plan.input_shape[1] * self.HW) * self.per
+            self._bwd = BoundLaunch(K.frustum_bwd_kernel, P + nf,
+                                    [_rows(stub, self.v4), stub, _rows(stub, self.v4), self.plan._keys, self.D,
+                                     self.HW, self.per, self.n_cells, P, self.wzero, self.zero, stub,
+                                     _rows(stub, self.v4)], self.device, {0: rows, 1: 1, 2: rows, 11: 1, 12: rows})
+        grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
+        self._bwd(grad_out, depth, feat, grad_depth, grad_feat)
+        return grad_depth, grad_feat
+
+
+def _program(plan: FrustumPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:
+    key = (dtype, C, device, threading.get_ident())
+    prog = plan._cache.get(key)
+    if prog is None:
+        prog = plan._cache[key] = _Program(plan, dtype, C, device)
+    return prog
+
+
+class _EagerFrustumPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, depth, feat, prog):
+        ctx.save_for_backward(depth, feat)
+        ctx.prog = prog
+        return prog.forward(depth, feat)
+
+    @staticmethod
+    def backward(ctx, grad):
+        depth, feat = ctx.saved_tensors
+        nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        prog = ctx.prog
+        if direct_call_ok(grad, depth, feat):
+            gd, gf = prog.backward(grad.contiguous(), depth, feat, nd, nf)
+        else:
+            gd, gf = _frustum_pool_bwd(grad.contiguous(), depth, feat, prog.plan._keys, nd, nf)
+        return gd if nd else None, gf if nf else None, None
+
+
+def pool_cells(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumPlan, needs_grad: bool) -> torch.Tensor:
+    """``[n_cells, C]`` for checked inputs: the recorded launches in eager mode, the custom op otherwise."""
+    if direct_call_ok(depth, feat):
+        prog = _program(plan, depth.dtype, int(feat.shape[-1]), depth.device)
+        return _EagerFrustumPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
+    return _frustum_pool_fwd(depth, feat, plan._keys, plan._order, plan._cell_start, plan.num_cells)
+
+
+def pool_cells_reference(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumPlan) -> torch.Tensor:
+    """Pure torch (``index_add`` of the ``[points, C]`` products), differentiable: ``[n_cells, C]`` in the
+    accumulator type (float32; float64 for float64)."""
+    B, N, D, fH, fW = plan.input_shape
+    C = feat.shape[-1]
+    acc = torch.float64 if depth.dtype == torch.float64 else torch.float32
+    keys = plan._keys.long()
+    inside = keys < plan.num_cells  # [P]
+    d = depth.to(acc).reshape(B * N, D, fH * fW).transpose(1, 2).reshape(-1)  # [P] ray order
+    rows = torch.arange(keys.shape[0], device=keys.device) // D  # [P] feature row
+    x = d[inside, None] * feat.to(acc).reshape(-1, C)[rows[inside]]  # [P', C]
+    return torch.zeros(plan.num_cells, C, dtype=acc, device=depth.device).index_add(0, keys[inside], x)

@@ -1,0 +1,170 @@
+"""Warp kernels of BEV pooling over a *frustum plan*: every frustum point in ray order with its BEV cell, plus the
+points sorted by cell. No compaction, so building the plan needs no host read and every output element is written by
+one thread (no zero fill). Deterministic: no float atomics.
+
+Convention:
+    The frustum's points are enumerated ray by ray: ``p = ray * D + d`` with ``ray = (b*N + n) * HW + hw`` (the
+    feature pixel, i.e. the row of ``feat [B*N*HW, C]``) and ``d`` the depth bin; its depth entry is
+    ``depth[(b*N + n) * D + d, hw]`` of ``depth [B*N*D*HW]``. ``keys[p]`` is the point's flat BEV cell
+    ``((b*nz + iz)*ny + iy)*nx + ix``, or ``n_cells`` when it lies outside the grid. ``order`` holds the points sorted
+    by key (stable: within a cell by ray, then bin); cell ``c``'s points are ``order[cell_start[c] : cell_start[c+1]]``.
+    A *run* is a ray's consecutive points in one cell: their depths are summed first and multiply the feature row
+    once. Rows are ``per`` elements (C scalars, or C/4 four-vectors): the kernels' ``zero`` argument is the
+    accumulator element (a float, or ``vec4f``), ``wzero`` the scalar accumulator (float32, or float64).
+
+The kernels trust the plan (made only by ``dgbev_warp.ops.frustum_plan.build_frustum_plan``, keys in
+``[0, n_cells]`` by construction); the geometry kernel clamps cells to the grid.
+"""
+from typing import Any
+
+import warp as wp
+
+
+@wp.kernel
+def frustum_keys_kernel(
+    geometry: wp.array(dtype=Any),  # [B*N*D*HW * 3] of float32/float64: (x, y, z) of bin d at pixel hw
+    D: wp.int32,
+    HW: wp.int32,
+    N: wp.int32,
+    lo: Any,  # grid minimum (x, y, z), a 3-vector of the geometry's type
+    hi: Any,  # grid maximum
+    step: Any,  # cell size
+    nx: wp.int32,
+    ny: wp.int32,
+    nz: wp.int32,
+    n_cells: wp.int32,  # B * nz * ny * nx: the key of a point outside the grid
+    keys: wp.array(dtype=wp.int32),  # [P] in ray order
+):
+    # keys[p] = the point's flat cell (ix = floor((x - xmin) / dx), kept iff min <= p < max on all axes; NaN is
+    # outside), else n_cells; the arithmetic in the geometry's own type, as build_pool_plan's
+    p = wp.tid()
+    ray = p // D
+    d = p - ray * D
+    bn = ray // HW
+    hw = ray - bn * HW
+    g = ((bn * D + d) * HW + hw) * 3
+    x = geometry[g]
+    y = geometry[g + 1]
+    z = geometry[g + 2]
+    if x >= lo[0] and x < hi[0] and y >= lo[1] and y < hi[1] and z >= lo[2] and z < hi[2]:
+        ix = wp.min(wp.max(int(wp.floor((x - lo[0]) / step[0])), 0), nx - 1)
+        iy = wp.min(wp.max(int(wp.floor((y - lo[1]) / step[1])), 0), ny - 1)
+        iz = wp.min(wp.max(int(wp.floor((z - lo[2]) / step[2])), 0), nz - 1)
+        keys[p] = (((bn // N) * nz + iz) * ny + iy) * nx + ix
+    else:
+        keys[p] = n_cells
+
+
+@wp.func
+def _dot(a: wp.float32, b: wp.float32):
+    return a * b
+
+
+@wp.func
+def _dot(a: wp.float64, b: wp.float64):
+    return a * b
+
+
+@wp.func
+def _dot(a: wp.vec4f, b: wp.vec4f):
+    return wp.dot(a, b)
+
+
+@wp.kernel
+def frustum_fwd_kernel(
+    depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
+    feat: wp.array(dtype=Any),  # [B*N*HW * per] rows of T or of 4-vectors of T
+    order: wp.array(dtype=wp.int32),  # [P] points sorted by cell
+    cell_start: wp.array(dtype=wp.int32),  # [n_cells + 1]
+    D: wp.int32,
+    HW: wp.int32,
+    per: wp.int32,
+    wzero: Any,
+    zero: Any,
+    out: wp.array(dtype=Any),  # [n_cells * per], every element written
+):
+    # one thread per (cell, row element): the cell's runs in order, each run's depths summed, times its feature row
+    tid = wp.tid()
+    c = tid // per
+    q = tid - c * per
+    acc = zero
+    w = wzero
+    prev = int(-1)
+    for o in range(cell_start[c], cell_start[c + 1]):
+        p = order[o]
+        ray = p // D
+        if ray != prev:
+            if prev >= 0:
+                acc += type(zero)(feat[prev * per + q]) * w
+            w = wzero
+            prev = ray
+        bn = ray // HW
+        w += type(wzero)(depth[(bn * D + (p - ray * D)) * HW + (ray - bn * HW)])
+    if prev >= 0:
+        acc += type(zero)(feat[prev * per + q]) * w
+    out[tid] = out.dtype(acc)
+
+
+@wp.kernel
+def frustum_bwd_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * per]
+    depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
+    feat: wp.array(dtype=Any),  # [B*N*HW * per]
+    keys: wp.array(dtype=wp.int32),  # [P] in ray order
+    D: wp.int32,
+    HW: wp.int32,
+    per: wp.int32,
+    n_cells: wp.int32,
+    n_depth_threads: wp.int32,  # P (depth gradient wanted) or 0
+    wzero: Any,
+    zero: Any,
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*HW] of T, every element written (when wanted)
+    grad_feat: wp.array(dtype=Any),  # [B*N*HW * per], every element written (when wanted)
+):
+    tid = wp.tid()
+    if tid < n_depth_threads:
+        # one thread per point; a run's first point computes dot(grad_out[cell], feat[ray]) for the whole run
+        p = tid
+        ray = p // D
+        d = p - ray * D
+        bn = ray // HW
+        hw = ray - bn * HW
+        key = keys[p]
+        if key >= n_cells:
+            grad_depth[(bn * D + d) * HW + hw] = grad_depth.dtype(0.0)
+            return
+        if d > 0:
+            if keys[p - 1] == key:
+                return
+        dot = wzero
+        for q in range(per):
+            dot += _dot(type(zero)(grad_out[key * per + q]), type(zero)(feat[ray * per + q]))
+        value = grad_depth.dtype(dot)
+        dd = d
+        while dd < D:
+            if keys[ray * D + dd] != key:
+                break
+            grad_depth[(bn * D + dd) * HW + hw] = value
+            dd += 1
+        return
+    # one thread per (ray, row element): the ray's runs along d, each run's depths summed, times grad_out[cell]
+    t = tid - n_depth_threads
+    ray = t // per
+    q = t - ray * per
+    bn = ray // HW
+    hw = ray - bn * HW
+    acc = zero
+    w = wzero
+    prev = int(-1)
+    for d in range(D):
+        key = keys[ray * D + d]
+        if key != prev:
+            if prev >= 0 and prev < n_cells:
+                acc += type(zero)(grad_out[prev * per + q]) * w
+            w = wzero
+            prev = key
+        if key < n_cells:
+            w += type(wzero)(depth[(bn * D + d) * HW + hw])
+    if prev >= 0 and prev < n_cells:
+        acc += type(zero)(grad_out[prev * per + q]) * w
+    grad_feat[t] = grad_feat.dtype(acc)
