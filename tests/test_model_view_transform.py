@@ -121,3 +121,24 @@ def test_plan_passed_in(device):
     torch.testing.assert_close(got, fresh, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="plan was built for depth"):
         vt(depth[:1], ctx[:1], K[:1], E[:1], A[:1], bev_aug[:1], plan=plan)
+
+
+def test_plan_kind_by_device_and_override(monkeypatch):
+    from dgbev_warp.model.view_transform import plan_kind
+    from dgbev_warp.ops.frustum_plan import FrustumPlan
+    from dgbev_warp.ops.pool_plan import PoolPlan
+
+    monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
+    assert plan_kind("warp", torch.device("cuda")) == "frustum"
+    assert plan_kind("warp", torch.device("cpu")) == "sorted" and plan_kind("torch", torch.device("cuda")) == "sorted"
+    monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "frustum")
+    assert plan_kind("warp", torch.device("cpu")) == "frustum" and plan_kind("torch", torch.device("cpu")) == "sorted"
+    vt = ViewTransform(GRID, BINS)
+    K, E, A, bev_aug = rig()
+    assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), FrustumPlan)
+    monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "sorted")
+    vt.clear_cache()
+    assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), PoolPlan)
+    monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "fast")
+    with pytest.raises(ValueError, match="DGBEV_WARP_POOL_PLAN must be one of"):
+        plan_kind("warp", torch.device("cpu"))

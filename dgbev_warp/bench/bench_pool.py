@@ -39,6 +39,7 @@ import torch
 from dgbev_warp.bench import bevpoolv2_baseline, modes
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_v2
+from dgbev_warp.ops.frustum_plan import build_frustum_plan
 from dgbev_warp.ops.pool_plan import build_pool_plan
 from dgbev_warp.reference.bev_pool import bev_pool_cumsum, bev_pool_plan_reference
 
@@ -89,6 +90,37 @@ def geometry(B: int, device: torch.device) -> torch.Tensor:
     return torch.einsum("bnij,bndhwj->bndhwi", m[..., :3], cam) + m[:, :, None, None, None, :, 3]
 
 
+def bevdet_prepare(geom: torch.Tensor, grid: BEVGrid):
+    """The arrays of BEVDet's ``voxel_pooling_prepare_v2`` from the frustum ``geom [B, N, D, fH, fW, 3]``, by its
+    algorithm as torch ops (the baseline's plan build): every point's cell by truncation (``.long()``), the points
+    inside kept by boolean indexing, sorted by cell (``argsort``, not stable), the interval starts found with
+    ``torch.where``. Returns ``(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)``, int32."""
+    B, N, D, fH, fW, _ = geom.shape
+    dev = geom.device
+    P = B * N * D * fH * fW
+    ranks_depth = torch.arange(P, dtype=torch.int32, device=dev)
+    ranks_feat = torch.arange(P // D, dtype=torch.int32, device=dev).view(B, N, 1, fH, fW).expand(B, N, D, fH, fW)
+    ranks_feat = ranks_feat.flatten()
+    lo = torch.tensor([grid.xbound[0], grid.ybound[0], grid.zbound[0]], device=dev)
+    step = torch.tensor([grid.xbound[2], grid.ybound[2], grid.zbound[2]], device=dev)
+    size = torch.tensor([grid.nx, grid.ny, grid.nz], device=dev)
+    coor = ((geom - lo) / step).long().view(P, 3)
+    b = torch.arange(B, device=dev).view(B, 1).expand(B, P // B).reshape(P)
+    kept = ((coor >= 0) & (coor < size)).all(1)
+    coor, b, ranks_depth, ranks_feat = coor[kept], b[kept], ranks_depth[kept], ranks_feat[kept]
+    ranks_bev = ((b * grid.nz + coor[:, 2]) * grid.ny + coor[:, 1]) * grid.nx + coor[:, 0]
+    order = ranks_bev.argsort()
+    ranks_bev, ranks_depth, ranks_feat = ranks_bev[order], ranks_depth[order], ranks_feat[order]
+    new = torch.ones(ranks_bev.shape[0], dtype=torch.bool, device=dev)
+    new[1:] = ranks_bev[1:] != ranks_bev[:-1]
+    starts = torch.where(new)[0].int()
+    lengths = torch.empty_like(starts)
+    lengths[:-1] = starts[1:] - starts[:-1]
+    lengths[-1] = ranks_bev.shape[0] - starts[-1]
+    return (ranks_depth.contiguous(), ranks_feat.contiguous(), ranks_bev.int().contiguous(), starts.contiguous(),
+            lengths.contiguous())
+
+
 def _mb(*ts) -> float:
     return sum(t.numel() * t.element_size() for t in ts) / 2**20
 
@@ -126,7 +158,7 @@ def check_baseline(depth: torch.Tensor, feat: torch.Tensor, plan, args: tuple, g
     return errs
 
 
-GRAPH_IMPLS = ("warp", "warp_one_pass", "bevpoolv2")  # timed as CUDA-graph replays too (bevpoolv2: forward only)
+GRAPH_IMPLS = ("warp", "warp_one_pass", "warp_frustum", "warp_bev_pool_v2", "bevpoolv2")  # timed as CUDA-graph replays too (bevpoolv2: forward only)
 BASELINE_BWD_NOT_CAPTURABLE = ("bevpoolv2's backward finds the feature intervals with torch.where on every call (a "
                                "host read of their count): not capturable into a CUDA graph")
 
@@ -192,8 +224,13 @@ def run(device: torch.device, quick: bool) -> list[dict]:
         st = modes.latency(rebuild_feat_runs, device, warmup=warmup, iters=lat_iters)
         add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, "latency", st, _mb(geom),
             _mb(plan.feat_runs()[0]))
+        st = modes.latency(lambda: build_frustum_plan(geom, grid), device, warmup=warmup, iters=lat_iters)
+        add("pool_plan", "frustum", B, "build", torch.float32, "latency", st, _mb(geom), 0.0)
+        st = modes.latency(lambda: bevdet_prepare(geom, grid), device, warmup=warmup, iters=lat_iters)
+        add("pool_plan", "bevdet_prepare", B, "build", torch.float32, "latency", st, _mb(geom), 0.0)
         plan.schedule()
         plan_one_pass = build_pool_plan(geom, grid, max_chunk=0)
+        fplan = build_frustum_plan(geom, grid)
         g = torch.Generator(device=device).manual_seed(B)
         depth32 = torch.rand(B, N_CAM, len(torch.arange(*D_BINS)), FH, FW, device=device, generator=g).softmax(2)
         feat32 = torch.randn(B, N_CAM, FH, FW, C, device=device, generator=g)
@@ -208,6 +245,8 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             impls += [("warp", dt, bev_pool) for dt in dtypes]
             # the same op with every cell's runs summed in one pass (max_chunk=0), against the default chunked one
             impls += [("warp_one_pass", torch.float32, lambda d, f, _p: bev_pool(d, f, plan_one_pass))]
+            # the frustum plan (every point kept, no host read to build or use)
+            impls += [("warp_frustum", torch.float32, lambda d, f, _p: bev_pool(d, f, fplan))]
             # the drop-in on BEVDet's arrays: [B, C, Z, Y, X] viewed [B, C*Z, Y, X] (Z = 1 here)
             v2_args = bevpoolv2_baseline.plan_args(plan, C)
             impls += [("warp_bev_pool_v2", torch.float32,
@@ -286,8 +325,44 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             for r in rows[first:]:
                 if r.get("impl") == "warp_bev_pool_v2" and r.get("mode") in plan_us:
                     r["vs_plan"] = r["median_us"] / plan_us[r["mode"]]
+        rows.extend(train_step_rows(B, geom, grid, depth32, feat32, base_reason is None, timed, timed_modes, device))
     print_ratios(rows)
     return rows
+
+
+def train_step_rows(B, geom, grid, depth32, feat32, with_baseline: bool, timed, timed_modes, device) -> list[dict]:
+    """A training step's pooling, float32: the plan built from the step's geometry, then forward and backward.
+    ``bevpoolv2``: BEVDet's prepare + its op; ``warp_bev_pool_v2``: the same prepare + the drop-in; ``warp``:
+    ``build_pool_plan`` + ``bev_pool``; ``warp_frustum``: ``build_frustum_plan`` + ``bev_pool`` (the model's)."""
+    d = depth32.requires_grad_(True)
+    f = feat32.requires_grad_(True)
+    g = torch.randn(B, C, grid.ny, grid.nx, device=device)
+
+    def shape5():
+        return (B, grid.nz, grid.ny, grid.nx, C)
+
+    steps = {
+        "warp": lambda: torch.autograd.grad(bev_pool(d, f, build_pool_plan(geom, grid)), (d, f), g),
+        "warp_frustum": lambda: torch.autograd.grad(bev_pool(d, f, build_frustum_plan(geom, grid)), (d, f), g),
+    }
+
+    def v2_step(op):
+        rd, rf, rb, s, ln = bevdet_prepare(geom, grid)
+        return torch.autograd.grad(op(d, f, rd, rf, rb, shape5(), s, ln).flatten(1, 2), (d, f), g)
+
+    steps["warp_bev_pool_v2"] = lambda: v2_step(bev_pool_v2)
+    if with_baseline:
+        steps["bevpoolv2"] = lambda: v2_step(bevpoolv2_baseline.bevpoolv2)
+    out = []
+    for impl, fn in steps.items():
+        for mode in timed_modes:
+            st = timed(mode, fn)
+            out.append({"op": "train_step", "impl": impl, "B": B, "pass": "prepare+fwd+bwd", "dtype": "float32",
+                        "mode": mode, **st, "baseline": "bevpoolv2" if with_baseline else None})
+    base = {r["mode"]: r["median_us"] for r in out if r["impl"] == "bevpoolv2"}
+    for r in out:
+        r["speedup"] = base[r["mode"]] / r["median_us"] if r["mode"] in base else None
+    return out
 
 
 def ratio_table(rows: list[dict]) -> list[dict]:

@@ -7,12 +7,17 @@ Convention:
     the augmented ego frame (after ``bev_aug``) and are pooled into ``grid``. Depth is ``[B, N, D, fH, fW]`` (already
     softmaxed), context ``[B, N, fH, fW, C]``, BEV ``[B, C, Y, X]``.
 
-Plan caching: building the pooling plan (sorting voxel indices) is the expensive, camera-only part. The plan of the
+Plans: see :func:`plan_kind` (on CUDA a :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`, built on the device
+without a host read; else a :class:`~dgbev_warp.ops.pool_plan.PoolPlan`).
+
+Plan caching: building the pooling plan (sorting voxel indices) is the camera-only part. The plan of the
 last call is reused when the camera tensors (intrinsics, sensor2ego, img_aug, bev_aug, depth_scale) hold the same
 values as then, or unconditionally when ``fixed_cameras=True`` is passed (the caller promises they did not change;
 no comparison, no device sync).
 """
 from __future__ import annotations
+
+import os
 
 import torch
 from torch import nn
@@ -28,9 +33,32 @@ def _ops():
     """The geometry ops (imported at call time; tests may substitute stand-ins before the real ops exist)."""
     from dgbev_warp.ops.bev_pool import bev_pool
     from dgbev_warp.ops.frustum import frustum_points
+    from dgbev_warp.ops.frustum_plan import build_frustum_plan
     from dgbev_warp.ops.pool_plan import build_pool_plan
 
-    return frustum_points, build_pool_plan, bev_pool
+    def build(geometry, grid, backend):
+        return (build_frustum_plan if plan_kind(backend, geometry.device) == "frustum" else build_pool_plan)(
+            geometry, grid)
+
+    return frustum_points, build, bev_pool
+
+
+PLAN_KINDS = ("auto", "sorted", "frustum")
+
+
+def plan_kind(backend: str, device: torch.device) -> str:
+    """Which plan the view transform builds: ``"frustum"`` (:class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`, no host
+    read) for the Warp kernels on CUDA, ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`, whose run kernels
+    are the faster ones on the CPU) elsewhere and for the torch reference. ``DGBEV_WARP_POOL_PLAN=sorted|frustum``
+    forces one for the Warp backend (benchmarks compare the two with it)."""
+    if backend != "warp":
+        return "sorted"
+    forced = os.environ.get("DGBEV_WARP_POOL_PLAN", "auto")
+    if forced not in PLAN_KINDS:
+        raise ValueError(f"DGBEV_WARP_POOL_PLAN must be one of {PLAN_KINDS}, got {forced!r}")
+    if forced != "auto":
+        return forced
+    return "frustum" if device.type == "cuda" else "sorted"
 
 
 def depth_bin_values(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -74,7 +102,7 @@ class ViewTransform(nn.Module):
 
     def plan(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None, fixed_cameras: bool = False):
         """The pooling plan for these cameras, from the cache when valid (see module docstring)."""
-        _, build_pool_plan, _ = _ops()
+        _, build_plan, _ = _ops()
         key = (tuple(feat_size), intrinsics.device, self.backend, tuple(intrinsics.shape[:2]))
         cams = tuple(t.detach() for t in (intrinsics, sensor2ego, img_aug, bev_aug)) + (
             None if depth_scale is None else depth_scale.detach(),)
@@ -83,19 +111,22 @@ class ViewTransform(nn.Module):
                 return self._cache_plan
         geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
         with torch.no_grad():
-            plan = build_pool_plan(geom, self.grid)
+            plan = build_plan(geom, self.grid, self.backend)
         self.plan_builds += 1
         self._cache_key, self._cache_plan = key, plan
         self._cache_cams = tuple(None if t is None else t.clone() for t in cams)
         return plan
 
     def _same_cameras(self, cams) -> bool:
+        differ = []
         for old, new in zip(self._cache_cams, cams):
             if (old is None) != (new is None):
                 return False
-            if old is not None and (old.shape != new.shape or old.dtype != new.dtype or not torch.equal(old, new)):
-                return False
-        return True
+            if old is not None:
+                if old.shape != new.shape or old.dtype != new.dtype or old.device != new.device:
+                    return False
+                differ.append((old != new).any())
+        return not differ or not bool(torch.stack(differ).any())  # one host read for all the cameras
 
     def forward(self, depth: torch.Tensor, context: torch.Tensor, intrinsics, sensor2ego, img_aug, bev_aug,
                 depth_scale=None, fixed_cameras: bool = False, plan=None) -> torch.Tensor:
