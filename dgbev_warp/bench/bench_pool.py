@@ -33,6 +33,7 @@ baseline rows ``max_abs_err``. An entry with ``skipped`` (a reason) instead of t
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 
@@ -176,7 +177,8 @@ def _recover_after_capture(device: torch.device) -> None:
 def run(device: torch.device, quick: bool) -> list[dict]:
     device = torch.device(device)
     cuda = device.type == "cuda"
-    batches = (1,) if quick else (1, 4, 8)
+    # DGBEV_BENCH_BATCHES="1,8": the batch sizes of a full run (default 1, 4, 8)
+    batches = (1,) if quick else tuple(int(b) for b in os.environ.get("DGBEV_BENCH_BATCHES", "1,4,8").split(","))
     # warm-up calls, latency calls, throughput windows (calls x windows), seconds at most per (impl, pass, mode)
     warmup, lat_iters, (n, reps), budget = (2, 10, (3, 3), 1.0) if quick else (5, 50, (20, 10), 2.0)
     timed_modes = ("throughput", "latency") if cuda else ("throughput",)  # the CPU: latency = throughput

@@ -58,6 +58,7 @@ class _FlagRing:
         self.flags = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, device=device)
         self.host = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, pin_memory=True)
         self.events = [None] * self.SLOTS  # the event after each slot's copy, or None (read, or never used)
+        self.graph_flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=device)  # calls captured into graphs
         self.next = 0
         self.lock = threading.Lock()
 
@@ -98,10 +99,10 @@ class _FlagRing:
             if ev is not None:
                 ev.synchronize()
                 self._read(k)
-        # slots written by replays of captured graphs are not copied by any call: read them directly (a sync)
-        if bool(self.flags.any()):
-            rows = self.flags.amax(0).tolist()
-            self.flags.zero_()
+        # the flags of calls captured into CUDA graphs (written by their replays): read directly (a sync)
+        if bool(self.graph_flags.any()):
+            rows = self.graph_flags.tolist()
+            self.graph_flags.zero_()
             raise BevPoolV2IndexError(_message(rows, "a call captured into a CUDA graph on " + str(self.device)))
 
 
@@ -366,7 +367,14 @@ def bev_pool_v2(
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     args = (depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells)
     if direct_call_ok(depth, feat):
-        if dev.type == "cuda":
+        capturing = dev.type == "cuda" and torch.cuda.is_current_stream_capturing()
+        if capturing and check == "sync":
+            raise RuntimeError("bev_pool_v2(check='sync') waits for its flags, which a CUDA graph capture cannot hold: "
+                               "capture the default check='deferred' and call check_bev_pool_v2() after replays")
+        if capturing:  # no event or copy inside a capture: the replays' flags are read by check_bev_pool_v2()
+            ring = _ring(_cuda_key(dev))
+            flags = ring.graph_flags
+        elif dev.type == "cuda":
             ring = _ring(_cuda_key(dev))
             ring.poll()  # earlier calls' flags that have arrived: raise now
             k = ring.take()
@@ -374,13 +382,13 @@ def bev_pool_v2(
         else:
             flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32)
         out = _EagerV2.apply(*args, flags) if needs_grad else _fwd_impl(*args, flags)
-        if dev.type == "cuda":
+        if dev.type == "cuda" and not capturing:
             if check == "sync":
                 row = flags.tolist()
                 if any(row):
                     flags.zero_()
                     raise BevPoolV2IndexError(_message(row, "this call"))
-            elif not torch.cuda.is_current_stream_capturing():
+            else:
                 ring.post(k)
         else:
             row = flags.tolist()
