@@ -325,7 +325,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
             plan_us = {r["mode"]: r["median_us"] for r in rows[first:]
                        if r.get("impl") == "warp" and r.get("dtype") == "float32" and "median_us" in r}
             for r in rows[first:]:
-                if r.get("impl") == "warp_bev_pool_v2" and r.get("mode") in plan_us:
+                if r.get("impl") == "warp_bev_pool_v2" and r.get("mode") in plan_us and "median_us" in r:
                     r["vs_plan"] = r["median_us"] / plan_us[r["mode"]]
         rows.extend(train_step_rows(B, geom, grid, depth32, feat32, base_reason is None, timed, timed_modes, device))
     print_ratios(rows)

@@ -19,7 +19,7 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``bwd depth``: one thread per run, a dot product over the channels.
 * ``fwd one pass``, ``bwd both (one launch)``: the op's kernels (:mod:`dgbev_warp.kernels.bev_pool`), which sum the
   run weights inside the interval sums (no weight array, no weight launch) and compute both gradients in one
-  launch; the rows above are the two-pass variant (:mod:`dgbev_warp.bench.pool_two_pass`) for comparison.
+  launch; the rows above are the two-pass variant (:mod:`dgbev_warp.kernels.bev_pool_two_pass`) for comparison.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -35,7 +35,7 @@ import warp as wp
 from dgbev_warp.bench import bench_pool
 from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.bench import pool_two_pass as K2
+from dgbev_warp.kernels import bev_pool_two_pass as K2
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
 from dgbev_warp.ops.pool_plan import MAX_CHUNK, build_pool_plan, cell_schedule

@@ -52,6 +52,7 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.kernels import bev_pool_two_pass as K2
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
@@ -105,6 +106,13 @@ def _partial(n: int, C: int, dtype: torch.dtype, device: torch.device) -> torch.
 # (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM), and a
 # ``list[Tensor]`` argument costs more than its tensors passed one by one (a no-op op with this signature, with grad:
 # 69 µs with two lists of three, 45 µs with the same tensors as separate arguments).
+def _two_pass(device: torch.device, v4) -> bool:
+    """The kernels a call runs: on CUDA (four-vector rows) the two-pass ones (:mod:`dgbev_warp.kernels.bev_pool_two_pass`:
+    the run weights first, then the sums), measured faster there; elsewhere the one-pass ones (fewer launches, and
+    the CPU runs a launch's threads one after another)."""
+    return device.type == "cuda" and v4 is not None
+
+
 def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int) -> torch.Tensor:
     """Forward: ``[n_cells, C]``, cell-major and channel-last; one launch (two when some cell has more than
     ``max_chunk`` runs). The body of the custom op ``bev_pool_fwd``; the public functions call it directly when no
@@ -119,7 +127,20 @@ def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int
     acc = _acc(feat.dtype)
     partial = _partial(chunks.shape[1], C, acc, dev)  # [n_chunks, C]
     m = direct.shape[1] + chunks.shape[1]
-    if v4 is not None:
+    if _two_pass(dev, v4):
+        quads = C // 4
+        w = torch.empty(runs.shape[1], dtype=torch.float32, device=dev)  # [R] run weights
+        launch(K2.run_weight_kernel, runs.shape[1], [depth.view(-1), ranks_depth, runs[0], runs[1], w], dev)
+        for sched, dst, vt in ((direct, out, v4), (chunks, partial, wp.vec4f)):
+            if sched.shape[1]:
+                launch(K2.run_sum_vec4_kernel, sched.shape[1] * quads,
+                       [w, Typed(feat.view(-1, 4), v4), runs[3], sched[0], sched[1], sched[2], quads,
+                        Typed(dst.view(-1, 4), vt)], dev)
+        if long.shape[1]:
+            launch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                   [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], quads,
+                    Typed(out.view(-1, 4), v4)], dev)
+    elif v4 is not None:
         quads = C // 4
         # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
         wide = dev.type == "cpu" and C % 16 == 0
@@ -190,7 +211,18 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups,
     dev = feat.device
     n_depth_threads = r if need_depth else 0
     v4 = _vec4(feat.dtype, C)
-    if v4 is not None:
+    if _two_pass(dev, v4):
+        quads = C // 4
+        if need_depth:
+            launch(K2.run_grad_depth_vec4_kernel, r, [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4),
+                                                      ranks_depth, runs, quads, grad_depth.view(-1)], dev)
+        if need_feat:
+            w = torch.empty(r, dtype=torch.float32, device=dev)  # [R] run weights, pixel order
+            launch(K2.run_weight_kernel, r, [depth.view(-1), ranks_depth, feat_runs[0], feat_runs[1], w], dev)
+            launch(K2.run_sum_vec4_kernel, pixel_groups.shape[1] * quads,
+                   [w, Typed(grad_out.view(-1, 4), v4), feat_runs[2], pixel_groups[0], pixel_groups[1],
+                    pixel_groups[2], quads, Typed(grad_feat.view(-1, 4), v4)], dev)
+    elif v4 is not None:
         quads = C // 4
         per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1  # the CPU: 16 channels per feat thread
         n_feat_threads = pixel_groups.shape[1] * (quads // per_thread) if need_feat else 0
@@ -250,7 +282,24 @@ class _Program:
         stub = torch.empty(0, dtype=dtype, device=device)
         acc_stub = torch.empty(0, dtype=self.acc, device=device)
         m = direct.shape[1] + chunks.shape[1]
-        if self.v4 is not None:
+        self.two_pass = _two_pass(device, self.v4)
+        R = self.runs.shape[1]
+        if self.two_pass:
+            quads = C // 4
+            v = lambda t, vt: Typed(t.view(-1, 4), vt)  # noqa: E731
+            f32 = torch.empty(0, dtype=torch.float32, device=device)
+            self.weights = BoundLaunch(K2.run_weight_kernel, R, [stub, self.ranks_depth, self.runs[0], self.runs[1], f32],
+                                       device, {0: 1, 4: 1})
+            self.sums = [BoundLaunch(K2.run_sum_vec4_kernel, sched.shape[1] * quads,
+                                     [f32, v(stub, self.v4), self.runs[3], sched[0], sched[1], sched[2], quads,
+                                      v(stub if to_out else acc_stub, self.v4 if to_out else wp.vec4f)],
+                                     device, {0: 1, 1: 4, 7: 4})
+                         for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
+            self.sums_to_out = [to_out for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
+            self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                                      [v(acc_stub, wp.vec4f), long[0], long[1], long[2], quads, v(stub, self.v4)],
+                                      device, {0: 4, 5: 4}) if long.shape[1] else None
+        elif self.v4 is not None:
             quads = C // 4
             wide = device.type == "cpu" and C % 16 == 0
             kernel, per_row = (K.pool_sum_vec4x4_kernel, C // 16) if wide else (K.pool_sum_vec4_kernel, quads)
@@ -273,7 +322,13 @@ class _Program:
         if self.empty:
             return out
         partial = _partial(self.n_chunks, self.C, self.acc, self.device)
-        self.fwd(depth, feat, out, partial)
+        if self.two_pass:
+            w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
+            self.weights(depth, w)
+            for launch_sum, to_out in zip(self.sums, self.sums_to_out):
+                launch_sum(w, feat, out if to_out else partial)
+        else:
+            self.fwd(depth, feat, out, partial)
         if self.reduce is not None:
             self.reduce(partial, out)
         return out
@@ -285,7 +340,16 @@ class _Program:
         key = (need_depth, need_feat)
         if self._bwd is None or self._bwd[0] != key:
             self._bwd = (key, self._record_bwd(need_depth, need_feat))
-        self._bwd[1](grad_out, depth, feat, grad_depth, grad_feat)
+        if self.two_pass:
+            depth_launch, weight_launch, sum_launch = self._bwd[1]
+            if depth_launch is not None:
+                depth_launch(grad_out, feat, grad_depth)
+            if weight_launch is not None:
+                w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
+                weight_launch(depth, w)
+                sum_launch(w, grad_out, grad_feat)
+        else:
+            self._bwd[1](grad_out, depth, feat, grad_depth, grad_feat)
         return grad_depth, grad_feat
 
     def _record_bwd(self, need_depth: bool, need_feat: bool) -> BoundLaunch:
@@ -294,6 +358,19 @@ class _Program:
         r = self.runs.shape[1]
         nd = r if need_depth else 0
         stub = torch.empty(0, dtype=self.dtype, device=dev)
+        if self.two_pass:
+            quads = C // 4
+            v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
+            f32 = torch.empty(0, dtype=torch.float32, device=dev)
+            depth_launch = BoundLaunch(K2.run_grad_depth_vec4_kernel, r, [v(stub), v(stub), self.ranks_depth, self.runs,
+                                                                          quads, stub], dev,
+                                       {0: 4, 1: 4, 5: 1}) if need_depth else None
+            weight_launch = BoundLaunch(K2.run_weight_kernel, r, [stub, self.ranks_depth, feat_runs[0], feat_runs[1],
+                                                                  f32], dev, {0: 1, 4: 1}) if need_feat else None
+            sum_launch = BoundLaunch(K2.run_sum_vec4_kernel, groups.shape[1] * quads,
+                                     [f32, v(stub), feat_runs[2], groups[0], groups[1], groups[2], quads, v(stub)],
+                                     dev, {0: 1, 1: 4, 7: 4}) if need_feat else None
+            return depth_launch, weight_launch, sum_launch
         if self.v4 is not None:
             quads = C // 4
             per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1

@@ -1,7 +1,9 @@
-"""The two-pass variant of the BEV pooling kernels, kept for :mod:`dgbev_warp.bench.pool_sweep` to time against the
-op's one-pass kernels (:mod:`dgbev_warp.kernels.bev_pool`): a first launch sums each run's depths into a weight
-array (:func:`run_weight_kernel`), a second sums ``w[j] * row`` per interval (:func:`run_sum_vec4_kernel` and
-friends). Same conventions, schedule and summation order as the op's kernels; nothing here checks bounds.
+"""The two-pass BEV pooling kernels over a run plan, which the op runs on CUDA (measured faster there than the
+one-pass kernels of :mod:`dgbev_warp.kernels.bev_pool`, whose every channel thread re-sums its runs' depths;
+``python -m dgbev_warp.bench.pool_sweep`` times both): a first launch sums each run's depths into a weight array
+(:func:`run_weight_kernel`), a second sums ``w[j] * row`` per interval (:func:`run_sum_vec4_kernel`); the backward
+of depth is one thread per run (:func:`run_grad_depth_vec4_kernel`). Same conventions, schedule and summation order
+as :mod:`dgbev_warp.kernels.bev_pool`; nothing here checks bounds.
 """
 from typing import Any
 
