@@ -476,22 +476,33 @@ def v2_fwd_kernel(
         if ranks_bev[s - 1] >= cell:
             flags[4] = 1
             bad = 1
+    # the loop stores nothing and branches on nothing, so that its loads overlap across points (an index out of
+    # range reads entry 0 and adds zero; the flags are written after the loop)
     acc = out.dtype(0.0)
+    bad_depth = int(0)
+    bad_feat = int(0)
+    bad_cell = int(0)
     for k in range(n):
         p = s + k
         rd = ranks_depth[p]
         rf = ranks_feat[p]
-        if ranks_bev[p] != cell:
-            flags[3] = 1
-            bad = 1
-        if rd < 0 or rd >= n_depth:
-            flags[5] = 1
-            bad = 1
-        elif rf < 0 or rf >= n_rows:
-            flags[6] = 1
-            bad = 1
-        else:
-            acc += depth[rd] * feat[rf * channels + c]
+        ok_d = rd >= 0 and rd < n_depth
+        ok_f = rf >= 0 and rf < n_rows
+        bad_depth = wp.where(ok_d, bad_depth, 1)
+        bad_feat = wp.where(ok_f, bad_feat, 1)
+        if c == 0:  # (a check of the result only: one thread per interval)
+            bad_cell = wp.where(ranks_bev[p] == cell, bad_cell, 1)
+        term = depth[wp.where(ok_d, rd, 0)] * feat[wp.where(ok_f, rf, 0) * channels + c]
+        acc += wp.where(ok_d and ok_f, term, out.dtype(0.0))
+    if bad_cell != 0:
+        flags[3] = 1
+        bad = 1
+    if bad_depth != 0:
+        flags[5] = 1
+        bad = 1
+    if bad_feat != 0:
+        flags[6] = 1
+        bad = 1
     if bad != 0:
         acc = out.dtype(wp.nan)
     out[cell * channels + c] = acc

@@ -129,8 +129,8 @@ def test_plan_kind_by_device_and_override(monkeypatch):
     from dgbev_warp.ops.pool_plan import PoolPlan
 
     monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
-    assert plan_kind("warp", torch.device("cuda")) == "frustum"
-    assert plan_kind("warp", torch.device("cpu")) == "sorted" and plan_kind("torch", torch.device("cuda")) == "sorted"
+    assert plan_kind("warp", torch.device("cuda")) == "sorted" == plan_kind("warp", torch.device("cpu"))
+    assert plan_kind("torch", torch.device("cuda")) == "sorted"
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "frustum")
     assert plan_kind("warp", torch.device("cpu")) == "frustum" and plan_kind("torch", torch.device("cpu")) == "sorted"
     vt = ViewTransform(GRID, BINS)

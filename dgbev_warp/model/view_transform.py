@@ -7,8 +7,7 @@ Convention:
     the augmented ego frame (after ``bev_aug``) and are pooled into ``grid``. Depth is ``[B, N, D, fH, fW]`` (already
     softmaxed), context ``[B, N, fH, fW, C]``, BEV ``[B, C, Y, X]``.
 
-Plans: see :func:`plan_kind` (on CUDA a :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`, built on the device
-without a host read; else a :class:`~dgbev_warp.ops.pool_plan.PoolPlan`).
+Plans: see :func:`plan_kind` (a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` unless ``DGBEV_WARP_POOL_PLAN=frustum``).
 
 Plan caching: building the pooling plan (sorting voxel indices) is the camera-only part. The plan of the
 last call is reused when the camera tensors (intrinsics, sensor2ego, img_aug, bev_aug, depth_scale) hold the same
@@ -47,18 +46,17 @@ PLAN_KINDS = ("auto", "sorted", "frustum")
 
 
 def plan_kind(backend: str, device: torch.device) -> str:
-    """Which plan the view transform builds: ``"frustum"`` (:class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`, no host
-    read) for the Warp kernels on CUDA, ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`, whose run kernels
-    are the faster ones on the CPU) elsewhere and for the torch reference. ``DGBEV_WARP_POOL_PLAN=sorted|frustum``
-    forces one for the Warp backend (benchmarks compare the two with it)."""
+    """Which plan the view transform builds: ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`) by default,
+    on every device: its run kernels made lyft2nus training faster than the frustum plan's on an H200
+    (``docs/benchmarks.md``), although a frustum plan is built without a host read. ``DGBEV_WARP_POOL_PLAN=frustum``
+    selects :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for the Warp backend (``sorted`` / ``auto``: the
+    default); the benchmarks compare the two with it."""
     if backend != "warp":
         return "sorted"
     forced = os.environ.get("DGBEV_WARP_POOL_PLAN", "auto")
     if forced not in PLAN_KINDS:
         raise ValueError(f"DGBEV_WARP_POOL_PLAN must be one of {PLAN_KINDS}, got {forced!r}")
-    if forced != "auto":
-        return forced
-    return "frustum" if device.type == "cuda" else "sorted"
+    return "frustum" if forced == "frustum" else "sorted"
 
 
 def depth_bin_values(depth_bins: tuple[float, float, float]) -> torch.Tensor:

@@ -390,7 +390,7 @@ def bev_pool_v2(
                     raise BevPoolV2IndexError(_message(row, "this call"))
             else:
                 ring.post(k)
-        else:
+        elif dev.type != "cuda":
             row = flags.tolist()
             if any(row):
                 raise BevPoolV2IndexError(_message(row, "this call"))
