@@ -84,8 +84,9 @@ def _call(depth, feat, ranks, **over):
     names = ["ranks_depth", "ranks_feat", "ranks_bev", "bev_feat_shape", "interval_starts", "interval_lengths"]
     kw = dict(zip(names, ranks))
     kw.update(over)
+    # check="sync": the call itself raises on CUDA too (the default defers the report to a later call there)
     return bev_pool_v2(depth, feat, kw["ranks_depth"], kw["ranks_feat"], kw["ranks_bev"], kw["bev_feat_shape"],
-                       kw["interval_starts"], kw["interval_lengths"])
+                       kw["interval_starts"], kw["interval_lengths"], check="sync")
 
 
 def test_bad_inputs(device):
