@@ -46,8 +46,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .rig_settings import REFERENCE_WIDTH, SETTING_NAMES, STRIDE, RigSettings, multiplicative_resize, \
-    resolve_settings
+from dgbev_warp.doc_files import short_repr as _r
+
+from .rig_settings import MAX_DIFL_THRESHOLDS, MAX_IDD_DEPTH, MAX_INPUT_SIDE, REFERENCE_WIDTH, SETTING_NAMES, STRIDE, \
+    RigSettings, SettingLimitError, check_resized_heights, multiplicative_resize, resolve_settings
 
 FORMATS = ("nuscenes", "lyft", "waymo")
 MAX_CAMERAS = 8
@@ -58,6 +60,8 @@ _TOP_KEYS = ("name", "format", "cameras", "lidar", "training")
 _CAM_KEYS = ("name", "width", "height", "intrinsics", "translation") + ROTATION_KEYS
 _LIDAR_KEYS = ("name", "translation", "quaternion", "beams", "upper_deg", "lower_deg", "azimuth_steps", "min_range",
                "max_range")
+F704_RANGE = (1.0, 1e5)  # focal lengths at the 704-wide network input (fx * 704 / width), pixels
+MAX_TRANSLATION = 1000.0  # |x|, |y|, |z| of a sensor in the ego frame, metres
 ORTHONORMAL_TOL = 1e-4  # max |R^T R - I| of a rotation matrix (used as given: 1e-4 is 0.006 deg)
 QUATERNION_TOL = 1e-3  # max |‖q‖ - 1| of a quaternion (normalised before use)
 
@@ -75,35 +79,39 @@ class _Where:
         self.path, self.camera = path, camera
 
     def err(self, field: str, msg: str) -> ValueError:
-        cam = f", camera {self.camera!r}" if self.camera is not None else ""
+        cam = f", camera {_r(self.camera)}" if self.camera is not None else ""
         return ValueError(f"rig file {self.path}{cam}, field {field}: {msg}")
 
 
 def _number(v, where: _Where, field: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise where.err(field, f"expected a number, got {v!r}")
-    if not math.isfinite(float(v)):
-        raise where.err(field, f"expected a finite number, got {v!r}")
-    return float(v)
+        raise where.err(field, f"expected a number, got {_r(v)}")
+    try:
+        x = float(v)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise where.err(field, f"expected a finite number, got {_r(v)}")
+    return x
 
 
 def _integer(v, where: _Where, field: str, lo: int, hi: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
-        raise where.err(field, f"expected an integer, got {v!r}")
+        raise where.err(field, f"expected an integer, got {_r(v)}")
     if not lo <= v <= hi:
-        raise where.err(field, f"expected an integer in [{lo}, {hi}], got {v!r}")
+        raise where.err(field, f"expected an integer in [{lo}, {hi}], got {_r(v)}")
     return int(v)
 
 
 def _numbers(v, n: int | None, where: _Where, field: str) -> list[float]:
     if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
-        raise where.err(field, f"expected a list of {n if n is not None else 'some'} numbers, got {v!r}")
+        raise where.err(field, f"expected a list of {n if n is not None else 'some'} numbers, got {_r(v)}")
     return [_number(x, where, f"{field}[{i}]") for i, x in enumerate(v)]
 
 
 def _mapping(v, keys, where: _Where, field: str) -> dict:
     if not isinstance(v, dict):
-        raise where.err(field, f"expected a mapping, got {v!r}")
+        raise where.err(field, f"expected a mapping, got {_r(v)}")
     unknown = [k for k in v if k not in keys]
     if unknown:
         raise where.err(f"{field}.{unknown[0]}" if field else str(unknown[0]),
@@ -129,7 +137,7 @@ def _rotation(cam: dict, where: _Where) -> tuple[str, list]:
         return key, _numbers(cam[key], 3, where, key)
     m = cam[key]
     if not isinstance(m, (list, tuple)) or len(m) != 3:
-        raise where.err(key, f"expected 3 rows of 3 numbers, got {m!r}")
+        raise where.err(key, f"expected 3 rows of 3 numbers, got {_r(m)}")
     rows = [_numbers(r, 3, where, f"{key}[{i}]") for i, r in enumerate(m)]
     R = np.array(rows)
     dev = float(np.abs(R.T @ R - np.eye(3)).max())
@@ -146,14 +154,16 @@ def _camera(cam, i: int, fmt: str, path) -> dict:
         if k not in cam:
             raise where.err(k, "missing")
     name = cam["name"]
-    if not isinstance(name, str) or not _CAM_NAME.match(name):
-        raise where.err("name", f"expected a name of letters, digits and '_', got {name!r}")
+    if not isinstance(name, str) or not _CAM_NAME.fullmatch(name):
+        raise where.err("name", f"expected a name of letters, digits and '_', got {_r(name)}")
     if fmt == "waymo":
-        from dgbev_warp.data.formats.waymo_common import CAMERA_NAMES
+        from dgbev_warp.data.formats.waymo_common import CAMERA_NAMES, camera_enum
 
-        if name.removeprefix("CAM_").upper() not in CAMERA_NAMES.values():
-            raise where.err("name", f"format waymo needs Waymo camera names ({', '.join(CAMERA_NAMES.values())}), "
-                                    f"got {name!r}")
+        try:
+            camera_enum(name)
+        except ValueError:
+            raise where.err("name", f"format waymo needs Waymo camera names ({', '.join(CAMERA_NAMES.values())}, "
+                                    f"with or without CAM_, any case), got {_r(name)}") from None
     w = _integer(cam["width"], where, "width", 1, 16384)
     h = _integer(cam["height"], where, "height", 1, 16384)
     intr = _mapping(cam["intrinsics"], ("fx", "fy", "cx", "cy"), where, "intrinsics")
@@ -164,14 +174,24 @@ def _camera(cam, i: int, fmt: str, path) -> dict:
         vals[k] = _number(intr[k], where, f"intrinsics.{k}")
     for k in ("fx", "fy"):
         if not vals[k] > 0:
-            raise where.err(f"intrinsics.{k}", f"a focal length must be positive, got {vals[k]!r}")
+            raise where.err(f"intrinsics.{k}", f"a focal length must be positive, got {_r(vals[k])}")
     for k, size, axis in (("cx", w, "width"), ("cy", h, "height")):
         if not -0.5 <= vals[k] <= size - 0.5:
-            raise where.err(f"intrinsics.{k}", f"principal point {vals[k]!r} is outside the image (pixel centres "
+            raise where.err(f"intrinsics.{k}", f"principal point {_r(vals[k])} is outside the image (pixel centres "
                                                f"are integers: [-0.5, {size - 0.5}] for {axis} {size})")
+    for k in ("fx", "fy"):
+        f704 = vals[k] * REFERENCE_WIDTH / w
+        if not F704_RANGE[0] <= f704 <= F704_RANGE[1]:
+            raise where.err(f"intrinsics.{k}", f"the focal length at the {REFERENCE_WIDTH}-wide network input "
+                                               f"({k} * {REFERENCE_WIDTH} / width = {f704:.6g} px) must be in "
+                                               f"[{F704_RANGE[0]:g}, {F704_RANGE[1]:g}] px, got {k} = {_r(vals[k])}")
     t = _numbers(cam["translation"], 3, where, "translation")
+    for j, x in enumerate(t):
+        if abs(x) > MAX_TRANSLATION:
+            raise where.err(f"translation[{j}]", f"expected a camera within {MAX_TRANSLATION:g} m of the ego origin, "
+                                                 f"got {_r(x)} m")
     if not t[2] > 0:
-        raise where.err("translation[2]", f"the camera is below the ground: mount height z = {t[2]!r} m must be > 0 "
+        raise where.err("translation[2]", f"the camera is below the ground: mount height z = {_r(t[2])} m must be > 0 "
                                           "(the ego origin is on the ground)")
     rkey, rot = _rotation(cam, where)
     return {"name": name, "width": w, "height": h, "intrinsics": vals, "translation": t, rkey: rot}
@@ -184,11 +204,15 @@ def _lidar(lid, path) -> dict:
     for k, v in lid.items():
         f = f"lidar.{k}"
         if k == "name":
-            if not isinstance(v, str) or not _CAM_NAME.match(v):
-                raise where.err(f, f"expected a name of letters, digits and '_', got {v!r}")
+            if not isinstance(v, str) or not _CAM_NAME.fullmatch(v):
+                raise where.err(f, f"expected a name of letters, digits and '_', got {_r(v)}")
             out[k] = v
         elif k == "translation":
             out[k] = _numbers(v, 3, where, f)
+            for j, x in enumerate(out[k]):
+                if abs(x) > MAX_TRANSLATION:
+                    raise where.err(f"{f}[{j}]", f"expected a LiDAR within {MAX_TRANSLATION:g} m of the ego origin, "
+                                                 f"got {_r(x)} m")
         elif k == "quaternion":
             q = _numbers(v, 4, where, f)
             n = math.sqrt(sum(x * x for x in q))
@@ -205,7 +229,7 @@ def _lidar(lid, path) -> dict:
         raise where.err("lidar.min_range", f"need 0 < min_range < max_range, got {out['min_range']}, "
                                            f"{out['max_range']}")
     if not out["translation"][2] > 0:
-        raise where.err("lidar.translation[2]", f"the LiDAR is below the ground: z = {out['translation'][2]!r} m")
+        raise where.err("lidar.translation[2]", f"the LiDAR is below the ground: z = {_r(out['translation'][2])} m")
     return out
 
 
@@ -217,8 +241,8 @@ def _training(tr, cams: list[dict], path) -> dict:
     if "input_size" in tr:
         v = tr["input_size"]
         if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise where.err("training.input_size", f"expected [H, W], got {v!r}")
-        hw = [_integer(x, where, f"training.input_size[{i}]", STRIDE, 4096) for i, x in enumerate(v)]
+            raise where.err("training.input_size", f"expected [H, W], got {_r(v)}")
+        hw = [_integer(x, where, f"training.input_size[{i}]", STRIDE, MAX_INPUT_SIDE) for i, x in enumerate(v)]
         for i, x in enumerate(hw):
             if x % STRIDE:
                 raise where.err(f"training.input_size[{i}]", f"must be a multiple of the network stride {STRIDE}, "
@@ -239,11 +263,15 @@ def _training(tr, cams: list[dict], path) -> dict:
         out["resize_delta"] = [lo, hi]
     if "idd_depth_range" in tr:
         lo, hi = _numbers(tr["idd_depth_range"], 2, where, "training.idd_depth_range")
-        if not 0 < lo < hi:
-            raise where.err("training.idd_depth_range", f"need 0 < lo < hi, got {[lo, hi]}")
+        if not 0 < lo < hi <= MAX_IDD_DEPTH:
+            raise where.err("training.idd_depth_range", f"need 0 < lo < hi <= {MAX_IDD_DEPTH:g} (the limit of IDD's "
+                                                        f"range), got {[lo, hi]}")
         out["idd_depth_range"] = [lo, hi]
     if "difl_thresholds" in tr:
-        th = _numbers(tr["difl_thresholds"], None, where, "training.difl_thresholds")
+        th = tr["difl_thresholds"]
+        if isinstance(th, (list, tuple)) and len(th) > MAX_DIFL_THRESHOLDS:
+            raise where.err("training.difl_thresholds", f"at most {MAX_DIFL_THRESHOLDS} thresholds, got {len(th)}")
+        th = _numbers(th, None, where, "training.difl_thresholds")
         if not th or th[0] <= 0 or any(b <= a for a, b in zip(th, th[1:])):
             raise where.err("training.difl_thresholds", f"need at least one positive threshold, strictly increasing, "
                                                         f"got {th}")
@@ -257,15 +285,15 @@ def validate_rig_document(doc, path="<memory>") -> dict:
     where = _Where(path)
     _mapping(doc, _TOP_KEYS, where, "")
     name = doc.get("name")
-    if not isinstance(name, str) or not _RIG_NAME.match(name):
-        raise where.err("name", f"expected a rig name of letters, digits, '_', '-' and '.', got {name!r}")
+    if not isinstance(name, str) or not _RIG_NAME.fullmatch(name):
+        raise where.err("name", f"expected a rig name of letters, digits, '_', '-' and '.', got {_r(name)}")
     fmt = doc.get("format", "nuscenes")
     if fmt not in FORMATS:
-        raise where.err("format", f"expected one of {', '.join(FORMATS)}, got {fmt!r}")
+        raise where.err("format", f"expected one of {', '.join(FORMATS)}, got {_r(fmt)}")
     cams = doc.get("cameras")
     if not isinstance(cams, list) or not 1 <= len(cams) <= MAX_CAMERAS:
         raise where.err("cameras", f"expected a list of 1 to {MAX_CAMERAS} cameras, got "
-                                   f"{len(cams) if isinstance(cams, list) else repr(cams)}")
+                                   f"{len(cams) if isinstance(cams, list) else _r(cams)}")
     out_cams, seen = [], set()
     for i, c in enumerate(cams):
         cam = _camera(c, i, fmt, path)
@@ -273,12 +301,45 @@ def validate_rig_document(doc, path="<memory>") -> dict:
             raise _Where(path, cam["name"]).err("name", f"duplicate camera name (camera #{i})")
         seen.add(cam["name"])
         out_cams.append(cam)
+    if fmt == "waymo":
+        from dgbev_warp.data.formats.waymo_common import camera_enum
+
+        check_waymo_names([c["name"] for c in out_cams], camera_enum, path)
     out = {"name": name, "format": fmt, "cameras": out_cams}
     if "lidar" in doc:
         out["lidar"] = _lidar(doc["lidar"], path)
     if "training" in doc:
         out["training"] = _training(doc["training"], out_cams, path)
+    _check_derived(out, path)
     return out
+
+
+def check_waymo_names(names, camera_enum, path) -> None:
+    """Cameras written in the Waymo format each need their own Waymo camera (``FRONT``, ``CAM_FRONT`` and ``front``
+    are one camera there); a ``ValueError`` names the two cameras otherwise."""
+    seen = {}
+    for n in names:
+        e = camera_enum(n)
+        if e in seen:
+            raise _Where(path, n).err("name", f"names the same Waymo camera as camera {_r(seen[e])} (Waymo "
+                                              "camera names ignore case and the CAM_ prefix); give each camera its "
+                                              "own Waymo camera")
+        seen[e] = n
+
+
+def _check_derived(doc: dict, path) -> None:
+    """The training settings the rig resolves to (given or derived from the cameras) within the bounds of
+    ``rig_settings``: checked here, before anything is rendered or allocated."""
+    from types import SimpleNamespace
+
+    cams = [SimpleNamespace(name=c["name"], width=c["width"], height=c["height"],
+                            intrinsics=np.array([[c["intrinsics"]["fx"]]])) for c in doc["cameras"]]
+    tr = doc.get("training", {})
+    try:
+        s = resolve_settings(RigSettings(**{k: tuple(v) for k, v in tr.items()}), cams)
+        check_resized_heights(cams, s.input_size[1])
+    except SettingLimitError as exc:
+        raise _Where(path, exc.camera).err(exc.field, str(exc)) from None
 
 
 def rig_from_document(doc: dict, path="<memory>"):
@@ -308,7 +369,8 @@ def rig_from_document(doc: dict, path="<memory>"):
 
 
 class _Loader:
-    """A ``yaml.SafeLoader`` that refuses duplicate keys and reads ``1e-5`` (no dot) as a number."""
+    """A ``yaml.SafeLoader`` that reads ``1e-5`` (no dot) as a number (duplicate keys, alias expansion and key types
+    are checked by :func:`dgbev_warp.doc_files.load_yaml`)."""
 
     _cls = None
 
@@ -320,16 +382,6 @@ class _Loader:
             class L(yaml.SafeLoader):
                 pass
 
-            def mapping(loader, node, deep=False):
-                keys = set()
-                for k, _ in node.value:
-                    key = loader.construct_object(k, deep=deep)
-                    if key in keys:
-                        raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", k.start_mark)
-                    keys.add(key)
-                return loader.construct_mapping(node, deep)
-
-            L.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, mapping)
             L.add_implicit_resolver("tag:yaml.org,2002:float",
                                     re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
                                     list("-+0123456789"))
@@ -338,24 +390,17 @@ class _Loader:
 
 
 def read_rig_document(path) -> dict:
-    """The parsed (not yet validated) document of a ``.yaml`` / ``.yml`` / ``.json`` rig file."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"rig file {p} does not exist")
-    text = p.read_text()
-    if p.suffix in (".yaml", ".yml"):
-        import yaml
+    """The parsed (not yet validated) document of a ``.yaml`` / ``.yml`` / ``.json`` rig file (read with the bounds
+    of :mod:`dgbev_warp.doc_files`: size, alias expansion, duplicate keys, UTF-8)."""
+    from dgbev_warp.doc_files import load_json, load_yaml, read_text
 
-        try:
-            return yaml.load(text, Loader=_Loader.get())  # noqa: S506 - a SafeLoader subclass
-        except yaml.YAMLError as exc:
-            raise ValueError(f"rig file {p} is not a plain YAML mapping: {exc}") from None
-    if p.suffix == ".json":
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"rig file {p} is not valid JSON: {exc}") from None
-    raise ValueError(f"rig file {p}: expected a .yaml, .yml or .json file")
+    p = Path(path)
+    if p.suffix not in (".yaml", ".yml", ".json"):
+        raise ValueError(f"rig file {p}: expected a .yaml, .yml or .json file")
+    text = read_text(p, "rig file")
+    if p.suffix in (".yaml", ".yml"):
+        return load_yaml(text, p, "rig file", _Loader.get())
+    return load_json(text, p, "rig file")
 
 
 def load_rig_file(path):

@@ -32,6 +32,21 @@ DEFAULT_RESIZE_DELTA = (-0.04, 0.18)
 INPUT_HEIGHT_FRACTION = 0.65
 THRESHOLD_SPACING = 50.0
 DEFAULT_F_REF = 400.0  # equals dg.idd.DEFAULT_F_REF (tests/test_rig_files.py checks it); no torch import here
+# Bounds of the settings, given or derived: sizes, ranges and counts that memory and time stay bounded with.
+MAX_INPUT_SIDE = 4096  # network input H and W, pixels
+MAX_RESIZED_SIDE = 8192  # a camera's image height once resized to the input width, pixels
+MAX_IDD_DEPTH = 1000.0  # the upper end of idd_depth_range (scale-invariant metres at f_ref)
+MAX_DIFL_THRESHOLDS = 64  # pseudo-domain thresholds (the paper has 4 to 7)
+
+
+class SettingLimitError(ValueError):
+    """A setting (given or derived from the cameras) outside its bound; ``field`` is the rig-file field to blame
+    (``training.<name>`` or a camera's ``width`` / ``height`` / ``intrinsics.fx``) and ``camera`` its camera (or
+    None)."""
+
+    def __init__(self, msg: str, field: str, camera: str | None = None):
+        super().__init__(msg)
+        self.field, self.camera = field, camera
 
 
 @dataclass(frozen=True)
@@ -59,9 +74,33 @@ def _cams(cameras):
     return [(int(c.width), int(c.height), float(c.intrinsics[0, 0])) for c in cameras]
 
 
+def _name(c) -> str | None:
+    return getattr(c, "name", None)
+
+
 def default_input_size(cameras) -> tuple[int, int]:
-    a = max(h / w for w, h, _ in _cams(cameras))
-    return (max(STRIDE, STRIDE * int(round(INPUT_HEIGHT_FRACTION * REFERENCE_WIDTH * a / STRIDE))), REFERENCE_WIDTH)
+    cams = _cams(cameras)
+    i = max(range(len(cams)), key=lambda j: cams[j][1] / cams[j][0])
+    a = cams[i][1] / cams[i][0]
+    h = max(STRIDE, STRIDE * int(round(INPUT_HEIGHT_FRACTION * REFERENCE_WIDTH * a / STRIDE)))
+    if h > MAX_INPUT_SIDE:
+        raise SettingLimitError(
+            f"the camera's aspect ({cams[i][0]}x{cams[i][1]}, height / width = {a:.6g}) derives a network input "
+            f"{h} px high at the input width {REFERENCE_WIDTH}; at most {MAX_INPUT_SIDE} px (the limit of "
+            f"training.input_size)", "height", _name(list(cameras)[i]))
+    return (h, REFERENCE_WIDTH)
+
+
+def check_resized_heights(cameras, input_width: int) -> None:
+    """Every camera's image, resized to ``input_width`` (the test-time resize), is at least 1 and at most
+    :data:`MAX_RESIZED_SIDE` px high; a :class:`SettingLimitError` names the camera otherwise."""
+    for c, (w, h, _) in zip(cameras, _cams(cameras)):
+        hr = h * input_width / w
+        if not 1.0 <= hr <= MAX_RESIZED_SIDE:
+            raise SettingLimitError(
+                f"the camera's image ({w}x{h}) resized to the input width {input_width} is {hr:.6g} px high; it "
+                f"must be between 1 and {MAX_RESIZED_SIDE} px (the limit of a resized camera image)",
+                "height" if hr > 1 else "width", _name(c))
 
 
 def default_difl_thresholds(cameras, resize_delta: tuple[float, float]) -> tuple[float, ...]:
@@ -71,6 +110,12 @@ def default_difl_thresholds(cameras, resize_delta: tuple[float, float]) -> tuple
     lo_m, hi_m = multiplicative_resize(resize_delta, max(w for w, _, _ in cams))
     a, b = med * lo_m, med * hi_m
     first, last = math.ceil(a / THRESHOLD_SPACING), math.floor(b / THRESHOLD_SPACING)
+    if last - first + 1 > MAX_DIFL_THRESHOLDS:
+        raise SettingLimitError(
+            f"the median camera focal length at the {REFERENCE_WIDTH}-wide input ({med:.6g} px) derives "
+            f"{last - first + 1} DIFL thresholds (every {THRESHOLD_SPACING:g} px from {a:.6g} to {b:.6g} px); at most "
+            f"{MAX_DIFL_THRESHOLDS}: check the cameras' intrinsics.fx or give training.difl_thresholds",
+            "training.difl_thresholds")
     if last < first:
         return (float(round(med)),)
     return tuple(float(THRESHOLD_SPACING * k) for k in range(first, last + 1))
@@ -79,8 +124,16 @@ def default_difl_thresholds(cameras, resize_delta: tuple[float, float]) -> tuple
 def default_idd_depth_range(cameras, resize_delta: tuple[float, float]) -> tuple[float, float]:
     cams = _cams(cameras)
     lo_m, _ = multiplicative_resize(resize_delta, max(w for w, _, _ in cams))
-    f_min = min(f * REFERENCE_WIDTH / w for w, _, f in cams) * lo_m
-    return (1.0, float(max(60, 10 * math.ceil(58.0 * DEFAULT_F_REF / (10.0 * f_min)))))
+    i = min(range(len(cams)), key=lambda j: cams[j][2] / cams[j][0])
+    f_min = cams[i][2] * REFERENCE_WIDTH / cams[i][0] * lo_m
+    hi = 58.0 * DEFAULT_F_REF / (10.0 * f_min) if f_min > 0 else math.inf
+    if not hi * 10.0 <= MAX_IDD_DEPTH:
+        raise SettingLimitError(
+            f"the camera's focal length at the {REFERENCE_WIDTH}-wide input at the low end of the resize range "
+            f"({f_min:.6g} px) derives IDD bins reaching {hi * 10.0:.6g}; at most {MAX_IDD_DEPTH:g} (the limit of "
+            "training.idd_depth_range): check its intrinsics.fx or give training.idd_depth_range",
+            "intrinsics.fx", _name(list(cameras)[i]))
+    return (1.0, float(max(60, 10 * math.ceil(hi))))
 
 
 def resolve_settings(given: RigSettings, cameras) -> RigSettings:

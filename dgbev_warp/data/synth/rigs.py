@@ -175,6 +175,8 @@ def get_rig(spec) -> Rig:
     if not isinstance(spec, (str, Path)) or not str(spec):
         raise ValueError(f"a rig is a name ({', '.join(RIGS)}) or a rig file path, got {spec!r}")
     path = Path(spec) if is_rig_file(spec) else builtin_rig_file(str(spec))
+    if path.is_dir():
+        raise ValueError(f"rig file {path} is a directory; expected a rig file ({', '.join(RIG_FILE_SUFFIXES)})")
     if not path.is_file():
         raise ValueError(f"rig file {path} does not exist (a rig is one of {', '.join(RIGS)} or a rig file)")
     st = path.stat()
@@ -195,9 +197,15 @@ def rig_label(spec) -> str:
     return get_rig(spec).name
 
 
+# LiDAR fields a rendered set depends on besides its pose and beams, with the values of the built-in rigs: hashed
+# only when a rig's differ, so that the digests of sets rendered with the built-in LiDAR stay what they were
+_LIDAR_DIGEST_DEFAULTS = {"name": "LIDAR_TOP", "azimuth_steps": 1024, "max_range": 70.0, "min_range": 1.0}
+
+
 def rig_digest(spec) -> str:
-    """A short digest of a rig's camera and LiDAR specs (sizes, intrinsics, poses): names a rendered set. ``spec``: a
-    built-in name, a rig file path or a :class:`Rig` (hashed as it is, at its own scale)."""
+    """A short digest of everything of a rig that its rendered set depends on: camera names, sizes, intrinsics and
+    poses, the LiDAR's pose, beams, name, azimuth steps and range: names a rendered set. ``spec``: a built-in name, a
+    rig file path or a :class:`Rig` (hashed as it is, at its own scale)."""
     import hashlib
 
     r = get_rig(spec)
@@ -208,6 +216,10 @@ def rig_digest(spec) -> str:
         h.update(np.ascontiguousarray(cam.sensor2ego, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(r.lidar.sensor2ego, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(r.lidar.inclinations, dtype=np.float64).tobytes())
+    lidar = {k: getattr(r.lidar, k) for k in _LIDAR_DIGEST_DEFAULTS}
+    if lidar != _LIDAR_DIGEST_DEFAULTS:
+        h.update(("lidar:" + repr(sorted((k, str(v) if k == "name" else float(v)) for k, v in lidar.items())))
+                 .encode())
     return h.hexdigest()[:12]
 
 
