@@ -14,6 +14,8 @@ import typing
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
+from .doc_files import short_repr as _r
+
 DATASETS = ("nuscenes", "lyft", "waymo")
 METHODS = ("source_only", "oracle", "dgbev", "camconvs")
 
@@ -196,6 +198,15 @@ class ExperimentConfig:
                 rig_of(v)
             except ValueError as exc:
                 raise ValueError(f"data.{name}: {exc}") from None
+        src, tgt = rig_of(self.data.source), rig_of(self.data.target)
+        if src.name == tgt.name and self.data.source != self.data.target:
+            from .data.synth.rigs import rig_digest
+
+            if rig_digest(src) != rig_digest(tgt):
+                raise ValueError(f"data.source ({self.data.source}) and data.target ({self.data.target}) are "
+                                 f"different rigs with the same name {src.name!r}: predictions, tables and run "
+                                 f"folders are named by it, so one would overwrite the other; give one rig file "
+                                 f"another name")
         if self.model.ops_backend not in ("warp", "torch"):
             raise ValueError(f"model.ops_backend must be 'warp' or 'torch', got {self.model.ops_backend!r}")
         if self.difl.loss not in ("ordinal", "ce", "focal"):
@@ -421,14 +432,21 @@ def _typed(value, typ, key: str, bool_strings: bool = True):
             return value.strip().lower() in _TRUE
         raise ValueError(f"config key {key}: expected a boolean (true/false"
                          + (f", or one of the strings {'/'.join(_TRUE)} and {'/'.join(_FALSE)}" if bool_strings else "")
-                         + f"), got {value!r}")
+                         + f"), got {_r(value)}")
     if typ is int:
         if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+            if not -2**63 <= int(value) < 2**63:
+                raise ValueError(f"config key {key}: expected an integer of at most 64 bits, got {_r(value)}")
             return int(value)
-        raise ValueError(f"config key {key}: expected an integer (integers only, no floats or strings), got {value!r}")
+        raise ValueError(f"config key {key}: expected an integer (integers only, no floats or strings), got "
+                         f"{_r(value)}")
     if typ is float:
         if isinstance(value, numbers.Real) and not isinstance(value, bool):
-            return float(value)
+            try:
+                return float(value)
+            except OverflowError:
+                raise ValueError(f"config key {key}: expected a finite number, got {_r(value)} (too large for a "
+                                 "float)") from None
         hint = ""
         if isinstance(value, str):
             try:
@@ -436,14 +454,14 @@ def _typed(value, typ, key: str, bool_strings: bool = True):
                 hint = " (a number in quotes is a string: write it without quotes)"
             except ValueError:
                 pass
-        raise ValueError(f"config key {key}: expected a number, got {value!r}{hint}")
+        raise ValueError(f"config key {key}: expected a number, got {_r(value)}{hint}")
     if typ is str:
         if isinstance(value, str):
             return value
-        raise ValueError(f"config key {key}: expected a string, got {value!r}")
+        raise ValueError(f"config key {key}: expected a string, got {_r(value)}")
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {value!r}")
+            raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {_r(value)}")
         return tuple(_typed(v, t, f"{key}[{i}]", bool_strings)
                      for i, (v, t) in enumerate(zip(value, _tuple_types(typ, len(value), key))))
     raise ValueError(f"config key {key}: unsupported field type {typ}")
@@ -505,8 +523,18 @@ def _check_values(cfg: ExperimentConfig) -> None:
                            or any(b <= a for a, b in zip(th, th[1:]))):
         raise ValueError(f"difl.thresholds must be null (the paper's) or at least one finite number, strictly "
                          f"increasing, got {th!r}")
-    if d.input_size is not None and min(d.input_size) < 1:
-        raise ValueError(f"data.input_size must be (H, W) of positive integers, got {d.input_size!r}")
+    from .data.synth.rig_settings import MAX_DIFL_THRESHOLDS, MAX_INPUT_SIDE
+
+    if d.input_size is not None and not all(1 <= v <= MAX_INPUT_SIDE for v in d.input_size):
+        raise ValueError(f"data.input_size must be (H, W) of integers in [1, {MAX_INPUT_SIDE}], got "
+                         f"{_r(d.input_size)}")
+    for dom in dict.fromkeys((d.source, d.target)):
+        hw = cfg.input_size_for(dom)
+        if max(hw) > MAX_INPUT_SIDE:
+            raise ValueError(f"data.input_scale {d.input_scale!r} makes the network input of {dom} {hw[0]}x{hw[1]} "
+                             f"px; at most {MAX_INPUT_SIDE} px a side")
+    if th is not None and len(th) > MAX_DIFL_THRESHOLDS:
+        raise ValueError(f"difl.thresholds: at most {MAX_DIFL_THRESHOLDS} thresholds, got {len(th)}")
     for key, (lo, hi, step) in (("model.grid_xbound", m.grid_xbound), ("model.grid_ybound", m.grid_ybound),
                                 ("model.grid_zbound", m.grid_zbound)):
         if not (all(math.isfinite(v) for v in (lo, hi, step)) and hi > lo and step > 0):
@@ -605,11 +633,11 @@ def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
     def build(cls, values, prefix: str):
         if not isinstance(values, dict):
             where = f"config key {prefix[:-1]}" if prefix else "the config"
-            raise ValueError(f"{where}: expected a mapping of {cls.__name__} fields, got {values!r}")
+            raise ValueError(f"{where}: expected a mapping of {cls.__name__} fields, got {_r(values)}")
         unknown = set(values) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown config keys for {cls.__name__}"
-                             f"{f' (section {prefix[:-1]})' if prefix else ''}: {sorted(map(str, unknown))}")
+                             f"{f' (section {prefix[:-1]})' if prefix else ''}: {_r(sorted(map(str, unknown)))}")
         hints = typing.get_type_hints(cls)
         kwargs = {}
         for f in fields(cls):
@@ -679,32 +707,19 @@ def _yaml_loader():
 def load_config(path: Path) -> ExperimentConfig:
     """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.load`` with a safe loader: no code
     runs, a tag that would construct a Python object is refused; numbers as YAML 1.2 reads them, so ``1:30`` is a
-    string, not 90). Every error is a ``ValueError`` naming the file (and the key); a missing file is a
+    string, not 90), through :mod:`dgbev_warp.doc_files`: a duplicate key, a YAML alias expansion beyond its limits,
+    an integer of more than 40 digits is refused. Every error is a ``ValueError`` naming the file (and the key); a missing file is a
     ``FileNotFoundError`` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        if path.exists():
-            raise ValueError(f"config file {path} is not a regular file")
-        raise FileNotFoundError(f"config file {path} does not exist")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"config file {path} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    try:
-        if str(path).endswith((".yaml", ".yml")):
-            import yaml
+    from .doc_files import load_json, load_yaml, read_text
 
-            try:
-                data = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
-            except yaml.YAMLError as exc:  # a python/* tag (ConstructorError) or a syntax error
-                raise ValueError(f"config file {path} is not a plain YAML mapping: {exc}") from None
-        else:
-            try:
-                data = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"config file {path} is not valid JSON: {exc}") from None
-    except RecursionError:
-        raise ValueError(f"config file {path} is nested too deeply to be a config") from None
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    text = read_text(path, "config file")  # a directory, FIFO, huge or non-UTF-8 file: a ValueError naming it
+    if str(path).endswith((".yaml", ".yml")):
+        data = load_yaml(text, path, "config file", _yaml_loader())  # aliases bounded, duplicate keys refused
+    else:
+        data = load_json(text, path, "config file")  # duplicate keys refused
     if not isinstance(data, dict):
         raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
     try:

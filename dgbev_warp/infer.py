@@ -29,7 +29,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from .config import DATASETS, ExperimentConfig, from_dict
+from .config import DATASETS, ExperimentConfig, from_dict, rig_of
 
 __all__ = ["Detections", "Inference"]
 
@@ -63,16 +63,14 @@ class Inference:
         from .training.dg_hooks import DGHooks
 
         self.cfg = cfg
-        self.device = torch.device(device)
+        self.device = _device(device)
         self.train_dataset = train_dataset
         self.class_names = list(class_names)
         self.dg = DGHooks(cfg, train_dataset, self.device)
         info = SimpleNamespace(class_names=self.class_names, has_velocity=bool(with_velocity))
         self.model = self.dg.build_model(info, cfg).to(self.device).eval()
-        missing, extra = self.model.load_state_dict(state, strict=False)
-        if missing or [k for k in extra if not k.startswith("domain_head.")]:
-            raise ValueError(f"the checkpoint's weights do not fit the model its config describes: {len(missing)} "
-                             f"tensors missing (e.g. {missing[:3]}), unexpected {extra[:3]}")
+        _check_weights(self.model, state)
+        self.model.load_state_dict(state, strict=False)
         self._builders = {}
 
     @classmethod
@@ -81,18 +79,26 @@ class Inference:
         config (bare weights) is a ``ValueError``: the network cannot be rebuilt from tensors alone."""
         from .training.checkpoint import load_checkpoint
 
-        ck = load_checkpoint(Path(path), map_location=device)
+        device = _device(device)
+        ck = load_checkpoint(Path(path), map_location="cpu")  # the model is moved to ``device`` when built
         if not (isinstance(ck, dict) and isinstance(ck.get("model"), dict) and isinstance(ck.get("config"), dict)):
             raise ValueError(f"checkpoint {path} is not a train/run.py checkpoint with its config (it needs the "
                              f"'model' and 'config' entries)")
-        cfg = from_dict(ck["config"], stored=True).validate()
+        try:
+            cfg = from_dict(ck["config"], stored=True).validate()
+        except ValueError as exc:
+            raise ValueError(f"checkpoint {path}: its config cannot be used here ({exc})") from None
         cfg.train.device = str(device)
         meta = ck.get("model_meta") if isinstance(ck.get("model_meta"), dict) else {}
         state = ck["model"]
         # checkpoints without model_meta: the default benchmark class, the velocity head as the weights show
         with_vel = meta.get("with_velocity", any(k.startswith("head.") and ".vel." in k for k in state))
-        return cls(cfg, state, meta.get("class_names", ["vehicle"]), with_vel,
-                   meta.get("train_dataset", cfg.train_dataset), device)
+        try:
+            return cls(cfg, state, meta.get("class_names", ["vehicle"]), with_vel,
+                       meta.get("train_dataset", cfg.train_dataset), device)
+        except _WeightsMismatch as exc:
+            raise ValueError(f"checkpoint {path}: {exc}. Its weights and its config belong to different runs; use "
+                             f"the checkpoint as train/run.py wrote it") from None
 
     # ---------------------------------------------------------------------------------------------------------------
     def _builder(self, dataset: str):
@@ -106,12 +112,22 @@ class Inference:
     def __call__(self, images, intrinsics, cam2ego, dataset: str | None = None,
                  score_threshold: float | None = None, max_boxes: int = 100) -> Detections:
         """Boxes of one sample (module docstring for the conventions). ``dataset``: the rig the images come from
-        (``nuscenes``, ``lyft``, ``waymo``), which picks the paper's input geometry for them; default: the training
-        dataset's. ``score_threshold``: default the config's ``train.eval_score_threshold`` (what the evaluation
-        keeps)."""
+        (``nuscenes``, ``lyft``, ``waymo`` or a rig file), which picks the input geometry for them; default: the
+        training rig. ``score_threshold``: in [0, 1], default the config's ``train.eval_score_threshold`` (what the
+        evaluation keeps); ``max_boxes``: an int >= 1."""
         dataset = dataset or self.train_dataset
-        if dataset not in DATASETS:
-            raise ValueError(f"dataset must be one of {DATASETS} (it picks the input geometry), got {dataset!r}")
+        try:
+            rig_of(dataset)
+        except ValueError as exc:
+            raise ValueError(f"dataset must be one of {', '.join(DATASETS)} or a rig file (.yaml / .yml / .json); it "
+                             f"picks the input geometry: {exc}") from None
+        if score_threshold is not None:
+            if isinstance(score_threshold, bool) or not isinstance(score_threshold, (int, float, np.floating)) \
+                    or not 0.0 <= float(score_threshold) <= 1.0:
+                raise ValueError(f"score_threshold must be a number in [0, 1] (or None: the config's), got "
+                                 f"{score_threshold!r}")
+        if isinstance(max_boxes, bool) or not isinstance(max_boxes, (int, np.integer)) or max_boxes < 1:
+            raise ValueError(f"max_boxes must be an int >= 1, got {max_boxes!r}")
         imgs = _images(images)
         n = len(imgs)
         K = _matrices(intrinsics, n, (3, 3), "intrinsics")
@@ -140,6 +156,43 @@ class Inference:
         a = {k: v.float().cpu().numpy() for k, v in det.items()}
         return Detections(a["centers"], a["sizes"], a["yaws"], a["velocities"], a["scores"],
                           a["labels"].astype(np.int64), self.class_names)
+
+
+class _WeightsMismatch(ValueError):
+    pass
+
+
+def _check_weights(model: torch.nn.Module, state: dict) -> None:
+    """``state`` holds ``model``'s tensors with its shapes (the domain classifier, a training-only head, may be
+    missing or extra), else a ``ValueError`` naming the tensors that differ."""
+    mine = model.state_dict()
+    missing = [k for k in mine if k not in state and not k.startswith("domain_head.")]
+    extra = [k for k in state if k not in mine and not k.startswith("domain_head.")]
+    shapes = [f"{k} {list(state[k].shape)} (the model: {list(v.shape)})" for k, v in mine.items()
+              if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != v.shape]
+    if missing or extra or shapes:
+        parts = [f"{len(shapes)} tensors of another shape, e.g. {', '.join(shapes[:3])}" if shapes else "",
+                 f"{len(missing)} of the model's tensors missing, e.g. {', '.join(missing[:3])}" if missing else "",
+                 f"{len(extra)} tensors the model does not have, e.g. {', '.join(extra[:3])}" if extra else ""]
+        raise _WeightsMismatch("the weights do not fit the model its config describes (another architecture): "
+                               + "; ".join(p for p in parts if p))
+
+
+def _device(device) -> torch.device:
+    """``device`` as a ``torch.device`` that this machine has; a ``ValueError`` says what is missing otherwise."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r} ({exc})") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available on this machine (no GPU or no CUDA build of "
+                             f"torch); use device='cpu'")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    return dev
 
 
 def _images(images) -> list[torch.Tensor]:

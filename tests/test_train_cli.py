@@ -283,13 +283,16 @@ def test_eval_only_reproduces_the_metrics_of_the_run(synth_dir, tmp_path):
     out = tmp_path / "run"
     assert main(tiny(synth_dir, "--out", str(out))) == 0
     a = json.loads((out / "metrics.json").read_text())
-    config = (out / "config.json").read_bytes()
-    # into the run's own folder, without --cfg (the checkpoint's config) and with an evaluation override
+    kept = {n: (out / n).read_bytes() for n in ("config.json", "metrics.json", "results.txt",
+                                               "predictions/lyft.pt")}
+    # into the run's own folder, without --cfg (the checkpoint's config) and with an evaluation override: the run's
+    # files stay, the evaluation goes into a new subfolder
     assert main(["--out", str(out), "--eval-only", str(out / "checkpoints" / "last.pt"), "--no-progress",
                  "--set", "note=evaluated"]) == 0
-    assert (out / "config.json").read_bytes() == config  # the training's config stays
-    assert json.loads((out / "eval_config.json").read_text())["note"] == "evaluated"
-    b = json.loads((out / "metrics.json").read_text())
+    assert {n: (out / n).read_bytes() for n in kept} == kept
+    sub, = [p for p in out.iterdir() if p.name.startswith("eval-")]
+    assert json.loads((sub / "config.json").read_text())["note"] == "evaluated"
+    b = json.loads((sub / "metrics.json").read_text())
     assert b["steps"] == a["steps"] == 2
     for dom in ("lyft", "nuscenes"):
         for key in ("mAP", "mATE", "mASE", "mAOE", "NDS_star"):

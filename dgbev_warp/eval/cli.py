@@ -4,13 +4,14 @@ Reads the training checkpoint ``CKPT`` (its config comes with it), renders the s
 built-in rig or a rig file, ``docs/rigs.md``) with the checkpoint's world settings if that set does not exist yet
 (the same set a training run with ``data.target=RIG`` uses), evaluates the validation split at the rig's own input
 geometry and prints the table training prints, then the per-camera numbers (:mod:`dgbev_warp.eval.per_camera`).
-The run folder (``--out``) receives ``config.json``, ``metrics.json``, ``results.txt`` and
-``predictions/<rig name>.pt``.
+The run folder (``--out``) receives ``config.json``, ``metrics.json`` (strict JSON: NaN is written as null),
+``results.txt`` and ``predictions/<rig name>.pt``; an ``--out`` that holds a run (a training's or an earlier
+evaluation's) is left as it is and the evaluation goes into a new subfolder ``eval-<rig>-<time>`` of it, while this
+process holds the run's lock (a live trainer of that folder refuses the evaluation).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -62,7 +63,11 @@ def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str
         cfg.train.device = device
     for o in overrides:
         apply_override(cfg, o)
-    return cfg.validate(), method
+    cfg.validate()
+    from ..training.trainer import check_eval
+
+    check_eval(saved, cfg, path)  # --set of the grid, depth bins or widths: refused like --eval-only does
+    return cfg, method
 
 
 def main(argv=None) -> int:
@@ -72,17 +77,22 @@ def main(argv=None) -> int:
     from ..training.checkpoint import load_checkpoint
     from ..training.data_setup import DomainData
     from ..training.distributed import DistInfo
+    from ..training.exports import strict_json
+    from ..training.run_folder import RunFolderError, evaluation_folder, release_lock
     from ..training.trainer import Trainer, resolve_device
     from ..viz.io import load_predictions
-    from .metrics import format_table
     from .per_camera import per_camera_reports
 
     a = build_parser().parse_args(argv)
+    locks, out = [], a.out
     try:
         ck = load_checkpoint(a.checkpoint, map_location="cpu")
         cfg, method = eval_config(ck, a.checkpoint, a.rig, a.samples, a.device, a.overrides)
         label, train_label = rig_label(cfg.data.target), rig_label(cfg.data.source)
-        out = a.out or Path(f"runs/eval-{label}-{time.strftime('%Y%m%d-%H%M%S')}")
+        asked = a.out or Path(f"runs/eval-{label}-{time.strftime('%Y%m%d-%H%M%S')}")
+        out, locks = evaluation_folder(asked, f"eval-{label}")
+        if out != asked:
+            print(f"--out {asked} holds a run, left as it is; this evaluation writes into {out}")
         state = ck["model"]
         info = DistInfo()
         device = resolve_device(cfg.train.device, info)
@@ -98,9 +108,34 @@ def main(argv=None) -> int:
         saved = load_predictions(out / "predictions" / f"{label}.pt")
         cams = per_camera_reports(saved["predictions"], saved["ground_truth"], saved["samples_meta"],
                                   saved["class_names"])
-    except (ValueError, FileNotFoundError, KeyError) as exc:
+        text, metrics = _results(a, cfg, method, trainer, label, train_label, report, cams, device)
+        _write(out / "metrics.json", strict_json(metrics, indent=2))  # NaN -> null: any JSON parser reads it
+        _write(out / "results.txt", text)
+    except (ValueError, FileNotFoundError, KeyError, RunFolderError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a read-only or full run folder
+        print(f"error: the evaluation could not write its run folder {out}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for lock in locks:
+            release_lock(lock)
+    print(text)
+    print(f"run folder: {out}")
+    return 0
+
+
+def _write(path: Path, text: str) -> None:
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise OSError(exc.errno, f"{path} could not be written ({exc.strerror or exc})") from None
+
+
+def _results(a, cfg, method, trainer, label, train_label, report, cams, device) -> tuple[str, dict]:
+    """The text of ``results.txt`` and the content of ``metrics.json``."""
+    from .metrics import format_table
+
     role = "source" if cfg.data.target == cfg.data.source or label == train_label else "target"
     title = (f"{a.checkpoint}: trained on {train_label} ({method}), {trainer.step} steps; evaluated on {label}, "
              f"{report['num_samples']} samples at input {report['input_size'][1]}x{report['input_size'][0]}")
@@ -110,8 +145,4 @@ def main(argv=None) -> int:
     metrics = {"checkpoint": str(a.checkpoint), "method": method, "trained_on": train_label, "rig": label,
                "rig_spec": cfg.data.target, "steps": trainer.step, "device": str(device), "report": report,
                "per_camera": cams}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
-    (out / "results.txt").write_text(text)
-    print(text)
-    print(f"run folder: {out}")
-    return 0
+    return text, metrics

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import METHODS, PRESETS, apply_method, apply_override, from_dict, get_preset, load_config
-from .run_folder import RunFolderError, acquire_lock, check_name, clear_run, holds_run, release_lock
+from .run_folder import RunFolderError, acquire_lock, check_name, clear_run, evaluation_folder, holds_run, \
+    release_lock
 
 
 def _step_arg(text: str) -> int:
@@ -184,8 +185,9 @@ def _check_resume_config(ck, cfg, path: Path, out) -> None:
 def check_out(plan: RunPlan, out: Path, overwrite: bool) -> bool:
     """May this command write run folder ``out``? A folder that holds a run (:func:`holds_run`) is refused for a
     new run unless ``overwrite``; ``--resume`` may write into it only to continue a checkpoint of that folder (or
-    with ``overwrite``). ``--eval-only`` always may (it keeps the run's config.json). Returns whether the old run's
-    outputs are to be removed first."""
+    with ``overwrite``). ``--eval-only`` always may: into a folder that holds a run it writes a new subfolder
+    (:func:`~dgbev_warp.training.run_folder.evaluation_folder`). Returns whether the old run's outputs are to be
+    removed first."""
     have = holds_run(out)
     if not have or plan.mode == "eval":
         return False
@@ -234,13 +236,22 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         cleanup(info)
         return 2
-    lock, created, refused = None, not out.exists(), None
+    lock, created, refused, held = None, not out.exists(), None, []
     if info.is_main:
         try:
-            lock = acquire_lock(out)
+            if plan.mode == "eval":  # never over a run's files: a run folder gets a new evaluation subfolder
+                asked = out
+                out, held = evaluation_folder(out)
+                lock = held.pop()
+                if out != asked:
+                    created = True  # the new subfolder
+                    print(f"--out {asked} holds a run, left as it is; this evaluation writes into {out}")
+            else:
+                lock = acquire_lock(out)
         except RunFolderError as exc:
             refused = str(exc)
-    refused = broadcast_object(refused, info)  # every rank stops when rank 0 could not take the folder
+    refused, out = broadcast_object((refused, str(out)), info)  # every rank stops when rank 0 could not take it
+    out = Path(out)
     if refused is not None:
         print(f"error: {refused}", file=sys.stderr)
         _release(None, out, created)
@@ -255,8 +266,6 @@ def main(argv=None) -> int:
         trainer = Trainer(cfg, out, info, progress=not args.no_progress)
         domains = [cfg.data.source, cfg.data.target] if cfg.data.source != cfg.data.target else [cfg.data.source]
         if plan.mode == "eval":
-            if (out / "config.json").exists():  # a run folder: its config.json is the training's, kept
-                trainer.config_file = "eval_config.json"
             trainer.load_weights(plan.checkpoint, ck=plan.content)
         else:
             if plan.mode == "resume":
@@ -270,12 +279,12 @@ def main(argv=None) -> int:
             reports[dom] = trainer.evaluate(dom)
     except NonFiniteLossError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        _release(lock, out, created)
+        _release(lock, out, created, held)
         cleanup(info)
         return 3
     except (ValueError, OSError, KeyError) as exc:  # OSError: a full disk or read-only run folder, named by its file
         print(f"error: {exc}", file=sys.stderr)
-        _release(lock, out, created)
+        _release(lock, out, created, held)
         cleanup(info)
         return 2
     if info.is_main:
@@ -297,13 +306,16 @@ def main(argv=None) -> int:
         (out / "results.txt").write_text(text)
         print(text)
         print(f"run folder: {out}")
-    _release(lock, out, created)
+    _release(lock, out, created, held)
     cleanup(info)
     return 0
 
 
-def _release(lock, out: Path, created: bool) -> None:
-    """Release the run folder's lock; a folder this command created and left empty is removed again."""
+def _release(lock, out: Path, created: bool, held=()) -> None:
+    """Release the run folder's lock (and ``held``: the lock of the run folder an evaluation subfolder is in); a
+    folder this command created and left empty is removed again."""
+    for other in held:
+        release_lock(other)
     if lock is None:
         return
     release_lock(lock)

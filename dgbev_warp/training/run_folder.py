@@ -4,7 +4,9 @@ Convention:
     a folder *holds a run* when it has any of :data:`RUN_OUTPUTS` (what ``train/run.py`` writes). The lock is
     ``<folder>/.lock`` holding ``"<pid> <host>"`` of the process that owns the folder; it is created atomically
     (``O_CREAT | O_EXCL``) and removed when that process ends. A lock of a process that no longer runs on this host
-    (a killed trainer) is stale and is removed by the next :func:`acquire_lock`.
+    (a killed trainer) is stale and is removed by the next :func:`acquire_lock`. An evaluation asked to write into a
+    folder that holds a run writes into a new subfolder of it instead (:func:`evaluation_folder`), holding the run
+    folder's lock meanwhile: it never writes over a run's files, nor into a folder a live trainer holds.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import os
 import re
 import shutil
 import socket
+import time
 from pathlib import Path
 
 from .checkpoint import _alive
@@ -31,7 +34,7 @@ class RunFolderError(ValueError):
 def check_name(name: str, key: str = "name") -> str:
     """``name`` is one path component (letters, digits, ``_ . + -``; not ``.``/``..``): the default run folder
     ``runs/<name>-...`` stays inside ``runs/``. Returns it; a ``ValueError`` names ``key`` otherwise."""
-    if not isinstance(name, str) or not _SAFE_NAME.match(name) or set(name) == {"."}:
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or set(name) == {"."}:
         raise ValueError(f"config key {key} must be a plain name (letters, digits, '_', '.', '+', '-'; no path "
                          f"separators, no '..'), got {name!r}: it names the run folder runs/<name>-<method>-<time>")
     return name
@@ -70,8 +73,12 @@ def acquire_lock(folder: Path) -> Path:
     folder and the pid (and host) of the live process that holds it. A stale lock (its process is gone) is
     removed first. The lock is released by :func:`release_lock` or when this process exits."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     lock = folder / LOCK_NAME
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunFolderError(f"run folder {folder} could not be created ({exc.strerror or exc}): choose a writable "
+                             f"folder with --out") from None
     me = f"{os.getpid()} {socket.gethostname()}"
     for _ in range(3):
         try:
@@ -89,10 +96,20 @@ def acquire_lock(folder: Path) -> Path:
                                      f"trainer uses {folder}, delete {lock}")
             where = f" on host {host}" if host and not here else ""
             raise RunFolderError(f"run folder {folder} is in use by another trainer (pid {pid}{where}; lock file "
-                                 f"{lock}): two trainers must not write one run folder. Wait for it to finish or "
-                                 f"use another --out")
-        with os.fdopen(fd, "w") as f:
-            f.write(me + "\n")
+                                 f"{lock}): two processes must not write one run folder. Wait for it to finish or "
+                                 f"use another --out. If pid {pid}{where} is not a process of this run (the lock "
+                                 f"was left by a process that died and its pid now belongs to another program), "
+                                 f"delete {lock}")
+        except OSError as exc:
+            raise RunFolderError(f"run folder {folder}: the lock file {lock} could not be created "
+                                 f"({exc.strerror or exc}): the folder is not writable; choose another --out") from None
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(me + "\n")
+        except OSError as exc:
+            lock.unlink(missing_ok=True)
+            raise RunFolderError(f"run folder {folder}: the lock file {lock} could not be written "
+                                 f"({exc.strerror or exc}; a full disk?); choose another --out") from None
         atexit.register(release_lock, lock)
         return lock
     raise RunFolderError(f"run folder {folder}: could not take the lock {lock}")
@@ -104,3 +121,28 @@ def release_lock(lock: Path) -> None:
     pid, _ = _holder(lock)
     if pid == os.getpid():
         lock.unlink(missing_ok=True)
+
+
+def evaluation_folder(out: Path, stem: str = "eval") -> tuple[Path, list[Path]]:
+    """Where an evaluation asked to write into ``out`` writes, and the locks it took (release each with
+    :func:`release_lock`): ``out`` itself when it holds no run (:func:`holds_run`); else a new subfolder
+    ``out/<stem>-<time>`` while this process also holds ``out``'s lock, so that a live trainer of ``out`` refuses
+    the evaluation and the run's files are never written over. A :class:`RunFolderError` names the folder."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a folder")
+    locks = []
+    if holds_run(out):
+        locks.append(acquire_lock(out))
+        base = f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+        sub, i = out / base, 2
+        while sub.exists():
+            sub, i = out / f"{base}-{i}", i + 1
+        out = sub
+    try:
+        locks.append(acquire_lock(out))
+    except RunFolderError:
+        for lock in locks:
+            release_lock(lock)
+        raise
+    return out, locks

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..config import ExperimentConfig, apply_method, from_dict, get_preset, save_config, to_dict
 from .checkpoint import load_checkpoint, load_training_checkpoint
+from .run_folder import RunFolderError, acquire_lock, release_lock
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
 TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
@@ -348,7 +349,21 @@ def _differing_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
 def run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, deadline: float | None,
              progress: bool = False, log=print, device: str | None = None) -> list[dict]:
     """Train and evaluate one cell (resuming a stopped one) on ``device`` (default: the scale's); returns its rows
-    (source and target). A finished cell is read back whatever device trained it."""
+    (source and target). A finished cell is read back whatever device trained it. An unfinished cell is trained
+    holding the cell folder's lock (``run_folder.acquire_lock``): a cell another live process trains is a
+    :class:`~dgbev_warp.training.run_folder.RunFolderError`, and nothing of it is touched."""
+    cell_dir = out_root / f"{pair}-{method}-s{seed}"
+    if (cell_dir / "cell.json").is_file():
+        return _run_cell(pair, method, seed, scale, out_root, deadline, progress, log, device)
+    lock = acquire_lock(cell_dir)
+    try:
+        return _run_cell(pair, method, seed, scale, out_root, deadline, progress, log, device)
+    finally:
+        release_lock(lock)
+
+
+def _run_cell(pair: str, method: str, seed: int, scale: str, out_root: Path, deadline: float | None,
+              progress: bool = False, log=print, device: str | None = None) -> list[dict]:
     import torch
 
     from .distributed import DistInfo
@@ -675,6 +690,10 @@ def run_cells(scale: str, cells: list[tuple[str, str, int]], out_root: Path, bud
             log(f"table1: time budget used up ({exc}); the same command continues from here")
             finished = False
             break
+        except RunFolderError as exc:  # another process trains this cell: the others go on
+            log(f"table1: {p}-{m}-s{s} skipped: {exc}")
+            finished = False
+            continue
         log(f"table1: {p}-{m}-s{s} finished ({time.perf_counter() - t0:.0f} s in this call)")
     if write:
         write_table(out_root, rows, scale)

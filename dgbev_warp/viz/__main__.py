@@ -41,6 +41,8 @@ def select_predictions(pred: dict, gt: dict, score_thr: float | None) -> tuple[d
     if "scores" not in p:
         return p, "all predictions"
     if score_thr is not None:
+        if isinstance(score_thr, bool) or not isinstance(score_thr, (int, float)) or not 0.0 <= score_thr <= 1.0:
+            raise ValueError(f"score_thr must be a number in [0, 1] (or None: the top K), got {score_thr!r}")
         return _np(pred, p["scores"] >= score_thr), f"score >= {score_thr}"
     k = max(1, n_gt)
     keep = np.argsort(-p["scores"], kind="stable")[:k]
@@ -92,12 +94,23 @@ def render_file(pred_file: Path, out_dir: Path, samples: int = 4, score_thr: flo
     return written
 
 
+def _score(text: str) -> float:
+    """--score-thr: a score in [0, 1] (NaN would draw nothing)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a score in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a score in [0, 1], got {text!r}")
+    return v
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dgbev_warp.viz", description=__doc__.split("\n\n")[1])
     ap.add_argument("run_dir", type=Path, help="training run directory holding predictions/<domain>.pt")
     ap.add_argument("--samples", type=int, default=4, help="samples to draw per domain (default 4)")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default RUN_DIR/viz)")
-    ap.add_argument("--score-thr", type=float, default=None,
+    ap.add_argument("--score-thr", type=_score, default=None,
                     help="draw predictions with score >= this (default: each sample's K best, K = its GT box count)")
     ap.add_argument("--domain", action="append", default=None, help="only these domains (repeatable)")
     args = ap.parse_args(argv)

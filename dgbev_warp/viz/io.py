@@ -143,13 +143,18 @@ def load_predictions(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
+        from dgbev_warp.training.checkpoint import _reason
+
         raise ValueError(f"predictions file {path} was refused by the safe loader (weights_only=True): it holds more "
-                         f"than tensors and plain containers ({str(exc).splitlines()[0][:200]})") from None
+                         f"than tensors and plain containers ({_reason(exc)[:300]}); a predictions file written by "
+                         "this package never does, so this one is not used") from None
     except (MemoryError, RecursionError) as exc:
         raise ValueError(f"predictions file {path} could not be read ({type(exc).__name__}): damaged, or not a "
                          "predictions file") from None
     except Exception as exc:  # noqa: BLE001 - truncated, damaged, not a torch file at all
-        reason = str(exc).splitlines()[0][:200] if str(exc) else ""
+        from dgbev_warp.training.checkpoint import _reason
+
+        reason = _reason(exc)[:300] if str(exc) else ""
         raise ValueError(f"predictions file {path} could not be read: the file is not a predictions file, or is "
                          f"damaged or truncated ({type(exc).__name__}: {reason})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
