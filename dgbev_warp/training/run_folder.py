@@ -127,19 +127,24 @@ def evaluation_folder(out: Path, stem: str = "eval") -> tuple[Path, list[Path]]:
     """Where an evaluation asked to write into ``out`` writes, and the locks it took (release each with
     :func:`release_lock`): ``out`` itself when it holds no run (:func:`holds_run`); else a new subfolder
     ``out/<stem>-<time>`` while this process also holds ``out``'s lock, so that a live trainer of ``out`` refuses
-    the evaluation and the run's files are never written over. A :class:`RunFolderError` names the folder."""
+    the evaluation and the run's files are never written over. A run folder above ``out`` with a lock file is
+    locked too (an evaluation into a live run's ``checkpoints/`` is refused). A :class:`RunFolderError` names the
+    folder."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"--out {out} is a file, not a folder")
     locks = []
-    if holds_run(out):
-        locks.append(acquire_lock(out))
-        base = f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
-        sub, i = out / base, 2
-        while sub.exists():
-            sub, i = out / f"{base}-{i}", i + 1
-        out = sub
     try:
+        for parent in Path(os.path.abspath(out)).parents:  # inside a run folder a process holds: that lock too
+            if (parent / LOCK_NAME).exists() and holds_run(parent):
+                locks.append(acquire_lock(parent))
+        if holds_run(out):
+            locks.append(acquire_lock(out))
+            base = f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+            sub, i = out / base, 2
+            while sub.exists():
+                sub, i = out / f"{base}-{i}", i + 1
+            out = sub
         locks.append(acquire_lock(out))
     except RunFolderError:
         for lock in locks:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 MANIFEST = "dgbev_synth_manifest.json"
 FORMATS = ("nuscenes", "lyft", "waymo")
+MAX_RENDER_SIDE = 4096
+MAX_RENDER_PIXELS = MAX_RENDER_SIDE**2  # pixels of one rendered camera image (the renderer's buffers grow with them)
 RIG_FORMATS = {"nuscenes": "nuscenes", "lyft": "lyft", "waymo": "waymo"}  # the format each built-in rig writes
 # the top-level entries each format's writer creates in DIR (besides the manifest): all a re-render may delete
 RENDERED = {"nuscenes": ("v1.0-trainval", "samples", "maps"),
@@ -154,6 +156,13 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     from dgbev_warp.data.synth.rigs import get_rig, rig_digest
 
     rig_spec = get_rig(rig)  # a ValueError names an unknown rig, or the file / camera / field of a bad rig file
+    if isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale < float("inf"):
+        for c in rig_spec.cameras:  # what the renderer allocates grows with the rendered pixels
+            w, h = max(1, round(c.width * scale)), max(1, round(c.height * scale))
+            if w * h > MAX_RENDER_PIXELS:
+                raise ValueError(f"rig {rig_spec.name}, camera {c.name!r}: {c.width}x{c.height} at scale {scale:g} "
+                                 f"renders {w}x{h} = {w * h} pixels; at most {MAX_RENDER_PIXELS} ({MAX_RENDER_SIDE}^2) "
+                                 f"pixels per camera image: use a smaller scale (data.synth_scale / --scale)")
     fmt = rig_spec.format if format is None else format
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")

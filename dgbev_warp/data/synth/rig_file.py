@@ -54,8 +54,8 @@ from .rig_settings import MAX_DIFL_THRESHOLDS, MAX_IDD_DEPTH, MAX_INPUT_SIDE, RE
 FORMATS = ("nuscenes", "lyft", "waymo")
 MAX_CAMERAS = 8
 ROTATION_KEYS = ("quaternion", "yaw_pitch_roll_deg", "rotation_matrix")
-_RIG_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-_CAM_NAME = re.compile(r"^[A-Za-z0-9_]+$")
+_RIG_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")  # matched whole (fullmatch); it names folders
+_CAM_NAME = re.compile(r"[A-Za-z0-9_]{1,64}")
 _TOP_KEYS = ("name", "format", "cameras", "lidar", "training")
 _CAM_KEYS = ("name", "width", "height", "intrinsics", "translation") + ROTATION_KEYS
 _LIDAR_KEYS = ("name", "translation", "quaternion", "beams", "upper_deg", "lower_deg", "azimuth_steps", "min_range",
@@ -114,7 +114,8 @@ def _mapping(v, keys, where: _Where, field: str) -> dict:
         raise where.err(field, f"expected a mapping, got {_r(v)}")
     unknown = [k for k in v if k not in keys]
     if unknown:
-        raise where.err(f"{field}.{unknown[0]}" if field else str(unknown[0]),
+        key = str(unknown[0]) if isinstance(unknown[0], str) and len(unknown[0]) <= 80 else _r(unknown[0])
+        raise where.err(f"{field}.{key}" if field else key,
                         f"unknown key; expected some of {', '.join(keys)}")
     return v
 
@@ -155,7 +156,7 @@ def _camera(cam, i: int, fmt: str, path) -> dict:
             raise where.err(k, "missing")
     name = cam["name"]
     if not isinstance(name, str) or not _CAM_NAME.fullmatch(name):
-        raise where.err("name", f"expected a name of letters, digits and '_', got {_r(name)}")
+        raise where.err("name", f"expected a name of letters, digits and '_' (at most 64), got {_r(name)}")
     if fmt == "waymo":
         from dgbev_warp.data.formats.waymo_common import CAMERA_NAMES, camera_enum
 
@@ -205,7 +206,7 @@ def _lidar(lid, path) -> dict:
         f = f"lidar.{k}"
         if k == "name":
             if not isinstance(v, str) or not _CAM_NAME.fullmatch(v):
-                raise where.err(f, f"expected a name of letters, digits and '_', got {_r(v)}")
+                raise where.err(f, f"expected a name of letters, digits and '_' (at most 64), got {_r(v)}")
             out[k] = v
         elif k == "translation":
             out[k] = _numbers(v, 3, where, f)
@@ -286,7 +287,8 @@ def validate_rig_document(doc, path="<memory>") -> dict:
     _mapping(doc, _TOP_KEYS, where, "")
     name = doc.get("name")
     if not isinstance(name, str) or not _RIG_NAME.fullmatch(name):
-        raise where.err("name", f"expected a rig name of letters, digits, '_', '-' and '.', got {_r(name)}")
+        raise where.err("name", f"expected a rig name of letters, digits, '_', '-' and '.' (at most 64), got "
+                                   f"{_r(name)}")
     fmt = doc.get("format", "nuscenes")
     if fmt not in FORMATS:
         raise where.err("format", f"expected one of {', '.join(FORMATS)}, got {_r(fmt)}")
