@@ -141,6 +141,19 @@ def test_evaluation_folder_takes_a_new_subfolder_of_a_run_and_both_locks(tmp_pat
             release_lock(lk)
 
 
+def test_an_evaluation_inside_a_live_run_folder_is_refused(tmp_path, other_live_pid):
+    from dgbev_warp.training.run_folder import evaluation_folder
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / LOCK_NAME).write_text(f"{other_live_pid} \n")
+    for out in (run, run / "checkpoints", run / "checkpoints" / "deeper"):
+        with pytest.raises(RunFolderError, match=f"run folder {run} is in use"):
+            evaluation_folder(out)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == []
+
+
 def test_a_lock_of_an_unrelated_live_pid_names_the_lock_file_and_how_to_remove_it(tmp_path, other_live_pid):
     (tmp_path / LOCK_NAME).write_text(f"{other_live_pid} \n")
     with pytest.raises(RunFolderError) as exc:

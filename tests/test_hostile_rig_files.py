@@ -97,7 +97,7 @@ def test_derived_settings_beyond_their_bounds_are_refused_naming_the_limit():
     assert get_rig_doc(_doc(cameras=[wide], training={"idd_depth_range": [1.0, 90.0]})).training.idd_depth_range \
         == (1.0, 90.0)
     # a long lens derives more DIFL thresholds than the limit
-    tele = _cam(intrinsics={"fx": 50000.0, "fy": 50000.0, "cx": 399.5, "cy": 224.5})
+    tele = _cam(intrinsics={"fx": 90000.0, "fy": 90000.0, "cx": 399.5, "cy": 224.5})
     with pytest.raises(ValueError, match=rf"field training\.difl_thresholds: .*at most {MAX_DIFL_THRESHOLDS}"):
         get_rig_doc(_doc(cameras=[tele], training={"idd_depth_range": [1.0, 90.0]}))
     with pytest.raises(ValueError, match=rf"field training\.idd_depth_range: need 0 < lo < hi <= {MAX_IDD_DEPTH:g}"):
@@ -258,3 +258,35 @@ def test_an_input_scale_beyond_the_input_limit_is_refused():
     apply_override(cfg, "data.input_scale=1e6")
     with pytest.raises(ValueError, match=rf"data\.input_scale .*at most {MAX_INPUT_SIDE} px"):
         cfg.validate()
+
+
+def test_long_names_and_keys_are_refused_with_short_messages():
+    for doc in (_doc(name="p" * 65), _doc(cameras=[_cam("C" * 65)])):
+        with pytest.raises(ValueError, match=r"field name: expected a (rig )?name .*\(at most 64\)"):
+            validate_rig_document(doc, "r.yaml")
+    with pytest.raises(ValueError, match="unknown key") as exc:
+        validate_rig_document({**_doc(), "k" * 100_000: 1}, "r.yaml")
+    assert len(str(exc.value)) < 1000
+
+
+def test_a_fifo_and_a_wide_camera_are_named_for_what_they_are(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "f.yaml")
+    with pytest.raises(ValueError, match=r"rig file .*f\.yaml is not a regular file"):
+        get_rig(tmp_path / "f.yaml")
+    doc = _doc(cameras=[_cam(width=16384, height=1, intrinsics={"fx": 16384.0, "fy": 16384.0, "cx": 8000.0,
+                                                                   "cy": 0.0})])
+    with pytest.raises(ValueError, match=r"camera 'CAM_FRONT', field width: .*0\.04\d* px high"):
+        get_rig_doc(doc)
+
+
+def test_a_camera_image_beyond_the_render_limit_is_refused_before_rendering(tmp_path):
+    from dgbev_warp.data.synth.cli import MAX_RENDER_PIXELS, ensure_synthetic_dataset
+
+    big = save_rig_file(_doc(cameras=[_cam(width=8192, height=8192, intrinsics={"fx": 8000.0, "fy": 8000.0,
+                                                                                "cx": 4000.0, "cy": 4000.0})]),
+                        tmp_path / "big.yaml")
+    with pytest.raises(ValueError, match=rf"camera 'CAM_FRONT': 8192x8192 at scale 1 .*at most {MAX_RENDER_PIXELS}"):
+        ensure_synthetic_dataset(str(big), tmp_path / "out", 1, 1, 1, 1.0, progress=False)
+    assert not (tmp_path / "out").exists()

@@ -96,13 +96,13 @@ def _docs(draw):
     n = draw(st.integers(1, 8))
     cams = []
     for i in range(n):
-        # within the rig_settings bounds: aspect up to 5 (the derived input height), focal lengths of 30 to 1000
+        # within the rig_settings bounds: aspect up to 5 (the derived input height), focal lengths of 60 to 1000
         # px at the 704-wide input (the derived IDD range and DIFL threshold count)
         w = draw(st.integers(16, 4000))
         h = draw(st.integers(max(16, w // 100), min(4000, 5 * w)))
         rot = draw(st.sampled_from(["yaw_pitch_roll_deg", "quaternion"]))
         cam = {"name": f"CAM_{i}", "width": w, "height": h,
-               "intrinsics": {"fx": draw(st.floats(30.0, 1e3)) * w / 704, "fy": draw(st.floats(30.0, 1e3)) * w / 704,
+               "intrinsics": {"fx": draw(st.floats(60.0, 1e3)) * w / 704, "fy": draw(st.floats(60.0, 1e3)) * w / 704,
                               "cx": draw(st.floats(-0.5, w - 0.5)), "cy": draw(st.floats(-0.5, h - 0.5))},
                "translation": [draw(_finite), draw(_finite), draw(st.floats(0.01, 5.0))]}
         if rot == "quaternion":

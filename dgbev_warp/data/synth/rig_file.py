@@ -49,7 +49,7 @@ import numpy as np
 from dgbev_warp.doc_files import short_repr as _r
 
 from .rig_settings import MAX_DIFL_THRESHOLDS, MAX_IDD_DEPTH, MAX_INPUT_SIDE, REFERENCE_WIDTH, SETTING_NAMES, STRIDE, \
-    RigSettings, SettingLimitError, check_resized_heights, multiplicative_resize, resolve_settings
+    RigSettings, SettingLimitError, check_resized_heights, default_input_size, multiplicative_resize, resolve_settings
 
 FORMATS = ("nuscenes", "lyft", "waymo")
 MAX_CAMERAS = 8
@@ -338,8 +338,10 @@ def _check_derived(doc: dict, path) -> None:
                             intrinsics=np.array([[c["intrinsics"]["fx"]]])) for c in doc["cameras"]]
     tr = doc.get("training", {})
     try:
-        s = resolve_settings(RigSettings(**{k: tuple(v) for k, v in tr.items()}), cams)
-        check_resized_heights(cams, s.input_size[1])
+        given = RigSettings(**{k: tuple(v) for k, v in tr.items()})
+        input_size = given.input_size if given.input_size is not None else default_input_size(cams)
+        check_resized_heights(cams, input_size[1])  # the cameras' shapes first: they are what a limit is about
+        resolve_settings(given, cams)
     except SettingLimitError as exc:
         raise _Where(path, exc.camera).err(exc.field, str(exc)) from None
 

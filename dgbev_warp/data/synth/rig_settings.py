@@ -36,7 +36,7 @@ DEFAULT_F_REF = 400.0  # equals dg.idd.DEFAULT_F_REF (tests/test_rig_files.py ch
 MAX_INPUT_SIDE = 4096  # network input H and W, pixels
 MAX_RESIZED_SIDE = 8192  # a camera's image height once resized to the input width, pixels
 MAX_IDD_DEPTH = 1000.0  # the upper end of idd_depth_range (scale-invariant metres at f_ref)
-MAX_DIFL_THRESHOLDS = 64  # pseudo-domain thresholds (the paper has 4 to 7)
+MAX_DIFL_THRESHOLDS = 256  # pseudo-domain thresholds (the paper has 4 to 7)
 
 
 class SettingLimitError(ValueError):

@@ -177,6 +177,8 @@ def get_rig(spec) -> Rig:
     path = Path(spec) if is_rig_file(spec) else builtin_rig_file(str(spec))
     if path.is_dir():
         raise ValueError(f"rig file {path} is a directory; expected a rig file ({', '.join(RIG_FILE_SUFFIXES)})")
+    if path.exists() and not path.is_file():
+        raise ValueError(f"rig file {path} is not a regular file (a FIFO, socket or device); expected a rig file")
     if not path.is_file():
         raise ValueError(f"rig file {path} does not exist (a rig is one of {', '.join(RIGS)} or a rig file)")
     st = path.stat()
