@@ -84,13 +84,15 @@ def main(argv=None) -> int:
     from .per_camera import per_camera_reports
 
     a = build_parser().parse_args(argv)
-    locks, out = [], a.out
+    locks, out, created = [], a.out, False
     try:
         ck = load_checkpoint(a.checkpoint, map_location="cpu")
         cfg, method = eval_config(ck, a.checkpoint, a.rig, a.samples, a.device, a.overrides)
         label, train_label = rig_label(cfg.data.target), rig_label(cfg.data.source)
         asked = a.out or Path(f"runs/eval-{label}-{time.strftime('%Y%m%d-%H%M%S')}")
+        existed = asked.exists()
         out, locks = evaluation_folder(asked, f"eval-{label}")
+        created = out != asked or not existed
         if out != asked:
             print(f"--out {asked} holds a run, left as it is; this evaluation writes into {out}")
         state = ck["model"]
@@ -120,6 +122,8 @@ def main(argv=None) -> int:
     finally:
         for lock in locks:
             release_lock(lock)
+        if created and out.is_dir() and not any(out.iterdir()):  # a folder this command made and left empty
+            out.rmdir()
     print(text)
     print(f"run folder: {out}")
     return 0
