@@ -290,3 +290,13 @@ def test_a_camera_image_beyond_the_render_limit_is_refused_before_rendering(tmp_
     with pytest.raises(ValueError, match=rf"camera 'CAM_FRONT': 8192x8192 at scale 1 .*at most {MAX_RENDER_PIXELS}"):
         ensure_synthetic_dataset(str(big), tmp_path / "out", 1, 1, 1, 1.0, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_writing_a_rig_in_the_waymo_format_refuses_names_that_alias_one_camera(tmp_path):
+    from dgbev_warp.data.synth.cli import ensure_synthetic_dataset
+
+    rig = save_rig_file(_doc(cameras=[_cam("CAM_FRONT"), _cam("FRONT", yaw_pitch_roll_deg=[10.0, 0.0, 0.0])]),
+                        tmp_path / "two_fronts.yaml")  # a nuScenes-format rig: both names are fine there
+    with pytest.raises(ValueError, match=r"two_fronts\.yaml, camera 'FRONT', field name: names the same Waymo camera"):
+        ensure_synthetic_dataset(str(rig), tmp_path / "out", 1, 1, 1, 0.05, progress=False, format="waymo")
+    assert not (tmp_path / "out").exists()

@@ -168,9 +168,11 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "waymo" and rig_spec.format != "waymo":
         from dgbev_warp.data.formats.waymo_common import camera_enum
+        from dgbev_warp.data.synth.rig_file import check_waymo_names
 
         for c in rig_spec.cameras:
             camera_enum(c.name)  # the Waymo format knows five camera names only
+        check_waymo_names([c.name for c in rig_spec.cameras], camera_enum, rig)  # each its own Waymo camera
     for name, v in (("scenes", scenes), ("samples_per_scene", samples_per_scene)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")
