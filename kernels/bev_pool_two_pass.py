@@ -156,7 +156,7 @@ def run_sum_vec4x4_kernel(
 ):
     # the CPU's interval sum (C % 16 == 0): sixteen channels (four quads) per thread, one run per trip, so a run's
     # index and weight are read once per 16 channels instead of once per 4 (the CPU runs the threads one after
-    # another; this VM: 8.7 → 5.9 ms at B = 1). Each channel sums its runs in order (not the vec4 kernel's order).
+    # another). Each channel sums its runs in order (not the vec4 kernel's order).
     tid = wp.tid()
     groups = quads // 4
     i = tid // groups

@@ -14,7 +14,7 @@ up to 256 columns, in two passes —
 2. per channel plane, the four-tap blend over the chunk (``w00·s00 + w01·s01 + w10·s10 + w11·s11``, in that order)
    and the store (rounded half up and clamped for uint8 outputs). For uint8 sources the four taps of a column are
    first packed into one uint32 (two 16-bit loads on the interior path) and the blend runs as a vector loop over
-   them: the scalar int → float conversions bounded the direct loop (single thread 7.5 → 6.3 ms, docs/benchmarks.md).
+   them, since the scalar int → float conversions bound the direct loop (docs/benchmarks.md).
 
 One kernel per (source, destination) dtype pair of uint8/float16/float32/float64; the arithmetic is float64 when
 either is float64, else float32 (``dgbev_warp.reference.warp_perspective.compute_dtype``), and ``hinv`` has that

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Training entry point: ``python train/run.py --cfg lyft2nus [--method source_only|oracle|dgbev] ...``.
+"""Training entry point: ``python train/run.py --cfg lyft2nus [--method source_only|oracle|camconvs|dgbev] ...``.
 
 See ``python train/run.py --help`` and README.md. Works under ``torchrun --nproc_per_node=K`` too.
 """

@@ -36,7 +36,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--cfg", help=f"preset name ({', '.join(sorted(PRESETS))}) or a config file (.json / .yaml) "
                                  "written by an earlier run. Default: with --resume / --eval-only the checkpoint's own "
                                  "config, else lyft2nus")
-    p.add_argument("--method", choices=METHODS, help="source_only | oracle (train on the target) | dgbev")
+    p.add_argument("--method", choices=METHODS, help="source_only | oracle (train on the target) | camconvs | dgbev")
     p.add_argument("--data-root", help="source-domain data (nuScenes, Lyft or Waymo-v2 format)")
     p.add_argument("--target-root", help="target-domain data (nuScenes, Lyft or Waymo-v2 format)")
     p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
@@ -56,7 +56,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--scale", choices=("cpu", "gpu"), default="cpu", help="--table1: the CPU or the GPU setting")
     p.add_argument("--pairs", help="--table1: comma-separated pairs (lyft2nus,nus2lyft,nus2waymo,waymo2nus)")
     p.add_argument("--seeds", help="--table1: comma-separated training seeds (default 0)")
-    p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,dgbev)")
+    p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,camconvs,dgbev)")
     p.add_argument("--collect", action="store_true", help="--table1: write the tables from every finished cell in "
                                                           "--out; train nothing")
     p.add_argument("--budget-s", type=_seconds_arg, help="--table1: stop (checkpointed) after this many seconds; the same "
