@@ -398,25 +398,43 @@ def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -
     return prog
 
 
+def _to_bev(out: torch.Tensor, bev_shape) -> torch.Tensor:
+    """``[B*nz*ny*nx, C]`` cell rows as ``[B, nz*C, ny, nx]``: a permuted view (channels_last strides) when nz == 1,
+    else a copy with the channels stacked z-major."""
+    b, nz, ny, nx = bev_shape
+    C = out.shape[-1]
+    if nz == 1:
+        return out.view(b, ny, nx, C).permute(0, 3, 1, 2)
+    return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
+
+
+def _to_rows(grad: torch.Tensor, bev_shape, C: int) -> torch.Tensor:
+    """The inverse of :func:`_to_bev` for a gradient ``[B, nz*C, ny, nx]``: contiguous ``[B*nz*ny*nx, C]``."""
+    b, nz, ny, nx = bev_shape
+    return grad.reshape(b, nz, C, ny, nx).permute(0, 1, 3, 4, 2).contiguous().view(-1, C)
+
+
 class _EagerProgramPool(torch.autograd.Function):
-    """Eager autograd over a :class:`_Program` (the plan path of :func:`bev_pool` with grad)."""
+    """Eager autograd over a :class:`_Program` (the plan path of :func:`bev_pool` with grad): one autograd node that
+    returns the ``[B, nz*C, ny, nx]`` layout itself (no view and permute nodes of its own in the graph)."""
 
     @staticmethod
     def forward(ctx, depth, feat, prog):
         ctx.save_for_backward(depth, feat)
         ctx.prog = prog
-        return prog.forward(depth, feat)
+        return _to_bev(prog.forward(depth, feat), prog.plan.bev_shape)
 
     @staticmethod
     def backward(ctx, grad):
         depth, feat = ctx.saved_tensors
         need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         prog = ctx.prog
+        rows = _to_rows(grad, prog.plan.bev_shape, prog.C)
         if direct_call_ok(grad, depth, feat):
-            gd, gf = prog.backward(grad.contiguous(), depth, feat, need_depth, need_feat)
+            gd, gf = prog.backward(rows, depth, feat, need_depth, need_feat)
         else:
-            gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, prog.ranks_depth, prog.runs,
-                                   *prog.plan._feat_runs(), need_depth, need_feat)
+            gd, gf = _bev_pool_bwd(rows, depth, feat, prog.ranks_depth, prog.runs, *prog.plan._feat_runs(),
+                                   need_depth, need_feat)
         return gd if need_depth else None, gf if need_feat else None, None
 
 
@@ -548,17 +566,16 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
         return bev_pool_plan_reference(depth, feat, plan)
     elif direct_call_ok(depth, feat):  # eager: the plan's recorded launches
         prog = _program(plan, depth.dtype, C, depth.device)
-        out = _EagerProgramPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
+        if needs_grad:
+            return _EagerProgramPool.apply(depth, feat, prog)
+        out = prog.forward(depth, feat)
     elif needs_grad:  # traced (torch.compile) or a tensor subclass: the custom ops
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
                             *plan._feat_runs(), b * nz * ny * nx)  # [B*nz*ny*nx, C]
     else:
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
                             *_empty_feat_runs(plan.device), b * nz * ny * nx)
-    if nz == 1:  # [B, ny, nx, C] -> [B, C, ny, nx]: a view (channels_last strides)
-        return out.view(b, ny, nx, C).permute(0, 3, 1, 2)
-    # [B, nz, ny, nx, C] -> [B, nz, C, ny, nx] -> [B, nz*C, ny, nx]
-    return out.view(b, nz, ny, nx, C).permute(0, 1, 4, 2, 3).reshape(b, nz * C, ny, nx)
+    return _to_bev(out, plan.bev_shape)  # [B*nz*ny*nx, C] -> [B, nz*C, ny, nx]
 
 
 _EMPTY: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}

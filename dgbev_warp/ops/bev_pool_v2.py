@@ -234,19 +234,28 @@ class _EagerV2(torch.autograd.Function):
     caller's slot."""
 
     @staticmethod
-    def forward(ctx, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells,
+    def forward(ctx, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, shape,
                 flags):
         ctx.save_for_backward(depth, feat, ranks_depth, ranks_feat, ranks_bev)
-        return _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells,
-                         flags)
+        B, Z, Y, X, C = shape
+        out = _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
+                        B * Z * Y * X, flags)
+        return _to_bevdet(out, shape)  # one autograd node, BEVDet's layout
 
     @staticmethod
     def backward(ctx, grad):
         depth, feat, ranks_depth, ranks_feat, ranks_bev = ctx.saved_tensors
         nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         body = _bwd_impl if direct_call_ok(grad, depth, feat) else _v2_bwd
-        gd, gf = body(grad.contiguous(), depth, feat, ranks_depth, ranks_feat, ranks_bev, nd, nf)
+        rows = grad.permute(0, 2, 3, 4, 1).contiguous().view(-1, grad.shape[1])  # [B*Z*Y*X, C]
+        gd, gf = body(rows, depth, feat, ranks_depth, ranks_feat, ranks_bev, nd, nf)
         return (gd if nd else None, gf if nf else None) + (None,) * 7
+
+
+def _to_bevdet(out: torch.Tensor, shape) -> torch.Tensor:
+    """``[B*Z*Y*X, C]`` as BEVDet's contiguous ``[B, C, Z, Y, X]``."""
+    B, Z, Y, X, C = shape
+    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
 
 
 # ------------------------------------------------------------------------------------------------------ public op
@@ -381,7 +390,10 @@ def bev_pool_v2(
             flags = ring.flags[k]
         else:
             flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32)
-        out = _EagerV2.apply(*args, flags) if needs_grad else _fwd_impl(*args, flags)
+        if needs_grad:
+            out = _EagerV2.apply(*args[:-1], shape, flags)  # [B, C, Z, Y, X]
+        else:
+            out = _to_bevdet(_fwd_impl(*args, flags), shape)
         if dev.type == "cuda" and not capturing:
             if check == "sync":
                 row = flags.tolist()
@@ -395,6 +407,5 @@ def bev_pool_v2(
             if any(row):
                 raise BevPoolV2IndexError(_message(row, "this call"))
     else:  # traced (torch.compile) or a tensor subclass: the custom op
-        out, _flags = _v2_fwd(*args)
-    # out: [B*Z*Y*X, C], BEVDet's layout
-    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3).contiguous()
+        out = _to_bevdet(_v2_fwd(*args)[0], shape)
+    return out
