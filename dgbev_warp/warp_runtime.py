@@ -238,14 +238,18 @@ class BoundLaunch:
     element (1, or 4 for a 4-vector array). The caller keeps the fixed tensors alive as long as the object and uses
     it from one thread."""
 
-    __slots__ = ("cmd", "slots", "device", "cuda", "_ready")
+    __slots__ = ("cmd", "slots", "device", "cuda", "_fallback")
 
     def __init__(self, kernel, dim, inputs, device: torch.device, variable: dict[int, int]):
         self.device = device
         self.cuda = device.type == "cuda"
-        self._ready = False
-        if (dim if isinstance(dim, int) else math.prod(dim)) == 0 or _ArrayT is None:
+        self._fallback = None
+        if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
             self.cmd, self.slots = None, ()
+            return
+        if _ArrayT is None:  # a Warp release without the array struct: every call through launch()
+            self.cmd, self.slots = None, tuple(variable.items())
+            self._fallback = (kernel, dim, list(inputs))
             return
         wdev = warp_device(device)
         self.cmd = _record(kernel, dim, inputs, wdev)
@@ -264,6 +268,13 @@ class BoundLaunch:
     def __call__(self, *tensors: torch.Tensor) -> None:
         cmd = self.cmd
         if cmd is None:
+            if self._fallback is not None:
+                kernel, dim, inputs = self._fallback
+                args = list(inputs)
+                for (i, per), t in zip(self.slots, tensors):
+                    x = inputs[i]
+                    args[i] = Typed(t.reshape(-1, per), x.dtype) if isinstance(x, Typed) else t.reshape(-1)
+                launch(kernel, dim, args, self.device)
             return
         for (i, per), t in zip(self.slots, tensors):
             cmd.set_param_at_index_from_ctype(i, flat_ctype(t, per))
