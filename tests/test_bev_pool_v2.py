@@ -261,3 +261,18 @@ def test_v2_compiled_matches_eager(device):
     rgd, rgf = torch.autograd.grad(bev_pool_v2(d2, f2, *ranks), (d2, f2), g)
     torch.testing.assert_close(gd, rgd, rtol=0, atol=0)
     torch.testing.assert_close(gf, rgf, rtol=0, atol=0)
+
+
+def test_plan_from_bevdet_refuses_int64_values_that_int32_would_wrap(device):
+    """-(2**32) + 5 and 2**32 + 5 wrap to the valid int32 value 5: they must be refused, naming the array."""
+    from dgbev_warp.ops.bev_pool import plan_from_bevdet
+
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    rd, rf, rb, shape5, s, l = ranks
+    for wrapped in (-(2**32) + 5, 2**32 + 5):
+        assert torch.tensor([wrapped]).to(torch.int32).item() in range(0, depth.numel())  # what a plain cast gives
+        bad = rd.long().clone()
+        bad[0] = wrapped
+        fast = plan_from_bevdet(depth.shape, bad, rf.long(), rb.long(), shape5, s.long(), l.long())
+        with pytest.raises(ValueError, match="plan.ranks_depth must lie in"):
+            bev_pool(depth, feat, fast)
