@@ -1,0 +1,177 @@
+"""Generated mutants (mutmut 3) on the modules a user's result flows through, a fixed random sample per module.
+
+    python scripts/mutation.py [--work /tmp/dgbev-mutation] [--per-module 40] [--seed 39] [--only rig_file,...]
+                               [--max-children 2] [--report docs/mutation_results.json]
+
+Steps (docs/testing.md, "Generated mutants"):
+
+1. copy the tracked and untracked-but-not-ignored files of this tree to ``--work`` (the tree itself is never
+   edited) and write mutmut's configuration there (:data:`MODULES`, :data:`TESTS`);
+2. ``mutmut run`` with a filter that matches nothing: mutmut writes every mutant of the listed files and runs the
+   listed test files once with its trampolines, recording which tests reach which function (its coverage-based
+   selection);
+3. a sample of ``--per-module`` mutant names per module (``random.Random(seed)``; for ``table1`` only its
+   aggregation functions :data:`TABLE1_AGGREGATION`), run with ``mutmut run NAMES``: each mutant runs only the tests
+   that reached its function, with mutmut's CPU-time limit;
+4. per module: mutants, killed (tests failed or timed out), survived, no covering test; the survivors' names and
+   diffs (``mutmut show``) are written to the report for classification.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+MODULES = {
+    "rig_file": "dgbev_warp/data/synth/rig_file.py",
+    "rig_settings": "dgbev_warp/data/synth/rig_settings.py",
+    "visibility": "dgbev_warp/eval/visibility.py",
+    "exports": "dgbev_warp/training/exports.py",
+    "infer": "dgbev_warp/infer.py",
+    "checkpoint": "dgbev_warp/training/checkpoint.py",
+    "run_folder": "dgbev_warp/training/run_folder.py",
+    "table1": "dgbev_warp/training/table1.py",
+    "per_camera": "dgbev_warp/eval/per_camera.py",
+    "depth_target": "dgbev_warp/model/depth_target.py",
+}
+# the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
+# own end-to-end tests, too slow to run per mutant)
+TABLE1_AGGREGATION = ("seed_spread", "spread_lines", "write_table", "_write", "_fmt", "collect_table", "_check_cell",
+                      "_bands")
+TESTS = [
+    "tests/test_rig_files.py", "tests/test_oracle_rig_files.py",
+    "tests/test_eval_visibility.py", "tests/test_oracle_visibility_exports.py", "tests/test_per_camera.py",
+    "tests/test_depth_target.py", "tests/test_oracle_depth_target_batch.py", "tests/test_oracle_depth_bands_heatmap.py",
+    "tests/test_checkpoint.py", "tests/test_oracle_run_records.py", "tests/test_run_folder.py",
+    "tests/test_oracle_user_entry_points.py", "tests/test_table1_state_files.py",
+]
+
+
+# mutmut's exit codes (mutmut.stats.status_by_exit_code; importing mutmut here would read this tree's config)
+STATUS = {1: "killed", 3: "killed", 0: "survived", 5: "no tests", 33: "no tests", 34: "skipped", 36: "timeout",
+          37: "caught by type check", -24: "timeout", 24: "timeout", 152: "timeout", 255: "timeout", -11: "segfault",
+          -9: "segfault", None: "not checked"}
+
+
+def _copy_tree(work: Path) -> None:
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT, check=True,
+                           capture_output=True).stdout.decode().split("\0")
+    for f in files:
+        src = ROOT / f
+        if not f or src.is_symlink() or not src.is_file():
+            continue  # the dgbev_warp/kernels link is made below
+        dst = work / f
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+    (work / "dgbev_warp" / "kernels").symlink_to("../kernels")
+    cfg = {
+        "source_paths": ["dgbev_warp"],
+        "only_mutate": list(MODULES.values()),
+        "also_copy": ["kernels", "docs", "README.md", "scripts", "train"],
+        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-q"],
+        "pytest_add_cli_args_test_selection": TESTS,
+        "process_isolation": "forkserver",  # torch is not fork-safe after the stats run
+    }
+    lines = ["", "[tool.mutmut]"] + [f"{k} = {json.dumps(v)}" for k, v in cfg.items()]
+    with open(work / "pyproject.toml", "a") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def _mutmut(work: Path, *args: str, check: bool = True, log=None) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-m", "mutmut", *args], cwd=work, env=env, text=True, capture_output=True)
+    if log is not None:
+        log.write(r.stdout + r.stderr)
+    if check and r.returncode != 0:
+        raise SystemExit(f"mutmut {' '.join(args[:3])} failed ({r.returncode}):\n{(r.stdout + r.stderr)[-3000:]}")
+    return r
+
+
+def _names(work: Path, module_file: str) -> list[str]:
+    meta = work / "mutants" / (module_file + ".meta")
+    return sorted(json.loads(meta.read_text())["exit_code_by_key"])
+
+
+def _function(name: str) -> str:
+    """``pkg.mod.x_func__mutmut_3`` / ``pkg.mod.xǁClassǁmethod__mutmut_3`` -> ``func`` / ``Class.method``."""
+    last = name.rsplit(".", 1)[1].rsplit("__mutmut_", 1)[0]
+    return last[2:] if last.startswith("x_") else last.lstrip("x").strip("ǁ").replace("ǁ", ".")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--work", type=Path, default=Path("/tmp/dgbev-mutation"))
+    p.add_argument("--per-module", type=int, default=40)
+    p.add_argument("--seed", type=int, default=39)
+    p.add_argument("--only", default="", help="comma-separated module keys of MODULES (default: all)")
+    p.add_argument("--max-children", type=int, default=2)
+    p.add_argument("--report", type=Path, default=None, help="JSON report (default: WORK/mutation_report.json)")
+    p.add_argument("--reuse", action="store_true", help="keep WORK's mutants and stats from an earlier run")
+    a = p.parse_args(argv)
+    only = [m for m in a.only.split(",") if m] or list(MODULES)
+    t0 = time.time()
+    work = a.work.resolve()
+    log = open(work.parent / (work.name + ".log"), "w") if work.parent.is_dir() else None
+    if not a.reuse:
+        _copy_tree(work)
+        # generation and the stats run; the filter matches no mutant, so nothing else runs (mutmut then exits 1)
+        _mutmut(work, "run", "--max-children", str(a.max_children), "__no_mutant_matches_this__", check=False, log=log)
+        link = work / "mutants" / "dgbev_warp" / "kernels"
+        if not link.exists():  # mutmut copies no symlinks: the kernels package, as in the tree
+            link.symlink_to("../kernels")
+            _mutmut(work, "run", "--max-children", str(a.max_children), "__no_mutant_matches_this__", check=False,
+                    log=log)
+    t_stats = time.time() - t0
+    rng = random.Random(a.seed)
+    sample: dict[str, list[str]] = {}
+    totals = {}
+    for key in MODULES:  # every module draws in the same order whatever --only says: the same sample each time
+        names = _names(work, MODULES[key])
+        if key == "table1":
+            names = [n for n in names if _function(n) in TABLE1_AGGREGATION]
+        totals[key] = len(names)
+        pick = sorted(rng.sample(names, min(a.per_module, len(names))))
+        if key in only:
+            sample[key] = pick
+    chosen = [n for v in sample.values() for n in v]
+    t1 = time.time()
+    _mutmut(work, "run", "--max-children", str(a.max_children), *chosen, check=False, log=log)
+    t_run = time.time() - t1
+    report = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seed": a.seed, "per_module": a.per_module,
+              "stats_and_generation_s": round(t_stats, 1), "mutant_run_s": round(t_run, 1), "modules": {}}
+    for key, names in sample.items():
+        meta = json.loads((work / "mutants" / (MODULES[key] + ".meta")).read_text())["exit_code_by_key"]
+        status = {n: STATUS.get(meta.get(n), "suspicious") for n in names}
+        rows = {"file": MODULES[key], "generated": totals[key], "sampled": len(names),
+                "killed": sum(s in ("killed", "timeout", "segfault") for s in status.values()),
+                "survived": [n for n, s in status.items() if s == "survived"],
+                "no_tests": [n for n, s in status.items() if s == "no tests"],
+                "other": {n: s for n, s in status.items() if s not in ("killed", "timeout", "segfault", "survived",
+                                                                        "no tests")},
+                "diffs": {}}
+        for n in rows["survived"] + rows["no_tests"] + list(rows["other"]):
+            rows["diffs"][n] = _mutmut(work, "show", n, check=False).stdout[-1500:]
+        report["modules"][key] = rows
+    out = a.report or work / "mutation_report.json"
+    out.write_text(json.dumps(report, indent=1, ensure_ascii=False))
+    print(f"{'module':14s} {'generated':>9s} {'sampled':>7s} {'killed':>6s} {'survived':>8s} {'no tests':>8s}")
+    for key, r in report["modules"].items():
+        print(f"{key:14s} {r['generated']:9d} {r['sampled']:7d} {r['killed']:6d} {len(r['survived']):8d} "
+              f"{len(r['no_tests']):8d}")
+    print(f"generation + stats {t_stats:.0f} s, mutants {t_run:.0f} s; report {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
