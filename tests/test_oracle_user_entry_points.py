@@ -87,6 +87,65 @@ def test_a_red_left_half_reaches_the_network_as_red(inference):
     torch.testing.assert_close(_network_images(inference, t, [K, K], [T, T]), x)
 
 
+def _model_state(cfg, with_velocity, names=("vehicle",), dataset=None):
+    from types import SimpleNamespace
+
+    from dgbev_warp.training.dg_hooks import DGHooks
+
+    return DGHooks(cfg, dataset or cfg.train_dataset, torch.device("cpu")).build_model(
+        SimpleNamespace(class_names=list(names), has_velocity=with_velocity), cfg).state_dict()
+
+
+@pytest.mark.parametrize("with_velocity", [True, False])
+def test_a_checkpoint_rebuilds_the_model_it_was_trained_as(tmp_path, with_velocity):
+    """What the trainer stores (weights, config, model_meta) comes back: class names, velocity head, dataset, device;
+    a checkpoint without model_meta takes the velocity head from its weights and the default class."""
+    from dgbev_warp.infer import Inference
+    from dgbev_warp.training.checkpoint import save_checkpoint
+
+    cfg = _cfg("train.device=auto")
+    other = "nuscenes" if cfg.train_dataset != "nuscenes" else "lyft"  # not the config's: taken from model_meta
+    state = _model_state(cfg, with_velocity, ("vehicle", "pedestrian"), other)
+    meta = {"class_names": ["vehicle", "pedestrian"], "with_velocity": with_velocity, "train_dataset": other}
+    save_checkpoint(tmp_path / "a.pt", model=state, config=to_dict(cfg), model_meta=meta)
+    det = Inference.from_checkpoint(tmp_path / "a.pt", device="cpu")
+    assert det.class_names == ["vehicle", "pedestrian"] and det.train_dataset == other
+    assert det.device == torch.device("cpu") and det.cfg.train.device == "cpu"
+    assert bool(det.model.cfg.with_velocity) is with_velocity
+    for k, v in det.model.state_dict().items():
+        torch.testing.assert_close(v, state[k])
+    one = _model_state(cfg, with_velocity)
+    save_checkpoint(tmp_path / "b.pt", model=one, config=to_dict(cfg))  # no model_meta (an older checkpoint)
+    det = Inference.from_checkpoint(tmp_path / "b.pt")
+    assert det.class_names == ["vehicle"] and bool(det.model.cfg.with_velocity) is with_velocity
+    assert det.train_dataset == cfg.train_dataset
+    save_checkpoint(tmp_path / "c.pt", model=one, config=to_dict(cfg), model_meta="not a dict")
+    assert Inference.from_checkpoint(tmp_path / "c.pt").class_names == ["vehicle"]
+
+
+def test_checkpoints_that_cannot_rebuild_the_model_are_refused(tmp_path):
+    from dgbev_warp.infer import Inference
+    from dgbev_warp.training.checkpoint import save_checkpoint
+
+    cfg = _cfg()
+    state = _model_state(cfg, True, dataset="nuscenes")
+    for name, content in (("bare", dict(model=state)), ("noconfig", dict(model=state, config="x")),
+                          ("nomodel", dict(config=to_dict(cfg))), ("listmodel", dict(model=[1], config=to_dict(cfg)))):
+        save_checkpoint(tmp_path / f"{name}.pt", **content)
+        with pytest.raises(ValueError, match=rf"checkpoint {tmp_path / name}\.pt is not a train/run\.py checkpoint "
+                                             r"with its config \(it needs the 'model' and 'config' entries\)"):
+            Inference.from_checkpoint(tmp_path / f"{name}.pt")
+    missing = {k: v for k, v in state.items() if not k.startswith("head.")}
+    with pytest.raises(ValueError, match=r"do not fit the model its config describes: \d+ tensors missing"):
+        Inference(cfg, missing, ["vehicle"], True, "nuscenes")
+    extra = dict(state, **{"neck.extra.weight": torch.zeros(1), "x.a": torch.zeros(1), "x.b": torch.zeros(1),
+                           "x.c": torch.zeros(1)})
+    with pytest.raises(ValueError, match=r"0 tensors missing \(e\.g\. \[\]\), unexpected \[('[\w.]+', ){2}'[\w.]+'\]$"):
+        Inference(cfg, extra, ["vehicle"], True, "nuscenes")
+    # a DIFL domain head the trainer kept is not needed for inference
+    Inference(cfg, dict(state, **{"domain_head.fc.weight": torch.zeros(2)}), ["vehicle"], True, "nuscenes")
+
+
 # ---- resume -------------------------------------------------------------------------------------------------
 # README "Checkpoints carry their config": only run length, cadence, device, evaluation and data-location keys may
 # differ on resume (with the same global batch); each key with another valid value

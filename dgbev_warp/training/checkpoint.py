@@ -64,7 +64,7 @@ def check_rng_state(state, what: str = "rng state") -> None:
           and isinstance(npy.get("gauss"), float))
     if not ok:
         raise ValueError(f"{what}: entry 'numpy' must be {{keys: int64 tensor [624], pos: int, has_gauss: int, "
-                         "gauss: float}} (numpy.random.get_state())")
+                         "gauss: float} (numpy.random.get_state())")
     if "cuda" in state and not (isinstance(state["cuda"], (list, tuple))
                                 and all(isinstance(c, torch.Tensor) and c.dtype == torch.uint8 for c in state["cuda"])):
         raise ValueError(f"{what}: entry 'cuda' must be a list of uint8 tensors (torch.cuda.get_rng_state_all())")
