@@ -294,3 +294,138 @@ def test_table_files_carry_their_title_and_a_dash_for_undefined_numbers(tmp_path
     bad = dict(row, wall_s=-1.0)
     with pytest.raises(ValueError, match=r"rows\[0\]\.wall_s must be a finite number >= 0, got -1\.0"):
         table1._check_cell({"rows": [bad]}, tmp_path / "cell.json", "lyft2nus", "dgbev", 0)
+
+
+def _md_tables(text):
+    """Every markdown table of ``text`` as (header cells, rows of cells); each row must have the header's count."""
+    tables, cur = [], None
+    for line in text.splitlines():
+        if line.startswith("|"):
+            assert line.endswith("|"), line
+            cells = [c.strip() for c in line[1:-1].split("|")]
+            if cur is None:
+                cur = (cells, [])
+            elif all(set(c) == {"-"} for c in cells):
+                assert len(cells) == len(cur[0]) and not cur[1], line
+            else:
+                assert len(cells) == len(cur[0]), line
+                cur[1].append(cells)
+        elif cur is not None:
+            tables.append(cur)
+            cur = None
+    if cur is not None:
+        tables.append(cur)
+    return tables
+
+
+def _row(pair, method, seed, domain, nds, mp=0.5):
+    return {"pair": pair, "method": method, "seed": seed, "domain": domain, "map": mp, "mate": 0.25, "mase": 0.125,
+            "maoe": 0.375, "nds_star": nds, "steps": 8, "wall_s": 120.0, "device": "cpu", "commit": "c0ffee",
+            "heading": {"tp": 7, "flip_rate": 0.25, "axis_err": 0.5} if domain == "target" else None,
+            "train_heading": {"tp": 3, "flip_rate": 0.125, "axis_err": 0.0}}
+
+
+def test_table_markdown_by_hand(tmp_path):
+    from dgbev_warp.training import table1
+
+    nds = {("lyft2nus", 0): {"oracle": 0.8, "source_only": 0.2, "dgbev": 0.4},
+           ("nus2lyft", 0): {"oracle": 0.5, "source_only": 0.25, "dgbev": 0.45}}
+    rows = []
+    for (pair, seed), by in nds.items():
+        for m, v in by.items():
+            rows += [_row(pair, m, seed, "target", v), _row(pair, m, seed, "source", 0.9)]
+    table1.write_table(tmp_path, rows, "tiny")
+    assert len(_md_tables((tmp_path / "table1.md").read_text())) == 4  # no depth bands: an empty band table
+    rows[0]["depth_abs_rel"] = {"0-20m": {"abs_rel": 0.125}, "20-40m": {"abs_rel": 0.25}}
+    table1.write_table(tmp_path, rows, "tiny")
+    text = (tmp_path / "table1.md").read_text()
+    tables = _md_tables(text)
+    main, bands, heading, spread = tables[0], tables[1], tables[-2], tables[-1]
+    assert bands == (["pair", "method", "seed", "0-20m", "20-40m"], [["lyft2nus", "oracle", "0", "0.125", "0.250"]])
+    assert main[0] == ["pair", "method", "seed", "domain", "mAP", "mATE", "mASE", "mAOE", "NDS*", "steps",
+                       "wall (min)", "device", "commit"]
+    assert main[1][0] == ["lyft2nus", "oracle", "0", "target", "0.500", "0.250", "0.125", "0.375", "0.800", "8",
+                          "2.0", "cpu", "c0ffee"]
+    assert len(main[1]) == 12
+    assert spread[0] == ["pair", "method", "domain", "seeds", "NDS* mean", "NDS* min–max", "mAP mean", "mAP min–max"]
+    assert heading[1][0] == ["lyft2nus", "oracle", "0", "7", "0.250", "0.500", "0.125"]
+    assert len(heading[1]) == 6  # target rows only
+    # target NDS* relative to the Oracle of the same pair and seed, by hand
+    assert "* lyft2nus, seed 0: oracle 1.00, source_only 0.25, dgbev 0.50" in text
+    assert "* nus2lyft, seed 0: oracle 1.00, source_only 0.50, dgbev 0.90" in text
+    assert json.loads((tmp_path / "table1.json").read_text())["rows"] == rows
+
+
+def test_ablation_and_flip_tables_hold_their_cells_in_order(tmp_path):
+    from dgbev_warp.training import table1
+
+    rows = []
+    for m in ("dgbev", "idd_dpa", "oracle", "source_only", "idd", "dgbev_closed_form", "oracle_bevflip",
+              "oracle_noflip", "dgbev_imgflip"):
+        rows.append(_row("lyft2nus", m, 0, "target", 0.3))
+    rows.append(_row("nus2lyft", "source_only", 0, "target", 0.3))  # no ablation cell of that pair: not in Table 2
+    table1.write_table(tmp_path, rows, "tiny")
+    t2 = json.loads((tmp_path / "table2.json").read_text())["rows"]
+    assert [(r["pair"], r["method"]) for r in t2] == [("lyft2nus", m) for m in
+                                                      ("source_only", "idd", "idd_dpa", "dgbev", "dgbev_closed_form")]
+    flips = json.loads((tmp_path / "flips.json").read_text())["rows"]
+    assert [r["method"] for r in flips] == ["oracle", "oracle_noflip", "oracle_bevflip", "dgbev", "dgbev_imgflip"]
+    t1 = json.loads((tmp_path / "table1.json").read_text())["rows"]
+    assert [r["method"] for r in t1] == ["dgbev", "oracle", "source_only", "source_only"]
+    for stem in ("table2", "flips"):
+        main = _md_tables((tmp_path / f"{stem}.md").read_text())[0]
+        assert [r[1] for r in main[1]] == [r["method"] for r in (t2 if stem == "table2" else flips)]
+
+
+def test_config_differences_of_a_key_neither_the_checkpoint_nor_the_defaults_know():
+    from dgbev_warp.training.checkpoint import config_differences
+
+    assert config_differences({"train": {}}, {"train": {"new_key": None}}, {"train": {}}) == \
+        [("train.new_key", "(absent)", None)]
+    assert config_differences({"a": 1}, {"a": 1, "b": 2}, {"b": 2}) == []  # the default stands in for the saved value
+    assert config_differences({"a": [1, 2]}, {"a": (1, 2)}) == []
+
+
+def test_a_damaged_checkpoint_names_both_digests(tmp_path):
+    from dgbev_warp.training.checkpoint import load_checkpoint, save_checkpoint
+
+    save_checkpoint(tmp_path / "c.pt", w=torch.ones(2))
+    ck = torch.load(tmp_path / "c.pt", weights_only=True)
+    ck["w"][0] = 5.0
+    torch.save(ck, tmp_path / "c.pt")
+    with pytest.raises(ValueError, match=r"\(sha256 [0-9a-f]{16}\.\.\., content [0-9a-f]{16}\.\.\.\); use another"):
+        load_checkpoint(tmp_path / "c.pt")
+
+
+def test_rng_state_holds_the_cuda_generators_where_there_is_a_gpu():
+    from dgbev_warp.training.checkpoint import rng_state
+
+    assert ("cuda" in rng_state()) == torch.cuda.is_available()
+
+
+def test_keep_visible_takes_tensors_that_require_grad_and_keeps_their_device(device):
+    from dgbev_warp.eval.visibility import keep_visible
+
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 29.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = CV
+    cam = {"intrinsics": K, "sensor2ego": T, "width": 100, "height": 60}
+    centers = torch.tensor([[10.0, 0.0, 0.0], [-10.0, 0.0, 0.0]], device=device, requires_grad=True)
+    boxes = {"centers": centers, "sizes": torch.ones(2, 3, device=device), "yaws": torch.zeros(2, device=device),
+             "scores": torch.tensor([0.5, 0.7], device=device), "n": torch.tensor(3)}
+    out = keep_visible(boxes, [cam])
+    assert out["scores"].tolist() == [0.5] and out["scores"].device.type == device.type
+    assert out["centers"].shape == (1, 3) and out["n"].item() == 3
+
+
+@pytest.mark.parametrize("bins", [[2.0, 4.0, 6.0], [0.5, 0.75, 2.0, 10.0], [1.0, 1.25]])
+def test_nearest_bin_edges_are_half_a_spacing_beyond_the_ends(bins):
+    from dgbev_warp.model.depth_target import nearest_bin
+
+    lo, hi = bins[0] - (bins[1] - bins[0]) / 2, bins[-1] + (bins[-1] - bins[-2]) / 2
+    d = torch.tensor([lo - 1e-9, lo, (lo + bins[0]) / 2, hi - 1e-9, hi], dtype=torch.float64)
+    assert nearest_bin(d, torch.tensor(bins, dtype=torch.float64)).tolist() == [-1, 0, 0, len(bins) - 1, -1]
+    for bad in ([1.0], [2.0, 1.0], [[1.0, 2.0]]):
+        with pytest.raises(ValueError, match=r"^depth_bins must be 1-D, strictly increasing, with at least 2 bins, "
+                                             r"got \[\d+(, \d+)?\]$"):
+            nearest_bin(d, torch.tensor(bad, dtype=torch.float64))

@@ -539,7 +539,7 @@ def _write(out_root: Path, stem: str, rows: list[dict], title: str) -> None:
     if rel_lines:
         lines += ["", "Target NDS* relative to Oracle (same pair and seed):", ""] + rel_lines
     lines += ["", "Depth abs-rel on the target by distance band (expected depth at LiDAR cells):", "",
-              "| pair | method | seed | " + " | ".join(_bands(rows)) + " |",
+              "| pair | method | seed |" + "".join(f" {b} |" for b in _bands(rows)),
               "|---|---|---|" + "---|" * len(_bands(rows))]
     for r in rows:
         if r["domain"] != "target" or not r.get("depth_abs_rel"):
