@@ -158,3 +158,37 @@ def test_any_batch_matches_the_loop(seed, B, N, feat, stride):
     points, K, T, A = (np.asarray(x, np.float32).astype(np.float64) for x in (points, K, T, A))
     np.testing.assert_array_equal(_run(points, valid, K, T, A, feat, stride, BINS),
                                   _targets_by_hand(points, valid, K, T, A, feat, stride, BINS))
+
+
+def _inputs():
+    points, valid, K, T, A = _batch(3, B=2, N=2, P=40)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return {"points": f(points), "valid": torch.as_tensor(valid), "intrinsics": f(K), "sensor2ego": f(T),
+            "img_aug": f(A)}
+
+
+def _call(x, feat=(3, 4), stride=16, input_size=None):
+    return lidar_depth_targets(x["points"], x["valid"], x["intrinsics"], x["sensor2ego"], x["img_aug"], feat, stride,
+                               torch.as_tensor(BINS, dtype=torch.float32), None, input_size)
+
+
+@pytest.mark.parametrize("name,shape", [("valid", (2, 41)), ("valid", (3, 40)), ("intrinsics", (3, 2, 3, 3)),
+                                        ("intrinsics", (2, 2, 3, 4)), ("sensor2ego", (1, 2, 4, 4)),
+                                        ("sensor2ego", (2, 3, 4, 4)), ("img_aug", (2, 1, 3, 3)),
+                                        ("img_aug", (2, 2, 4, 4)), ("img_aug", (3, 2, 3, 3))])
+def test_inputs_of_another_batch_camera_or_point_count_are_refused_by_name(name, shape):
+    x = _inputs()
+    x[name] = torch.zeros(shape, dtype=x[name].dtype)
+    with pytest.raises(ValueError, match=name):
+        _call(x)
+
+
+def test_strided_views_and_list_sizes_give_the_same_targets():
+    x = _inputs()
+    want = _call(x)
+    y = {k: (v.transpose(-1, -2).contiguous().transpose(-1, -2) if v.dim() >= 2 else v) for k, v in x.items()}
+    assert not y["img_aug"].is_contiguous() and not y["points"].is_contiguous()
+    torch.testing.assert_close(_call(y), want)
+    torch.testing.assert_close(_call(x, feat=[3, 4], input_size=[48, 64]), want)
+    with pytest.raises(ValueError, match=r"^input_size \(64, 64\) is larger than feat_size × stride \(48, 64\)$"):
+        _call(x, input_size=(64, 64))
