@@ -52,6 +52,7 @@ TESTS = [
     "tests/test_depth_target.py", "tests/test_oracle_depth_target_batch.py", "tests/test_oracle_depth_bands_heatmap.py",
     "tests/test_checkpoint.py", "tests/test_oracle_run_records.py", "tests/test_run_folder.py",
     "tests/test_oracle_user_entry_points.py", "tests/test_table1_state_files.py",
+    "tests/test_oracle_refusals_and_edges.py",
 ]
 
 

@@ -172,6 +172,19 @@ def _call(x, feat=(3, 4), stride=16, input_size=None):
                                torch.as_tensor(BINS, dtype=torch.float32), None, input_size)
 
 
+def test_a_point_nearer_than_a_metre_and_a_depth_scale_of_another_shape():
+    K = np.tile(np.array([[20.0, 0, 15.5], [0, 20.0, 7.5], [0, 0, 1]]), (1, 1, 1, 1))
+    T = np.tile(_pose(0.0, [0.0, 0.0, 1.0]), (1, 1, 1, 1))
+    A = np.tile(np.eye(3), (1, 1, 1, 1))
+    pts = np.array([[[0.6, 0.0, 1.0]]])  # 0.6 m ahead: depth 0.6, cell (1, 2)
+    got = _run(pts, np.ones((1, 1), bool), K, T, A, (2, 4), 8, np.array([0.5, 0.75, 1.0]))
+    assert got[0, 0, 1, 2] == 0 and (got >= 0).sum() == 1
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    with pytest.raises(ValueError, match="depth_scale"):
+        lidar_depth_targets(f(pts), None, f(K), f(T), f(A), (2, 4), 8, torch.tensor([0.5, 0.75, 1.0]),
+                            torch.ones(1, 2), None)
+
+
 @pytest.mark.parametrize("name,shape", [("valid", (2, 41)), ("valid", (3, 40)), ("intrinsics", (3, 2, 3, 3)),
                                         ("intrinsics", (2, 2, 3, 4)), ("sensor2ego", (1, 2, 4, 4)),
                                         ("sensor2ego", (2, 3, 4, 4)), ("img_aug", (2, 1, 3, 3)),

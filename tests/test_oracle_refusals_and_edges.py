@@ -429,3 +429,16 @@ def test_nearest_bin_edges_are_half_a_spacing_beyond_the_ends(bins):
         with pytest.raises(ValueError, match=r"^depth_bins must be 1-D, strictly increasing, with at least 2 bins, "
                                              r"got \[\d+(, \d+)?\]$"):
             nearest_bin(d, torch.tensor(bad, dtype=torch.float64))
+
+
+def test_checkpoint_content_that_is_not_plain_is_refused_naming_it():
+    from dgbev_warp.training.checkpoint import payload_digest
+
+    with pytest.raises(TypeError, match=r"^checkpoint content holds a set \(\{1\}\); a checkpoint holds tensors, numbers, "
+                                        r"strings, None and dicts/lists/tuples of them only$"):
+        payload_digest({"a": {1}})
+    for view in (torch.zeros(1).expand(1000), torch.zeros(100).as_strided((200,), (0,)),
+                 torch.zeros(10, dtype=torch.float64).as_strided((4, 4), (2, 1))):
+        with pytest.raises(TypeError, match="larger than its storage"):
+            payload_digest({"w": view})
+    payload_digest({"w": torch.zeros(100).as_strided((50,), (2,))})  # a strided view inside its storage is fine

@@ -261,3 +261,37 @@ def test_submission_rotation_is_the_devkits_for_any_pose(ego_yaw, yaw, pitch, ro
     assert r["rotation"][0] >= 0 and abs(np.linalg.norm(r["rotation"]) - 1) < 1e-12
     np.testing.assert_allclose(r["velocity"], box.velocity[:2], atol=1e-9)
     assert r["attribute_name"] == ("vehicle.moving" if math.hypot(vx, vy) > 0.2 else "vehicle.parked")
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, -2.2, math.pi / 2])
+def test_box_lattice_is_the_devkit_boxs_corners_edges_faces_and_centre(yaw):
+    from dgbev_warp.eval.visibility import box_lattice
+
+    c, s = np.array([3.0, -2.0, 0.9]), np.array([4.5, 1.8, 1.6])
+    got = box_lattice(c[None], s[None], np.array([yaw]))[0]
+    want = _devkit_lattice(c, s, yaw)
+    # the same 27 points (in any order)
+    d = np.linalg.norm(got[:, None] - want[None], axis=-1)
+    assert (d.min(1) < 1e-9).all() and (d.min(0) < 1e-9).all()
+
+
+def test_the_image_is_half_open_and_bad_cameras_are_named():
+    # a camera at the origin looking along +x, K with binary-fraction numbers: exact pixels
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 29.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = CV_FORWARD.rotation_matrix.round()
+    uv = np.array([[-0.5, 10.0], [99.5, 10.0], [20.0, -0.5], [20.0, 59.5], [99.25, 59.25]])
+    ego = np.c_[(uv - K[:2, 2]) / 100.0, np.ones(len(uv))] @ T[:3, :3].T
+    cam = {"name": "front", "intrinsics": K, "sensor2ego": T, "width": 100, "height": 60}
+    got = boxes_visible(ego, np.zeros((len(uv), 3)), np.zeros(len(uv)), [cam])  # all 27 points at the centre
+    assert got.tolist() == [True, False, True, False, True]
+    for bad, msg in ((dict(cam, height=0), r"camera 1 \(left\) needs a positive width and height, got 100 x 0"),
+                     (dict(cam, width=-3), r"camera 1 \(left\) needs a positive width and height, got -3 x 60"),
+                     (dict(cam, intrinsics=np.full((3, 3), np.nan)), r"camera 1 \(left\) needs finite intrinsics"),
+                     (dict(cam, sensor2ego=np.eye(3)), r"camera 1 \(left\) needs finite intrinsics \[3, 3\] and "
+                                                       r"sensor2ego \[4, 4\], got \(3, 3\) and \(3, 3\)")):
+        with pytest.raises(ValueError, match="^boxes_visible: " + msg):
+            boxes_visible(ego, np.ones((len(uv), 3)), np.zeros(len(uv)), [cam, dict(bad, name="left")])
+    with pytest.raises(ValueError, match=r"must have one M, got 5, 5 and 4"):
+        boxes_visible(ego, np.ones((5, 3)), np.zeros(4), [cam])
+    assert boxes_visible(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), [cam]).shape == (0,)
