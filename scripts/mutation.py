@@ -126,13 +126,14 @@ def main(argv=None) -> int:
     log = open(work.parent / (work.name + ".log"), "w") if work.parent.is_dir() else None
     if not a.reuse:
         _copy_tree(work)
+        # mutmut copies no symlinks: the kernels package link of the mutated copy, made before mutmut copies the rest
+        (work / "mutants" / "dgbev_warp").mkdir(parents=True)
+        (work / "mutants" / "dgbev_warp" / "kernels").symlink_to("../kernels")
         # generation and the stats run; the filter matches no mutant, so nothing else runs (mutmut then exits 1)
-        _mutmut(work, "run", "--max-children", str(a.max_children), "__no_mutant_matches_this__", check=False, log=log)
-        link = work / "mutants" / "dgbev_warp" / "kernels"
-        if not link.exists():  # mutmut copies no symlinks: the kernels package, as in the tree
-            link.symlink_to("../kernels")
-            _mutmut(work, "run", "--max-children", str(a.max_children), "__no_mutant_matches_this__", check=False,
+        r = _mutmut(work, "run", "--max-children", str(a.max_children), "__no_mutant_matches_this__", check=False,
                     log=log)
+        if not (work / "mutants" / "mutmut-stats.json").is_file():  # a failing test, or a broken copy
+            raise SystemExit(f"mutmut's stats run failed:\n{(r.stdout + r.stderr)[-3000:]}")
     t_stats = time.time() - t0
     rng = random.Random(a.seed)
     sample: dict[str, list[str]] = {}
