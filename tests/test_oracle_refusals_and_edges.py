@@ -16,6 +16,7 @@ import copy
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -83,12 +84,11 @@ REFUSED = [
 ]
 
 
-@pytest.mark.parametrize("doc,message", REFUSED, ids=[m[:48] for _, m in REFUSED])
+@pytest.mark.parametrize("doc,message", REFUSED, ids=[f"{i}-" + re.sub(r"[^A-Za-z0-9]+", "_", m)[:40]
+                                                       for i, (_, m) in enumerate(REFUSED)])
 def test_each_refusal_names_the_file_the_camera_and_the_field(doc, message):
     with pytest.raises(ValueError) as exc:
         rig_from_document(doc, "cars/my_car.yaml")
-    import re
-
     assert re.match(r"rig file cars/my_car\.yaml, " + message, str(exc.value)), str(exc.value)
 
 
@@ -195,6 +195,11 @@ def test_overwrite_removes_exactly_the_runs_outputs(tmp_path):
 
 
 def test_a_lock_goes_with_its_process_and_nested_folders_are_made(tmp_path):
+    from dgbev_warp.training.run_folder import acquire_lock, release_lock
+
+    lock = acquire_lock(tmp_path / "x" / "y" / "run")  # in this process: the folders are made
+    assert lock == tmp_path / "x" / "y" / "run" / ".lock" and lock.is_file()
+    release_lock(lock)
     folder = tmp_path / "a" / "b" / "run"
     code = ("import sys; from pathlib import Path; from dgbev_warp.training.run_folder import acquire_lock; "
             "lock = acquire_lock(Path(sys.argv[1])); print(lock.read_text().split()[0])")

@@ -121,6 +121,11 @@ def test_a_checkpoint_rebuilds_the_model_it_was_trained_as(tmp_path, with_veloci
     assert det.train_dataset == cfg.train_dataset
     save_checkpoint(tmp_path / "c.pt", model=one, config=to_dict(cfg), model_meta="not a dict")
     assert Inference.from_checkpoint(tmp_path / "c.pt").class_names == ["vehicle"]
+    # model_meta describes the model: weights of a velocity head it does not have do not fit
+    save_checkpoint(tmp_path / "d.pt", model=_model_state(cfg, True), config=to_dict(cfg),
+                    model_meta={"with_velocity": False})
+    with pytest.raises(ValueError, match="do not fit the model its config describes"):
+        Inference.from_checkpoint(tmp_path / "d.pt")
 
 
 def test_checkpoints_that_cannot_rebuild_the_model_are_refused(tmp_path):
