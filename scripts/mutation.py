@@ -147,6 +147,8 @@ def main(argv=None) -> int:
         if key in only:
             sample[key] = pick
     chosen = [n for v in sample.values() for n in v]
+    if not chosen:
+        raise SystemExit("no mutant sampled (--per-module 0?)")
     t1 = time.time()
     _mutmut(work, "run", "--max-children", str(a.max_children), *chosen, check=False, log=log)
     t_run = time.time() - t1
