@@ -41,6 +41,8 @@ MODULES = {
     "table1": "dgbev_warp/training/table1.py",
     "per_camera": "dgbev_warp/eval/per_camera.py",
     "depth_target": "dgbev_warp/model/depth_target.py",
+    "center_decode": "dgbev_warp/model/center_decode.py",
+    "dg_hooks": "dgbev_warp/training/dg_hooks.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -53,6 +55,8 @@ TESTS = [
     "tests/test_checkpoint.py", "tests/test_oracle_run_records.py", "tests/test_run_folder.py",
     "tests/test_oracle_user_entry_points.py", "tests/test_table1_state_files.py",
     "tests/test_oracle_refusals_and_edges.py",
+    "tests/test_model_center.py", "tests/test_oracle_decoding.py", "tests/test_oracle_batch_dg.py", "tests/test_difl.py",
+    "tests/test_idd.py", "tests/test_dpa.py",
 ]
 
 

@@ -85,3 +85,72 @@ def test_idd_scales_difl_labels_and_depth_targets_of_a_batch_of_two(train):
     got = batch.depth_targets.numpy()
     assert (want >= 0).sum() > 10 and (want[0] != want[1]).any()
     np.testing.assert_array_equal(got, want)
+
+
+def _hooks(*sets):
+    from dgbev_warp.training.dg_hooks import DGHooks
+
+    cfg = _cfg()
+    for s in sets:
+        apply_override(cfg, s)
+    cfg.validate()
+    return cfg, DGHooks(cfg, cfg.train_dataset, torch.device("cpu"))
+
+
+def test_each_component_is_switched_and_set_from_the_config():
+    cfg, dg = _hooks()
+    assert dg.dpa is None  # dpa.enabled=false
+    cfg, dg = _hooks("dpa.enabled=true", "dpa.roll_range=0.03", "dpa.yaw_range=0.05", "dpa.pitch_range=0.01",
+                     "dpa.mode=closed_form")
+    assert (dg.dpa.cfg.yaw_range, dg.dpa.cfg.pitch_range, dg.dpa.cfg.roll_range, dg.dpa.cfg.mode) == \
+        (0.05, 0.01, 0.03, "closed_form")
+    cfg, dg = _hooks("idd.enabled=false")
+    assert dg.f_ref is None and dg.depth_scale(torch.eye(3)[None, None], torch.eye(3)[None, None]) is None
+
+
+def test_pseudo_domain_counts_and_the_input_width_of_the_labels():
+    cfg, dg = _hooks()
+    f = torch.tensor([250.0, 320.0, 500.0, 800.0])  # 704-wide pixels at the training input width
+    w = dg.input_width
+    K = torch.zeros(1, 4, 3, 3)
+    K[0, :, 0, 0] = K[0, :, 1, 1] = f * w / 704
+    K[0, :, 2, 2] = 1.0
+    A = torch.eye(3).expand(1, 4, 3, 3).contiguous()
+    assert dg.domain_labels(K, A).tolist() == [0, 1, 3, 5]  # thresholds 300, 340, 450, 600, 700
+    assert dg.domain_labels(K, A, input_width=2 * w).tolist() == [0, 0, 0, 2]  # 125, 160, 250, 400 at 704 wide
+    dg.count_labels(K, A)
+    dg.count_labels(K[:, :2].contiguous(), A[:, :2].contiguous())
+    assert dg.label_counts.tolist() == [2, 2, 0, 1, 0, 1]  # one bin per pseudo-domain: thresholds + 1
+    _, off = _hooks("difl.enabled=false")
+    assert off.domain_labels(K, A) is None
+
+
+def test_the_domain_loss_uses_the_batchs_labels_and_its_weight():
+    from types import SimpleNamespace
+
+    from dgbev_warp.training.batch import BatchBuilder
+
+    losses = {}
+    for weight in (1.0, 2.5):
+        cfg, dg = _hooks(f"difl.loss_weight={weight}", "model.backbone_width=8", "model.context_channels=8",
+                         "model.neck_channels=16", "model.depthnet_channels=16", "model.bev_channels=16",
+                         "model.bev_neck_channels=8", "model.head_channels=8")
+        torch.manual_seed(0)
+        model = dg.build_model(SimpleNamespace(class_names=["vehicle"], has_velocity=False), cfg)
+        assert "domain_head.classifier.fc.weight" in dict(model.named_parameters()) or \
+            any(k.startswith("domain_head.") for k in model.state_dict())
+        bb = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+        batch = bb([_item(0, [(400, 224, 300.0, 330.0), (320, 240, 150.0, 140.0)])], [np.random.default_rng(1)], 16,
+                   with_depth_targets=False)
+        out = model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
+                    depth_scale=batch.depth_scale)
+        losses[weight] = float(dg.extra_losses(model, out, batch, 1)["loss_domain"])
+        other = batch._replace(domain_labels=(batch.domain_labels + 2) % 6) if hasattr(batch, "_replace") else None
+        if other is None:
+            import dataclasses
+
+            other = dataclasses.replace(batch, domain_labels=(batch.domain_labels + 2) % 6)
+        losses[(weight, "other")] = float(dg.extra_losses(model, out, other, 1)["loss_domain"])
+    assert math.isfinite(losses[1.0]) and losses[1.0] > 0
+    assert losses[2.5] == pytest.approx(2.5 * losses[1.0], rel=1e-5)
+    assert losses[(1.0, "other")] != pytest.approx(losses[1.0], rel=1e-3)

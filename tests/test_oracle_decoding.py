@@ -121,3 +121,19 @@ def test_any_heads_decode_as_by_hand(seed, thr, radius, frame):
     h = _heads(rng, 1, 2, peaks=20)
     out = decode_heads(h, GRID, score_threshold=thr, nms_radius=[radius, radius * 0.5], heading_frame=frame)[0]
     _compare(out, _by_hand(h, 0, thr, 100, 500, [radius, radius * 0.5], frame))
+
+
+def test_nothing_above_the_threshold_decodes_to_no_box_and_nms_keeps_boxes_a_radius_apart():
+    from dgbev_warp.model.center_decode import circle_nms
+
+    h = _heads(np.random.default_rng(0), 2, 2)
+    h["heatmap"][:] = -9.0
+    out = decode_heads(h, GRID, score_threshold=0.5)
+    assert [len(o["scores"]) for o in out] == [0, 0] and out[0]["centers"].shape == (0, 3)
+    # exactly 2 m apart with radius 2: both kept (a box is dropped only when closer than the radius)
+    xy = torch.tensor([[0.0, 0.0], [2.0, 0.0], [0.0, 1.5]], dtype=torch.float64)
+    assert circle_nms(xy, torch.tensor([0.9, 0.8, 0.7]), 2.0).tolist() == [0, 1]
+    for bad in ((torch.zeros(3, 3), torch.zeros(3)), (torch.zeros(3, 2), torch.zeros(2)), (torch.zeros(2), torch.zeros(2))):
+        with pytest.raises(ValueError, match=r"^circle_nms wants centers_xy \[K, 2\] and scores \[K\], got \[\d+(, \d+)?\] "
+                                             r"and \[\d+\]$"):
+            circle_nms(*bad, 1.0)
