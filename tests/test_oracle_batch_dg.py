@@ -154,3 +154,23 @@ def test_the_domain_loss_uses_the_batchs_labels_and_its_weight():
     assert math.isfinite(losses[1.0]) and losses[1.0] > 0
     assert losses[2.5] == pytest.approx(2.5 * losses[1.0], rel=1e-5)
     assert losses[(1.0, "other")] != pytest.approx(losses[1.0], rel=1e-3)
+
+
+def test_dpa_turns_each_training_camera_within_its_ranges_and_keeps_its_position():
+    from dgbev_warp.training.batch import BatchBuilder
+
+    cfg, dg = _hooks("dpa.enabled=true", "dpa.mode=closed_form", "dpa.yaw_range=0.05", "dpa.pitch_range=0.03",
+                     "dpa.roll_range=0.0")
+    bb = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+    items = [_item(0, [(400, 224, 300.0, 330.0), (320, 240, 150.0, 140.0)]),
+             _item(1, [(480, 270, 500.0, 480.0), (200, 150, 90.0, 100.0)])]
+    batch = bb(items, [np.random.default_rng(3), np.random.default_rng(4)], 16, with_depth_targets=False)
+    turned = 0
+    for b, it in enumerate(items):
+        for n in range(2):
+            R0, R1 = it["sensor2ego"][n][:3, :3], batch.sensor2ego[b, n, :3, :3].double().numpy()
+            np.testing.assert_allclose(batch.sensor2ego[b, n, :3, 3].numpy(), it["sensor2ego"][n][:3, 3], atol=1e-6)
+            angle = math.acos(max(-1.0, min(1.0, (np.trace(R0.T @ R1) - 1) / 2)))
+            assert angle <= math.hypot(0.05, 0.03) + 1e-5
+            turned += angle > 1e-4
+    assert turned >= 3
