@@ -5,7 +5,8 @@ that name. They are loaded lazily so that ``import dgbev_warp`` stays cheap.
 """
 __version__ = "0.1.0"
 
-_OPS = ("PoolPlan", "build_pool_plan", "bev_pool", "bev_pool_v2", "bev_pool_from_geometry", "frustum_points",
+_OPS = ("PoolPlan", "build_pool_plan", "FrustumPlan", "build_frustum_plan", "bev_pool", "bev_pool_v2",
+        "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet", "bev_pool_from_geometry", "frustum_points",
         "warp_perspective")
 __all__ = ["BEVGrid", *_OPS]
 
