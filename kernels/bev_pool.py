@@ -36,6 +36,10 @@ Convention:
     Element types: ``depth``/``feat``/``out`` share one type T (float16, bfloat16, float32, float64); run weights and
     sums are in the accumulator type (float32, or float64 for float64 inputs), rounded to T once at the end.
 
+The op runs the one-pass plan kernels for scalar rows (float64, C % 4 != 0); for four-vector rows it runs the
+two-pass kernels of ``bev_pool_two_pass``, measured faster on CUDA and on the CPU, and the one-pass vec4 kernels
+here are what ``python -m dgbev_warp.bench.pool_sweep`` compares them with.
+
 The plan kernels do not check bounds: the torch-facing ops in ``dgbev_warp.ops.bev_pool`` validate every plan
 first. The ``v2_*`` kernels check every index they read against the array sizes they are given, skip what is out of
 range and raise flags (``v2_flags``) that the op reports.

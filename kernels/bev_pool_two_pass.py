@@ -1,5 +1,5 @@
-"""The two-pass BEV pooling kernels over a run plan, which the op runs on CUDA (measured faster there than the
-one-pass kernels of :mod:`dgbev_warp.kernels.bev_pool`, whose every channel thread re-sums its runs' depths;
+"""The two-pass BEV pooling kernels over a run plan, which the op runs for four-vector rows on every device (measured
+faster than the one-pass kernels of :mod:`dgbev_warp.kernels.bev_pool`, whose every channel thread re-sums its runs' depths;
 ``python -m dgbev_warp.bench.pool_sweep`` times both): a first launch sums each run's depths into a weight array
 (:func:`run_weight_kernel`), a second sums ``w[j] * row`` per interval (:func:`run_sum_vec4_kernel`); the backward
 of depth is one thread per run (:func:`run_grad_depth_vec4_kernel`). Same conventions, schedule and summation order

@@ -17,10 +17,9 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
 * ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
 * ``bwd depth``: one thread per run, a dot product over the channels.
-* ``fwd one pass``, ``bwd both (one launch)``: the one-pass kernels (:mod:`dgbev_warp.kernels.bev_pool`, what the op
-  runs on the CPU), which sum the run weights inside the interval sums (no weight array, no weight launch) and
-  compute both gradients in one launch; the rows above are the two-pass kernels
-  (:mod:`dgbev_warp.kernels.bev_pool_two_pass`), what the op runs on CUDA.
+* ``fwd one pass``, ``bwd both (one launch)``: the one-pass kernels (:mod:`dgbev_warp.kernels.bev_pool`), which sum
+  the run weights inside the interval sums (no weight array, no weight launch) and compute both gradients in one
+  launch; the rows above are the two-pass kernels (:mod:`dgbev_warp.kernels.bev_pool_two_pass`), what the op runs.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -177,7 +176,7 @@ def main(argv=None) -> int:
     show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
 
     # the one-pass kernels (the CPU's): run weights summed inside the interval sums, one launch for both gradients
-    print("  -- one-pass kernels (what the op runs on the CPU; on CUDA it runs the two-pass ones above):", flush=True)
+    print("  -- one-pass kernels (for comparison; the op runs the two-pass ones above):", flush=True)
     rd = plan.ranks_depth.contiguous()
     wide = dev.type == "cpu"
     kernel, per = (K.pool_sum_vec4x4_kernel, 16) if wide else (K.pool_sum_vec4_kernel, 4)

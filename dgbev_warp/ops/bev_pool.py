@@ -17,17 +17,19 @@ returns a contiguous tensor, as BEVDet's op does.
 
 Determinism: the kernels work on the plan's *runs* (the depth bins of one camera ray inside one cell, see
 :func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward is one launch: one thread per (cell, channels) over the
-cell's runs in plan order, each run's depths summed into its weight inside the thread (cells with more than
-``plan.max_chunk`` runs in chunks, then a second launch adds the chunks in order); the backward is one launch for
-both gradients: one thread per run for ``depth`` (a dot product over channels, written to the run's depth bins) and
-one per (feature pixel, channels) for ``feat`` over the runs sorted by pixel. No float atomics anywhere, so results
+cell's runs in plan order (cells with more than ``plan.max_chunk`` runs in chunks, then a launch adds the chunks in
+order), after a launch that sums each run's depths into its weight; the backward is one thread per run for
+``depth`` (a dot product over channels, written to the run's depth bins) and one per (feature pixel, channels) for
+``feat`` over the runs sorted by pixel (:mod:`dgbev_warp.kernels.bev_pool_two_pass`; float64 and C % 4 != 0 run the
+one-pass scalar kernels of :mod:`dgbev_warp.kernels.bev_pool`, which sum the weights inside the threads). No float atomics anywhere, so results
 are bitwise reproducible. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the
 boundary), float32 and float64 inputs are accepted; sums run in float32 (float64 for float64 inputs) and the output
-has the input dtype. No ``[points, C]`` tensor is materialised; the only scratch is the chunks' partial rows.
+has the input dtype. No ``[points, C]`` tensor is materialised; the scratch is one weight per run and the chunks'
+partial rows.
 
 Host work per eager call: the plan records its launches once per (dtype, C, device, thread) with its index arrays
 set (``_Program``), so a call checks its inputs, compares the plan's seal, allocates the zeroed output (and, with
-grad, two zeroed gradients) and sets the three or four changing pointers of one or two recorded launches;
+grad, two zeroed gradients) and sets the changing pointers of its recorded launches;
 ``docs/benchmarks.md`` has the measurements.
 
 CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
@@ -107,10 +109,19 @@ def _partial(n: int, C: int, dtype: torch.dtype, device: torch.device) -> torch.
 # ``list[Tensor]`` argument costs more than its tensors passed one by one (a no-op op with this signature, with grad:
 # 69 µs with two lists of three, 45 µs with the same tensors as separate arguments).
 def _two_pass(device: torch.device, v4) -> bool:
-    """The kernels a call runs: on CUDA (four-vector rows) the two-pass ones (:mod:`dgbev_warp.kernels.bev_pool_two_pass`:
-    the run weights first, then the sums), measured faster there; elsewhere the one-pass ones (fewer launches, and
-    the CPU runs a launch's threads one after another)."""
-    return device.type == "cuda" and v4 is not None
+    """The kernels a call runs: for four-vector rows (C % 4 == 0, float16/bfloat16/float32) the two-pass ones
+    (:mod:`dgbev_warp.kernels.bev_pool_two_pass`: the run weights first, then the sums), measured about 2× faster
+    than the one-pass kernels of :mod:`dgbev_warp.kernels.bev_pool` on an H200 and on the 2-core CPU
+    (``python -m dgbev_warp.bench.pool_sweep``); the one-pass scalar kernels for the rest (float64, C % 4 != 0)."""
+    return v4 is not None
+
+
+def _sum_kernel(device: torch.device, C: int):
+    """The two-pass interval-sum kernel and its threads per interval: on the CPU (C % 16 == 0) sixteen channels per
+    thread (it runs a launch's threads one after another), else four."""
+    if device.type == "cpu" and C % 16 == 0:
+        return K2.run_sum_vec4x4_kernel, C // 16
+    return K2.run_sum_vec4_kernel, C // 4
 
 
 def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int) -> torch.Tensor:
@@ -131,9 +142,10 @@ def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int
         quads = C // 4
         w = torch.empty(runs.shape[1], dtype=torch.float32, device=dev)  # [R] run weights
         launch(K2.run_weight_kernel, runs.shape[1], [depth.view(-1), ranks_depth, runs[0], runs[1], w], dev)
+        sum_kernel, per_row = _sum_kernel(dev, C)
         for sched, dst, vt in ((direct, out, v4), (chunks, partial, wp.vec4f)):
             if sched.shape[1]:
-                launch(K2.run_sum_vec4_kernel, sched.shape[1] * quads,
+                launch(sum_kernel, sched.shape[1] * per_row,
                        [w, Typed(feat.view(-1, 4), v4), runs[3], sched[0], sched[1], sched[2], quads,
                         Typed(dst.view(-1, 4), vt)], dev)
         if long.shape[1]:
@@ -219,7 +231,8 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups,
         if need_feat:
             w = torch.empty(r, dtype=torch.float32, device=dev)  # [R] run weights, pixel order
             launch(K2.run_weight_kernel, r, [depth.view(-1), ranks_depth, feat_runs[0], feat_runs[1], w], dev)
-            launch(K2.run_sum_vec4_kernel, pixel_groups.shape[1] * quads,
+            sum_kernel, per_row = _sum_kernel(dev, C)
+            launch(sum_kernel, pixel_groups.shape[1] * per_row,
                    [w, Typed(grad_out.view(-1, 4), v4), feat_runs[2], pixel_groups[0], pixel_groups[1],
                     pixel_groups[2], quads, Typed(grad_feat.view(-1, 4), v4)], dev)
     elif v4 is not None:
@@ -290,7 +303,8 @@ class _Program:
             f32 = torch.empty(0, dtype=torch.float32, device=device)
             self.weights = BoundLaunch(K2.run_weight_kernel, R, [stub, self.ranks_depth, self.runs[0], self.runs[1], f32],
                                        device, {0: 1, 4: 1})
-            self.sums = [BoundLaunch(K2.run_sum_vec4_kernel, sched.shape[1] * quads,
+            sum_kernel, per_row = _sum_kernel(device, C)
+            self.sums = [BoundLaunch(sum_kernel, sched.shape[1] * per_row,
                                      [f32, v(stub, self.v4), self.runs[3], sched[0], sched[1], sched[2], quads,
                                       v(stub if to_out else acc_stub, self.v4 if to_out else wp.vec4f)],
                                      device, {0: 1, 1: 4, 7: 4})
@@ -367,7 +381,8 @@ class _Program:
                                        {0: 4, 1: 4, 5: 1}) if need_depth else None
             weight_launch = BoundLaunch(K2.run_weight_kernel, r, [stub, self.ranks_depth, feat_runs[0], feat_runs[1],
                                                                   f32], dev, {0: 1, 4: 1}) if need_feat else None
-            sum_launch = BoundLaunch(K2.run_sum_vec4_kernel, groups.shape[1] * quads,
+            sum_kernel, per_row = _sum_kernel(dev, C)
+            sum_launch = BoundLaunch(sum_kernel, groups.shape[1] * per_row,
                                      [f32, v(stub), feat_runs[2], groups[0], groups[1], groups[2], quads, v(stub)],
                                      dev, {0: 1, 1: 4, 7: 4}) if need_feat else None
             return depth_launch, weight_launch, sum_launch
