@@ -141,11 +141,14 @@ def test_checkpoints_that_cannot_rebuild_the_model_are_refused(tmp_path):
                                              r"with its config \(it needs the 'model' and 'config' entries\)"):
             Inference.from_checkpoint(tmp_path / f"{name}.pt")
     missing = {k: v for k, v in state.items() if not k.startswith("head.")}
-    with pytest.raises(ValueError, match=r"do not fit the model its config describes: \d+ tensors missing"):
+    n_missing = len(state) - len(missing)
+    with pytest.raises(ValueError, match=rf"do not fit the model its config describes \(another architecture\): "
+                                         rf"{n_missing} of the model's tensors missing, e\.g\. head\."):
         Inference(cfg, missing, ["vehicle"], True, "nuscenes")
     extra = dict(state, **{"neck.extra.weight": torch.zeros(1), "x.a": torch.zeros(1), "x.b": torch.zeros(1),
                            "x.c": torch.zeros(1)})
-    with pytest.raises(ValueError, match=r"0 tensors missing \(e\.g\. \[\]\), unexpected \[('[\w.]+', ){2}'[\w.]+'\]$"):
+    with pytest.raises(ValueError, match=r"\(another architecture\): 4 tensors the model does not have, e\.g\. "
+                                         r"neck\.extra\.weight, x\.a, x\.b$"):
         Inference(cfg, extra, ["vehicle"], True, "nuscenes")
     # a DIFL domain head the trainer kept is not needed for inference
     Inference(cfg, dict(state, **{"domain_head.fc.weight": torch.zeros(2)}), ["vehicle"], True, "nuscenes")
