@@ -1,129 +1,97 @@
-"""Warp kernels of the BEV (voxel) pooling op: over a run plan (``bev_pool``) and over BEVDet's arrays as given
-(``bev_pool_v2``). Deterministic sums, no float atomics in the plan kernels.
+"""Warp kernels of the BEV (voxel) pooling op: over a *run plan* (``bev_pool``; deterministic sums, no float atomics)
+and over BEVDet's arrays as given (``bev_pool_v2``, the ``v2_*`` kernels at the end).
 
 Convention:
     Inputs are flat views. ``depth`` is ``[B*N*D*fH*fW]``, ``feat`` is ``[B*N*fH*fW*C]`` (channel-last). The plan's
     points are sorted by BEV cell; ``ranks_depth[p]`` is point ``p``'s flat index into depth. A *run* is a maximal
     stretch of consecutive points with one (cell, feature pixel): its depth bins lie on one camera ray and in one
     cell, so they all multiply one feature row, and ``sum_p d_p * f = (sum_p d_p) * f``. Runs are given as
-    ``run_start[j]`` / ``run_len[j]`` (into the points) and the row each run reads (``run_row[j]``: its pixel in the
-    forward, its cell in the backward of feat).
+    ``run_start[j]`` / ``run_len[j]`` (into the points), ``run_cell[j]`` and ``run_pixel[j]``.
 
     Output layout: cell-major, channel-last: cell ``r`` and channel ``c`` live at ``r * C + c`` (``[n_cells, C]``);
     ``grad_out`` has the same layout. The torch op turns this into ``[B, C, Y, X]`` by a permuted view, as BEVDet's
     ``bev_pool_v2`` does. Writes and ``grad_out`` reads are then contiguous rows of C values per cell.
 
-    One launch per pass:
-      * forward ``out[cell] = sum over the cell's runs j of w_j * feat[pixel_j]``, with the run weight
-        ``w_j = sum of depth over run j's points`` summed inside the same thread (:func:`pool_sum_vec4_kernel`; no
-        weight array, no second launch). The backward of feat is the same sum over the runs grouped by pixel:
-        ``grad_feat[pixel] = sum over the pixel's runs of w_j * grad_out[cell_j]``.
-      * backward (:func:`pool_grad_vec4_kernel`): threads ``[0, n_depth_threads)`` are runs, each writing
-        ``dot(grad_out[cell], feat[pixel])`` to its depth bins; the threads after them are (pixel group, channels)
-        sums of the backward of feat. Both gradients in one launch.
+    The three computations:
+      * run weights ``w[j] = sum of depth over run j's points`` (:func:`run_weight_kernel`, one thread per run);
+      * forward ``out[cell] = sum over the cell's runs of w[j] * feat[run_pixel[j]]`` and backward of feat
+        ``grad_feat[pixel] = sum over the pixel's runs of w[j] * grad_out[run_cell[j]]``: one interval sum
+        (:func:`run_sum_kernel`) over runs grouped by output row;
+      * backward of depth ``grad_depth[p] = dot(grad_out[cell], feat[pixel])`` for every point of a run (one thread
+        per run).
 
     Interval sums read four runs per trip into four accumulators (their loads do not wait for each other), added as
     ``(a0 + a1) + (a2 + a3)`` at the end; run ``k`` of an interval goes to accumulator ``k % 4`` except a tail of
     fewer than four, which goes to ``a0``. The scalar and the four-channel (vec4) kernels use this same order, so they
     agree bit for bit (a compiler may still contract differently). On the CPU, where threads run one after another,
-    the op uses the ``*_vec4x4`` kernels when C % 16 == 0: sixteen channels per thread, runs in order.
+    the op uses ``run_sum_vec4x4_kernel`` instead when C % 16 == 0: sixteen channels per thread, runs in order.
 
     Chunks: intervals of more than the plan's ``max_chunk`` runs are summed in two passes, so that no thread walks a
-    long chain of loads: the schedule lists the direct intervals first (``i < n_direct``, written to ``out``), then
-    the chunks (written to a partial row in the accumulator type); ``chunk_reduce*_kernel`` then adds each long
-    interval's chunks in order. Deterministic, like the rest.
+    long chain of loads: first each chunk into a partial row (accumulator type), then each long interval's chunks in
+    order (``chunk_reduce_kernel``). Deterministic, like the rest.
 
     Element types: ``depth``/``feat``/``out`` share one type T (float16, bfloat16, float32, float64); run weights and
     sums are in the accumulator type (float32, or float64 for float64 inputs), rounded to T once at the end.
 
-The op runs the one-pass plan kernels for scalar rows (float64, C % 4 != 0); for four-vector rows it runs the
-two-pass kernels of ``bev_pool_two_pass``, measured faster on CUDA and on the CPU, and the one-pass vec4 kernels
-here are what ``python -m dgbev_warp.bench.pool_sweep`` compares them with.
-
-The plan kernels do not check bounds: the torch-facing ops in ``dgbev_warp.ops.bev_pool`` validate every plan
-first. The ``v2_*`` kernels check every index they read against the array sizes they are given, skip what is out of
-range and raise flags (``v2_flags``) that the op reports.
+The plan kernels do not check bounds: the torch-facing ops in ``dgbev_warp.ops.bev_pool`` validate every plan first.
+The ``v2_*`` kernels (``bev_pool_v2`` on BEVDet's arrays as given) check every index they read against the array sizes
+they are given, skip what is out of range and raise flags (``V2_FLAG_NAMES``) that the op reports.
 """
 from typing import Any
 
 import warp as wp
 
 
-@wp.func
-def run_weight(depth: wp.array(dtype=Any), ranks_depth: wp.array(dtype=wp.int32), s: wp.int32, n: wp.int32):
-    # float32 sum of a run's depths (the vec4 kernels' accumulator type)
-    acc = wp.float32(0.0)
-    for k in range(n):
-        acc += wp.float32(depth[ranks_depth[s + k]])
-    return acc
+@wp.kernel
+def run_weight_kernel(
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
+    run_start: wp.array(dtype=wp.int32),  # [R], first point of each run (the runs in any order)
+    run_len: wp.array(dtype=wp.int32),  # [R]
+    w: wp.array(dtype=Any),  # [R] of the accumulator type
+):
+    j = wp.tid()
+    s = run_start[j]
+    acc = w.dtype(0.0)
+    for k in range(run_len[j]):
+        acc += w.dtype(depth[ranks_depth[s + k]])
+    w[j] = acc
 
 
 @wp.kernel
-def pool_sum_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel (cell order)
-    rows: wp.array(dtype=Any),  # [n_pixels * C] of T: feat
-    direct: wp.array2d(dtype=wp.int32),  # [3, Md]: first run, runs, output row of the one-pass intervals
-    chunks: wp.array2d(dtype=wp.int32),  # [3, Mc]: first run, runs, partial row of the chunks of long intervals
+def run_sum_kernel(
+    w: wp.array(dtype=Any),  # [R] run weights (accumulator type), in the order of the intervals below
+    rows: wp.array(dtype=Any),  # [n_rows * C] of T: feat (forward) or grad_out (backward of feat)
+    run_row: wp.array(dtype=wp.int32),  # [R], the row of `rows` each run reads (pixel, or cell)
+    starts: wp.array(dtype=wp.int32),  # [M], first run of each interval
+    lengths: wp.array(dtype=wp.int32),  # [M], runs per interval (>= 1)
+    out_rows: wp.array(dtype=wp.int32),  # [M], the output row of each interval (or chunk number)
     channels: wp.int32,
-    out: wp.array(dtype=Any),  # [n_out * C] of T, pre-zeroed
-    partial: wp.array(dtype=Any),  # [n_chunks * C] of the accumulator type (also fixes that type)
+    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed; T, or the accumulator type for chunk partials
 ):
-    # out[row_i, c] = sum over the interval's runs j of w_j * rows[pixel_j, c]; one thread per (interval, channel),
-    # channel fastest: neighbouring threads read neighbouring channels (and the same depths). Threads [0, Md) are the
-    # direct intervals (written to out), the rest the chunks (written to partial).
+    # out[out_rows[i], c] = sum over the interval's runs j of w[j] * rows[run_row[j], c]
+    # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels
     tid = wp.tid()
     i = tid // channels
     c = tid - i * channels
-    n_direct = direct.shape[1]
-    s = int(0)
-    n = int(0)
-    o = int(0)
-    if i < n_direct:
-        s = direct[0, i]
-        n = direct[1, i]
-        o = direct[2, i]
-    else:
-        s = chunks[0, i - n_direct]
-        n = chunks[1, i - n_direct]
-        o = chunks[2, i - n_direct]
-    a0 = partial.dtype(0.0)
-    a1 = partial.dtype(0.0)
-    a2 = partial.dtype(0.0)
-    a3 = partial.dtype(0.0)
+    s = starts[i]
+    n = lengths[i]
+    a0 = w.dtype(0.0)
+    a1 = w.dtype(0.0)
+    a2 = w.dtype(0.0)
+    a3 = w.dtype(0.0)
     k = int(0)
     while k + 4 <= n:
         j = s + k
-        w0 = partial.dtype(0.0)
-        w1 = partial.dtype(0.0)
-        w2 = partial.dtype(0.0)
-        w3 = partial.dtype(0.0)
-        for m in range(runs[1, j]):
-            w0 += partial.dtype(depth[ranks_depth[runs[0, j] + m]])
-        for m in range(runs[1, j + 1]):
-            w1 += partial.dtype(depth[ranks_depth[runs[0, j + 1] + m]])
-        for m in range(runs[1, j + 2]):
-            w2 += partial.dtype(depth[ranks_depth[runs[0, j + 2] + m]])
-        for m in range(runs[1, j + 3]):
-            w3 += partial.dtype(depth[ranks_depth[runs[0, j + 3] + m]])
-        a0 += w0 * partial.dtype(rows[runs[3, j] * channels + c])
-        a1 += w1 * partial.dtype(rows[runs[3, j + 1] * channels + c])
-        a2 += w2 * partial.dtype(rows[runs[3, j + 2] * channels + c])
-        a3 += w3 * partial.dtype(rows[runs[3, j + 3] * channels + c])
+        a0 += w[j] * w.dtype(rows[run_row[j] * channels + c])
+        a1 += w[j + 1] * w.dtype(rows[run_row[j + 1] * channels + c])
+        a2 += w[j + 2] * w.dtype(rows[run_row[j + 2] * channels + c])
+        a3 += w[j + 3] * w.dtype(rows[run_row[j + 3] * channels + c])
         k += 4
     while k < n:
-        j = s + k
-        wt = partial.dtype(0.0)
-        for m in range(runs[1, j]):
-            wt += partial.dtype(depth[ranks_depth[runs[0, j] + m]])
-        a0 += wt * partial.dtype(rows[runs[3, j] * channels + c])
+        a0 += w[s + k] * w.dtype(rows[run_row[s + k] * channels + c])
         k += 1
-    total = (a0 + a1) + (a2 + a3)
-    if i < n_direct:
-        out[o * channels + c] = out.dtype(total)
-    else:
-        partial[o * channels + c] = total
+    out[out_rows[i] * channels + c] = out.dtype((a0 + a1) + (a2 + a3))
 
 
 @wp.kernel
@@ -148,103 +116,47 @@ def chunk_reduce_kernel(
 
 
 @wp.kernel
-def pool_grad_kernel(
+def run_grad_depth_kernel(
     grad_out: wp.array(dtype=Any),  # [n_cells * C] of T
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
     feat: wp.array(dtype=Any),  # [B*N*fH*fW*C] of T
     ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order; each depth index at most once
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel (cell order)
-    feat_runs: wp.array2d(dtype=wp.int32),  # [3, R]: start, length, cell (pixel order)
-    groups: wp.array2d(dtype=wp.int32),  # [3, M']: start, length, pixel of the pixel-ordered runs
-    n_depth_threads: wp.int32,  # R (depth gradient wanted) or 0
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
     channels: wp.int32,
-    zero: Any,  # the accumulator type's zero
+    zero: Any,  # accumulator type's zero
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
-    grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C] of T, pre-zeroed
 ):
-    tid = wp.tid()
-    if tid < n_depth_threads:
-        # one thread per run: dot(grad_out[cell, :], feat[pixel, :]), written to each of the run's depth bins
-        g = runs[2, tid] * channels
-        h = runs[3, tid] * channels
-        acc = zero
-        for c in range(channels):
-            acc += type(zero)(grad_out[g + c]) * type(zero)(feat[h + c])
-        value = grad_depth.dtype(acc)
-        s = runs[0, tid]
-        for k in range(runs[1, tid]):
-            grad_depth[ranks_depth[s + k]] = value
-        return
-    # one thread per (pixel, channel): sum over the pixel's runs of w_j * grad_out[cell_j, c]
-    t = tid - n_depth_threads
-    i = t // channels
-    c = t - i * channels
-    s = groups[0, i]
-    n = groups[1, i]
-    a0 = zero
-    a1 = zero
-    a2 = zero
-    a3 = zero
-    k = int(0)
-    while k + 4 <= n:
-        j = s + k
-        w0 = zero
-        w1 = zero
-        w2 = zero
-        w3 = zero
-        for m in range(feat_runs[1, j]):
-            w0 += type(zero)(depth[ranks_depth[feat_runs[0, j] + m]])
-        for m in range(feat_runs[1, j + 1]):
-            w1 += type(zero)(depth[ranks_depth[feat_runs[0, j + 1] + m]])
-        for m in range(feat_runs[1, j + 2]):
-            w2 += type(zero)(depth[ranks_depth[feat_runs[0, j + 2] + m]])
-        for m in range(feat_runs[1, j + 3]):
-            w3 += type(zero)(depth[ranks_depth[feat_runs[0, j + 3] + m]])
-        a0 += w0 * type(zero)(grad_out[feat_runs[2, j] * channels + c])
-        a1 += w1 * type(zero)(grad_out[feat_runs[2, j + 1] * channels + c])
-        a2 += w2 * type(zero)(grad_out[feat_runs[2, j + 2] * channels + c])
-        a3 += w3 * type(zero)(grad_out[feat_runs[2, j + 3] * channels + c])
-        k += 4
-    while k < n:
-        j = s + k
-        wt = zero
-        for m in range(feat_runs[1, j]):
-            wt += type(zero)(depth[ranks_depth[feat_runs[0, j] + m]])
-        a0 += wt * type(zero)(grad_out[feat_runs[2, j] * channels + c])
-        k += 1
-    grad_feat[groups[2, i] * channels + c] = grad_feat.dtype((a0 + a1) + (a2 + a3))
+    # one thread per run: dot(grad_out[cell, :], feat[pixel, :]), written to each of the run's depth bins
+    j = wp.tid()
+    g = runs[2, j] * channels
+    h = runs[3, j] * channels
+    acc = zero
+    for c in range(channels):
+        acc += type(zero)(grad_out[g + c]) * type(zero)(feat[h + c])
+    value = grad_depth.dtype(acc)
+    s = runs[0, j]
+    for k in range(runs[1, j]):
+        grad_depth[ranks_depth[s + k]] = value
 
 
 # ---- four channels per thread (C % 4 == 0; float16 / bfloat16 / float32): rows are read and written as 4-vectors ----
 # (one 8- or 16-byte access instead of four scalar ones, and a quarter of the index loads and loop trips).
 @wp.kernel
-def pool_sum_vec4_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # [P]
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
-    rows: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T
-    direct: wp.array2d(dtype=wp.int32),  # [3, Md]
-    chunks: wp.array2d(dtype=wp.int32),  # [3, Mc]
+def run_sum_vec4_kernel(
+    w: wp.array(dtype=wp.float32),  # [R]
+    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
+    run_row: wp.array(dtype=wp.int32),  # [R]
+    starts: wp.array(dtype=wp.int32),  # [M]
+    lengths: wp.array(dtype=wp.int32),  # [M]
+    out_rows: wp.array(dtype=wp.int32),  # [M]
     quads: wp.int32,  # C / 4
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T, pre-zeroed
-    partial: wp.array(dtype=wp.vec4f),  # [n_chunks * C/4]
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
 ):
-    # pool_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
+    # run_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
     tid = wp.tid()
     i = tid // quads
     q = tid - i * quads
-    n_direct = direct.shape[1]
-    s = int(0)
-    n = int(0)
-    o = int(0)
-    if i < n_direct:
-        s = direct[0, i]
-        n = direct[1, i]
-        o = direct[2, i]
-    else:
-        s = chunks[0, i - n_direct]
-        n = chunks[1, i - n_direct]
-        o = chunks[2, i - n_direct]
+    s = starts[i]
+    n = lengths[i]
     a0 = wp.vec4f()
     a1 = wp.vec4f()
     a2 = wp.vec4f()
@@ -252,79 +164,52 @@ def pool_sum_vec4_kernel(
     k = int(0)
     while k + 4 <= n:
         j = s + k
-        a0 += run_weight(depth, ranks_depth, runs[0, j], runs[1, j]) * wp.vec4f(rows[runs[3, j] * quads + q])
-        a1 += run_weight(depth, ranks_depth, runs[0, j + 1], runs[1, j + 1]) * wp.vec4f(
-            rows[runs[3, j + 1] * quads + q])
-        a2 += run_weight(depth, ranks_depth, runs[0, j + 2], runs[1, j + 2]) * wp.vec4f(
-            rows[runs[3, j + 2] * quads + q])
-        a3 += run_weight(depth, ranks_depth, runs[0, j + 3], runs[1, j + 3]) * wp.vec4f(
-            rows[runs[3, j + 3] * quads + q])
+        a0 += w[j] * wp.vec4f(rows[run_row[j] * quads + q])
+        a1 += w[j + 1] * wp.vec4f(rows[run_row[j + 1] * quads + q])
+        a2 += w[j + 2] * wp.vec4f(rows[run_row[j + 2] * quads + q])
+        a3 += w[j + 3] * wp.vec4f(rows[run_row[j + 3] * quads + q])
         k += 4
     while k < n:
-        j = s + k
-        a0 += run_weight(depth, ranks_depth, runs[0, j], runs[1, j]) * wp.vec4f(rows[runs[3, j] * quads + q])
+        a0 += w[s + k] * wp.vec4f(rows[run_row[s + k] * quads + q])
         k += 1
-    total = (a0 + a1) + (a2 + a3)
-    if i < n_direct:
-        out[o * quads + q] = out.dtype(total)
-    else:
-        partial[o * quads + q] = total
+    out[out_rows[i] * quads + q] = out.dtype((a0 + a1) + (a2 + a3))
 
 
 @wp.kernel
-def pool_sum_vec4x4_kernel(
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    ranks_depth: wp.array(dtype=wp.int32),  # [P]
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
-    rows: wp.array(dtype=Any),  # [n_pixels * C/4] of 4-vectors of T
-    direct: wp.array2d(dtype=wp.int32),  # [3, Md]
-    chunks: wp.array2d(dtype=wp.int32),  # [3, Mc]
+def run_sum_vec4x4_kernel(
+    w: wp.array(dtype=wp.float32),  # [R]
+    rows: wp.array(dtype=Any),  # [n_rows * C/4] of 4-vectors of T
+    run_row: wp.array(dtype=wp.int32),  # [R]
+    starts: wp.array(dtype=wp.int32),  # [M]
+    lengths: wp.array(dtype=wp.int32),  # [M]
+    out_rows: wp.array(dtype=wp.int32),  # [M]
     quads: wp.int32,  # C / 4, a multiple of 4
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T, pre-zeroed
-    partial: wp.array(dtype=wp.vec4f),  # [n_chunks * C/4]
+    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
 ):
     # the CPU's interval sum (C % 16 == 0): sixteen channels (four quads) per thread, one run per trip, so a run's
-    # weight and index are computed once per 16 channels (the CPU runs the threads one after another). Each channel
-    # sums its runs in order (not the vec4 kernel's order).
+    # index and weight are read once per 16 channels instead of once per 4 (the CPU runs the threads one after
+    # another; this VM: 8.7 → 5.9 ms at B = 1). Each channel sums its runs in order (not the vec4 kernel's order).
     tid = wp.tid()
     groups = quads // 4
     i = tid // groups
     q = (tid - i * groups) * 4
-    n_direct = direct.shape[1]
-    s = int(0)
-    n = int(0)
-    o = int(0)
-    if i < n_direct:
-        s = direct[0, i]
-        n = direct[1, i]
-        o = direct[2, i]
-    else:
-        s = chunks[0, i - n_direct]
-        n = chunks[1, i - n_direct]
-        o = chunks[2, i - n_direct]
+    s = starts[i]
     a0 = wp.vec4f()
     a1 = wp.vec4f()
     a2 = wp.vec4f()
     a3 = wp.vec4f()
-    for k in range(n):
-        j = s + k
-        r = runs[3, j] * quads + q
-        wk = run_weight(depth, ranks_depth, runs[0, j], runs[1, j])
+    for k in range(lengths[i]):
+        r = run_row[s + k] * quads + q
+        wk = w[s + k]
         a0 += wk * wp.vec4f(rows[r])
         a1 += wk * wp.vec4f(rows[r + 1])
         a2 += wk * wp.vec4f(rows[r + 2])
         a3 += wk * wp.vec4f(rows[r + 3])
-    o = o * quads + q
-    if i < n_direct:
-        out[o] = out.dtype(a0)
-        out[o + 1] = out.dtype(a1)
-        out[o + 2] = out.dtype(a2)
-        out[o + 3] = out.dtype(a3)
-    else:
-        partial[o] = a0
-        partial[o + 1] = a1
-        partial[o + 2] = a2
-        partial[o + 3] = a3
+    o = out_rows[i] * quads + q
+    out[o] = out.dtype(a0)
+    out[o + 1] = out.dtype(a1)
+    out[o + 2] = out.dtype(a2)
+    out[o + 3] = out.dtype(a3)
 
 
 @wp.kernel
@@ -346,10 +231,18 @@ def chunk_reduce_vec4_kernel(
     out[out_rows[i] * quads + q] = out.dtype(acc)
 
 
-@wp.func
-def run_dot_vec4(grad_out: wp.array(dtype=Any), feat: wp.array(dtype=Any), g: wp.int32, h: wp.int32,
-                 quads: wp.int32):
-    # dot(grad_out[g : g + quads], feat[h : h + quads]) over 4-vectors, four quads per trip into four accumulators
+@wp.kernel
+def run_grad_depth_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    ranks_depth: wp.array(dtype=wp.int32),
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
+    quads: wp.int32,
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
+):
+    j = wp.tid()  # run_grad_depth_kernel, four quads per trip into four accumulators (eight loads in flight)
+    g = runs[2, j] * quads
+    h = runs[3, j] * quads
     a0 = wp.float32(0.0)
     a1 = wp.float32(0.0)
     a2 = wp.float32(0.0)
@@ -364,61 +257,10 @@ def run_dot_vec4(grad_out: wp.array(dtype=Any), feat: wp.array(dtype=Any), g: wp
     while q < quads:
         a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
         q += 1
-    return (a0 + a1) + (a2 + a3)
-
-
-@wp.kernel
-def pool_grad_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
-    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
-    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
-    ranks_depth: wp.array(dtype=wp.int32),
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel (cell order)
-    feat_runs: wp.array2d(dtype=wp.int32),  # [3, R]: start, length, cell (pixel order)
-    groups: wp.array2d(dtype=wp.int32),  # [3, M']: start, length, pixel
-    n_depth_threads: wp.int32,  # R or 0
-    quads: wp.int32,
-    per_thread: wp.int32,  # quads per feat thread: 1, or 4 (the CPU, quads % 4 == 0)
-    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
-    grad_feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T, pre-zeroed
-):
-    tid = wp.tid()
-    if tid < n_depth_threads:
-        value = grad_depth.dtype(run_dot_vec4(grad_out, feat, runs[2, tid] * quads, runs[3, tid] * quads, quads))
-        s = runs[0, tid]
-        for k in range(runs[1, tid]):
-            grad_depth[ranks_depth[s + k]] = value
-        return
-    t = tid - n_depth_threads
-    per_row = quads // per_thread
-    i = t // per_row
-    q0 = (t - i * per_row) * per_thread
-    s = groups[0, i]
-    n = groups[1, i]
-    for qq in range(per_thread):
-        q = q0 + qq
-        a0 = wp.vec4f()
-        a1 = wp.vec4f()
-        a2 = wp.vec4f()
-        a3 = wp.vec4f()
-        k = int(0)
-        while k + 4 <= n:
-            j = s + k
-            a0 += run_weight(depth, ranks_depth, feat_runs[0, j], feat_runs[1, j]) * wp.vec4f(
-                grad_out[feat_runs[2, j] * quads + q])
-            a1 += run_weight(depth, ranks_depth, feat_runs[0, j + 1], feat_runs[1, j + 1]) * wp.vec4f(
-                grad_out[feat_runs[2, j + 1] * quads + q])
-            a2 += run_weight(depth, ranks_depth, feat_runs[0, j + 2], feat_runs[1, j + 2]) * wp.vec4f(
-                grad_out[feat_runs[2, j + 2] * quads + q])
-            a3 += run_weight(depth, ranks_depth, feat_runs[0, j + 3], feat_runs[1, j + 3]) * wp.vec4f(
-                grad_out[feat_runs[2, j + 3] * quads + q])
-            k += 4
-        while k < n:
-            j = s + k
-            a0 += run_weight(depth, ranks_depth, feat_runs[0, j], feat_runs[1, j]) * wp.vec4f(
-                grad_out[feat_runs[2, j] * quads + q])
-            k += 1
-        grad_feat[groups[2, i] * quads + q] = grad_feat.dtype((a0 + a1) + (a2 + a3))
+    value = grad_depth.dtype((a0 + a1) + (a2 + a3))
+    s = runs[0, j]
+    for k in range(runs[1, j]):
+        grad_depth[ranks_depth[s + k]] = value
 
 
 # ---- bev_pool_v2 on BEVDet's arrays as given: every index checked in the kernel, flags instead of out-of-range access ----

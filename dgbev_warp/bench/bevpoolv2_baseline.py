@@ -42,7 +42,7 @@ from pathlib import Path
 
 import torch
 
-from dgbev_warp.ops.bev_pool import _check_index  # the op's own index checks
+from dgbev_warp.ops.validate import check_index_array  # the op's own index checks
 
 __all__ = ["SOURCE", "bevpoolv2", "plan_args", "unavailable_reason", "load_library", "find_nvcc", "nvcc_version",
            "BuildError"]
@@ -414,7 +414,7 @@ def bevpoolv2(depth: torch.Tensor, feat: torch.Tensor, ranks_depth: torch.Tensor
     dev = depth.device
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
-        _check_index(name, t, dev)
+        check_index_array(name, t, dev)
     n = ranks_bev.shape[0]
     if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
         raise ValueError(f"ranks_depth, ranks_feat and ranks_bev must have one length, got {ranks_depth.shape[0]}, "

@@ -17,9 +17,6 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
 * ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
 * ``bwd depth``: one thread per run, a dot product over the channels.
-* ``fwd one pass``, ``bwd both (one launch)``: the one-pass kernels (:mod:`dgbev_warp.kernels.bev_pool`), which sum
-  the run weights inside the interval sums (no weight array, no weight launch) and compute both gradients in one
-  launch; the rows above are the two-pass kernels (:mod:`dgbev_warp.kernels.bev_pool_two_pass`), what the op runs.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -35,7 +32,6 @@ import warp as wp
 from dgbev_warp.bench import bench_pool
 from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.kernels import bev_pool_two_pass as K2
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
 from dgbev_warp.ops.pool_plan import MAX_CHUNK, build_pool_plan, cell_schedule
@@ -92,7 +88,6 @@ def main(argv=None) -> int:
     gd_ref, gf_ref = torch.autograd.grad(out_op, (depth, feat), grad_out.view(B, ny, nx, C).permute(0, 3, 1, 2))
     depth, feat = depth.detach(), feat.detach()
     runs = plan.runs()  # [4, R]: start, length, cell, pixel
-    feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
     R = runs.shape[1]
     print(f"device {dev} ({device_name(dev)}), B={B}: {plan.num_points} points in {R} runs "
           f"({plan.num_points / R:.2f} points/run), {plan.num_intervals} non-empty cells of {n_cells}; "
@@ -117,7 +112,7 @@ def main(argv=None) -> int:
 
     w = torch.empty(R, device=dev)
     ranks_depth = to_warp(plan.ranks_depth)
-    cmd_w = rec(K2.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(runs[0]), to_warp(runs[1]),
+    cmd_w = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(runs[0]), to_warp(runs[1]),
                                          to_warp(w)])
     show("fwd weights (one thread per run)", t(lambda: cmd_w.launch(stream=stream)))
     cmd_w.launch(stream=stream)
@@ -133,13 +128,13 @@ def main(argv=None) -> int:
                                 [to_warp(weights), v4(rows, rows_t), to_warp(run_row), to_warp(s[0]), to_warp(s[1]),
                                  to_warp(s[2]), quads, o]))
         if long.shape[1]:
-            cmds.append(rec(K2.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
                             [v4(part), to_warp(long[0]), to_warp(long[1]), to_warp(long[2]), quads, v4(dst, dst_t)]))
         return cmds
 
-    op_kernel = (K2.run_sum_vec4x4_kernel, 16) if dev.type == "cpu" else (K2.run_sum_vec4_kernel, 4)
+    op_kernel = (K.run_sum_vec4x4_kernel, 16) if dev.type == "cpu" else (K.run_sum_vec4_kernel, 4)
     op_cmds = None
-    for kernel, per, label in ((K2.run_sum_vec4_kernel, 4, "4 ch/thread"), (K2.run_sum_vec4x4_kernel, 16,
+    for kernel, per, label in ((K.run_sum_vec4_kernel, 4, "4 ch/thread"), (K.run_sum_vec4x4_kernel, 16,
                                                                              "16 ch/thread")):
         for L in ((0, 16, 32, 64, 128) if per == 4 else (0, 64)):
             sched = cell_schedule(runs, L)
@@ -153,15 +148,16 @@ def main(argv=None) -> int:
     fh = feat.half()
     oh = torch.zeros(n_cells, C, device=dev, dtype=torch.float16)
     vh = K.VEC4["float16"][1]
-    cmds = sum_cmds(K2.run_sum_vec4_kernel, 4, fh, vh, runs[3], cell_schedule(runs, MAX_CHUNK), oh, vh)
+    cmds = sum_cmds(K.run_sum_vec4_kernel, 4, fh, vh, runs[3], cell_schedule(runs, MAX_CHUNK), oh, vh)
     launch_all(cmds)
     show(f"fwd sums fp16, 4 ch/thread, max_chunk {MAX_CHUNK}", t(lambda: launch_all(cmds)), diff_of(oh, ref))
     if op_cmds is not None:
         show(f"fwd total (memset + weights + sums, max_chunk {MAX_CHUNK})",
              t(lambda: [out.zero_(), cmd_w.launch(stream=stream), launch_all(op_cmds)]))
 
+    feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
     w_f = torch.empty(R, device=dev)
-    cmd_wf = rec(K2.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]),
+    cmd_wf = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]),
                                           to_warp(feat_runs[1]), to_warp(w_f)])
     gf = torch.zeros_like(feat)
     no_chunks = groups[:, :0]
@@ -170,42 +166,10 @@ def main(argv=None) -> int:
     launch_all(cmds)
     show("bwd feat (weights + sums by pixel)", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
     gd = torch.zeros_like(depth)
-    cmd = rec(K2.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
+    cmd = rec(K.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
                                                 to_warp(gd.view(-1))])
     cmd.launch(stream=stream)
     show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
-
-    # the one-pass kernels (the CPU's): run weights summed inside the interval sums, one launch for both gradients
-    print("  -- one-pass kernels (for comparison; the op runs the two-pass ones above):", flush=True)
-    rd = plan.ranks_depth.contiguous()
-    wide = dev.type == "cpu"
-    kernel, per = (K.pool_sum_vec4x4_kernel, 16) if wide else (K.pool_sum_vec4_kernel, 4)
-    for L in (0, 32, 64, 128):
-        direct, chunks, long = cell_schedule(runs, L)
-        part = torch.empty(chunks.shape[1], C, device=dev)
-        cmds = [rec(kernel, (direct.shape[1] + chunks.shape[1]) * (C // per),
-                    [to_warp(depth.view(-1)), to_warp(rd), to_warp(runs), v4(feat), to_warp(direct), to_warp(chunks),
-                     quads, v4(out), v4(part)])]
-        if long.shape[1]:
-            cmds.append(rec(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                            [v4(part), to_warp(long[0]), to_warp(long[1]), to_warp(long[2]), quads, v4(out)]))
-        out.zero_()
-        launch_all(cmds)
-        show(f"fwd one pass, max_chunk {L} ({chunks.shape[1]} chunks)", t(lambda: launch_all(cmds)),
-             diff_of(out, ref))
-        if L == MAX_CHUNK:
-            show(f"fwd total (memset + one pass, max_chunk {L})", t(lambda: [out.zero_(), launch_all(cmds)]))
-    gd.zero_()
-    gf.zero_()
-    per_thread = 4 if wide else 1
-    for label, nd, nf in (("bwd both (one launch)", R, groups.shape[1] * (quads // per_thread)),
-                          ("bwd feat only", 0, groups.shape[1] * (quads // per_thread)), ("bwd depth only", R, 0)):
-        cmd = rec(K.pool_grad_vec4_kernel, nd + nf, [v4(grad_out), to_warp(depth.view(-1)), v4(feat), to_warp(rd),
-                                                     to_warp(runs), to_warp(feat_runs), to_warp(groups), nd, quads,
-                                                     per_thread, to_warp(gd.view(-1)), v4(gf)])
-        cmd.launch(stream=stream)
-        diff = max(diff_of(gd, gd_ref) if nd else 0.0, diff_of(gf, gf_ref) if nf else 0.0)
-        show(label, t(lambda: cmd.launch(stream=stream)), diff)
     return 0
 
 

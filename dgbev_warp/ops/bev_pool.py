@@ -16,16 +16,16 @@ With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e.
 returns a contiguous tensor, as BEVDet's op does.
 
 Determinism: the kernels work on the plan's *runs* (the depth bins of one camera ray inside one cell, see
-:func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward is one launch: one thread per (cell, channels) over the
-cell's runs in plan order (cells with more than ``plan.max_chunk`` runs in chunks, then a launch adds the chunks in
-order), after a launch that sums each run's depths into its weight; the backward is one thread per run for
-``depth`` (a dot product over channels, written to the run's depth bins) and one per (feature pixel, channels) for
-``feat`` over the runs sorted by pixel (:mod:`dgbev_warp.kernels.bev_pool_two_pass`; float64 and C % 4 != 0 run the
-one-pass scalar kernels of :mod:`dgbev_warp.kernels.bev_pool`, which sum the weights inside the threads). No float atomics anywhere, so results
-are bitwise reproducible. float16 / bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the
-boundary), float32 and float64 inputs are accepted; sums run in float32 (float64 for float64 inputs) and the output
-has the input dtype. No ``[points, C]`` tensor is materialised; the scratch is one weight per run and the chunks'
-partial rows.
+:func:`~dgbev_warp.ops.pool_plan.runs_of`). The forward sums each run's depths into a run weight (one thread per
+run), then runs one thread per (cell, channel) over the cell's runs in plan order (cells with more than
+``plan.max_chunk`` runs in chunks, then the chunks in order); the backward of ``depth`` is one thread per run (a dot
+product over channels, written to the run's depth bins), the backward of ``feat`` one thread per (feature pixel,
+channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. float16 /
+bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary), float32 and float64 inputs
+are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
+``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows. (Summing
+the run weights inside every channel thread instead, in one launch, measured about 2× slower on an H200 and on the
+CPU: ``docs/benchmarks.md``.)
 
 Host work per eager call: the plan records its launches once per (dtype, C, device, thread) with its index arrays
 set (``_Program``), so a call checks its inputs, compares the plan's seal, allocates the zeroed output (and, with
@@ -54,20 +54,20 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.kernels import bev_pool_two_pass as K2
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
 from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_reference
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
+from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
            "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]
 
-SUPPORTED_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+SUPPORTED_DTYPES = POOL_FLOATS
 _INT32_MAX = 2**31 - 1
 
 
@@ -87,18 +87,53 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-_NO_PARTIAL: dict[tuple, torch.Tensor] = {}  # (device, dtype, C) -> an empty [0, C] partial buffer
+def _run_weights(depth: torch.Tensor, ranks_depth: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor):
+    """``w[j] = Σ depth[ranks_depth[p]]`` over the points of run ``j`` (accumulator dtype): ``[R]``."""
+    w = torch.empty(starts.shape[0], dtype=_acc(depth.dtype), device=depth.device)  # [R]
+    launch(K.run_weight_kernel, w.shape[0], [depth.view(-1), ranks_depth, starts, lengths, w], depth.device)
+    return w
 
 
-def _partial(n: int, C: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """The chunks' partial rows ``[n, C]`` in the accumulator type (an empty buffer, made once, when there are none)."""
-    if n:
-        return torch.empty(n, C, dtype=dtype, device=device)
-    key = (device, dtype, C)
-    empty = _NO_PARTIAL.get(key)
-    if empty is None:
-        empty = _NO_PARTIAL[key] = torch.empty(0, C, dtype=dtype, device=device)
-    return empty
+def _sum_kernel(device: torch.device, C: int):
+    """The four-vector interval-sum kernel and its threads per interval: on the CPU, which runs a launch's threads one
+    after another, fewer and wider threads (16 channels each) when C % 16 == 0; else four channels per thread."""
+    if device.type == "cpu" and C % 16 == 0:
+        return K.run_sum_vec4x4_kernel, C // 16
+    return K.run_sum_vec4_kernel, C // 4
+
+
+def _run_sum(w, rows, run_row, direct, chunks, long, out) -> None:
+    """``out[row_i] = Σ_j w[j] · rows[run_row[j]]`` over the runs ``j`` of each interval ``i`` of the schedule
+    ``direct, chunks, long`` (see :func:`~dgbev_warp.ops.pool_plan.interval_schedule`; rows of C values): the forward
+    (feat → cells) and the backward of feat (grad_out → pixels) are this one computation. Long intervals go in chunks
+    through a partial buffer of the accumulator type, then :func:`chunk_reduce_kernel` adds each one's chunks in
+    order."""
+    C = rows.shape[-1]
+    if C == 0:
+        return
+    dev = rows.device
+    v4 = _vec4(rows.dtype, C)
+    partial = torch.empty(chunks.shape[1], C, dtype=w.dtype, device=dev)  # [n_chunks, C]
+    for sched, dst in ((direct, out), (chunks, partial)):
+        m = sched.shape[1]
+        if m == 0:  # (no launch to build: most plans have no long intervals)
+            continue
+        if v4 is not None:
+            kernel, per = _sum_kernel(dev, C)
+            launch(kernel, m * per, [w, Typed(rows.view(-1, 4), v4), run_row, sched[0], sched[1], sched[2], C // 4,
+                                     Typed(dst.view(-1, 4), v4 if dst is out else wp.vec4f)], dev)
+        else:
+            launch(K.run_sum_kernel, m * C,
+                   [w, rows.view(-1), run_row, sched[0], sched[1], sched[2], C, dst.view(-1)], dev)
+    m = long.shape[1]
+    if m == 0:
+        return
+    if v4 is not None:
+        launch(K.chunk_reduce_vec4_kernel, m * (C // 4),
+               [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], C // 4, Typed(out.view(-1, 4), v4)],
+               dev)
+    else:
+        launch(K.chunk_reduce_kernel, m * C, [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)], dev)
 
 
 # ----------------------------------------------------------------------------------------------- custom ops (no checks)
@@ -108,67 +143,14 @@ def _partial(n: int, C: int, dtype: torch.dtype, device: torch.device) -> torch.
 # (``fill_defaults``: ≈ 39 µs per call for 13 arguments, ≈ 9 µs for 6, on the CPU of the CI VM), and a
 # ``list[Tensor]`` argument costs more than its tensors passed one by one (a no-op op with this signature, with grad:
 # 69 µs with two lists of three, 45 µs with the same tensors as separate arguments).
-def _two_pass(device: torch.device, v4) -> bool:
-    """The kernels a call runs: for four-vector rows (C % 4 == 0, float16/bfloat16/float32) the two-pass ones
-    (:mod:`dgbev_warp.kernels.bev_pool_two_pass`: the run weights first, then the sums), measured about 2× faster
-    than the one-pass kernels of :mod:`dgbev_warp.kernels.bev_pool` on an H200 and on the 2-core CPU
-    (``python -m dgbev_warp.bench.pool_sweep``); the one-pass scalar kernels for the rest (float64, C % 4 != 0)."""
-    return v4 is not None
-
-
-def _sum_kernel(device: torch.device, C: int):
-    """The two-pass interval-sum kernel and its threads per interval: on the CPU (C % 16 == 0) sixteen channels per
-    thread (it runs a launch's threads one after another), else four."""
-    if device.type == "cpu" and C % 16 == 0:
-        return K2.run_sum_vec4x4_kernel, C // 16
-    return K2.run_sum_vec4_kernel, C // 4
-
-
 def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int) -> torch.Tensor:
-    """Forward: ``[n_cells, C]``, cell-major and channel-last; one launch (two when some cell has more than
-    ``max_chunk`` runs). The body of the custom op ``bev_pool_fwd``; the public functions call it directly when no
-    autograd graph is needed in eager mode (``direct_call_ok``)."""
+    """Forward: ``[n_cells, C]``, cell-major and channel-last. The body of the custom op ``bev_pool_fwd``; the public
+    functions call it directly when no autograd graph is needed in eager mode (``direct_call_ok``)."""
     init()
-    C = feat.shape[-1]
-    dev = feat.device
-    out = torch.zeros(n_cells, C, dtype=feat.dtype, device=dev)
-    if runs.shape[1] == 0 or C == 0:
-        return out
-    v4 = _vec4(feat.dtype, C)
-    acc = _acc(feat.dtype)
-    partial = _partial(chunks.shape[1], C, acc, dev)  # [n_chunks, C]
-    m = direct.shape[1] + chunks.shape[1]
-    if _two_pass(dev, v4):
-        quads = C // 4
-        w = torch.empty(runs.shape[1], dtype=torch.float32, device=dev)  # [R] run weights
-        launch(K2.run_weight_kernel, runs.shape[1], [depth.view(-1), ranks_depth, runs[0], runs[1], w], dev)
-        sum_kernel, per_row = _sum_kernel(dev, C)
-        for sched, dst, vt in ((direct, out, v4), (chunks, partial, wp.vec4f)):
-            if sched.shape[1]:
-                launch(sum_kernel, sched.shape[1] * per_row,
-                       [w, Typed(feat.view(-1, 4), v4), runs[3], sched[0], sched[1], sched[2], quads,
-                        Typed(dst.view(-1, 4), vt)], dev)
-        if long.shape[1]:
-            launch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                   [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], quads,
-                    Typed(out.view(-1, 4), v4)], dev)
-    elif v4 is not None:
-        quads = C // 4
-        # the CPU runs a launch's threads one after another: there, fewer and wider threads (16 channels each)
-        wide = dev.type == "cpu" and C % 16 == 0
-        kernel, per_row = (K.pool_sum_vec4x4_kernel, C // 16) if wide else (K.pool_sum_vec4_kernel, quads)
-        launch(kernel, m * per_row, [depth.view(-1), ranks_depth, runs, Typed(feat.view(-1, 4), v4), direct, chunks,
-                                     quads, Typed(out.view(-1, 4), v4), Typed(partial.view(-1, 4), wp.vec4f)], dev)
-        if long.shape[1]:
-            launch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                   [Typed(partial.view(-1, 4), wp.vec4f), long[0], long[1], long[2], quads,
-                    Typed(out.view(-1, 4), v4)], dev)
-    else:
-        launch(K.pool_sum_kernel, m * C, [depth.view(-1), ranks_depth, runs, feat.view(-1), direct, chunks, C,
-                                         out.view(-1), partial.view(-1)], dev)
-        if long.shape[1]:
-            launch(K.chunk_reduce_kernel, long.shape[1] * C,
-                   [partial.view(-1), long[0], long[1], long[2], C, out.view(-1)], dev)
+    out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
+    if runs.shape[1] and feat.shape[-1]:
+        w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
+        _run_sum(w, feat, runs[3], direct, chunks, long, out)  # rows of feat per pixel → rows of out per cell
     return out
 
 
@@ -212,42 +194,28 @@ def _bev_pool_bwd(
 
 
 def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth: bool, need_feat: bool):
-    """The body of the custom op ``bev_pool_bwd``: one launch for both gradients (eager calls run the same launch
-    through :class:`_Program`)."""
+    """The body of the custom op ``bev_pool_bwd``; :class:`_EagerPool` calls it directly in eager mode."""
     init()
     C = feat.shape[-1]
-    grad_depth, grad_feat = torch.zeros_like(depth), torch.zeros_like(feat)
+    grad_depth = torch.zeros_like(depth)
+    grad_feat = torch.zeros_like(feat)
     r = runs.shape[1]
-    if r == 0 or C == 0 or not (need_depth or need_feat):
+    if r == 0 or C == 0:
         return grad_depth, grad_feat
-    dev = feat.device
-    n_depth_threads = r if need_depth else 0
     v4 = _vec4(feat.dtype, C)
-    if _two_pass(dev, v4):
-        quads = C // 4
-        if need_depth:
-            launch(K2.run_grad_depth_vec4_kernel, r, [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4),
-                                                      ranks_depth, runs, quads, grad_depth.view(-1)], dev)
-        if need_feat:
-            w = torch.empty(r, dtype=torch.float32, device=dev)  # [R] run weights, pixel order
-            launch(K2.run_weight_kernel, r, [depth.view(-1), ranks_depth, feat_runs[0], feat_runs[1], w], dev)
-            sum_kernel, per_row = _sum_kernel(dev, C)
-            launch(sum_kernel, pixel_groups.shape[1] * per_row,
-                   [w, Typed(grad_out.view(-1, 4), v4), feat_runs[2], pixel_groups[0], pixel_groups[1],
-                    pixel_groups[2], quads, Typed(grad_feat.view(-1, 4), v4)], dev)
-    elif v4 is not None:
-        quads = C // 4
-        per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1  # the CPU: 16 channels per feat thread
-        n_feat_threads = pixel_groups.shape[1] * (quads // per_thread) if need_feat else 0
-        launch(K.pool_grad_vec4_kernel, n_depth_threads + n_feat_threads,
-               [Typed(grad_out.view(-1, 4), v4), depth.view(-1), Typed(feat.view(-1, 4), v4), ranks_depth, runs,
-                feat_runs, pixel_groups, n_depth_threads, quads, per_thread, grad_depth.view(-1),
-                Typed(grad_feat.view(-1, 4), v4)], dev)
-    else:
-        n_feat_threads = pixel_groups.shape[1] * C if need_feat else 0
-        launch(K.pool_grad_kernel, n_depth_threads + n_feat_threads,
-               [grad_out.view(-1), depth.view(-1), feat.view(-1), ranks_depth, runs, feat_runs, pixel_groups,
-                n_depth_threads, C, _zero(feat.dtype), grad_depth.view(-1), grad_feat.view(-1)], dev)
+    if need_depth:
+        if v4 is not None:
+            launch(K.run_grad_depth_vec4_kernel, r,
+                   [Typed(grad_out.view(-1, 4), v4), Typed(feat.view(-1, 4), v4), ranks_depth, runs, C // 4,
+                    grad_depth.view(-1)], feat.device)
+        else:
+            launch(K.run_grad_depth_kernel, r,
+                   [grad_out.view(-1), feat.view(-1), ranks_depth, runs, C, _zero(feat.dtype), grad_depth.view(-1)],
+                   feat.device)
+    if need_feat:  # rows of grad_out per cell, summed into rows per pixel, over the runs in pixel order
+        w = _run_weights(depth, ranks_depth, feat_runs[0], feat_runs[1])  # [R], pixel order
+        no_chunks = pixel_groups[:, :0]  # a pixel has at most D runs: never chunked
+        _run_sum(w, grad_out, feat_runs[2], pixel_groups, no_chunks, no_chunks, grad_feat)
     return grad_depth, grad_feat
 
 
@@ -273,9 +241,10 @@ _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
 class _Program:
-    """The launches of one plan for one (dtype, C, device, thread) in eager mode: recorded once with the plan's arrays
-    set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat and the outputs. The same
-    kernels and arguments as :func:`_fwd_impl` / :func:`_bwd_impl`, so the same results bit for bit."""
+    """The launches of one plan for one (dtype, C, device, thread) in eager mode, for four-vector rows: recorded once
+    with the plan's arrays set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat,
+    the run weights and the outputs. The same kernels, arguments and order as :func:`_fwd_impl` / :func:`_bwd_impl`,
+    so the same results bit for bit; other rows (float64, C % 4 != 0) go through those functions."""
 
     def __init__(self, plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
@@ -284,120 +253,74 @@ class _Program:
         self.n_cells = b * nz * ny * nx
         self.ranks_depth = plan._kernel_ranks()[0]
         self.runs = plan._runs()
-        direct, chunks, long = plan._schedule()
-        self.acc = _acc(dtype)
-        self.n_chunks = chunks.shape[1]
+        self.schedule = plan._schedule()
         self.v4 = _vec4(dtype, C)
-        self.empty = self.runs.shape[1] == 0 or C == 0
+        self.recorded = self.v4 is not None and self.runs.shape[1] > 0
         self._bwd = None
-        if self.empty:
+        if not self.recorded:
             return
+        direct, chunks, long = self.schedule
+        self.n_chunks = chunks.shape[1]
+        quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=dtype, device=device)
-        acc_stub = torch.empty(0, dtype=self.acc, device=device)
-        m = direct.shape[1] + chunks.shape[1]
-        self.two_pass = _two_pass(device, self.v4)
-        R = self.runs.shape[1]
-        if self.two_pass:
-            quads = C // 4
-            v = lambda t, vt: Typed(t.view(-1, 4), vt)  # noqa: E731
-            f32 = torch.empty(0, dtype=torch.float32, device=device)
-            self.weights = BoundLaunch(K2.run_weight_kernel, R, [stub, self.ranks_depth, self.runs[0], self.runs[1], f32],
-                                       device, {0: 1, 4: 1})
-            sum_kernel, per_row = _sum_kernel(device, C)
-            self.sums = [BoundLaunch(sum_kernel, sched.shape[1] * per_row,
-                                     [f32, v(stub, self.v4), self.runs[3], sched[0], sched[1], sched[2], quads,
-                                      v(stub if to_out else acc_stub, self.v4 if to_out else wp.vec4f)],
-                                     device, {0: 1, 1: 4, 7: 4})
-                         for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
-            self.sums_to_out = [to_out for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
-            self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                                      [v(acc_stub, wp.vec4f), long[0], long[1], long[2], quads, v(stub, self.v4)],
-                                      device, {0: 4, 5: 4}) if long.shape[1] else None
-        elif self.v4 is not None:
-            quads = C // 4
-            wide = device.type == "cpu" and C % 16 == 0
-            kernel, per_row = (K.pool_sum_vec4x4_kernel, C // 16) if wide else (K.pool_sum_vec4_kernel, quads)
-            v = lambda t, vt: Typed(t.view(-1, 4), vt)  # noqa: E731
-            self.fwd = BoundLaunch(kernel, m * per_row, [stub, self.ranks_depth, self.runs, v(stub, self.v4), direct,
-                                                         chunks, quads, v(stub, self.v4), v(acc_stub, wp.vec4f)],
-                                   device, {0: 1, 3: 4, 7: 4, 8: 4})
-            self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                                      [v(acc_stub, wp.vec4f), long[0], long[1], long[2], quads, v(stub, self.v4)],
-                                      device, {0: 4, 5: 4}) if long.shape[1] else None
-        else:
-            self.fwd = BoundLaunch(K.pool_sum_kernel, m * C, [stub, self.ranks_depth, self.runs, stub, direct, chunks,
-                                                              C, stub, acc_stub], device, {0: 1, 3: 1, 7: 1, 8: 1})
-            self.reduce = BoundLaunch(K.chunk_reduce_kernel, long.shape[1] * C,
-                                      [acc_stub, long[0], long[1], long[2], C, stub], device,
-                                      {0: 1, 5: 1}) if long.shape[1] else None
+        f32 = torch.empty(0, dtype=torch.float32, device=device)
+        v = lambda t, vt=self.v4: Typed(t.view(-1, 4), vt)  # noqa: E731
+        self.weights = BoundLaunch(K.run_weight_kernel, R, [stub, self.ranks_depth, self.runs[0], self.runs[1], f32],
+                                   device, {0: 1, 4: 1})
+        sum_kernel, per_row = _sum_kernel(device, C)
+        self.sums = [(BoundLaunch(sum_kernel, sched.shape[1] * per_row,
+                                  [f32, v(stub), self.runs[3], sched[0], sched[1], sched[2], quads,
+                                   v(stub) if to_out else v(f32, wp.vec4f)], device, {0: 1, 1: 4, 7: 4}), to_out)
+                     for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
+        self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
+                                  [v(f32, wp.vec4f), long[0], long[1], long[2], quads, v(stub)],
+                                  device, {0: 4, 5: 4}) if long.shape[1] else None
 
     def forward(self, depth: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        if not self.recorded:
+            return _fwd_impl(depth, feat, self.ranks_depth, self.runs, *self.schedule, self.n_cells)
         out = torch.zeros(self.n_cells, self.C, dtype=self.dtype, device=self.device)
-        if self.empty:
-            return out
-        partial = _partial(self.n_chunks, self.C, self.acc, self.device)
-        if self.two_pass:
-            w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
-            self.weights(depth, w)
-            for launch_sum, to_out in zip(self.sums, self.sums_to_out):
-                launch_sum(w, feat, out if to_out else partial)
-        else:
-            self.fwd(depth, feat, out, partial)
+        partial = torch.empty(self.n_chunks, self.C, dtype=torch.float32, device=self.device)
+        w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
+        self.weights(depth, w)
+        for launch_sum, to_out in self.sums:
+            launch_sum(w, feat, out if to_out else partial)
         if self.reduce is not None:
             self.reduce(partial, out)
         return out
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
+        if not self.recorded:
+            return _bwd_impl(grad_out, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
+                             need_feat)
+        if self._bwd is None:
+            self._bwd = self._record_bwd()
+        depth_launch, weight_launch, sum_launch = self._bwd
         grad_depth, grad_feat = torch.zeros_like(depth), torch.zeros_like(feat)
-        if self.empty or not (need_depth or need_feat):
-            return grad_depth, grad_feat
-        key = (need_depth, need_feat)
-        if self._bwd is None or self._bwd[0] != key:
-            self._bwd = (key, self._record_bwd(need_depth, need_feat))
-        if self.two_pass:
-            depth_launch, weight_launch, sum_launch = self._bwd[1]
-            if depth_launch is not None:
-                depth_launch(grad_out, feat, grad_depth)
-            if weight_launch is not None:
-                w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
-                weight_launch(depth, w)
-                sum_launch(w, grad_out, grad_feat)
-        else:
-            self._bwd[1](grad_out, depth, feat, grad_depth, grad_feat)
+        if need_depth:
+            depth_launch(grad_out, feat, grad_depth)
+        if need_feat:
+            w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
+            weight_launch(depth, w)
+            sum_launch(w, grad_out, grad_feat)
         return grad_depth, grad_feat
 
-    def _record_bwd(self, need_depth: bool, need_feat: bool) -> BoundLaunch:
+    def _record_bwd(self):
         C, dev = self.C, self.device
         feat_runs, groups = self.plan._feat_runs()
-        r = self.runs.shape[1]
-        nd = r if need_depth else 0
+        quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
-        if self.two_pass:
-            quads = C // 4
-            v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
-            f32 = torch.empty(0, dtype=torch.float32, device=dev)
-            depth_launch = BoundLaunch(K2.run_grad_depth_vec4_kernel, r, [v(stub), v(stub), self.ranks_depth, self.runs,
-                                                                          quads, stub], dev,
-                                       {0: 4, 1: 4, 5: 1}) if need_depth else None
-            weight_launch = BoundLaunch(K2.run_weight_kernel, r, [stub, self.ranks_depth, feat_runs[0], feat_runs[1],
-                                                                  f32], dev, {0: 1, 4: 1}) if need_feat else None
-            sum_kernel, per_row = _sum_kernel(dev, C)
-            sum_launch = BoundLaunch(sum_kernel, groups.shape[1] * per_row,
-                                     [f32, v(stub), feat_runs[2], groups[0], groups[1], groups[2], quads, v(stub)],
-                                     dev, {0: 1, 1: 4, 7: 4}) if need_feat else None
-            return depth_launch, weight_launch, sum_launch
-        if self.v4 is not None:
-            quads = C // 4
-            per_thread = 4 if dev.type == "cpu" and quads % 4 == 0 else 1
-            nf = groups.shape[1] * (quads // per_thread) if need_feat else 0
-            v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
-            return BoundLaunch(K.pool_grad_vec4_kernel, nd + nf,
-                               [v(stub), stub, v(stub), self.ranks_depth, self.runs, feat_runs, groups, nd, quads,
-                                per_thread, stub, v(stub)], dev, {0: 4, 1: 1, 2: 4, 10: 1, 11: 4})
-        nf = groups.shape[1] * C if need_feat else 0
-        return BoundLaunch(K.pool_grad_kernel, nd + nf,
-                           [stub, stub, stub, self.ranks_depth, self.runs, feat_runs, groups, nd, C,
-                            _zero(self.dtype), stub, stub], dev, {0: 1, 1: 1, 2: 1, 10: 1, 11: 1})
+        f32 = torch.empty(0, dtype=torch.float32, device=dev)
+        v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
+        depth_launch = BoundLaunch(K.run_grad_depth_vec4_kernel, R, [v(stub), v(stub), self.ranks_depth, self.runs,
+                                                                     quads, stub], dev, {0: 4, 1: 4, 5: 1})
+        weight_launch = BoundLaunch(K.run_weight_kernel, R, [stub, self.ranks_depth, feat_runs[0], feat_runs[1], f32],
+                                    dev, {0: 1, 4: 1})
+        sum_kernel, per_row = _sum_kernel(dev, C)
+        sum_launch = BoundLaunch(sum_kernel, groups.shape[1] * per_row,
+                                 [f32, v(stub), feat_runs[2], groups[0], groups[1], groups[2], quads, v(stub)],
+                                 dev, {0: 1, 1: 4, 7: 4})
+        return depth_launch, weight_launch, sum_launch
 
 
 def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:
@@ -454,35 +377,6 @@ class _EagerProgramPool(torch.autograd.Function):
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
-def _check_float(name: str, t, ndim: int | None = None, contiguous: bool = True) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype not in SUPPORTED_DTYPES:
-        raise TypeError(f"{name} must be float16, bfloat16, float32 or float64, got {t.dtype}")
-    if ndim is not None and t.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-D, got shape {tuple(t.shape)}")
-    if t.device.type not in ("cpu", "cuda"):
-        raise ValueError(f"{name} must be on a cpu or cuda device, got {t.device}")
-    if contiguous and not t.is_contiguous():
-        raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
-    if t.numel() > _INT32_MAX:
-        raise ValueError(f"{name} has {t.numel()} elements; at most 2**31-1 are supported")
-
-
-def _check_index(name: str, t, device: torch.device, int64: bool = False) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype != torch.int32 and not (int64 and t.dtype == torch.int64):
-        want = "int32 or int64" if int64 else "int32"
-        raise TypeError(f"{name} must be {want}, got {t.dtype} (call .int() first)")
-    if t.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
-    if t.device != device:
-        raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
-    if not int64 and not t.is_contiguous():
-        raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
-
-
 def _mismatch(letters: str, got, want) -> str:
     """Which named sizes differ, e.g. ``"D is 2, not 3"`` (``letters``: one per dim, ``H``/``W`` mean fH/fW)."""
     names = {"H": "fH", "W": "fW"}
@@ -505,15 +399,6 @@ def _check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
         raise RuntimeError(f"plan: bev_pool is being captured into a CUDA graph, but the plan still needs "
                            f"{', '.join(missing)} (host reads, which a capture cannot hold): call "
                            f"plan.prepare(backward={needs_grad}) before the capture (or run the call once eagerly)")
-
-
-def _check_range(name: str, t: torch.Tensor, upper: int, what: str) -> None:
-    if t.numel() == 0:
-        return
-    lo, hi = torch.aminmax(t)
-    lo, hi = int(lo), int(hi)
-    if lo < 0 or hi >= upper:
-        raise ValueError(f"{name} must lie in [0, {upper}) ({what}), got values in [{lo}, {hi}]")
 
 
 # ---------------------------------------------------------------------------------------------------------- public API
@@ -551,8 +436,8 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
         _check_capturable(plan, depth, feat, backend)
     if not frustum:  # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
         plan.ensure_valid()
-    _check_float("depth", depth, 5)
-    _check_float("feat", feat, 5)
+    check_pool_float("depth", depth, 5)
+    check_pool_float("feat", feat, 5)
     if feat.dtype != depth.dtype:
         raise TypeError(f"feat must have depth's dtype {depth.dtype}, got {feat.dtype}")
     if depth.device != plan.device:
@@ -627,7 +512,7 @@ def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.T
     B, Z, Y, X, _ = (operator.index(v) for v in bev_feat_shape)
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
-        _check_index(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
+        check_index_array(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
                      int64=True)
     # int64 values clamped to [-1, 2**31-1] before the int32 conversion (both out of range of any plan): nothing
     # wraps into range, and the plan's validation on first use names the array

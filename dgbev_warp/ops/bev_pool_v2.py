@@ -25,12 +25,13 @@ import threading
 import torch
 
 from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.ops.pool_plan import arange_int32
+from dgbev_warp.ops.validate import check_index_array, check_pool_float
 from dgbev_warp.warp_runtime import direct_call_ok, init, launch
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
 
 _INT32_MAX = 2**31 - 1
-_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 CHECK_MODES = ("deferred", "sync")
 
 
@@ -133,19 +134,6 @@ def _cuda_key(device: torch.device) -> torch.device:
 
 
 # ----------------------------------------------------------------------------------------------- kernels' callers
-_ARANGE: dict[tuple, torch.Tensor] = {}  # (device, n) -> arange(n) int32
-
-
-def _arange(n: int, device: torch.device) -> torch.Tensor:
-    key = (device, n)
-    a = _ARANGE.get(key)
-    if a is None:
-        if len(_ARANGE) > 64:
-            _ARANGE.clear()
-        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
-    return a
-
-
 def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells: int,
               flags: torch.Tensor) -> torch.Tensor:
     """``[n_cells, C]`` (the inputs' dtype), one launch; violations raise ``flags`` (``[V2_FLAGS]`` int32)."""
@@ -179,7 +167,7 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_de
                                            depth.numel(), n_rows, n_cells, C, grad_depth.view(-1)], dev)
     if need_feat:
         order = torch.argsort(ranks_feat, stable=True)  # [P] int64
-        row_start = torch.searchsorted(ranks_feat[order], _arange(n_rows + 1, dev))  # [n_rows + 1] int64
+        row_start = torch.searchsorted(ranks_feat[order], arange_int32(n_rows + 1, dev))  # [n_rows + 1] int64
         launch(K.v2_grad_feat_kernel, n_rows * C, [grad_out.view(-1), depth.view(-1), ranks_depth, ranks_bev, order,
                                                    row_start, depth.numel(), n_cells, C, grad_feat.view(-1)], dev)
     return grad_depth, grad_feat
@@ -262,28 +250,10 @@ def _to_bevdet(out: torch.Tensor, shape) -> torch.Tensor:
 def _index(name: str, t, device: torch.device) -> torch.Tensor:
     """An index array as contiguous int32 whose values are in range exactly when the original's are: int64 values
     are clamped to [-1, 2**31-1] first (both out of range of any array here), so nothing wraps into range."""
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype not in (torch.int32, torch.int64):
-        raise TypeError(f"{name} must be int32 or int64, got {t.dtype} (call .int() first)")
-    if t.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
-    if t.device != device:
-        raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
+    check_index_array(name, t, device, int64=True)
     if t.dtype == torch.int64:
         t = t.clamp(-1, _INT32_MAX).to(torch.int32)
     return t if t.is_contiguous() else t.contiguous()
-
-
-def _float(name: str, t) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if t.dtype not in _FLOATS:
-        raise TypeError(f"{name} must be float16, bfloat16, float32 or float64, got {t.dtype}")
-    if t.device.type not in ("cpu", "cuda"):
-        raise ValueError(f"{name} must be on a cpu or cuda device, got {t.device}")
-    if t.numel() > _INT32_MAX:
-        raise ValueError(f"{name} has {t.numel()} elements; at most 2**31-1 are supported")
 
 
 def _shape5(bev_feat_shape) -> tuple[int, int, int, int, int]:
@@ -341,8 +311,8 @@ def bev_pool_v2(
     """
     if check not in CHECK_MODES:
         raise ValueError(f"check must be one of {CHECK_MODES}, got {check!r}")
-    _float("depth", depth)
-    _float("feat", feat)
+    check_pool_float("depth", depth, contiguous=False)
+    check_pool_float("feat", feat, contiguous=False)
     if feat.device != depth.device:
         raise ValueError(f"feat must be on depth's device {depth.device}, got {feat.device}")
     shape = _shape5(bev_feat_shape)

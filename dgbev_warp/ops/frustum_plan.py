@@ -30,6 +30,7 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import frustum_pool as K
+from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
 
 __all__ = ["FrustumPlan", "build_frustum_plan"]
@@ -68,16 +69,7 @@ class FrustumPlan:
 def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     """The :class:`FrustumPlan` of ``geometry [B, N, D, fH, fW, 3]`` (float32 or float64, augmented-ego-frame points)
     on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``; no host read."""
-    if not isinstance(geometry, torch.Tensor):
-        raise TypeError(f"geometry must be a torch.Tensor [B, N, D, fH, fW, 3], got {type(geometry).__name__}")
-    if not isinstance(grid, BEVGrid):
-        raise TypeError(f"grid must be a dgbev_warp.grid.BEVGrid, got {type(grid).__name__}")
-    if geometry.ndim != 6 or geometry.shape[-1] != 3:
-        raise ValueError(f"geometry must have shape [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
-    if geometry.dtype not in (torch.float32, torch.float64):
-        raise TypeError(f"geometry must be float32 or float64, got {geometry.dtype}")
-    if geometry.device.type not in ("cpu", "cuda"):
-        raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
+    check_geometry(geometry, grid, dtypes=(torch.float32, torch.float64))
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
     nz, ny, nx = grid.shape_zyx
     P, n_cells = B * N * D * fH * fW, B * nz * ny * nx
@@ -94,33 +86,14 @@ def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     lo = vec(grid.xbound[0], grid.ybound[0], grid.zbound[0])
     hi = vec(grid.xbound[1], grid.ybound[1], grid.zbound[1])
     step = vec(grid.xbound[2], grid.ybound[2], grid.zbound[2])
-    with _tracked():
+    with _tracked_tensors():
         keys = torch.empty(P, dtype=torch.int32, device=dev)
         launch(K.frustum_keys_kernel, P, [g.view(-1), D, fH * fW, N, lo, hi, step, nx, ny, nz, n_cells, keys], dev)
         sorted_keys, order = torch.sort(keys, stable=True)
         order = order.to(torch.int32)
-        cell_start = torch.searchsorted(sorted_keys, _arange(n_cells + 1, dev), out_int32=True)
+        cell_start = torch.searchsorted(sorted_keys, arange_int32(n_cells + 1, dev), out_int32=True)
     return FrustumPlan(input_shape=(B, N, D, fH, fW), bev_shape=(B, nz, ny, nx), _keys=keys, _order=order,
                        _cell_start=cell_start, _token=_TOKEN)
-
-
-def _tracked():
-    from dgbev_warp.ops.pool_plan import _tracked_tensors
-
-    return _tracked_tensors()
-
-
-_ARANGE: dict[tuple, torch.Tensor] = {}
-
-
-def _arange(n: int, device: torch.device) -> torch.Tensor:
-    key = (device, n)
-    a = _ARANGE.get(key)
-    if a is None:
-        if len(_ARANGE) > 16:
-            _ARANGE.clear()
-        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
-    return a
 
 
 # ---------------------------------------------------------------------------------------------------------- kernels

@@ -436,6 +436,39 @@ def _check_index_field(name: str, t, rows: int, shape: str) -> None:
                          "outside inference mode (build_pool_plan does so itself) or clone it there")
 
 
+def check_geometry(geometry, grid, dtypes: tuple[torch.dtype, ...] | None = None) -> None:
+    """What a plan builder takes: ``geometry`` a ``[B, N, D, fH, fW, 3]`` floating-point tensor (of ``dtypes`` when
+    given) on a cpu/cuda device, ``grid`` a :class:`~dgbev_warp.grid.BEVGrid`; ``TypeError``/``ValueError`` naming
+    the argument otherwise."""
+    if not isinstance(geometry, torch.Tensor):
+        raise TypeError(f"geometry must be a torch.Tensor [B, N, D, fH, fW, 3], got {type(geometry).__name__}")
+    if not isinstance(grid, BEVGrid):
+        raise TypeError(f"grid must be a dgbev_warp.grid.BEVGrid, got {type(grid).__name__}")
+    if geometry.ndim != 6 or geometry.shape[-1] != 3:
+        raise ValueError(f"geometry must have shape [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
+    if dtypes is not None and geometry.dtype not in dtypes:
+        names = " or ".join(str(d).removeprefix("torch.") for d in dtypes)
+        raise TypeError(f"geometry must be {names}, got {geometry.dtype}")
+    if not geometry.is_floating_point():
+        raise TypeError(f"geometry must be a floating-point tensor, got {geometry.dtype}")
+    if geometry.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
+
+
+_ARANGE: dict[tuple, torch.Tensor] = {}  # (device, n) -> arange(n) int32, reused by the ops' searchsorted calls
+
+
+def arange_int32(n: int, device: torch.device) -> torch.Tensor:
+    """``torch.arange(n, dtype=int32)`` on ``device``, made once per (device, n) (callers must not write into it)."""
+    key = (device, n)
+    a = _ARANGE.get(key)
+    if a is None:
+        if len(_ARANGE) > 64:
+            _ARANGE.clear()
+        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
+    return a
+
+
 def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
     """Build the pooling plan of ``geometry`` ``[B, N, D, fH, fW, 3]`` (augmented-ego-frame points) on ``grid``.
 
@@ -444,16 +477,7 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
 
     Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort).
     """
-    if not isinstance(geometry, torch.Tensor):
-        raise TypeError(f"geometry must be a torch.Tensor [B, N, D, fH, fW, 3], got {type(geometry).__name__}")
-    if not isinstance(grid, BEVGrid):
-        raise TypeError(f"grid must be a dgbev_warp.grid.BEVGrid, got {type(grid).__name__}")
-    if geometry.ndim != 6 or geometry.shape[-1] != 3:
-        raise ValueError(f"geometry must have shape [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
-    if not geometry.is_floating_point():
-        raise TypeError(f"geometry must be a floating-point tensor, got {geometry.dtype}")
-    if geometry.device.type not in ("cpu", "cuda"):
-        raise ValueError(f"geometry must be on a cpu or cuda device, got {geometry.device}")
+    check_geometry(geometry, grid)
     if not isinstance(max_chunk, int) or isinstance(max_chunk, bool) or max_chunk < 0:
         raise ValueError(f"max_chunk must be an int >= 0 (0: never split a cell's runs), got {max_chunk!r}")
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)

@@ -18,6 +18,9 @@ from typing import Iterable, Sequence
 
 import torch
 
+_INT32_MAX = 2**31 - 1
+POOL_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)  # what the pooling ops take
+
 FLOATS = (torch.float32, torch.float64)  # dtypes of geometry inputs
 
 
@@ -119,3 +122,35 @@ def check_finite(name: str, t: torch.Tensor) -> None:
     """Raise ``ValueError`` if ``t`` holds a NaN or infinity (one host sync)."""
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} must be finite, got a tensor with NaN or inf entries")
+
+
+def check_pool_float(name: str, t, ndim: int | None = None, contiguous: bool = True) -> None:
+    """A pooling op's float input: a tensor of float16/bfloat16/float32/float64 on a cpu/cuda device, ``ndim``-D when
+    given, contiguous when asked, of at most 2**31-1 elements (the kernels' int32 offsets)."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in POOL_FLOATS:
+        raise TypeError(f"{name} must be float16, bfloat16, float32 or float64, got {t.dtype}")
+    if ndim is not None and t.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-D, got shape {tuple(t.shape)}")
+    if t.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} must be on a cpu or cuda device, got {t.device}")
+    if contiguous and not t.is_contiguous():
+        raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
+    if t.numel() > _INT32_MAX:
+        raise ValueError(f"{name} has {t.numel()} elements; at most 2**31-1 are supported")
+
+
+def check_index_array(name: str, t, device: torch.device, int64: bool = False) -> None:
+    """A 1-D int32 (or, with ``int64``, int64) index tensor on ``device``; int32 ones contiguous."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype != torch.int32 and not (int64 and t.dtype == torch.int64):
+        want = "int32 or int64" if int64 else "int32"
+        raise TypeError(f"{name} must be {want}, got {t.dtype} (call .int() first)")
+    if t.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {tuple(t.shape)}")
+    if t.device != device:
+        raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
+    if not int64 and not t.is_contiguous():
+        raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
