@@ -281,6 +281,79 @@ class BoundLaunch:
         cmd.launch(stream=warp_stream(self.device) if self.cuda else None)
 
 
+class FlatLaunch:
+    """A recorded 1-D launch of one kernel signature whose every argument is set per call: tensors as flat contiguous
+    arrays (:func:`flat_ctype`), Python numbers written into the recorded scalars in place, and the thread count
+    written into the recorded launch bounds in place. For ops whose arrays change every call (no plan to bind them
+    to): a call costs a few attribute writes per argument instead of :func:`launch`'s signature lookup and conversion.
+
+    ``template`` is an argument list as for :func:`launch` with the types the calls will pass (tensors of the right
+    dtype, ``Typed`` for vector elements, any size; Python numbers for scalars); a call passes ``(dim, *args)`` in the
+    same order, the tensors contiguous. Use from one thread (the callers keep one per thread)."""
+
+    __slots__ = ("cmd", "per", "device", "cuda", "_fallback")
+
+    def __init__(self, kernel, template, device: torch.device):
+        self.device = device
+        self.cuda = device.type == "cuda"
+        per = []
+        for x in template:
+            if isinstance(x, Typed):
+                per.append(int(math.prod(getattr(x.dtype, "_shape_", (1,)))))  # scalars per kernel element
+            elif isinstance(x, torch.Tensor):
+                per.append(1)
+            else:
+                per.append(0)
+        self.per = tuple(per)
+        self._fallback = None
+        if _ArrayT is None:  # a Warp release without the array struct: every call through launch()
+            self.cmd = None
+            self._fallback = (kernel, list(template))
+            return
+        self.cmd = _record(kernel, 1, list(template), warp_device(device))
+        if any(p == 0 and not plain for p, plain in zip(self.per, self.cmd._dgbev_plain)):
+            raise TypeError(f"FlatLaunch: {kernel.key}'s scalar arguments must be plain ctypes numbers")
+
+    def __call__(self, dim: int, *args) -> None:
+        if dim <= 0:
+            return
+        cmd = self.cmd
+        if cmd is None:
+            kernel, template = self._fallback
+            launch(kernel, dim, [Typed(a.reshape(-1, p), t.dtype) if isinstance(t, Typed) else
+                                 a.reshape(-1) if p else a for a, p, t in zip(args, self.per, template)], self.device)
+            return
+        bounds = cmd.bounds
+        if bounds.size != dim:  # 1-D: the shape and the size of the recorded bounds, in place
+            if dim > _INT32_MAX:
+                raise ValueError(f"{cmd.kernel.key}: {dim} threads, more than 2**31-1")
+            bounds.shape[0] = dim
+            bounds.size = dim
+        params = cmd.params
+        for i, (p, x) in enumerate(zip(self.per, args)):
+            if p:
+                cmd.set_param_at_index_from_ctype(i, flat_ctype(x, p))
+            else:
+                params[i + 1].value = x
+        cmd.launch(stream=warp_stream(self.device) if self.cuda else None)
+
+
+_INT32_MAX = 2**31 - 1
+_FLAT_LAUNCHES: dict[tuple, FlatLaunch] = {}
+
+
+def flat_launch(kernel, template, device: torch.device, key) -> FlatLaunch:
+    """The :class:`FlatLaunch` of ``kernel`` for ``key`` (what fixes its signature, e.g. the dtype) on ``device`` in
+    this thread, recorded on first use from ``template`` (a callable returning the template list)."""
+    k = (kernel, key, device, threading.get_ident())
+    fl = _FLAT_LAUNCHES.get(k)
+    if fl is None:
+        if len(_FLAT_LAUNCHES) >= _LAUNCHES_MAX:
+            _FLAT_LAUNCHES.clear()
+        fl = _FLAT_LAUNCHES[k] = FlatLaunch(kernel, template(), device)
+    return fl
+
+
 def direct_call_ok(*tensors: torch.Tensor) -> bool:
     """True when an op may run its implementation directly instead of through its ``torch.library`` custom op:
     eager mode (not traced by ``torch.compile``/``torch.export``) and plain tensors only (no FakeTensor or other

@@ -296,7 +296,8 @@ def v2_fwd_kernel(
 ):
     # one thread per (interval, channel) (float32 or float64 arrays): out[ranks_bev[start], c] = sum over the interval's points of
     # depth[ranks_depth[p]] * feat[ranks_feat[p], c], in point order; each thread also checks the interval's place
-    # in the partition. A violation raises its flag and the interval's cell gets NaN (when the cell is in range).
+    # in the partition. A violation raises its flag and the interval's cell gets NaN in every channel (when the cell
+    # is in range).
     tid = wp.tid()
     i = tid // channels
     c = tid - i * channels
@@ -336,8 +337,7 @@ def v2_fwd_kernel(
         ok_f = rf >= 0 and rf < n_rows
         bad_depth = wp.where(ok_d, bad_depth, 1)
         bad_feat = wp.where(ok_f, bad_feat, 1)
-        if c == 0:  # (a check of the result only: one thread per interval)
-            bad_cell = wp.where(ranks_bev[p] == cell, bad_cell, 1)
+        bad_cell = wp.where(ranks_bev[p] == cell, bad_cell, 1)
         term = depth[wp.where(ok_d, rd, 0)] * feat[wp.where(ok_f, rf, 0) * channels + c]
         acc += wp.where(ok_d and ok_f, term, out.dtype(0.0))
     if bad_cell != 0:
@@ -406,6 +406,177 @@ def v2_grad_feat_kernel(
         rb = ranks_bev[p]
         if rd >= 0 and rd < n_depth and rb >= 0 and rb < n_cells:
             acc += depth[rd] * grad_out[rb * channels + c]
+    grad_feat[tid] = acc
+
+
+# ---- bev_pool_v2, four channels per thread (float32, C % 4 == 0): the same checks and flags as the kernels above ----
+@wp.kernel
+def v2_fwd_vec4_kernel(
+    depth: wp.array(dtype=wp.float32),  # [n_depth]
+    feat: wp.array(dtype=wp.vec4f),  # [n_rows * C/4]
+    ranks_depth: wp.array(dtype=wp.int32),  # [P]
+    ranks_feat: wp.array(dtype=wp.int32),  # [P]
+    ranks_bev: wp.array(dtype=wp.int32),  # [P]
+    interval_starts: wp.array(dtype=wp.int32),  # [M]
+    interval_lengths: wp.array(dtype=wp.int32),  # [M]
+    n_depth: wp.int32,
+    n_rows: wp.int32,
+    n_cells: wp.int32,
+    quads: wp.int32,  # C / 4
+    flags: wp.array(dtype=wp.int32),  # [V2_FLAGS]
+    out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4], pre-zeroed
+):
+    # v2_fwd_kernel with one thread per (interval, channel quad): four points per trip into four accumulators (their
+    # loads do not wait for each other), added as (a0 + a1) + (a2 + a3); every thread checks every point, so a
+    # violation turns all the interval's channels to NaN
+    tid = wp.tid()
+    i = tid // quads
+    q = tid - i * quads
+    P = ranks_bev.shape[0]
+    M = interval_starts.shape[0]
+    s = interval_starts[i]
+    n = interval_lengths[i]
+    if s < 0 or n < 1 or s > P - n:
+        flags[0] = 1
+        return
+    bad = int(0)
+    expected = int(0)
+    if i > 0:
+        expected = interval_starts[i - 1] + interval_lengths[i - 1]
+    if s != expected or (i == M - 1 and s + n != P):
+        flags[1] = 1
+        bad = 1
+    cell = ranks_bev[s]
+    if cell < 0 or cell >= n_cells:
+        flags[2] = 1
+        return
+    if s > 0:
+        if ranks_bev[s - 1] >= cell:
+            flags[4] = 1
+            bad = 1
+    bad_cell = int(0)
+    # (an index out of range reads entry 0 and adds zero; no branch in the loop, the flags after it)
+    bad_depth = int(0)
+    bad_feat = int(0)
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    k = int(0)
+    while k + 4 <= n:
+        p = s + k
+        d0 = ranks_depth[p]
+        d1 = ranks_depth[p + 1]
+        d2 = ranks_depth[p + 2]
+        d3 = ranks_depth[p + 3]
+        f0 = ranks_feat[p]
+        f1 = ranks_feat[p + 1]
+        f2 = ranks_feat[p + 2]
+        f3 = ranks_feat[p + 3]
+        ok0 = d0 >= 0 and d0 < n_depth and f0 >= 0 and f0 < n_rows
+        ok1 = d1 >= 0 and d1 < n_depth and f1 >= 0 and f1 < n_rows
+        ok2 = d2 >= 0 and d2 < n_depth and f2 >= 0 and f2 < n_rows
+        ok3 = d3 >= 0 and d3 < n_depth and f3 >= 0 and f3 < n_rows
+        bad_cell = wp.where(ranks_bev[p] == cell and ranks_bev[p + 1] == cell and ranks_bev[p + 2] == cell
+                            and ranks_bev[p + 3] == cell, bad_cell, 1)
+        bad_depth = wp.where(d0 >= 0 and d0 < n_depth and d1 >= 0 and d1 < n_depth and d2 >= 0 and d2 < n_depth
+                             and d3 >= 0 and d3 < n_depth, bad_depth, 1)
+        bad_feat = wp.where(f0 >= 0 and f0 < n_rows and f1 >= 0 and f1 < n_rows and f2 >= 0 and f2 < n_rows
+                            and f3 >= 0 and f3 < n_rows, bad_feat, 1)
+        a0 += wp.where(ok0, depth[wp.where(ok0, d0, 0)], 0.0) * feat[wp.where(ok0, f0, 0) * quads + q]
+        a1 += wp.where(ok1, depth[wp.where(ok1, d1, 0)], 0.0) * feat[wp.where(ok1, f1, 0) * quads + q]
+        a2 += wp.where(ok2, depth[wp.where(ok2, d2, 0)], 0.0) * feat[wp.where(ok2, f2, 0) * quads + q]
+        a3 += wp.where(ok3, depth[wp.where(ok3, d3, 0)], 0.0) * feat[wp.where(ok3, f3, 0) * quads + q]
+        k += 4
+    while k < n:
+        d0 = ranks_depth[s + k]
+        f0 = ranks_feat[s + k]
+        ok_d = d0 >= 0 and d0 < n_depth
+        ok_f = f0 >= 0 and f0 < n_rows
+        ok0 = ok_d and ok_f
+        bad_cell = wp.where(ranks_bev[s + k] == cell, bad_cell, 1)
+        bad_depth = wp.where(ok_d, bad_depth, 1)
+        bad_feat = wp.where(ok_f, bad_feat, 1)
+        a0 += wp.where(ok0, depth[wp.where(ok0, d0, 0)], 0.0) * feat[wp.where(ok0, f0, 0) * quads + q]
+        k += 1
+    if bad_cell != 0:
+        flags[3] = 1
+        bad = 1
+    if bad_depth != 0:
+        flags[5] = 1
+        bad = 1
+    if bad_feat != 0:
+        flags[6] = 1
+        bad = 1
+    acc = (a0 + a1) + (a2 + a3)
+    if bad != 0:
+        acc = wp.vec4f(wp.nan)
+    out[cell * quads + q] = acc
+
+
+@wp.kernel
+def v2_grad_depth_vec4_kernel(
+    grad_out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4]
+    feat: wp.array(dtype=wp.vec4f),  # [n_rows * C/4]
+    ranks_depth: wp.array(dtype=wp.int32),  # [P]
+    ranks_feat: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    n_depth: wp.int32,
+    n_rows: wp.int32,
+    n_cells: wp.int32,
+    quads: wp.int32,
+    grad_depth: wp.array(dtype=wp.float32),  # [n_depth], pre-zeroed
+):
+    # v2_grad_depth_kernel, four quads per trip into four accumulators
+    p = wp.tid()
+    rd = ranks_depth[p]
+    rf = ranks_feat[p]
+    rb = ranks_bev[p]
+    if rd < 0 or rd >= n_depth or rf < 0 or rf >= n_rows or rb < 0 or rb >= n_cells:
+        return
+    g = rb * quads
+    h = rf * quads
+    a0 = float(0.0)
+    a1 = float(0.0)
+    a2 = float(0.0)
+    a3 = float(0.0)
+    q = int(0)
+    while q + 4 <= quads:
+        a0 += wp.dot(grad_out[g + q], feat[h + q])
+        a1 += wp.dot(grad_out[g + q + 1], feat[h + q + 1])
+        a2 += wp.dot(grad_out[g + q + 2], feat[h + q + 2])
+        a3 += wp.dot(grad_out[g + q + 3], feat[h + q + 3])
+        q += 4
+    while q < quads:
+        a0 += wp.dot(grad_out[g + q], feat[h + q])
+        q += 1
+    wp.atomic_add(grad_depth, rd, (a0 + a1) + (a2 + a3))
+
+
+@wp.kernel
+def v2_grad_feat_vec4_kernel(
+    grad_out: wp.array(dtype=wp.vec4f),  # [n_cells * C/4]
+    depth: wp.array(dtype=wp.float32),  # [n_depth]
+    ranks_depth: wp.array(dtype=wp.int32),  # [P]
+    ranks_bev: wp.array(dtype=wp.int32),  # [P]
+    order: wp.array(dtype=wp.int64),  # [P]: the points sorted by ranks_feat (stable)
+    row_start: wp.array(dtype=wp.int64),  # [n_rows + 1]
+    n_depth: wp.int32,
+    n_cells: wp.int32,
+    quads: wp.int32,
+    grad_feat: wp.array(dtype=wp.vec4f),  # [n_rows * C/4]
+):
+    # v2_grad_feat_kernel with one thread per (feature row, channel quad), the row's points in order
+    tid = wp.tid()
+    r = tid // quads
+    q = tid - r * quads
+    acc = wp.vec4f()
+    for o in range(wp.int32(row_start[r]), wp.int32(row_start[r + 1])):
+        p = wp.int32(order[o])
+        rd = ranks_depth[p]
+        rb = ranks_bev[p]
+        if rd >= 0 and rd < n_depth and rb >= 0 and rb < n_cells:
+            acc += depth[rd] * grad_out[rb * quads + q]
     grad_feat[tid] = acc
 
 

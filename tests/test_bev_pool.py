@@ -424,3 +424,22 @@ def test_vec4_kernels_match_scalar_kernels(device, monkeypatch, mode, shape, gri
         err = (a.double() - b.double()).abs().max().item() if a.numel() else 0.0
         assert err <= tol * max(1.0, b.double().abs().max().item() if b.numel() else 0.0), (name, err)
 
+
+
+def test_backward_reads_a_channels_last_gradient_as_it_is(device):
+    """The recorded path's backward reads a channels_last gradient's memory as cell rows and copies any other layout
+    first: both give the same gradients, bit for bit, and the reference's."""
+    depth, feat, geom = make_inputs((1, 2, 4, 3, 3), 8, device, "random")
+    plan = build_pool_plan(geom, GRID)
+    d, f = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
+    out = bev_pool(d, f, plan)
+    g = torch.randn(out.shape, device=device)  # contiguous NCHW
+    g_cl = g.contiguous(memory_format=torch.channels_last)
+    assert not g.is_contiguous(memory_format=torch.channels_last) and g_cl.is_contiguous(memory_format=torch.channels_last)
+    want = torch.autograd.grad(bev_pool(d, f, plan, backend="torch"), (d, f), g)
+    for grad in (g, g_cl, g.transpose(2, 3).contiguous().transpose(2, 3)):
+        got = torch.autograd.grad(bev_pool(d, f, plan), (d, f), grad)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    a = torch.autograd.grad(bev_pool(d, f, plan), (d, f), g)
+    b = torch.autograd.grad(bev_pool(d, f, plan), (d, f), g_cl)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))

@@ -276,3 +276,72 @@ def test_plan_from_bevdet_refuses_int64_values_that_int32_would_wrap(device):
         fast = plan_from_bevdet(depth.shape, bad, rf.long(), rb.long(), shape5, s.long(), l.long())
         with pytest.raises(ValueError, match="plan.ranks_depth must lie in"):
             bev_pool(depth, feat, fast)
+
+
+def make_dense_case(device, C, shape=(2, 2, 9, 3, 4)):
+    """Like make_case, with the points in a few cells (intervals of tens of points)."""
+    B, N, D, fH, fW = shape
+    depth = torch.rand(shape, device=device)
+    feat = torch.randn(B, N, fH, fW, C, device=device)
+    geom = (torch.rand(B, N, D, fH, fW, 3, device=device) * 2 - 1) * torch.tensor([1.9, 1.9, 1.9], device=device)
+    plan = build_pool_plan(geom, GRID)
+    shape5 = (B, GRID.nz, GRID.ny, GRID.nx, C)
+    return depth, feat, (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, shape5, plan.interval_starts,
+                         plan.interval_lengths)
+
+
+def index_add_bev_pool_v2(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape):
+    """The op as torch index ops (differentiable; a reference independent of the kernels): [B, C, Z, Y, X]."""
+    B, Z, Y, X, C = bev_feat_shape
+    terms = depth.reshape(-1)[ranks_depth.long()][:, None] * feat.reshape(-1, C)[ranks_feat.long()]  # [P, C]
+    out = torch.zeros(B * Z * Y * X, C, dtype=terms.dtype, device=terms.device).index_add(0, ranks_bev.long(), terms)
+    return out.view(B, Z, Y, X, C).permute(0, 4, 1, 2, 3)
+
+
+@pytest.mark.parametrize("C", [4, 12, 5])
+def test_float32_forward_and_backward_match_index_add(device, C):
+    """float32 with C % 4 == 0 runs the four-channel kernels, C = 5 the one-channel ones; intervals of many points
+    (nine depth bins) run the four-point trips of the forward."""
+    depth, feat, ranks = make_dense_case(device, C)
+    assert int(ranks[5].min()) < 4 and int(ranks[5].max()) >= 8
+    d, f = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
+    out = bev_pool_v2(d, f, *ranks)
+    d64, f64 = depth.double().requires_grad_(True), feat.double().requires_grad_(True)
+    ref = index_add_bev_pool_v2(d64, f64, *ranks[:4])
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(out)
+    gd, gf = torch.autograd.grad(out, (d, f), g)
+    rd64, rf64 = torch.autograd.grad(ref, (d64, f64), g.double())
+    torch.testing.assert_close(gd.double(), rd64, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gf.double(), rf64, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("C", [4, 5])
+def test_a_cell_change_inside_an_interval_nans_every_channel_of_that_cell(device, C):
+    from dgbev_warp.kernels.bev_pool import V2_FLAG_NAMES
+    from dgbev_warp.ops.bev_pool_v2 import _fwd_impl
+
+    depth, feat, ranks = make_dense_case(device, C)
+    rd, rf, rb, (B, Z, Y, X, _), s, l = ranks
+    i = int(torch.nonzero(l >= 6)[0])
+    start, n = int(s[i]), int(l[i])
+    cell = int(rb[start])
+    rb2 = rb.clone()
+    rb2[start + n - 2] = cell + 1 if cell + 1 < B * Z * Y * X else cell - 1  # inside the interval, not at its ends
+    flags = torch.zeros(len(V2_FLAG_NAMES), dtype=torch.int32, device=device)
+    out = _fwd_impl(depth, feat, rd, rf, rb2, s, l, B * Z * Y * X, flags)  # [cells, C]
+    assert flags.tolist() == [0, 0, 0, 1, 0, 0, 0]
+    assert torch.isnan(out[cell]).all()
+    want = index_add_bev_pool_v2(depth.double(), feat.double(), rd, rf, rb, ranks[3])
+    want = want.permute(0, 2, 3, 4, 1).reshape(-1, C)
+    others = torch.ones(out.shape[0], dtype=torch.bool, device=device)
+    others[cell] = False
+    torch.testing.assert_close(out[others].double(), want[others], rtol=1e-5, atol=1e-5)
+
+
+def test_empty_depth_or_feat_with_ranks_is_refused(device):
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32, C=4)
+    with pytest.raises(ValueError, match="depth is empty"):
+        bev_pool_v2(depth.new_zeros(0), feat, *ranks)
+    with pytest.raises(ValueError, match="feat is empty"):
+        bev_pool_v2(depth, feat.new_zeros(0, 4), *ranks)

@@ -10,8 +10,9 @@ Convention:
     ``[B, C, Z, Y, X]``.
 
 Memory layout: the kernels write cell-major, channel-last rows (``[B*nz*ny*nx, C]``, each a contiguous write).
-With ``nz == 1`` :func:`bev_pool` returns a permuted *view* of that buffer, i.e. a ``[B, C, ny, nx]`` tensor in
-``torch.channels_last`` memory format (convolutions take it as is; call ``.contiguous()`` before ``.view``). With
+With ``nz == 1`` :func:`bev_pool` returns that buffer as a ``[B, C, ny, nx]`` tensor in ``torch.channels_last``
+memory format (convolutions take it as is; call ``.contiguous()`` before ``.view``), and its backward reads a
+channels_last gradient as it is. With
 ``nz > 1`` the z-major channel stacking needs a copy and the result is contiguous. :func:`bev_pool_v2` always
 returns a contiguous tensor, as BEVDet's op does.
 
@@ -277,17 +278,34 @@ class _Program:
                                   device, {0: 4, 5: 4}) if long.shape[1] else None
 
     def forward(self, depth: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
+        """The pooled BEV ``[B, nz*C, ny, nx]`` (as :func:`_to_bev` lays it out)."""
         if not self.recorded:
-            return _fwd_impl(depth, feat, self.ranks_depth, self.runs, *self.schedule, self.n_cells)
-        out = torch.zeros(self.n_cells, self.C, dtype=self.dtype, device=self.device)
-        partial = torch.empty(self.n_chunks, self.C, dtype=torch.float32, device=self.device)
+            return _to_bev(_fwd_impl(depth, feat, self.ranks_depth, self.runs, *self.schedule, self.n_cells),
+                           self.plan.bev_shape)
+        b, nz, ny, nx = self.plan.bev_shape
+        if nz == 1:  # the kernels' cell rows are this tensor's memory: no view or copy to make
+            out = torch.empty((b, self.C, ny, nx), dtype=self.dtype, device=self.device,
+                              memory_format=torch.channels_last).zero_()
+        else:
+            out = torch.zeros(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
         self.weights(depth, w)
+        partial = None
         for launch_sum, to_out in self.sums:
+            if not to_out:
+                partial = torch.empty(self.n_chunks, self.C, dtype=torch.float32, device=self.device)
             launch_sum(w, feat, out if to_out else partial)
         if self.reduce is not None:
             self.reduce(partial, out)
-        return out
+        return out if nz == 1 else _to_bev(out, self.plan.bev_shape)
+
+    def grad_rows(self, grad: torch.Tensor) -> torch.Tensor:
+        """A gradient of the forward's output as what :meth:`backward` reads: itself when it is laid out as the
+        forward's output (channels_last, nz == 1; the kernels read its memory as cell rows), else contiguous
+        ``[B*nz*ny*nx, C]`` rows."""
+        if self.recorded and self.plan.bev_shape[1] == 1 and grad.is_contiguous(memory_format=torch.channels_last):
+            return grad
+        return _to_rows(grad, self.plan.bev_shape, self.C)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if not self.recorded:
@@ -360,19 +378,18 @@ class _EagerProgramPool(torch.autograd.Function):
     def forward(ctx, depth, feat, prog):
         ctx.save_for_backward(depth, feat)
         ctx.prog = prog
-        return _to_bev(prog.forward(depth, feat), prog.plan.bev_shape)
+        return prog.forward(depth, feat)
 
     @staticmethod
     def backward(ctx, grad):
         depth, feat = ctx.saved_tensors
         need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         prog = ctx.prog
-        rows = _to_rows(grad, prog.plan.bev_shape, prog.C)
         if direct_call_ok(grad, depth, feat):
-            gd, gf = prog.backward(rows, depth, feat, need_depth, need_feat)
+            gd, gf = prog.backward(prog.grad_rows(grad), depth, feat, need_depth, need_feat)
         else:
-            gd, gf = _bev_pool_bwd(rows, depth, feat, prog.ranks_depth, prog.runs, *prog.plan._feat_runs(),
-                                   need_depth, need_feat)
+            gd, gf = _bev_pool_bwd(_to_rows(grad, prog.plan.bev_shape, prog.C), depth, feat, prog.ranks_depth,
+                                   prog.runs, *prog.plan._feat_runs(), need_depth, need_feat)
         return gd if need_depth else None, gf if need_feat else None, None
 
 
@@ -468,7 +485,7 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
         prog = _program(plan, depth.dtype, C, depth.device)
         if needs_grad:
             return _EagerProgramPool.apply(depth, feat, prog)
-        out = prog.forward(depth, feat)
+        return prog.forward(depth, feat)
     elif needs_grad:  # traced (torch.compile) or a tensor subclass: the custom ops
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
                             *plan._feat_runs(), b * nz * ny * nx)  # [B*nz*ny*nx, C]

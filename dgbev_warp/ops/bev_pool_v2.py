@@ -19,15 +19,17 @@ Layers: Warp kernels ``v2_*`` in ``dgbev_warp.kernels.bev_pool``; custom ops ``d
 """
 from __future__ import annotations
 
+import collections
 import operator
 import threading
 
 import torch
+import warp as wp
 
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import arange_int32
 from dgbev_warp.ops.validate import check_index_array, check_pool_float
-from dgbev_warp.warp_runtime import direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import Typed, direct_call_ok, flat_launch, init
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
 
@@ -48,9 +50,10 @@ def _message(flags: list[int], where: str) -> str:
 
 # ------------------------------------------------------------------------------------------ deferred flag reports
 class _FlagRing:
-    """Per CUDA device: ``SLOTS`` rows of device flags (zero unless a call found a violation) and their pinned host
-    copies, each with the event recorded after its copy. A call takes the next slot; slots whose event has passed
-    are read without waiting."""
+    """Per CUDA device: ``SLOTS`` rows of device flags (zero unless a call found a violation), their pinned host
+    copies and one event per slot, recorded after the slot's copy. A call takes the next slot; the slots in flight
+    are kept in the order they were taken, and a call reads, without waiting, those at the front whose event has
+    passed (so a call queries one or two events, not the whole ring)."""
 
     SLOTS = 64
 
@@ -58,47 +61,50 @@ class _FlagRing:
         self.device = device
         self.flags = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, device=device)
         self.host = torch.zeros(self.SLOTS, K.V2_FLAGS, dtype=torch.int32, pin_memory=True)
-        self.events = [None] * self.SLOTS  # the event after each slot's copy, or None (read, or never used)
+        self.host_rows = self.host.numpy()  # (a view: reading it is no torch op)
+        self.events = [torch.cuda.Event() for _ in range(self.SLOTS)]
+        self.pending: collections.deque[int] = collections.deque()  # slots whose copy may still be in flight
         self.graph_flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=device)  # calls captured into graphs
         self.next = 0
         self.lock = threading.Lock()
 
     def _read(self, k: int) -> None:
-        """Slot ``k``'s copy has arrived: raise what it holds (after clearing it), else free the slot."""
-        self.events[k] = None
-        row = self.host[k].tolist()
-        if any(row):
+        """Slot ``k``'s copy has arrived: raise what it holds (after clearing it)."""
+        row = self.host_rows[k]
+        if row.any():
+            flags = row.tolist()
             self.flags[k].zero_()
-            self.host[k].zero_()
-            raise BevPoolV2IndexError(_message(row, "an earlier call on " + str(self.device)))
+            row[:] = 0
+            raise BevPoolV2IndexError(_message(flags, "an earlier call on " + str(self.device)))
 
     def poll(self) -> None:
-        """Read every slot whose copy has arrived (no waiting)."""
-        for k, ev in enumerate(self.events):
-            if ev is not None and ev.query():
-                self._read(k)
+        """Read the slots at the front of the queue whose copy has arrived (no waiting)."""
+        with self.lock:
+            while self.pending and self.events[self.pending[0]].query():
+                self._read(self.pending.popleft())
 
     def take(self) -> int:
         with self.lock:
             k = self.next
             self.next = (k + 1) % self.SLOTS
-        ev = self.events[k]
-        if ev is not None:  # the GPU is a whole ring behind: wait for that slot (rare)
-            ev.synchronize()
-            self._read(k)
+            if self.pending and self.pending[0] == k:  # the GPU is a whole ring behind: wait for that slot (rare)
+                self.pending.popleft()
+                self.events[k].synchronize()
+                self._read(k)
         return k
 
     def post(self, k: int) -> None:
         """After the kernels of slot ``k``: its flags to the host behind them, then the event."""
         self.host[k].copy_(self.flags[k], non_blocking=True)
-        ev = torch.cuda.Event()
-        ev.record()
-        self.events[k] = ev
+        with self.lock:
+            self.events[k].record()
+            self.pending.append(k)
 
     def wait_all(self) -> None:
-        for k, ev in enumerate(self.events):
-            if ev is not None:
-                ev.synchronize()
+        with self.lock:
+            while self.pending:
+                k = self.pending.popleft()
+                self.events[k].synchronize()
                 self._read(k)
         # the flags of calls captured into CUDA graphs (written by their replays): read directly (a sync)
         if bool(self.graph_flags.any()):
@@ -134,6 +140,19 @@ def _cuda_key(device: torch.device) -> torch.device:
 
 
 # ----------------------------------------------------------------------------------------------- kernels' callers
+def _vec4(t: torch.Tensor, C: int) -> bool:
+    """The four-channel kernels: float32 rows of C % 4 == 0 channels."""
+    return t.dtype == torch.float32 and C % 4 == 0
+
+
+def _arrays(dtype: torch.dtype, device: torch.device, vec4: bool):
+    """Template arguments of the kernels' recordings: an empty float array of ``dtype`` (or of 4-vectors), an int32
+    array, and the same as int64."""
+    f = torch.empty(0, dtype=dtype, device=device)
+    return (f, Typed(f.view(-1, 4), wp.vec4f) if vec4 else f, torch.empty(0, dtype=torch.int32, device=device),
+            torch.empty(0, dtype=torch.int64, device=device))
+
+
 def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells: int,
               flags: torch.Tensor) -> torch.Tensor:
     """``[n_cells, C]`` (the inputs' dtype), one launch; violations raise ``flags`` (``[V2_FLAGS]`` int32)."""
@@ -142,9 +161,17 @@ def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, 
     out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
     m = interval_starts.shape[0]
     if m and C:
-        launch(K.v2_fwd_kernel, m * C, [depth.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev,
-                                        interval_starts, interval_lengths, depth.numel(), feat.numel() // C, n_cells,
-                                        C, flags, out.view(-1)], feat.device)
+        dev, v4 = feat.device, _vec4(feat, C)
+        per = C // 4 if v4 else C
+
+        def template():
+            f, rows, i32, _ = _arrays(feat.dtype, dev, v4)
+            return [f, rows, i32, i32, i32, i32, i32, 0, 0, 0, 0, i32, rows]
+
+        kernel = K.v2_fwd_vec4_kernel if v4 else K.v2_fwd_kernel
+        flat_launch(kernel, template, dev, feat.dtype)(
+            m * per, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, depth.numel(),
+            feat.numel() // C, n_cells, per, flags, out)
     return out
 
 
@@ -161,15 +188,28 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_de
     P = ranks_bev.shape[0]
     if P == 0 or C == 0:
         return grad_depth, grad_feat
-    dev = feat.device
+    dev, v4 = feat.device, _vec4(feat, C)
+    per = C // 4 if v4 else C
     if need_depth:
-        launch(K.v2_grad_depth_kernel, P, [grad_out.view(-1), feat.view(-1), ranks_depth, ranks_feat, ranks_bev,
-                                           depth.numel(), n_rows, n_cells, C, grad_depth.view(-1)], dev)
+        def template():
+            f, rows, i32, _ = _arrays(feat.dtype, dev, v4)
+            return [rows, rows, i32, i32, i32, 0, 0, 0, 0, f]
+
+        kernel = K.v2_grad_depth_vec4_kernel if v4 else K.v2_grad_depth_kernel
+        flat_launch(kernel, template, dev, feat.dtype)(
+            P, grad_out, feat, ranks_depth, ranks_feat, ranks_bev, depth.numel(), n_rows, n_cells, per, grad_depth)
     if need_feat:
         order = torch.argsort(ranks_feat, stable=True)  # [P] int64
         row_start = torch.searchsorted(ranks_feat[order], arange_int32(n_rows + 1, dev))  # [n_rows + 1] int64
-        launch(K.v2_grad_feat_kernel, n_rows * C, [grad_out.view(-1), depth.view(-1), ranks_depth, ranks_bev, order,
-                                                   row_start, depth.numel(), n_cells, C, grad_feat.view(-1)], dev)
+
+        def template():
+            f, rows, i32, i64 = _arrays(feat.dtype, dev, v4)
+            return [rows, f, i32, i32, i64, i64, 0, 0, 0, rows]
+
+        kernel = K.v2_grad_feat_vec4_kernel if v4 else K.v2_grad_feat_kernel
+        flat_launch(kernel, template, dev, feat.dtype)(
+            n_rows * per, grad_out, depth, ranks_depth, ranks_bev, order, row_start, depth.numel(), n_cells, per,
+            grad_feat)
     return grad_depth, grad_feat
 
 
@@ -340,6 +380,10 @@ def bev_pool_v2(
     if interval_starts.shape[0] > n:
         raise ValueError(f"interval_starts has {interval_starts.shape[0]} intervals for {n} points: the intervals "
                          "must partition the points (each at least one long)")
+    if n and depth.numel() == 0:
+        raise ValueError(f"depth is empty (shape {tuple(depth.shape)}) but there are {n} ranks to read from it")
+    if n and feat.numel() == 0:
+        raise ValueError(f"feat is empty (shape {tuple(feat.shape)}) but there are {n} ranks to read from it")
     work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
     depth = depth.to(work).contiguous()  # (differentiable: the gradient returns in the input's dtype and strides)
     feat = feat.to(work).contiguous()
