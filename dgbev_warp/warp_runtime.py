@@ -83,16 +83,24 @@ def to_warp(t: torch.Tensor, dtype=None, requires_grad: bool = False) -> wp.arra
     return wp.from_torch(t, dtype=dtype, requires_grad=requires_grad)
 
 
-_STREAMS: dict[tuple[int, int], wp.Stream] = {}  # (device index, torch stream handle) -> its Warp wrapper
+_STREAMS: dict[tuple[int, int], wp.Stream] = {}  # (device index, torch stream id) -> its Warp wrapper
+# torch's own lookup of the current stream, which torch.cuda.current_stream wraps in a new Stream object per call:
+# (stream id, device index, device type)
+_CURRENT_STREAM = getattr(torch._C, "_cuda_getCurrentStream", None)
 
 
 def warp_stream(device: torch.device) -> wp.Stream:
     """The Warp wrapper of torch's current CUDA stream on ``device``, made once per stream and then reused (instead of
     a new ``wp.Stream`` object per launch)."""
-    ts = torch.cuda.current_stream(device)
-    key = (ts.device.index, ts.cuda_stream)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    if _CURRENT_STREAM is None:
+        ts = torch.cuda.current_stream(index)
+        key = (index, ts.stream_id)
+    else:
+        ts, key = None, (index, _CURRENT_STREAM(index)[0])
     stream = _STREAMS.get(key)
     if stream is None:
+        ts = ts if ts is not None else torch.cuda.current_stream(index)
         stream = _STREAMS[key] = wp.stream_from_torch(ts)  # keeps a reference to ts, so the handle stays valid
     return stream
 

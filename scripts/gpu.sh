@@ -2,8 +2,9 @@
 # The CUDA measurements of docs/benchmarks.md on one GPU machine, one stage per command (each fits 10 minutes):
 #
 #   bash scripts/gpu.sh tests [PYTEST ARGS]       # the CUDA tests (default: -k cuda tests)        -> pytest_cuda.txt
-#   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling-kernel sweep and the renderer
-#                                                 # -> bench_cuda.json/.txt, pool_sweep.txt, render_cuda.txt; pool
+#   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling ops' host time per call, the
+#                                                 # pooling-kernel sweep and the renderer -> bench_cuda.json/.txt,
+#                                                 # host_overhead_cuda.txt, pool_sweep.txt, render_cuda.txt; pool
 #                                                 # builds its BEVPoolv2 baseline with nvcc (cached in ~/.cache)
 #   bash scripts/gpu.sh train-throughput [ARGS]   # lyft2nus training samples/s, Warp ops vs torch reference ops, with a
 #                                                 # torch-profiler table of 5 steps per backend; ARGS go to the bench,
@@ -89,6 +90,7 @@ bench)
     > "$out/bench_cuda.txt" 2>&1
   grep -v "^running\|^wrote" "$out/bench_cuda.txt" | cut -c1-130
   case ",$only," in *,pool,*)
+    timeout 120 python3 -m dgbev_warp.bench.host_overhead --device cuda 2>&1 | tee "$out/host_overhead_cuda.txt"
     timeout "${T_SWEEP:-100}" python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch 8 2>&1 | tee "$out/pool_sweep.txt" ;;
   esac
   timeout "${T_RENDER:-60}" python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda \
