@@ -241,11 +241,30 @@ def _backward(ctx, grad):
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
+def _every_row(direct: torch.Tensor, skip_rows: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """``direct`` (rows start, length, out_row: an :func:`interval_schedule`'s one-pass part) extended to every output
+    row but ``skip_rows`` (the long intervals' rows, which the chunk reduction writes), in row order: a row without
+    an interval gets length 0, so that the sum kernel writes its zeros and the output needs no zero fill. ``[3, *]``
+    int32."""
+    dev = direct.device
+    starts = torch.zeros(n_rows, dtype=torch.int32, device=dev)
+    lengths = torch.zeros(n_rows, dtype=torch.int32, device=dev)
+    rows = direct[2].long()
+    starts[rows] = direct[0]
+    lengths[rows] = direct[1]
+    keep = torch.ones(n_rows, dtype=torch.bool, device=dev)
+    keep[skip_rows.long()] = False
+    idx = torch.nonzero(keep).squeeze(1)  # [rows written here]
+    return torch.stack((starts[idx], lengths[idx], idx.to(torch.int32))).contiguous()
+
+
 class _Program:
     """The launches of one plan for one (dtype, C, device, thread) in eager mode, for four-vector rows: recorded once
     with the plan's arrays set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat,
-    the run weights and the outputs. The same kernels, arguments and order as :func:`_fwd_impl` / :func:`_bwd_impl`,
-    so the same results bit for bit; other rows (float64, C % 4 != 0) go through those functions."""
+    the run weights and the outputs. The same kernels and the same sums, in the same order, as :func:`_fwd_impl` /
+    :func:`_bwd_impl`, so the same results bit for bit; the sums' schedules also cover the rows without runs (cells,
+    feature pixels), written as zeros, so that the outputs need no zero fill. Other rows (float64, C % 4 != 0) go
+    through those functions."""
 
     def __init__(self, plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
@@ -261,6 +280,8 @@ class _Program:
         if not self.recorded:
             return
         direct, chunks, long = self.schedule
+        # [3, cells but the long ones]; kept here: the recorded launches hold only its address
+        direct = self.direct = _every_row(direct, long[0], self.n_cells)
         self.n_chunks = chunks.shape[1]
         quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=dtype, device=device)
@@ -285,9 +306,9 @@ class _Program:
         b, nz, ny, nx = self.plan.bev_shape
         if nz == 1:  # the kernels' cell rows are this tensor's memory: no view or copy to make
             out = torch.empty((b, self.C, ny, nx), dtype=self.dtype, device=self.device,
-                              memory_format=torch.channels_last).zero_()
+                              memory_format=torch.channels_last)
         else:
-            out = torch.zeros(self.n_cells, self.C, dtype=self.dtype, device=self.device)
+            out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
         self.weights(depth, w)
         partial = None
@@ -314,10 +335,12 @@ class _Program:
         if self._bwd is None:
             self._bwd = self._record_bwd()
         depth_launch, weight_launch, sum_launch = self._bwd
-        grad_depth, grad_feat = torch.zeros_like(depth), torch.zeros_like(feat)
+        grad_depth = grad_feat = None  # (what is not asked for is not computed)
         if need_depth:
+            grad_depth = torch.zeros_like(depth)  # (depth bins outside the grid keep their zero)
             depth_launch(grad_out, feat, grad_depth)
         if need_feat:
+            grad_feat = torch.empty_like(feat)  # every pixel's row is written
             w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
             weight_launch(depth, w)
             sum_launch(w, grad_out, grad_feat)
@@ -326,6 +349,9 @@ class _Program:
     def _record_bwd(self):
         C, dev = self.C, self.device
         feat_runs, groups = self.plan._feat_runs()
+        B, N, D, fH, fW = self.plan.input_shape
+        # [3, every feature pixel]; kept here: the recorded launches hold only its address
+        groups = self.pixel_rows = _every_row(groups, groups.new_zeros(0), B * N * fH * fW)
         quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
         f32 = torch.empty(0, dtype=torch.float32, device=dev)
