@@ -6,8 +6,8 @@ tensors hold. It works only if nothing in the call reads device values on the ho
 shape that depends on data), allocates outside torch's graph pool, or launches on another stream. The plan's
 derived arrays (its runs, their schedule, the pixel-sorted runs of the backward) are built on first use with host
 reads, so warm-up calls (or ``plan.prepare()``) before the capture build them; the capture then holds only launches
-and torch ops on fixed shapes. Inside a capture, an unprepared plan (and ``bev_pool_v2``, which plans on every call)
-is refused with a RuntimeError that says what to do. The kernels are deterministic (no float atomics), so a replay
+and torch ops on fixed shapes. Inside a capture, an unprepared plan is refused with a RuntimeError that says what to
+do; ``bev_pool_v2`` reads nothing back and is captured as it is. The kernels are deterministic (no float atomics), so a replay
 must equal an eager call bit for bit.
 
 CUDA graphs exist on CUDA devices only: the CPU has no stream to capture, and the capture tests are skipped there with
@@ -18,6 +18,7 @@ import dataclasses
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.ops.bev_pool import _check_capturable, bev_pool, bev_pool_v2
@@ -176,3 +177,36 @@ def test_prepare_builds_what_a_call_needs(device):
     runs = plan.runs()
     runs[0, :1] = runs[0, :1]  # what runs() hands out is a copy: the plan's own arrays are untouched
     assert plan.unprepared(backward=True) == []
+
+
+# torch ops that read device data back to the host (a sync, which a CUDA graph capture cannot hold)
+HOST_READS = {"nonzero", "_local_scalar_dense", "masked_select", "unique_consecutive", "_unique2", "is_nonzero",
+              "equal", "item"}
+
+
+class _OpNames(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.names = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.names.add(func.overloadpacket.__name__)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("C", [8, 6])  # the recorded four-channel path, and the other one
+def test_calls_with_a_prepared_plan_read_nothing_back(device, C):
+    """After ``plan.prepare()``, the first and later calls on any device run no torch op that reads device data back
+    (what would break a capture): the recorded launches and the row schedules are built from what prepare built."""
+    plan = make_plan(device, 4).prepare()
+    B, N, D, fH, fW = SHAPE
+    gen = torch.Generator(device=device).manual_seed(4)
+    depth = torch.rand(SHAPE, device=device, generator=gen).requires_grad_(True)
+    feat = torch.randn(B, N, fH, fW, C, device=device, generator=gen).requires_grad_(True)
+    for _ in range(2):  # the first call records the plan's launches, the second reuses them
+        with _OpNames() as ops:
+            out = bev_pool(depth, feat, plan)
+            torch.autograd.grad(out, (depth, feat), torch.ones_like(out))
+            with torch.no_grad():
+                bev_pool(depth, feat, plan)
+        assert ops.names and not (ops.names & HOST_READS), sorted(ops.names & HOST_READS)

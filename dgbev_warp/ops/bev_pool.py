@@ -241,23 +241,6 @@ def _backward(ctx, grad):
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
-def _every_row(direct: torch.Tensor, skip_rows: torch.Tensor, n_rows: int) -> torch.Tensor:
-    """``direct`` (rows start, length, out_row: an :func:`interval_schedule`'s one-pass part) extended to every output
-    row but ``skip_rows`` (the long intervals' rows, which the chunk reduction writes), in row order: a row without
-    an interval gets length 0, so that the sum kernel writes its zeros and the output needs no zero fill. ``[3, *]``
-    int32."""
-    dev = direct.device
-    starts = torch.zeros(n_rows, dtype=torch.int32, device=dev)
-    lengths = torch.zeros(n_rows, dtype=torch.int32, device=dev)
-    rows = direct[2].long()
-    starts[rows] = direct[0]
-    lengths[rows] = direct[1]
-    keep = torch.ones(n_rows, dtype=torch.bool, device=dev)
-    keep[skip_rows.long()] = False
-    idx = torch.nonzero(keep).squeeze(1)  # [rows written here]
-    return torch.stack((starts[idx], lengths[idx], idx.to(torch.int32))).contiguous()
-
-
 class _Program:
     """The launches of one plan for one (dtype, C, device, thread) in eager mode, for four-vector rows: recorded once
     with the plan's arrays set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat,
@@ -280,8 +263,7 @@ class _Program:
         if not self.recorded:
             return
         direct, chunks, long = self.schedule
-        # [3, cells but the long ones]; kept here: the recorded launches hold only its address
-        direct = self.direct = _every_row(direct, long[0], self.n_cells)
+        direct = self.cell_rows = plan._cell_rows()  # [3, n_cells], built with the schedule (no device work here)
         self.n_chunks = chunks.shape[1]
         quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=dtype, device=device)
@@ -348,10 +330,9 @@ class _Program:
 
     def _record_bwd(self):
         C, dev = self.C, self.device
-        feat_runs, groups = self.plan._feat_runs()
-        B, N, D, fH, fW = self.plan.input_shape
-        # [3, every feature pixel]; kept here: the recorded launches hold only its address
-        groups = self.pixel_rows = _every_row(groups, groups.new_zeros(0), B * N * fH * fW)
+        feat_runs = self.plan._feat_runs()[0]
+        groups = self.plan._pixel_rows()  # [3, every feature pixel] (built with the pixel-sorted runs)
+        self._bwd_arrays = (feat_runs, groups)  # (kept: the recorded launches hold only their addresses)
         quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
         f32 = torch.empty(0, dtype=torch.float32, device=dev)

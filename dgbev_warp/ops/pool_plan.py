@@ -109,6 +109,21 @@ def gather_rows(rows: tuple[torch.Tensor, ...], order: torch.Tensor) -> torch.Te
     return out
 
 
+def every_row(direct: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """The one-pass part ``direct`` of an :func:`interval_schedule` (rows start, length, out_row) extended to every
+    output row ``0 .. n_rows-1``, in row order: a row without an interval gets length 0, so that a sum over this
+    schedule writes its zeros and the output needs no zero fill. The rows of long intervals are in it too, with
+    length 0: their chunk reduction runs after the one-pass sums and overwrites them. ``[3, n_rows]`` int32, made
+    without a host read."""
+    dev = direct.device
+    starts = torch.zeros(n_rows, dtype=torch.int32, device=dev)
+    lengths = torch.zeros(n_rows, dtype=torch.int32, device=dev)
+    rows = direct[2].long()
+    starts[rows] = direct[0].to(torch.int32)
+    lengths[rows] = direct[1].to(torch.int32)
+    return torch.stack((starts, lengths, torch.arange(n_rows, dtype=torch.int32, device=dev)))
+
+
 MAX_CHUNK = 64  # runs per thread chain in the cell sums (see ``interval_schedule``)
 
 
@@ -225,15 +240,31 @@ class PoolPlan:
         if sched is None:
             runs = self._runs()
             with _tracked_tensors():
-                sched = self._cache["schedule"] = tuple(cell_schedule(runs, self.max_chunk))
+                sched = tuple(cell_schedule(runs, self.max_chunk))
+                b, nz, ny, nx = self.bev_shape
+                self._cache["cell_rows"] = every_row(sched[0], b * nz * ny * nx)
+                self._cache["schedule"] = sched
         return sched
+
+    def _cell_rows(self) -> torch.Tensor:
+        """:func:`every_row` of the schedule's one-pass part over all cells (built with the schedule)."""
+        self._schedule()
+        return self._cache["cell_rows"]
+
+    def _pixel_rows(self) -> torch.Tensor:
+        """:func:`every_row` of the runs' groups by pixel over all feature pixels (built with them)."""
+        self._feat_runs()
+        return self._cache["pixel_rows"]
 
     def _feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         fr = self._cache.get("feat_runs")
         if fr is None:
             runs = self._runs()
             with _tracked_tensors():
-                fr = self._cache["feat_runs"] = tuple(runs_by_pixel(runs))
+                fr = tuple(runs_by_pixel(runs))
+                B, N, D, fH, fW = self.input_shape
+                self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW)
+                self._cache["feat_runs"] = fr
         return fr
 
     def runs(self) -> torch.Tensor:
@@ -300,7 +331,7 @@ class PoolPlan:
     def _seal(self) -> None:
         """Mark the current state as valid: the kernels' private copy of ``ranks`` is taken now, and derived arrays
         built before are dropped."""
-        for key in ("runs", "schedule", "feat_runs", "kranks", "programs"):
+        for key in ("runs", "schedule", "cell_rows", "feat_runs", "pixel_rows", "kranks", "programs"):
             self._cache.pop(key, None)
         with _tracked_tensors():
             self._cache["kranks"] = self.ranks.clone()
