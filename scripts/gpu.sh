@@ -11,8 +11,9 @@
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
-#   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS (6) runner
-#                                                 # processes side by side, each a share of CELLS (default: the four
+#   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS runner
+#                                                 # processes side by side (default 6; at T1_SCALE=gpu one per 16 GiB
+#                                                 # of the card, at most 6), each a share of CELLS (default: the four
 #                                                 # pairs x oracle, source_only, camconvs, dgbev, seed 0 then 1, then
 #                                                 # lyft2nus idd, idd_dpa seeds 0, 1), into T1_OUT
 #                                                 # (runs/table1_cpu_cuda); then --collect, and the EVAL_CELLS'
@@ -119,7 +120,14 @@ table1-cpu)
   dir=${T1_OUT:-runs/table1_cpu_cuda}
   scale=${T1_SCALE:-cpu}    # tiny: the runner tests' setting (a check of this stage on any machine)
   device=${T1_DEVICE:-cuda}
-  workers=${WORKERS:-6}
+  # runners side by side: six, and at --scale gpu (each runner holds 11-14.5 GiB) one per 16 GiB of the card, at most
+  # six (four on an H100 80GB, six on an H200)
+  fit=6
+  if [ "$scale" = gpu ]; then
+    mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -1)
+    fit=$(( ${mib:-98304} / 16384 )); [ "$fit" -ge 1 ] || fit=1; [ "$fit" -le 6 ] || fit=6
+  fi
+  workers=${WORKERS:-$fit}
   margin=${T1_MARGIN:-100}  # s kept for the checkpoint step past the deadline, the final evaluation, collect, pack
   if [ -z "${CELLS:-}" ]; then
     CELLS=""

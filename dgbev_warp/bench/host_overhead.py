@@ -67,6 +67,18 @@ def main(argv=None) -> int:
     print(f"bev_pool fwd with grad: {timeit(lambda: bev_pool(dg, fg, plan), 1000):.1f} us/call")
     print(f"bev_pool fwd+bwd: {timeit(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), g), 1000):.1f} "
           f"us/call")
+    class Nothing(torch.autograd.Function):  # torch's own cost of a Python autograd node: the floor under the op's
+        @staticmethod
+        def forward(ctx, d, f):
+            return torch.empty_like(g)
+
+        @staticmethod
+        def backward(ctx, grad):
+            return None, None
+
+    print(f"empty autograd.Function fwd+bwd (torch's floor): "
+          f"{timeit(lambda: torch.autograd.grad(Nothing.apply(dg, fg), (dg, fg), g, allow_unused=True), 1000):.1f} "
+          "us/call")
     fplan = build_frustum_plan(geom, grid)
     with torch.no_grad():
         print(f"bev_pool (frustum plan), no grad: {timeit(lambda: bev_pool(depth, feat, fplan)):.1f} us/call")
