@@ -6,5 +6,5 @@ setup(
     packages=find_packages(include=["dgbev_warp", "dgbev_warp.*"]) + ["dgbev_warp.kernels"],
     package_dir={"dgbev_warp.kernels": "kernels"},
     # the built-in rig files and the example rigs (docs/rigs.md): get_rig reads them from the installed package
-    package_data={"dgbev_warp.data.synth": ["rig_files/*.yaml", "rig_files/examples/*.yaml"]},
+    package_data={"dgbev_warp.rigs": ["rig_files/*.yaml", "rig_files/examples/*.yaml"]},
 )

@@ -14,36 +14,25 @@ import typing
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
+from .constants import DATASETS, REFERENCE_WIDTH
 from .doc_files import short_repr as _r
+from .rigs import Rig, get_rig
 
-DATASETS = ("nuscenes", "lyft", "waymo")
 METHODS = ("source_only", "oracle", "dgbev", "camconvs")
 
-# The paper's input width: focal lengths, the IDD reference focal and the DIFL thresholds are in pixels of this width.
-REFERENCE_WIDTH = 704
 
+@dataclass(frozen=True)
+class RunRigs:
+    """The rigs of a run, resolved once (:meth:`ExperimentConfig.resolve_rigs`): the source, the target and the
+    one trained on (the target for ``oracle``, else the source)."""
 
-def rig_of(domain: str):
-    """The rig of a domain (``data.source`` / ``data.target``): a built-in rig name or a rig file path. Its
-    ``training`` settings (input size, resize offsets, IDD bins, DIFL thresholds) and ``native_width`` are the
-    rig-keyed values of a run (``docs/rigs.md``)."""
-    from .data.synth.rigs import get_rig
+    source: Rig
+    target: Rig
+    train: Rig
 
-    return get_rig(domain)
-
-
-def resize_range(dataset: str, resize_delta: tuple[float, float] | None = None) -> tuple[float, float]:
-    """The paper's additive resize offsets as a multiplicative range around ``W_in / W``.
-
-    ``s ∈ [W_in/W + lo, W_in/W + hi]`` at the paper's ``W_in = 704`` and the rig's native ``W`` (its widest camera)
-    is ``(W_in / W) · [1 + lo·W/704, 1 + hi·W/704]``; the multiplicative form holds at any input scale and any stored
-    image resolution (a synthetic set rendered at half resolution sees the same input focal lengths as one rendered
-    at full size). ``resize_delta=None``: the rig's own offsets (``training.resize_delta`` of its rig file).
-    """
-    rig = rig_of(dataset)
-    lo, hi = resize_delta if resize_delta is not None else rig.training.resize_delta
-    k = rig.native_width / REFERENCE_WIDTH
-    return (1.0 + lo * k, 1.0 + hi * k)
+    def domains(self) -> list[Rig]:
+        """The rigs a run evaluates: source and target, once each when they are the same rig."""
+        return [self.source] if self.source.spec == self.target.spec else [self.source, self.target]
 
 
 @dataclass
@@ -61,7 +50,7 @@ class DataConfig:
     synth_device: str = "auto"  # renderer device: auto = the training device
     input_size: tuple[int, int] | None = None  # (H, W); None = the rig's input size (training.input_size)
     input_scale: float = 1.0  # multiplies input_size (CPU presets train on small inputs)
-    resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (config.resize_range);
+    resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (Rig.resize_range);
     #                                                  None = the rig's offsets (training.resize_delta)
     rot_range_deg: float = 5.4
     flip: bool = True
@@ -101,7 +90,7 @@ class ModelConfig:
 class IDDConfig:
     enabled: bool = False
     f_ref: float = 0.0  # reference focal length in pixels of a 704-wide input; 0 = the documented default
-    #                     (dgbev_warp.dg.idd.DEFAULT_F_REF, docs/method.md)
+    #                     (dgbev_warp.constants.DEFAULT_F_REF, docs/method.md)
 
 
 @dataclass
@@ -118,8 +107,8 @@ class DIFLOptions:
     enabled: bool = False
     loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
     thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the training rig's
-    # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rigs carry
-    # the paper's: dgbev_warp.dg.difl.DIFL_THRESHOLD_PRESETS and dgbev_warp.dg.idd.DEPTH_BIN_PRESETS)
+    # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rig files
+    # carry the paper's, supplement C)
     grl_lambda: float = 0.1
     lambda_schedule: str = "constant"  # "constant" | "ganin"
     loss_weight: float = 1.0
@@ -172,15 +161,26 @@ class ExperimentConfig:
     def train_dataset(self) -> str:
         return self.data.target if self.method == "oracle" else self.data.source
 
-    def resolved_input_size(self) -> tuple[int, int]:
-        """The training input (H, W)."""
-        return self.input_size_for(self.train_dataset)
+    def resolve_rigs(self) -> RunRigs:
+        """``data.source`` and ``data.target`` as :class:`~dgbev_warp.rigs.Rig` objects: the one place a run
+        resolves its rig names (a ``ValueError`` names the field of a bad one)."""
+        rigs = {}
+        for name in ("source", "target"):
+            try:
+                rigs[name] = get_rig(getattr(self.data, name))
+            except ValueError as exc:
+                raise ValueError(f"data.{name}: {exc}") from None
+        return RunRigs(rigs["source"], rigs["target"], rigs["target"] if self.method == "oracle" else rigs["source"])
 
-    def input_size_for(self, dataset: str) -> tuple[int, int]:
-        """Network input (H, W) for ``dataset``'s images: ``data.input_size`` when given, else the rig's input size
+    def resolved_input_size(self, train_rig: Rig | None = None) -> tuple[int, int]:
+        """The training input (H, W) (``train_rig``: the resolved training rig, else resolved here)."""
+        return self.input_size_for(train_rig if train_rig is not None else self.train_dataset)
+
+    def input_size_for(self, rig: Rig | str) -> tuple[int, int]:
+        """Network input (H, W) for ``rig``'s images: ``data.input_size`` when given, else the rig's input size
         (``training.input_size`` of its rig file: the paper's size for the built-in rigs; a target is evaluated at its
         own geometry), times ``data.input_scale``, rounded to multiples of 16."""
-        h, w = self.data.input_size or rig_of(dataset).training.input_size
+        h, w = self.data.input_size or get_rig(rig).training.input_size
         s = self.data.input_scale
         return (max(16, int(round(h * s / 16)) * 16), max(16, int(round(w * s / 16)) * 16))
 
@@ -194,13 +194,10 @@ class ExperimentConfig:
             if v not in DATASETS and not str(v).endswith((".yaml", ".yml", ".json")):
                 raise ValueError(f"data.{name} must be one of {DATASETS} or a rig file (.yaml / .yml / .json), "
                                  f"got {v!r}")
-            try:
-                rig_of(v)
-            except ValueError as exc:
-                raise ValueError(f"data.{name}: {exc}") from None
-        src, tgt = rig_of(self.data.source), rig_of(self.data.target)
+        rigs = self.resolve_rigs()
+        src, tgt = rigs.source, rigs.target
         if src.name == tgt.name and self.data.source != self.data.target:
-            from .data.synth.rigs import rig_digest
+            from .rigs import rig_digest
 
             if rig_digest(src) != rig_digest(tgt):
                 raise ValueError(f"data.source ({self.data.source}) and data.target ({self.data.target}) are "
@@ -250,7 +247,7 @@ class ExperimentConfig:
                        "train.warmup_steps": self.train.warmup_steps}.items():
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
-        _check_values(self)
+        _check_values(self, rigs)
         return self
 
 
@@ -484,7 +481,7 @@ def _check_types(cfg: ExperimentConfig) -> None:
     walk(cfg, "")
 
 
-def _check_values(cfg: ExperimentConfig) -> None:
+def _check_values(cfg: ExperimentConfig, rigs: RunRigs) -> None:
     """Ranges and orders of the numeric fields (after :func:`_check_types`); a ``ValueError`` names the key."""
     d, m, t = cfg.data, cfg.model, cfg.train
     finite_nonneg = {"model.depth_loss_weight": m.depth_loss_weight, "difl.loss_weight": cfg.difl.loss_weight,
@@ -523,15 +520,15 @@ def _check_values(cfg: ExperimentConfig) -> None:
                            or any(b <= a for a, b in zip(th, th[1:]))):
         raise ValueError(f"difl.thresholds must be null (the paper's) or at least one finite number, strictly "
                          f"increasing, got {th!r}")
-    from .data.synth.rig_settings import MAX_DIFL_THRESHOLDS, MAX_INPUT_SIDE
+    from .rigs.settings import MAX_DIFL_THRESHOLDS, MAX_INPUT_SIDE
 
     if d.input_size is not None and not all(1 <= v <= MAX_INPUT_SIDE for v in d.input_size):
         raise ValueError(f"data.input_size must be (H, W) of integers in [1, {MAX_INPUT_SIDE}], got "
                          f"{_r(d.input_size)}")
-    for dom in dict.fromkeys((d.source, d.target)):
-        hw = cfg.input_size_for(dom)
+    for rig in rigs.domains():
+        hw = cfg.input_size_for(rig)
         if max(hw) > MAX_INPUT_SIDE:
-            raise ValueError(f"data.input_scale {d.input_scale!r} makes the network input of {dom} {hw[0]}x{hw[1]} "
+            raise ValueError(f"data.input_scale {d.input_scale!r} makes the network input of {rig.spec} {hw[0]}x{hw[1]} "
                              f"px; at most {MAX_INPUT_SIDE} px a side")
     if th is not None and len(th) > MAX_DIFL_THRESHOLDS:
         raise ValueError(f"difl.thresholds: at most {MAX_DIFL_THRESHOLDS} thresholds, got {len(th)}")
@@ -551,8 +548,8 @@ def _check_values(cfg: ExperimentConfig) -> None:
         lo, hi = d.resize_delta
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ValueError(f"data.resize_delta must be (lo, hi), finite, lo <= hi, got {(lo, hi)!r}")
-        if resize_range(cfg.train_dataset, d.resize_delta)[0] <= 0:
-            native = rig_of(cfg.train_dataset).native_width
+        if rigs.train.resize_range(d.resize_delta)[0] <= 0:
+            native = rigs.train.native_width
             raise ValueError(f"data.resize_delta {(lo, hi)!r} gives a resize factor <= 0 at {cfg.train_dataset}'s "
                              f"native width ({native}): lo must be > {-REFERENCE_WIDTH / native:.4f}")
     for key, v in _float_leaves(cfg):  # whatever the checks above do not cover: no NaN or infinity anywhere
@@ -672,54 +669,21 @@ def save_config(cfg: ExperimentConfig, path: Path) -> None:
                                  "file of that name, if any, is unchanged") from None
 
 
-def _yaml_loader():
-    """``yaml.SafeLoader`` with YAML 1.2's numbers: PyYAML follows YAML 1.1, which reads ``1:30`` as the base-60
-    integer 90, ``012`` as octal 10, and ``1e-3`` or ``1.0e400`` (no dot or no exponent sign) as strings."""
-    import re
-
-    import yaml
-
-    class Loader(yaml.SafeLoader):
-        pass
-
-    int_tag, float_tag = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
-    Loader.yaml_implicit_resolvers = {k: [(tag, rx) for tag, rx in v if tag not in (int_tag, float_tag)]
-                                      for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
-    Loader.add_implicit_resolver(int_tag, re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$"),
-                                 list("-+0123456789"))
-    Loader.add_implicit_resolver(
-        float_tag, re.compile(r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
-                              r"|\.(?:nan|NaN|NAN))$"), list("-+0123456789."))
-
-    def to_int(loader, node):
-        v = loader.construct_scalar(node)
-        return int(v[2:], 8) if v.startswith("0o") else int(v[2:], 16) if v.startswith("0x") else int(v, 10)
-
-    def to_float(loader, node):
-        v = loader.construct_scalar(node).lower()
-        return float(v.replace(".inf", "inf").replace(".nan", "nan"))
-
-    Loader.add_constructor(int_tag, to_int)
-    Loader.add_constructor(float_tag, to_float)
-    return Loader
-
-
 def load_config(path: Path) -> ExperimentConfig:
     """Load a config written by :func:`save_config` (JSON) or a YAML file (``yaml.load`` with a safe loader: no code
     runs, a tag that would construct a Python object is refused; numbers as YAML 1.2 reads them, so ``1:30`` is a
     string, not 90), through :mod:`dgbev_warp.doc_files`: a duplicate key, a YAML alias expansion beyond its limits,
     an integer of more than 40 digits is refused. Every error is a ``ValueError`` naming the file (and the key); a missing file is a
     ``FileNotFoundError`` naming it."""
-    from .doc_files import load_json, load_yaml, read_text
+    from .doc_files import load_document, load_json, read_text
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"config file {path} does not exist")
-    text = read_text(path, "config file")  # a directory, FIFO, huge or non-UTF-8 file: a ValueError naming it
-    if str(path).endswith((".yaml", ".yml")):
-        data = load_yaml(text, path, "config file", _yaml_loader())  # aliases bounded, duplicate keys refused
-    else:
-        data = load_json(text, path, "config file")  # duplicate keys refused
+    if path.suffix in (".yaml", ".yml", ".json"):  # aliases bounded, duplicate keys refused, YAML 1.2 numbers
+        data = load_document(path, "config file")
+    else:  # a config.json-like file of another name: JSON
+        data = load_json(read_text(path, "config file"), path, "config file")
     if not isinstance(data, dict):
         raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
     try:

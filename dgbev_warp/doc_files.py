@@ -8,6 +8,8 @@
   key in a mapping, every key a plain scalar (a string, number, boolean or null); merge keys (``<<: *base``) merge
   as YAML says, a key given in the mapping itself overriding the merged one.
 * :func:`load_json`: a JSON document; a duplicate key in an object is refused.
+* :func:`load_document`: a ``.yaml`` / ``.yml`` / ``.json`` file read with the above, YAML numbers as YAML 1.2 reads
+  them (:func:`yaml12_loader`): the one reader of rig files and config files.
 * :func:`short_repr`: a value's ``repr`` bounded in length (and in the time it takes), for error messages.
 
 Every error is a :class:`DocumentError` (a ``ValueError``) whose message starts with ``<what> <path>``.
@@ -204,3 +206,57 @@ def load_yaml(text: str, path, what: str, base=None):
         raise DocumentError(f"{what} {path} is nested too deeply") from None
     except (ValueError, OverflowError) as exc:  # a constructor's own conversion (int / float of a scalar)
         raise DocumentError(f"{what} {path}: a value could not be read ({short_repr(str(exc))})") from None
+
+
+_YAML12 = None
+
+
+def yaml12_loader():
+    """``yaml.SafeLoader`` with YAML 1.2's numbers: PyYAML follows YAML 1.1, which reads ``1:30`` as the base-60
+    integer 90, ``012`` as octal 10, and ``1e-3`` or ``1.0e400`` (no dot or no exponent sign) as strings."""
+    global _YAML12
+    if _YAML12 is not None:
+        return _YAML12
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    int_tag, float_tag = "tag:yaml.org,2002:int", "tag:yaml.org,2002:float"
+    Loader.yaml_implicit_resolvers = {k: [(tag, rx) for tag, rx in v if tag not in (int_tag, float_tag)]
+                                      for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(int_tag, re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$"),
+                                 list("-+0123456789"))
+    Loader.add_implicit_resolver(
+        float_tag, re.compile(r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?|[-+]?\.(?:inf|Inf|INF)"
+                              r"|\.(?:nan|NaN|NAN))$"), list("-+0123456789."))
+
+    def to_int(loader, node):
+        v = loader.construct_scalar(node)
+        return int(v[2:], 8) if v.startswith("0o") else int(v[2:], 16) if v.startswith("0x") else int(v, 10)
+
+    def to_float(loader, node):
+        v = loader.construct_scalar(node).lower()
+        return float(v.replace(".inf", "inf").replace(".nan", "nan"))
+
+    Loader.add_constructor(int_tag, to_int)
+    Loader.add_constructor(float_tag, to_float)
+    _YAML12 = Loader
+    return Loader
+
+
+DOCUMENT_SUFFIXES = (".yaml", ".yml", ".json")
+
+
+def load_document(path, what: str):
+    """The parsed document of a ``.yaml`` / ``.yml`` / ``.json`` file: :func:`read_text`, then :func:`load_yaml`
+    (with :func:`yaml12_loader`) or :func:`load_json` by the suffix. A ``ValueError`` names ``what`` and the file."""
+    p = Path(path)
+    if p.suffix not in DOCUMENT_SUFFIXES:
+        raise DocumentError(f"{what} {p}: expected a .yaml, .yml or .json file")
+    text = read_text(p, what)
+    if p.suffix in (".yaml", ".yml"):
+        return load_yaml(text, p, what, yaml12_loader())
+    return load_json(text, p, what)

@@ -12,13 +12,16 @@ Convention:
       about +z from +x, velocity ``(vx, vy)`` m/s (NaN without a velocity head), sorted by score.
 
 The images go through the evaluation's own preprocessing (:class:`~dgbev_warp.training.batch.BatchBuilder` without
-augmentation: resize and crop to the paper's input geometry of ``dataset``, one homography warp), so a sample of a
-dataset gives the boxes ``train/run.py --eval-only`` scores for it.
+augmentation: resize and crop to the paper's input geometry of the images' rig, one homography warp), so a sample of
+a dataset gives the boxes ``train/run.py --eval-only`` scores for it. The rig is a built-in name, a rig file
+(``docs/rigs.md``) or a :class:`~dgbev_warp.rigs.Rig`, given to :meth:`Inference.from_checkpoint` (``rig=``) or per
+call (``dataset=``).
 
 Example (after ``bash scripts/main.sh``; README "Use")::
 
     det = Inference.from_checkpoint("runs/cpu_smoke/checkpoints/last.pt")
     boxes = det(images, intrinsics, cam2ego, dataset="nuscenes")   # boxes.centers [M, 3], boxes.scores [M]
+    van = Inference.from_checkpoint("runs/cpu_smoke/checkpoints/last.pt", rig="my_van.yaml")
 """
 from __future__ import annotations
 
@@ -29,7 +32,9 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from .config import DATASETS, ExperimentConfig, from_dict, rig_of
+from .config import ExperimentConfig, from_dict
+from .constants import RIGS
+from .rigs import Rig, get_rig
 
 __all__ = ["Detections", "Inference"]
 
@@ -59,14 +64,16 @@ class Inference:
     stored in it: no dataset is needed)."""
 
     def __init__(self, cfg: ExperimentConfig, state: dict, class_names: list[str], with_velocity: bool,
-                 train_dataset: str, device: str | torch.device = "cpu"):
+                 train_rig: Rig | str, device: str | torch.device = "cpu", rig: Rig | str | None = None):
         from .training.dg_hooks import DGHooks
 
         self.cfg = cfg
         self.device = _device(device)
-        self.train_dataset = train_dataset
+        self.train_rig = _rig(train_rig, "train_rig")
+        self.train_dataset = self.train_rig.spec  # the training rig as the config names it
+        self.rig = self.train_rig if rig is None else _rig(rig, "rig")  # the images' rig when a call names none
         self.class_names = list(class_names)
-        self.dg = DGHooks(cfg, train_dataset, self.device)
+        self.dg = DGHooks(cfg, self.train_rig, self.device)
         info = SimpleNamespace(class_names=self.class_names, has_velocity=bool(with_velocity))
         self.model = self.dg.build_model(info, cfg).to(self.device).eval()
         _check_weights(self.model, state)
@@ -74,9 +81,10 @@ class Inference:
         self._builders = {}
 
     @classmethod
-    def from_checkpoint(cls, path, device: str | torch.device = "cpu") -> "Inference":
+    def from_checkpoint(cls, path, device: str | torch.device = "cpu", rig: Rig | str | None = None) -> "Inference":
         """Load ``path`` (a ``train/run.py`` checkpoint: ``last.pt``, ``best.pt``, ``step-*.pt``). A file without a
-        config (bare weights) is a ``ValueError``: the network cannot be rebuilt from tensors alone."""
+        config (bare weights) is a ``ValueError``: the network cannot be rebuilt from tensors alone. ``rig``: the rig
+        the images will come from (a built-in name, a rig file or a :class:`Rig`; default: the training rig)."""
         from .training.checkpoint import load_checkpoint
 
         device = _device(device)
@@ -95,32 +103,27 @@ class Inference:
         with_vel = meta.get("with_velocity", any(k.startswith("head.") and ".vel." in k for k in state))
         try:
             return cls(cfg, state, meta.get("class_names", ["vehicle"]), with_vel,
-                       meta.get("train_dataset", cfg.train_dataset), device)
+                       meta.get("train_dataset", cfg.train_dataset), device, rig)
         except _WeightsMismatch as exc:
             raise ValueError(f"checkpoint {path}: {exc}. Its weights and its config belong to different runs; use "
                              f"the checkpoint as train/run.py wrote it") from None
 
     # ---------------------------------------------------------------------------------------------------------------
-    def _builder(self, dataset: str):
+    def _builder(self, rig: Rig):
         from .training.batch import BatchBuilder
 
-        if dataset not in self._builders:
-            self._builders[dataset] = BatchBuilder(self.cfg, dataset, self.device, self.dg)
-        return self._builders[dataset]
+        if rig.spec not in self._builders:
+            self._builders[rig.spec] = BatchBuilder(self.cfg, rig, self.device, self.dg)
+        return self._builders[rig.spec]
 
     @torch.no_grad()
-    def __call__(self, images, intrinsics, cam2ego, dataset: str | None = None,
+    def __call__(self, images, intrinsics, cam2ego, dataset: Rig | str | None = None,
                  score_threshold: float | None = None, max_boxes: int = 100) -> Detections:
         """Boxes of one sample (module docstring for the conventions). ``dataset``: the rig the images come from
-        (``nuscenes``, ``lyft``, ``waymo`` or a rig file), which picks the input geometry for them; default: the
-        training rig. ``score_threshold``: in [0, 1], default the config's ``train.eval_score_threshold`` (what the
-        evaluation keeps); ``max_boxes``: an int >= 1."""
-        dataset = dataset or self.train_dataset
-        try:
-            rig_of(dataset)
-        except ValueError as exc:
-            raise ValueError(f"dataset must be one of {', '.join(DATASETS)} or a rig file (.yaml / .yml / .json); it "
-                             f"picks the input geometry: {exc}") from None
+        (``nuscenes``, ``lyft``, ``waymo``, a rig file or a :class:`Rig`), which picks the input geometry for them;
+        default: the ``rig`` given when loading, else the training rig. ``score_threshold``: in [0, 1], default the
+        config's ``train.eval_score_threshold`` (what the evaluation keeps); ``max_boxes``: an int >= 1."""
+        rig = self.rig if dataset is None or (isinstance(dataset, str) and not dataset) else _rig(dataset, "dataset")
         if score_threshold is not None:
             if isinstance(score_threshold, bool) or not isinstance(score_threshold, (int, float, np.floating)) \
                     or not 0.0 <= float(score_threshold) <= 1.0:
@@ -148,7 +151,7 @@ class Inference:
                 "gt_centers": empty, "gt_sizes": empty, "gt_yaws": np.zeros(0), "gt_velocities": np.zeros((0, 2)),
                 "gt_labels": np.zeros(0, np.int64), "gt_num_lidar_pts": None, "gt_num_radar_pts": None,
                 "gt_attributes": None}
-        batch = self._builder(dataset)([item], None, self.model.stride, with_depth_targets=False)
+        batch = self._builder(rig)([item], None, self.model.stride, with_depth_targets=False)
         out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                          depth_scale=batch.depth_scale)
         thr = self.cfg.train.eval_score_threshold if score_threshold is None else float(score_threshold)
@@ -156,6 +159,15 @@ class Inference:
         a = {k: v.float().cpu().numpy() for k, v in det.items()}
         return Detections(a["centers"], a["sizes"], a["yaws"], a["velocities"], a["scores"],
                           a["labels"].astype(np.int64), self.class_names)
+
+
+def _rig(spec, name: str) -> Rig:
+    """``spec`` (a rig name, a rig file path or a :class:`Rig`) resolved; a ``ValueError`` names the argument."""
+    try:
+        return get_rig(spec)
+    except ValueError as exc:
+        raise ValueError(f"{name} must be one of {', '.join(RIGS)} or a rig file (.yaml / .yml / .json), or a Rig; "
+                         f"it picks the input geometry: {exc}") from None
 
 
 class _WeightsMismatch(ValueError):

@@ -151,7 +151,7 @@ table1-cpu)
   fi
   "${t1[@]}" --collect > "$dir/logs/collect.log" 2>&1 || tail -5 "$dir/logs/collect.log"
   # the EVAL_CELLS' models on the EVAL_RIG rig (skipped when EVAL_RIG is empty), each once, while time is left
-  rig=${EVAL_RIG-dgbev_warp/data/synth/rig_files/examples/van4.yaml}
+  rig=${EVAL_RIG-dgbev_warp/rigs/rig_files/examples/van4.yaml}
   if [ -n "$rig" ]; then
     tag=$(basename "$rig"); tag=eval-${tag%.*}; mkdir -p "$dir/$tag"
     for c in ${EVAL_CELLS:-lyft2nus-source_only-s0 lyft2nus-dgbev-s0 lyft2nus-oracle-s0}; do

@@ -31,8 +31,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 MODULES = {
-    "rig_file": "dgbev_warp/data/synth/rig_file.py",
-    "rig_settings": "dgbev_warp/data/synth/rig_settings.py",
+    "rig_file": "dgbev_warp/rigs/file.py",
+    "rig_settings": "dgbev_warp/rigs/settings.py",
     "visibility": "dgbev_warp/eval/visibility.py",
     "exports": "dgbev_warp/training/exports.py",
     "infer": "dgbev_warp/infer.py",

@@ -80,7 +80,7 @@ def test_yaw_labels_follow_every_augmentation(rendered):
     d = cfg.data
     assert d.flip and d.bev_flip and d.rot_range_deg > 0 and d.bev_rot_range_deg > 0 and d.bev_scale_range != (1, 1)
     dev = torch.device("cpu")
-    builder = BatchBuilder(cfg, "nuscenes", dev, DGHooks(cfg, "nuscenes", dev))
+    builder = BatchBuilder(cfg, get_rig("nuscenes"), dev, DGHooks(cfg, get_rig("nuscenes"), dev))
     items = [_item(scene, rig, masks, k) for k in range(scene.num_objects)]
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255

@@ -15,7 +15,8 @@ import torch.multiprocessing as mp
 from dgbev_warp.model.losses import box_l1_loss, depth_loss, gaussian_focal_loss
 from dgbev_warp.training.checkpoint import load_checkpoint
 from dgbev_warp.training.cli import build_config, main, parse_args
-from dgbev_warp.training.distributed import reduce_mean, state_hash
+from dgbev_warp.model.reduce import reduce_mean
+from dgbev_warp.training.distributed import state_hash
 from dgbev_warp.training.trainer import Trainer
 
 REPO = Path(__file__).resolve().parents[1]

@@ -6,9 +6,14 @@ import pytest
 import torch
 import torch.nn as nn
 
-from dgbev_warp.dg.difl import (DIFL_THRESHOLD_PRESETS, DIFLConfig, DIFLHead, ce_domain_loss, focal_domain_loss,
+from dgbev_warp.dg.difl import (DIFLConfig, DIFLHead, ce_domain_loss, focal_domain_loss,
                                 grad_reverse, grl_lambda, ordinal_domain_loss, pseudo_domain_labels,
                                 uniform_thresholds)
+
+# Supplement C: focal-length thresholds (pixels of the 704-wide input) per source dataset
+PAPER_THRESHOLDS = {"nuscenes": (500.0, 550.0, 600.0, 650.0, 700.0, 750.0),
+                    "waymo": (600.0, 650.0, 700.0, 750.0, 800.0, 850.0, 900.0),
+                    "lyft": (500.0, 550.0, 600.0, 650.0)}
 
 
 def test_grl_is_identity_forward_and_minus_lambda_grad_backward(device):
@@ -40,13 +45,13 @@ def test_ordinal_loss_hand_computed(device):
 
 
 def test_labels_of_known_focal_lengths_and_tie_rule():
-    t = DIFL_THRESHOLD_PRESETS["nuscenes"]  # 500 .. 750, 6 thresholds -> 7 classes
+    t = PAPER_THRESHOLDS["nuscenes"]  # 500 .. 750, 6 thresholds -> 7 classes
     f = torch.tensor([400.0, 499.9, 500.0, 525.0, 550.0, 749.0, 750.0, 900.0])
     assert pseudo_domain_labels(f, t).tolist() == [0, 0, 1, 1, 2, 5, 6, 6]
     assert pseudo_domain_labels(f.double(), t).dtype == torch.int64
-    assert uniform_thresholds(600.0, 900.0, 6) == DIFL_THRESHOLD_PRESETS["waymo"]
+    assert uniform_thresholds(600.0, 900.0, 6) == PAPER_THRESHOLDS["waymo"]
     cfg = DIFLConfig(uniform=(500.0, 650.0, 3), loss="ordinal")
-    assert cfg.resolved_thresholds() == DIFL_THRESHOLD_PRESETS["lyft"] and cfg.num_outputs == 8
+    assert cfg.resolved_thresholds() == PAPER_THRESHOLDS["lyft"] and cfg.num_outputs == 8
     assert DIFLConfig(thresholds=(1.0, 2.0, 3.0), loss="ce").num_outputs == 4  # K+2 classes
     # gamma(k, l) = 1 iff f < t_k, for every k: the ordinal targets implied by the labels
     lab = pseudo_domain_labels(f, t)
@@ -79,9 +84,9 @@ def test_classifier_gradient_reaches_backbone_reversed():
 
 
 def test_lambda_schedules():
-    c = DIFLConfig(grl_lambda=0.3)
+    c = DIFLConfig(grl_lambda=0.3, thresholds=(500.0, 600.0))
     assert grl_lambda(c, 0.0) == 0.3 and grl_lambda(c, 0.7) == 0.3
-    g = DIFLConfig(grl_lambda=0.5, lambda_schedule="ganin")
+    g = DIFLConfig(grl_lambda=0.5, lambda_schedule="ganin", thresholds=(500.0, 600.0))
     assert grl_lambda(g, 0.0) == 0.0
     assert abs(grl_lambda(g, 0.25) - 0.5 * (2 / (1 + math.exp(-2.5)) - 1)) < 1e-12
     assert abs(grl_lambda(g, 1.0) - 0.5 * (2 / (1 + math.exp(-10)) - 1)) < 1e-12
@@ -100,7 +105,7 @@ def test_ce_and_focal_variants(device):
     assert abs(float(focal_domain_loss(logits, labels, 0.0)) - sum(nll) / 2) < 1e-6  # γ = 0 is CE
     # the head applies the configured loss (each checked by hand above) to its classifier's outputs, times loss_weight
     # (not compared with its own .loss/.logits: that would hold for any loss it picked)
-    thresholds = DIFL_THRESHOLD_PRESETS["nuscenes"]  # 500 ... 750, 6 thresholds
+    thresholds = PAPER_THRESHOLDS["nuscenes"]  # 500 ... 750, 6 thresholds
     standalone = {"ce": ce_domain_loss, "focal": lambda y, l: focal_domain_loss(y, l, 2.0),
                   "ordinal": ordinal_domain_loss}
     for loss, outputs in (("ce", len(thresholds) + 1), ("focal", len(thresholds) + 1),
@@ -138,6 +143,6 @@ def test_bad_input():
         ordinal_domain_loss(torch.zeros(2, 4), torch.tensor([0.0, 1.0]))
     with pytest.raises(TypeError, match="focal"):
         pseudo_domain_labels(torch.tensor([500]), (1.0,))
-    head = DIFLHead(DIFLConfig(in_channels=4, hidden_channels=8))
+    head = DIFLHead(DIFLConfig(in_channels=4, hidden_channels=8, thresholds=(500.0, 600.0)))
     with pytest.raises(ValueError, match="feats"):
         head.logits(torch.zeros(2, 5, 4, 4))

@@ -109,7 +109,7 @@ def test_what_a_preset_feeds_the_network_on_the_waymo_rig(tmp_path):
     d = cfg.data
     d.synth_dir, d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = str(tmp_path), 1, 1, 2, 0.05
     assert d.camera_visible_gt
-    dom = build_domain(cfg, "waymo", "train", torch.device("cpu"), log=lambda *a: None, progress=False)
+    dom = build_domain(cfg, get_rig("waymo"), "train", torch.device("cpu"), log=lambda *a: None, progress=False)
     kept = dropped = 0
     for i in range(len(dom.dataset)):
         item = dom.dataset[i]
@@ -119,5 +119,5 @@ def test_what_a_preset_feeds_the_network_on_the_waymo_rig(tmp_path):
         dropped += annotated - len(item["gt_labels"])
     assert kept > 0 and dropped > 0
     d.camera_visible_gt = False
-    dom = build_domain(cfg, "waymo", "train", torch.device("cpu"), log=lambda *a: None, progress=False)
+    dom = build_domain(cfg, get_rig("waymo"), "train", torch.device("cpu"), log=lambda *a: None, progress=False)
     assert sum(len(dom.dataset[i]["gt_labels"]) for i in range(len(dom.dataset))) == kept + dropped

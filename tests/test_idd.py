@@ -7,7 +7,8 @@ import scipy.linalg
 import torch
 
 from dgbev_warp.dg.homography import R_CAM2BODY, rotation_from_euler
-from dgbev_warp.dg.idd import (DEFAULT_F_REF, DepthBins, depth_bins_for, depth_scale_from_intrinsics,
+from dgbev_warp.rigs import get_rig
+from dgbev_warp.dg.idd import (DEFAULT_F_REF, DepthBins, depth_scale_from_intrinsics,
                                effective_pixel_size, equivalent_focal, reference_focal)
 
 
@@ -89,7 +90,7 @@ def test_equivalent_focal_and_documented_f_ref():
         k = _k(f, f, 352.0, 128.0)
         assert abs(float(equivalent_focal(k)) - f) < 1e-9 * f
     for name in ("nuscenes", "waymo", "lyft"):  # every source's bins reach past 50 m on the widest camera
-        bins = depth_bins_for(name)
+        bins = DepthBins(*get_rig(name).training.idd_depth_range)  # the paper's (tests/test_rig_files.py)
         last = bins.lo + (bins.num_bins - 1) * bins.step
         k = _k(nominal["nuscenes_back"], nominal["nuscenes_back"], 352.0, 128.0)
         assert last * float(depth_scale_from_intrinsics(k[None, None])) > 50.0, name
@@ -114,15 +115,12 @@ def test_reference_focal_is_in_704_wide_pixels():
         reference_focal(k, a_half, 0)
 
 
-def test_depth_bins_values_and_presets():
+def test_depth_bins_values():
     b = DepthBins(2.0, 90.0, 0.5)
     v = b.values(torch.float64)
     assert b.num_bins == 176 and v.shape == (176,)
     torch.testing.assert_close(v, torch.arange(2.0, 90.0, 0.5, dtype=torch.float64))
-    assert depth_bins_for("waymo", 1.0).values().tolist() == [float(x) for x in range(1, 60)]
-    assert depth_bins_for("lyft").lo == 1.0 and depth_bins_for("lyft").hi == 90.0
-    with pytest.raises(ValueError, match="dataset"):
-        depth_bins_for("kitti")
+    assert DepthBins(1.0, 60.0, 1.0).values().tolist() == [float(x) for x in range(1, 60)]
     with pytest.raises(ValueError, match="step"):
         DepthBins(1.0, 2.0, 0.0)
     with pytest.raises(ValueError, match="lo"):

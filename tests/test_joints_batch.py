@@ -19,7 +19,6 @@ import pytest
 import torch
 
 from dgbev_warp.config import apply_method, apply_override, get_preset
-from dgbev_warp.dg.difl import DIFL_THRESHOLD_PRESETS
 from dgbev_warp.dg.idd import DEFAULT_F_REF
 from dgbev_warp.training.batch import BatchBuilder
 from dgbev_warp.training.data_setup import build_domain
@@ -44,9 +43,9 @@ def setup(tmp_path_factory):
     d = cfg.data
     assert d.flip and d.rot_range_deg > 0 and d.bev_flip and d.bev_rot_range_deg > 0  # all augmentation on
     dev = torch.device("cpu")
-    dom = build_domain(cfg, SOURCE, "train", dev, log=lambda *a, **k: None, progress=False)
-    hooks = DGHooks(cfg, SOURCE, dev)
-    builder = BatchBuilder(cfg, SOURCE, dev, hooks)
+    dom = build_domain(cfg, get_rig(SOURCE), "train", dev, log=lambda *a, **k: None, progress=False)
+    hooks = DGHooks(cfg, get_rig(SOURCE), dev)
+    builder = BatchBuilder(cfg, get_rig(SOURCE), dev, hooks)
     items = [dom.dataset[i] for i in range(len(dom.dataset))]
     assert len(items) == 2 and all(len(it["gt_labels"]) > 0 for it in items)
     batches = []
@@ -90,7 +89,7 @@ def test_idd_depth_scale_uses_the_resized_focal_length(setup):
 
 def test_difl_labels_are_classes_of_the_post_augmentation_focal(setup):
     _, _, hooks, builder, items, batches = setup
-    thresholds = np.array(DIFL_THRESHOLD_PRESETS[SOURCE])
+    thresholds = np.array(get_rig(SOURCE).training.difl_thresholds)  # the paper's (tests/test_rig_files.py)
     assert tuple(hooks.difl_thresholds) == tuple(thresholds)
     labels = []
     for _, batch in batches:

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import torch
 
-from dgbev_warp.config import get_preset, rig_of
+from dgbev_warp.config import get_preset
 from dgbev_warp.dg.homography import eulers_from_rotations
 from dgbev_warp.training.augment import hflip_matrix, rotate_matrix
 from dgbev_warp.training.batch import BatchBuilder
@@ -49,7 +49,7 @@ def _item(k: int) -> dict:
 
 def _draws():
     cfg = _cfg()
-    builder = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), DGHooks(cfg, cfg.train_dataset,
+    builder = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), DGHooks(cfg, get_rig(cfg.train_dataset),
                                                                                torch.device("cpu")))
     items = [_item(k) for k in range(DRAWS)]
     host = builder.prepare(items, [np.random.default_rng(1000 + k) for k in range(DRAWS)])
@@ -60,7 +60,7 @@ def test_image_augmentation_draws_fill_the_configured_ranges():
     cfg, host, _ = _draws()
     d = cfg.data
     h_in, w_in = cfg.resolved_input_size()
-    k = rig_of(cfg.train_dataset).native_width / 704.0
+    k = get_rig(cfg.train_dataset).native_width / 704.0
     lo, hi = (w_in / W) * (1 + d.resize_delta[0] * k), (w_in / W) * (1 + d.resize_delta[1] * k)
     rs, angles, flips, crops = [], [], [], []
     for A in host.img_aug[:, 0]:

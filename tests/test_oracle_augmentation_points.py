@@ -109,8 +109,8 @@ COMBOS = [c for c in itertools.product((False, True), repeat=4)]
 @pytest.mark.parametrize("dpa", ["off", "points", "closed_form"])
 def test_points_land_on_their_markers_for_every_augmentation(dpa, monkeypatch):
     cfg = _config(dpa)
-    dg = DGHooks(cfg, cfg.train_dataset, torch.device("cpu"))
-    builder = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+    dg = DGHooks(cfg, get_rig(cfg.train_dataset), torch.device("cpu"))
+    builder = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), dg)
     mean = np.array(IMAGENET_MEAN)[:, None, None] * 255.0
     std = np.array(IMAGENET_STD)[:, None, None] * 255.0
     checked = 0

@@ -50,8 +50,8 @@ def test_idd_scales_difl_labels_and_depth_targets_of_a_batch_of_two(train):
     from dgbev_warp.training.dg_hooks import DGHooks
 
     cfg = _cfg()
-    dg = DGHooks(cfg, cfg.train_dataset, torch.device("cpu"))
-    bb = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+    dg = DGHooks(cfg, get_rig(cfg.train_dataset), torch.device("cpu"))
+    bb = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), dg)
     items = [_item(0, [(400, 224, 300.0, 330.0), (320, 240, 150.0, 140.0)]),
              _item(1, [(480, 270, 500.0, 480.0), (200, 150, 90.0, 100.0)])]
     rngs = [np.random.default_rng(5), np.random.default_rng(6)] if train else None
@@ -94,7 +94,7 @@ def _hooks(*sets):
     for s in sets:
         apply_override(cfg, s)
     cfg.validate()
-    return cfg, DGHooks(cfg, cfg.train_dataset, torch.device("cpu"))
+    return cfg, DGHooks(cfg, get_rig(cfg.train_dataset), torch.device("cpu"))
 
 
 def test_each_component_is_switched_and_set_from_the_config():
@@ -139,7 +139,7 @@ def test_the_domain_loss_uses_the_batchs_labels_and_its_weight():
         model = dg.build_model(SimpleNamespace(class_names=["vehicle"], has_velocity=False), cfg)
         assert "domain_head.classifier.fc.weight" in dict(model.named_parameters()) or \
             any(k.startswith("domain_head.") for k in model.state_dict())
-        bb = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+        bb = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), dg)
         batch = bb([_item(0, [(400, 224, 300.0, 330.0), (320, 240, 150.0, 140.0)])], [np.random.default_rng(1)], 16,
                    with_depth_targets=False)
         out = model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
@@ -161,7 +161,7 @@ def test_dpa_turns_each_training_camera_within_its_ranges_and_keeps_its_position
 
     cfg, dg = _hooks("dpa.enabled=true", "dpa.mode=closed_form", "dpa.yaw_range=0.05", "dpa.pitch_range=0.03",
                      "dpa.roll_range=0.0")
-    bb = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+    bb = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), dg)
     items = [_item(0, [(400, 224, 300.0, 330.0), (320, 240, 150.0, 140.0)]),
              _item(1, [(480, 270, 500.0, 480.0), (200, 150, 90.0, 100.0)])]
     batch = bb(items, [np.random.default_rng(3), np.random.default_rng(4)], 16, with_depth_targets=False)

@@ -45,7 +45,7 @@ def inference():
     from dgbev_warp.training.dg_hooks import DGHooks
 
     cfg = _cfg()
-    model = DGHooks(cfg, "nuscenes", torch.device("cpu")).build_model(
+    model = DGHooks(cfg, get_rig("nuscenes"), torch.device("cpu")).build_model(
         SimpleNamespace(class_names=["vehicle"], has_velocity=True), cfg)
     return Inference(cfg, model.state_dict(), ["vehicle"], True, "nuscenes")
 
@@ -92,7 +92,7 @@ def _model_state(cfg, with_velocity, names=("vehicle",), dataset=None):
 
     from dgbev_warp.training.dg_hooks import DGHooks
 
-    return DGHooks(cfg, dataset or cfg.train_dataset, torch.device("cpu")).build_model(
+    return DGHooks(cfg, get_rig(dataset or cfg.train_dataset), torch.device("cpu")).build_model(
         SimpleNamespace(class_names=list(names), has_velocity=with_velocity), cfg).state_dict()
 
 

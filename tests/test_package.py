@@ -31,8 +31,8 @@ def test_rig_files_are_package_data():
     call = next(n for n in ast.walk(ast.parse((root / "setup.py").read_text()))
                 if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
     package_data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
-    globs = package_data["dgbev_warp.data.synth"]
-    pkg = root / "dgbev_warp" / "data" / "synth"
+    globs = package_data["dgbev_warp.rigs"]
+    pkg = root / "dgbev_warp" / "rigs"
     files = [p.relative_to(pkg).as_posix() for p in (pkg / "rig_files").rglob("*") if p.is_file()]
     assert {"rig_files/nuscenes.yaml", "rig_files/lyft.yaml", "rig_files/waymo.yaml"} <= set(files)
     assert any(f.startswith("rig_files/examples/") for f in files)

@@ -36,8 +36,8 @@ def _items(rig_name: str, synth_scale: float, n: int) -> list[dict]:
 
 def _train_cameras(cfg, n_samples: int = 96, seed: int = 0):
     """(K, img_aug, input width) of ``n_samples`` training samples' cameras, augmented as the trainer does."""
-    dg = DGHooks(cfg, cfg.train_dataset, CPU)
-    builder = BatchBuilder(cfg, cfg.train_dataset, CPU, dg)
+    dg = DGHooks(cfg, get_rig(cfg.train_dataset), CPU)
+    builder = BatchBuilder(cfg, get_rig(cfg.train_dataset), CPU, dg)
     items = _items(cfg.train_dataset, cfg.data.synth_scale, n_samples)
     rngs = [np.random.default_rng([seed, i, 7]) for i in range(n_samples)]
     host = builder.prepare(items, rngs)
@@ -45,8 +45,8 @@ def _train_cameras(cfg, n_samples: int = 96, seed: int = 0):
 
 
 def _eval_cameras(cfg, dataset: str):
-    dg = DGHooks(cfg, cfg.train_dataset, CPU)
-    builder = BatchBuilder(cfg, dataset, CPU, dg)
+    dg = DGHooks(cfg, get_rig(cfg.train_dataset), CPU)
+    builder = BatchBuilder(cfg, get_rig(dataset), CPU, dg)
     host = builder.prepare(_items(dataset, cfg.data.synth_scale, 1), None)
     return dg, torch.from_numpy(host.K), torch.from_numpy(host.img_aug), builder.input_hw
 

@@ -181,4 +181,4 @@ def test_an_empty_split_is_named_not_an_index_error(tmp_path):
     cfg = get_preset("nus2lyft")
     cfg.data.target_root = str(tmp_path)
     with pytest.raises(ValueError, match=rf"the val split of the lyft data at {tmp_path} holds no samples"):
-        build_domain(cfg, "lyft", "val", torch.device("cpu"), log=lambda *a: None)
+        build_domain(cfg, get_rig("lyft"), "val", torch.device("cpu"), log=lambda *a: None)

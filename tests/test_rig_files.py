@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dgbev_warp.config import ExperimentConfig, apply_override, resize_range
+from dgbev_warp.config import ExperimentConfig, apply_override
 from dgbev_warp.data.synth.rig_file import load_rig_file, read_rig_document, rig_from_document, save_rig_file, \
     validate_rig_document
 from dgbev_warp.data.synth.rig_settings import DEFAULT_F_REF, resolve_settings, RigSettings
@@ -47,14 +47,12 @@ def test_builtin_rig_files_reproduce_the_rigs_and_the_papers_settings(name):
     s = rig.training
     assert (s.input_size, s.resize_delta, rig.native_width, s.idd_depth_range, s.difl_thresholds) == \
         (size, delta, native, bins, th)
-    from dgbev_warp.dg.difl import DIFL_THRESHOLD_PRESETS
-    from dgbev_warp.dg.idd import DEFAULT_F_REF as IDD_F_REF, DEPTH_BIN_PRESETS
+    from dgbev_warp.dg.idd import DEFAULT_F_REF as IDD_F_REF
 
-    assert s.difl_thresholds == DIFL_THRESHOLD_PRESETS[name] and s.idd_depth_range == DEPTH_BIN_PRESETS[name]
-    assert DEFAULT_F_REF == IDD_F_REF
+    assert DEFAULT_F_REF == IDD_F_REF == 400.0
     # the config's rig-keyed values come from the rig: the paper's multiplicative range at the native width
     lo, hi = delta
-    assert resize_range(name) == pytest.approx((1 + lo * native / 704, 1 + hi * native / 704), rel=1e-12)
+    assert rig.resize_range() == pytest.approx((1 + lo * native / 704, 1 + hi * native / 704), rel=1e-12)
     cfg = ExperimentConfig()
     assert cfg.input_size_for(name) == size
 
@@ -258,7 +256,7 @@ def test_config_takes_rig_files_for_source_and_target(tmp_path):
     apply_override(cfg, f"data.source={p}")
     cfg.validate()
     assert cfg.input_size_for(str(p)) == (816, 704)  # the portrait camera's default height
-    lo, hi = resize_range(str(p))
+    lo, hi = get_rig(str(p)).resize_range()
     assert (lo, hi) == pytest.approx((1 - 0.04 * 800 / 704, 1 + 0.18 * 800 / 704))
     apply_override(cfg, f"data.target={tmp_path / 'nope.yaml'}")
     with pytest.raises(ValueError, match="data.target: rig file .*nope.yaml does not exist"):
@@ -280,7 +278,7 @@ def test_dg_settings_come_from_the_training_rig(tmp_path):
     cfg = ExperimentConfig()
     cfg.data.source = str(p)
     cfg.idd.enabled = True
-    hooks = DGHooks(cfg, str(p), torch.device("cpu"))
+    hooks = DGHooks(cfg, get_rig(str(p)), torch.device("cpu"))
     assert hooks.depth_bins == (1.5, 40.0, cfg.model.depth_step)
     assert tuple(hooks.difl_thresholds) == (450.0, 520.0)
     assert math.isclose(get_rig(p).training.idd_depth_range[1], 40.0)

@@ -10,7 +10,7 @@ from dgbev_warp.training.table1 import scale_config, training_key
 
 def test_cpu_smoke_model_is_small():
     cfg = get_preset("cpu_smoke")
-    model = DGHooks(cfg, "lyft", torch.device("cpu")).build_model(
+    model = DGHooks(cfg, get_rig("lyft"), torch.device("cpu")).build_model(
         SimpleNamespace(class_names=["vehicle"], has_velocity=True), cfg)
     per_module = {}
     for name, p in model.named_parameters():

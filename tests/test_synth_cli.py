@@ -12,7 +12,8 @@ import pytest
 
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
-from dgbev_warp.data.synth.cli import MANIFEST, RENDERED, RIG_FORMATS, ensure_synthetic_dataset, main, prefetch
+from dgbev_warp.data.synth.cli import MANIFEST, RENDERED, ensure_synthetic_dataset, main, prefetch
+from dgbev_warp.rigs import get_rig
 
 CAMS = {"nuscenes": ("CAM_FRONT", "CAM_BACK"), "lyft": ("CAM_FRONT", "CAM_BACK"), "waymo": ("FRONT", "SIDE_LEFT")}
 
@@ -67,7 +68,7 @@ def test_incomplete_run_is_replaced_without_touching_user_files(rig, tmp_path):
     args = dict(rig=rig, out=out, scenes=1, val_scenes=1, samples_per_scene=1, scale=0.05, progress=False)
     ensure_synthetic_dataset(**args, generator=toy_generator([]))
     # RENDERED lists everything the writer put there: a re-render may delete exactly these entries
-    assert {p.name for p in out.iterdir()} <= set(RENDERED[RIG_FORMATS[rig]]) | {MANIFEST}
+    assert {p.name for p in out.iterdir()} <= set(RENDERED[get_rig(rig).format]) | {MANIFEST}
     manifest = json.loads((out / MANIFEST).read_text())
     (out / MANIFEST).write_text(json.dumps({**manifest, "complete": False}))  # as if the earlier run was killed
     (out / "my_notes.txt").write_text("the user's own file")

@@ -28,7 +28,6 @@ import torch.nn.functional as F
 from ..transfer import to_device
 
 __all__ = [
-    "DIFL_THRESHOLD_PRESETS",
     "DIFLConfig",
     "uniform_thresholds",
     "pseudo_domain_labels",
@@ -42,12 +41,6 @@ __all__ = [
     "DIFLHead",
 ]
 
-# Supplement C: focal-length thresholds (network-input pixels) per source dataset.
-DIFL_THRESHOLD_PRESETS: dict[str, tuple[float, ...]] = {
-    "nuscenes": (500.0, 550.0, 600.0, 650.0, 700.0, 750.0),
-    "waymo": (600.0, 650.0, 700.0, 750.0, 800.0, 850.0, 900.0),
-    "lyft": (500.0, 550.0, 600.0, 650.0),
-}
 LOSSES = ("ordinal", "ce", "focal")
 SCHEDULES = ("constant", "ganin")
 
@@ -63,10 +56,11 @@ def uniform_thresholds(alpha: float, beta: float, k: int) -> tuple[float, ...]:
 
 @dataclass
 class DIFLConfig:
-    """DIFL settings. Give ``thresholds`` (sorted, ≥ 1) or ``uniform = (alpha, beta, K)``."""
+    """DIFL settings. Give ``thresholds`` (sorted, ≥ 1; a run takes its training rig's, ``training.difl_thresholds``
+    of the rig file) or ``uniform = (alpha, beta, K)``."""
 
     enabled: bool = True
-    thresholds: tuple[float, ...] | None = DIFL_THRESHOLD_PRESETS["nuscenes"]
+    thresholds: tuple[float, ...] | None = None
     uniform: tuple[float, float, int] | None = None  # (alpha, beta, K): overrides thresholds when given
     loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
     focal_gamma: float = 2.0

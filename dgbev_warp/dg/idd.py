@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dgbev_warp.constants import DEFAULT_F_REF, REFERENCE_WIDTH
 from dgbev_warp.ops.validate import FLOATS, check_tensor, raise_first
 
 __all__ = [
@@ -41,15 +42,11 @@ __all__ = [
     "REFERENCE_WIDTH",
     "reference_focal",
     "DepthBins",
-    "DEPTH_BIN_PRESETS",
-    "depth_bins_for",
     "effective_pixel_size",
     "equivalent_focal",
     "depth_scale_from_intrinsics",
 ]
 
-DEFAULT_F_REF = 400.0  # reference focal length, pixels of a 704-wide input (docs/method.md, "IDD: c and f_ref")
-REFERENCE_WIDTH = 704  # the paper's input width: f_ref and DIFL's thresholds are in its pixels
 
 
 @dataclass(frozen=True)
@@ -76,18 +73,6 @@ class DepthBins:
         """``[D]`` bin values ``lo + k·step``."""
         k = torch.arange(self.num_bins, dtype=torch.float64, device=device)
         return (self.lo + k * self.step).to(dtype)
-
-
-# Scale-invariant bin ranges of the supplement (C) per *source* dataset; the step is BEVDepth's 0.5 (configurable).
-DEPTH_BIN_PRESETS: dict[str, tuple[float, float]] = {"nuscenes": (2.0, 90.0), "waymo": (1.0, 60.0), "lyft": (1.0, 90.0)}
-
-
-def depth_bins_for(dataset: str, step: float = 0.5) -> DepthBins:
-    """The paper's scale-invariant depth bins for a source dataset (``"nuscenes" | "waymo" | "lyft"``)."""
-    if dataset not in DEPTH_BIN_PRESETS:
-        raise ValueError(f"dataset must be one of {sorted(DEPTH_BIN_PRESETS)}, got {dataset!r}")
-    lo, hi = DEPTH_BIN_PRESETS[dataset]
-    return DepthBins(lo, hi, step)
 
 
 def _effective_projection(intrinsics: torch.Tensor, img_aug: torch.Tensor | None) -> torch.Tensor:

@@ -71,9 +71,7 @@ def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str
 
 
 def main(argv=None) -> int:
-    from ..config import rig_of
     from ..data.formats.classes import CLASS_MAPS
-    from ..data.synth.rigs import rig_label
     from ..training.checkpoint import load_checkpoint
     from ..training.data_setup import DomainData
     from ..training.distributed import DistInfo
@@ -88,7 +86,8 @@ def main(argv=None) -> int:
     try:
         ck = load_checkpoint(a.checkpoint, map_location="cpu")
         cfg, method = eval_config(ck, a.checkpoint, a.rig, a.samples, a.device, a.overrides)
-        label, train_label = rig_label(cfg.data.target), rig_label(cfg.data.source)
+        rigs = cfg.resolve_rigs()
+        label, train_label = rigs.target.name, rigs.source.name
         asked = a.out or Path(f"runs/eval-{label}-{time.strftime('%Y%m%d-%H%M%S')}")
         existed = asked.exists()
         out, locks = evaluation_folder(asked, f"eval-{label}")
@@ -100,10 +99,10 @@ def main(argv=None) -> int:
         device = resolve_device(cfg.train.device, info)
         # the training domain's class names and velocity flag, without its images: the model's head has one output
         # channel group per class (the readers' default vehicle class map) and a velocity branch or not
-        fmt = rig_of(cfg.data.source).format
+        fmt = rigs.source.format
         class_names = list(CLASS_MAPS["vehicle"][fmt].classes)
         with_vel = any(".vel." in k for k in state)
-        stub = DomainData(cfg.data.source, Path(), None, class_names, with_vel, True, fmt, train_label)
+        stub = DomainData(cfg.data.source, Path(), None, class_names, with_vel, True, fmt, train_label, rigs.source)
         trainer = Trainer(cfg, out, info, progress=not a.no_progress, train_data=stub)
         trainer.load_weights(a.checkpoint)
         report = trainer.evaluate(cfg.data.target)

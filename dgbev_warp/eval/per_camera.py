@@ -15,19 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..rigs.rig import centres_in_camera
 from .metrics import EvalConfig, evaluate_detections
-
-
-def centres_in_camera(centers, intrinsics, sensor2ego, width: int, height: int) -> np.ndarray:
-    """``[M]`` bool: which of the ego-frame ``centers [M, 3]`` project into the image with positive depth."""
-    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)  # [M, 3]
-    T = np.asarray(sensor2ego, dtype=np.float64)  # [4, 4] camera -> ego
-    p = (c - T[:3, 3]) @ T[:3, :3]  # [M, 3] camera frame: R^T (p - t)
-    z = p[:, 2]
-    uvw = p @ np.asarray(intrinsics, dtype=np.float64).T  # [M, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uvw[:, 0] / z, uvw[:, 1] / z
-    return (z > 0) & (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
 
 
 def _subset(boxes: dict, mask: np.ndarray) -> dict:

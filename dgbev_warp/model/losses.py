@@ -5,7 +5,7 @@ Convention:
     Depth: ``depth_logits [B, N, D, fH, fW]``, ``depth_targets [B, N, fH, fW]`` int64 bin index, ``-1`` = no LiDAR
     point (ignored). Box codes follow :mod:`center_targets` (``CODE_SIZE`` = 10, velocity last).
     Under DDP every normaliser (peak count, object count, valid depth cells) is averaged over the ranks
-    (:func:`dgbev_warp.training.distributed.reduce_mean`), so the ranks' averaged gradient is the global-batch one;
+    (:func:`dgbev_warp.model.reduce.reduce_mean`), so the ranks' averaged gradient is the global-batch one;
     the losses are then collectives: every rank must compute each of them every step.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from dgbev_warp.training.distributed import reduce_mean
+from dgbev_warp.model.reduce import reduce_mean
 
 __all__ = ["gaussian_focal_loss", "box_l1_loss", "depth_loss"]
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import ExperimentConfig, resize_range
+from ..config import ExperimentConfig
+from ..rigs import Rig
 from ..transfer import to_device
 from .augment import sample_bev_aug, sample_image_aug
 
@@ -57,11 +58,15 @@ class HostBatch:
 class BatchBuilder:
     """Builds :class:`ModelBatch` es for one dataset (its cameras and the experiment's augmentation settings)."""
 
-    def __init__(self, cfg: ExperimentConfig, dataset_name: str, device: torch.device, dg):
+    def __init__(self, cfg: ExperimentConfig, rig: Rig, device: torch.device, dg):
+        if not isinstance(rig, Rig):
+            raise TypeError(f"BatchBuilder: rig must be a resolved Rig (ExperimentConfig.resolve_rigs), got "
+                            f"{type(rig).__name__}")
         self.cfg = cfg
         self.device = device
-        self.input_hw = cfg.input_size_for(dataset_name)  # this dataset's own input geometry
-        self.resize_range = resize_range(dataset_name, cfg.data.resize_delta)  # multiplicative, around W_in / W
+        self.rig = rig
+        self.input_hw = cfg.input_size_for(rig)  # this rig's own input geometry
+        self.resize_range = rig.resize_range(cfg.data.resize_delta)  # multiplicative, around W_in / W
         self.dg = dg  # dgbev_warp.training.dg_hooks.DGHooks
         self.mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1) * 255.0
         self.std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1) * 255.0

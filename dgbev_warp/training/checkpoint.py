@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..load_errors import load_error_reason as _reason
+
 
 def rng_state() -> dict:
     state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]),
@@ -207,21 +209,6 @@ def save_checkpoint(path: Path, **content) -> None:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
-
-
-# torch's advice in its load errors: re-running with weights_only=False or allow-listing globals runs the file's code
-_UNSAFE_ADVICE = re.compile(r"weights_only[`'\"]?\s*(set to|=)\s*[`'\"]?False|safe_globals|file an issue|"
-                            r"trusted source|trust this|Weights only load failed|Check the documentation", re.I)
-
-
-def _reason(exc: BaseException) -> str:
-    """``exc``'s message without torch's advice on how to load the file unsafely; never empty."""
-    text = str(exc)
-    if "WeightsUnpickler error:" in text:
-        text = text.split("WeightsUnpickler error:", 1)[1]
-    parts = [p.strip() for p in re.split(r"(?<=[.!?])\s+|\n+", text) if p.strip()]
-    text = " ".join(p for p in parts if not _UNSAFE_ADVICE.search(p))
-    return text or type(exc).__name__
 
 
 def load_checkpoint(path: Path, map_location="cpu") -> dict:

@@ -296,9 +296,7 @@ def main(argv=None) -> int:
                    "dpa_branches": trainer.dg.dpa.stats.as_dict() if trainer.dg.dpa is not None else None}
         (out / "metrics.json").write_text(strict_json(metrics, indent=2))  # NaN -> null: any JSON parser reads it
         title = f"{cfg.name}: train on {cfg.train_dataset} ({cfg.method}), {trainer.step} steps"
-        from ..data.synth.rigs import rig_label
-
-        table = format_table({f"{cfg.method} / {rig_label(dom)}" + (" (source)" if dom == cfg.data.source
+        table = format_table({f"{cfg.method} / {trainer.rig_of(dom).name}" + (" (source)" if dom == cfg.data.source
                                                                     else " (target)"): r for dom, r in reports.items()})
         text = f"{title}\n{table}\n"
         if cfg.note:

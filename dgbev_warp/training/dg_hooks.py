@@ -15,7 +15,9 @@ import numpy as np
 import torch
 
 from ..config import ExperimentConfig
+from ..constants import DEFAULT_F_REF
 from ..grid import BEVGrid
+from ..rigs import Rig
 
 
 def _dpa_mode(d) -> dict:
@@ -24,16 +26,20 @@ def _dpa_mode(d) -> dict:
 
 
 class DGHooks:
-    def __init__(self, cfg: ExperimentConfig, train_dataset: str, device: torch.device):
-        from ..config import rig_of
+    def __init__(self, cfg: ExperimentConfig, train_rig: Rig, device: torch.device):
         from ..dg.dpa import DPAConfig, DynamicPerspectiveAugmentation
-        from ..dg.idd import DEFAULT_F_REF, DepthBins
+        from ..dg.idd import DepthBins
 
+        if not isinstance(train_rig, Rig):
+            raise TypeError(f"DGHooks: train_rig must be a resolved Rig (ExperimentConfig.resolve_rigs), got "
+                            f"{type(train_rig).__name__}")
         self.cfg = cfg
         self.device = device
-        self.input_width = cfg.resolved_input_size()[1]  # focal lengths are compared in 704-wide pixels
+        self.train_rig = train_rig
+        self.input_size = cfg.resolved_input_size(train_rig)
+        self.input_width = self.input_size[1]  # focal lengths are compared in 704-wide pixels
         m = cfg.model
-        rig = rig_of(train_dataset).training  # the training rig's IDD bins and DIFL thresholds (docs/rigs.md)
+        rig = train_rig.training  # the training rig's IDD bins and DIFL thresholds (docs/rigs.md)
         if cfg.idd.enabled:
             b = DepthBins(*rig.idd_depth_range, m.depth_step)
             self.depth_bins = (b.lo, b.hi, b.step)
@@ -63,7 +69,7 @@ class DGHooks:
                 kw[dst] = getattr(m, src)
         det_cfg = DetectorConfig(
             backbone=m.backbone, backbone_weights=m.backbone_weights, backbone_width=m.backbone_width,
-            input_size=cfg.resolved_input_size(), depth_bins=self.depth_bins, context_channels=m.context_channels,
+            input_size=self.input_size, depth_bins=self.depth_bins, context_channels=m.context_channels,
             grid=BEVGrid(m.grid_xbound, m.grid_ybound, m.grid_zbound), num_classes=len(train_data.class_names),
             with_velocity=train_data.has_velocity, ops_backend=m.ops_backend, depth_loss_weight=m.depth_loss_weight,
             cam_convs=m.cam_convs, heading_frame=m.heading_frame, **kw)

@@ -10,8 +10,8 @@ Convention:
       ``train.lr × G / train.lr_reference_batch`` (linear scaling), see docs/distributed.md.
     * the augmentation of the item in global-batch slot ``j`` of step ``s`` is drawn from its own generator
       ``default_rng([seed, s, j, 7])``, so it does not depend on ``K`` either.
-    * batch-dependent loss normalisers are averaged over ranks with :func:`reduce_mean`, so DDP's gradient average
-      equals the single-process gradient of the same global batch.
+    * batch-dependent loss normalisers are averaged over ranks with :func:`~dgbev_warp.model.reduce.reduce_mean`,
+      so DDP's gradient average equals the single-process gradient of the same global batch.
     * everything here is a no-op (or the identity) in a single process.
 """
 from __future__ import annotations
@@ -26,6 +26,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+
+from ..model.reduce import group_active, reduce_mean  # noqa: F401 (the loss normaliser lives with the losses)
 
 
 @dataclass(frozen=True)
@@ -96,27 +98,6 @@ def cleanup(info: DistInfo) -> None:
 
 
 # ---- collectives that are no-ops in a single process -------------------------------------------------------------
-def group_active() -> bool:
-    """True when a process group with more than one process is initialised (``torchrun --nproc_per_node>1``)."""
-    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-
-
-def reduce_mean(x: torch.Tensor) -> torch.Tensor:
-    """Mean of ``x`` over all processes (the mmdet ``reduce_mean(num_pos)`` rule), detached; ``x`` in one process.
-
-    Loss normalisers that count things in the batch (positive heatmap cells, matched objects, valid depth cells)
-    go through this: with ``loss_r = sum_r / mean_k(n_k)`` on rank ``r``, DDP's gradient average over ``K`` ranks is
-    ``sum_all / n_all``, exactly the single-process gradient of the global batch. Every rank must call it the same
-    number of times per step (it is a collective): never call it under a rank-dependent condition.
-    """
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"reduce_mean: x must be a torch.Tensor, got {type(x).__name__}")
-    x = x.detach()
-    if not group_active():
-        return x
-    y = x.float().clone()
-    dist.all_reduce(y, op=dist.ReduceOp.SUM)
-    return y / dist.get_world_size()
 
 
 def mean_over_ranks(values: dict[str, float], info: DistInfo, device: torch.device) -> dict[str, float]:

@@ -757,15 +757,16 @@ def prepare_data(scale: str, cells: list[tuple[str, str, int]], device: str | No
     for c in cells:
         cfg = scale_config(*c, scale, device)[0]
         dev = resolve_device(cfg.train.device, DistInfo())
-        d = cfg.data
-        for name, given in ((d.source, d.source_root), (d.target, d.target_root)):
+        d, rigs = cfg.data, cfg.resolve_rigs()
+        for rig, given in ((rigs.source, d.source_root), (rigs.target, d.target_root)):
+            name = rig.spec
             key = (name, given, d.synth_dir, d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene,
                    d.synth_scale, d.synth_seed, d.synth_device, dev.type)  # what data_root's folder depends on
             if key in seen:
                 continue
             seen.add(key)
             t0 = time.perf_counter()
-            root, _ = data_root(cfg, name, torch.device(dev), log=log, progress=False)
+            root, _ = data_root(cfg, rig, torch.device(dev), log=log, progress=False)
             log(f"table1: {name} data ready in {time.perf_counter() - t0:.0f} s: {root}")
             if root not in roots:
                 roots.append(root)

@@ -76,9 +76,10 @@ class Trainer:
         self._folder_open = False
         # train_data: given by an evaluation-only caller (python -m dgbev_warp.eval), which needs the training
         # domain's class names and velocity flag but not its images
-        self.train_data: DomainData = train_data or build_domain(cfg, cfg.train_dataset, "train", self.device,
+        self.rigs = cfg.resolve_rigs()  # data.source / data.target, resolved once for the whole run
+        self.train_data: DomainData = train_data or build_domain(cfg, self.rigs.train, "train", self.device,
                                                                  self.log, progress)
-        self.dg = DGHooks(cfg, self.train_data.name, self.device)
+        self.dg = DGHooks(cfg, self.rigs.train, self.device)
         self.model = self.dg.build_model(self.train_data, cfg).to(self.device)
         if use_channels_last(cfg.train.memory_format, self.device):
             # NHWC convolutions and batch norms (cuDNN's native layout under bf16: an H100 profile of a training step spent
@@ -86,7 +87,7 @@ class Trainer:
             self.model = self.model.to(memory_format=torch.channels_last)
         if cfg.train.compile != "off":
             compile_dense_modules(self.model, cfg.train.compile)
-        self.builder = BatchBuilder(cfg, self.train_data.name, self.device, self.dg)
+        self.builder = BatchBuilder(cfg, self.rigs.train, self.device, self.dg)
         # ddp_model = DDP(ForwardWithExtras(model)) under torchrun (K > 1), else ForwardWithExtras(model)
         self.model, self.ddp_model = wrap_model(self.model, self.info, self.device, sync_bn=cfg.train.sync_bn)
         self.global_batch = cfg.train.batch_size * self.info.world_size
@@ -371,14 +372,27 @@ class Trainer:
         return self.history
 
     # ---- evaluation --------------------------------------------------------------------------------------------
+    def rig_of(self, domain):
+        """The run's resolved rig of ``domain``: a :class:`~dgbev_warp.rigs.Rig`, or ``data.source`` /
+        ``data.target`` as the config names it."""
+        from ..rigs import Rig
+
+        if isinstance(domain, Rig):
+            return domain
+        for rig in (self.rigs.source, self.rigs.target):
+            if domain == rig.spec:
+                return rig
+        raise ValueError(f"{domain!r} is not a domain of this run (data.source {self.cfg.data.source!r}, data.target "
+                         f"{self.cfg.data.target!r})")
+
     @torch.no_grad()
-    def prepare_evaluation(self, dataset_names) -> None:
+    def prepare_evaluation(self, domains) -> None:
         """Open the validation split of every domain the run will evaluate, before a step trains: an empty split,
         a root of the wrong format or a synthetic set still to render is met now, not after the training. The
         sets are kept for :meth:`evaluate`."""
-        for name in dataset_names:
-            if name not in self._val_data:
-                self._val_data[name] = build_domain(self.cfg, name, "val", self.device, self.log, self.progress)
+        for rig in map(self.rig_of, domains):
+            if rig.spec not in self._val_data:
+                self._val_data[rig.spec] = build_domain(self.cfg, rig, "val", self.device, self.log, self.progress)
 
     def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None,
                  split: str = "val") -> dict:
@@ -390,15 +404,17 @@ class Trainer:
 
         if split not in ("val", "train"):
             raise ValueError(f"split must be 'val' or 'train', got {split!r}")
+        rig = self.rig_of(dataset_name)
+        dataset_name = rig.spec
         if split == "train":  # a diagnostic: the model's own training samples, unaugmented
-            data = build_domain(self.cfg, dataset_name, "train", self.device, self.log, self.progress)
+            data = build_domain(self.cfg, rig, "train", self.device, self.log, self.progress)
         else:
-            self.prepare_evaluation([dataset_name])
-            data = self._val_data[dataset_name]
+            self.prepare_evaluation([rig])
+            data = self._val_data[rig.spec]
         self.model.eval()
         # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
         # training domain's
-        builder = BatchBuilder(self.cfg, dataset_name, self.device, self.dg)
+        builder = BatchBuilder(self.cfg, rig, self.device, self.dg)
         n = len(data.dataset) if max_samples is None else min(len(data.dataset), int(max_samples))
         mine = np.arange(n)[self.info.rank::self.info.world_size]
         preds, gts, metas = [], [], []

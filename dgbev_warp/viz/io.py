@@ -143,7 +143,7 @@ def load_predictions(path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        from dgbev_warp.training.checkpoint import _reason
+        from dgbev_warp.load_errors import load_error_reason as _reason
 
         raise ValueError(f"predictions file {path} was refused by the safe loader (weights_only=True): it holds more "
                          f"than tensors and plain containers ({_reason(exc)[:300]}); a predictions file written by "
@@ -152,7 +152,7 @@ def load_predictions(path) -> dict:
         raise ValueError(f"predictions file {path} could not be read ({type(exc).__name__}): damaged, or not a "
                          "predictions file") from None
     except Exception as exc:  # noqa: BLE001 - truncated, damaged, not a torch file at all
-        from dgbev_warp.training.checkpoint import _reason
+        from dgbev_warp.load_errors import load_error_reason as _reason
 
         reason = _reason(exc)[:300] if str(exc) else ""
         raise ValueError(f"predictions file {path} could not be read: the file is not a predictions file, or is "

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-DATASETS = ("nuscenes", "lyft", "waymo")
+from dgbev_warp.constants import DATASETS
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-FORMATS = ("nuscenes", "lyft", "waymo")
+from dgbev_warp.constants import DATASETS as FORMATS
 
 
 def detect_format(root) -> str:

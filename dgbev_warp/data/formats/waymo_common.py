@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-CAMERA_NAMES = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT"}
+from dgbev_warp.rigs.waymo_names import CAMERA_NAMES, camera_enum  # noqa: F401 (the format's camera names)
+
 LASER_NAMES = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
 TOP_LASER = 1
 SPLIT_DIRS = {"train": "training", "val": "validation", "test": "testing"}
@@ -31,16 +32,6 @@ POSE = "[VehiclePoseComponent]."
 LIDAR = "[LiDARComponent]."
 LIDAR_CAL = "[LiDARCalibrationComponent]."
 COMPONENTS = ("camera_image", "camera_calibration", "lidar_box", "vehicle_pose", "lidar", "lidar_calibration")
-
-
-def camera_enum(name: str) -> int:
-    """Waymo camera enum for ``FRONT`` / ``CAM_FRONT`` / ``front`` style names."""
-    key = str(name).upper()
-    key = key[4:] if key.startswith("CAM_") else key
-    for v, n in CAMERA_NAMES.items():
-        if n == key:
-            return v
-    raise ValueError(f"camera name {name!r} has no Waymo camera enum; expected one of {list(CAMERA_NAMES.values())}")
 
 
 def extrinsic_from_sensor2ego(sensor2ego: np.ndarray) -> np.ndarray:

@@ -3,8 +3,7 @@
 The only domain shift between datasets generated for ``nuscenes`` / ``lyft`` / ``waymo`` is the camera rig: for a
 given ``(seed, scene index)`` the world (layout, objects, trajectories, appearance) is identical whatever the rig.
 
-Modules: :mod:`.rigs` (camera rigs; the built-in ones are the rig files in ``rig_files/``), :mod:`.rig_file`
-(the rig-file schema and loader), :mod:`.rig_settings` (a rig's training settings), :mod:`.rig_report` (the rig
-report), :mod:`.meshes` (trimesh templates), :mod:`.world` (scene + trajectories), :mod:`.device_scene` (Warp meshes
+The rigs themselves live in :mod:`dgbev_warp.rigs` (``rigs``, ``rig_file``, ``rig_settings`` and ``rig_report`` here
+re-export it). Modules: :mod:`.meshes` (trimesh templates), :mod:`.world` (scene + trajectories), :mod:`.device_scene` (Warp meshes
 of a scene at a time), :mod:`.camera_render`, :mod:`.lidar`, :mod:`.generate`, :mod:`.bench_render`.
 """

@@ -16,7 +16,7 @@ from dgbev_warp.bench.timing import measure
 from .camera_render import render_cameras
 from .device_scene import DeviceScene, as_torch_device
 from .generate import generate_samples
-from .rigs import get_rig
+from dgbev_warp.rigs import get_rig
 from .world import build_scene
 
 

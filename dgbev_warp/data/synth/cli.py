@@ -21,11 +21,11 @@ import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
+from dgbev_warp.constants import DATASETS as FORMATS
+
 MANIFEST = "dgbev_synth_manifest.json"
-FORMATS = ("nuscenes", "lyft", "waymo")
 MAX_RENDER_SIDE = 4096
 MAX_RENDER_PIXELS = MAX_RENDER_SIDE**2  # pixels of one rendered camera image (the renderer's buffers grow with them)
-RIG_FORMATS = {"nuscenes": "nuscenes", "lyft": "lyft", "waymo": "waymo"}  # the format each built-in rig writes
 # the top-level entries each format's writer creates in DIR (besides the manifest): all a re-render may delete
 RENDERED = {"nuscenes": ("v1.0-trainval", "samples", "maps"),
             "lyft": ("train_data", "train_images", "train_lidar", "maps", "split.json"),
@@ -153,7 +153,7 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     ``generator`` (default :func:`dgbev_warp.data.synth.generate.generate_samples`) is called as
     ``generator(rig=, scenes=, samples_per_scene=, scale=, seed=, device=)`` and yields ``(Sample, images)``.
     """
-    from dgbev_warp.data.synth.rigs import get_rig, rig_digest
+    from dgbev_warp.rigs import get_rig, rig_digest
 
     rig_spec = get_rig(rig)  # a ValueError names an unknown rig, or the file / camera / field of a bad rig file
     if isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale < float("inf"):
@@ -167,8 +167,8 @@ def ensure_synthetic_dataset(rig: str, out, scenes: int, val_scenes: int, sample
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if fmt == "waymo" and rig_spec.format != "waymo":
-        from dgbev_warp.data.formats.waymo_common import camera_enum
-        from dgbev_warp.data.synth.rig_file import check_waymo_names
+        from dgbev_warp.rigs.waymo_names import camera_enum
+        from dgbev_warp.rigs.file import check_waymo_names
 
         for c in rig_spec.cameras:
             camera_enum(c.name)  # the Waymo format knows five camera names only

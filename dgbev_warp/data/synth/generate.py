@@ -25,7 +25,7 @@ from dgbev_warp.data.sample import Boxes, CameraFrame, Sample
 from .camera_render import CameraStyle, render_cameras
 from .device_scene import DeviceScene, as_torch_device
 from .lidar import cast_lidar
-from .rigs import Rig, get_rig
+from dgbev_warp.rigs import Rig, get_rig
 from .world import SAMPLE_PERIOD_US, SCENE_DURATION_S, Scene, build_scene
 
 MAX_SAMPLES_PER_SCENE = int(SCENE_DURATION_S * 1e6 / SAMPLE_PERIOD_US)

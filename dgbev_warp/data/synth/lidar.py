@@ -18,7 +18,7 @@ from dgbev_warp.kernels import raycast
 from dgbev_warp.warp_runtime import launch, to_warp
 
 from .device_scene import DeviceScene
-from .rigs import LidarSpec
+from dgbev_warp.rigs import LidarSpec
 
 
 def cast_lidar(dscene: DeviceScene, spec: LidarSpec, ego2global: np.ndarray):
