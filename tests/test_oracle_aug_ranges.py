@@ -18,6 +18,7 @@ from dgbev_warp.dg.homography import eulers_from_rotations
 from dgbev_warp.training.augment import hflip_matrix, rotate_matrix
 from dgbev_warp.training.batch import BatchBuilder
 from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.rigs import get_rig
 
 H, W = 90, 150
 DRAWS = 150

@@ -23,6 +23,7 @@ from dgbev_warp.training import batch as batch_mod
 from dgbev_warp.training.augment import ImageAugParams
 from dgbev_warp.training.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
 from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.rigs import get_rig
 
 H, W = 96, 160  # stored image
 H_IN, W_IN = 64, 112  # network input

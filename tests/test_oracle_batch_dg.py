@@ -15,6 +15,7 @@ import torch
 
 from dgbev_warp.config import apply_override, get_preset
 from test_oracle_depth_target_batch import _pose, _targets_by_hand
+from dgbev_warp.rigs import get_rig
 
 
 def _cfg():

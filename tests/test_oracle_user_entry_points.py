@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from dgbev_warp.config import ExperimentConfig, apply_override, get_preset, to_dict
+from dgbev_warp.rigs import get_rig
 
 TINY = ["model.backbone_width=8", "model.context_channels=8", "model.neck_channels=16",
         "model.depthnet_channels=16", "model.bev_channels=16", "model.bev_neck_channels=8", "model.head_channels=8",

@@ -17,6 +17,7 @@ from dgbev_warp.data.formats.lyft_writer import write_lyft
 from dgbev_warp.data.formats.nuscenes_writer import write_nuscenes
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
+from dgbev_warp.rigs import get_rig
 
 SPLITS = {"toy-a": "train", "toy-b": "val"}
 TABLES = {"nuscenes": "v1.0-trainval", "lyft": "train_data"}

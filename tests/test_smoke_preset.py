@@ -6,6 +6,7 @@ import torch
 from dgbev_warp.config import from_dict, get_preset, to_dict
 from dgbev_warp.training.dg_hooks import DGHooks
 from dgbev_warp.training.table1 import scale_config, training_key
+from dgbev_warp.rigs import get_rig
 
 
 def test_cpu_smoke_model_is_small():
