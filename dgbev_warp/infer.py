@@ -11,7 +11,7 @@ Convention:
     * boxes come back in that ego frame: centre ``(x, y, z)`` (the box's geometric centre), size ``(l, w, h)``, yaw
       about +z from +x, velocity ``(vx, vy)`` m/s (NaN without a velocity head), sorted by score.
 
-The images go through the evaluation's own preprocessing (:class:`~dgbev_warp.training.batch.BatchBuilder` without
+The images go through the evaluation's own preprocessing (:class:`~dgbev_warp.pipeline.preprocess.Preprocessor`, no
 augmentation: resize and crop to the paper's input geometry of the images' rig, one homography warp), so a sample of
 a dataset gives the boxes ``train/run.py --eval-only`` scores for it. The rig is a built-in name, a rig file
 (``docs/rigs.md``) or a :class:`~dgbev_warp.rigs.Rig`, given to :meth:`Inference.from_checkpoint` (``rig=``) or per
@@ -27,12 +27,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import torch
 
 from .config import ExperimentConfig, from_dict
+from .pipeline.detector import WeightsMismatch, build_detector, load_weights
+from .pipeline.item import Item
 from .constants import RIGS
 from .rigs import Rig, get_rig
 
@@ -65,20 +66,16 @@ class Inference:
 
     def __init__(self, cfg: ExperimentConfig, state: dict, class_names: list[str], with_velocity: bool,
                  train_rig: Rig | str, device: str | torch.device = "cpu", rig: Rig | str | None = None):
-        from .training.dg_hooks import DGHooks
-
         self.cfg = cfg
         self.device = _device(device)
         self.train_rig = _rig(train_rig, "train_rig")
         self.train_dataset = self.train_rig.spec  # the training rig as the config names it
         self.rig = self.train_rig if rig is None else _rig(rig, "rig")  # the images' rig when a call names none
         self.class_names = list(class_names)
-        self.dg = DGHooks(cfg, self.train_rig, self.device)
-        info = SimpleNamespace(class_names=self.class_names, has_velocity=bool(with_velocity))
-        self.model = self.dg.build_model(info, cfg).to(self.device).eval()
-        _check_weights(self.model, state)
-        self.model.load_state_dict(state, strict=False)
-        self._builders = {}
+        self.detector = load_weights(build_detector(cfg, self.class_names, with_velocity, self.train_rig,
+                                                    self.device), state)
+        self.model, self.dg = self.detector.model, self.detector.hooks
+        self._preprocessors = {}
 
     @classmethod
     def from_checkpoint(cls, path, device: str | torch.device = "cpu", rig: Rig | str | None = None) -> "Inference":
@@ -104,17 +101,17 @@ class Inference:
         try:
             return cls(cfg, state, meta.get("class_names", ["vehicle"]), with_vel,
                        meta.get("train_dataset", cfg.train_dataset), device, rig)
-        except _WeightsMismatch as exc:
+        except WeightsMismatch as exc:
             raise ValueError(f"checkpoint {path}: {exc}. Its weights and its config belong to different runs; use "
                              f"the checkpoint as train/run.py wrote it") from None
 
     # ---------------------------------------------------------------------------------------------------------------
-    def _builder(self, rig: Rig):
-        from .training.batch import BatchBuilder
+    def _preprocessor(self, rig: Rig):
+        from .pipeline.preprocess import Preprocessor
 
-        if rig.spec not in self._builders:
-            self._builders[rig.spec] = BatchBuilder(self.cfg, rig, self.device, self.dg)
-        return self._builders[rig.spec]
+        if rig.spec not in self._preprocessors:
+            self._preprocessors[rig.spec] = Preprocessor(self.cfg, rig, self.device, self.dg)
+        return self._preprocessors[rig.spec]
 
     @torch.no_grad()
     def __call__(self, images, intrinsics, cam2ego, dataset: Rig | str | None = None,
@@ -144,14 +141,7 @@ class Inference:
                     and np.allclose(T[i, 3], [0, 0, 0, 1])):
                 raise ValueError(f"cam2ego[{i}] must be a rigid 4x4 pose (rotation, translation, last row 0 0 0 1), "
                                  f"got {T[i].tolist()}")
-        empty = np.zeros((0, 3))
-        item = {"token": "input", "images": imgs, "intrinsics": K, "sensor2ego": T, "ego2global": None,
-                "cameras": [{"name": f"cam{i}", "image_path": "", "intrinsics": K[i], "sensor2ego": T[i],
-                             "width": int(im.shape[2]), "height": int(im.shape[1])} for i, im in enumerate(imgs)],
-                "gt_centers": empty, "gt_sizes": empty, "gt_yaws": np.zeros(0), "gt_velocities": np.zeros((0, 2)),
-                "gt_labels": np.zeros(0, np.int64), "gt_num_lidar_pts": None, "gt_num_radar_pts": None,
-                "gt_attributes": None}
-        batch = self._builder(rig)([item], None, self.model.stride, with_depth_targets=False)
+        batch = self._preprocessor(rig)([Item.from_cameras(imgs, K, T)], self.model.stride)
         out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                          depth_scale=batch.depth_scale)
         thr = self.cfg.train.eval_score_threshold if score_threshold is None else float(score_threshold)
@@ -168,26 +158,6 @@ def _rig(spec, name: str) -> Rig:
     except ValueError as exc:
         raise ValueError(f"{name} must be one of {', '.join(RIGS)} or a rig file (.yaml / .yml / .json), or a Rig; "
                          f"it picks the input geometry: {exc}") from None
-
-
-class _WeightsMismatch(ValueError):
-    pass
-
-
-def _check_weights(model: torch.nn.Module, state: dict) -> None:
-    """``state`` holds ``model``'s tensors with its shapes (the domain classifier, a training-only head, may be
-    missing or extra), else a ``ValueError`` naming the tensors that differ."""
-    mine = model.state_dict()
-    missing = [k for k in mine if k not in state and not k.startswith("domain_head.")]
-    extra = [k for k in state if k not in mine and not k.startswith("domain_head.")]
-    shapes = [f"{k} {list(state[k].shape)} (the model: {list(v.shape)})" for k, v in mine.items()
-              if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != v.shape]
-    if missing or extra or shapes:
-        parts = [f"{len(shapes)} tensors of another shape, e.g. {', '.join(shapes[:3])}" if shapes else "",
-                 f"{len(missing)} of the model's tensors missing, e.g. {', '.join(missing[:3])}" if missing else "",
-                 f"{len(extra)} tensors the model does not have, e.g. {', '.join(extra[:3])}" if extra else ""]
-        raise _WeightsMismatch("the weights do not fit the model its config describes (another architecture): "
-                               + "; ".join(p for p in parts if p))
 
 
 def _device(device) -> torch.device:

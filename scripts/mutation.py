@@ -38,7 +38,7 @@ MODULES = {
     "infer": "dgbev_warp/infer.py",
     "checkpoint": "dgbev_warp/training/checkpoint.py",
     "run_folder": "dgbev_warp/training/run_folder.py",
-    "table1": "dgbev_warp/training/table1.py",
+    "table1": "dgbev_warp/training/table1_report.py",
     "per_camera": "dgbev_warp/eval/per_camera.py",
     "depth_target": "dgbev_warp/model/depth_target.py",
     "center_decode": "dgbev_warp/model/center_decode.py",

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from dgbev_warp.training.augment import BEVAugParams, ImageAugParams, resize_matrix, sample_image_aug
+from dgbev_warp.pipeline.augment import BEVAugParams, ImageAugParams, resize_matrix, sample_image_aug
 
 
 def test_resize_about_pixel_centres_maps_image_extent_to_image_extent():

@@ -22,8 +22,8 @@ from dgbev_warp.config import apply_method, get_preset
 from dgbev_warp.data.synth.camera_render import render_camera
 from dgbev_warp.data.synth.rigs import get_rig
 from dgbev_warp.data.synth.showroom import showroom_scene
-from dgbev_warp.training.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 
 # (category, variant, x, y, yaw): ego frame = the showroom's global frame (the ego pose is the identity)
 OBJECTS = [("vehicle.car", 0, 14.0, 3.0, 0.6), ("vehicle.car", 3, 9.0, -12.0, 2.2), ("vehicle.truck", 0, -16.0, 4.0, -1.0),

@@ -126,7 +126,7 @@ def test_radar_only_boxes_are_evaluated_like_the_devkit(written, tmp_path):
     from nuscenes.nuscenes import NuScenes
 
     from dgbev_warp.data.readers import open_dataset
-    from dgbev_warp.training.dataset import DetectionDataset
+    from dgbev_warp.pipeline.dataset import DetectionDataset
 
     root = written
     reader = open_dataset(root, "val", classes="nuscenes10")

@@ -121,7 +121,7 @@ def graph():
 
 def test_the_graph_sees_known_imports(graph):
     """The parser itself: imports the code is known to make are edges (relative, absolute, ``from pkg import mod``)."""
-    assert "dgbev_warp.rigs.registry" in graph["dgbev_warp.config"] or "dgbev_warp.rigs" in graph["dgbev_warp.config"]
+    assert "dgbev_warp.rigs" in graph["dgbev_warp.config.schema"]  # from ..rigs import Rig: the package
     assert "dgbev_warp.rigs.file" in graph["dgbev_warp.rigs.registry"]  # relative: from .file import ...
     assert "dgbev_warp.model.reduce" in graph["dgbev_warp.model.losses"]  # absolute
     assert "dgbev_warp.training.trainer" in graph["dgbev_warp.training.cli"]
@@ -143,7 +143,6 @@ def test_imports_go_down_the_layers(graph):
         f"  {a} ({la}) -> {b} ({lb})" for a, b, la, lb in up)
 
 
-@pytest.mark.xfail(strict=True, reason="config.py, training/table1.py and training/trainer.py are still over the limit")
 def test_no_module_over_600_lines():
     long = {str(p.relative_to(ROOT)): n for p in _modules().values()
             if (n := len(p.read_text().splitlines())) > MAX_LINES}

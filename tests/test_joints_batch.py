@@ -20,9 +20,9 @@ import torch
 
 from dgbev_warp.config import apply_method, apply_override, get_preset
 from dgbev_warp.dg.idd import DEFAULT_F_REF
-from dgbev_warp.training.batch import BatchBuilder
+from dgbev_warp.pipeline.batch import BatchBuilder
 from dgbev_warp.training.data_setup import build_domain
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.rigs import get_rig
 
 PAPER_WIDTH = 704  # focal lengths, f_ref and the DIFL thresholds are in pixels of a 704-wide input (paper)

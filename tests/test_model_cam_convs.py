@@ -7,7 +7,7 @@ import torch
 
 from dgbev_warp.config import apply_method, get_preset
 from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
-from dgbev_warp.training.augment import ImageAugParams
+from dgbev_warp.pipeline.augment import ImageAugParams
 
 K = torch.tensor([[[[800.0, 0.0, 790.0], [0.0, 780.0, 460.0], [0.0, 0.0, 1.0]]]])  # [1, 1, 3, 3]
 ORIG_HW, IN_HW, S = (900, 1600), (128, 352), 16

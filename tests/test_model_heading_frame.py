@@ -70,7 +70,7 @@ def test_the_bev_augmentation_keeps_the_ray_code_or_negates_it_once_per_flip(rot
     label together, so the ray code is unchanged; each flip negates it, while the image the features come from is not
     mirrored. That sign ambiguity is what the flip check of docs/results.md measures (the BEV flip quadruples the
     Oracle's axis error)."""
-    from dgbev_warp.training.augment import BEVAugParams
+    from dgbev_warp.pipeline.augment import BEVAugParams
 
     c, yaw = _scene(np.random.default_rng(seed))
     aug = BEVAugParams(rotate_deg=rot, scale=scale, flip_x=flip_x, flip_y=flip_y)

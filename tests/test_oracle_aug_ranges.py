@@ -15,9 +15,9 @@ import torch
 
 from dgbev_warp.config import get_preset
 from dgbev_warp.dg.homography import eulers_from_rotations
-from dgbev_warp.training.augment import hflip_matrix, rotate_matrix
-from dgbev_warp.training.batch import BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.augment import hflip_matrix, rotate_matrix
+from dgbev_warp.pipeline.batch import BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.rigs import get_rig
 
 H, W = 90, 150

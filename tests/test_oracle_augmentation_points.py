@@ -20,9 +20,9 @@ import torch
 from dgbev_warp.config import get_preset
 from dgbev_warp.data.formats.toy import CV_TO_FORWARD
 from dgbev_warp.training import batch as batch_mod
-from dgbev_warp.training.augment import ImageAugParams
-from dgbev_warp.training.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.augment import ImageAugParams
+from dgbev_warp.pipeline.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.rigs import get_rig
 
 H, W = 96, 160  # stored image

@@ -47,8 +47,8 @@ def _item(seed, cams):
 
 @pytest.mark.parametrize("train", [False, True])
 def test_idd_scales_difl_labels_and_depth_targets_of_a_batch_of_two(train):
-    from dgbev_warp.training.batch import BatchBuilder
-    from dgbev_warp.training.dg_hooks import DGHooks
+    from dgbev_warp.pipeline.batch import BatchBuilder
+    from dgbev_warp.pipeline.dg_hooks import DGHooks
 
     cfg = _cfg()
     dg = DGHooks(cfg, get_rig(cfg.train_dataset), torch.device("cpu"))
@@ -89,7 +89,7 @@ def test_idd_scales_difl_labels_and_depth_targets_of_a_batch_of_two(train):
 
 
 def _hooks(*sets):
-    from dgbev_warp.training.dg_hooks import DGHooks
+    from dgbev_warp.pipeline.dg_hooks import DGHooks
 
     cfg = _cfg()
     for s in sets:
@@ -129,7 +129,7 @@ def test_pseudo_domain_counts_and_the_input_width_of_the_labels():
 def test_the_domain_loss_uses_the_batchs_labels_and_its_weight():
     from types import SimpleNamespace
 
-    from dgbev_warp.training.batch import BatchBuilder
+    from dgbev_warp.pipeline.batch import BatchBuilder
 
     losses = {}
     for weight in (1.0, 2.5):
@@ -158,7 +158,7 @@ def test_the_domain_loss_uses_the_batchs_labels_and_its_weight():
 
 
 def test_dpa_turns_each_training_camera_within_its_ranges_and_keeps_its_position():
-    from dgbev_warp.training.batch import BatchBuilder
+    from dgbev_warp.pipeline.batch import BatchBuilder
 
     cfg, dg = _hooks("dpa.enabled=true", "dpa.mode=closed_form", "dpa.yaw_range=0.05", "dpa.pitch_range=0.03",
                      "dpa.roll_range=0.0")

@@ -18,7 +18,7 @@ import torch
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.model.center_targets import assign_targets
-from dgbev_warp.training.depth_error import DepthErrorBands
+from dgbev_warp.pipeline.depth_error import DepthErrorBands
 
 BINS = torch.tensor([2.0, 6.0, 12.0, 18.0, 25.0, 35.0, 45.0, 55.0], dtype=torch.float64)
 

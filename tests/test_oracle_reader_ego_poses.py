@@ -108,7 +108,7 @@ def desynced(request, tmp_path_factory):
 
 
 def test_lidar_points_project_to_the_devkit_pixels(desynced):
-    from dgbev_warp.training.dataset import DetectionDataset
+    from dgbev_warp.pipeline.dataset import DetectionDataset
 
     fmt, reader, pc_cls = desynced
     db = reader.db

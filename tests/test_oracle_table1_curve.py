@@ -18,7 +18,7 @@ from dgbev_warp.data.formats.lyft_writer import write_lyft
 from dgbev_warp.data.formats.nuscenes_writer import write_nuscenes
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.sample import Boxes
-from dgbev_warp.training import table1
+from dgbev_warp.training import table1, table1_runner
 from dgbev_warp.training.trainer import Trainer
 
 SPLITS = {"toy-a": "train", "toy-b": "val"}
@@ -57,7 +57,7 @@ def test_curve_points_and_rows_are_the_evaluations_they_claim(roots, monkeypatch
         cfg.data.camera_visible_gt = False  # every hand-written box counts: the curve's values, not visibility
         return cfg.validate(), sched
 
-    monkeypatch.setattr(table1, "scale_config", scale_config)
+    monkeypatch.setattr(table1_runner, "scale_config", scale_config)  # where a cell takes its config
     weights, trainers = {}, []
     real_train = Trainer.train
 

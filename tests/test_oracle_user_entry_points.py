@@ -4,7 +4,7 @@
   ``infer``'s docstring say numpy images are) reaches the network as ImageNet-normalised RGB: channel 0 of the left
   half is ``(255 − 0.485·255) / (0.229·255)``, channel 2 there ``(0 − 0.406) / 0.225``; the uint8 tensor input
   ``[N, 3, H, W]`` gives the same tensor.
-* resume: the README's list of what may differ on resume (run length, cadence, device, evaluation and data
+* resume: docs/training.md's list of what may differ on resume (run length, cadence, device, evaluation and data
   location), written out here key by key, each changed alone on a saved training checkpoint: accepted; a key of the
   model, the data or the optimisation: refused.
 * run-folder lock: a lock naming another host is never judged by a pid lookup on this one.
@@ -43,7 +43,7 @@ def inference():
     from types import SimpleNamespace
 
     from dgbev_warp.infer import Inference
-    from dgbev_warp.training.dg_hooks import DGHooks
+    from dgbev_warp.pipeline.dg_hooks import DGHooks
 
     cfg = _cfg()
     model = DGHooks(cfg, get_rig("nuscenes"), torch.device("cpu")).build_model(
@@ -91,7 +91,7 @@ def test_a_red_left_half_reaches_the_network_as_red(inference):
 def _model_state(cfg, with_velocity, names=("vehicle",), dataset=None):
     from types import SimpleNamespace
 
-    from dgbev_warp.training.dg_hooks import DGHooks
+    from dgbev_warp.pipeline.dg_hooks import DGHooks
 
     return DGHooks(cfg, get_rig(dataset or cfg.train_dataset), torch.device("cpu")).build_model(
         SimpleNamespace(class_names=list(names), has_velocity=with_velocity), cfg).state_dict()
@@ -156,7 +156,7 @@ def test_checkpoints_that_cannot_rebuild_the_model_are_refused(tmp_path):
 
 
 # ---- resume -------------------------------------------------------------------------------------------------
-# README "Checkpoints carry their config": only run length, cadence, device, evaluation and data-location keys may
+# docs/training.md "Checkpoints, resume and evaluation": only run length, cadence, device, evaluation and data-location keys may
 # differ on resume (with the same global batch); each key with another valid value
 MAY_DIFFER = {
     "train.steps": "37",  # run length

@@ -11,8 +11,8 @@ import torch
 
 from dgbev_warp.config import PRESETS, apply_method, get_preset
 from dgbev_warp.data.synth.rigs import get_rig
-from dgbev_warp.training.batch import BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.batch import BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.training.table1 import PAIRS, scale_config
 
 CPU = torch.device("cpu")

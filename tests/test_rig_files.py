@@ -270,7 +270,7 @@ def test_config_takes_rig_files_for_source_and_target(tmp_path):
 
 
 def test_dg_settings_come_from_the_training_rig(tmp_path):
-    from dgbev_warp.training.dg_hooks import DGHooks
+    from dgbev_warp.pipeline.dg_hooks import DGHooks
     import torch
 
     doc = _doc(training={"idd_depth_range": [1.5, 40.0], "difl_thresholds": [450.0, 520.0]})

@@ -4,7 +4,7 @@ from types import SimpleNamespace
 import torch
 
 from dgbev_warp.config import from_dict, get_preset, to_dict
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.training.table1 import scale_config, training_key
 from dgbev_warp.rigs import get_rig
 

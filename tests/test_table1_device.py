@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from dgbev_warp.training import table1
+from dgbev_warp.training import table1, table1_runner
 from dgbev_warp.training.trainer import Trainer
 
 quiet = dict(log=lambda *a: None)
@@ -83,7 +83,7 @@ def test_the_budget_is_looked_at_between_checkpoints_inside_a_curve_chunk(synth_
         cfg.train.steps, cfg.train.ckpt_every = 4, 2
         return cfg.validate(), table1.Schedule(curve_every=4, curve_samples=1)
 
-    monkeypatch.setattr(table1, "scale_config", scale_config)
+    monkeypatch.setattr(table1_runner, "scale_config", scale_config)  # where a cell takes its config
 
     real_time, ahead = table1.time.time, [0.0]
     real_train = Trainer.train

@@ -270,7 +270,7 @@ def test_nonfinite_gradient_stops_before_the_weights_change(synth_dir, tmp_path,
 
 def test_missing_camera_is_named(synth_dir, tmp_path):
     from dgbev_warp.data.readers import open_dataset
-    from dgbev_warp.training.dataset import DetectionDataset
+    from dgbev_warp.pipeline.dataset import DetectionDataset
 
     assert main(tiny(synth_dir, "--out", str(tmp_path / "r"), "--set", "train.steps=1")) == 0
     root = next(p for p in synth_dir.iterdir() if p.name.startswith("lyft"))
@@ -336,7 +336,7 @@ def check_inference(out: Path, synth_dir: Path) -> None:
 
 def test_dataset_reads_each_sample_once_when_caching(synth_dir, tmp_path):
     from dgbev_warp.data.readers import open_dataset
-    from dgbev_warp.training.dataset import DetectionDataset
+    from dgbev_warp.pipeline.dataset import DetectionDataset
 
     assert main(tiny(synth_dir, "--out", str(tmp_path / "r"), "--set", "train.steps=1")) == 0
     root = next(p for p in synth_dir.iterdir() if p.name.startswith("lyft"))

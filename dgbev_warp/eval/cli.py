@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dgbev_warp.eval", description=__doc__.splitlines()[0])
@@ -71,13 +73,16 @@ def eval_config(ck: dict, path: Path, rig: str, samples: int | None, device: str
 
 
 def main(argv=None) -> int:
+    from ..config import save_config
     from ..data.formats.classes import CLASS_MAPS
+    from ..pipeline.detector import WeightsMismatch, build_detector, load_weights
+    from ..pipeline.evaluate import evaluate
     from ..training.checkpoint import load_checkpoint
-    from ..training.data_setup import DomainData
+    from ..training.data_setup import build_domain
     from ..training.distributed import DistInfo
-    from ..training.exports import strict_json
+    from ..training.exports import strict_json, write_predictions
     from ..training.run_folder import RunFolderError, evaluation_folder, release_lock
-    from ..training.trainer import Trainer, resolve_device
+    from ..training.trainer import resolve_device
     from ..viz.io import load_predictions
     from .per_camera import per_camera_reports
 
@@ -95,21 +100,29 @@ def main(argv=None) -> int:
         if out != asked:
             print(f"--out {asked} holds a run, left as it is; this evaluation writes into {out}")
         state = ck["model"]
-        info = DistInfo()
-        device = resolve_device(cfg.train.device, info)
+        if not isinstance(state, dict):
+            raise ValueError(f"checkpoint {a.checkpoint} holds no model state dict (found a {type(state).__name__})")
+        device = resolve_device(cfg.train.device, DistInfo())
         # the training domain's class names and velocity flag, without its images: the model's head has one output
         # channel group per class (the readers' default vehicle class map) and a velocity branch or not
-        fmt = rigs.source.format
-        class_names = list(CLASS_MAPS["vehicle"][fmt].classes)
+        class_names = list(CLASS_MAPS["vehicle"][rigs.source.format].classes)
         with_vel = any(".vel." in k for k in state)
-        stub = DomainData(cfg.data.source, Path(), None, class_names, with_vel, True, fmt, train_label, rigs.source)
-        trainer = Trainer(cfg, out, info, progress=not a.no_progress, train_data=stub)
-        trainer.load_weights(a.checkpoint)
-        report = trainer.evaluate(cfg.data.target)
+        try:
+            det = load_weights(build_detector(cfg, class_names, with_vel, rigs.source, device), state)
+        except WeightsMismatch as exc:
+            raise ValueError(f"checkpoint {a.checkpoint}: {exc}") from None
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out / "config.json")
+        domain = build_domain(cfg, rigs.target, "val", device, progress=not a.no_progress)
+        amp = device.type == "cuda" and cfg.train.amp == "bf16"
+        report, preds = evaluate(det.model, domain, cfg, det.hooks, device,
+                                 autocast=lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp))
+        write_predictions(out, domain, preds, bool(det.model.cfg.with_velocity))
         saved = load_predictions(out / "predictions" / f"{label}.pt")
         cams = per_camera_reports(saved["predictions"], saved["ground_truth"], saved["samples_meta"],
                                   saved["class_names"])
-        text, metrics = _results(a, cfg, method, trainer, label, train_label, report, cams, device)
+        steps = int(ck.get("step", 0))
+        text, metrics = _results(a, cfg, method, steps, label, train_label, report, cams, device)
         _write(out / "metrics.json", strict_json(metrics, indent=2))  # NaN -> null: any JSON parser reads it
         _write(out / "results.txt", text)
     except (ValueError, FileNotFoundError, KeyError, RunFolderError) as exc:
@@ -135,17 +148,17 @@ def _write(path: Path, text: str) -> None:
         raise OSError(exc.errno, f"{path} could not be written ({exc.strerror or exc})") from None
 
 
-def _results(a, cfg, method, trainer, label, train_label, report, cams, device) -> tuple[str, dict]:
+def _results(a, cfg, method, steps, label, train_label, report, cams, device) -> tuple[str, dict]:
     """The text of ``results.txt`` and the content of ``metrics.json``."""
     from .metrics import format_table
 
     role = "source" if cfg.data.target == cfg.data.source or label == train_label else "target"
-    title = (f"{a.checkpoint}: trained on {train_label} ({method}), {trainer.step} steps; evaluated on {label}, "
+    title = (f"{a.checkpoint}: trained on {train_label} ({method}), {steps} steps; evaluated on {label}, "
              f"{report['num_samples']} samples at input {report['input_size'][1]}x{report['input_size'][0]}")
     table = format_table({f"{method} / {label} ({role})": report})
     cam_table = format_table({f"camera {n} ({r['num_gt']} GT)": r for n, r in cams.items()})
     text = f"{title}\n{table}\n\nPer camera (boxes whose centre projects into the camera's image):\n{cam_table}\n"
     metrics = {"checkpoint": str(a.checkpoint), "method": method, "trained_on": train_label, "rig": label,
-               "rig_spec": cfg.data.target, "steps": trainer.step, "device": str(device), "report": report,
+               "rig_spec": cfg.data.target, "steps": steps, "device": str(device), "report": report,
                "per_camera": cams}
     return text, metrics

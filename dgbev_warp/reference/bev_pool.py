@@ -87,8 +87,8 @@ def bev_pool_cumsum(depth: torch.Tensor, feat: torch.Tensor, plan) -> torch.Tens
         d = depth.reshape(-1)[plan.ranks_depth.long()].to(acc)  # [P]
         x = d[:, None] * feat.reshape(-1, C)[plan.ranks_feat.long()].to(acc)  # [P, C]
         # the scan runs along the innermost axis of a [C, P] copy: torch's CUDA cumsum of [P, C] along dim 0 scans
-        # each of the C columns serially (with it this op took 105 ms at the bench's B = 1 on an H100, 2026-12-15,
-        # commit 7b622f1; the index_add reference 0.5 ms)
+        # each of the C columns serially (with it this op is about 200x slower than the index_add reference at the
+        # bench's B = 1 on an H100)
         x = x.t().contiguous().cumsum(1)  # [C, P]
         ends = (plan.interval_starts + plan.interval_lengths - 1).long()  # [M]
         x = x[:, ends].t()  # [M, C]

@@ -4,7 +4,7 @@ Convention:
     * focal lengths and DIFL thresholds are in pixels of the paper's 704-wide network input
       (:data:`REFERENCE_WIDTH`): a camera of width ``W`` and focal ``fx`` has ``f704 = fx · 704 / W``.
     * ``input_size`` is the network input ``(H, W)`` before ``data.input_scale``; the test-time transform resizes
-      each camera to the input width and keeps the bottom of the image (``training.augment``).
+      each camera to the input width and keeps the bottom of the image (``pipeline.augment``).
     * ``resize_delta`` are the paper's additive offsets around ``W_in / W`` at the rig's native width ``W`` (the
       widest camera); :func:`multiplicative_resize` turns them into the multiplicative range the batch builder draws.
     * ``idd_depth_range`` is the scale-invariant bin range ``(lo, hi)`` of IDD (``dg.idd``).

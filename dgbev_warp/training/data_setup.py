@@ -1,7 +1,6 @@
 """Locate (or generate) the data of one domain and wrap it for training/evaluation."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -9,20 +8,8 @@ import torch
 
 from ..config import ExperimentConfig
 from ..rigs import Rig, rig_digest
-from .dataset import DetectionDataset
-
-
-@dataclass
-class DomainData:
-    name: str  # the domain as the config names it: "nuscenes" | "lyft" | "waymo" | a rig file path
-    root: Path
-    dataset: DetectionDataset
-    class_names: list[str]
-    has_velocity: bool
-    synthetic: bool
-    format: str = ""  # dataset format of root: "nuscenes" | "lyft" | "waymo"
-    label: str = ""  # the rig's name (tables, file names)
-    rig: Rig | None = None  # the domain's rig, resolved once by the run (ExperimentConfig.resolve_rigs)
+from ..pipeline.dataset import DetectionDataset
+from ..pipeline.domain import DomainData  # noqa: F401 (the domain data it builds)
 
 
 def data_root(cfg: ExperimentConfig, rig: Rig, device: torch.device, log=print,

@@ -125,3 +125,17 @@ def write_nuscenes_submission(path, preds: list[dict], metas: list[dict], class_
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(strict_json({"meta": SUBMISSION_META, "results": results}))
     return path
+
+
+def write_predictions(out, domain, p, with_velocity: bool) -> None:
+    """``predictions/<rig name>.pt`` (:func:`dgbev_warp.viz.io.save_predictions`) and
+    ``predictions/<rig name>_nuscenes_submission.json`` of one domain's evaluated predictions ``p``
+    (:class:`dgbev_warp.pipeline.evaluate.Predictions`) in run folder ``out``."""
+    from pathlib import Path
+
+    from ..viz.io import save_predictions
+
+    folder = Path(out) / "predictions"
+    save_predictions(folder / f"{domain.label}.pt", p.preds, p.gts, p.metas, domain.class_names)
+    write_nuscenes_submission(folder / f"{domain.label}_nuscenes_submission.json", p.preds, p.metas,
+                              domain.class_names, with_velocity=with_velocity)

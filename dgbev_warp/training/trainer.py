@@ -16,13 +16,13 @@ import numpy as np
 import torch
 
 from ..config import ExperimentConfig, save_config, stored_config_defaults, to_dict
-from .batch import BatchBuilder
+from ..pipeline.batch import BatchBuilder
+from ..pipeline.dg_hooks import DGHooks
+from ..pipeline.evaluate import Predictions, predict, score
 from .checkpoint import (RESUME_MAY_DIFFER, check_training_checkpoint, config_differences, load_checkpoint,
                          load_training_checkpoint,
                          remove_stale_temp_files, rng_state, save_checkpoint, set_rng_state)
 from .data_setup import DomainData, build_domain
-from .depth_error import DepthErrorBands
-from .dg_hooks import DGHooks
 from .distributed import (DistInfo, barrier, freeze_batchnorm, gather_objects, global_batch_indices,
                           mean_over_ranks, shard, state_hash, wrap_model)
 
@@ -396,7 +396,7 @@ class Trainer:
 
     def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None,
                  split: str = "val") -> dict:
-        """Detection metrics of ``dataset_name``'s validation split (at most ``max_samples`` of it, else
+        """Detection metrics of ``dataset_name``'s validation split (``pipeline.evaluate``) (at most ``max_samples`` of it, else
         ``data.max_val_samples``), plus the depth error by distance band. ``split="train"``: its training split,
         unaugmented (what the model was fitted to: a diagnostic)."""
         from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
@@ -405,70 +405,31 @@ class Trainer:
         if split not in ("val", "train"):
             raise ValueError(f"split must be 'val' or 'train', got {split!r}")
         rig = self.rig_of(dataset_name)
-        dataset_name = rig.spec
         if split == "train":  # a diagnostic: the model's own training samples, unaugmented
             data = build_domain(self.cfg, rig, "train", self.device, self.log, self.progress)
         else:
             self.prepare_evaluation([rig])
             data = self._val_data[rig.spec]
-        self.model.eval()
         # each domain at its own input geometry (the paper's input size for its aspect ratio), never cropped to the
-        # training domain's
-        builder = BatchBuilder(self.cfg, rig, self.device, self.dg)
+        # training domain's; each process predicts its share of the samples
         n = len(data.dataset) if max_samples is None else min(len(data.dataset), int(max_samples))
         mine = np.arange(n)[self.info.rank::self.info.world_size]
-        preds, gts, metas = [], [], []
-        depth_err = DepthErrorBands()
-        bs = max(1, self.cfg.train.batch_size)
-        for s in range(0, len(mine), bs):
-            items = [data.dataset[int(i)] for i in mine[s: s + bs]]
-            batch = builder(items, None, self.model.stride, with_depth_targets=True)
-            with self._autocast():
-                out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
-                                 depth_scale=batch.depth_scale)
-            depth_err.add(out["depth_logits"], batch.depth_targets, self.dg.bin_values(), batch.depth_scale)
-            dets = self.model.decode(out, score_threshold=self.cfg.train.eval_score_threshold)
-            if self.cfg.data.camera_visible_gt:  # predictions no camera sees count neither way (docs/evaluation.md)
-                from ..eval.visibility import keep_visible
-
-                dets = [keep_visible(det, meta["cameras"]) for det, meta in zip(dets, batch.meta)]
-            for det, meta in zip(dets, batch.meta):
-                preds.append({"sample_token": meta["sample_token"], **{k: v.float().cpu().numpy() for k, v in det.items()}})
-                gts.append({"sample_token": meta["sample_token"], "centers": meta["gt_centers"], "sizes": meta["gt_sizes"],
-                            "yaws": meta["gt_yaws"], "velocities": meta["gt_velocities"], "labels": meta["gt_labels"],
-                            "attributes": meta["gt_attributes"],
-                            **{k: meta[f"gt_{k}"] for k in ("num_lidar_pts", "num_radar_pts")
-                               if meta.get(f"gt_{k}") is not None}})
-                metas.append(meta)
-        parts = gather_objects((preds, gts, metas), self.info)
+        part, depth_err, input_hw = predict(self.model, self.dg, self.cfg, data, mine, self.device, self._autocast)
+        parts = gather_objects(part, self.info)
         if not self.info.is_main:
             barrier(self.info)
             return {}
-        preds = [p for part in parts for p in part[0]]
-        gts = [g for part in parts for g in part[1]]
-        metas = [m for part in parts for m in part[2]]
-        # velocity where the model predicts it and the GT has it; attributes (and so the official NDS) where the GT
-        # has them, the predicted ones chosen from the predicted speed (dgbev_warp.eval.attributes)
-        with_vel = bool(data.has_velocity and self.model.cfg.with_velocity)
-        with_attr = bool(data.dataset.has_attributes and data.format in VEHICLE_ATTRIBUTES and gts
-                         and all(g["attributes"] is not None for g in gts))
-        if with_attr:
-            for p in preds:
-                vel = p.get("velocities") if self.model.cfg.with_velocity else None
-                p["attributes"] = vehicle_attributes(data.format, vel, len(p["scores"]))
-        report = evaluate_detections(preds, gts, class_names=data.class_names,
-                                     cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))
-        report["num_samples"] = len(preds)
-        report["input_size"] = list(builder.input_hw)
+        p = Predictions()
+        for q in parts:
+            p.extend(q)
+        report = score(self.model, data, p)
+        report["input_size"] = list(input_hw)
         report["depth_abs_rel"] = depth_err.result()  # this process's samples (all of them without DDP)
         if save_predictions:
-            from ..viz.io import save_predictions as save
-            from .exports import write_nuscenes_submission
+            from .exports import write_predictions
 
-            save(self.out / "predictions" / f"{data.label}.pt", preds, gts, metas, data.class_names)
-            write_nuscenes_submission(self.out / "predictions" / f"{data.label}_nuscenes_submission.json", preds,
-                                      metas, data.class_names, with_velocity=bool(self.model.cfg.with_velocity))
-        self._log_eval(dataset_name, report)
+            write_predictions(self.out, data, p, bool(self.model.cfg.with_velocity))
+        self._log_eval(rig.spec, report)
         barrier(self.info)
         return report
 

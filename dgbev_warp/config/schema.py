@@ -1,0 +1,177 @@
+"""The experiment configuration's schema: the typed dataclasses of one run and the rigs it resolves."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..rigs import Rig, get_rig
+from .validation import METHODS, validate_config  # noqa: F401 (the methods a config names)
+
+
+@dataclass(frozen=True)
+class RunRigs:
+    """The rigs of a run, resolved once (:meth:`ExperimentConfig.resolve_rigs`): the source, the target and the
+    one trained on (the target for ``oracle``, else the source)."""
+
+    source: Rig
+    target: Rig
+    train: Rig
+
+    def domains(self) -> list[Rig]:
+        """The rigs a run evaluates: source and target, once each when they are the same rig."""
+        return [self.source] if self.source.spec == self.target.spec else [self.source, self.target]
+
+
+@dataclass
+class DataConfig:
+    source: str = "lyft"  # dataset (and synthetic rig) trained on: nuscenes | lyft | waymo or a rig file (.yaml/.json)
+    target: str = "nuscenes"  # dataset evaluated as the unseen domain (same choices)
+    source_root: str | None = None  # real (or pre-generated) data in any of the three formats; None = synthetic
+    target_root: str | None = None
+    synth_dir: str = "data_cache/synth"  # where synthetic sets are generated (or reused)
+    synth_scenes: int = 40  # training scenes per rig
+    synth_val_scenes: int = 5
+    synth_samples_per_scene: int = 10
+    synth_scale: float = 0.5  # render resolution as a fraction of the rig's native resolution
+    synth_seed: int = 0
+    synth_device: str = "auto"  # renderer device: auto = the training device
+    input_size: tuple[int, int] | None = None  # (H, W); None = the rig's input size (training.input_size)
+    input_scale: float = 1.0  # multiplies input_size (CPU presets train on small inputs)
+    resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (Rig.resize_range);
+    #                                                  None = the rig's offsets (training.resize_delta)
+    rot_range_deg: float = 5.4
+    flip: bool = True
+    bev_rot_range_deg: float = 22.5
+    bev_scale_range: tuple[float, float] = (0.95, 1.05)
+    bev_flip: bool = True
+    max_val_samples: int | None = None  # evaluate on at most this many validation samples per domain
+    camera_visible_gt: bool = True  # GT boxes that no camera of the rig sees are neither training targets nor
+    #                                 evaluated, and predictions no camera sees are dropped (docs/evaluation.md)
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "resnet50"
+    backbone_weights: str | None = None  # local checkpoint file (torchvision layout); nothing is downloaded
+    backbone_width: int = 64  # stem width (64 = the standard ResNet); CPU presets use less
+    context_channels: int = 80
+    depth_step: float = 0.5
+    metric_depth_range: tuple[float, float] = (2.0, 58.0)  # bins without IDD (BEVDepth), metres
+    grid_xbound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
+    grid_ybound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
+    grid_zbound: tuple[float, float, float] = (-5.0, 3.0, 8.0)
+    bev_channels: int = 0  # BEV encoder base channels; 0 = the detector's default (and for the four below)
+    neck_channels: int = 0  # stride-16 image feature channels
+    depthnet_channels: int = 0  # DepthNet mid channels
+    bev_neck_channels: int = 0  # BEV encoder output = 4 x this
+    head_channels: int = 0  # detection head conv channels
+    ops_backend: str = "warp"  # "warp" | "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
+    depth_loss_weight: float = 3.0
+    freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
+    cam_convs: bool = False  # CAM-Convs: camera maps into the DepthNet (the camconvs method; model/cam_convs.py)
+    heading_frame: str = "ray"  # the head regresses yaw relative to the ego→box ray ("ray") or as is ("ego");
+    #                             docs/method.md, model/center_targets.py
+
+
+@dataclass
+class IDDConfig:
+    enabled: bool = False
+    f_ref: float = 0.0  # reference focal length in pixels of a 704-wide input; 0 = the documented default
+    #                     (dgbev_warp.constants.DEFAULT_F_REF, docs/method.md)
+
+
+@dataclass
+class DPAOptions:
+    enabled: bool = False
+    yaw_range: float = 0.0  # radians, sampled uniformly in [-range, range]
+    pitch_range: float = 0.02
+    roll_range: float = 0.0
+    mode: str = "points"  # "points": the paper's homography fit on GT box points | "closed_form": K R' R^-1 K^-1
+
+
+@dataclass
+class DIFLOptions:
+    enabled: bool = False
+    loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
+    thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the training rig's
+    # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rig files
+    # carry the paper's, supplement C)
+    grl_lambda: float = 0.1
+    lambda_schedule: str = "constant"  # "constant" | "ganin"
+    loss_weight: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 8  # per process
+    lr: float = 2e-4  # for the reference global batch below; scaled linearly with the global batch
+    lr_reference_batch: int = 64  # the paper: lr 2e-4 at a total batch of 64
+    weight_decay: float = 1e-2
+    warmup_steps: int = 100
+    schedule: str = "cosine"  # "cosine" | "step"
+    step_milestones: tuple[float, ...] = (0.73, 0.91)  # fractions of steps, for "step"
+    grad_clip: float = 5.0
+    amp: str = "bf16"  # "bf16" on CUDA | "none"
+    memory_format: str = "auto"  # model weights/activations: "auto" (channels_last on CUDA, contiguous on CPU) |
+    #                              "channels_last" | "contiguous"
+    compile: str = "off"  # "off" | a torch.compile backend ("inductor": fused kernels; "aot_eager": tracing only, as
+    #                       the tests use) for the dense modules (backbone, neck, DepthNet, BEV encoder, head), each
+    #                       compiled on its own; the geometry ops stay eager. The first steps pay the compile time.
+    prefetch: str = "auto"  # the next step's host-side batch (items, augmentation, DPA) in a background thread while
+    #                        the GPU runs this step: "auto" (on for CUDA) | "on" | "off"; same batches either way
+    seed: int = 0
+    device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
+    ckpt_every: int = 500
+    log_every: int = 10
+    eval_score_threshold: float = 0.05
+    sync_bn: bool = True  # SyncBatchNorm under DDP on CUDA (on CPU/gloo each rank uses its own BN statistics)
+    ckpt_keep: int = 0  # also keep the newest k checkpoints of ckpt_every as checkpoints/step-<step>.pt; 0 = none
+    eval_every: int = 0  # evaluate the training domain's validation set every N steps (TensorBoard eval/*) and keep
+    #                      the best NDS* as checkpoints/best.pt; 0 = only the final evaluation
+
+
+@dataclass
+class ExperimentConfig:
+    name: str = "lyft2nus"
+    method: str = "dgbev"  # "source_only" | "oracle" | "dgbev" | "camconvs"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    idd: IDDConfig = field(default_factory=IDDConfig)
+    dpa: DPAOptions = field(default_factory=DPAOptions)
+    difl: DIFLOptions = field(default_factory=DIFLOptions)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    note: str = ""  # printed with the results table (e.g. "tiny CPU schedule: numbers are expected to be low")
+
+    # ---- derived -------------------------------------------------------------------------------------------------
+    @property
+    def train_dataset(self) -> str:
+        return self.data.target if self.method == "oracle" else self.data.source
+
+    def resolve_rigs(self) -> RunRigs:
+        """``data.source`` and ``data.target`` as :class:`~dgbev_warp.rigs.Rig` objects: the one place a run
+        resolves its rig names (a ``ValueError`` names the field of a bad one)."""
+        rigs = {}
+        for name in ("source", "target"):
+            try:
+                rigs[name] = get_rig(getattr(self.data, name))
+            except ValueError as exc:
+                raise ValueError(f"data.{name}: {exc}") from None
+        return RunRigs(rigs["source"], rigs["target"], rigs["target"] if self.method == "oracle" else rigs["source"])
+
+    def resolved_input_size(self, train_rig: Rig | None = None) -> tuple[int, int]:
+        """The training input (H, W) (``train_rig``: the resolved training rig, else resolved here)."""
+        return self.input_size_for(train_rig if train_rig is not None else self.train_dataset)
+
+    def input_size_for(self, rig: Rig | str) -> tuple[int, int]:
+        """Network input (H, W) for ``rig``'s images: ``data.input_size`` when given, else the rig's input size
+        (``training.input_size`` of its rig file: the paper's size for the built-in rigs; a target is evaluated at its
+        own geometry), times ``data.input_scale``, rounded to multiples of 16."""
+        h, w = self.data.input_size or get_rig(rig).training.input_size
+        s = self.data.input_scale
+        return (max(16, int(round(h * s / 16)) * 16), max(16, int(round(w * s / 16)) * 16))
+
+    def validate(self) -> "ExperimentConfig":
+        """Check every field's type (as :func:`~dgbev_warp.config.from_dict` does) and value
+        (:func:`~dgbev_warp.config.validation.validate_config`); a ``ValueError`` names the key."""
+        return validate_config(self)
+
