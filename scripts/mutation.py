@@ -42,7 +42,7 @@ MODULES = {
     "per_camera": "dgbev_warp/eval/per_camera.py",
     "depth_target": "dgbev_warp/model/depth_target.py",
     "center_decode": "dgbev_warp/model/center_decode.py",
-    "dg_hooks": "dgbev_warp/training/dg_hooks.py",
+    "dg_hooks": "dgbev_warp/pipeline/dg_hooks.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)

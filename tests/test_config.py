@@ -68,8 +68,11 @@ def test_yaml_config_is_loaded_with_safe_load(tmp_path):
 
 
 def test_invalid_method_rejected():
-    cfg = from_dict({"method": "magic"})
-    with pytest.raises(ValueError, match="method"):
+    with pytest.raises(ValueError, match="config key method: expected one of"):  # from a file: when read
+        from_dict({"method": "magic"})
+    cfg = get_preset("lyft2nus")
+    cfg.method = "magic"  # set in code: when validated
+    with pytest.raises(ValueError, match="config key method: expected one of"):
         cfg.validate()
 
 
@@ -81,7 +84,8 @@ def test_method_override_switches_components_like_the_flag():
     assert cfg.idd.enabled and cfg.dpa.enabled and cfg.difl.enabled
     apply_override(cfg, "idd.enabled=false")  # a later component override still wins (ablations)
     assert not cfg.idd.enabled and cfg.dpa.enabled
-    with pytest.raises(ValueError, match="method must be one of"):
+    with pytest.raises(ValueError, match="config key method: expected one of 'source_only', 'oracle', 'dgbev', "
+                                         "'camconvs', got 'magic'"):
         apply_override(cfg, "method=magic")
 
 
@@ -93,8 +97,8 @@ def test_method_override_switches_components_like_the_flag():
 ])
 def test_validate_rejects_bad_values_naming_the_key(assignment, key):
     cfg = get_preset("lyft2nus")
-    apply_override(cfg, assignment)  # parses: the value has the right type
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        apply_override(cfg, assignment)  # a choice outside its Literal is refused here, a number's range below
         cfg.validate()
 
 

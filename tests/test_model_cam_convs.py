@@ -60,7 +60,7 @@ def test_the_camconvs_method_builds_a_detector_that_uses_the_maps():
     assert cfg.train_dataset == "lyft"
     assert not apply_method(get_preset("lyft2nus"), "source_only").model.cam_convs
     det = BEVDepthDetector(DetectorConfig(input_size=(64, 176), backbone_width=8, neck_channels=16, depthnet_channels=16,
-                                          context_channels=8, bev_base_channels=16, bev_neck_channels=8, head_channels=8,
+                                          context_channels=8, bev_channels=16, bev_neck_channels=8, head_channels=8,
                                           depth_bins=(2.0, 42.0, 4.0), cam_convs=True))
     assert det.depthnet.reduce_conv[0].in_channels == 16 + CAM_CONV_CHANNELS
     B, N = 1, 2

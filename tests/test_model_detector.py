@@ -12,7 +12,7 @@ GRID = BEVGrid((-16.0, 16.0, 1.0), (-16.0, 16.0, 1.0), (-5.0, 3.0, 8.0))
 def tiny_cfg(**kw):
     base = dict(backbone="resnet18", backbone_width=8, input_size=(64, 176), depth_bins=(1.0, 33.0, 2.0), context_channels=8,
                 neck_channels=16, depthnet_channels=16, grid=GRID, num_classes=2, with_velocity=True, ops_backend="warp",
-                bev_base_channels=8, bev_neck_channels=8, head_channels=8)
+                bev_channels=8, bev_neck_channels=8, head_channels=8)
     base.update(kw)
     return DetectorConfig(**base)
 

@@ -52,7 +52,9 @@ def _right(typ, default):
     out = []
     if optional:
         out.append((None, None))
-    if inner is bool:
+    if origin is typing.Literal:  # a choice: every other choice the annotation lists
+        out += [(a, a) for a in args]
+    elif inner is bool:
         out.append((not default, not default))
     elif inner is int:
         v = (default or 0) + 3
@@ -77,7 +79,9 @@ def _wrong(typ):
     inner, optional = _split(typ)
     origin, args = typing.get_origin(inner), typing.get_args(inner)
     bad = [] if optional else [None]
-    if inner is bool:
+    if origin is typing.Literal:  # a string that is not one of the choices, a choice's case changed, a number
+        bad += [args[0] + "-other", args[0].upper(), 3, [args[0]]]
+    elif inner is bool:
         bad += [1, 0.0, "maybe", [True]]
     elif inner is int:
         bad += [2.5, 2.0, True, "2", [2]]
@@ -100,7 +104,7 @@ def _wrong(typ):
 
 def test_the_walk_covers_every_kind_of_annotation():
     kinds = {typing.get_origin(_split(t)[0]) or _split(t)[0] for _, t in LEAVES}
-    assert {bool, int, float, str, tuple} <= kinds
+    assert {bool, int, float, str, tuple, typing.Literal} <= kinds
     assert any(_split(t)[1] for _, t in LEAVES)  # optionals
     assert len(LEAVES) > 60
 

@@ -35,6 +35,8 @@ def _other_value(value, typ):
         return value + 0.125
     if typ is str:
         return value + "-x"
+    if origin is typing.Literal:  # a choice: another of the annotation's choices
+        return next(a for a in args if a != value)
     if origin is tuple:
         return [_other_value(v, t) for v, t in zip(value, args if args[-1] is not Ellipsis else [args[0]] * len(value))]
     raise AssertionError(f"no rule for {typ}")

@@ -1,5 +1,6 @@
 """The typing engine of config values: a command-line string or a file's value checked against a field's
-annotation (booleans, integers, numbers, strings, ``X | None``, fixed and open tuples), strictly."""
+annotation (booleans, integers, numbers, strings, ``Literal[...]`` choices, ``X | None``, fixed and open tuples),
+strictly."""
 from __future__ import annotations
 
 import numbers
@@ -20,6 +21,8 @@ def _type_name(typ) -> str:
     if origin in _UNION:
         non_none = [a for a in args if a is not type(None)]
         return " or ".join(_type_name(a) for a in non_none) + (" or null" if type(None) in args else "")
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_type_name(args[0]).split(' ', 1)[1]}s"
@@ -49,6 +52,10 @@ def coerce(value: str, typ, key: str):
                 return None
         non_none = [a for a in args if a is not type(None)]
         return coerce(value, non_none[0], key)
+    if origin is typing.Literal:
+        if value in args:
+            return value
+        raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {value!r}")
     if typ is bool:
         if value.lower() in _TRUE:
             return True
@@ -84,6 +91,10 @@ def typed(value, typ, key: str, bool_strings: bool = True):
         if value is None and type(None) in args:
             return None
         return typed(value, [a for a in args if a is not type(None)][0], key, bool_strings)
+    if origin is typing.Literal:  # a choice: one of the annotation's strings
+        if isinstance(value, str) and value in args:
+            return value
+        raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {_r(value)}")
     if typ is bool:
         if isinstance(value, bool):
             return value

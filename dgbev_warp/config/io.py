@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..doc_files import short_repr as _r
 from .coercion import typed as _typed
+from .compat import stored_defaults
 from .schema import ExperimentConfig
 
 def to_dict(cfg: ExperimentConfig) -> dict:
@@ -17,8 +18,9 @@ def to_dict(cfg: ExperimentConfig) -> dict:
 
 
 # A stored config (a run folder's config.json, a checkpoint's "config") written before a field existed was trained
-# with the behaviour it had then: those keys take these values instead of today's defaults when absent.
-STORED_DEFAULTS = {("model", "heading_frame"): "ego"}
+# with the behaviour it had then: those keys take these values instead of today's defaults when absent (the
+# fields' ``stored`` metadata).
+STORED_DEFAULTS = stored_defaults()
 
 
 def stored_config_defaults() -> dict:

@@ -7,7 +7,6 @@ from dataclasses import fields, is_dataclass
 from .coercion import coerce as _coerce
 from .presets import apply_method
 from .schema import ExperimentConfig
-from .validation import METHODS
 
 def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
     """Apply one ``section.field=value`` (or ``field=value`` for top-level fields) override in place."""
@@ -31,8 +30,6 @@ def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
         raise ValueError(f"config key {key!r} is a section; set its fields ({key}.<field>=value)")
     coerced = _coerce(value, hints[name], key)
     if obj is cfg and name == "method":  # `method=` switches the DG-BEV components like --method does
-        if coerced not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {coerced!r}")
         apply_method(cfg, coerced)
         return
     setattr(obj, name, coerced)

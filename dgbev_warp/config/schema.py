@@ -2,9 +2,26 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
+from ..constants import (BACKBONES, DIFL_LOSSES, DIFL_SCHEDULES, DPA_MODES, HEADING_FRAMES, METHODS,  # noqa: F401
+                         OPS_BACKENDS)
 from ..rigs import Rig, get_rig
-from .validation import METHODS, validate_config  # noqa: F401 (the methods a config names)
+from .validation import validate_config
+
+# Field metadata of the compatibility rules (read by :mod:`.compat`): ``resume`` = why the key may differ when a
+# run is continued (--resume); ``eval`` = an evaluation may set it differently from the checkpoint's;
+# ``cell`` = not part of a Table 1 cell's experiment; ``architecture`` = shapes the network or its outputs (a
+# section: all its keys); ``stored`` = what a stored config written before the key existed stands for.
+MOVED = "where the (same) data lies: a moved dataset"
+EVAL_ONLY = "evaluation only"
+
+
+def _m(default=None, *, factory=None, **meta):
+    """A dataclass field with ``default`` (or ``factory``) and the compatibility ``meta``."""
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -23,19 +40,23 @@ class RunRigs:
 
 @dataclass
 class DataConfig:
-    source: str = "lyft"  # dataset (and synthetic rig) trained on: nuscenes | lyft | waymo or a rig file (.yaml/.json)
-    target: str = "nuscenes"  # dataset evaluated as the unseen domain (same choices)
-    source_root: str | None = None  # real (or pre-generated) data in any of the three formats; None = synthetic
-    target_root: str | None = None
-    synth_dir: str = "data_cache/synth"  # where synthetic sets are generated (or reused)
+    # dataset (and synthetic rig) trained on: nuscenes | lyft | waymo or a rig file (.yaml/.json)
+    source: str = _m("lyft", architecture=True)
+    target: str = _m("nuscenes", architecture=True)  # dataset evaluated as the unseen domain (same choices)
+    # real (or pre-generated) data in any of the three formats; None = synthetic
+    source_root: str | None = _m(None, resume=MOVED)
+    target_root: str | None = _m(None, resume=MOVED)
+    synth_dir: str = _m("data_cache/synth", resume=MOVED)  # where synthetic sets are generated (or reused)
     synth_scenes: int = 40  # training scenes per rig
     synth_val_scenes: int = 5
     synth_samples_per_scene: int = 10
     synth_scale: float = 0.5  # render resolution as a fraction of the rig's native resolution
     synth_seed: int = 0
-    synth_device: str = "auto"  # renderer device: auto = the training device
-    input_size: tuple[int, int] | None = None  # (H, W); None = the rig's input size (training.input_size)
-    input_scale: float = 1.0  # multiplies input_size (CPU presets train on small inputs)
+    # renderer device: auto = the training device
+    synth_device: str = _m("auto", resume="the device that renders the (same) synthetic data")
+    # (H, W); None = the rig's input size (training.input_size)
+    input_size: tuple[int, int] | None = _m(None, architecture=True)
+    input_scale: float = _m(1.0, architecture=True)  # multiplies input_size (CPU presets train on small inputs)
     resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (Rig.resize_range);
     #                                                  None = the rig's offsets (training.resize_delta)
     rot_range_deg: float = 5.4
@@ -43,15 +64,17 @@ class DataConfig:
     bev_rot_range_deg: float = 22.5
     bev_scale_range: tuple[float, float] = (0.95, 1.05)
     bev_flip: bool = True
-    max_val_samples: int | None = None  # evaluate on at most this many validation samples per domain
+    # evaluate on at most this many validation samples per domain
+    max_val_samples: int | None = _m(None, resume=EVAL_ONLY)
     camera_visible_gt: bool = True  # GT boxes that no camera of the rig sees are neither training targets nor
     #                                 evaluated, and predictions no camera sees are dropped (docs/evaluation.md)
 
 
 @dataclass
 class ModelConfig:
-    backbone: str = "resnet50"
-    backbone_weights: str | None = None  # local checkpoint file (torchvision layout); nothing is downloaded
+    backbone: Literal[BACKBONES] = "resnet50"
+    # local checkpoint file (torchvision layout); nothing is downloaded
+    backbone_weights: str | None = _m(None, eval=True)
     backbone_width: int = 64  # stem width (64 = the standard ResNet); CPU presets use less
     context_channels: int = 80
     depth_step: float = 0.5
@@ -64,12 +87,15 @@ class ModelConfig:
     depthnet_channels: int = 0  # DepthNet mid channels
     bev_neck_channels: int = 0  # BEV encoder output = 4 x this
     head_channels: int = 0  # detection head conv channels
-    ops_backend: str = "warp"  # "warp" | "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
-    depth_loss_weight: float = 3.0
-    freeze_bn: bool = False  # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
+    # "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
+    ops_backend: Literal[OPS_BACKENDS] = _m("warp", eval=True)
+    depth_loss_weight: float = _m(3.0, eval=True)
+    # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
+    freeze_bn: bool = _m(False, eval=True)
     cam_convs: bool = False  # CAM-Convs: camera maps into the DepthNet (the camconvs method; model/cam_convs.py)
-    heading_frame: str = "ray"  # the head regresses yaw relative to the ego→box ray ("ray") or as is ("ego");
-    #                             docs/method.md, model/center_targets.py
+    # the head regresses yaw relative to the ego→box ray ("ray") or as is ("ego"); docs/method.md,
+    # model/center_targets.py. A stored config written before the key existed was trained with "ego"
+    heading_frame: Literal[HEADING_FRAMES] = _m("ray", stored="ego")
 
 
 @dataclass
@@ -85,62 +111,71 @@ class DPAOptions:
     yaw_range: float = 0.0  # radians, sampled uniformly in [-range, range]
     pitch_range: float = 0.02
     roll_range: float = 0.0
-    mode: str = "points"  # "points": the paper's homography fit on GT box points | "closed_form": K R' R^-1 K^-1
+    # "points": the paper's homography fit on GT box points | "closed_form": K R' R^-1 K^-1
+    mode: Literal[DPA_MODES] = "points"
 
 
 @dataclass
 class DIFLOptions:
     enabled: bool = False
-    loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
+    loss: Literal[DIFL_LOSSES] = "ordinal"
     thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the training rig's
     # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rig files
     # carry the paper's, supplement C)
     grl_lambda: float = 0.1
-    lambda_schedule: str = "constant"  # "constant" | "ganin"
+    lambda_schedule: Literal[DIFL_SCHEDULES] = "constant"
     loss_weight: float = 1.0
 
 
 @dataclass
 class TrainConfig:
-    steps: int = 2000
-    batch_size: int = 8  # per process
+    steps: int = _m(2000, resume="extends (or shortens) the run; the schedule follows the new value")
+    # per process
+    batch_size: int = _m(8, resume="per-process batch: may change with the number of processes, the global batch "
+                                   "may not (checked separately)")
     lr: float = 2e-4  # for the reference global batch below; scaled linearly with the global batch
     lr_reference_batch: int = 64  # the paper: lr 2e-4 at a total batch of 64
     weight_decay: float = 1e-2
     warmup_steps: int = 100
-    schedule: str = "cosine"  # "cosine" | "step"
+    schedule: Literal["cosine", "step"] = "cosine"
     step_milestones: tuple[float, ...] = (0.73, 0.91)  # fractions of steps, for "step"
     grad_clip: float = 5.0
-    amp: str = "bf16"  # "bf16" on CUDA | "none"
-    memory_format: str = "auto"  # model weights/activations: "auto" (channels_last on CUDA, contiguous on CPU) |
-    #                              "channels_last" | "contiguous"
-    compile: str = "off"  # "off" | a torch.compile backend ("inductor": fused kernels; "aot_eager": tracing only, as
-    #                       the tests use) for the dense modules (backbone, neck, DepthNet, BEV encoder, head), each
-    #                       compiled on its own; the geometry ops stay eager. The first steps pay the compile time.
-    prefetch: str = "auto"  # the next step's host-side batch (items, augmentation, DPA) in a background thread while
-    #                        the GPU runs this step: "auto" (on for CUDA) | "on" | "off"; same batches either way
+    amp: Literal["bf16", "none"] = "bf16"  # "bf16" on CUDA
+    # model weights/activations: "auto" (channels_last on CUDA, contiguous on CPU) | "channels_last" | "contiguous"
+    memory_format: Literal["auto", "channels_last", "contiguous"] = _m("auto",
+                                                                       resume="the same weights in another layout")
+    # "off" | a torch.compile backend ("inductor": fused kernels; "aot_eager": tracing only, as the tests use) for the
+    # dense modules (backbone, neck, DepthNet, BEV encoder, head), each compiled on its own; the geometry ops stay
+    # eager. The first steps pay the compile time.
+    compile: str = _m("off", resume="the same modules, compiled or eager")
+    # the next step's host-side batch (items, augmentation, DPA) in a background thread while the GPU runs this step:
+    # "auto" (on for CUDA) | "on" | "off"; same batches either way
+    prefetch: Literal["auto", "on", "off"] = _m("auto", resume="the same batches, built ahead or not")
     seed: int = 0
-    device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
-    ckpt_every: int = 500
-    log_every: int = 10
-    eval_score_threshold: float = 0.05
+    device: str = _m("auto", resume="where the run continues", cell=True)  # "auto" | "cpu" | "cuda" | "cuda:N"
+    ckpt_every: int = _m(500, resume="checkpoint cadence")
+    log_every: int = _m(10, resume="logging cadence")
+    eval_score_threshold: float = _m(0.05, resume=EVAL_ONLY)
     sync_bn: bool = True  # SyncBatchNorm under DDP on CUDA (on CPU/gloo each rank uses its own BN statistics)
-    ckpt_keep: int = 0  # also keep the newest k checkpoints of ckpt_every as checkpoints/step-<step>.pt; 0 = none
-    eval_every: int = 0  # evaluate the training domain's validation set every N steps (TensorBoard eval/*) and keep
-    #                      the best NDS* as checkpoints/best.pt; 0 = only the final evaluation
+    # also keep the newest k checkpoints of ckpt_every as checkpoints/step-<step>.pt; 0 = none
+    ckpt_keep: int = _m(0, resume="how many step checkpoints are kept")
+    # evaluate the training domain's validation set every N steps (TensorBoard eval/*) and keep the best NDS* as
+    # checkpoints/best.pt; 0 = only the final evaluation
+    eval_every: int = _m(0, resume="evaluation cadence")
 
 
 @dataclass
 class ExperimentConfig:
     name: str = "lyft2nus"
-    method: str = "dgbev"  # "source_only" | "oracle" | "dgbev" | "camconvs"
+    method: Literal[METHODS] = _m("dgbev", architecture=True)
     data: DataConfig = field(default_factory=DataConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    idd: IDDConfig = field(default_factory=IDDConfig)
+    model: ModelConfig = _m(factory=ModelConfig, architecture=True)
+    idd: IDDConfig = _m(factory=IDDConfig, architecture=True)
     dpa: DPAOptions = field(default_factory=DPAOptions)
-    difl: DIFLOptions = field(default_factory=DIFLOptions)
+    difl: DIFLOptions = _m(factory=DIFLOptions, architecture=True)
     train: TrainConfig = field(default_factory=TrainConfig)
-    note: str = ""  # printed with the results table (e.g. "tiny CPU schedule: numbers are expected to be low")
+    # printed with the results table (e.g. "tiny CPU schedule: numbers are expected to be low")
+    note: str = _m("", resume="text printed with the results")
 
     # ---- derived -------------------------------------------------------------------------------------------------
     @property

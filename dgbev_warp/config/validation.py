@@ -14,15 +14,11 @@ from ..rigs import rig_digest
 from ..rigs.settings import MAX_DIFL_THRESHOLDS, MAX_INPUT_SIDE
 from .coercion import check_types as _check_types
 
-METHODS = ("source_only", "oracle", "dgbev", "camconvs")
-
-
 def validate_config(cfg):
     """``cfg`` (an :class:`~dgbev_warp.config.ExperimentConfig`) checked: every field's type (as
-    :func:`~dgbev_warp.config.from_dict` does) and value; a ``ValueError`` names the key. Returns ``cfg``."""
+    :func:`~dgbev_warp.config.from_dict` does: the choices of the string fields are ``Literal`` annotations) and
+    value; a ``ValueError`` names the key. Returns ``cfg``."""
     _check_types(cfg)
-    if cfg.method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {cfg.method!r}")
     for name in ("source", "target"):
         v = getattr(cfg.data, name)
         if v not in DATASETS and not str(v).endswith((".yaml", ".yml", ".json")):
@@ -36,18 +32,8 @@ def validate_config(cfg):
                              f"different rigs with the same name {src.name!r}: predictions, tables and run "
                              f"folders are named by it, so one would overwrite the other; give one rig file "
                              f"another name")
-    if cfg.model.ops_backend not in ("warp", "torch"):
-        raise ValueError(f"model.ops_backend must be 'warp' or 'torch', got {cfg.model.ops_backend!r}")
-    if cfg.difl.loss not in ("ordinal", "ce", "focal"):
-        raise ValueError(f"difl.loss must be 'ordinal', 'ce' or 'focal', got {cfg.difl.loss!r}")
-    if cfg.dpa.mode not in ("points", "closed_form"):
-        raise ValueError(f"dpa.mode must be 'points' or 'closed_form', got {cfg.dpa.mode!r}")
-    if cfg.train.schedule not in ("cosine", "step"):
-        raise ValueError(f"train.schedule must be 'cosine' or 'step', got {cfg.train.schedule!r}")
     if cfg.train.steps < 1 or cfg.train.batch_size < 1:
         raise ValueError("train.steps and train.batch_size must be >= 1")
-    if cfg.train.amp not in ("bf16", "none"):
-        raise ValueError(f"train.amp must be 'bf16' or 'none', got {cfg.train.amp!r}")
     if cfg.train.compile != "off":
         import torch._dynamo
 
@@ -55,15 +41,6 @@ def validate_config(cfg):
         if cfg.train.compile not in backends:
             raise ValueError(f"train.compile must be 'off' or a torch.compile backend ({', '.join(sorted(backends))}), "
                              f"got {cfg.train.compile!r}")
-    if cfg.train.memory_format not in ("auto", "channels_last", "contiguous"):
-        raise ValueError(f"train.memory_format must be 'auto', 'channels_last' or 'contiguous', "
-                         f"got {cfg.train.memory_format!r}")
-    if cfg.train.prefetch not in ("auto", "on", "off"):
-        raise ValueError(f"train.prefetch must be 'auto', 'on' or 'off', got {cfg.train.prefetch!r}")
-    if cfg.model.heading_frame not in ("ray", "ego"):
-        raise ValueError(f"model.heading_frame must be 'ray' or 'ego', got {cfg.model.heading_frame!r}")
-    if cfg.model.backbone not in ("resnet18", "resnet50"):
-        raise ValueError(f"model.backbone must be 'resnet18' or 'resnet50', got {cfg.model.backbone!r}")
     positive = {"train.lr": cfg.train.lr, "train.lr_reference_batch": cfg.train.lr_reference_batch,
                 "data.synth_scale": cfg.data.synth_scale, "data.input_scale": cfg.data.input_scale,
                 "model.backbone_width": cfg.model.backbone_width,

@@ -27,6 +27,8 @@ import torch.nn.functional as F
 
 from ..transfer import to_device
 
+from dgbev_warp.constants import DIFL_LOSSES as LOSSES, DIFL_SCHEDULES as SCHEDULES
+
 __all__ = [
     "DIFLConfig",
     "uniform_thresholds",
@@ -41,8 +43,6 @@ __all__ = [
     "DIFLHead",
 ]
 
-LOSSES = ("ordinal", "ce", "focal")
-SCHEDULES = ("constant", "ganin")
 
 
 def uniform_thresholds(alpha: float, beta: float, k: int) -> tuple[float, ...]:

@@ -43,13 +43,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from dgbev_warp.constants import DPA_MODES as MODES
 from dgbev_warp.dg.homography import (eulers_from_rotations, fit_homographies, rotation_homographies,
                                       rotations_from_euler)
 
 __all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points", "MODES"]
 
 STATUSES = ("applied", "disabled", "too_few", "collinear", "rank_deficient", "ill_conditioned", "residual")
-MODES = ("points", "closed_form")  # DPAConfig.mode: the paper's point fit, or the exact rotation homography
 
 
 def _range(name: str, r) -> tuple[float, float]:

@@ -23,6 +23,7 @@ import functools
 import numpy as np
 import torch
 
+from dgbev_warp.constants import HEADING_FRAMES
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.transfer import to_device
 
@@ -30,7 +31,6 @@ __all__ = ["CODE_SIZE", "HEADING_FRAMES", "gaussian_radius", "draw_gaussian", "a
            "heading_from_code", "check_heading_frame"]
 
 CODE_SIZE = 10
-HEADING_FRAMES = ("ray", "ego")
 
 
 def check_heading_frame(heading_frame: str) -> str:

@@ -19,6 +19,7 @@ from dgbev_warp.model.bev_encoder import BEVEncoder
 from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
 from dgbev_warp.model.center_decode import decode_heads
 from dgbev_warp.model.center_head import CenterHead
+from dgbev_warp.constants import BACKBONES
 from dgbev_warp.model.center_targets import CODE_SIZE, HEADING_FRAMES, assign_targets
 from dgbev_warp.model.depthnet import DepthNet, camera_params
 from dgbev_warp.model.fpn import FPNNeck
@@ -47,7 +48,7 @@ class DetectorConfig:
     num_classes: int = 1
     with_velocity: bool = True
     ops_backend: str = "warp"  # "warp" | "torch"
-    bev_base_channels: int = 160
+    bev_channels: int = 160  # BEV encoder base channels
     bev_neck_channels: int = 64  # BEV encoder output = 4 × this
     head_channels: int = 64
     depth_loss_weight: float = 3.0
@@ -62,7 +63,7 @@ class DetectorConfig:
     heading_frame: str = "ray"  # regressed heading: "ray" (relative to the ego→centre ray) | "ego" (center_targets.py)
 
     def __post_init__(self):
-        if self.backbone not in ("resnet18", "resnet50"):
+        if self.backbone not in BACKBONES:
             raise ValueError(f"DetectorConfig.backbone must be 'resnet18' or 'resnet50', got {self.backbone!r}")
         if self.ops_backend not in BACKENDS:
             raise ValueError(f"DetectorConfig.ops_backend must be one of {BACKENDS}, got {self.ops_backend!r}")
@@ -99,7 +100,7 @@ class BEVDepthDetector(nn.Module):
         self.depthnet = DepthNet(cfg.neck_channels + (CAM_CONV_CHANNELS if cfg.cam_convs else 0), cfg.depthnet_channels,
                                  cfg.context_channels, cfg.num_depth_bins)
         self.view_transform = ViewTransform(cfg.grid, cfg.depth_bins, stride=STRIDE, backend=cfg.ops_backend)
-        self.bev_encoder = BEVEncoder(cfg.context_channels * cfg.grid.nz, cfg.bev_base_channels, neck_channels=cfg.bev_neck_channels)
+        self.bev_encoder = BEVEncoder(cfg.context_channels * cfg.grid.nz, cfg.bev_channels, neck_channels=cfg.bev_neck_channels)
         self.head = CenterHead(self.bev_encoder.out_channels, cfg.num_classes, cfg.with_velocity, head_conv=cfg.head_channels)
         self.register_buffer("code_weights", torch.tensor(cfg.code_weights, dtype=torch.float32), persistent=False)
 

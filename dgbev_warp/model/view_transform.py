@@ -21,11 +21,11 @@ import os
 import torch
 from torch import nn
 
+from dgbev_warp.constants import OPS_BACKENDS as BACKENDS
 from dgbev_warp.grid import BEVGrid
 
 __all__ = ["ViewTransform", "depth_bin_values"]
 
-BACKENDS = ("warp", "torch")
 
 
 def _ops():

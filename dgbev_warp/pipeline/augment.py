@@ -61,7 +61,7 @@ def sample_image_aug(rng: np.random.Generator | None, orig_hw: tuple[int, int], 
 
     ``resize_range = (lo, hi)`` is multiplicative: the resize is ``(W_in / W) · U(lo, hi)`` of the stored image's width
     ``W``, so the distribution of the network-input focal length does not depend on the resolution the images are
-    stored at (:func:`dgbev_warp.config.resize_range` turns the paper's additive offsets into this range).
+    stored at (:meth:`dgbev_warp.rigs.Rig.resize_range` turns the paper's additive offsets into this range).
     """
     h, w = orig_hw
     h_in, w_in = input_hw

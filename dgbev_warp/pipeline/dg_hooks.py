@@ -20,6 +20,9 @@ from ..grid import BEVGrid
 from ..rigs import Rig
 
 
+WIDTHS = ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels")
+
+
 def _dpa_mode(d) -> dict:
     """``DPAConfig`` keyword for the fit mode (``dpa.mode``): "points" (the paper's fit) or "closed_form"."""
     return {} if d.mode == "points" else {"mode": d.mode}
@@ -61,12 +64,8 @@ class DGHooks:
         from ..model.detector import BEVDepthDetector, DetectorConfig
 
         m = cfg.model
-        kw = {}
-        for src, dst in (("bev_channels", "bev_base_channels"), ("neck_channels", "neck_channels"),
-                         ("depthnet_channels", "depthnet_channels"), ("bev_neck_channels", "bev_neck_channels"),
-                         ("head_channels", "head_channels")):
-            if getattr(m, src):  # 0 = the detector's default
-                kw[dst] = getattr(m, src)
+        # the widths, named alike in both configs; 0 in the experiment's = the detector's default
+        kw = {k: getattr(m, k) for k in WIDTHS if getattr(m, k)}
         det_cfg = DetectorConfig(
             backbone=m.backbone, backbone_weights=m.backbone_weights, backbone_width=m.backbone_width,
             input_size=self.input_size, depth_bins=self.depth_bins, context_channels=m.context_channels,

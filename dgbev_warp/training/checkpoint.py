@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config.compat import resume_may_differ
 from ..load_errors import load_error_reason as _reason
 
 
@@ -288,29 +289,11 @@ def check_training_checkpoint(ck, path: Path) -> dict:
     return ck
 
 
-# Config keys a run may be continued (--resume) with other values of: how long it trains, where and how the same
-# computation runs, how often it logs and checkpoints, and how it is evaluated. Every other key must equal the
-# checkpoint's config (``config=to_dict(cfg)`` in the checkpoint), so a resumed run is the run it continues.
-RESUME_MAY_DIFFER = {
-    "train.steps": "extends (or shortens) the run; the schedule follows the new value",
-    "train.batch_size": "per-process batch: may change with the number of processes, the global batch may not "
-                        "(checked separately)",
-    "train.device": "where the run continues",
-    "train.compile": "the same modules, compiled or eager",
-    "train.memory_format": "the same weights in another layout",
-    "train.prefetch": "the same batches, built ahead or not",
-    "train.log_every": "logging cadence",
-    "train.ckpt_every": "checkpoint cadence",
-    "train.eval_score_threshold": "evaluation only",
-    "train.eval_every": "evaluation cadence",
-    "train.ckpt_keep": "how many step checkpoints are kept",
-    "data.max_val_samples": "evaluation only",
-    "data.synth_dir": "where the (same) data lies: a moved dataset",
-    "data.source_root": "where the (same) data lies: a moved dataset",
-    "data.target_root": "where the (same) data lies: a moved dataset",
-    "data.synth_device": "the device that renders the (same) synthetic data",
-    "note": "text printed with the results",
-}
+# Config keys a run may be continued (--resume) with other values of, and why (the fields' ``resume`` metadata,
+# dgbev_warp.config.schema): how long it trains, where and how the same computation runs, how often it logs and
+# checkpoints, and how it is evaluated. Every other key must equal the checkpoint's config (``config=to_dict(cfg)``
+# in the checkpoint), so a resumed run is the run it continues.
+RESUME_MAY_DIFFER = resume_may_differ()
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..config import ExperimentConfig, apply_method, from_dict, get_preset, to_dict
+from ..config.compat import keys_with
 
 
 PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
@@ -28,7 +29,7 @@ ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS) + tuple(FLIP_METHODS)
 SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
 # config keys (dotted) that are not part of a cell's experiment: a cell trained with another value is the same cell
-CELL_MAY_DIFFER = ("train.device",)
+CELL_MAY_DIFFER = keys_with("cell")  # the fields' ``cell`` metadata
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..config import ExperimentConfig, save_config, stored_config_defaults, to_dict
+from ..config.compat import keys_with
 from ..pipeline.batch import BatchBuilder
 from ..pipeline.dg_hooks import DGHooks
 from ..pipeline.evaluate import Predictions, predict, score
@@ -396,12 +397,10 @@ class Trainer:
 
     def evaluate(self, dataset_name: str, save_predictions: bool = True, max_samples: int | None = None,
                  split: str = "val") -> dict:
-        """Detection metrics of ``dataset_name``'s validation split (``pipeline.evaluate``) (at most ``max_samples`` of it, else
-        ``data.max_val_samples``), plus the depth error by distance band. ``split="train"``: its training split,
-        unaugmented (what the model was fitted to: a diagnostic)."""
-        from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
-        from ..eval.metrics import EvalConfig, evaluate_detections
-
+        """Detection metrics of ``dataset_name``'s validation split (at most ``max_samples`` of it, else
+        ``data.max_val_samples``), plus the depth error by distance band (:mod:`dgbev_warp.pipeline.evaluate`: each
+        process predicts its share, rank 0 scores them all). ``split="train"``: its training split, unaugmented
+        (what the model was fitted to: a diagnostic)."""
         if split not in ("val", "train"):
             raise ValueError(f"split must be 'val' or 'train', got {split!r}")
         rig = self.rig_of(dataset_name)
@@ -448,12 +447,11 @@ class Trainer:
 
 
 # config keys (prefixes) that shape the network or its outputs: named when a checkpoint does not fit the model
-ARCHITECTURE_KEYS = ("method", "model.", "idd.", "difl.", "data.source", "data.target", "data.input_size",
-                     "data.input_scale")
+ARCHITECTURE_KEYS = keys_with("architecture")
 
 
 # model config keys an evaluation may set differently from the checkpoint's: how the same network runs or trains
-EVAL_MAY_DIFFER = ("model.ops_backend", "model.backbone_weights", "model.freeze_bn", "model.depth_loss_weight")
+EVAL_MAY_DIFFER = keys_with("eval")
 
 
 def check_resume(ck, cfg: ExperimentConfig, world_size: int, path: Path, out: Path) -> None:
