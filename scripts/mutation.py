@@ -31,18 +31,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 MODULES = {
-    "rig_file": "dgbev_warp/data/synth/rig_file.py",
-    "rig_settings": "dgbev_warp/data/synth/rig_settings.py",
+    "rig_file": "dgbev_warp/rigs/file.py",
+    "rig_settings": "dgbev_warp/rigs/settings.py",
     "visibility": "dgbev_warp/eval/visibility.py",
     "exports": "dgbev_warp/training/exports.py",
     "infer": "dgbev_warp/infer.py",
     "checkpoint": "dgbev_warp/training/checkpoint.py",
     "run_folder": "dgbev_warp/training/run_folder.py",
-    "table1": "dgbev_warp/training/table1.py",
+    "table1": "dgbev_warp/training/table1_report.py",
     "per_camera": "dgbev_warp/eval/per_camera.py",
     "depth_target": "dgbev_warp/model/depth_target.py",
     "center_decode": "dgbev_warp/model/center_decode.py",
-    "dg_hooks": "dgbev_warp/training/dg_hooks.py",
+    "dg_hooks": "dgbev_warp/pipeline/dg_hooks.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)

@@ -22,8 +22,8 @@ from dgbev_warp.config import apply_method, get_preset
 from dgbev_warp.data.synth.camera_render import render_camera
 from dgbev_warp.data.synth.rigs import get_rig
 from dgbev_warp.data.synth.showroom import showroom_scene
-from dgbev_warp.training.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 
 # (category, variant, x, y, yaw): ego frame = the showroom's global frame (the ego pose is the identity)
 OBJECTS = [("vehicle.car", 0, 14.0, 3.0, 0.6), ("vehicle.car", 3, 9.0, -12.0, 2.2), ("vehicle.truck", 0, -16.0, 4.0, -1.0),
@@ -80,7 +80,7 @@ def test_yaw_labels_follow_every_augmentation(rendered):
     d = cfg.data
     assert d.flip and d.bev_flip and d.rot_range_deg > 0 and d.bev_rot_range_deg > 0 and d.bev_scale_range != (1, 1)
     dev = torch.device("cpu")
-    builder = BatchBuilder(cfg, "nuscenes", dev, DGHooks(cfg, "nuscenes", dev))
+    builder = BatchBuilder(cfg, get_rig("nuscenes"), dev, DGHooks(cfg, get_rig("nuscenes"), dev))
     items = [_item(scene, rig, masks, k) for k in range(scene.num_objects)]
     mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255
     std = torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255

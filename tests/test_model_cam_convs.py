@@ -7,7 +7,7 @@ import torch
 
 from dgbev_warp.config import apply_method, get_preset
 from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
-from dgbev_warp.training.augment import ImageAugParams
+from dgbev_warp.pipeline.augment import ImageAugParams
 
 K = torch.tensor([[[[800.0, 0.0, 790.0], [0.0, 780.0, 460.0], [0.0, 0.0, 1.0]]]])  # [1, 1, 3, 3]
 ORIG_HW, IN_HW, S = (900, 1600), (128, 352), 16
@@ -60,7 +60,7 @@ def test_the_camconvs_method_builds_a_detector_that_uses_the_maps():
     assert cfg.train_dataset == "lyft"
     assert not apply_method(get_preset("lyft2nus"), "source_only").model.cam_convs
     det = BEVDepthDetector(DetectorConfig(input_size=(64, 176), backbone_width=8, neck_channels=16, depthnet_channels=16,
-                                          context_channels=8, bev_base_channels=16, bev_neck_channels=8, head_channels=8,
+                                          context_channels=8, bev_channels=16, bev_neck_channels=8, head_channels=8,
                                           depth_bins=(2.0, 42.0, 4.0), cam_convs=True))
     assert det.depthnet.reduce_conv[0].in_channels == 16 + CAM_CONV_CHANNELS
     B, N = 1, 2

@@ -20,9 +20,10 @@ import torch
 from dgbev_warp.config import get_preset
 from dgbev_warp.data.formats.toy import CV_TO_FORWARD
 from dgbev_warp.training import batch as batch_mod
-from dgbev_warp.training.augment import ImageAugParams
-from dgbev_warp.training.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.augment import ImageAugParams
+from dgbev_warp.pipeline.batch import IMAGENET_MEAN, IMAGENET_STD, BatchBuilder
+from dgbev_warp.pipeline.dg_hooks import DGHooks
+from dgbev_warp.rigs import get_rig
 
 H, W = 96, 160  # stored image
 H_IN, W_IN = 64, 112  # network input
@@ -109,8 +110,8 @@ COMBOS = [c for c in itertools.product((False, True), repeat=4)]
 @pytest.mark.parametrize("dpa", ["off", "points", "closed_form"])
 def test_points_land_on_their_markers_for_every_augmentation(dpa, monkeypatch):
     cfg = _config(dpa)
-    dg = DGHooks(cfg, cfg.train_dataset, torch.device("cpu"))
-    builder = BatchBuilder(cfg, cfg.train_dataset, torch.device("cpu"), dg)
+    dg = DGHooks(cfg, get_rig(cfg.train_dataset), torch.device("cpu"))
+    builder = BatchBuilder(cfg, get_rig(cfg.train_dataset), torch.device("cpu"), dg)
     mean = np.array(IMAGENET_MEAN)[:, None, None] * 255.0
     std = np.array(IMAGENET_STD)[:, None, None] * 255.0
     checked = 0

@@ -17,6 +17,7 @@ from dgbev_warp.data.formats.lyft_writer import write_lyft
 from dgbev_warp.data.formats.nuscenes_writer import write_nuscenes
 from dgbev_warp.data.formats.toy import toy_rig, toy_samples
 from dgbev_warp.data.readers import open_dataset
+from dgbev_warp.rigs import get_rig
 
 SPLITS = {"toy-a": "train", "toy-b": "val"}
 TABLES = {"nuscenes": "v1.0-trainval", "lyft": "train_data"}
@@ -181,4 +182,4 @@ def test_an_empty_split_is_named_not_an_index_error(tmp_path):
     cfg = get_preset("nus2lyft")
     cfg.data.target_root = str(tmp_path)
     with pytest.raises(ValueError, match=rf"the val split of the lyft data at {tmp_path} holds no samples"):
-        build_domain(cfg, "lyft", "val", torch.device("cpu"), log=lambda *a: None)
+        build_domain(cfg, get_rig("lyft"), "val", torch.device("cpu"), log=lambda *a: None)

@@ -4,13 +4,14 @@ from types import SimpleNamespace
 import torch
 
 from dgbev_warp.config import from_dict, get_preset, to_dict
-from dgbev_warp.training.dg_hooks import DGHooks
+from dgbev_warp.pipeline.dg_hooks import DGHooks
 from dgbev_warp.training.table1 import scale_config, training_key
+from dgbev_warp.rigs import get_rig
 
 
 def test_cpu_smoke_model_is_small():
     cfg = get_preset("cpu_smoke")
-    model = DGHooks(cfg, "lyft", torch.device("cpu")).build_model(
+    model = DGHooks(cfg, get_rig("lyft"), torch.device("cpu")).build_model(
         SimpleNamespace(class_names=["vehicle"], has_velocity=True), cfg)
     per_module = {}
     for name, p in model.named_parameters():
