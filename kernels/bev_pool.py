@@ -585,3 +585,12 @@ VEC4 = {  # element type -> (Warp scalar, Warp 4-vector) of the vec4 kernels
     "bfloat16": (wp.bfloat16, wp.types.vector(4, wp.bfloat16)),
     "float32": (wp.float32, wp.vec4f),
 }
+
+
+def vec4_type(dtype, channels: int):
+    """The Warp 4-vector type of the four-channels-per-thread kernels for a torch dtype, or None (C % 4 != 0, or a
+    dtype without them: float64)."""
+    if channels <= 0 or channels % 4:
+        return None
+    entry = VEC4.get(str(dtype).removeprefix("torch."))
+    return entry[1] if entry else None

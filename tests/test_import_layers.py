@@ -11,8 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "dgbev_warp"
 MAX_LINES = 600
 MAX_UPWARD = 1
-# a cycle through lazy imports inside the torch ops (its two modules import each other inside functions)
-ALLOWED_CYCLES = [{"dgbev_warp.ops.frustum_plan", "dgbev_warp.ops.bev_pool"}]
+ALLOWED_CYCLES: list[set[str]] = []  # none
 
 
 def _modules() -> dict[str, Path]:

@@ -76,12 +76,7 @@ def _zero(dtype: torch.dtype):
     return wp.float64(0.0) if dtype == torch.float64 else wp.float32(0.0)
 
 
-def _vec4(dtype: torch.dtype, channels: int):
-    """The Warp 4-vector type of the four-channels-per-thread kernels, or None (C % 4 != 0, or float64)."""
-    if channels <= 0 or channels % 4:
-        return None
-    entry = K.VEC4.get(str(dtype).removeprefix("torch."))
-    return entry[1] if entry else None
+_vec4 = K.vec4_type  # the Warp 4-vector type of a dtype and C, or None
 
 
 def _acc(dtype: torch.dtype) -> torch.dtype:

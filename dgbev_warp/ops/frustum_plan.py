@@ -30,6 +30,7 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import frustum_pool as K
+from dgbev_warp.kernels.bev_pool import vec4_type
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
 
@@ -100,9 +101,7 @@ def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
 def _layout(dtype: torch.dtype, C: int):
     """``(per, row element type or None, zero, wzero)``: four-vectors when C % 4 == 0 (float16/bfloat16/float32),
     else scalars; the accumulators' zeros."""
-    from dgbev_warp.ops.bev_pool import _vec4
-
-    v4 = _vec4(dtype, C)
+    v4 = vec4_type(dtype, C)
     wzero = wp.float64(0.0) if dtype == torch.float64 else wp.float32(0.0)
     if v4 is not None:
         return C // 4, v4, wp.vec4f(), wzero
