@@ -362,6 +362,13 @@ def flat_launch(kernel, template, device: torch.device, key) -> FlatLaunch:
     return fl
 
 
+def aligned(t: torch.Tensor, nbytes: int = 16) -> torch.Tensor:
+    """``t`` itself when its data starts on a multiple of ``nbytes``, else a copy (fresh allocations do): the
+    four-channel kernels read rows as 8- or 16-byte vectors, which CUDA needs aligned. A contiguous tensor may start
+    anywhere in its storage (``x[1:]`` of a flat buffer: 4 bytes in)."""
+    return t if t.data_ptr() % nbytes == 0 else t.clone()
+
+
 def direct_call_ok(*tensors: torch.Tensor) -> bool:
     """True when an op may run its implementation directly instead of through its ``torch.library`` custom op:
     eager mode (not traced by ``torch.compile``/``torch.export``) and plain tensors only (no FakeTensor or other

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_from_geometry
+from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_from_geometry, bev_pool_v2
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
 from dgbev_warp.reference.bev_pool import bev_pool_cumsum, bev_pool_reference
 
@@ -443,3 +443,47 @@ def test_backward_reads_a_channels_last_gradient_as_it_is(device):
     a = torch.autograd.grad(bev_pool(d, f, plan), (d, f), g)
     b = torch.autograd.grad(bev_pool(d, f, plan), (d, f), g_cl)
     assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def _shifted(t: torch.Tensor, channels_last: bool = False) -> torch.Tensor:
+    """A dense copy of ``t`` (contiguous, or channels_last for a 4-D ``t``) that starts 4 bytes into its storage (not
+    16-byte aligned), as ``x[1:]`` of a flat buffer does."""
+    flat = torch.empty(t.numel() + 1, dtype=t.dtype, device=t.device)
+    if channels_last:
+        b, c, h, w = t.shape
+        out = flat[1:].view(b, h, w, c).permute(0, 3, 1, 2)
+        assert out.is_contiguous(memory_format=torch.channels_last)
+    else:
+        out = flat[1:].view(t.shape)
+        assert out.is_contiguous()
+    out.copy_(t)
+    assert out.data_ptr() % 16 != 0
+    return out
+
+
+@pytest.mark.parametrize("kind", ["pool_plan", "frustum_plan", "bev_pool_v2"])
+def test_rows_that_start_off_a_16_byte_boundary(device, kind):
+    """The four-channel kernels read 16-byte rows, which CUDA needs aligned: features and gradients that start 4 bytes
+    into their storage give the aligned inputs' results, bit for bit (on every device; on CUDA a misaligned read would
+    fail the launch)."""
+    from dgbev_warp.ops.bev_pool import build_frustum_plan
+
+    depth, feat, geom = make_inputs((1, 2, 4, 3, 3), 8, device, "random")
+    if kind == "bev_pool_v2":
+        plan = build_pool_plan(geom, GRID)
+        ranks = (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, (1, GRID.nz, GRID.ny, GRID.nx, 8),
+                 plan.interval_starts, plan.interval_lengths)
+        op = lambda d, f: bev_pool_v2(d, f, *ranks)  # noqa: E731
+    else:
+        plan = build_pool_plan(geom, GRID) if kind == "pool_plan" else build_frustum_plan(geom, GRID)
+        op = lambda d, f: bev_pool(d, f, plan)  # noqa: E731
+    results = []
+    for shift in (False, True):
+        f = (_shifted(feat) if shift else feat.clone()).requires_grad_(True)
+        d = depth.clone().requires_grad_(True)
+        out = op(d, f)
+        g = torch.randn(out.shape, device=device, generator=torch.Generator(device=device).manual_seed(0))
+        g = _shifted(g, channels_last=out.dim() == 4) if shift else g
+        results.append((out.detach(), *torch.autograd.grad(out, (d, f), g)))
+    for a, b in zip(*results):
+        assert torch.equal(a, b)

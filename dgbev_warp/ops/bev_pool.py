@@ -63,7 +63,7 @@ from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_re
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
 from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
 
 __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
            "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]
@@ -143,6 +143,7 @@ def _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells: int
     """Forward: ``[n_cells, C]``, cell-major and channel-last. The body of the custom op ``bev_pool_fwd``; the public
     functions call it directly when no autograd graph is needed in eager mode (``direct_call_ok``)."""
     init()
+    feat = aligned(feat)
     out = torch.zeros(n_cells, feat.shape[-1], dtype=feat.dtype, device=feat.device)
     if runs.shape[1] and feat.shape[-1]:
         w = _run_weights(depth, ranks_depth, runs[0], runs[1])  # [R]
@@ -193,6 +194,7 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups,
     """The body of the custom op ``bev_pool_bwd``; :class:`_EagerPool` calls it directly in eager mode."""
     init()
     C = feat.shape[-1]
+    grad_out, feat = aligned(grad_out), aligned(feat)
     grad_depth = torch.zeros_like(depth)
     grad_feat = torch.zeros_like(feat)
     r = runs.shape[1]
@@ -280,6 +282,7 @@ class _Program:
         if not self.recorded:
             return _to_bev(_fwd_impl(depth, feat, self.ranks_depth, self.runs, *self.schedule, self.n_cells),
                            self.plan.bev_shape)
+        feat = aligned(feat)
         b, nz, ny, nx = self.plan.bev_shape
         if nz == 1:  # the kernels' cell rows are this tensor's memory: no view or copy to make
             out = torch.empty((b, self.C, ny, nx), dtype=self.dtype, device=self.device,
@@ -312,6 +315,7 @@ class _Program:
         if self._bwd is None:
             self._bwd = self._record_bwd()
         depth_launch, weight_launch, sum_launch = self._bwd
+        grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth = grad_feat = None  # (what is not asked for is not computed)
         if need_depth:
             grad_depth = torch.zeros_like(depth)  # (depth bins outside the grid keep their zero)

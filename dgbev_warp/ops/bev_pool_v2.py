@@ -29,7 +29,7 @@ import warp as wp
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import arange_int32
 from dgbev_warp.ops.validate import check_index_array, check_pool_float
-from dgbev_warp.warp_runtime import Typed, direct_call_ok, flat_launch, init
+from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
 
@@ -158,6 +158,7 @@ def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, 
     """``[n_cells, C]`` (the inputs' dtype), one launch; violations raise ``flags`` (``[V2_FLAGS]`` int32)."""
     init()
     C = feat.shape[-1]
+    feat = aligned(feat)
     out = torch.zeros(n_cells, C, dtype=feat.dtype, device=feat.device)
     m = interval_starts.shape[0]
     if m and C:
@@ -181,6 +182,7 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_de
     points in point order (a stable sort by ``ranks_feat`` on the device; no host read)."""
     init()
     C = feat.shape[-1]
+    grad_out, feat = aligned(grad_out), aligned(feat)
     n_cells = grad_out.shape[0]
     n_rows = feat.numel() // C if C else 0
     grad_depth = torch.zeros_like(depth)

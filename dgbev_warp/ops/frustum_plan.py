@@ -32,7 +32,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import frustum_pool as K
 from dgbev_warp.kernels.bev_pool import vec4_type
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
-from dgbev_warp.warp_runtime import BoundLaunch, Typed, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
 
 __all__ = ["FrustumPlan", "build_frustum_plan"]
 
@@ -116,6 +116,7 @@ def _fwd_impl(depth, feat, keys, order, cell_start, n_cells: int) -> torch.Tenso
     """``[n_cells, C]`` cell-major, channel-last: one launch, every element written."""
     init()
     C = feat.shape[-1]
+    feat = aligned(feat)
     D, HW = depth.shape[2], depth.shape[3] * depth.shape[4]
     out = torch.empty(n_cells, C, dtype=feat.dtype, device=feat.device)
     if C == 0 or n_cells == 0:
@@ -130,6 +131,7 @@ def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
     """``(grad_depth, grad_feat)``: one launch, every element of a wanted gradient written (zeros otherwise)."""
     init()
     C = feat.shape[-1]
+    grad_out, feat = aligned(grad_out), aligned(feat)
     D, HW = depth.shape[2], depth.shape[3] * depth.shape[4]
     n_cells = grad_out.shape[0]
     grad_depth = torch.empty_like(depth) if need_depth else torch.zeros_like(depth)
@@ -208,7 +210,7 @@ class _Program:
     def forward(self, depth, feat):
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         if not self.empty:
-            self.fwd(depth, feat, out)
+            self.fwd(depth, aligned(feat), out)
         return out
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
@@ -223,6 +225,7 @@ class _Program:
                                     [_rows(stub, self.v4), stub, _rows(stub, self.v4), self.plan._keys, self.D,
                                      self.HW, self.per, self.n_cells, P, self.wzero, self.zero, stub,
                                      _rows(stub, self.v4)], self.device, {0: rows, 1: 1, 2: rows, 11: 1, 12: rows})
+        grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
         self._bwd(grad_out, depth, feat, grad_depth, grad_feat)
         return grad_depth, grad_feat
