@@ -237,6 +237,40 @@ def flat_ctype(t: torch.Tensor, per_element: int = 1):
     return struct
 
 
+class _CpuCall:
+    """A recorded CPU launch's kernel called directly, with one argument struct kept across calls: Warp's own CPU
+    launch builds that struct anew every call, one attribute write per argument; here a call writes only the
+    arguments that change (``set``) and then calls the kernel. For plain launches only (one thread per block, no
+    adjoint); :func:`cpu_call` returns None for any other."""
+
+    __slots__ = ("args", "names", "refs", "forward")
+
+    def __init__(self, cmd):
+        self.names = [a.label for a in cmd.kernel.adj.args]
+        values = cmd.params[1:1 + len(self.names)]
+        struct = type("Args", (ctypes.Structure,), {"_fields_": [(n, type(v)) for n, v in zip(self.names, values)]})
+        self.args = struct()
+        for n, v in zip(self.names, values):
+            setattr(self.args, n, v)
+        self.forward = cmd.hooks.forward
+        self.refs = (ctypes.byref(cmd.params[0]), ctypes.byref(self.args))  # the bounds (written in place) and args
+
+    def set(self, i: int, value) -> None:
+        setattr(self.args, self.names[i], value)
+
+    def __call__(self) -> None:
+        self.forward(*self.refs)
+
+
+def cpu_call(cmd):
+    """A :class:`_CpuCall` of a recorded launch on the CPU, or None (a CUDA launch, or one Warp launches otherwise)."""
+    if not cmd.device.is_cpu or getattr(cmd, "block_dim", 1) > 1 or getattr(cmd, "adjoint", False):
+        return None
+    if getattr(cmd.hooks, "forward", None) is None or len(cmd.params) < 1 + len(cmd.kernel.adj.args):
+        return None
+    return _CpuCall(cmd)
+
+
 class BoundLaunch:
     """A recorded launch whose fixed arguments (a plan's index arrays, sizes) are set once: a call sets only the
     arguments that change (flat contiguous tensors, see :func:`flat_ctype`) and launches on torch's current stream.
@@ -246,9 +280,10 @@ class BoundLaunch:
     element (1, or 4 for a 4-vector array). The caller keeps the fixed tensors alive as long as the object and uses
     it from one thread."""
 
-    __slots__ = ("cmd", "slots", "device", "cuda", "_fallback")
+    __slots__ = ("cmd", "slots", "device", "cuda", "_fallback", "cpu")
 
     def __init__(self, kernel, dim, inputs, device: torch.device, variable: dict[int, int]):
+        self.cpu = None
         self.device = device
         self.cuda = device.type == "cuda"
         self._fallback = None
@@ -272,6 +307,7 @@ class BoundLaunch:
             else:
                 self.cmd.set_param_at_index(i, x)
         self.slots = tuple(variable.items())
+        self.cpu = cpu_call(self.cmd)
 
     def __call__(self, *tensors: torch.Tensor) -> None:
         cmd = self.cmd
@@ -283,6 +319,12 @@ class BoundLaunch:
                     x = inputs[i]
                     args[i] = Typed(t.reshape(-1, per), x.dtype) if isinstance(x, Typed) else t.reshape(-1)
                 launch(kernel, dim, args, self.device)
+            return
+        cpu = self.cpu
+        if cpu is not None:
+            for (i, per), t in zip(self.slots, tensors):
+                cpu.set(i, flat_ctype(t, per))
+            cpu()
             return
         for (i, per), t in zip(self.slots, tensors):
             cmd.set_param_at_index_from_ctype(i, flat_ctype(t, per))
@@ -299,9 +341,10 @@ class FlatLaunch:
     dtype, ``Typed`` for vector elements, any size; Python numbers for scalars); a call passes ``(dim, *args)`` in the
     same order, the tensors contiguous. Use from one thread (the callers keep one per thread)."""
 
-    __slots__ = ("cmd", "per", "device", "cuda", "_fallback")
+    __slots__ = ("cmd", "per", "device", "cuda", "_fallback", "cpu")
 
     def __init__(self, kernel, template, device: torch.device):
+        self.cpu = None
         self.device = device
         self.cuda = device.type == "cuda"
         per = []
@@ -321,6 +364,7 @@ class FlatLaunch:
         self.cmd = _record(kernel, 1, list(template), warp_device(device))
         if any(p == 0 and not plain for p, plain in zip(self.per, self.cmd._dgbev_plain)):
             raise TypeError(f"FlatLaunch: {kernel.key}'s scalar arguments must be plain ctypes numbers")
+        self.cpu = cpu_call(self.cmd)
 
     def __call__(self, dim: int, *args) -> None:
         if dim <= 0:
@@ -337,6 +381,12 @@ class FlatLaunch:
                 raise ValueError(f"{cmd.kernel.key}: {dim} threads, more than 2**31-1")
             bounds.shape[0] = dim
             bounds.size = dim
+        cpu = self.cpu
+        if cpu is not None:  # (the struct holds the scalars by value: they are written there)
+            for i, (p, x) in enumerate(zip(self.per, args)):
+                cpu.set(i, flat_ctype(x, p) if p else x)
+            cpu()
+            return
         params = cmd.params
         for i, (p, x) in enumerate(zip(self.per, args)):
             if p:
