@@ -43,6 +43,7 @@ MODULES = {
     "depth_target": "dgbev_warp/model/depth_target.py",
     "center_decode": "dgbev_warp/model/center_decode.py",
     "dg_hooks": "dgbev_warp/pipeline/dg_hooks.py",
+    "warp_runtime": "dgbev_warp/warp_runtime.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -57,6 +58,7 @@ TESTS = [
     "tests/test_oracle_refusals_and_edges.py",
     "tests/test_model_center.py", "tests/test_oracle_decoding.py", "tests/test_oracle_batch_dg.py", "tests/test_difl.py",
     "tests/test_idd.py", "tests/test_dpa.py",
+    "tests/test_warp_runtime.py", "tests/test_bev_pool.py", "tests/test_bev_pool_v2.py",
 ]
 
 

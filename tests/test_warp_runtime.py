@@ -87,3 +87,16 @@ def test_no_cuda_driver_line_on_a_machine_without_one():
     quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert quiet.returncode == 0 and "ran" in quiet.stdout, quiet.stderr
     assert "NVIDIA CUDA driver" not in quiet.stderr, quiet.stderr
+
+
+def test_aligned_copies_exactly_the_tensors_that_start_off_the_boundary(device):
+    from dgbev_warp.warp_runtime import aligned
+
+    flat = torch.arange(65, dtype=torch.float32, device=device)
+    for offset in range(5):  # float32: 16 bytes are 4 elements
+        t = flat[offset:offset + 60]
+        out = aligned(t)
+        assert out.data_ptr() % 16 == 0 and torch.equal(out, t)
+        assert (out is t) == (t.data_ptr() % 16 == 0)
+    view = flat[1:]
+    assert aligned(view, nbytes=4) is view  # 4-byte aligned is enough for 4 bytes
