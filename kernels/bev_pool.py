@@ -67,7 +67,7 @@ def run_sum_kernel(
     lengths: wp.array(dtype=wp.int32),  # [M], runs per interval (>= 1)
     out_rows: wp.array(dtype=wp.int32),  # [M], the output row of each interval (or chunk number)
     channels: wp.int32,
-    out: wp.array(dtype=Any),  # [n_out * C], pre-zeroed; T, or the accumulator type for chunk partials
+    out: wp.array(dtype=Any),  # [n_out * C] of T (chunk partials: the accumulator type); unscheduled rows untouched
 ):
     # out[out_rows[i], c] = sum over the interval's runs j of w[j] * rows[run_row[j], c]
     # one thread per (interval, channel), channel fastest: neighbouring threads read neighbouring channels
@@ -149,7 +149,7 @@ def run_sum_vec4_kernel(
     lengths: wp.array(dtype=wp.int32),  # [M]
     out_rows: wp.array(dtype=wp.int32),  # [M]
     quads: wp.int32,  # C / 4
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C/4] 4-vectors of T (or vec4f partials); unscheduled rows untouched
 ):
     # run_sum_kernel, four channels per thread: thread = (interval, channel quad), quad fastest
     tid = wp.tid()
@@ -184,7 +184,7 @@ def run_sum_vec4x4_kernel(
     lengths: wp.array(dtype=wp.int32),  # [M]
     out_rows: wp.array(dtype=wp.int32),  # [M]
     quads: wp.int32,  # C / 4, a multiple of 4
-    out: wp.array(dtype=Any),  # [n_out * C/4] of 4-vectors of T (or vec4f partials), pre-zeroed
+    out: wp.array(dtype=Any),  # [n_out * C/4] 4-vectors of T (or vec4f partials); unscheduled rows untouched
 ):
     # the CPU's interval sum (C % 16 == 0): sixteen channels (four quads) per thread, one run per trip, so a run's
     # index and weight are read once per 16 channels instead of once per 4 (the CPU runs the threads one after

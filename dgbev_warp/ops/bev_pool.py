@@ -29,8 +29,9 @@ the run weights inside every channel thread instead, in one launch, measured abo
 CPU: ``docs/benchmarks.md``.)
 
 Host work per eager call: the plan records its launches once per (dtype, C, device, thread) with its index arrays
-set (``_Program``), so a call checks its inputs, compares the plan's seal, allocates the zeroed output (and, with
-grad, two zeroed gradients) and sets the changing pointers of its recorded launches;
+set (``_Program``; on the CPU a launch calls its kernel directly with one argument struct kept across calls), so a
+call checks its inputs, compares the plan's seal, allocates the output (its schedule writes every cell, so there is
+no zero fill; with grad, the gradients asked for) and sets the changing pointers of its recorded launches;
 ``docs/benchmarks.md`` has the measurements.
 
 CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
