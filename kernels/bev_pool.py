@@ -278,6 +278,43 @@ V2_FLAG_NAMES = (
 V2_FLAGS = len(V2_FLAG_NAMES)
 
 
+@wp.func
+def v2_interval_place(
+    i: int,
+    interval_starts: wp.array(dtype=wp.int32),
+    interval_lengths: wp.array(dtype=wp.int32),
+    ranks_bev: wp.array(dtype=wp.int32),
+    n_cells: int,
+    flags: wp.array(dtype=wp.int32),
+):
+    # interval i's place in the partition of [0, P), checked: (start, length, cell, bad). cell is -1 when the interval
+    # cannot be summed (out of range, or its cell out of range: flag 0 or 2 raised); bad is 1 when it can be but breaks
+    # the partition (flags 1 and 4), so that its cell gets NaN
+    P = ranks_bev.shape[0]
+    M = interval_starts.shape[0]
+    s = interval_starts[i]
+    n = interval_lengths[i]
+    if s < 0 or n < 1 or s > P - n:
+        flags[0] = 1
+        return s, n, -1, 1
+    bad = int(0)
+    expected = int(0)
+    if i > 0:
+        expected = interval_starts[i - 1] + interval_lengths[i - 1]
+    if s != expected or (i == M - 1 and s + n != P):
+        flags[1] = 1
+        bad = 1
+    cell = ranks_bev[s]
+    if cell < 0 or cell >= n_cells:
+        flags[2] = 1
+        return s, n, -1, 1
+    if s > 0:
+        if ranks_bev[s - 1] >= cell:
+            flags[4] = 1
+            bad = 1
+    return s, n, cell, bad
+
+
 @wp.kernel
 def v2_fwd_kernel(
     depth: wp.array(dtype=Any),  # [n_depth]
@@ -301,28 +338,9 @@ def v2_fwd_kernel(
     tid = wp.tid()
     i = tid // channels
     c = tid - i * channels
-    P = ranks_bev.shape[0]
-    M = interval_starts.shape[0]
-    s = interval_starts[i]
-    n = interval_lengths[i]
-    if s < 0 or n < 1 or s > P - n:
-        flags[0] = 1
+    s, n, cell, bad = v2_interval_place(i, interval_starts, interval_lengths, ranks_bev, n_cells, flags)
+    if cell < 0:
         return
-    bad = int(0)
-    expected = int(0)
-    if i > 0:
-        expected = interval_starts[i - 1] + interval_lengths[i - 1]
-    if s != expected or (i == M - 1 and s + n != P):
-        flags[1] = 1
-        bad = 1
-    cell = ranks_bev[s]
-    if cell < 0 or cell >= n_cells:
-        flags[2] = 1
-        return
-    if s > 0:
-        if ranks_bev[s - 1] >= cell:
-            flags[4] = 1
-            bad = 1
     # the loop stores nothing and branches on nothing, so that its loads overlap across points (an index out of
     # range reads entry 0 and adds zero; the flags are written after the loop)
     acc = out.dtype(0.0)
@@ -432,28 +450,9 @@ def v2_fwd_vec4_kernel(
     tid = wp.tid()
     i = tid // quads
     q = tid - i * quads
-    P = ranks_bev.shape[0]
-    M = interval_starts.shape[0]
-    s = interval_starts[i]
-    n = interval_lengths[i]
-    if s < 0 or n < 1 or s > P - n:
-        flags[0] = 1
+    s, n, cell, bad = v2_interval_place(i, interval_starts, interval_lengths, ranks_bev, n_cells, flags)
+    if cell < 0:
         return
-    bad = int(0)
-    expected = int(0)
-    if i > 0:
-        expected = interval_starts[i - 1] + interval_lengths[i - 1]
-    if s != expected or (i == M - 1 and s + n != P):
-        flags[1] = 1
-        bad = 1
-    cell = ranks_bev[s]
-    if cell < 0 or cell >= n_cells:
-        flags[2] = 1
-        return
-    if s > 0:
-        if ranks_bev[s - 1] >= cell:
-            flags[4] = 1
-            bad = 1
     bad_cell = int(0)
     # (an index out of range reads entry 0 and adds zero; no branch in the loop, the flags after it)
     bad_depth = int(0)

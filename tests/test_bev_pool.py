@@ -282,7 +282,7 @@ def test_direct_call_without_graph_equals_custom_op(device):
 
 @pytest.mark.parametrize("wrt", ["both", "depth", "feat"])
 def test_eager_autograd_path_equals_custom_op(device, wrt):
-    """With grad in eager mode bev_pool skips the custom op (``_EagerProgramPool``): output and gradients must be the custom
+    """With grad in eager mode bev_pool skips the custom op (``EagerProgramPool``): output and gradients must be the custom
     op's bit for bit, for each set of inputs that require grad, on a plan with chunked cells."""
     depth0, feat0, geom = make_inputs((2, 2, 6, 3, 4), 8, device, "dense", torch.float32)
     plan = build_pool_plan(geom, GRID, max_chunk=2)

@@ -57,6 +57,7 @@ import warp as wp
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
+from dgbev_warp.ops.eager_pool import EagerProgramPool
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
@@ -192,7 +193,7 @@ def _bev_pool_bwd(
 
 
 def _bwd_impl(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth: bool, need_feat: bool):
-    """The body of the custom op ``bev_pool_bwd``; :class:`_EagerPool` calls it directly in eager mode."""
+    """The body of the custom op ``bev_pool_bwd``; its programs call it for the rows they do not record."""
     init()
     C = feat.shape[-1]
     grad_out, feat = aligned(grad_out), aligned(feat)
@@ -309,6 +310,14 @@ class _Program:
             return grad
         return _to_rows(grad, self.plan.bev_shape, self.C)
 
+    def backward_of(self, grad, depth, feat, need_depth: bool, need_feat: bool):
+        """The gradients of ``grad`` (the layout :meth:`forward` returned), for :class:`EagerProgramPool`: the recorded
+        launches for a plain tensor, the custom op otherwise."""
+        if direct_call_ok(grad, depth, feat):
+            return self.backward(self.grad_rows(grad), depth, feat, need_depth, need_feat)
+        return _bev_pool_bwd(_to_rows(grad, self.plan.bev_shape, self.C), depth, feat, self.ranks_depth, self.runs,
+                             *self.plan._feat_runs(), need_depth, need_feat)
+
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if not self.recorded:
             return _bwd_impl(grad_out, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
@@ -375,29 +384,6 @@ def _to_rows(grad: torch.Tensor, bev_shape, C: int) -> torch.Tensor:
     """The inverse of :func:`_to_bev` for a gradient ``[B, nz*C, ny, nx]``: contiguous ``[B*nz*ny*nx, C]``."""
     b, nz, ny, nx = bev_shape
     return grad.reshape(b, nz, C, ny, nx).permute(0, 1, 3, 4, 2).contiguous().view(-1, C)
-
-
-class _EagerProgramPool(torch.autograd.Function):
-    """Eager autograd over a :class:`_Program` (the plan path of :func:`bev_pool` with grad): one autograd node that
-    returns the ``[B, nz*C, ny, nx]`` layout itself (no view and permute nodes of its own in the graph)."""
-
-    @staticmethod
-    def forward(ctx, depth, feat, prog):
-        ctx.save_for_backward(depth, feat)
-        ctx.prog = prog
-        return prog.forward(depth, feat)
-
-    @staticmethod
-    def backward(ctx, grad):
-        depth, feat = ctx.saved_tensors
-        need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        prog = ctx.prog
-        if direct_call_ok(grad, depth, feat):
-            gd, gf = prog.backward(prog.grad_rows(grad), depth, feat, need_depth, need_feat)
-        else:
-            gd, gf = _bev_pool_bwd(_to_rows(grad, prog.plan.bev_shape, prog.C), depth, feat, prog.ranks_depth,
-                                   prog.runs, *prog.plan._feat_runs(), need_depth, need_feat)
-        return gd if need_depth else None, gf if need_feat else None, None
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
@@ -491,7 +477,7 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
     elif direct_call_ok(depth, feat):  # eager: the plan's recorded launches
         prog = _program(plan, depth.dtype, C, depth.device)
         if needs_grad:
-            return _EagerProgramPool.apply(depth, feat, prog)
+            return EagerProgramPool.apply(depth, feat, prog)
         return prog.forward(depth, feat)
     elif needs_grad:  # traced (torch.compile) or a tensor subclass: the custom ops
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),

@@ -31,6 +31,7 @@ import warp as wp
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import frustum_pool as K
 from dgbev_warp.kernels.bev_pool import vec4_type
+from dgbev_warp.ops.eager_pool import EagerProgramPool
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
 
@@ -213,6 +214,13 @@ class _Program:
             self.fwd(depth, aligned(feat), out)
         return out
 
+    def backward_of(self, grad, depth, feat, need_depth: bool, need_feat: bool):
+        """The gradients of ``grad`` ``[n_cells, C]``, for :class:`EagerProgramPool`: the recorded launch for a plain
+        tensor, the custom op otherwise."""
+        if direct_call_ok(grad, depth, feat):
+            return self.backward(grad.contiguous(), depth, feat, need_depth, need_feat)
+        return _frustum_pool_bwd(grad.contiguous(), depth, feat, self.plan._keys, need_depth, need_feat)
+
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
             return _bwd_impl(grad_out, depth, feat, self.plan._keys, need_depth, need_feat)
@@ -239,30 +247,11 @@ def _program(plan: FrustumPlan, dtype: torch.dtype, C: int, device: torch.device
     return prog
 
 
-class _EagerFrustumPool(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, depth, feat, prog):
-        ctx.save_for_backward(depth, feat)
-        ctx.prog = prog
-        return prog.forward(depth, feat)
-
-    @staticmethod
-    def backward(ctx, grad):
-        depth, feat = ctx.saved_tensors
-        nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        prog = ctx.prog
-        if direct_call_ok(grad, depth, feat):
-            gd, gf = prog.backward(grad.contiguous(), depth, feat, nd, nf)
-        else:
-            gd, gf = _frustum_pool_bwd(grad.contiguous(), depth, feat, prog.plan._keys, nd, nf)
-        return gd if nd else None, gf if nf else None, None
-
-
 def pool_cells(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumPlan, needs_grad: bool) -> torch.Tensor:
     """``[n_cells, C]`` for checked inputs: the recorded launches in eager mode, the custom op otherwise."""
     if direct_call_ok(depth, feat):
         prog = _program(plan, depth.dtype, int(feat.shape[-1]), depth.device)
-        return _EagerFrustumPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
+        return EagerProgramPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
     return _frustum_pool_fwd(depth, feat, plan._keys, plan._order, plan._cell_start, plan.num_cells)
 
 
