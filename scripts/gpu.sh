@@ -2,6 +2,7 @@
 # The CUDA measurements of docs/benchmarks.md on one GPU machine, one stage per command (each fits 10 minutes):
 #
 #   bash scripts/gpu.sh tests [PYTEST ARGS]       # the CUDA tests (default: -k cuda tests)        -> pytest_cuda.txt
+#                                                 # (T_JOBS=N: one pytest process per test file, N at a time)
 #   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling ops' host time per call, the
 #                                                 # pooling-kernel sweep and the renderer -> bench_cuda.json/.txt,
 #                                                 # host_overhead_cuda.txt, pool_sweep.txt, render_cuda.txt; pool
@@ -82,7 +83,27 @@ setup)  # on the GPU machine, call 2: unpack warp and its CPU compiler, install 
 tests)
   describe "$@"
   [ $# -gt 0 ] || set -- -k cuda tests
-  timeout "${T_TEST:-300}" python3 -m pytest -q -p no:cacheprovider "$@" 2>&1 | tee "$out/pytest_cuda.txt" | tail -6
+  jobs=${T_JOBS:-1}
+  if [ "$jobs" -le 1 ]; then
+    timeout "${T_TEST:-300}" python3 -m pytest -q -p no:cacheprovider "$@" 2>&1 | tee "$out/pytest_cuda.txt" | tail -6
+  else  # one pytest process per test file, T_JOBS at a time (the kernels compile side by side); options go to each
+    opts=(); files=()
+    for a in "$@"; do
+      if [ -d "$a" ]; then files+=("$a"/test_*.py); elif [ -f "$a" ]; then files+=("$a"); else opts+=("$a"); fi
+    done
+    mkdir -p "$out/pytest_parts"; : > "$out/pytest_cuda.txt"
+    for f in "${files[@]}"; do
+      while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do wait -n; done
+      timeout "${T_TEST:-300}" python3 -m pytest -q -p no:cacheprovider "${opts[@]}" "$f" \
+        > "$out/pytest_parts/$(basename "$f" .py).txt" 2>&1 &
+    done
+    wait
+    for f in "${files[@]}"; do cat "$out/pytest_parts/$(basename "$f" .py).txt"; done > "$out/pytest_cuda.txt"
+    for f in "${files[@]}"; do echo "$f: $(tail -1 "$out/pytest_parts/$(basename "$f" .py).txt")"; done \
+      | grep -v ": [0-9]* deselected in \|: no tests ran"
+    grep -h "^FAILED\|^ERROR" "$out/pytest_cuda.txt" | cut -c1-200 | head -30
+    rm -rf "$out/pytest_parts"
+  fi
   ;;
 bench)
   describe "$@"
