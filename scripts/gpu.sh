@@ -2,7 +2,8 @@
 # The CUDA measurements of docs/benchmarks.md on one GPU machine, one stage per command (each fits 10 minutes):
 #
 #   bash scripts/gpu.sh tests [PYTEST ARGS]       # the CUDA tests (default: -k cuda tests)        -> pytest_cuda.txt
-#                                                 # (T_JOBS=N: one pytest process per test file, N at a time)
+#                                                 # (T_JOBS=N: one pytest process per test file, N at a time,
+#                                                 # all within T_TEST seconds)
 #   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling ops' host time per call, the
 #                                                 # pooling-kernel sweep and the renderer -> bench_cuda.json/.txt,
 #                                                 # host_overhead_cuda.txt, pool_sweep.txt, render_cuda.txt; pool
@@ -92,15 +93,21 @@ tests)
       if [ -d "$a" ]; then files+=("$a"/test_*.py); elif [ -f "$a" ]; then files+=("$a"); else opts+=("$a"); fi
     done
     mkdir -p "$out/pytest_parts"; : > "$out/pytest_cuda.txt"
+    deadline=$((SECONDS + ${T_TEST:-300}))  # the whole stage's limit: each file gets the time left
     for f in "${files[@]}"; do
       while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do wait -n; done
-      timeout "${T_TEST:-300}" python3 -m pytest -q -p no:cacheprovider "${opts[@]}" "$f" \
+      left=$((deadline - SECONDS)); [ "$left" -gt 5 ] || { echo "$f: not run (T_TEST used up)" >&2; continue; }
+      timeout "$left" python3 -m pytest -q -p no:cacheprovider "${opts[@]}" "$f" \
         > "$out/pytest_parts/$(basename "$f" .py).txt" 2>&1 &
     done
     wait
-    for f in "${files[@]}"; do cat "$out/pytest_parts/$(basename "$f" .py).txt"; done > "$out/pytest_cuda.txt"
-    for f in "${files[@]}"; do echo "$f: $(tail -1 "$out/pytest_parts/$(basename "$f" .py).txt")"; done \
-      | grep -v ": [0-9]* deselected in \|: no tests ran"
+    for f in "${files[@]}"; do
+      part=$out/pytest_parts/$(basename "$f" .py).txt
+      if [ ! -f "$part" ]; then echo "$f: not run (T_TEST used up)"
+      elif grep -q " in [0-9.]*s" <(tail -1 "$part"); then echo "$f: $(tail -1 "$part")"
+      else echo "$f: stopped by T_TEST"; fi
+    done | grep -v ": [0-9]* deselected in \|: no tests ran"
+    for f in "${files[@]}"; do cat "$out/pytest_parts/$(basename "$f" .py).txt" 2>/dev/null; done > "$out/pytest_cuda.txt"
     grep -h "^FAILED\|^ERROR" "$out/pytest_cuda.txt" | cut -c1-200 | head -30
     rm -rf "$out/pytest_parts"
   fi
