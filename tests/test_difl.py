@@ -51,8 +51,8 @@ def test_labels_of_known_focal_lengths_and_tie_rule():
     assert pseudo_domain_labels(f.double(), t).dtype == torch.int64
     assert uniform_thresholds(600.0, 900.0, 6) == PAPER_THRESHOLDS["waymo"]
     cfg = DIFLConfig(uniform=(500.0, 650.0, 3), loss="ordinal")
-    assert cfg.resolved_thresholds() == PAPER_THRESHOLDS["lyft"] and cfg.num_outputs == 8
-    assert DIFLConfig(thresholds=(1.0, 2.0, 3.0), loss="ce").num_outputs == 4  # K+2 classes
+    assert cfg.resolved_thresholds() == PAPER_THRESHOLDS["lyft"] and cfg.num_outputs() == 8
+    assert DIFLConfig(thresholds=(1.0, 2.0, 3.0), loss="ce").num_outputs() == 4  # K+2 classes
     # gamma(k, l) = 1 iff f < t_k, for every k: the ordinal targets implied by the labels
     lab = pseudo_domain_labels(f, t)
     tt = torch.tensor(t)
@@ -62,8 +62,8 @@ def test_labels_of_known_focal_lengths_and_tie_rule():
 def test_classifier_gradient_reaches_backbone_reversed():
     torch.manual_seed(0)
     backbone = nn.Conv2d(3, 8, 3, padding=1)
-    cfg = DIFLConfig(in_channels=8, hidden_channels=16, grl_lambda=1.0, thresholds=(500.0, 600.0))
-    head = DIFLHead(cfg)
+    cfg = DIFLConfig(hidden_channels=16, grl_lambda=1.0, thresholds=(500.0, 600.0))
+    head = DIFLHead(cfg, in_channels=8)
     x = torch.randn(6, 3, 12, 12)
     labels = head.labels(torch.tensor([450.0, 520.0, 610.0, 700.0, 590.0, 480.0]))
     assert labels.tolist() == [0, 1, 2, 2, 1, 0]
@@ -110,8 +110,8 @@ def test_ce_and_focal_variants(device):
                   "ordinal": ordinal_domain_loss}
     for loss, outputs in (("ce", len(thresholds) + 1), ("focal", len(thresholds) + 1),
                           ("ordinal", 2 * len(thresholds))):
-        cfg = DIFLConfig(in_channels=4, hidden_channels=8, loss=loss, loss_weight=2.0, thresholds=thresholds)
-        head = DIFLHead(cfg).to(device).eval()
+        cfg = DIFLConfig(hidden_channels=8, loss=loss, loss_weight=2.0, thresholds=thresholds)
+        head = DIFLHead(cfg, in_channels=4).to(device).eval()
         feats = torch.randn(3, 4, 8, 8, device=device, requires_grad=True)
         lab = head.labels(torch.tensor([480.0, 610.0, 800.0], device=device))
         assert lab.tolist() == [0, 3, 6]  # #{t <= f}: none, 500/550/600, all six
@@ -143,6 +143,6 @@ def test_bad_input():
         ordinal_domain_loss(torch.zeros(2, 4), torch.tensor([0.0, 1.0]))
     with pytest.raises(TypeError, match="focal"):
         pseudo_domain_labels(torch.tensor([500]), (1.0,))
-    head = DIFLHead(DIFLConfig(in_channels=4, hidden_channels=8, thresholds=(500.0, 600.0)))
+    head = DIFLHead(DIFLConfig(hidden_channels=8, thresholds=(500.0, 600.0)), in_channels=4)
     with pytest.raises(ValueError, match="feats"):
         head.logits(torch.zeros(2, 5, 4, 4))

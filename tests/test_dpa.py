@@ -58,7 +58,7 @@ def test_pure_rotation_homography_matches_closed_form():
     k, e, a = _cams()
     rng = np.random.default_rng(1)
     boxes = _boxes_around((0.0, -55.0, 180.0), rng)
-    dpa = DynamicPerspectiveAugmentation(DPAConfig(yaw_range=0.08, pitch_range=0.04, roll_range=0.08))
+    dpa = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.08, pitch_range=0.04, roll_range=0.08))
     res = dpa.apply(k, e, a, HW, boxes, np.random.default_rng(2))
     assert res.applied.all() and res.statuses == ["applied"] * 3
     for n in range(3):
@@ -95,7 +95,7 @@ def test_new_camera_is_consistent_with_the_warp():
     k, e, a = _cams()
     rng = np.random.default_rng(3)
     boxes = _boxes_around((0.0, -55.0, 180.0), rng)
-    res = DynamicPerspectiveAugmentation(DPAConfig(0.06, 0.04, 0.06)).apply(k, e, a, HW, boxes, rng)
+    res = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.06, pitch_range=0.04, roll_range=0.06)).apply(k, e, a, HW, boxes, rng)
     assert res.applied.all()
     _assert_camera_matches_warp(res, e, rng)
     # both camera descriptions lift the same rays (the 'do not mix' pairing does not)
@@ -126,7 +126,7 @@ def test_closed_form_equals_the_point_fit_where_it_applies_and_covers_every_came
     rng = np.random.default_rng(8)
     boxes = _boxes_around((0.0, -55.0, 180.0), rng)  # the cameras at 90° and 125° see no box
     cfg = dict(yaw_range=0.08, pitch_range=0.04, roll_range=(-0.05, 0.02))
-    pts, cf = (DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode=m)) for m in ("points", "closed_form"))
+    pts, cf = (DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode=m, enabled=True)) for m in ("points", "closed_form"))
     assert DPAConfig().mode == "points"
     fit = pts.apply(k, e, a, HW, boxes, np.random.default_rng(9))
     res = cf.apply(k, e, a, HW, boxes, np.random.default_rng(9))
@@ -151,11 +151,11 @@ def test_closed_form_equals_the_point_fit_where_it_applies_and_covers_every_came
     np.testing.assert_allclose(res.image_aug, a @ res.homography, rtol=1e-12, atol=1e-12)
     # no boxes at all, and apply_many = apply per sample
     empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    many = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form"))
+    many = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form", enabled=True))
     d = [many.draw(5, np.random.default_rng(9)), many.draw(5, np.random.default_rng(10))]
     both = many.apply_many([(k, e, a, HW, boxes), (k, e, a, HW, empty)], d)
     assert np.array_equal(both[0].homography, res.homography) and both[1].applied.all()
-    alone = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form")).apply(
+    alone = DynamicPerspectiveAugmentation(DPAConfig(**cfg, mode="closed_form", enabled=True)).apply(
         k, e, a, HW, empty, np.random.default_rng(10))
     np.testing.assert_allclose(both[1].homography, alone.homography, rtol=1e-12, atol=1e-12)
     # disabled: nothing drawn, nothing applied, in either mode
@@ -168,7 +168,7 @@ def test_closed_form_camera_is_consistent_with_the_warp_without_boxes():
     k, e, a = _cams()
     rng = np.random.default_rng(12)
     empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    res = DynamicPerspectiveAugmentation(DPAConfig(0.06, 0.04, 0.06, mode="closed_form")).apply(
+    res = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.06, pitch_range=0.04, roll_range=0.06, mode="closed_form")).apply(
         k, e, a, HW, empty, rng)
     assert res.applied.all()
     _assert_camera_matches_warp(res, e, rng, min_points=20)
@@ -186,7 +186,7 @@ def test_bad_mode_raises():
 
 def test_degenerate_point_sets_fall_back_and_are_counted():
     k, e, a = _cams((0.0,))
-    dpa = DynamicPerspectiveAugmentation(DPAConfig(0.05, 0.05, 0.05))
+    dpa = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.05, pitch_range=0.05, roll_range=0.05))
     rng = np.random.default_rng(4)
     empty = (np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     behind = (np.array([[-20.0, 0.0, 0.8]]), np.array([[4.5, 1.9, 1.7]]), np.zeros(1))
@@ -198,7 +198,7 @@ def test_degenerate_point_sets_fall_back_and_are_counted():
         assert np.array_equal(res.sensor2ego, e) and np.array_equal(res.image_aug, a)
         assert np.array_equal(res.homography[0], np.eye(3))
     assert dpa.stats.counts["too_few"] == 2 and dpa.stats.counts["collinear"] == 1 and dpa.stats.total == 3
-    off = DynamicPerspectiveAugmentation(DPAConfig(0.05, 0.05, 0.05, enabled=False))
+    off = DynamicPerspectiveAugmentation(DPAConfig(yaw_range=0.05, pitch_range=0.05, roll_range=0.05, enabled=False))
     res = off.apply(k, e, a, HW, _boxes_around((0.0,), rng), rng)
     assert res.statuses == ["disabled"] and np.array_equal(res.sensor2ego, e) and off.stats.counts["disabled"] == 1
 
@@ -263,7 +263,7 @@ def test_batched_fit_matches_one_set_at_a_time():
 
 def test_many_samples_at_once_match_one_at_a_time():
     """apply_many (one fit over every camera of several samples, with different box counts) = apply per sample."""
-    cfg = DPAConfig(0.2, 0.05, 0.1)
+    cfg = DPAConfig(enabled=True, yaw_range=0.2, pitch_range=0.05, roll_range=0.1)
     k, e, a = _cams((0.0, -55.0, 180.0, 90.0))
     rng = np.random.default_rng(3)
     boxes = [_boxes_around((0.0, -55.0), rng, per_cam=3), _boxes_around((), rng), _boxes_around((180.0, 90.0), rng)]
@@ -287,7 +287,7 @@ def test_torch_in_torch_out_and_bad_input():
     k, e, a = _cams()
     rng = np.random.default_rng(6)
     boxes = _boxes_around((0.0, -55.0, 180.0), rng)
-    dpa = DynamicPerspectiveAugmentation(DPAConfig(0.02, (0.01, 0.03), 0.0))
+    dpa = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.02, pitch_range=(0.01, 0.03), roll_range=0.0))
     res = dpa.apply(torch.tensor(k, dtype=torch.float32), torch.tensor(e, dtype=torch.float32),
                     torch.tensor(a, dtype=torch.float32), HW, boxes, rng)
     assert isinstance(res.image_aug, torch.Tensor) and res.image_aug.dtype == torch.float32
@@ -325,7 +325,7 @@ def test_warped_render_matches_render_from_perturbed_camera():
     yaw_ego = yaws + math.atan2(g2e[1, 0], g2e[0, 0])
     k = np.asarray(cam.intrinsics, float)
     s2e = np.asarray(cam.sensor2ego, float)
-    res = DynamicPerspectiveAugmentation(DPAConfig(0.04, 0.03, 0.04)).apply(
+    res = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.04, pitch_range=0.03, roll_range=0.04)).apply(
         k[None], s2e[None], np.eye(3)[None], (cam.height, cam.width), (c_ego, scene.sizes, yaw_ego),
         np.random.default_rng(7))
     assert res.applied[0], res.statuses

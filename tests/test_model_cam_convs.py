@@ -53,15 +53,16 @@ def test_a_longer_focal_length_narrows_the_field_of_view_maps():
 
 
 def test_the_camconvs_method_builds_a_detector_that_uses_the_maps():
-    from dgbev_warp.model.detector import BEVDepthDetector, DetectorConfig
+    from dgbev_warp.model.detector import BEVDepthDetector, DetectorConfig, DetectorDims
 
     cfg = apply_method(get_preset("lyft2nus"), "camconvs")
     assert cfg.model.cam_convs and not (cfg.idd.enabled or cfg.dpa.enabled or cfg.difl.enabled)
     assert cfg.train_dataset == "lyft"
     assert not apply_method(get_preset("lyft2nus"), "source_only").model.cam_convs
-    det = BEVDepthDetector(DetectorConfig(input_size=(64, 176), backbone_width=8, neck_channels=16, depthnet_channels=16,
-                                          context_channels=8, bev_channels=16, bev_neck_channels=8, head_channels=8,
-                                          depth_bins=(2.0, 42.0, 4.0), cam_convs=True))
+    det = BEVDepthDetector(DetectorConfig(backbone="resnet18", backbone_width=8, neck_channels=16,
+                                          depthnet_channels=16, context_channels=8, bev_channels=16,
+                                          bev_neck_channels=8, head_channels=8, cam_convs=True),
+                           DetectorDims(input_size=(64, 176), depth_bins=(2.0, 42.0, 4.0)))
     assert det.depthnet.reduce_conv[0].in_channels == 16 + CAM_CONV_CHANNELS
     B, N = 1, 2
     Kb = K.expand(B, N, 3, 3).clone()

@@ -3,18 +3,24 @@ import pytest
 import torch
 
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.model.detector import BEVDepthDetector, DetectorConfig
+from dgbev_warp.model.detector import BEVDepthDetector, DetectorConfig, DetectorDims
 from test_model_view_transform import rig
 
 GRID = BEVGrid((-16.0, 16.0, 1.0), (-16.0, 16.0, 1.0), (-5.0, 3.0, 8.0))
 
 
-def tiny_cfg(**kw):
-    base = dict(backbone="resnet18", backbone_width=8, input_size=(64, 176), depth_bins=(1.0, 33.0, 2.0), context_channels=8,
-                neck_channels=16, depthnet_channels=16, grid=GRID, num_classes=2, with_velocity=True, ops_backend="warp",
+DIMS = dict(input_size=(64, 176), depth_bins=(1.0, 33.0, 2.0), num_classes=2, with_velocity=True)
+
+
+def tiny(**kw):
+    """A tiny detector's (settings, dimensions); ``kw`` replaces either's fields."""
+    base = dict(backbone="resnet18", backbone_width=8, context_channels=8, neck_channels=16, depthnet_channels=16,
+                grid_xbound=GRID.xbound, grid_ybound=GRID.ybound, grid_zbound=GRID.zbound, ops_backend="warp",
                 bev_channels=8, bev_neck_channels=8, head_channels=8)
-    base.update(kw)
-    return DetectorConfig(**base)
+    dims = dict(DIMS)
+    for k, v in kw.items():
+        (dims if k in DIMS else base)[k] = v
+    return DetectorConfig(**base), DetectorDims(**dims)
 
 
 def batch(device, B=1):
@@ -32,12 +38,12 @@ def batch(device, B=1):
 
 
 def test_forward_shapes_and_loss(device):
-    model = BEVDepthDetector(tiny_cfg()).to(device)
+    model = BEVDepthDetector(*tiny()).to(device)
     inputs, gt, depth_t = batch(device, B=2)
     out = model(*inputs)
     assert out["depth_logits"].shape == (2, 2, 16, 4, 11)
     assert out["img_feats"].shape == (4, 16, 4, 11)
-    assert model.stride == 16 and model.cfg.feat_size == (4, 11)
+    assert model.stride == 16 and model.dims.feat_size == (4, 11)
     assert out["bev"].shape == (2, 8, 32, 32)
     assert out["heads"]["heatmap"].shape == (2, 2, 32, 32) and out["heads"]["vel"].shape == (2, 2, 32, 32)
     losses = model.loss(out, gt, depth_t)
@@ -51,7 +57,7 @@ def test_forward_shapes_and_loss(device):
 
 def test_overfit_one_batch():
     torch.manual_seed(0)
-    model = BEVDepthDetector(tiny_cfg())
+    model = BEVDepthDetector(*tiny())
     inputs, gt, depth_t = batch(torch.device("cpu"))
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     hist = []
@@ -73,7 +79,7 @@ def test_overfit_one_batch():
 
 
 def test_bf16_autocast_forward_loss_backward(device):
-    model = BEVDepthDetector(tiny_cfg()).to(device)
+    model = BEVDepthDetector(*tiny()).to(device)
     inputs, gt, depth_t = batch(device)
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
         out = model(*inputs)
@@ -87,12 +93,12 @@ def test_bf16_autocast_forward_loss_backward(device):
 
 def test_config_and_input_validation(device):
     with pytest.raises(ValueError, match="input_size"):
-        tiny_cfg(input_size=(60, 176))
+        tiny(input_size=(60, 176))
     with pytest.raises(ValueError, match="ops_backend"):
-        tiny_cfg(ops_backend="cuda")
+        tiny(ops_backend="cuda")
     with pytest.raises(ValueError, match="backbone"):
-        tiny_cfg(backbone="vgg")
-    model = BEVDepthDetector(tiny_cfg(with_velocity=False)).to(device)
+        tiny(backbone="vgg")
+    model = BEVDepthDetector(*tiny(with_velocity=False)).to(device)
     (images, K, E, A, bev), gt, depth_t = batch(device)
     with pytest.raises(ValueError, match="images: height and width must be multiples of 16"):
         model(images[..., :60, :160], K, E, A, bev)  # (any multiple of 16 is accepted: targets keep their geometry)
@@ -110,8 +116,8 @@ def test_config_and_input_validation(device):
 
 
 def test_backbone_weights_from_config(tmp_path):
-    src = BEVDepthDetector(tiny_cfg()).backbone
+    src = BEVDepthDetector(*tiny()).backbone
     torch.nn.init.constant_(src.conv1.weight, 0.125)
     torch.save(src.state_dict(), tmp_path / "r18.pth")
-    model = BEVDepthDetector(tiny_cfg(backbone_weights=str(tmp_path / "r18.pth")))
+    model = BEVDepthDetector(*tiny(backbone_weights=str(tmp_path / "r18.pth")))
     assert torch.all(model.backbone.conv1.weight == 0.125)

@@ -112,13 +112,13 @@ def test_a_checkpoint_rebuilds_the_model_it_was_trained_as(tmp_path, with_veloci
     det = Inference.from_checkpoint(tmp_path / "a.pt", device="cpu")
     assert det.class_names == ["vehicle", "pedestrian"] and det.train_dataset == other
     assert det.device == torch.device("cpu") and det.cfg.train.device == "cpu"
-    assert bool(det.model.cfg.with_velocity) is with_velocity
+    assert bool(det.model.dims.with_velocity) is with_velocity
     for k, v in det.model.state_dict().items():
         torch.testing.assert_close(v, state[k])
     one = _model_state(cfg, with_velocity)
     save_checkpoint(tmp_path / "b.pt", model=one, config=to_dict(cfg))  # no model_meta (an older checkpoint)
     det = Inference.from_checkpoint(tmp_path / "b.pt")
-    assert det.class_names == ["vehicle"] and bool(det.model.cfg.with_velocity) is with_velocity
+    assert det.class_names == ["vehicle"] and bool(det.model.dims.with_velocity) is with_velocity
     assert det.train_dataset == cfg.train_dataset
     save_checkpoint(tmp_path / "c.pt", model=one, config=to_dict(cfg), model_meta="not a dict")
     assert Inference.from_checkpoint(tmp_path / "c.pt").class_names == ["vehicle"]

@@ -12,6 +12,18 @@ from dgbev_warp.training.trainer import check_eval, check_resume
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 PRESETS = ("cpu_smoke", "lyft2nus")
+# the keys the config holds beyond the stored layout, with the values the code that wrote the fixtures used (the
+# DPA fit's tolerances, the DIFL head's focal gamma and classifier width, no uniform thresholds)
+ADDED = {"dpa.min_pairs": 4, "dpa.collinear_tol": 1e-3, "dpa.rank_tol": 1e-6, "dpa.cond_max": 1e8,
+         "dpa.max_rms_px": 1.0, "difl.uniform": None, "difl.focal_gamma": 2.0, "difl.hidden_channels": 128}
+
+
+def _flat(d, prefix=""):
+    """``{dotted key: value}`` of a nested dict."""
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+    return out
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -21,10 +33,11 @@ def test_a_stored_config_loads_as_the_preset_it_was_written_from(name):
     cfg = load_config(path).validate()
     assert to_dict(cfg) == to_dict(get_preset(name))
     assert to_dict(from_dict(stored, stored=True)) == to_dict(cfg)
-    # the stored file and the config written today hold the same keys (nothing renamed, moved or dropped)
-    flat = lambda d, p="": {k2: v2 for k, v in d.items()  # noqa: E731
-                            for k2, v2 in (flat(v, f"{p}{k}.").items() if isinstance(v, dict) else [(p + k, v)])}
-    assert set(flat(stored)) == set(flat(to_dict(get_preset(name))))
+    # every stored key is still a key (nothing renamed, moved or dropped); the keys the config has gained since
+    # are the settings the DG parts used then at fixed values, which a stored config without them loads as
+    today = _flat(to_dict(get_preset(name)))
+    assert set(_flat(stored)) <= set(today)
+    assert {k: today[k] for k in set(today) - set(_flat(stored))} == ADDED
     assert config_differences(stored, to_dict(get_preset(name)), stored_config_defaults()) == []
 
 
@@ -48,3 +61,21 @@ def test_a_stored_config_without_a_later_key_takes_the_behaviour_before_it():
     del stored["model"]["heading_frame"]  # written before the key existed
     assert from_dict(stored, stored=True).model.heading_frame == "ego"
     assert from_dict(stored).model.heading_frame == "ray"
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_a_stored_config_builds_the_detector_it_was_trained_as(name):
+    """``stored_detectors.json``: what the code that wrote the stored configs built from them (for the classes
+    vehicle, pedestrian, cyclist with velocity): every tensor of the state dict with its shape, the input size,
+    the depth bins, IDD's reference focal, the DIFL thresholds and the DPA and DIFL settings."""
+    from dgbev_warp.pipeline.detector import build_detector
+
+    want = json.loads((FIXTURES / "stored_detectors.json").read_text())[name]
+    det = build_detector(load_config(FIXTURES / f"stored_config_{name}.json").validate(),
+                         ["vehicle", "pedestrian", "cyclist"], True)
+    assert {k: list(v.shape) for k, v in det.model.state_dict().items()} == want["state_dict"]
+    h = det.hooks
+    assert [list(h.input_size), list(h.depth_bins), h.f_ref, list(h.difl_thresholds)] == \
+        [want["input_size"], want["depth_bins"], want["f_ref"], want["difl_thresholds"]]
+    assert {k: getattr(h.dpa.cfg, k) for k in want["dpa"]} == want["dpa"]
+    assert {k: getattr(det.model.domain_head.cfg, k) for k in want["difl_head"]} == want["difl_head"]

@@ -9,7 +9,7 @@ from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 
 from ..doc_files import short_repr as _r
-from .coercion import typed as _typed
+from ..typed_fields import typed as _typed
 from .compat import stored_defaults
 from .schema import ExperimentConfig
 
@@ -35,8 +35,8 @@ def stored_config_defaults() -> dict:
 
 def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
     """An :class:`ExperimentConfig` from nested mappings (a parsed config file): every value is checked against its
-    field's declared type (:func:`_typed`: strict, no silent conversions), unknown keys are refused; a
-    ``ValueError`` names the key. Missing keys take the dataclass defaults, or with ``stored=True`` (the config a
+    field's declared type (:func:`~dgbev_warp.typed_fields.typed`: strict, no silent conversions), unknown keys
+    are refused; a ``ValueError`` names the key. Values are checked by :meth:`ExperimentConfig.validate`. Missing keys take the dataclass defaults, or with ``stored=True`` (the config a
     run or checkpoint was trained with) the behaviour of the code before the key existed (``STORED_DEFAULTS``)."""
     if stored and isinstance(d, dict):
         d = dict(d)
@@ -52,14 +52,15 @@ def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
             raise ValueError(f"unknown config keys for {cls.__name__}"
                              f"{f' (section {prefix[:-1]})' if prefix else ''}: {_r(sorted(map(str, unknown)))}")
         hints = typing.get_type_hints(cls)
-        kwargs = {}
+        obj = cls()  # the defaults; each given value replaces one (checked by type here, by value in validate())
         for f in fields(cls):
             if f.name not in values:
                 continue
             t = hints[f.name]
             key = prefix + f.name
-            kwargs[f.name] = build(t, values[f.name], key + ".") if is_dataclass(t) else _typed(values[f.name], t, key)
-        return cls(**kwargs)
+            setattr(obj, f.name,
+                    build(t, values[f.name], key + ".") if is_dataclass(t) else _typed(values[f.name], t, key))
+        return obj
 
     return build(ExperimentConfig, d, "")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import typing
 from dataclasses import fields, is_dataclass
 
-from .coercion import coerce as _coerce
+from ..typed_fields import coerce as _coerce
 from .presets import apply_method
 from .schema import ExperimentConfig
 

@@ -1,27 +1,28 @@
-"""The experiment configuration's schema: the typed dataclasses of one run and the rigs it resolves."""
+"""The experiment configuration's schema: the typed dataclasses of one run and the rigs it resolves.
+
+The ``model``, ``dpa`` and ``difl`` sections are the detector's and DG-BEV's own settings classes
+(:class:`~dgbev_warp.model.settings.DetectorConfig`, :class:`~dgbev_warp.dg.settings.DPAConfig`,
+:class:`~dgbev_warp.dg.settings.DIFLConfig`): the objects the model and the DG parts are built from.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Literal
 
-from ..constants import (BACKBONES, DIFL_LOSSES, DIFL_SCHEDULES, DPA_MODES, HEADING_FRAMES, METHODS,  # noqa: F401
-                         OPS_BACKENDS)
+from ..constants import METHODS  # noqa: F401 (the Literal annotation)
+from ..dg.settings import DIFLConfig, DPAConfig
+from ..model.settings import DetectorConfig
 from ..rigs import Rig, get_rig
+from ..typed_fields import setting as _m
 from .validation import validate_config
 
-# Field metadata of the compatibility rules (read by :mod:`.compat`): ``resume`` = why the key may differ when a
-# run is continued (--resume); ``eval`` = an evaluation may set it differently from the checkpoint's;
-# ``cell`` = not part of a Table 1 cell's experiment; ``architecture`` = shapes the network or its outputs (a
-# section: all its keys); ``stored`` = what a stored config written before the key existed stands for.
+# Field metadata of the compatibility rules (read by :mod:`.compat`; the settings classes of the sections carry
+# theirs too): ``resume`` = why the key may differ when a run is continued (--resume); ``eval`` = an evaluation may
+# set it differently from the checkpoint's; ``cell`` = not part of a Table 1 cell's experiment; ``architecture`` =
+# shapes the network or its outputs (a section: all its keys); ``stored`` = what a stored config written before
+# the key existed stands for.
 MOVED = "where the (same) data lies: a moved dataset"
 EVAL_ONLY = "evaluation only"
-
-
-def _m(default=None, *, factory=None, **meta):
-    """A dataclass field with ``default`` (or ``factory``) and the compatibility ``meta``."""
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -71,60 +72,10 @@ class DataConfig:
 
 
 @dataclass
-class ModelConfig:
-    backbone: Literal[BACKBONES] = "resnet50"
-    # local checkpoint file (torchvision layout); nothing is downloaded
-    backbone_weights: str | None = _m(None, eval=True)
-    backbone_width: int = 64  # stem width (64 = the standard ResNet); CPU presets use less
-    context_channels: int = 80
-    depth_step: float = 0.5
-    metric_depth_range: tuple[float, float] = (2.0, 58.0)  # bins without IDD (BEVDepth), metres
-    grid_xbound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
-    grid_ybound: tuple[float, float, float] = (-51.2, 51.2, 0.8)
-    grid_zbound: tuple[float, float, float] = (-5.0, 3.0, 8.0)
-    bev_channels: int = 0  # BEV encoder base channels; 0 = the detector's default (and for the four below)
-    neck_channels: int = 0  # stride-16 image feature channels
-    depthnet_channels: int = 0  # DepthNet mid channels
-    bev_neck_channels: int = 0  # BEV encoder output = 4 x this
-    head_channels: int = 0  # detection head conv channels
-    # "torch": the pure-torch reference ops (frustum, pooling and the batch image warp)
-    ops_backend: Literal[OPS_BACKENDS] = _m("warp", eval=True)
-    depth_loss_weight: float = _m(3.0, eval=True)
-    # every BatchNorm in eval mode while training (BEVDet's norm_eval): per-sample forward
-    freeze_bn: bool = _m(False, eval=True)
-    cam_convs: bool = False  # CAM-Convs: camera maps into the DepthNet (the camconvs method; model/cam_convs.py)
-    # the head regresses yaw relative to the ego→box ray ("ray") or as is ("ego"); docs/method.md,
-    # model/center_targets.py. A stored config written before the key existed was trained with "ego"
-    heading_frame: Literal[HEADING_FRAMES] = _m("ray", stored="ego")
-
-
-@dataclass
 class IDDConfig:
     enabled: bool = False
     f_ref: float = 0.0  # reference focal length in pixels of a 704-wide input; 0 = the documented default
     #                     (dgbev_warp.constants.DEFAULT_F_REF, docs/method.md)
-
-
-@dataclass
-class DPAOptions:
-    enabled: bool = False
-    yaw_range: float = 0.0  # radians, sampled uniformly in [-range, range]
-    pitch_range: float = 0.02
-    roll_range: float = 0.0
-    # "points": the paper's homography fit on GT box points | "closed_form": K R' R^-1 K^-1
-    mode: Literal[DPA_MODES] = "points"
-
-
-@dataclass
-class DIFLOptions:
-    enabled: bool = False
-    loss: Literal[DIFL_LOSSES] = "ordinal"
-    thresholds: tuple[float, ...] | None = None  # pixels of a 704-wide input; None = the training rig's
-    # (training.difl_thresholds of its rig file, like the IDD bins training.idd_depth_range; the built-in rig files
-    # carry the paper's, supplement C)
-    grl_lambda: float = 0.1
-    lambda_schedule: Literal[DIFL_SCHEDULES] = "constant"
-    loss_weight: float = 1.0
 
 
 @dataclass
@@ -169,10 +120,10 @@ class ExperimentConfig:
     name: str = "lyft2nus"
     method: Literal[METHODS] = _m("dgbev", architecture=True)
     data: DataConfig = field(default_factory=DataConfig)
-    model: ModelConfig = _m(factory=ModelConfig, architecture=True)
+    model: DetectorConfig = _m(factory=DetectorConfig, architecture=True)
     idd: IDDConfig = _m(factory=IDDConfig, architecture=True)
-    dpa: DPAOptions = field(default_factory=DPAOptions)
-    difl: DIFLOptions = _m(factory=DIFLOptions, architecture=True)
+    dpa: DPAConfig = field(default_factory=DPAConfig)
+    difl: DIFLConfig = _m(factory=DIFLConfig, architecture=True)
     train: TrainConfig = field(default_factory=TrainConfig)
     # printed with the results table (e.g. "tiny CPU schedule: numbers are expected to be low")
     note: str = _m("", resume="text printed with the results")

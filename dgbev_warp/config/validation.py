@@ -11,8 +11,8 @@ from dataclasses import fields, is_dataclass
 from ..constants import DATASETS, REFERENCE_WIDTH
 from ..doc_files import short_repr as _r
 from ..rigs import rig_digest
-from ..rigs.settings import MAX_DIFL_THRESHOLDS, MAX_INPUT_SIDE
-from .coercion import check_types as _check_types
+from ..rigs.settings import MAX_INPUT_SIDE
+from ..typed_fields import check_types as _check_types
 
 def validate_config(cfg):
     """``cfg`` (an :class:`~dgbev_warp.config.ExperimentConfig`) checked: every field's type (as
@@ -41,10 +41,10 @@ def validate_config(cfg):
         if cfg.train.compile not in backends:
             raise ValueError(f"train.compile must be 'off' or a torch.compile backend ({', '.join(sorted(backends))}), "
                              f"got {cfg.train.compile!r}")
+    for name in ("model", "dpa", "difl"):  # the detector's and DG-BEV's settings check their own fields
+        getattr(cfg, name).check(name)
     positive = {"train.lr": cfg.train.lr, "train.lr_reference_batch": cfg.train.lr_reference_batch,
                 "data.synth_scale": cfg.data.synth_scale, "data.input_scale": cfg.data.input_scale,
-                "model.backbone_width": cfg.model.backbone_width,
-                "model.context_channels": cfg.model.context_channels, "model.depth_step": cfg.model.depth_step,
                 "train.ckpt_every": cfg.train.ckpt_every, "train.log_every": cfg.train.log_every}
     for key, v in positive.items():
         if not (v > 0 and math.isfinite(v)):
@@ -62,17 +62,10 @@ def validate_config(cfg):
 
 def _check_values(cfg, rigs) -> None:
     """Ranges and orders of the numeric fields (after :func:`_check_types`); a ``ValueError`` names the key."""
-    d, m, t = cfg.data, cfg.model, cfg.train
-    finite_nonneg = {"model.depth_loss_weight": m.depth_loss_weight, "difl.loss_weight": cfg.difl.loss_weight,
-                     "difl.grl_lambda": cfg.difl.grl_lambda, "dpa.yaw_range": cfg.dpa.yaw_range,
-                     "dpa.pitch_range": cfg.dpa.pitch_range, "dpa.roll_range": cfg.dpa.roll_range,
-                     "data.rot_range_deg": d.rot_range_deg, "data.bev_rot_range_deg": d.bev_rot_range_deg}
-    for key, v in finite_nonneg.items():
+    d, t = cfg.data, cfg.train
+    for key, v in {"data.rot_range_deg": d.rot_range_deg, "data.bev_rot_range_deg": d.bev_rot_range_deg}.items():
         if not (math.isfinite(v) and v >= 0):
             raise ValueError(f"{key} must be a finite number >= 0, got {v!r}")
-    for k in ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels"):
-        if getattr(m, k) < 0:
-            raise ValueError(f"model.{k} must be an integer >= 0 (0 = the detector's default), got {getattr(m, k)!r}")
     ms = t.step_milestones
     if not all(math.isfinite(v) and 0 < v <= 1 for v in ms) or any(b <= a for a, b in zip(ms, ms[1:])):
         raise ValueError(f"train.step_milestones must be fractions of train.steps in (0, 1], strictly increasing, "
@@ -94,12 +87,6 @@ def _check_values(cfg, rigs) -> None:
     if not (cfg.idd.f_ref == 0 or (math.isfinite(cfg.idd.f_ref) and cfg.idd.f_ref > 0)):
         raise ValueError(f"idd.f_ref must be 0 (the documented default) or a positive finite focal length in "
                          f"pixels, got {cfg.idd.f_ref!r}")
-    th = cfg.difl.thresholds
-    if th is not None and (len(th) < 1 or not all(math.isfinite(v) for v in th)
-                           or any(b <= a for a, b in zip(th, th[1:]))):
-        raise ValueError(f"difl.thresholds must be null (the paper's) or at least one finite number, strictly "
-                         f"increasing, got {th!r}")
-
     if d.input_size is not None and not all(1 <= v <= MAX_INPUT_SIDE for v in d.input_size):
         raise ValueError(f"data.input_size must be (H, W) of integers in [1, {MAX_INPUT_SIDE}], got "
                          f"{_r(d.input_size)}")
@@ -108,17 +95,6 @@ def _check_values(cfg, rigs) -> None:
         if max(hw) > MAX_INPUT_SIDE:
             raise ValueError(f"data.input_scale {d.input_scale!r} makes the network input of {rig.spec} {hw[0]}x{hw[1]} "
                              f"px; at most {MAX_INPUT_SIDE} px a side")
-    if th is not None and len(th) > MAX_DIFL_THRESHOLDS:
-        raise ValueError(f"difl.thresholds: at most {MAX_DIFL_THRESHOLDS} thresholds, got {len(th)}")
-    for key, (lo, hi, step) in (("model.grid_xbound", m.grid_xbound), ("model.grid_ybound", m.grid_ybound),
-                                ("model.grid_zbound", m.grid_zbound)):
-        if not (all(math.isfinite(v) for v in (lo, hi, step)) and hi > lo and step > 0):
-            raise ValueError(f"{key} must be (min, max, step) of finite numbers with max > min and step > 0, "
-                             f"got {(lo, hi, step)!r}")
-    lo, hi = m.metric_depth_range
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo and hi - lo >= m.depth_step):
-        raise ValueError(f"model.metric_depth_range must be (min, max) in metres, finite, 0 <= min and max - min >= "
-                         f"model.depth_step ({m.depth_step}: at least two bins), got {(lo, hi)!r}")
     lo, hi = d.bev_scale_range
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
         raise ValueError(f"data.bev_scale_range must be (min, max), finite, 0 < min <= max, got {(lo, hi)!r}")

@@ -19,7 +19,6 @@ Convention:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -27,7 +26,7 @@ import torch.nn.functional as F
 
 from ..transfer import to_device
 
-from dgbev_warp.constants import DIFL_LOSSES as LOSSES, DIFL_SCHEDULES as SCHEDULES
+from dgbev_warp.dg.settings import DIFLConfig, uniform_thresholds
 
 __all__ = [
     "DIFLConfig",
@@ -43,69 +42,6 @@ __all__ = [
     "DIFLHead",
 ]
 
-
-
-def uniform_thresholds(alpha: float, beta: float, k: int) -> tuple[float, ...]:
-    """Uniform discretisation (paper): ``t_i = α + (β − α)·i/K``, ``i = 0 … K`` → ``K+1`` thresholds."""
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise ValueError(f"K (number of sub-intervals) must be an int >= 1, got {k!r}")
-    if not (math.isfinite(alpha) and math.isfinite(beta) and beta > alpha):
-        raise ValueError(f"need finite alpha < beta, got alpha={alpha!r}, beta={beta!r}")
-    return tuple(alpha + (beta - alpha) * i / k for i in range(k + 1))
-
-
-@dataclass
-class DIFLConfig:
-    """DIFL settings. Give ``thresholds`` (sorted, ≥ 1; a run takes its training rig's, ``training.difl_thresholds``
-    of the rig file) or ``uniform = (alpha, beta, K)``."""
-
-    enabled: bool = True
-    thresholds: tuple[float, ...] | None = None
-    uniform: tuple[float, float, int] | None = None  # (alpha, beta, K): overrides thresholds when given
-    loss: str = "ordinal"  # "ordinal" | "ce" | "focal"
-    focal_gamma: float = 2.0
-    grl_lambda: float = 0.1  # λ (the maximum of the ramp for "ganin")
-    lambda_schedule: str = "constant"  # "constant" | "ganin"
-    loss_weight: float = 1.0
-    in_channels: int = 256
-    hidden_channels: int = 128
-
-    def __post_init__(self):
-        if self.loss not in LOSSES:
-            raise ValueError(f"DIFLConfig.loss must be one of {list(LOSSES)}, got {self.loss!r}")
-        if self.lambda_schedule not in SCHEDULES:
-            raise ValueError(f"DIFLConfig.lambda_schedule must be one of {list(SCHEDULES)}, got {self.lambda_schedule!r}")
-        for name in ("in_channels", "hidden_channels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DIFLConfig.{name} must be a positive int, got {v!r}")
-        if not (math.isfinite(self.grl_lambda) and self.grl_lambda >= 0):
-            raise ValueError(f"DIFLConfig.grl_lambda must be finite and >= 0, got {self.grl_lambda!r}")
-        self.resolved_thresholds()
-
-    def resolved_thresholds(self) -> tuple[float, ...]:
-        if self.uniform is not None:
-            if len(self.uniform) != 3:
-                raise ValueError(f"DIFLConfig.uniform must be (alpha, beta, K), got {self.uniform!r}")
-            a, b, k = self.uniform
-            return uniform_thresholds(float(a), float(b), k)
-        t = self.thresholds
-        if t is None or len(t) < 1:
-            raise ValueError("DIFLConfig needs thresholds (at least one) or uniform=(alpha, beta, K)")
-        t = tuple(float(v) for v in t)
-        if not all(math.isfinite(v) for v in t) or any(b <= a for a, b in zip(t, t[1:])):
-            raise ValueError(f"DIFLConfig.thresholds must be finite and strictly increasing, got {t}")
-        return t
-
-    @property
-    def num_thresholds(self) -> int:
-        return len(self.resolved_thresholds())
-
-    @property
-    def num_outputs(self) -> int:
-        """Classifier outputs: ``2(K+1)`` for the ordinal loss, ``K+2`` class logits for ce / focal."""
-        n = self.num_thresholds
-        return 2 * n if self.loss == "ordinal" else n + 1
 
 
 def pseudo_domain_labels(focal: torch.Tensor, thresholds) -> torch.Tensor:
@@ -206,23 +142,30 @@ def focal_domain_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float =
 
 
 class DIFLHead(nn.Module):
-    """GRL + domain classifier + the configured loss. ``forward(feats, focal, progress) → weighted loss``."""
+    """GRL + domain classifier + the configured loss. ``forward(feats, labels, progress) → weighted loss``.
 
-    def __init__(self, cfg: DIFLConfig):
+    ``in_channels``: the channels of the image features it classifies (the detector's, ``img_channels``);
+    ``rig_thresholds``: the training rig's DIFL thresholds, used when ``cfg`` sets neither ``thresholds`` nor
+    ``uniform`` (:meth:`DIFLConfig.resolved_thresholds`)."""
+
+    def __init__(self, cfg: DIFLConfig, in_channels: int, rig_thresholds=None):
         super().__init__()
         if not isinstance(cfg, DIFLConfig):
             raise TypeError(f"cfg must be a DIFLConfig, got {type(cfg).__name__}")
-        self.cfg = cfg
-        self.register_buffer("thresholds", torch.tensor(cfg.resolved_thresholds(), dtype=torch.float32),
-                             persistent=False)
-        self.classifier = DomainClassifier(cfg.in_channels, cfg.num_outputs, cfg.hidden_channels)
+        if isinstance(in_channels, bool) or not isinstance(in_channels, int) or in_channels < 1:
+            raise ValueError(f"DIFLHead: in_channels must be a positive int, got {in_channels!r}")
+        self.cfg = cfg.check()
+        self.in_channels = in_channels
+        thresholds = cfg.resolved_thresholds(rig_thresholds)
+        self.register_buffer("thresholds", torch.tensor(thresholds, dtype=torch.float32), persistent=False)
+        self.classifier = DomainClassifier(in_channels, cfg.num_outputs(thresholds), cfg.hidden_channels)
 
     def labels(self, focal: torch.Tensor) -> torch.Tensor:
         return pseudo_domain_labels(focal, self.thresholds.to(focal.dtype))
 
     def logits(self, feats: torch.Tensor, progress: float | None = None) -> torch.Tensor:
-        if not isinstance(feats, torch.Tensor) or feats.dim() != 4 or feats.shape[1] != self.cfg.in_channels:
-            raise ValueError(f"feats must be [M, {self.cfg.in_channels}, H, W], got "
+        if not isinstance(feats, torch.Tensor) or feats.dim() != 4 or feats.shape[1] != self.in_channels:
+            raise ValueError(f"feats must be [M, {self.in_channels}, H, W], got "
                              f"{list(getattr(feats, 'shape', []))}")
         return self.classifier(grad_reverse(feats, grl_lambda(self.cfg, progress)))
 

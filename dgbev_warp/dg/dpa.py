@@ -37,7 +37,6 @@ Convention:
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,55 +45,11 @@ import torch
 from dgbev_warp.constants import DPA_MODES as MODES
 from dgbev_warp.dg.homography import (eulers_from_rotations, fit_homographies, rotation_homographies,
                                       rotations_from_euler)
+from dgbev_warp.dg.settings import DPAConfig
 
 __all__ = ["DPAConfig", "DPAStats", "DPAResult", "DynamicPerspectiveAugmentation", "box_bottom_points", "MODES"]
 
 STATUSES = ("applied", "disabled", "too_few", "collinear", "rank_deficient", "ill_conditioned", "residual")
-
-
-def _range(name: str, r) -> tuple[float, float]:
-    if isinstance(r, bool):
-        raise TypeError(f"DPAConfig.{name} must be a float or a (lo, hi) pair of radians, got {r!r}")
-    if isinstance(r, (int, float)):
-        if not math.isfinite(r) or r < 0:
-            raise ValueError(f"DPAConfig.{name} must be a finite non-negative half-range in radians, got {r!r}")
-        return (-float(r), float(r))
-    if isinstance(r, (tuple, list)) and len(r) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                           for v in r):
-        lo, hi = float(r[0]), float(r[1])
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-            raise ValueError(f"DPAConfig.{name} must be (lo, hi) with lo <= hi, got {r!r}")
-        return (lo, hi)
-    raise TypeError(f"DPAConfig.{name} must be a float or a (lo, hi) pair of radians, got {r!r}")
-
-
-@dataclass
-class DPAConfig:
-    """DPA settings. Ranges in radians: ``r`` → ``U(−r, r)``, ``(lo, hi)`` → ``U(lo, hi)``. ``mode``: ``"points"``
-    (fit ``H`` to the GT box points, the paper's Algorithm 1) or ``"closed_form"`` (``H = K R̂ R⁻¹ K⁻¹`` for every
-    camera; module docstring). ``min_pairs`` and the tolerances apply to ``"points"`` only."""
-
-    yaw_range: float | tuple[float, float] = 0.0
-    pitch_range: float | tuple[float, float] = 0.02
-    roll_range: float | tuple[float, float] = 0.0
-    enabled: bool = True
-    min_pairs: int = 4
-    collinear_tol: float = 1e-3  # see homography.fit_homography
-    rank_tol: float = 1e-6
-    cond_max: float = 1e8
-    max_rms_px: float = 1.0
-    mode: str = "points"
-
-    def __post_init__(self):
-        self.ranges()  # validate
-        if not isinstance(self.mode, str) or self.mode not in MODES:
-            raise ValueError(f"DPAConfig.mode must be one of {MODES}, got {self.mode!r}")
-        if isinstance(self.min_pairs, bool) or not isinstance(self.min_pairs, int) or self.min_pairs < 4:
-            raise ValueError(f"DPAConfig.min_pairs must be an int >= 4 (8 degrees of freedom), got {self.min_pairs!r}")
-
-    def ranges(self) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
-        return (_range("yaw_range", self.yaw_range), _range("pitch_range", self.pitch_range),
-                _range("roll_range", self.roll_range))
 
 
 @dataclass

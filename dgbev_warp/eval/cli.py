@@ -117,7 +117,7 @@ def main(argv=None) -> int:
         amp = device.type == "cuda" and cfg.train.amp == "bf16"
         report, preds = evaluate(det.model, domain, cfg, det.hooks, device,
                                  autocast=lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp))
-        write_predictions(out, domain, preds, bool(det.model.cfg.with_velocity))
+        write_predictions(out, domain, preds, bool(det.model.dims.with_velocity))
         saved = load_predictions(out / "predictions" / f"{label}.pt")
         cams = per_camera_reports(saved["predictions"], saved["ground_truth"], saved["samples_meta"],
                                   saved["class_names"])

@@ -16,21 +16,16 @@ import torch
 
 from ..config import ExperimentConfig
 from ..constants import DEFAULT_F_REF
-from ..grid import BEVGrid
 from ..rigs import Rig
 
 
-WIDTHS = ("bev_channels", "neck_channels", "depthnet_channels", "bev_neck_channels", "head_channels")
-
-
-def _dpa_mode(d) -> dict:
-    """``DPAConfig`` keyword for the fit mode (``dpa.mode``): "points" (the paper's fit) or "closed_form"."""
-    return {} if d.mode == "points" else {"mode": d.mode}
-
-
 class DGHooks:
+    """The run's DG parts, built from the config's own sections (``cfg.model``, ``cfg.dpa``, ``cfg.difl``) and
+    what the training rig adds: the depth bins (IDD's range in the rig file, or ``model.metric_depth_range``) and
+    the DIFL thresholds (``difl.uniform`` / ``difl.thresholds``, else the rig's)."""
+
     def __init__(self, cfg: ExperimentConfig, train_rig: Rig, device: torch.device):
-        from ..dg.dpa import DPAConfig, DynamicPerspectiveAugmentation
+        from ..dg.dpa import DynamicPerspectiveAugmentation
         from ..dg.idd import DepthBins
 
         if not isinstance(train_rig, Rig):
@@ -50,35 +45,24 @@ class DGHooks:
         else:
             self.depth_bins = (m.metric_depth_range[0], m.metric_depth_range[1], m.depth_step)
             self.f_ref = None
-        d = cfg.dpa
-        self.dpa = DynamicPerspectiveAugmentation(DPAConfig(yaw_range=d.yaw_range, pitch_range=d.pitch_range,
-                                                            roll_range=d.roll_range, **_dpa_mode(d))) \
-            if d.enabled else None
-        self.difl_thresholds = cfg.difl.thresholds or rig.difl_thresholds
+        self.dpa = DynamicPerspectiveAugmentation(cfg.dpa.check("dpa")) if cfg.dpa.enabled else None
+        # the pseudo-domain thresholds, with or without DIFL (the per-camera reports use them too)
+        self.difl_thresholds = cfg.difl.resolved_thresholds(rig.difl_thresholds)
         self._bin_values = None
         self.label_counts: torch.Tensor | None = None  # [K+2] training cameras per pseudo-domain (count_labels)
 
     # ---- model -------------------------------------------------------------------------------------------------
     def build_model(self, train_data, cfg: ExperimentConfig):
-        from ..dg.difl import DIFLConfig, DIFLHead
-        from ..model.detector import BEVDepthDetector, DetectorConfig
+        """The detector of ``cfg.model`` at the run's dimensions (training input, depth bins, ``train_data``'s
+        classes and velocity), with the DIFL domain head when ``difl.enabled``."""
+        from ..dg.difl import DIFLHead
+        from ..model.detector import BEVDepthDetector, DetectorDims
 
-        m = cfg.model
-        # the widths, named alike in both configs; 0 in the experiment's = the detector's default
-        kw = {k: getattr(m, k) for k in WIDTHS if getattr(m, k)}
-        det_cfg = DetectorConfig(
-            backbone=m.backbone, backbone_weights=m.backbone_weights, backbone_width=m.backbone_width,
-            input_size=self.input_size, depth_bins=self.depth_bins, context_channels=m.context_channels,
-            grid=BEVGrid(m.grid_xbound, m.grid_ybound, m.grid_zbound), num_classes=len(train_data.class_names),
-            with_velocity=train_data.has_velocity, ops_backend=m.ops_backend, depth_loss_weight=m.depth_loss_weight,
-            cam_convs=m.cam_convs, heading_frame=m.heading_frame, **kw)
-        model = BEVDepthDetector(det_cfg)
+        dims = DetectorDims(input_size=self.input_size, depth_bins=self.depth_bins,
+                            num_classes=len(train_data.class_names), with_velocity=bool(train_data.has_velocity))
+        model = BEVDepthDetector(cfg.model, dims)
         if cfg.difl.enabled:
-            dc = cfg.difl
-            head = DIFLHead(DIFLConfig(enabled=True, thresholds=tuple(self.difl_thresholds), loss=dc.loss,
-                                       grl_lambda=dc.grl_lambda, lambda_schedule=dc.lambda_schedule,
-                                       loss_weight=dc.loss_weight, in_channels=det_cfg.neck_channels))
-            model.add_module("domain_head", head)
+            model.add_module("domain_head", DIFLHead(cfg.difl, model.img_channels, self.difl_thresholds))
         return model
 
     # ---- batch-time hooks --------------------------------------------------------------------------------------

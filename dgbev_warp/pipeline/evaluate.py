@@ -75,12 +75,12 @@ def score(model: torch.nn.Module, domain: DomainData, p: Predictions) -> dict:
     from ..eval.attributes import VEHICLE_ATTRIBUTES, vehicle_attributes
     from ..eval.metrics import EvalConfig, evaluate_detections
 
-    with_vel = bool(domain.has_velocity and model.cfg.with_velocity)
+    with_vel = bool(domain.has_velocity and model.dims.with_velocity)
     with_attr = bool(domain.dataset.has_attributes and domain.format in VEHICLE_ATTRIBUTES and p.gts
                      and all(g["attributes"] is not None for g in p.gts))
     if with_attr:
         for pred in p.preds:
-            vel = pred.get("velocities") if model.cfg.with_velocity else None
+            vel = pred.get("velocities") if model.dims.with_velocity else None
             pred["attributes"] = vehicle_attributes(domain.format, vel, len(pred["scores"]))
     report = evaluate_detections(p.preds, p.gts, class_names=domain.class_names,
                                  cfg=EvalConfig(with_velocity=with_vel, with_attributes=with_attr, max_range=50.0))

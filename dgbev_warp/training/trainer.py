@@ -163,7 +163,7 @@ class Trainer:
         return path
 
     def model_meta(self) -> dict:
-        return {"class_names": list(self.train_data.class_names), "with_velocity": bool(self.model.cfg.with_velocity),
+        return {"class_names": list(self.train_data.class_names), "with_velocity": bool(self.model.dims.with_velocity),
                 "train_dataset": self.train_data.name}
 
     def _save_periodic(self) -> None:
@@ -427,7 +427,7 @@ class Trainer:
         if save_predictions:
             from .exports import write_predictions
 
-            write_predictions(self.out, data, p, bool(self.model.cfg.with_velocity))
+            write_predictions(self.out, data, p, bool(self.model.dims.with_velocity))
         self._log_eval(rig.spec, report)
         barrier(self.info)
         return report

@@ -1,18 +1,41 @@
-"""The typing engine of config values: a command-line string or a file's value checked against a field's
-annotation (booleans, integers, numbers, strings, ``Literal[...]`` choices, ``X | None``, fixed and open tuples),
-strictly."""
+"""The typing engine of the settings dataclasses (the experiment config and the model's and DG-BEV's settings it
+is made of): a command-line string or a file's value checked against a field's annotation (booleans, integers,
+numbers, strings, ``Literal[...]`` choices, unions such as ``X | None`` or ``float | tuple[float, float]``, fixed
+and open tuples), strictly; and :func:`setting`, a dataclass field with the compatibility metadata that
+``dgbev_warp.config.compat`` reads. Torch-free, so the settings of every layer use it."""
 from __future__ import annotations
 
 import numbers
 import types
 import typing
-from dataclasses import fields, is_dataclass
+from dataclasses import field, fields, is_dataclass
 
-from ..doc_files import short_repr as _r
+from .doc_files import short_repr as _r
 
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
 _UNION = (typing.Union, types.UnionType)
+
+
+def setting(default=None, *, factory=None, **meta):
+    """A dataclass field with ``default`` (or ``factory``) and the compatibility ``meta`` of the config
+    (``dgbev_warp.config.schema``: ``resume``, ``eval``, ``cell``, ``architecture``, ``stored``)."""
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _union_member(convert, value, members: list, typ, key: str, shown: str):
+    """``convert(value, member)`` for the first member of a union that takes ``value``: one member's own error
+    when the union has one (``X | None``), else one error naming every member."""
+    if len(members) == 1:
+        return convert(value, members[0])
+    for member in members:
+        try:
+            return convert(value, member)
+        except ValueError:
+            continue
+    raise ValueError(f"config key {key}: expected {_type_name(typ)}, got {shown}")
 
 
 def _type_name(typ) -> str:
@@ -50,8 +73,8 @@ def coerce(value: str, typ, key: str):
         if value.lower() in ("none", "null", ""):
             if type(None) in args:
                 return None
-        non_none = [a for a in args if a is not type(None)]
-        return coerce(value, non_none[0], key)
+        return _union_member(lambda v, t: coerce(v, t, key), value, [a for a in args if a is not type(None)],
+                             typ, key, repr(value))
     if origin is typing.Literal:
         if value in args:
             return value
@@ -80,7 +103,8 @@ def typed(value, typ, key: str, bool_strings: bool = True):
       (1/true/yes/on, 0/false/no/off);
     * ``int``: integers only (``2.5``, ``2.0`` and ``"2"`` are refused; booleans are not integers);
     * ``float``: integers or floats (``"1e-3"`` is refused: YAML reads ``1e-3`` without a dot as a string);
-    * ``str``: strings only; ``X | None``: ``null`` or an ``X``;
+    * ``str``: strings only; ``X | None``: ``null`` or an ``X``; ``X | Y``: the first member that takes the value
+      (``float | tuple[float, float]``: a number or a pair);
     * ``tuple[...]``: a list (or tuple) with the annotation's length (``tuple[float, ...]``: any length), each
       element of its type.
 
@@ -90,7 +114,8 @@ def typed(value, typ, key: str, bool_strings: bool = True):
     if origin in _UNION:
         if value is None and type(None) in args:
             return None
-        return typed(value, [a for a in args if a is not type(None)][0], key, bool_strings)
+        return _union_member(lambda v, t: typed(v, t, key, bool_strings), value,
+                             [a for a in args if a is not type(None)], typ, key, _r(value))
     if origin is typing.Literal:  # a choice: one of the annotation's strings
         if isinstance(value, str) and value in args:
             return value
@@ -137,9 +162,9 @@ def typed(value, typ, key: str, bool_strings: bool = True):
     raise ValueError(f"config key {key}: unsupported field type {typ}")
 
 
-def check_types(cfg) -> None:
-    """Every field of ``cfg`` against its declared type (:func:`_typed`; a boolean field must hold a real ``bool``);
-    a ``ValueError`` names the key."""
+def check_types(cfg, prefix: str = "") -> None:
+    """Every field of ``cfg`` against its declared type (:func:`typed`; a boolean field must hold a real ``bool``);
+    a ``ValueError`` names the key (``prefix`` + the field's dotted name)."""
     def walk(obj, prefix: str) -> None:
         hints = typing.get_type_hints(type(obj))
         for f in fields(obj):
@@ -151,4 +176,4 @@ def check_types(cfg) -> None:
             else:
                 typed(v, hints[f.name], key, bool_strings=False)
 
-    walk(cfg, "")
+    walk(cfg, prefix)
