@@ -144,6 +144,9 @@ def test_the_run_and_its_domain_head_use_the_resolved_thresholds(overrides, want
     outputs = det.model.domain_head.classifier.fc.out_features
     assert outputs == 2 * len(want)  # ordinal: two logits per threshold
     assert det.model.domain_head.in_channels == cfg.model.neck_channels == 64
+    # the built modules hold their own copies: a later edit of the experiment's sections does not reach them
+    cfg.model.heading_frame, cfg.difl.loss_weight = "ego", 5.0
+    assert det.model.cfg.heading_frame == "ray" and det.model.domain_head.cfg.loss_weight == 1.0
 
 
 def test_a_stage_width_of_zero_is_the_detectors_default():

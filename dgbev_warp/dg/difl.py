@@ -18,6 +18,7 @@ Convention:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -154,7 +155,7 @@ class DIFLHead(nn.Module):
             raise TypeError(f"cfg must be a DIFLConfig, got {type(cfg).__name__}")
         if isinstance(in_channels, bool) or not isinstance(in_channels, int) or in_channels < 1:
             raise ValueError(f"DIFLHead: in_channels must be a positive int, got {in_channels!r}")
-        self.cfg = cfg.check()
+        self.cfg = dataclasses.replace(cfg)  # its own copy (checked)
         self.in_channels = in_channels
         thresholds = cfg.resolved_thresholds(rig_thresholds)
         self.register_buffer("thresholds", torch.tensor(thresholds, dtype=torch.float32), persistent=False)

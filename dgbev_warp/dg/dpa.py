@@ -37,7 +37,7 @@ Convention:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -129,7 +129,7 @@ class DynamicPerspectiveAugmentation:
     def __init__(self, cfg: DPAConfig):
         if not isinstance(cfg, DPAConfig):
             raise TypeError(f"cfg must be a DPAConfig, got {type(cfg).__name__}")
-        self.cfg = cfg
+        self.cfg = replace(cfg)  # its own copy (checked)
         self.stats = DPAStats()
 
     def apply(self, intrinsics, sensor2ego, img_aug, image_size, boxes, rng: np.random.Generator) -> DPAResult:

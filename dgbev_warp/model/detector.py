@@ -9,10 +9,11 @@ Convention:
 """
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import nn
 
-from dgbev_warp.grid import BEVGrid
 from dgbev_warp.model.bev_encoder import BEVEncoder
 from dgbev_warp.model.cam_convs import CAM_CONV_CHANNELS, cam_conv_maps
 from dgbev_warp.model.center_decode import decode_heads
@@ -53,7 +54,7 @@ class BEVDepthDetector(nn.Module):
         if not isinstance(cfg, DetectorConfig) or not isinstance(dims, DetectorDims):
             raise TypeError(f"BEVDepthDetector(cfg, dims) takes a DetectorConfig and a DetectorDims, got "
                             f"{type(cfg).__name__} and {type(dims).__name__}")
-        self.cfg = cfg.check()
+        self.cfg = dataclasses.replace(cfg)  # its own copy (checked): later edits of the experiment's do not reach it
         self.dims = dims
         self.grid = cfg.grid
         self.num_depth_bins = int(depth_bin_values(dims.depth_bins).numel())
