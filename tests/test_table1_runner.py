@@ -171,3 +171,34 @@ def test_the_table_files_name_each_group_of_cells_once(tmp_path):
     assert "relative to Oracle" not in (tmp_path / "table2.md").read_text()
     assert ("* lyft2nus, seed 0: oracle 1.00, dgbev 0.75, oracle_noflip 1.25, dgbev_imgflip 0.87"
             in (tmp_path / "flips.md").read_text())
+
+
+@pytest.mark.parametrize("scale", ["cpu", "gpu"])
+def test_a_table_cell_is_one_train_run_call(scale):
+    """``train/run.py --cfg table1_<scale>_<pair> --method M --set train.seed=S`` trains exactly the cell the table
+    runner trains (one training key), for every pair and Table 1 method."""
+    from dgbev_warp.training.cli import build_config, parse_args
+
+    for pair in table1.PAIRS:
+        for method in table1.TABLE_METHODS:
+            for seed in (0, 1):
+                args = parse_args(["--cfg", f"table1_{scale}_{pair}", "--method", method, "--set",
+                                   f"train.seed={seed}"])
+                cfg = build_config(args)
+                cfg = cfg[0] if isinstance(cfg, tuple) else cfg
+                want = table1.scale_config(pair, method, seed, scale)[0]
+                assert table1.training_key(cfg) == table1.training_key(want), (pair, method, seed)
+                assert cfg.name == want.name == f"table1_{scale}_{pair}"
+
+
+def test_table_presets_are_listed_and_refuse_unknown_cells():
+    from dgbev_warp.config import PRESETS
+    from dgbev_warp.config.table_presets import cell_config
+
+    assert {f"table1_{s}_{p}" for s in ("cpu", "gpu") for p in table1.PAIRS} <= set(PRESETS)
+    with pytest.raises(ValueError, match="unknown pair 'lyft2kitti'"):
+        cell_config("lyft2kitti", "dgbev", 0, "gpu")
+    with pytest.raises(ValueError, match="--scale must be one of"):
+        cell_config("lyft2nus", "dgbev", 0, "huge")
+    with pytest.raises(ValueError, match="unknown method 'dgbev2'"):
+        cell_config("lyft2nus", "dgbev2", 0, "gpu")

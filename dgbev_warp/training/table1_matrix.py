@@ -1,5 +1,6 @@
-"""The Table 1 experiment matrix: its pairs, methods and scales, the config of each (pair, method, seed) cell
-(:func:`scale_config`) and what makes two cells the same experiment (:func:`training_key`; the device is not part of
+"""The Table 1 experiment matrix as the runner uses it: each (pair, method, seed) cell's config and learning-curve
+schedule (:func:`scale_config`; the pairs, methods and scales are presets, :mod:`dgbev_warp.config.table_presets`)
+and what makes two cells the same experiment (:func:`training_key`; the device is not part of
 it, :data:`CELL_MAY_DIFFER`)."""
 from __future__ import annotations
 
@@ -9,24 +10,12 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import ExperimentConfig, apply_method, from_dict, get_preset, to_dict
+from ..config import ExperimentConfig, from_dict, to_dict
 from ..config.compat import keys_with
+from ..config.table_presets import (ABLATION_METHODS, ALL_METHODS, FLIP_METHODS, PAIRS, SCALES,  # noqa: F401
+                                    TABLE_METHODS, cell_config)
 
 
-PAIRS = ("lyft2nus", "nus2lyft", "nus2waymo", "waymo2nus")
-TABLE_METHODS = ("oracle", "source_only", "camconvs", "dgbev")
-# The paper's Table 2 steps (none = source_only, then IDD, + DPA, + DIFL = dgbev) and DPA's closed form
-# (docs/method.md): (IDD, DPA, DIFL, DPA mode) on the source, as "dgbev" runs with components switched
-ABLATION_METHODS = {"idd": (True, False, False, "points"), "idd_dpa": (True, True, False, "points"),
-                    "dgbev_closed_form": (True, True, True, "closed_form")}
-# The flip check (docs/results.md): a method with the image flip and the BEV flip switched, (method, image flip,
-# BEV flip). On the Oracle, a flip that corrupted the yaw label would show in the swap rate on its training split;
-# source only and DG-BEV with the image flip alone ask what the BEV flip costs across rigs
-FLIP_METHODS = {"oracle_noflip": ("oracle", False, False), "oracle_imgflip": ("oracle", True, False),
-                "oracle_bevflip": ("oracle", False, True), "source_only_imgflip": ("source_only", True, False),
-                "dgbev_imgflip": ("dgbev", True, False)}
-ALL_METHODS = TABLE_METHODS + tuple(ABLATION_METHODS) + tuple(FLIP_METHODS)
-SCALES = ("cpu", "gpu", "tiny")  # tiny: a seconds-long setting for tests of the runner itself
 TRAIN_SPLIT_SAMPLES = 32  # training samples of the own-training-split heading diagnostic (``train_heading``)
 # config keys (dotted) that are not part of a cell's experiment: a cell trained with another value is the same cell
 CELL_MAY_DIFFER = keys_with("cell")  # the fields' ``cell`` metadata
@@ -36,6 +25,10 @@ CELL_MAY_DIFFER = keys_with("cell")  # the fields' ``cell`` metadata
 class Schedule:
     curve_every: int  # steps between target evaluations for the learning curve
     curve_samples: int  # target validation samples of a curve point (the final evaluation uses all of them)
+
+
+SCHEDULES = {"cpu": Schedule(curve_every=300, curve_samples=16), "gpu": Schedule(curve_every=250, curve_samples=25),
+             "tiny": Schedule(curve_every=1, curve_samples=1)}
 
 
 def _check_device_name(device) -> None:
@@ -60,62 +53,15 @@ def check_device(device: str | None) -> None:
 
 def scale_config(pair: str, method: str, seed: int, scale: str,
                  device: str | None = None) -> tuple[ExperimentConfig, Schedule]:
-    """The experiment of one table cell at ``scale``; ``docs/results.md`` says why each knob is where it is.
-    ``device`` (``auto``, ``cpu``, ``cuda``, ``cuda:N``) replaces the scale's ``train.device`` and nothing else."""
-    if pair not in PAIRS:
-        raise ValueError(f"--pairs: unknown pair {pair!r}; expected some of {', '.join(PAIRS)}")
-    if method not in ALL_METHODS:
-        raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(ALL_METHODS)}")
-    if scale not in SCALES:
-        raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
-    base = "dgbev" if method in ABLATION_METHODS else FLIP_METHODS[method][0] if method in FLIP_METHODS else method
-    cfg = apply_method(get_preset(pair), base)
-    if method in ABLATION_METHODS:
-        cfg.idd.enabled, cfg.dpa.enabled, cfg.difl.enabled, cfg.dpa.mode = ABLATION_METHODS[method]
-    if method in FLIP_METHODS:
-        cfg.data.flip, cfg.data.bev_flip = FLIP_METHODS[method][1:]
-    cfg.name = f"table1_{scale}_{pair}"
-    cfg.train.seed = int(seed)
-    d, m, t = cfg.data, cfg.model, cfg.train
-    if scale == "cpu":
-        # 2 CPU cores, <= 30 min a cell (docs/results.md): half the paper's input size, a ResNet-18 of a quarter
-        # width, half-width neck, DepthNet and BEV encoder, 1.6 m BEV cells, 1200 steps of batch 4
-        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 24, 4, 8, 0.25
-        d.input_scale = 0.5
-        d.max_val_samples = 32
-        m.backbone, m.backbone_width, m.context_channels = "resnet18", 16, 32
-        m.neck_channels = m.depthnet_channels = m.bev_channels = 128
-        m.bev_neck_channels = m.head_channels = 64
-        m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 1.6)
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1200, 4, 50, 100, 25
-        t.lr, t.lr_reference_batch = 1e-3, 4
-        t.amp = "none"
-        t.device = "cpu"
-        sched = Schedule(curve_every=300, curve_samples=16)
-    elif scale == "tiny":
-        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 1, 1, 2, 0.0625
-        d.input_scale, d.max_val_samples = 0.25, 2
-        m.backbone, m.backbone_width, m.context_channels = "resnet18", 8, 8
-        m.neck_channels = m.depthnet_channels = m.bev_channels = 16
-        m.bev_neck_channels = m.head_channels = 8
-        m.grid_xbound = m.grid_ybound = (-51.2, 51.2, 3.2)
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 2, 1, 1, 1, 1
-        t.amp, t.device = "none", "cpu"
-        sched = Schedule(curve_every=1, curve_samples=1)
-    else:
-        # one H100, a trio in about 15 min of GPU time (resumable across <= 9 min commands with --budget-s): the
-        # paper's input sizes, a full-width ResNet-18, the detector's default widths, 0.8 m BEV cells
-        d.synth_scenes, d.synth_val_scenes, d.synth_samples_per_scene, d.synth_scale = 30, 5, 10, 0.5
-        d.max_val_samples = 50
-        m.backbone = "resnet18"
-        t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1000, 8, 100, 250, 50
-        t.lr, t.lr_reference_batch = 4e-4, 8
-        t.device = "cuda"
-        sched = Schedule(curve_every=250, curve_samples=25)
+    """The experiment of one table cell at ``scale`` (:func:`~dgbev_warp.config.table_presets.cell_config`: the
+    ``table1_<scale>_<pair>`` preset switched to ``method``, with ``train.seed``) and the scale's learning-curve
+    schedule. ``device`` (``auto``, ``cpu``, ``cuda``, ``cuda:N``) replaces the scale's ``train.device`` and nothing
+    else."""
+    cfg = cell_config(pair, method, seed, scale)
     if device is not None:
         _check_device_name(device)
-        t.device = device
-    return cfg.validate(), sched
+        cfg.train.device = device
+    return cfg.validate(), SCHEDULES[scale]
 
 
 def experiment(config: ExperimentConfig | dict) -> dict:
