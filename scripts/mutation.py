@@ -44,6 +44,10 @@ MODULES = {
     "center_decode": "dgbev_warp/model/center_decode.py",
     "dg_hooks": "dgbev_warp/pipeline/dg_hooks.py",
     "warp_runtime": "dgbev_warp/warp_runtime.py",
+    "typed_fields": "dgbev_warp/typed_fields.py",
+    "model_settings": "dgbev_warp/model/settings.py",
+    "dg_settings": "dgbev_warp/dg/settings.py",
+    "table_presets": "dgbev_warp/config/table_presets.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -59,6 +63,9 @@ TESTS = [
     "tests/test_model_center.py", "tests/test_oracle_decoding.py", "tests/test_oracle_batch_dg.py", "tests/test_difl.py",
     "tests/test_idd.py", "tests/test_dpa.py",
     "tests/test_warp_runtime.py", "tests/test_bev_pool.py", "tests/test_bev_pool_v2.py",
+    "tests/test_config.py", "tests/test_config_compat.py", "tests/test_config_sections.py",
+    "tests/test_oracle_config_typing.py", "tests/test_stored_layout.py", "tests/test_table1_runner.py",
+    "tests/test_model_detector.py",
 ]
 
 
