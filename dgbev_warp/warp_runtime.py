@@ -427,3 +427,87 @@ def direct_call_ok(*tensors: torch.Tensor) -> bool:
     if torch.compiler.is_compiling():
         return False
     return all(type(t) is torch.Tensor for t in tensors)
+
+
+# ---------------------------------------------------------------------------------- CPU launches in concurrent parts
+_POOL: list = []  # [ThreadPoolExecutor, size] once created
+_POOL_LOCK = threading.Lock()
+
+
+def cpu_pool(workers: int):
+    """A shared pool of at least ``workers`` threads for concurrent CPU launches (Warp runs a CPU launch on the calling
+    thread and ctypes releases the GIL meanwhile, so each part gets a core). A smaller old pool is dropped, not shut
+    down: a concurrent call may still be submitting to it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _POOL_LOCK:
+        if not _POOL or _POOL[1] < workers:
+            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_cpu"), workers]
+        return _POOL[0]
+
+
+def run_side_by_side(fns) -> None:
+    """Call every function of ``fns`` concurrently (the first on this thread) and wait for all; the first error is
+    raised after all have finished."""
+    if len(fns) == 1:
+        fns[0]()
+        return
+    futures = [cpu_pool(len(fns) - 1).submit(f) for f in fns[1:]]
+    try:
+        fns[0]()
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+
+
+MIN_ITEMS_PER_PART = 4096  # below this many items a part, a thread hand-over costs more than the part saves
+
+
+def cpu_parts(n_items: int, device: torch.device) -> int:
+    """How many concurrent parts a CPU launch over ``n_items`` items takes: ``torch.get_num_threads()``, fewer for
+    small launches (at least :data:`MIN_ITEMS_PER_PART` items each), 1 on CUDA."""
+    if device.type != "cpu":
+        return 1
+    return max(1, min(torch.get_num_threads(), n_items // MIN_ITEMS_PER_PART))
+
+
+def balanced_ranges(n_items: int, parts: int, work: torch.Tensor | None = None) -> list[tuple[int, int]]:
+    """``parts`` consecutive item ranges ``[lo, hi)`` covering ``0 .. n_items``, each non-empty when
+    ``n_items >= parts``: of equal item counts, or of about equal total ``work`` (a CPU tensor, one non-negative
+    cost per item)."""
+    parts = max(1, min(parts, n_items))
+    if work is None or parts == 1:
+        cuts = [n_items * k // parts for k in range(parts + 1)]
+    else:
+        total = torch.cumsum(work.to(torch.float64), 0)
+        targets = total[-1] * torch.arange(1, parts, dtype=torch.float64) / parts
+        inner = torch.searchsorted(total, targets).tolist()
+        cuts = [0]
+        for k, c in enumerate(inner, 1):  # strictly increasing, leaving at least one item to every later part
+            cuts.append(min(max(int(c) + 1, cuts[-1] + 1), n_items - (parts - k)))
+        cuts.append(n_items)
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+class PartedLaunch:
+    """A :class:`BoundLaunch` of one kernel split into launches over disjoint item ranges, run side by side on the CPU
+    (:func:`run_side_by_side`). Called as a BoundLaunch is (the changing tensors in order); the changing tensors whose
+    positions are in ``sliced`` are indexed by item and passed to each part as their ``[lo * k : hi * k]`` slice
+    (``k``: the value in ``sliced``, elements per item). Each part's writes must be disjoint from the others' (no
+    atomics across parts). ``bind(lo, hi)`` returns the part's BoundLaunch (its fixed arrays cut to the range)."""
+
+    __slots__ = ("parts", "sliced")
+
+    def __init__(self, ranges: list[tuple[int, int]], bind, sliced: dict[int, int] | None = None):
+        self.parts = [(bind(lo, hi), lo, hi) for lo, hi in ranges]
+        self.sliced = dict(sliced or {})
+
+    def __call__(self, *tensors: torch.Tensor) -> None:
+        sliced = self.sliced
+        fns = []
+        for launch_part, lo, hi in self.parts:
+            args = tuple(t[lo * sliced[i]:hi * sliced[i]] if i in sliced else t for i, t in enumerate(tensors))
+            fns.append(functools.partial(launch_part, *args))
+        run_side_by_side(fns)

@@ -29,8 +29,10 @@ the run weights inside every channel thread instead, in one launch, measured abo
 CPU: ``docs/benchmarks.md``.)
 
 Host work per eager call: the plan records its launches once per (dtype, C, device, thread) with its index arrays
-set (``_Program``; on the CPU a launch calls its kernel directly with one argument struct kept across calls), so a
-call checks its inputs, compares the plan's seal, allocates the output (its schedule writes every cell, so there is
+set (``_Program``; on the CPU a launch calls its kernel directly with one argument struct kept across calls, and a
+launch of enough items runs as ``torch.get_num_threads()`` concurrent parts over item ranges of about equal work,
+:class:`~dgbev_warp.warp_runtime.PartedLaunch`: every kernel of the plan path writes disjoint rows, so the parts
+give one launch's results bit for bit), so a call checks its inputs, compares the plan's seal, allocates the output (its schedule writes every cell, so there is
 no zero fill; with grad, the gradients asked for) and sets the changing pointers of its recorded launches;
 ``docs/benchmarks.md`` has the measurements.
 
@@ -65,7 +67,8 @@ from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_re
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
 from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import (BoundLaunch, PartedLaunch, Typed, aligned, balanced_ranges, cpu_parts,
+                                    direct_call_ok, init, launch)
 
 __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
            "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]
@@ -268,16 +271,35 @@ class _Program:
         stub = torch.empty(0, dtype=dtype, device=device)
         f32 = torch.empty(0, dtype=torch.float32, device=device)
         v = lambda t, vt=self.v4: Typed(t.view(-1, 4), vt)  # noqa: E731
-        self.weights = BoundLaunch(K.run_weight_kernel, R, [stub, self.ranks_depth, self.runs[0], self.runs[1], f32],
-                                   device, {0: 1, 4: 1})
+        runs = self.runs
+        self.weights = self._bind(K.run_weight_kernel, R, 1, lambda a, b: [stub, self.ranks_depth, runs[0][a:b],
+                                                                           runs[1][a:b], f32],
+                                  {0: 1, 4: 1}, sliced={1: 1}, work=lambda: runs[1])
         sum_kernel, per_row = _sum_kernel(device, C)
-        self.sums = [(BoundLaunch(sum_kernel, sched.shape[1] * per_row,
-                                  [f32, v(stub), self.runs[3], sched[0], sched[1], sched[2], quads,
-                                   v(stub) if to_out else v(f32, wp.vec4f)], device, {0: 1, 1: 4, 7: 4}), to_out)
+        self.sums = [(self._bind(sum_kernel, sched.shape[1], per_row,
+                                 lambda a, b, sched=sched, to_out=to_out: [
+                                     f32, v(stub), runs[3], sched[0][a:b], sched[1][a:b], sched[2][a:b], quads,
+                                     v(stub) if to_out else v(f32, wp.vec4f)],
+                                 {0: 1, 1: 4, 7: 4}, work=lambda sched=sched: sched[1] + 1), to_out)
                      for sched, to_out in ((direct, True), (chunks, False)) if sched.shape[1]]
-        self.reduce = BoundLaunch(K.chunk_reduce_vec4_kernel, long.shape[1] * quads,
-                                  [v(f32, wp.vec4f), long[0], long[1], long[2], quads, v(stub)],
-                                  device, {0: 4, 5: 4}) if long.shape[1] else None
+        self.reduce = self._bind(K.chunk_reduce_vec4_kernel, long.shape[1], quads,
+                                 lambda a, b: [v(f32, wp.vec4f), long[0][a:b], long[1][a:b], long[2][a:b], quads,
+                                               v(stub)],
+                                 {0: 4, 5: 4}, work=lambda: long[2]) if long.shape[1] else None
+
+    def _bind(self, kernel, n_items: int, per_item: int, inputs_for, variable: dict[int, int],
+              sliced: dict[int, int] | None = None, work=None):
+        """The recorded launch of ``kernel`` over ``n_items`` items of ``per_item`` threads: one
+        :class:`BoundLaunch` with ``inputs_for(0, n_items)``, or on a CPU with the threads for it a
+        :class:`PartedLaunch` over item ranges of about equal ``work()`` (a cost per item; each part's fixed arrays
+        ``inputs_for(lo, hi)``; ``sliced``: the changing tensors indexed by item). Every kernel bound here writes
+        disjoint rows per item (no atomics), so the parts' results are those of one launch, bit for bit."""
+        parts = cpu_parts(n_items, self.device)
+        if parts == 1:
+            return BoundLaunch(kernel, n_items * per_item, inputs_for(0, n_items), self.device, variable)
+        ranges = balanced_ranges(n_items, parts, None if work is None else work().cpu())
+        return PartedLaunch(ranges, lambda a, b: BoundLaunch(kernel, (b - a) * per_item, inputs_for(a, b), self.device,
+                                                             variable), sliced)
 
     def forward(self, depth: torch.Tensor, feat: torch.Tensor) -> torch.Tensor:
         """The pooled BEV ``[B, nz*C, ny, nx]`` (as :func:`_to_bev` lays it out)."""
@@ -341,19 +363,30 @@ class _Program:
         C, dev = self.C, self.device
         feat_runs = self.plan._feat_runs()[0]
         groups = self.plan._pixel_rows()  # [3, every feature pixel] (built with the pixel-sorted runs)
-        self._bwd_arrays = (feat_runs, groups)  # (kept: the recorded launches hold only their addresses)
         quads, R = C // 4, self.runs.shape[1]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
         f32 = torch.empty(0, dtype=torch.float32, device=dev)
         v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
-        depth_launch = BoundLaunch(K.run_grad_depth_vec4_kernel, R, [v(stub), v(stub), self.ranks_depth, self.runs,
-                                                                     quads, stub], dev, {0: 4, 1: 4, 5: 1})
-        weight_launch = BoundLaunch(K.run_weight_kernel, R, [stub, self.ranks_depth, feat_runs[0], feat_runs[1], f32],
-                                    dev, {0: 1, 4: 1})
+        runs, rd = self.runs, self.ranks_depth
+        kept = self._bwd_arrays = [feat_runs, groups]  # (+ the parts' run columns, copied contiguous below)
+
+        def run_columns(a, b):
+            if a == 0 and b == R:
+                return runs
+            kept.append(runs[:, a:b].contiguous())
+            return kept[-1]
+
+        depth_launch = self._bind(K.run_grad_depth_vec4_kernel, R, 1,
+                                  lambda a, b: [v(stub), v(stub), rd, run_columns(a, b), quads, stub],
+                                  {0: 4, 1: 4, 5: 1}, work=lambda: runs[1] + quads)
+        weight_launch = self._bind(K.run_weight_kernel, R, 1,
+                                   lambda a, b: [stub, rd, feat_runs[0][a:b], feat_runs[1][a:b], f32],
+                                   {0: 1, 4: 1}, sliced={1: 1}, work=lambda: feat_runs[1])
         sum_kernel, per_row = _sum_kernel(dev, C)
-        sum_launch = BoundLaunch(sum_kernel, groups.shape[1] * per_row,
-                                 [f32, v(stub), feat_runs[2], groups[0], groups[1], groups[2], quads, v(stub)],
-                                 dev, {0: 1, 1: 4, 7: 4})
+        sum_launch = self._bind(sum_kernel, groups.shape[1], per_row,
+                                lambda a, b: [f32, v(stub), feat_runs[2], groups[0][a:b], groups[1][a:b],
+                                              groups[2][a:b], quads, v(stub)],
+                                {0: 1, 1: 4, 7: 4}, work=lambda: groups[1] + 1)
         return depth_launch, weight_launch, sum_launch
 
 

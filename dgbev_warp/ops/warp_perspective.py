@@ -13,8 +13,7 @@ Three layers:
 """
 from __future__ import annotations
 
-import threading
-from concurrent.futures import ThreadPoolExecutor
+import functools
 
 import torch
 
@@ -24,7 +23,7 @@ from dgbev_warp.ops.mat3 import scaled_inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
-from dgbev_warp.warp_runtime import direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import direct_call_ok, init, launch, run_side_by_side
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -38,17 +37,6 @@ PADDINGS = ("zeros", "border")
 # ----------------------------------------------------------------------------------------------------------------------
 _FLAT_LIMIT = 2**31  # the CPU row kernel indexes flat int32 offsets
 _MIN_ROWS_PER_PART = 32  # below this many destination rows per part, threads cost more than they save
-_POOL: list = []  # [ThreadPoolExecutor, size] once created
-_POOL_LOCK = threading.Lock()
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """A shared pool of at least ``workers`` threads (a smaller old one is dropped, not shut down: a concurrent call
-    may still be submitting to it)."""
-    with _POOL_LOCK:
-        if not _POOL or _POOL[1] < workers:
-            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_warp_perspective"), workers]
-        return _POOL[0]
 
 
 def cpu_parts(n_rows: int) -> int:
@@ -81,11 +69,7 @@ def _launch_rows(images: torch.Tensor, hinv: torch.Tensor, border: int, out: tor
     if parts == 1:
         run(0)
         return
-    pool = _pool(parts - 1)
-    futures = [pool.submit(run, i) for i in range(1, parts)]
-    run(0)
-    for f in futures:
-        f.result()
+    run_side_by_side([functools.partial(run, i) for i in range(parts)])
 
 
 # ----------------------------------------------------------------------------------------------------------------------
