@@ -462,7 +462,7 @@ def run_side_by_side(fns) -> None:
             raise e
 
 
-MIN_ITEMS_PER_PART = 4096  # below this many items a part, a thread hand-over costs more than the part saves
+MIN_ITEMS_PER_PART = 1024  # below this many items a part, a thread hand-over costs more than the part saves
 
 
 def cpu_parts(n_items: int, device: torch.device) -> int:
