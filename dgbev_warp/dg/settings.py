@@ -54,7 +54,10 @@ class DPAConfig:
     """DPA settings. Ranges in radians: ``r`` → ``U(−r, r)``, ``(lo, hi)`` → ``U(lo, hi)`` (the paper's Table 3
     "Δp = 0.02" is ``pitch_range = 0.02``). ``mode``: ``"points"`` (fit ``H`` to the GT box points, the paper's
     Algorithm 1) or ``"closed_form"`` (``H = K R̂ R⁻¹ K⁻¹`` for every camera; :mod:`.dpa`). ``min_pairs`` and the
-    tolerances apply to ``"points"`` only (:func:`dgbev_warp.dg.homography.fit_homography`)."""
+    tolerances apply to ``"points"`` only (:func:`dgbev_warp.dg.homography.fit_homography`). ``enabled`` is False
+    by default, as in an experiment config, where the method presets switch it: a
+    :class:`~dgbev_warp.dg.dpa.DynamicPerspectiveAugmentation` built directly needs ``DPAConfig(enabled=True, ...)``
+    to perturb anything (disabled, it draws zeros and leaves every camera as it is, status ``disabled``)."""
 
     enabled: bool = False
     yaw_range: float | tuple[float, float] = 0.0
@@ -99,7 +102,8 @@ class DIFLConfig:
     ``uniform = (alpha, beta, K)`` when given (:func:`uniform_thresholds`), else ``thresholds`` when given (sorted,
     at least one), else the training rig's (``training.difl_thresholds`` of its rig file: the built-in rig files
     carry the paper's, supplement C), which :meth:`resolved_thresholds` takes as ``rig_thresholds``. The classifier
-    sees the detector's image features; their channels are the detector's (``DIFLHead(cfg, in_channels)``)."""
+    sees the detector's image features; their channels are the detector's (``DIFLHead(cfg, in_channels)``).
+    ``enabled`` is False by default, as in an experiment config (the method presets switch it)."""
 
     enabled: bool = False
     loss: Literal[DIFL_LOSSES] = "ordinal"
