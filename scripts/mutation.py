@@ -65,7 +65,8 @@ TESTS = [
     "tests/test_warp_runtime.py", "tests/test_bev_pool.py", "tests/test_bev_pool_v2.py",
     "tests/test_config.py", "tests/test_config_compat.py", "tests/test_config_sections.py",
     "tests/test_oracle_config_typing.py", "tests/test_stored_layout.py", "tests/test_table1_runner.py",
-    "tests/test_model_detector.py",
+    "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
+    "tests/test_cpu_parts.py",
 ]
 
 
