@@ -73,6 +73,9 @@ def test_detector_dims_refuse_empty_bins():
     for bins in ((1.0, 1.0, 0.5), (1.0, 2.0, 0.0), (2.0, 1.0, 0.5)):
         with pytest.raises(ValueError, match=r"DetectorDims\.depth_bins"):
             DetectorDims(depth_bins=bins)
+    DetectorDims(num_classes=1)
+    with pytest.raises(ValueError, match=r"^DetectorDims\.num_classes must be >= 1, got 0$"):
+        DetectorDims(num_classes=0)
     DetectorDims(input_size=(16, 16))
     for size in ((0, 16), (16, 0), (8, 16)):
         with pytest.raises(ValueError, match=r"DetectorDims\.input_size"):
