@@ -430,19 +430,20 @@ def direct_call_ok(*tensors: torch.Tensor) -> bool:
 
 
 # ---------------------------------------------------------------------------------- CPU launches in concurrent parts
-_POOL: list = []  # [ThreadPoolExecutor, size] once created
+_POOL: list = []  # [ThreadPoolExecutor, size, pid] once created
 _POOL_LOCK = threading.Lock()
 
 
 def cpu_pool(workers: int):
     """A shared pool of at least ``workers`` threads for concurrent CPU launches (Warp runs a CPU launch on the calling
     thread and ctypes releases the GIL meanwhile, so each part gets a core). A smaller old pool is dropped, not shut
-    down: a concurrent call may still be submitting to it."""
+    down: a concurrent call may still be submitting to it. A process forked after the pool was made gets its own (a
+    forked child has none of its parent's threads: the parent's pool would never run what it is given)."""
     from concurrent.futures import ThreadPoolExecutor
 
     with _POOL_LOCK:
-        if not _POOL or _POOL[1] < workers:
-            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_cpu"), workers]
+        if not _POOL or _POOL[1] < workers or _POOL[2] != os.getpid():
+            _POOL[:] = [ThreadPoolExecutor(workers, thread_name_prefix="dgbev_warp_cpu"), workers, os.getpid()]
         return _POOL[0]
 
 

@@ -90,3 +90,29 @@ def test_parts_give_the_single_launch_results_bit_for_bit(monkeypatch, threads, 
         assert torch.equal(a, b), name
     ref = bev_pool_reference(depth, feat, geom, grid)
     torch.testing.assert_close(split[0], ref.contiguous(), rtol=1e-5, atol=1e-5)
+
+
+def _parts_in_a_child(q):
+    seen = []
+    wr.run_side_by_side([lambda i=i: seen.append(i) for i in range(2)])  # one pool thread: the size the parent made
+    q.put(sorted(seen))
+
+
+def test_a_forked_child_runs_its_parts():
+    """A process forked after the pool was made (a DataLoader worker, a fork-started helper) runs parts on a pool of
+    its own: the parent's pool threads do not exist in the child, and a task given to them would never run."""
+    import multiprocessing as mp
+
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork start method on this platform")
+    wr.run_side_by_side([lambda: None, lambda: None])  # the parent's pool exists, its one thread started
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_parts_in_a_child, args=(q,))
+    p.start()
+    p.join(30)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive, "the child hung on its parts"
+    assert p.exitcode == 0 and q.get(timeout=5) == [0, 1]
