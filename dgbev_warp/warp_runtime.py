@@ -466,12 +466,12 @@ def run_side_by_side(fns) -> None:
 MIN_ITEMS_PER_PART = 1024  # below this many items a part, a thread hand-over costs more than the part saves
 
 
-def cpu_parts(n_items: int, device: torch.device) -> int:
+def cpu_parts(n_items: int, device: torch.device, minimum: int | None = None) -> int:
     """How many concurrent parts a CPU launch over ``n_items`` items takes: ``torch.get_num_threads()``, fewer for
-    small launches (at least :data:`MIN_ITEMS_PER_PART` items each), 1 on CUDA."""
+    small launches (at least ``minimum`` items each, default :data:`MIN_ITEMS_PER_PART`), 1 on CUDA."""
     if device.type != "cpu":
         return 1
-    return max(1, min(torch.get_num_threads(), n_items // MIN_ITEMS_PER_PART))
+    return max(1, min(torch.get_num_threads(), n_items // (MIN_ITEMS_PER_PART if minimum is None else minimum)))
 
 
 def balanced_ranges(n_items: int, parts: int, work: torch.Tensor | None = None) -> list[tuple[int, int]]:

@@ -315,6 +315,22 @@ def v2_interval_place(
     return s, n, cell, bad
 
 
+@wp.func
+def v2_point_flags(bad: int, bad_cell: int, bad_depth: int, bad_feat: int, flags: wp.array(dtype=wp.int32)):
+    # an interval's point checks raised as flags 3 (a point of another cell), 5 (a depth rank out of range) and 6 (a
+    # feature rank out of range); returns bad, set when any was (the interval's cell then gets NaN)
+    if bad_cell != 0:
+        flags[3] = 1
+        bad = 1
+    if bad_depth != 0:
+        flags[5] = 1
+        bad = 1
+    if bad_feat != 0:
+        flags[6] = 1
+        bad = 1
+    return bad
+
+
 @wp.kernel
 def v2_fwd_kernel(
     depth: wp.array(dtype=Any),  # [n_depth]
@@ -358,15 +374,7 @@ def v2_fwd_kernel(
         bad_cell = wp.where(ranks_bev[p] == cell, bad_cell, 1)
         term = depth[wp.where(ok_d, rd, 0)] * feat[wp.where(ok_f, rf, 0) * channels + c]
         acc += wp.where(ok_d and ok_f, term, out.dtype(0.0))
-    if bad_cell != 0:
-        flags[3] = 1
-        bad = 1
-    if bad_depth != 0:
-        flags[5] = 1
-        bad = 1
-    if bad_feat != 0:
-        flags[6] = 1
-        bad = 1
+    bad = v2_point_flags(bad, bad_cell, bad_depth, bad_feat, flags)
     if bad != 0:
         acc = out.dtype(wp.nan)
     out[cell * channels + c] = acc
@@ -498,15 +506,7 @@ def v2_fwd_vec4_kernel(
         bad_feat = wp.where(ok_f, bad_feat, 1)
         a0 += wp.where(ok0, depth[wp.where(ok0, d0, 0)], 0.0) * feat[wp.where(ok0, f0, 0) * quads + q]
         k += 1
-    if bad_cell != 0:
-        flags[3] = 1
-        bad = 1
-    if bad_depth != 0:
-        flags[5] = 1
-        bad = 1
-    if bad_feat != 0:
-        flags[6] = 1
-        bad = 1
+    bad = v2_point_flags(bad, bad_cell, bad_depth, bad_feat, flags)
     acc = (a0 + a1) + (a2 + a3)
     if bad != 0:
         acc = wp.vec4f(wp.nan)

@@ -171,16 +171,16 @@ def test_table_names_each_speedup_baseline_and_keeps_microsecond_decimals(capsys
 
 
 def test_cpu_parts_bench_prints_both_passes(capsys):
-    """``python -m dgbev_warp.bench.cpu_parts``: one round at B = 1 prints a finite ratio for each pass."""
+    """``python -m dgbev_warp.bench.cpu_parts``: two pairs of calls at B = 1 print a finite ratio for each pass."""
     from dgbev_warp.bench.cpu_parts import main as cpu_parts_main
 
     n = torch.get_num_threads()
     try:
-        assert cpu_parts_main(["--batch", "1", "--rounds", "1"]) == 0
+        assert cpu_parts_main(["--batch", "1", "--calls", "2"]) == 0
     finally:
         torch.set_num_threads(n)
     out = capsys.readouterr().out
     for pas in ("fwd", "fwd+bwd"):
-        m = re.search(rf"^{re.escape(pas)}: whole launches ([\d.]+) .*; parts ([\d.]+) .*whole / parts ([\d.]+)x$",
-                      out, re.M)
+        m = re.search(rf"^{re.escape(pas)}: whole launches ([\d.]+); parts ([\d.]+); whole / parts ([\d.]+)x ", out,
+                      re.M)
         assert m and all(math.isfinite(float(v)) and float(v) > 0 for v in m.groups()), out

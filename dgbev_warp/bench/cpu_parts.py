@@ -1,18 +1,17 @@
 """The plan path on the CPU with its launches in concurrent parts against the same launches whole, in one process.
 
-    python -m dgbev_warp.bench.cpu_parts [--batch 1] [--threads 2] [--rounds 10]
+    python -m dgbev_warp.bench.cpu_parts [--batch 1] [--threads 2] [--calls 30]
 
 ``bev_pool`` on a prepared ``PoolPlan`` of the pooling bench's geometry (``B`` samples of six nuScenes-like cameras,
 112 depth bins, a 16×44 feature map, C = 80, the 128×128 grid), fp32: forward without grad and forward+backward.
 The two plans differ only in :data:`~dgbev_warp.warp_runtime.MIN_ITEMS_PER_PART` at their first call (a huge value:
-every launch whole; the default: launches of enough items in ``--threads`` parts). The rounds alternate between
-them; each line gives the best of 5 calls per round, every round's value and the ratio of the two bests. On a shared
-machine a round whose parts did not get their cores shows as an outlier.
+every launch whole; the default: launches of enough items in ``--threads`` parts), timed as interleaved pairs of
+calls (:func:`~dgbev_warp.bench.timing.measure_interleaved`: on a shared machine whose speed drifts, the median of
+the pairs' ratios is steadier than a ratio of two separate medians).
 """
 from __future__ import annotations
 
 import argparse
-import time
 
 
 def main(argv=None) -> int:
@@ -20,6 +19,7 @@ def main(argv=None) -> int:
 
     import dgbev_warp.warp_runtime as wr
     from dgbev_warp.bench.bench_pool import geometry
+    from dgbev_warp.bench.timing import measure_interleaved
     from dgbev_warp.grid import BEVGrid
     from dgbev_warp.ops.bev_pool import bev_pool
     from dgbev_warp.ops.pool_plan import build_pool_plan
@@ -27,10 +27,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dgbev_warp.bench.cpu_parts", description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads: the parts of a launch")
-    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--calls", type=int, default=30, help="interleaved pairs of calls per pass")
     a = ap.parse_args(argv)
-    if a.batch < 1 or a.threads < 1 or a.rounds < 1:
-        ap.error("--batch, --threads and --rounds must be >= 1")
+    if a.batch < 1 or a.threads < 1 or a.calls < 1:
+        ap.error("--batch, --threads and --calls must be >= 1")
     torch.manual_seed(0)
     torch.set_num_threads(a.threads)
     cpu = torch.device("cpu")
@@ -57,21 +57,12 @@ def main(argv=None) -> int:
         out = bev_pool(d, f, plan)
         torch.autograd.grad(out, (d, f), torch.ones_like(out))
 
-    best: dict = {}
-    for _ in range(a.rounds):
-        for name in plans:
-            for pas, fn in (("fwd", forward), ("fwd+bwd", forward_backward)):
-                times = []
-                for _ in range(5):
-                    t0 = time.perf_counter()
-                    fn(plans[name])
-                    times.append(time.perf_counter() - t0)
-                best.setdefault((name, pas), []).append(min(times) * 1e3)
-    print(f"bev_pool + PoolPlan on the CPU, B={a.batch}, {a.threads} threads, fp32, C=80; ms (best of 5 calls a round)")
-    for pas in ("fwd", "fwd+bwd"):
-        w, p = best[("whole", pas)], best[("parts", pas)]
-        print(f"{pas}: whole launches {min(w):.2f} ({', '.join(f'{x:.1f}' for x in w)}); "
-              f"parts {min(p):.2f} ({', '.join(f'{x:.1f}' for x in p)}); whole / parts {min(w) / min(p):.2f}x")
+    print(f"bev_pool + PoolPlan on the CPU, B={a.batch}, {a.threads} threads, fp32, C=80; medians of "
+          f"{a.calls} interleaved pairs of calls (measure_interleaved), ms")
+    for pas, fn in (("fwd", forward), ("fwd+bwd", forward_backward)):
+        r = measure_interleaved(lambda: fn(plans["whole"]), lambda: fn(plans["parts"]), iters=a.calls)
+        print(f"{pas}: whole launches {r['a_median_us'] / 1e3:.2f}; parts {r['b_median_us'] / 1e3:.2f}; "
+              f"whole / parts {r['ratio_median']:.2f}x (median of the pairs' ratios)")
     return 0
 
 

@@ -99,8 +99,6 @@ def table_preset(scale: str, pair: str) -> ExperimentConfig:
 def cell_config(pair: str, method: str, seed: int, scale: str) -> ExperimentConfig:
     """The experiment of one table cell: the ``table1_<scale>_<pair>`` preset, switched to ``method`` (any of
     ``ALL_METHODS``), with ``train.seed = seed``; validated."""
-    if method not in ALL_METHODS:  # (checked before the preset, so that a bad method is named first)
-        raise ValueError(f"--methods: unknown method {method!r}; expected some of {', '.join(ALL_METHODS)}")
     cfg = apply_cell_method(table_preset(scale, pair), method)
     cfg.train.seed = int(seed)
     return cfg.validate()

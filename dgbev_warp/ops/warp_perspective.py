@@ -23,6 +23,7 @@ from dgbev_warp.ops.mat3 import scaled_inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
+from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
 from dgbev_warp.warp_runtime import direct_call_ok, init, launch, run_side_by_side
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
@@ -40,9 +41,9 @@ _MIN_ROWS_PER_PART = 32  # below this many destination rows per part, threads co
 
 
 def cpu_parts(n_rows: int) -> int:
-    """Number of concurrent row-range launches for ``n_rows`` destination rows: ``torch.get_num_threads()``, fewer
-    for small warps (at least ``_MIN_ROWS_PER_PART`` rows each), at least 1."""
-    return max(1, min(torch.get_num_threads(), n_rows // _MIN_ROWS_PER_PART))
+    """Number of concurrent row-range launches for ``n_rows`` destination rows (:func:`~dgbev_warp.warp_runtime.
+    cpu_parts` with at least ``_MIN_ROWS_PER_PART`` rows each)."""
+    return _cpu_parts(n_rows, torch.device("cpu"), _MIN_ROWS_PER_PART)
 
 
 def _dtype_name(dtype: torch.dtype) -> str:

@@ -21,15 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..pipeline.batch import IMAGENET_MEAN, IMAGENET_STD
 from .draw import draw_bev, draw_boxes_on_image
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])
-IMAGENET_STD = np.array([0.229, 0.224, 0.225])
 
 
 def input_images(images: torch.Tensor) -> np.ndarray:
     """The network's ImageNet-normalised input ``[N, 3, H, W]`` back as ``[N, H, W, 3]`` uint8."""
-    x = images.detach().float().cpu().permute(0, 2, 3, 1).numpy() * IMAGENET_STD + IMAGENET_MEAN
+    x = images.detach().float().cpu().permute(0, 2, 3, 1).numpy() * np.array(IMAGENET_STD) + np.array(IMAGENET_MEAN)
     return np.ascontiguousarray(np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8))
 
 
