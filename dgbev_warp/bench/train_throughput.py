@@ -40,6 +40,35 @@ def profile_table(trainer, steps: int) -> str:
     return "\n".join(parts)
 
 
+def sync_census(trainer, steps: int = 2) -> dict[str, float]:
+    """The host syncs per training step on CUDA, by the project's source lines that caused each (torch's sync debug
+    mode warns at every synchronising call: ``.item()``, ``.tolist()``, ``bool()``, ``nonzero``, a copy to the host);
+    over ``steps`` steps. Empty on the CPU, where nothing synchronises."""
+    import traceback
+    import warnings
+
+    if trainer.device.type != "cuda":
+        return {}
+    sites: dict[str, int] = {}
+
+    def keep(message, category, filename, lineno, file=None, line=None):
+        frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename or "/train/" in f.filename]
+        site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:])) or f"{filename}:{lineno}"
+        sites[site] = sites.get(site, 0) + 1
+
+    torch.cuda.synchronize(trainer.device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = keep
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            for _ in range(steps):
+                trainer.train_step()
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    return {k: v / steps for k, v in sorted(sites.items(), key=lambda kv: -kv[1])}
+
+
 def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None) -> dict:
     from ..training.trainer import Trainer
 
@@ -63,12 +92,16 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
         torch.cuda.synchronize(trainer.device)
     dt = time.perf_counter() - t0
     peak = torch.cuda.max_memory_allocated(trainer.device) / 2**30 if trainer.device.type == "cuda" else None
+    syncs = sync_census(trainer)
     if profile_to is not None:
         with profile_to.open("a") as f:
             f.write(profile_table(trainer, 5) + "\n\n")
+            f.write(f"host syncs per step, backend {cfg.model.ops_backend}: {sum(syncs.values()):g}\n"
+                    + "".join(f"  {n:g}  {site}\n" for site, n in syncs.items()) + "\n")
     return {"backend": cfg.model.ops_backend, "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
-            "cache_fill_s": t_cache, "dataset_samples": len(ds)}
+            "cache_fill_s": t_cache, "dataset_samples": len(ds),
+            "host_syncs_per_step": sum(syncs.values()) if syncs else None}
 
 
 def main(argv=None) -> int:
@@ -94,7 +127,9 @@ def main(argv=None) -> int:
         prof = Path(args.profile) if args.profile else None
         rows.append(measure(cfg.validate(), Path(args.out) / backend, args.steps, args.warmup, prof))
         print(f"{backend:>5}: {rows[-1]['samples_per_s']:.2f} samples/s "
-              f"({rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s)", flush=True)
+              f"({rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s"
+              + (f"; {rows[-1]['host_syncs_per_step']:g} host syncs a step" if rows[-1]["host_syncs_per_step"] is not None
+                 else "") + ")", flush=True)
     speedup = rows[0]["samples_per_s"] / rows[1]["samples_per_s"]
     dev = device_name(torch.device("cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"))
     print(f"warp / torch-reference end-to-end training speed-up: {speedup:.2f}x on {dev}")
