@@ -9,6 +9,7 @@ Every op in ``dgbev_warp.ops`` launches its kernels through :func:`launch` so th
 """
 from __future__ import annotations
 
+import copy
 import ctypes
 import functools
 import math
@@ -169,6 +170,58 @@ def _record(kernel, dim, inputs, wdev: str):
     return cmd
 
 
+def _signature(inputs) -> tuple:
+    """What selects a kernel's overload and its recorded parameter types: per argument its Warp element type and the
+    tensor's dtype and rank, or the Python type of a scalar."""
+    sig = []
+    for x in inputs:
+        if isinstance(x, Typed):
+            sig.append((x.dtype, x.tensor.dtype, x.tensor.dim()))
+        elif isinstance(x, torch.Tensor):
+            sig.append((x.dtype, x.dim()))
+        elif isinstance(x, wp.array):
+            sig.append((wp.array, x.dtype, x.ndim))
+        else:
+            sig.append(type(x))
+    return tuple(sig)
+
+
+# (kernel, Warp device, thread, signature) -> the first recorded wp.Launch of that signature, copied for every later
+# binding (:func:`_record_copy`) instead of going through wp.launch again
+_TEMPLATES: dict[tuple, object] = {}
+_CTYPE_BASES = (ctypes.Structure, ctypes.Array, ctypes._SimpleCData)
+
+
+def _record_copy(kernel, dim, inputs, wdev: str):
+    """A recorded launch of ``kernel`` over ``dim`` with the signature of ``inputs``, whose parameters the caller then
+    sets: a copy of the signature's first recording (its own parameter structs and, on CUDA, its own table of their
+    addresses), so that binding a launch for a new plan costs no ``wp.launch`` (argument conversion, overload lookup,
+    module lookup: ≈ 0.3–0.5 ms of host time each on the CI VM's CPU). The copy's parameters hold the template's
+    values until set; every caller sets all of them (the fixed ones at binding, the changing ones per call)."""
+    key = (kernel, wdev, threading.get_ident(), _signature(inputs))
+    tmpl = _TEMPLATES.get(key)
+    if tmpl is None:
+        tmpl = _record(kernel, dim, inputs, wdev)
+        if not all(isinstance(v, _CTYPE_BASES) for v in tmpl.params):
+            return tmpl  # (a parameter this copy does not know how to duplicate: a recording of its own each time)
+        if len(_TEMPLATES) >= _LAUNCHES_MAX:
+            _TEMPLATES.clear()
+        _TEMPLATES[key] = tmpl  # (the template itself is never launched or changed: callers get copies)
+    cmd = copy.copy(tmpl)
+    cmd.params = [type(v).from_buffer_copy(v) for v in tmpl.params]
+    cmd.bounds = cmd.params[0]
+    if tmpl.params_addr:
+        cmd.params_addr = (ctypes.c_void_p * len(cmd.params))(*[ctypes.addressof(v) for v in cmd.params])
+    if tmpl.fwd_args is not None:
+        cmd.fwd_args = list(tmpl.fwd_args)
+    if getattr(tmpl, "adj_args", None) is not None:
+        cmd.adj_args = list(tmpl.adj_args)
+    if cmd._dgbev_dim != dim:
+        cmd.set_dim(dim)
+        cmd._dgbev_dim = dim
+    return cmd
+
+
 def launch(kernel, dim, inputs, device: torch.device) -> None:
     """Launch ``kernel`` over ``dim`` on the Warp device of ``device`` and on torch's current stream.
 
@@ -237,6 +290,9 @@ def flat_ctype(t: torch.Tensor, per_element: int = 1):
     return struct
 
 
+_ARG_STRUCTS: dict[tuple, type] = {}  # (kernel, parameter ctypes) -> the argument struct class of its CPU function
+
+
 class _CpuCall:
     """A recorded CPU launch's kernel called directly, with one argument struct kept across calls: Warp's own CPU
     launch builds that struct anew every call, one attribute write per argument; here a call writes only the
@@ -248,7 +304,13 @@ class _CpuCall:
     def __init__(self, cmd):
         self.names = [a.label for a in cmd.kernel.adj.args]
         values = cmd.params[1:1 + len(self.names)]
-        struct = type("Args", (ctypes.Structure,), {"_fields_": [(n, type(v)) for n, v in zip(self.names, values)]})
+        key = (cmd.kernel, tuple(type(v) for v in values))
+        struct = _ARG_STRUCTS.get(key)
+        if struct is None:  # (a new ctypes Structure class costs ≈ 40 µs: one per kernel signature)
+            struct = type("Args", (ctypes.Structure,), {"_fields_": [(n, type(v)) for n, v in zip(self.names, values)]})
+            if len(_ARG_STRUCTS) >= _LAUNCHES_MAX:
+                _ARG_STRUCTS.clear()
+            _ARG_STRUCTS[key] = struct
         self.args = struct()
         for n, v in zip(self.names, values):
             setattr(self.args, n, v)
@@ -295,7 +357,7 @@ class BoundLaunch:
             self._fallback = (kernel, dim, list(inputs))
             return
         wdev = warp_device(device)
-        self.cmd = _record(kernel, dim, inputs, wdev)
+        self.cmd = _record_copy(kernel, dim, inputs, wdev)
         for i, x in enumerate(inputs):
             if i in variable:
                 continue
