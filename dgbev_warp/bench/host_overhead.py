@@ -86,6 +86,14 @@ def main(argv=None) -> int:
           f"{timeit(lambda: torch.autograd.grad(bev_pool(dg, fg, fplan), (dg, fg), g), 1000):.1f} us/call")
     print(f"build_frustum_plan: {timeit(lambda: build_frustum_plan(geom, grid), 1000):.1f} us/call")
     print(f"build_pool_plan + prepare: {timeit(lambda: build_pool_plan(geom, grid).prepare(), 300):.1f} us/call")
+    # a training step's pattern: augmentation moves the cameras every step, so every step pools with a new plan
+    gcl = g.contiguous(memory_format=torch.channels_last)
+    print(f"new plan each call: build_pool_plan + fwd+bwd: "
+          f"{timeit(lambda: torch.autograd.grad(bev_pool(dg, fg, build_pool_plan(geom, grid)), (dg, fg), gcl), 300):.1f} us/call")
+    print(f"new plan each call: build_frustum_plan + fwd+bwd: "
+          f"{timeit(lambda: torch.autograd.grad(bev_pool(dg, fg, build_frustum_plan(geom, grid)), (dg, fg), gcl), 300):.1f} us/call")
+    print(f"bev_pool fwd+bwd, gradient channels_last (as the output): "
+          f"{timeit(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl), 1000):.1f} us/call")
     B, nz, ny, nx = plan.bev_shape
     v2 = (plan.ranks_depth, plan.ranks_feat, plan.ranks_bev, (B, nz, ny, nx, 4), plan.interval_starts,
           plan.interval_lengths)
