@@ -146,3 +146,33 @@ def test_bad_input():
     head = DIFLHead(DIFLConfig(hidden_channels=8, thresholds=(500.0, 600.0)), in_channels=4)
     with pytest.raises(ValueError, match="feats"):
         head.logits(torch.zeros(2, 5, 4, 4))
+
+
+@pytest.mark.parametrize("loss", ["ordinal", "ce", "focal"])
+def test_domain_losses_refuse_labels_out_of_range_and_unchecked_read_nothing_back(loss):
+    """Every domain loss names a label outside its classes (ce and focal too: an index out of range is a device-side
+    assert on CUDA); with ``check=False`` a loss of in-range labels runs no op that reads device data back."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from dgbev_warp.dg.difl import ce_domain_loss, focal_domain_loss, ordinal_domain_loss
+
+    fn = {"ordinal": ordinal_domain_loss, "ce": ce_domain_loss, "focal": focal_domain_loss}[loss]
+    n_classes = 4  # ordinal: 2(K+1) = 6 columns for labels 0..3; ce / focal: 4 classes
+    logits = torch.randn(5, 6 if loss == "ordinal" else 4, requires_grad=True)
+    for bad in (-1, n_classes):
+        labels = torch.tensor([0, 1, bad, 2, 3])
+        with pytest.raises(ValueError, match=rf"{loss}_domain_loss: labels must be in \[0, {n_classes - 1}\]"):
+            fn(logits, labels)
+
+    class Reads(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.overloadpacket.__name__ in {"nonzero", "_local_scalar_dense", "is_nonzero", "item", "equal"}:
+                raise AssertionError(f"host read: {func}")
+            return func(*args, **(kwargs or {}))
+
+    labels = torch.tensor([0, 1, 3, 2, 3])
+    want = fn(logits, labels)
+    with Reads():
+        got = fn(logits, labels, check=False)
+        got.backward()
+    assert torch.equal(got.detach(), want.detach())

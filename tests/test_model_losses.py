@@ -29,6 +29,52 @@ def test_depth_loss_hand_computed_two_cells(device):
     assert float(z.detach()) == 0.0 and logits.grad is not None
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_depth_loss_is_torchs_bce_over_the_cells_with_a_target(device, seed):
+    """Against torch's own BCE on the cells with a target (boolean-indexed, one-hot), with logits large enough that
+    some probabilities hit 0 or 1 (the -100 clamp of the logs), for both checks."""
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(seed)
+    logits = (torch.randn(2, 3, 5, 4, 6, generator=g) * (1 + 40 * seed)).to(device).requires_grad_(True)
+    targets = torch.randint(-1, 5, (2, 3, 4, 6), generator=g).to(device)
+    prob = logits.permute(0, 1, 3, 4, 2).reshape(-1, 5).softmax(-1)
+    valid = targets.reshape(-1) >= 0
+    want = F.binary_cross_entropy(prob[valid], F.one_hot(targets.reshape(-1)[valid], 5).float(), reduction="sum")
+    want = want / valid.sum()
+    (gw,) = torch.autograd.grad(want, logits)
+    for check in (True, False):
+        got = depth_loss(logits, targets, check=check)
+        (gg,) = torch.autograd.grad(got, logits)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(gg, gw, rtol=1e-4, atol=1e-6)
+
+
+def test_depth_loss_unchecked_reads_nothing_back():
+    """check=False: no torch op that reads device data back (a sync on CUDA); check=True: exactly one."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Reads(TorchDispatchMode):
+        names: list
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if name in {"nonzero", "_local_scalar_dense", "masked_select", "is_nonzero", "item", "equal"}:
+                self.names.append(name)
+            return func(*args, **(kwargs or {}))
+
+    logits = torch.randn(1, 2, 4, 3, 3, requires_grad=True)
+    targets = torch.randint(-1, 4, (1, 2, 3, 3))
+    for check, most in ((False, 0), (True, 2)):  # (aminmax's two values, read in one .tolist())
+        with Reads() as r:
+            r.names = []
+            depth_loss(logits, targets, check=check).backward()
+        assert len(r.names) <= most and "nonzero" not in r.names and "masked_select" not in r.names, r.names
+    with pytest.raises(ValueError, match=r"\[0, 4\)"):
+        depth_loss(logits, torch.full_like(targets, 4))
+    assert torch.isfinite(depth_loss(logits, torch.full_like(targets, 4), check=False))
+
+
 def test_depth_loss_validates(device):
     logits = torch.zeros(1, 2, 4, 2, 2, device=device)
     with pytest.raises(TypeError, match="int64"):

@@ -113,14 +113,23 @@ def _check_logits(name: str, logits: torch.Tensor, labels: torch.Tensor, width: 
                         f"{getattr(labels, 'dtype', type(labels))} {list(getattr(labels, 'shape', []))}")
 
 
-def ordinal_domain_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Negative ordinal log-likelihood (module docstring). logits ``[M, 2(K+1)]``, labels ``[M]`` in ``0 … K+1``."""
+def _check_label_range(name: str, labels: torch.Tensor, n_classes: int, check: bool) -> None:
+    """Labels in ``[0, n_classes)``: one host read (one sync on CUDA) when ``check``; skipped otherwise, for labels in
+    range by construction (the training pipeline's, from :func:`pseudo_domain_labels`)."""
+    if check and labels.numel():
+        lo, hi = torch.stack(torch.aminmax(labels)).tolist()
+        if lo < 0 or hi >= n_classes:
+            raise ValueError(f"{name}: labels must be in [0, {n_classes - 1}], got {lo}..{hi}")
+
+
+def ordinal_domain_loss(logits: torch.Tensor, labels: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+    """Negative ordinal log-likelihood (module docstring). logits ``[M, 2(K+1)]``, labels ``[M]`` in ``0 … K+1``
+    (``check=False``: their range is not read back, see :func:`_check_label_range`)."""
     _check_logits("ordinal_domain_loss", logits, labels, None)
     if logits.shape[1] % 2 or logits.shape[1] < 2:
         raise ValueError(f"ordinal_domain_loss: logits must have 2(K+1) columns, got {logits.shape[1]}")
     n_thr = logits.shape[1] // 2
-    if labels.numel() and bool(((labels < 0) | (labels > n_thr)).any()):
-        raise ValueError(f"ordinal_domain_loss: labels must be in [0, {n_thr}], got {labels.min()}..{labels.max()}")
+    _check_label_range("ordinal_domain_loss", labels, n_thr + 1, check)
     pairs = logits.view(-1, n_thr, 2)  # [M, K+1, 2]  (y_2k, y_2k+1)
     logp = F.log_softmax(pairs, dim=-1)  # [..., 0] = log P^k, [..., 1] = log(1 − P^k)
     k = torch.arange(n_thr, device=logits.device)
@@ -129,15 +138,20 @@ def ordinal_domain_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Ten
     return -ll.sum(dim=1).mean()
 
 
-def ce_domain_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy over the ``K+2`` pseudo-domain classes, mean over images."""
+def ce_domain_loss(logits: torch.Tensor, labels: torch.Tensor, *, check: bool = True) -> torch.Tensor:
+    """Cross-entropy over the ``K+2`` pseudo-domain classes, mean over images (``check``: as
+    :func:`ordinal_domain_loss`)."""
     _check_logits("ce_domain_loss", logits, labels, None)
+    _check_label_range("ce_domain_loss", labels, logits.shape[1], check)
     return F.cross_entropy(logits, labels)
 
 
-def focal_domain_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
-    """Focal loss (Lin et al. 2017) ``−(1 − p_t)^γ log p_t`` over the ``K+2`` classes, mean over images."""
+def focal_domain_loss(logits: torch.Tensor, labels: torch.Tensor, gamma: float = 2.0, *,
+                      check: bool = True) -> torch.Tensor:
+    """Focal loss (Lin et al. 2017) ``−(1 − p_t)^γ log p_t`` over the ``K+2`` classes, mean over images (``check``: as
+    :func:`ordinal_domain_loss`)."""
     _check_logits("focal_domain_loss", logits, labels, None)
+    _check_label_range("focal_domain_loss", labels, logits.shape[1], check)
     logp_t = F.log_softmax(logits, dim=1).gather(1, labels[:, None])[:, 0]  # [M]
     return (-(1.0 - logp_t.exp()).pow(gamma) * logp_t).mean()
 
@@ -170,13 +184,16 @@ class DIFLHead(nn.Module):
                              f"{list(getattr(feats, 'shape', []))}")
         return self.classifier(grad_reverse(feats, grl_lambda(self.cfg, progress)))
 
-    def loss(self, logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    def loss(self, logits: torch.Tensor, labels: torch.Tensor, *, check: bool = True) -> torch.Tensor:
         if self.cfg.loss == "ordinal":
-            return ordinal_domain_loss(logits, labels)
+            return ordinal_domain_loss(logits, labels, check=check)
         if self.cfg.loss == "ce":
-            return ce_domain_loss(logits, labels)
-        return focal_domain_loss(logits, labels, self.cfg.focal_gamma)
+            return ce_domain_loss(logits, labels, check=check)
+        return focal_domain_loss(logits, labels, self.cfg.focal_gamma, check=check)
 
-    def forward(self, feats: torch.Tensor, labels: torch.Tensor, progress: float | None = None) -> torch.Tensor:
-        """``feats`` ``[M, C, H, W]``, ``labels`` ``[M]`` int64 (from :meth:`labels`) → ``loss_weight ×`` loss."""
-        return self.cfg.loss_weight * self.loss(self.logits(feats, progress), labels)
+    def forward(self, feats: torch.Tensor, labels: torch.Tensor, progress: float | None = None, *,
+                check_labels: bool = True) -> torch.Tensor:
+        """``feats`` ``[M, C, H, W]``, ``labels`` ``[M]`` int64 (from :meth:`labels`) → ``loss_weight ×`` loss.
+        ``check_labels=False``: the labels' range is not read back (labels from :meth:`labels` /
+        :func:`pseudo_domain_labels` are in range by construction)."""
+        return self.cfg.loss_weight * self.loss(self.logits(feats, progress), labels, check=check_labels)

@@ -116,8 +116,11 @@ class BEVDepthDetector(nn.Module):
         heads = self.head(self.bev_encoder(bev))  # each [B, c, Y, X]
         return {"heads": heads, "depth_logits": depth_logits, "img_feats": img_feats, "bev": bev}
 
-    def loss(self, out: dict, gt: list[dict], depth_targets: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        """Named scalar losses (already weighted) and their sum ``"loss"``; ``depth_targets=None`` → depth loss 0."""
+    def loss(self, out: dict, gt: list[dict], depth_targets: torch.Tensor | None, *,
+             check_depth_targets: bool = True) -> dict[str, torch.Tensor]:
+        """Named scalar losses (already weighted) and their sum ``"loss"``; ``depth_targets=None`` → depth loss 0.
+        ``check_depth_targets=False`` does not read the targets' range back (:func:`depth_loss`'s ``check``): for
+        targets from :func:`~dgbev_warp.model.depth_target.lidar_depth_targets`, in range by construction."""
         heads = out["heads"]
         B = heads["heatmap"].shape[0]
         if not isinstance(gt, (list, tuple)) or len(gt) != B:
@@ -138,7 +141,7 @@ class BEVDepthDetector(nn.Module):
         if depth_targets is None:
             dep = out["depth_logits"].float().sum() * 0.0
         else:
-            dep = depth_loss(out["depth_logits"], depth_targets) * cfg.depth_loss_weight
+            dep = depth_loss(out["depth_logits"], depth_targets, check=check_depth_targets) * cfg.depth_loss_weight
         return {"loss": heat + bbox + dep, "heatmap": heat, "bbox": bbox, "depth": dep}
 
     @torch.no_grad()

@@ -40,9 +40,15 @@ def box_l1_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
         return diff.sum() / num.clamp(min=1.0)
 
 
-def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor) -> torch.Tensor:
+def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """BEVDepth: BCE between ``softmax(depth_logits)`` and the one-hot target bin, summed over bins, averaged over
-    cells with a target (``>= 0``); 0 (with grad) when no cell has one. Unweighted (the detector applies the weight)."""
+    cells with a target (``>= 0``); 0 (with grad) when no cell has one. Unweighted (the detector applies the weight).
+
+    Every cell's BCE is computed and the cells without a target are masked out (no boolean indexing, no early
+    return), so the loss reads nothing back from the device. ``check=True`` reads the targets' range back once
+    (one sync on CUDA) and raises on a value outside ``[-1, D)``; ``check=False`` skips that read, for targets made
+    in range by construction (the training pipeline's, from :func:`~dgbev_warp.model.depth_target.lidar_depth_targets`):
+    a value outside the range then counts as its clamped bin instead of raising."""
     if depth_logits.dim() != 5:
         raise ValueError(f"depth_logits must be [B, N, D, fH, fW], got {list(depth_logits.shape)}")
     B, N, D, fH, fW = depth_logits.shape
@@ -50,17 +56,15 @@ def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor) -> torch
         raise TypeError(f"depth_targets must be an int64 tensor, got {getattr(depth_targets, 'dtype', type(depth_targets).__name__)}")
     if tuple(depth_targets.shape) != (B, N, fH, fW):
         raise ValueError(f"depth_targets must be [B, N, fH, fW] = {[B, N, fH, fW]}, got {list(depth_targets.shape)}")
-    if depth_targets.numel():
+    if check and depth_targets.numel():
         lo, hi = torch.stack(torch.aminmax(depth_targets)).tolist()  # one host read (one sync on CUDA)
         if lo < -1 or hi >= D:
             raise ValueError(f"depth_targets must hold bin indices in [0, {D}) or -1, got range [{lo}, {hi}]")
     with torch.autocast(device_type=depth_logits.device.type, enabled=False):
         prob = depth_logits.float().permute(0, 1, 3, 4, 2).reshape(-1, D).softmax(-1)  # [B*N*fH*fW, D]
-        tgt = depth_targets.to(prob.device).reshape(-1)
-        valid = tgt >= 0
-        num = reduce_mean(valid.sum().float())  # before the early return: every rank joins the all-reduce
-        if not bool(valid.any()):
-            return prob.sum() * 0.0
-        prob = prob[valid]
-        onehot = F.one_hot(tgt[valid], D).float()
-        return F.binary_cross_entropy(prob, onehot, reduction="sum") / num.clamp(min=1.0)
+        tgt = depth_targets.to(prob.device).reshape(-1, 1)  # [cells, 1]
+        valid = (tgt[:, 0] >= 0).float()  # [cells]
+        num = reduce_mean(valid.sum())  # every rank joins the all-reduce
+        onehot = torch.zeros_like(prob).scatter_(1, tgt.clamp(0, D - 1), 1.0)  # [cells, D]
+        per_cell = F.binary_cross_entropy(prob, onehot, reduction="none").sum(1)  # [cells]
+        return torch.where(valid > 0, per_cell, 0.0).sum() / num.clamp(min=1.0)

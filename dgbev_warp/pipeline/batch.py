@@ -142,11 +142,18 @@ class BatchBuilder:
         t_K = to_device(host.K, self.device, torch.float32)
         t_s2e = to_device(host.s2e, self.device, torch.float32)
         t_bev = to_device(host.bev_aug, self.device, torch.float32)
-        depth_scale = self.dg.depth_scale(t_K, t_img_aug, w_in)  # None without IDD
+        # the per-camera quantities from the host's matrices (their checks read host memory, not the device's), then
+        # uploaded: float32 as the device tensors above
+        h_K, h_img_aug = torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float()
+        depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)  # None without IDD
+        if depth_scale is not None:
+            depth_scale = to_device(depth_scale, self.device)
         depth_targets = None
         if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
                                                   stride, depth_scale, self.device)
-        domain_labels = self.dg.domain_labels(t_K, t_img_aug, w_in) if host.train else None
+        domain_labels = self.dg.domain_labels(h_K, h_img_aug, w_in) if host.train else None
+        if domain_labels is not None:
+            domain_labels = to_device(domain_labels, self.device)
         return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, host.gts,
                           [it["token"] for it in items], host.metas)

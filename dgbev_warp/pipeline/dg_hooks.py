@@ -128,4 +128,6 @@ class DGHooks:
         if not self.cfg.difl.enabled or batch.domain_labels is None:
             return {}
         progress = min(1.0, step / max(1, self.cfg.train.steps))
-        return {"loss_domain": model.domain_head(out["img_feats"].float(), batch.domain_labels, progress)}
+        # the labels come from pseudo_domain_labels (finish): in range by construction, so not read back here
+        return {"loss_domain": model.domain_head(out["img_feats"].float(), batch.domain_labels, progress,
+                                                 check_labels=False)}

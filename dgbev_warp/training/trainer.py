@@ -249,7 +249,8 @@ class Trainer:
         if self._use_prefetch and self.step + 1 < self._end:  # the next step's host part, while this step's GPU work runs
             self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
         batch = self.builder.finish(host, self.model.stride)
-        self.dg.count_labels(batch.intrinsics, batch.img_aug)  # the run's pseudo-domain histogram (any method)
+        # the run's pseudo-domain histogram (any method), from the host's matrices (no device read)
+        self.dg.count_labels(torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float())
         self.model.train()
         if cfg.model.freeze_bn:
             freeze_batchnorm(self.model)
@@ -258,7 +259,8 @@ class Trainer:
             out = self.ddp_model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                                  depth_scale=batch.depth_scale,
                                  extra=lambda m, o: self.dg.extra_losses(m, o, batch, self.step))
-            losses = self.model.loss(out, batch.gt, batch.depth_targets)
+            # (the pipeline's depth targets are in range by construction: their range is not read back)
+            losses = self.model.loss(out, batch.gt, batch.depth_targets, check_depth_targets=False)
             losses.update(out.pop("extra_losses"))
             total = sum(v for k, v in losses.items() if k.startswith("loss"))
         self.optimizer.zero_grad(set_to_none=True)
