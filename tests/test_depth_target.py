@@ -5,10 +5,12 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from dgbev_warp.dg.homography import R_CAM2BODY, rotation_from_euler
 from dgbev_warp.dg.idd import DepthBins, depth_scale_from_intrinsics
 from dgbev_warp.model.depth_target import lidar_depth_targets, nearest_bin
+from dgbev_warp.ops.validate import raise_first
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
 
 STRIDE = 16
@@ -188,3 +190,160 @@ def test_bad_input(device):
         lidar_depth_targets(pts, None, k, e, a, FEAT, 16.0, vals)
     with pytest.raises(ValueError, match="img_aug"):
         lidar_depth_targets(pts, None, k, e, a * float("inf"), FEAT, STRIDE, vals)
+
+
+def _targets_loop(points, valid, k, e, a, feat, stride, bins, scale=None):
+    """The module docstring one point at a time (float64 numpy): kept iff finite, valid, ``x_z > 0``, ``w > 0`` and
+    inside the input image; per cell the nearest ``x_z`` (over ``depth_scale``); the nearest bin, ties to the farther
+    one, ``−1`` beyond half a bin past either end or for an empty cell."""
+    B, N = k.shape[:2]
+    fh, fw = feat
+    zmin = np.full((B, N, fh, fw), np.inf)
+    for b, n in np.ndindex(B, N):
+        r, t, m = e[b, n, :3, :3], e[b, n, :3, 3], a[b, n] @ k[b, n]
+        for p, ok in zip(points[b], valid[b]):
+            if not ok or not np.isfinite(p).all():
+                continue
+            x = r.T @ (p - t)
+            q = m @ x
+            if not (x[2] > 0 and q[2] > 0):
+                continue
+            u, v = q[0] / q[2], q[1] / q[2]
+            if -0.5 <= u < fw * stride - 0.5 and -0.5 <= v < fh * stride - 0.5:
+                i, j = math.floor((v + 0.5) / stride), math.floor((u + 0.5) / stride)
+                zmin[b, n, i, j] = min(zmin[b, n, i, j], x[2])
+    lo, hi = bins[0] - (bins[1] - bins[0]) / 2, bins[-1] + (bins[-1] - bins[-2]) / 2
+    out = np.full(zmin.shape, -1, np.int64)
+    for idx in np.ndindex(*zmin.shape):
+        d = zmin[idx] / (1.0 if scale is None else scale[idx[:2]])
+        if lo <= d < hi:
+            out[idx] = max(kk for kk in range(len(bins)) if abs(d - bins[kk]) == np.abs(d - bins).min())
+    return out
+
+
+def _random_scene(device, seed, use_scale, P=500):
+    """Two samples of the rig's cameras (own img_aug each) and a LiDAR cloud around the ego per sample, with points
+    behind every camera, outside every image, further points on the rays of others (several per cell), invalid
+    ones and NaN / inf ones."""
+    rng = np.random.default_rng(seed)
+    cams = _rig_cameras()[0]
+    k, e, a = (torch.cat(x) for x in zip(*(_batch(cams, rng, device) for _ in range(2))))  # [2, N, ...]
+    bins = DepthBins(2.0, 90.0, 0.5) if use_scale else DepthBins(2.0, 58.0, 0.5)
+    scale = depth_scale_from_intrinsics(k, a) if use_scale else None
+    pts = np.zeros((2, P, 3))
+    for b in range(2):
+        m = P // 2
+        rad, ang = rng.uniform(0.3, 70.0, m), rng.uniform(-math.pi, math.pi, m)
+        base = np.c_[rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.0, 4.0, m)]
+        origin = e[b, rng.integers(len(cams)), :3, 3].cpu().numpy()
+        pts[b] = np.r_[base, origin + (base - origin) * rng.uniform(1.01, 1.6, (m, 1))]  # same ray, farther
+    pts[rng.random(pts.shape[:2]) < 0.03] = np.nan
+    pts[rng.random(pts.shape[:2]) < 0.01, 1] = np.inf
+    valid = rng.random(pts.shape[:2]) > 0.1
+    return (torch.tensor(pts, device=device), torch.tensor(valid, device=device), k, e, a,
+            bins.values(torch.float64, device), scale)
+
+
+def _front_scene(device, seed, use_scale, P=800):
+    """One camera and points all in front of it (depth 5-100 m), most of them outside the image: every dropped point
+    (outside, invalid) has a positive depth, so one landing in any cell would change that cell's target."""
+    rng = np.random.default_rng(seed)
+    cam = _rig_cameras()[0][0]
+    k, e, a = (torch.cat(x) for x in zip(*(_batch([cam], rng, device) for _ in range(2))))  # [2, 1, ...]
+    bins = DepthBins(2.0, 90.0, 0.5) if use_scale else DepthBins(2.0, 58.0, 0.5)
+    scale = depth_scale_from_intrinsics(k, a) if use_scale else None
+    h, w = IN_HW
+    pix = np.stack([rng.uniform(-0.6 * w, 1.6 * w, (2, P)), rng.uniform(-0.6 * h, 1.6 * h, (2, P)), np.ones((2, P))], -1)
+    pix = torch.tensor(pix, device=device)
+    ray = torch.einsum("bij,bpj->bpi", torch.linalg.inv(a[:, 0] @ k[:, 0]), pix)  # camera frame, z = 1
+    x = ray * torch.tensor(rng.uniform(5.0, 100.0, (2, P, 1)), device=device)
+    pts = torch.einsum("bij,bpj->bpi", e[:, 0, :3, :3], x) + e[:, 0, None, :3, 3]
+    valid = torch.tensor(rng.random((2, P)) > 0.2, device=device)
+    return pts, valid, k, e, a, bins.values(torch.float64, device), scale
+
+
+@pytest.mark.parametrize("check", [True, False])
+@pytest.mark.parametrize("use_scale", [True, False])
+@pytest.mark.parametrize("scene", [_random_scene, _front_scene])
+def test_random_scene_matches_the_per_point_loop(device, scene, use_scale, check):
+    pts, valid, k, e, a, vals, scale = scene(device, 3 + use_scale, use_scale)
+    got = lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale, check=check)
+    np_ = lambda x: None if x is None else x.cpu().numpy()  # noqa: E731
+    want = _targets_loop(*map(np_, (pts, valid, k, e, a)), FEAT, STRIDE, np_(vals), np_(scale))
+    assert got.dtype == torch.int64 and got.device.type == device.type
+    assert (want >= 0).sum() > 100 and (want == -1).sum() > 100
+    np.testing.assert_array_equal(got.cpu().numpy(), want)
+
+
+HOST_READS = {"nonzero", "_local_scalar_dense", "masked_select", "unique_consecutive", "_unique2", "is_nonzero",
+              "equal", "item"}
+
+
+class _OpNames(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.names = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.names.append(func.overloadpacket.__name__)
+        return func(*args, **(kwargs or {}))
+
+
+def test_unchecked_call_reads_nothing_back(device, monkeypatch):
+    """``check=False``: no torch op that reads device data back (on CUDA: no synchronisation at all). ``check=True``:
+    the one read is ``raise_first``'s ``tolist`` of the stacked value flags (it dispatches no host-read op: on CPU it
+    reads memory, on CUDA it dispatches a copy), and no ``nonzero`` / ``masked_select`` / per-check ``item``."""
+    import dgbev_warp.model.depth_target as depth_target
+
+    pts, valid, k, e, a, vals, scale = _random_scene(device, 7, True, P=40)
+    reads = []
+    monkeypatch.setattr(depth_target, "raise_first", lambda bad: reads.append(len(bad)) or raise_first(bad))
+    for check in (False, True):
+        if device.type == "cuda" and not check:
+            torch.cuda.synchronize()
+            torch.cuda.set_sync_debug_mode("error")
+        try:
+            with _OpNames() as ops:
+                lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale, check=check)
+        finally:
+            if device.type == "cuda":
+                torch.cuda.set_sync_debug_mode("default")
+        assert "scatter_reduce" in ops.names and not set(ops.names) & HOST_READS, sorted(set(ops.names) & HOST_READS)
+        assert reads == ([] if not check else [5])  # bins, depth_scale, intrinsics, sensor2ego, img_aug: one read
+    d = torch.tensor([0.5, 1.5, float("nan")], dtype=torch.float64, device=device)
+    for check, n_reads in ((False, 0), (True, 1)):
+        with _OpNames() as ops:
+            out = nearest_bin(d, vals, check=check)
+        assert out.tolist() == [-1, -1, -1]
+        assert sum(name in HOST_READS for name in ops.names) == n_reads
+        assert n_reads == 0 or ops.names.count("_local_scalar_dense") == 1  # the strictly-increasing check
+
+
+def test_unchecked_call_does_not_raise_on_bad_values(device):
+    pts, valid, k, e, a, vals, scale = _random_scene(device, 11, True, P=40)
+    k_nan = k.clone()
+    k_nan[0, 1, 0, 0] = float("nan")
+    cases = [("intrinsics must be finite", dict(intrinsics=k_nan)),
+             ("sensor2ego must be finite", dict(sensor2ego=e * float("inf"))),
+             ("depth_scale must be positive and finite", dict(depth_scale=-scale)),
+             ("depth_scale must be positive and finite", dict(depth_scale=scale * float("nan"))),
+             ("depth_bins must be strictly increasing", dict(depth_bins=vals.flip(0)))]
+    for message, bad in cases:
+        args = dict(points=pts, valid=valid, intrinsics=k, sensor2ego=e, img_aug=a, feat_size=FEAT, stride=STRIDE,
+                    depth_bins=vals, depth_scale=scale) | bad
+        with pytest.raises(ValueError, match=f"^{message}"):
+            lidar_depth_targets(**args)
+        out = lidar_depth_targets(**args, check=False)
+        assert out.shape == (2, k.shape[1]) + FEAT and out.dtype == torch.int64 and out.device.type == device.type
+    d = torch.tensor([1.0, 2.5], dtype=torch.float64, device=device)
+    with pytest.raises(ValueError, match="^depth_bins must be 1-D, strictly increasing"):
+        nearest_bin(d, vals.flip(0))
+    out = nearest_bin(d, vals.flip(0), check=False)
+    assert out.shape == d.shape and out.dtype == torch.int64
+    # the shape checks stay
+    with pytest.raises(ValueError, match="^depth_bins must be 1-D"):
+        nearest_bin(d, vals[:1], check=False)
+    with pytest.raises(ValueError, match="sensor2ego"):
+        lidar_depth_targets(pts, valid, k, e[:, :, :3], a, FEAT, STRIDE, vals, scale, check=False)
+    with pytest.raises(ValueError, match="depth_scale"):
+        lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale[:, :1], check=False)

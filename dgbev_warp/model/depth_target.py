@@ -26,12 +26,18 @@ from dgbev_warp.ops.validate import FLOATS, check_positive_int, check_size2, che
 __all__ = ["lidar_depth_targets", "nearest_bin"]
 
 
-def nearest_bin(depth: torch.Tensor, depth_bins: torch.Tensor) -> torch.Tensor:
+def nearest_bin(depth: torch.Tensor, depth_bins: torch.Tensor, *, check: bool = True) -> torch.Tensor:
     """Nearest bin index of each depth (bin units), ``−1`` outside the bin range; NaN/inf → ``−1``.
 
-    ``depth_bins`` ``[D]``, ``D ≥ 2``, strictly increasing. Same shape, int64."""
+    ``depth_bins`` ``[D]``, ``D ≥ 2``, strictly increasing. Same shape, int64.
+
+    Convention:
+        * ``check=True`` reads back whether ``depth_bins`` is strictly increasing (one host sync on CUDA).
+        * ``check=False`` skips that read (the shape check stays): for callers that validated the bins on the host.
+          Bins that are not strictly increasing then give wrong indices rather than an error.
+    """
     v = depth_bins.to(depth.dtype)
-    if v.dim() != 1 or v.numel() < 2 or bool((v[1:] <= v[:-1]).any()):
+    if v.dim() != 1 or v.numel() < 2 or (check and bool((v[1:] <= v[:-1]).any())):
         raise ValueError(f"depth_bins must be 1-D, strictly increasing, with at least 2 bins, got {list(v.shape)}")
     mids = 0.5 * (v[1:] + v[:-1])
     edges = torch.cat([v[:1] - 0.5 * (v[1] - v[0]), mids, v[-1:] + 0.5 * (v[-1] - v[-2])])  # [D+1]
@@ -51,10 +57,21 @@ def lidar_depth_targets(
     depth_bins: torch.Tensor,  # [D] strictly increasing
     depth_scale: torch.Tensor | None = None,  # [B, N]
     input_size: tuple[int, int] | None = None,
+    *,
+    check: bool = True,
 ) -> torch.Tensor:
     """Depth-bin index per feature cell: ``[B, N, fH, fW]`` int64, ``−1`` = no LiDAR point (or out of range).
 
-    Pure torch, vectorised (one ``scatter_reduce(amin)``), device-agnostic; see the module docstring.
+    Pure torch, vectorised (one ``scatter_reduce(amin)`` over fixed-size buffers, no boolean-mask gather),
+    device-agnostic; see the module docstring.
+
+    Convention:
+        * Shapes, dtypes, devices and sizes are always checked on the host.
+        * ``check=True`` also checks the values (``intrinsics``, ``sensor2ego``, ``img_aug`` finite, ``depth_scale``
+          positive and finite, ``depth_bins`` strictly increasing), read back in one go (one host sync on CUDA).
+        * ``check=False`` skips the value checks, so the call reads nothing back from the device: for callers that
+          validated the values on the host (the training pipeline). Bad values then give wrong targets rather than
+          an error.
     """
     dims: dict[str, int] = {}
     check_tensor("points", points, ("B", "P", 3), dtypes=FLOATS, contiguous=False, dims=dims)
@@ -74,13 +91,13 @@ def lidar_depth_targets(
         raise ValueError("depth_bins must be strictly increasing with at least 2 bins")
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
-    # the value checks, read back in one go
-    bad = {"depth_bins must be strictly increasing with at least 2 bins": (depth_bins[1:] <= depth_bins[:-1]).any()}
-    if depth_scale is not None:
-        bad["depth_scale must be positive and finite"] = ~((depth_scale > 0) & torch.isfinite(depth_scale)).all()
-    for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug)):
-        bad[f"{name} must be finite"] = ~torch.isfinite(t).all()
-    raise_first(bad)
+    if check:  # the value checks, read back in one go
+        bad = {"depth_bins must be strictly increasing with at least 2 bins": (depth_bins[1:] <= depth_bins[:-1]).any()}
+        if depth_scale is not None:
+            bad["depth_scale must be positive and finite"] = ~((depth_scale > 0) & torch.isfinite(depth_scale)).all()
+        for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug)):
+            bad[f"{name} must be finite"] = ~torch.isfinite(t).all()
+        raise_first(bad)
     b, n = intrinsics.shape[:2]
 
     f64 = torch.float64  # projection in float64: pixel/cell assignment must not flip on rounding
@@ -98,9 +115,13 @@ def lidar_depth_targets(
         ok &= valid[:, None, :]
     j = torch.floor((u + 0.5) / stride).clamp(0, fw - 1).long()
     i = torch.floor((v + 0.5) / stride).clamp(0, fh - 1).long()
-    cell = (torch.arange(b * n, device=dev).view(b, n, 1) * (fh * fw) + i * fw + j)[ok]  # [Q]
-    z = cam[..., 2][ok]  # [Q]
-    zmin = torch.full((b * n * fh * fw,), float("inf"), dtype=f64, device=dev)
-    zmin = zmin.scatter_reduce(0, cell, z, reduce="amin", include_self=True).view(b, n, fh, fw)
+    # every (b, n, point) gets a cell; dropped points go to one dummy cell (index b·n·fH·fW) with z = +inf
+    n_cells = b * n * fh * fw
+    cell = torch.arange(b * n, device=dev).view(b, n, 1) * (fh * fw) + i * fw + j  # [B, N, P]
+    cell = torch.where(ok, cell, torch.full_like(cell, n_cells))
+    z = torch.where(ok, cam[..., 2], torch.full_like(w, float("inf")))  # [B, N, P]
+    zmin = torch.full((n_cells + 1,), float("inf"), dtype=f64, device=dev)
+    zmin = zmin.scatter_reduce(0, cell.reshape(-1), z.reshape(-1), reduce="amin", include_self=True)
+    zmin = zmin[:n_cells].view(b, n, fh, fw)
     d = zmin if depth_scale is None else zmin / depth_scale.to(f64)[:, :, None, None]
-    return nearest_bin(d, depth_bins.to(f64))  # [B, N, fH, fW] int64
+    return nearest_bin(d, depth_bins.to(f64), check=False)  # [B, N, fH, fW] int64; bins checked above
