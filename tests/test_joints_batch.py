@@ -178,3 +178,28 @@ def test_view_transform_receives_a_softmax_over_depth_bins(setup):
     logits = out["depth_logits"].double()
     want = torch.exp(logits - logits.logsumexp(2, keepdim=True))
     torch.testing.assert_close(depth, want, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("field, name", [("K", "intrinsics"), ("s2e", "sensor2ego"), ("img_aug", "img_aug")])
+def test_a_camera_that_is_not_finite_is_named_before_anything_is_uploaded(setup, field, name):
+    """The depth targets' value checks run on the host's matrices (so the device reads nothing back): a NaN in one
+    camera of a real batch is refused with the array, the sample and the camera named."""
+    import dataclasses
+
+    _, _, _, builder, _, batches = setup
+    host = batches[0][0]
+    bad = getattr(host, field).copy()
+    bad[1, 2, 0, 0] = np.nan
+    with pytest.raises(ValueError, match=rf"^{name} of sample 1, camera 2 must be finite"):
+        builder.finish(dataclasses.replace(host, **{field: bad}), 16)
+    builder.finish(host, 16)  # the unchanged batch still goes through
+
+
+def test_a_depth_scale_that_is_not_positive_is_named():
+    from dgbev_warp.pipeline.batch import _check_depth_scale_on_host
+
+    _check_depth_scale_on_host(None)
+    _check_depth_scale_on_host(torch.tensor([[1.0, 0.5]]))
+    for v in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"^depth_scale of sample 0, camera 1 must be positive and finite"):
+            _check_depth_scale_on_host(torch.tensor([[1.0, v]]))

@@ -40,6 +40,28 @@ class ModelBatch:
     meta: list[dict]  # per sample: sample_token, cameras (original calibrations, image paths), raw ego-frame GT
 
 
+def _check_cameras_on_host(host: "HostBatch") -> None:
+    """The cameras' value checks (finite intrinsics, sensor2ego, img_aug) of what :meth:`BatchBuilder.finish` computes
+    from them, on the host's copies: ``ValueError`` naming the array and the first (sample, camera) concerned."""
+    for name, a in (("intrinsics", host.K), ("sensor2ego", host.s2e), ("img_aug", host.img_aug)):
+        a = np.asarray(a)
+        bad = ~np.isfinite(a.astype(np.float32)).reshape(*a.shape[:2], -1).all(-1)  # [B, N]
+        if bad.any():
+            b, n = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{name} of sample {b}, camera {n} must be finite, got {a[b, n].tolist()}")
+
+
+def _check_depth_scale_on_host(depth_scale: torch.Tensor | None) -> None:
+    """IDD's depth scale ``[B, N]`` (a host tensor) positive and finite, as the depth targets need it."""
+    if depth_scale is None:
+        return
+    bad = ~(torch.isfinite(depth_scale) & (depth_scale > 0))
+    if bool(bad.any()):
+        b, n = (int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"depth_scale of sample {b}, camera {n} must be positive and finite, got "
+                         f"{float(depth_scale[b, n])}")
+
+
 @dataclass
 class HostBatch:
     """:meth:`BatchBuilder.prepare`'s output: a batch's items and augmentation, all on the host (numpy)."""
@@ -145,13 +167,16 @@ class BatchBuilder:
         # the per-camera quantities from the host's matrices (their checks read host memory, not the device's), then
         # uploaded: float32 as the device tensors above
         h_K, h_img_aug = torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float()
+        _check_cameras_on_host(host)  # the value checks of what follows, on the host's copies: none on the device
         depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)  # None without IDD
-        if depth_scale is not None:
-            depth_scale = to_device(depth_scale, self.device)
         depth_targets = None
         if with_depth_targets:
+            _check_depth_scale_on_host(depth_scale)
+        if depth_scale is not None:
+            depth_scale = to_device(depth_scale, self.device)
+        if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
-                                                  stride, depth_scale, self.device)
+                                                  stride, depth_scale, self.device, check=False)
         domain_labels = self.dg.domain_labels(h_K, h_img_aug, w_in) if host.train else None
         if domain_labels is not None:
             domain_labels = to_device(domain_labels, self.device)

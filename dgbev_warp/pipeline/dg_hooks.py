@@ -91,7 +91,11 @@ class DGHooks:
             self._bin_values = depth_bin_values(self.depth_bins).to(self.device)
         return self._bin_values
 
-    def depth_targets(self, items: list[dict], K, s2e, img_aug, feat_size, stride, depth_scale, device):
+    def depth_targets(self, items: list[dict], K, s2e, img_aug, feat_size, stride, depth_scale, device,
+                      check: bool = True):
+        """LiDAR depth-bin targets ``[B, N, fH, fW]`` on ``device``; ``check=False`` when the caller checked the
+        cameras and ``depth_scale`` on the host (:func:`~dgbev_warp.model.depth_target.lidar_depth_targets`'s
+        ``check``: no device read)."""
         from ..model.depth_target import lidar_depth_targets
 
         p_max = max(1, max(len(it["lidar"]) for it in items))
@@ -103,7 +107,7 @@ class DGHooks:
             pts[b, :n] = torch.from_numpy(it["lidar"])
             valid[b, :n] = True
         return lidar_depth_targets(pts.to(device, non_blocking=True), valid.to(device, non_blocking=True), K, s2e,
-                                   img_aug, feat_size, stride, self.bin_values(), depth_scale)
+                                   img_aug, feat_size, stride, self.bin_values(), depth_scale, check=check)
 
     def domain_labels(self, K: torch.Tensor, img_aug: torch.Tensor, input_width: int | None = None) -> torch.Tensor | None:
         if not self.cfg.difl.enabled:
