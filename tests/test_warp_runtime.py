@@ -100,3 +100,27 @@ def test_aligned_copies_exactly_the_tensors_that_start_off_the_boundary(device):
         assert (out is t) == (t.data_ptr() % 16 == 0)
     view = flat[1:]
     assert aligned(view, nbytes=4) is view  # 4-byte aligned is enough for 4 bytes
+
+
+def test_bound_launches_of_one_signature_keep_their_own_arguments(device):
+    """Bindings of one kernel signature are copies of one recording: each keeps its own fixed arrays, scalars and
+    size, whatever the others were bound or called with, in any order (a copy that shared a parameter, its address
+    table or its bounds with another would compute with the other's)."""
+    from dgbev_warp.warp_runtime import BoundLaunch
+
+    dev = torch.device(device)
+    xs = [torch.arange(n, dtype=torch.float32, device=dev) * (k + 1) for k, n in enumerate((5, 9, 3))]
+    scales = (2.0, -1.0, 0.25)
+    stub = torch.empty(0, device=dev)
+    bound = [BoundLaunch(axpy_kernel, x.shape[0], [x, a, stub], dev, {2: 1}) for x, a in zip(xs, scales)]
+    for order in ((0, 1, 2), (2, 0, 1), (1, 1, 0, 2)):
+        for k in order:
+            y = torch.ones(xs[k].shape[0] + 2, device=dev)[:-2]  # (a view of a larger buffer: only its n are written)
+            bound[k](y)
+            torch.testing.assert_close(y, scales[k] * xs[k] + 1)
+    x_plain, y_plain = torch.arange(4.0, device=dev), torch.ones(4, device=dev)
+    launch(axpy_kernel, 4, [x_plain, 3.0, y_plain], dev)  # the plain launch of the same signature is unaffected
+    torch.testing.assert_close(y_plain, 3.0 * x_plain + 1)
+    y = torch.ones(5, device=dev)
+    bound[0](y)
+    torch.testing.assert_close(y, scales[0] * xs[0] + 1)
