@@ -366,6 +366,8 @@ class BoundLaunch:
                                                                       or 1))
             elif isinstance(x, torch.Tensor):
                 self.cmd.set_param_at_index_from_ctype(i, _array_ctype(x, 0))
+            elif self.cmd._dgbev_plain[i]:  # a Python number into its recorded ctypes scalar, in place
+                self.cmd.params[i + 1].value = x
             else:
                 self.cmd.set_param_at_index(i, x)
         self.slots = tuple(variable.items())
