@@ -48,6 +48,8 @@ MODULES = {
     "model_settings": "dgbev_warp/model/settings.py",
     "dg_settings": "dgbev_warp/dg/settings.py",
     "table_presets": "dgbev_warp/config/table_presets.py",
+    "losses": "dgbev_warp/model/losses.py",
+    "difl": "dgbev_warp/dg/difl.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -66,7 +68,7 @@ TESTS = [
     "tests/test_config.py", "tests/test_config_compat.py", "tests/test_config_sections.py",
     "tests/test_oracle_config_typing.py", "tests/test_stored_layout.py", "tests/test_table1_runner.py",
     "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
-    "tests/test_cpu_parts.py",
+    "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
 ]
 
 
