@@ -12,6 +12,8 @@
 #                                                 # torch-profiler table of 5 steps per backend; ARGS go to the bench,
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
+#   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), then train-throughput:
+#                                                 # one call (about 8 min with its builds) -> measure.tar.gz
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
 #   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS runner
 #                                                 # processes side by side (default 6; at T1_SCALE=gpu one per 16 GiB
@@ -135,6 +137,17 @@ train-throughput)
   timeout "${T_TRAIN:-300}" python3 -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 12 \
     --warmup 4 "${common[@]}" --profile "$out/${name/_throughput/}_profile.txt" --json "$out/$name.json" "$@" 2>&1 \
     | tee "$out/$name.txt" | tail -4
+  ;;
+measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, into one tarball: one call after setup
+  describe "$@"
+  dir=$(mktemp -d)
+  OUT=$dir DGBEV_BENCH_BATCHES=${DGBEV_BENCH_BATCHES:-1,8} T_BENCH=${T_BENCH:-240} T_SWEEP=${T_SWEEP:-1} \
+    T_RENDER=${T_RENDER:-1} bash "$0" bench pool | tail -40
+  rm -f "$dir/render_cuda.txt" "$dir/pool_sweep.txt"
+  OUT=$dir T_TRAIN=${T_TRAIN:-200} bash "$0" train-throughput
+  grep -A14 "^host syncs" "$dir/train_profile.txt" 2>/dev/null | head -40
+  cp "$out/gpu.txt" "$dir/gpu_stage.txt" 2>/dev/null
+  (cd "$dir" && tar czf "$(cd "$out" && pwd)/measure.tar.gz" ./*) && echo "packed $out/measure.tar.gz: $(ls "$dir" | tr '\n' ' ')"
   ;;
 table1)
   describe "$@"
