@@ -487,3 +487,31 @@ def test_rows_that_start_off_a_16_byte_boundary(device, kind):
         results.append((out.detach(), *torch.autograd.grad(out, (d, f), g)))
     for a, b in zip(*results):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("max_chunk", [0, 1, 3, 64])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_interval_schedule_is_the_loop_over_intervals(max_chunk, seed):
+    """``interval_schedule`` against a loop over the intervals in order: a short one (≤ max_chunk items) is one
+    direct row, a long one is split into chunks of max_chunk items numbered in order, plus its row in ``long``."""
+    from dgbev_warp.ops.pool_plan import interval_schedule
+
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.randint(1, 12, (int(torch.randint(0, 30, (1,), generator=g)),), generator=g)
+    starts = torch.cumsum(lengths, 0) - lengths
+    keys = torch.repeat_interleave(torch.randperm(lengths.shape[0], generator=g) * 3 + 1, lengths)
+    direct, chunks, long = interval_schedule(starts.to(torch.int32), lengths.to(torch.int32), keys.to(torch.int32),
+                                             max_chunk)
+    want_d, want_c, want_l = [], [], []
+    for s0, n in zip(starts.tolist(), lengths.tolist()):
+        row = int(keys[s0])
+        if max_chunk <= 0 or n <= max_chunk:
+            want_d.append((s0, n, row))
+            continue
+        first = len(want_c)
+        for off in range(0, n, max_chunk):
+            want_c.append((s0 + off, min(max_chunk, n - off), len(want_c)))
+        want_l.append((row, first, len(want_c) - first))
+    for got, want in ((direct, want_d), (chunks, want_c), (long, want_l)):
+        assert got.dtype == torch.int32 and got.shape == (3, len(want))
+        assert [tuple(c) for c in got.T.tolist()] == want

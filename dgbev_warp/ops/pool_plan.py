@@ -144,16 +144,20 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
     if max_chunk <= 0 or starts.numel() == 0:
         return torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()
     is_long = lengths > max_chunk  # [M]
-    short = ~is_long
-    direct = torch.stack((starts[short], lengths[short], out_rows[short])).to(torch.int32)
-    ls, ll = starts[is_long].long(), lengths[is_long].long()  # [Ml]
-    n = (ll + max_chunk - 1) // max_chunk  # [Ml] chunks per long interval
+    n_per = torch.where(is_long, (lengths.long() + max_chunk - 1) // max_chunk, 0)  # [M] chunks of each interval
+    # the one host read: how many long intervals and chunks (the sizes of what follows; a sync on CUDA)
+    n_long, n_chunks = torch.stack((is_long.sum(), n_per.sum())).tolist()
+    # short intervals first, long ones after, each in their order (a stable sort of the flags, no boolean indexing)
+    order = torch.argsort(is_long.to(torch.uint8), stable=True)  # [M]
+    short_i, long_i = order[:order.shape[0] - n_long], order[order.shape[0] - n_long:]
+    direct = torch.stack((starts[short_i], lengths[short_i], out_rows[short_i])).to(torch.int32)
+    ls, ll, n = starts[long_i].long(), lengths[long_i].long(), n_per[long_i]  # [Ml]
     first = torch.cumsum(n, 0) - n
-    owner = torch.repeat_interleave(torch.arange(n.shape[0], device=dev), n)  # [Mc]
-    off = (torch.arange(owner.shape[0], device=dev) - first[owner]) * max_chunk
+    owner = torch.repeat_interleave(torch.arange(n.shape[0], device=dev), n, output_size=n_chunks)  # [Mc]
+    off = (torch.arange(n_chunks, device=dev) - first[owner]) * max_chunk
     chunks = torch.stack((ls[owner] + off, torch.clamp(ll[owner] - off, max=max_chunk),
-                          torch.arange(owner.shape[0], device=dev))).to(torch.int32)
-    long = torch.stack((out_rows[is_long].long(), first, n)).to(torch.int32)
+                          torch.arange(n_chunks, device=dev))).to(torch.int32)
+    long = torch.stack((out_rows[long_i].long(), first, n)).to(torch.int32)
     return direct.contiguous(), chunks.contiguous(), long.contiguous()
 
 
