@@ -533,3 +533,55 @@ def test_plans_built_and_used_under_inference_mode(device):
         hand = hand_built(plan)  # its tensors made here are inference tensors: refused by name
         with pytest.raises(ValueError, match="plan.ranks must not be an inference tensor"):
             bev_pool(depth, feat, hand)
+
+
+@pytest.mark.parametrize("max_chunk", [0, 2, 64])
+@pytest.mark.parametrize("seed", range(6))
+def test_the_built_plan_is_the_loop_over_the_points_and_the_validated_path_agrees(seed, max_chunk):
+    """``build_pool_plan``'s plan is the one a loop over the points builds (kept points sorted by cell, ties in
+    (b, n, hw, d) order; the cells' intervals), and its runs, schedule and pixel-sorted runs are those that the same
+    ranks give through the validated path (a hand-made copy: validated in full, its arrays built anew)."""
+    import dataclasses
+
+    import numpy as np
+
+    g = torch.Generator().manual_seed(seed)
+    B, N, D, fH, fW = 2, 2, 5, 6, 8  # about 7 kept points a cell: cells of many runs, chunked at max_chunk = 2
+    grid = BEVGrid((-4.0, 4.0, 2.0), (-4.0, 4.0, 1.0), (-2.0, 2.0, 2.0))
+    geom = torch.rand(B, N, D, fH, fW, 3, generator=g) * 12 - 6  # about half outside the grid
+    if seed % 2:  # rays: depth bins along a line, so that runs are longer than one point
+        base, step = torch.rand(B, N, 1, fH, fW, 3, generator=g) * 8 - 4, torch.rand(B, N, 1, fH, fW, 3, generator=g)
+        geom = base + step * torch.arange(D, dtype=torch.float32).view(1, 1, D, 1, 1, 1) * 0.3
+    geom.view(-1, 3)[:: 7] = float("nan")
+    geom.view(-1, 3)[3:: 11, 1] = 4.0  # on the upper bound: outside
+    geom.view(-1, 3)[5:: 13, 0] = -4.0  # on the lower bound: inside
+    plan = build_pool_plan(geom, grid, max_chunk=max_chunk)
+    # the loop: each point of (b, n, hw, d) order, kept if inside, then a stable sort by cell
+    pts = geom.reshape(B * N, D, fH * fW, 3).transpose(1, 2).reshape(-1, 3).numpy().astype(np.float64)
+    lo = np.array([grid.xbound[0], grid.ybound[0], grid.zbound[0]])
+    hi = np.array([grid.xbound[1], grid.ybound[1], grid.zbound[1]])
+    dx = np.array([grid.xbound[2], grid.ybound[2], grid.zbound[2]])
+    nz, ny, nx = grid.shape_zyx
+    rows = []
+    for p0, q in enumerate(pts):
+        if not (np.all(q >= lo) and np.all(q < hi)):
+            continue
+        ix, iy, iz = np.minimum(np.floor((q - lo) / dx).astype(int), [nx - 1, ny - 1, nz - 1])
+        ray, d = divmod(p0, D)
+        bn, hw = divmod(ray, fH * fW)
+        cell = ((bn // N * nz + iz) * ny + iy) * nx + ix
+        rows.append((cell, p0, (bn * D + d) * fH * fW + hw, ray))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    want = np.array([[r[2] for r in rows], [r[3] for r in rows], [r[0] for r in rows]]).reshape(3, -1)
+    assert np.array_equal(plan.ranks.numpy(), want)
+    cells = want[2]
+    starts = [i for i in range(len(cells)) if i == 0 or cells[i] != cells[i - 1]]
+    lengths = np.diff(starts + [len(cells)])
+    assert plan.intervals.tolist() == [starts, lengths.tolist()] or (not starts and plan.intervals.shape == (2, 0))
+    # the same ranks through the validated path (no counts from the build)
+    other = dataclasses.replace(plan, ranks=plan.ranks.clone(), intervals=plan.intervals.clone())
+    other.validate()
+    assert torch.equal(plan.runs(), other.runs())
+    for a, b in zip(plan.schedule() + plan.feat_runs(), other.schedule() + other.feat_runs()):
+        assert a.dtype == b.dtype == torch.int32 and torch.equal(a, b)
+    assert torch.equal(plan._cell_rows(), other._cell_rows()) and torch.equal(plan._pixel_rows(), other._pixel_rows())
