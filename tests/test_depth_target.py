@@ -347,3 +347,16 @@ def test_unchecked_call_does_not_raise_on_bad_values(device):
         lidar_depth_targets(pts, valid, k, e[:, :, :3], a, FEAT, STRIDE, vals, scale, check=False)
     with pytest.raises(ValueError, match="depth_scale"):
         lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale[:, :1], check=False)
+
+
+def test_two_bins_are_enough(device):
+    """The least the bins may be: two (a 2-bin set is accepted and every target is -1, 0 or 1, as the loop says)."""
+    pts, valid, k, e, a, _, scale = _front_scene(device, 5, False)
+    vals = torch.tensor([10.0, 40.0], dtype=torch.float64, device=device)
+    got = lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale)
+    np_ = lambda x: None if x is None else x.cpu().numpy()  # noqa: E731
+    want = _targets_loop(*map(np_, (pts, valid, k, e, a)), FEAT, STRIDE, np_(vals), None)
+    np.testing.assert_array_equal(got.cpu().numpy(), want)
+    assert set(np.unique(want).tolist()) == {-1, 0, 1}
+    with pytest.raises(ValueError, match="depth_bins must be strictly increasing with at least 2 bins"):
+        lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals[:1], scale)

@@ -176,3 +176,14 @@ def test_domain_losses_refuse_labels_out_of_range_and_unchecked_read_nothing_bac
         got = fn(logits, labels, check=False)
         got.backward()
     assert torch.equal(got.detach(), want.detach())
+
+
+def test_domain_losses_name_themselves_and_the_labels_they_got():
+    from dgbev_warp.dg.difl import ce_domain_loss, focal_domain_loss, ordinal_domain_loss
+
+    for fn, name in ((ordinal_domain_loss, "ordinal_domain_loss"), (ce_domain_loss, "ce_domain_loss"),
+                     (focal_domain_loss, "focal_domain_loss")):
+        with pytest.raises(TypeError, match=rf"^{name}: labels must be int64 \[M\] with M = 2, got torch.float32 \[2\]"):
+            fn(torch.zeros(2, 4), torch.tensor([0.0, 1.0]))
+        with pytest.raises(TypeError, match=rf"^{name}: labels must be int64 \[M\] with M = 2, got torch.int64 \[3\]"):
+            fn(torch.zeros(2, 4), torch.tensor([0, 1, 1]))
