@@ -360,3 +360,10 @@ def test_two_bins_are_enough(device):
     assert set(np.unique(want).tolist()) == {-1, 0, 1}
     with pytest.raises(ValueError, match="depth_bins must be strictly increasing with at least 2 bins"):
         lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals[:1], scale)
+
+
+def test_check_takes_only_a_bool(device):
+    pts, valid, k, e, a, vals, scale = _front_scene(device, 6, True)
+    for bad in (torch.tensor(False, device=device), "False", 1):
+        with pytest.raises(TypeError, match=r"^check must be True or False"):
+            lidar_depth_targets(pts, valid, k, e, a, FEAT, STRIDE, vals, scale, check=bad)

@@ -51,6 +51,10 @@ def test_forward_shapes_and_loss(device):
     assert all(torch.isfinite(v) and v.dim() == 0 for v in losses.values())
     assert torch.allclose(losses["loss"], losses["heatmap"] + losses["bbox"] + losses["depth"])
     assert float(model.loss(out, gt, None)["depth"].detach()) == 0.0
+    unchecked = model.loss(out, gt, depth_t, check_depth_targets=False)  # the same losses, the range not read back
+    assert all(torch.equal(unchecked[k], losses[k]) for k in losses)
+    with pytest.raises(TypeError, match=r"^check_depth_targets must be True or False"):
+        model.loss(out, gt, depth_t, check_depth_targets="no")
     losses["loss"].backward()
     assert model.backbone.conv1.weight.grad.abs().sum() > 0  # gradient reaches the image backbone through the BEV
 

@@ -105,3 +105,24 @@ def test_box_l1_loss_weights(device):
     cw = torch.tensor([1.0, 0.5], device=device)
     assert float(box_l1_loss(pred, tgt, w, cw)) == pytest.approx((1 + 1 + 1) / 2)
     assert float(box_l1_loss(pred[:0], tgt[:0], w[:0], cw)) == 0.0
+
+
+@pytest.mark.parametrize("bad", [torch.tensor(True), "no", 0, None])
+def test_the_check_switches_take_only_a_bool(bad):
+    """Every ``check`` switch of the losses and the depth targets refuses what is not a bool, naming itself, instead
+    of reading a tensor or a string as truthy."""
+    from dgbev_warp.dg.difl import DIFLHead, ce_domain_loss, focal_domain_loss, ordinal_domain_loss
+    from dgbev_warp.dg.settings import DIFLConfig
+    from dgbev_warp.model.depth_target import nearest_bin
+
+    logits, targets = torch.zeros(1, 1, 3, 2, 2), torch.zeros(1, 1, 2, 2, dtype=torch.long)
+    with pytest.raises(TypeError, match=r"^check must be True or False"):
+        depth_loss(logits, targets, check=bad)
+    with pytest.raises(TypeError, match=r"^check must be True or False"):
+        nearest_bin(torch.ones(3), torch.tensor([0.0, 1.0, 2.0]), check=bad)
+    for fn in (ordinal_domain_loss, ce_domain_loss, focal_domain_loss):
+        with pytest.raises(TypeError, match=rf"^{fn.__name__}: check must be True or False"):
+            fn(torch.zeros(2, 4), torch.tensor([0, 1]), check=bad)
+    head = DIFLHead(DIFLConfig(hidden_channels=4, thresholds=(500.0, 600.0)), in_channels=2)
+    with pytest.raises(TypeError, match=r"^check_labels must be True or False"):
+        head(torch.zeros(2, 2, 4, 4), torch.tensor([0, 1]), check_labels=bad)

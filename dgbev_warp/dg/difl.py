@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from ..transfer import to_device
 
 from dgbev_warp.dg.settings import DIFLConfig, uniform_thresholds
+from dgbev_warp.ops.validate import check_bool
 
 __all__ = [
     "DIFLConfig",
@@ -116,7 +117,7 @@ def _check_logits(name: str, logits: torch.Tensor, labels: torch.Tensor, width: 
 def _check_label_range(name: str, labels: torch.Tensor, n_classes: int, check: bool) -> None:
     """Labels in ``[0, n_classes)``: one host read (one sync on CUDA) when ``check``; skipped otherwise, for labels in
     range by construction (the training pipeline's, from :func:`pseudo_domain_labels`)."""
-    if check and labels.numel():
+    if check_bool(f"{name}: check", check) and labels.numel():
         lo, hi = torch.stack(torch.aminmax(labels)).tolist()
         if lo < 0 or hi >= n_classes:
             raise ValueError(f"{name}: labels must be in [0, {n_classes - 1}], got {lo}..{hi}")
@@ -196,4 +197,5 @@ class DIFLHead(nn.Module):
         """``feats`` ``[M, C, H, W]``, ``labels`` ``[M]`` int64 (from :meth:`labels`) → ``loss_weight ×`` loss.
         ``check_labels=False``: the labels' range is not read back (labels from :meth:`labels` /
         :func:`pseudo_domain_labels` are in range by construction)."""
+        check_labels = check_bool("check_labels", check_labels)
         return self.cfg.loss_weight * self.loss(self.logits(feats, progress), labels, check=check_labels)

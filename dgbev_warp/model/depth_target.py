@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from dgbev_warp.ops.validate import FLOATS, check_positive_int, check_size2, check_tensor, raise_first
+from dgbev_warp.ops.validate import FLOATS, check_bool, check_positive_int, check_size2, check_tensor, raise_first
 
 __all__ = ["lidar_depth_targets", "nearest_bin"]
 
@@ -36,6 +36,7 @@ def nearest_bin(depth: torch.Tensor, depth_bins: torch.Tensor, *, check: bool = 
         * ``check=False`` skips that read (the shape check stays): for callers that validated the bins on the host.
           Bins that are not strictly increasing then give wrong indices rather than an error.
     """
+    check = check_bool("check", check)
     v = depth_bins.to(depth.dtype)
     if v.dim() != 1 or v.numel() < 2 or (check and bool((v[1:] <= v[:-1]).any())):
         raise ValueError(f"depth_bins must be 1-D, strictly increasing, with at least 2 bins, got {list(v.shape)}")
@@ -91,7 +92,7 @@ def lidar_depth_targets(
         raise ValueError("depth_bins must be strictly increasing with at least 2 bins")
     if depth_scale is not None:
         check_tensor("depth_scale", depth_scale, ("B", "N"), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
-    if check:  # the value checks, read back in one go
+    if check_bool("check", check):  # the value checks, read back in one go
         bad = {"depth_bins must be strictly increasing with at least 2 bins": (depth_bins[1:] <= depth_bins[:-1]).any()}
         if depth_scale is not None:
             bad["depth_scale must be positive and finite"] = ~((depth_scale > 0) & torch.isfinite(depth_scale)).all()

@@ -25,7 +25,7 @@ from dgbev_warp.model.losses import box_l1_loss, depth_loss, gaussian_focal_loss
 from dgbev_warp.model.resnet import load_backbone_weights, resnet
 from dgbev_warp.model.settings import STRIDE, DetectorConfig, DetectorDims
 from dgbev_warp.model.view_transform import ViewTransform, depth_bin_values
-from dgbev_warp.ops.validate import FLOATS, check_tensor
+from dgbev_warp.ops.validate import FLOATS, check_bool, check_tensor
 
 __all__ = ["DetectorConfig", "DetectorDims", "BEVDepthDetector"]
 
@@ -121,6 +121,7 @@ class BEVDepthDetector(nn.Module):
         """Named scalar losses (already weighted) and their sum ``"loss"``; ``depth_targets=None`` → depth loss 0.
         ``check_depth_targets=False`` does not read the targets' range back (:func:`depth_loss`'s ``check``): for
         targets from :func:`~dgbev_warp.model.depth_target.lidar_depth_targets`, in range by construction."""
+        check_bool("check_depth_targets", check_depth_targets)
         heads = out["heads"]
         B = heads["heatmap"].shape[0]
         if not isinstance(gt, (list, tuple)) or len(gt) != B:

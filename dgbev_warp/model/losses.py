@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from dgbev_warp.model.reduce import reduce_mean
+from dgbev_warp.ops.validate import check_bool
 
 __all__ = ["gaussian_focal_loss", "box_l1_loss", "depth_loss"]
 
@@ -56,7 +57,7 @@ def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor, *, check
         raise TypeError(f"depth_targets must be an int64 tensor, got {getattr(depth_targets, 'dtype', type(depth_targets).__name__)}")
     if tuple(depth_targets.shape) != (B, N, fH, fW):
         raise ValueError(f"depth_targets must be [B, N, fH, fW] = {[B, N, fH, fW]}, got {list(depth_targets.shape)}")
-    if check and depth_targets.numel():
+    if check_bool("check", check) and depth_targets.numel():
         lo, hi = torch.stack(torch.aminmax(depth_targets)).tolist()  # one host read (one sync on CUDA)
         if lo < -1 or hi >= D:
             raise ValueError(f"depth_targets must hold bin indices in [0, {D}) or -1, got range [{lo}, {hi}]")

@@ -111,6 +111,13 @@ def check_positive_int(name: str, value) -> int:
     return int(value)
 
 
+def check_bool(name: str, value) -> bool:
+    """A Python bool (``True``/``False``; a tensor, a string or a number is refused rather than read as truthy)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
 def check_choice(name: str, value, choices: Sequence[str]) -> str:
     """Check that ``value`` is one of the string ``choices``; return it."""
     if not isinstance(value, str) or value not in choices:
