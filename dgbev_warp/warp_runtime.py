@@ -204,6 +204,11 @@ def _record_copy(kernel, dim, inputs, wdev: str):
         tmpl = _record(kernel, dim, inputs, wdev)
         if not all(isinstance(v, _CTYPE_BASES) for v in tmpl.params):
             return tmpl  # (a parameter this copy does not know how to duplicate: a recording of its own each time)
+        # the template keeps no argument objects (the recording's wp.arrays hold their tensors alive): its parameter
+        # structs hold raw pointers only, and copies set every parameter before a launch
+        tmpl.fwd_args = None
+        if getattr(tmpl, "adj_args", None) is not None:
+            tmpl.adj_args = None
         if len(_TEMPLATES) >= _LAUNCHES_MAX:
             _TEMPLATES.clear()
         _TEMPLATES[key] = tmpl  # (the template itself is never launched or changed: callers get copies)
@@ -212,10 +217,6 @@ def _record_copy(kernel, dim, inputs, wdev: str):
     cmd.bounds = cmd.params[0]
     if tmpl.params_addr:
         cmd.params_addr = (ctypes.c_void_p * len(cmd.params))(*[ctypes.addressof(v) for v in cmd.params])
-    if tmpl.fwd_args is not None:
-        cmd.fwd_args = list(tmpl.fwd_args)
-    if getattr(tmpl, "adj_args", None) is not None:
-        cmd.adj_args = list(tmpl.adj_args)
     if cmd._dgbev_dim != dim:
         cmd.set_dim(dim)
         cmd._dgbev_dim = dim

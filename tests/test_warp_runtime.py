@@ -124,3 +124,28 @@ def test_bound_launches_of_one_signature_keep_their_own_arguments(device):
     y = torch.ones(5, device=dev)
     bound[0](y)
     torch.testing.assert_close(y, scales[0] * xs[0] + 1)
+
+
+def test_a_dropped_binding_keeps_none_of_its_tensors(device):
+    """A BoundLaunch holds raw pointers: once it and its tensors are dropped, the tensors are freed, also when it was
+    the first binding of its signature (whose recording later bindings copy)."""
+    from dgbev_warp.warp_runtime import BoundLaunch
+
+    @wp.kernel
+    def scale_kernel(x: wp.array(dtype=float), a: float, y: wp.array(dtype=float)):  # a signature of its own
+        i = wp.tid()
+        y[i] = a * x[i]
+
+    dev = torch.device(device)
+    x, y = torch.arange(6.0, device=dev), torch.zeros(6, device=dev)
+    first = BoundLaunch(scale_kernel, 6, [x, 2.0, y], dev, {2: 1})
+    first(y)
+    torch.testing.assert_close(y, 2.0 * x)
+    refs = [weakref.ref(x), weakref.ref(y)]
+    del first, x, y
+    gc.collect()
+    assert all(r() is None for r in refs)
+    x2, y2 = torch.ones(4, device=dev), torch.zeros(4, device=dev)
+    second = BoundLaunch(scale_kernel, 4, [x2, 3.0, torch.empty(0, device=dev)], dev, {2: 1})
+    second(y2)
+    torch.testing.assert_close(y2, torch.full((4,), 3.0, device=dev))
