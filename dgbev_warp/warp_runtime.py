@@ -196,7 +196,7 @@ def _record_copy(kernel, dim, inputs, wdev: str):
     """A recorded launch of ``kernel`` over ``dim`` with the signature of ``inputs``, whose parameters the caller then
     sets: a copy of the signature's first recording (its own parameter structs and, on CUDA, its own table of their
     addresses), so that binding a launch for a new plan costs no ``wp.launch`` (argument conversion, overload lookup,
-    module lookup: ≈ 0.3–0.5 ms of host time each on the CI VM's CPU). The copy's parameters hold the template's
+    module lookup: ≈ 0.2 ms of host time each on the CI VM's CPU). The copy's parameters hold the template's
     values until set; every caller sets all of them (the fixed ones at binding, the changing ones per call)."""
     key = (kernel, wdev, threading.get_ident(), _signature(inputs))
     tmpl = _TEMPLATES.get(key)
@@ -206,9 +206,7 @@ def _record_copy(kernel, dim, inputs, wdev: str):
             return tmpl  # (a parameter this copy does not know how to duplicate: a recording of its own each time)
         # the template keeps no argument objects (the recording's wp.arrays hold their tensors alive): its parameter
         # structs hold raw pointers only, and copies set every parameter before a launch
-        tmpl.fwd_args = None
-        if getattr(tmpl, "adj_args", None) is not None:
-            tmpl.adj_args = None
+        tmpl.fwd_args = tmpl.adj_args = None
         if len(_TEMPLATES) >= _LAUNCHES_MAX:
             _TEMPLATES.clear()
         _TEMPLATES[key] = tmpl  # (the template itself is never launched or changed: callers get copies)
@@ -239,22 +237,10 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
         return  # an empty launch does nothing
     wdev = warp_device(device)
-    sig, params = [], []  # one pass: the signature part and the parameter of each argument
-    for x in inputs:
-        if isinstance(x, Typed):
-            t = x.tensor
-            sig.append((x.dtype, t.dtype, t.dim()))
-            params.append((t, len(getattr(x.dtype, "_shape_", ())) or 1, x.dtype))
-        elif isinstance(x, torch.Tensor):
-            sig.append((x.dtype, x.dim()))
-            params.append((x, 0, None))
-        elif isinstance(x, wp.array):
-            sig.append((wp.array, x.dtype, x.ndim))
-            params.append(x)
-        else:
-            sig.append(type(x))
-            params.append(x)
-    key = (kernel, wdev, threading.get_ident(), tuple(sig))
+    # each argument's parameter: a tensor with its elements' dims and type (a Typed one), else the argument itself
+    params = [(x.tensor, len(getattr(x.dtype, "_shape_", ())) or 1, x.dtype) if isinstance(x, Typed)
+              else (x, 0, None) if isinstance(x, torch.Tensor) else x for x in inputs]
+    key = (kernel, wdev, threading.get_ident(), _signature(inputs))
     cmd = _LAUNCHES.get(key)
     if cmd is None:
         cmd = _LAUNCHES[key] = _record(kernel, dim, inputs, wdev)

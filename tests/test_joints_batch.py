@@ -194,12 +194,3 @@ def test_a_camera_that_is_not_finite_is_named_before_anything_is_uploaded(setup,
         builder.finish(dataclasses.replace(host, **{field: bad}), 16)
     builder.finish(host, 16)  # the unchanged batch still goes through
 
-
-def test_a_depth_scale_that_is_not_positive_is_named():
-    from dgbev_warp.pipeline.batch import _check_depth_scale_on_host
-
-    _check_depth_scale_on_host(None)
-    _check_depth_scale_on_host(torch.tensor([[1.0, 0.5]]))
-    for v in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match=r"^depth_scale of sample 0, camera 1 must be positive and finite"):
-            _check_depth_scale_on_host(torch.tensor([[1.0, v]]))

@@ -64,8 +64,8 @@ def depth_loss(depth_logits: torch.Tensor, depth_targets: torch.Tensor, *, check
     with torch.autocast(device_type=depth_logits.device.type, enabled=False):
         prob = depth_logits.float().permute(0, 1, 3, 4, 2).reshape(-1, D).softmax(-1)  # [B*N*fH*fW, D]
         tgt = depth_targets.to(prob.device).reshape(-1, 1)  # [cells, 1]
-        valid = (tgt[:, 0] >= 0).float()  # [cells]
-        num = reduce_mean(valid.sum())  # every rank joins the all-reduce
+        valid = tgt[:, 0] >= 0  # [cells]
+        num = reduce_mean(valid.sum().float())  # every rank joins the all-reduce
         onehot = torch.zeros_like(prob).scatter_(1, tgt.clamp(0, D - 1), 1.0)  # [cells, D]
         per_cell = F.binary_cross_entropy(prob, onehot, reduction="none").sum(1)  # [cells]
-        return torch.where(valid > 0, per_cell, 0.0).sum() / num.clamp(min=1.0)
+        return torch.where(valid, per_cell, 0.0).sum() / num.clamp(min=1.0)

@@ -51,17 +51,6 @@ def _check_cameras_on_host(host: "HostBatch") -> None:
             raise ValueError(f"{name} of sample {b}, camera {n} must be finite, got {a[b, n].tolist()}")
 
 
-def _check_depth_scale_on_host(depth_scale: torch.Tensor | None) -> None:
-    """IDD's depth scale ``[B, N]`` (a host tensor) positive and finite, as the depth targets need it."""
-    if depth_scale is None:
-        return
-    bad = ~(torch.isfinite(depth_scale) & (depth_scale > 0))
-    if bool(bad.any()):
-        b, n = (int(i) for i in bad.nonzero()[0])
-        raise ValueError(f"depth_scale of sample {b}, camera {n} must be positive and finite, got "
-                         f"{float(depth_scale[b, n])}")
-
-
 @dataclass
 class HostBatch:
     """:meth:`BatchBuilder.prepare`'s output: a batch's items and augmentation, all on the host (numpy)."""
@@ -168,12 +157,11 @@ class BatchBuilder:
         # uploaded: float32 as the device tensors above
         h_K, h_img_aug = torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float()
         _check_cameras_on_host(host)  # the value checks of what follows, on the host's copies: none on the device
-        depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)  # None without IDD
-        depth_targets = None
-        if with_depth_targets:
-            _check_depth_scale_on_host(depth_scale)
+        # None without IDD; positive and finite (idd checks the cameras it is computed from)
+        depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)
         if depth_scale is not None:
             depth_scale = to_device(depth_scale, self.device)
+        depth_targets = None
         if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
                                                   stride, depth_scale, self.device, check=False)
