@@ -121,7 +121,7 @@ bench)
     > "$out/bench_cuda.txt" 2>&1
   grep -v "^running\|^wrote" "$out/bench_cuda.txt" | cut -c1-130
   case ",$only," in *,pool,*)
-    timeout 120 python3 -m dgbev_warp.bench.host_overhead --device cuda 2>&1 | tee "$out/host_overhead_cuda.txt"
+    timeout 150 python3 -m dgbev_warp.bench.host_overhead --device cuda --profile 2>&1 | tee "$out/host_overhead_cuda.txt"
     timeout "${T_SWEEP:-100}" python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch 8 2>&1 | tee "$out/pool_sweep.txt" ;;
   esac
   timeout "${T_RENDER:-60}" python3 -m dgbev_warp.data.synth.bench_render --rig nuscenes --scale 0.5 --device cuda \

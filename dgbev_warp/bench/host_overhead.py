@@ -30,6 +30,48 @@ def best_us(fn, calls: int = 3000, sync=None) -> float:
     return best * 1e6
 
 
+def profile_calls(fn, dev, calls: int = 50) -> str:
+    """torch.profiler over ``calls`` calls of ``fn`` (after warm-up): the top ops by host self-time per call, and on
+    CUDA the synchronising calls of one more call (torch's sync debug mode) with the stack lines that made them."""
+    import traceback
+    import warnings
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(20):
+        fn()
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+    with profile(activities=acts) as prof:
+        for _ in range(calls):
+            fn()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+    rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:20]
+    lines = [f"profile of {calls} calls, bev_pool forward + backward (reused plan): host self-time per call, us"]
+    lines += [f"  {e.self_cpu_time_total / calls:8.1f}  {e.count / calls:5.1f}x  {e.key}" for e in rows]
+    if dev.type == "cuda":
+        sites: dict[str, int] = {}
+
+        def keep(message, category, filename, lineno, file=None, line=None):
+            frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename]
+            site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:]))
+            sites[site or f"{filename}:{lineno}"] = sites.get(site or f"{filename}:{lineno}", 0) + 1
+
+        torch.cuda.synchronize(dev)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            warnings.showwarning = keep
+            torch.cuda.set_sync_debug_mode("warn")
+            try:
+                fn()
+            finally:
+                torch.cuda.set_sync_debug_mode(0)
+        lines.append(f"host syncs in one call: {sum(sites.values())}")
+        lines += [f"  {n}  {site}" for site, n in sites.items()]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     import argparse
     import functools
@@ -38,6 +80,9 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m dgbev_warp.bench.host_overhead", description=__doc__.split("\n")[0])
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    ap.add_argument("--profile", action="store_true",
+                    help="also: where a reused plan's forward + backward spends its host time (torch.profiler, top ops "
+                         "by host self-time), and on CUDA the calls in it that synchronise with the device")
     args = ap.parse_args(argv)
     dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -102,6 +147,8 @@ def main(argv=None) -> int:
         print(f"bev_pool_v2 (drop-in), no grad: {timeit(lambda: bev_pool_v2(depth, feat, *v2), 1000):.1f} us/call")
     print(f"bev_pool_v2 (drop-in) fwd+bwd: "
           f"{timeit(lambda: torch.autograd.grad(bev_pool_v2(dg, fg, *v2), (dg, fg), g5), 1000):.1f} us/call")
+    if args.profile:
+        print(profile_calls(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl), dev))
     m = torch.randn(1, 6, 3, 3, device=dev) + 3 * torch.eye(3, device=dev)
     print(f"inverse_3x3 [1, 6, 3, 3] (the frustum op's): {timeit(lambda: inverse_3x3(m), 5000):.1f} us/call")
     return 0
