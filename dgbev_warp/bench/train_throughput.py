@@ -37,7 +37,19 @@ def profile_table(trainer, steps: int) -> str:
     if trainer.device.type == "cuda":
         parts.append(ka.table(sort_by="cuda_time_total", row_limit=30, max_name_column_width=60))
     parts.append(ka.table(sort_by="cpu_time_total", row_limit=30, max_name_column_width=60))
+    parts.append(phase_table(ka, steps))
     return "\n".join(parts)
+
+
+def phase_table(key_averages, steps: int) -> str:
+    """The training step's phases (the ``step/`` and ``detector/`` ranges of ``Trainer.train_step`` and
+    ``Detector.forward``): host time per step, and on CUDA the device time of the kernels they queued."""
+    rows = [e for e in key_averages if e.key.startswith(("step/", "detector/"))]
+    lines = [f"phases per step (host ms, device ms; {steps} steps):"]
+    for e in sorted(rows, key=lambda e: e.key):
+        dev_us = getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))
+        lines.append(f"  {e.key:<28} {e.cpu_time_total / steps / 1e3:8.2f} {dev_us / steps / 1e3:8.2f}")
+    return "\n".join(lines)
 
 
 def sync_census(trainer, steps: int = 2) -> dict[str, float]:

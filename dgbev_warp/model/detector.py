@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 
 import torch
+from torch.profiler import record_function
 from torch import nn
 
 from dgbev_warp.model.bev_encoder import BEVEncoder
@@ -97,9 +98,11 @@ class BEVDepthDetector(nn.Module):
         fH, fW = H // STRIDE, W // STRIDE
         # the pooling plan first: its host reads (camera comparison, singularity check, plan sizes) then wait only for
         # the batch's image warp on the GPU, not for the image backbone queued after it
-        plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras)
-        feats = self.backbone(images.reshape(B * N, 3, H, W))
-        img_feats = self.neck(feats, input_hw=(H, W))  # [B*N, C_img, fH, fW]
+        with record_function("detector/plan"):
+            plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras)
+        with record_function("detector/backbone+neck"):
+            feats = self.backbone(images.reshape(B * N, 3, H, W))
+            img_feats = self.neck(feats, input_hw=(H, W))  # [B*N, C_img, fH, fW]
         cam = camera_params(intrinsics, sensor2ego, img_aug, bev_aug).reshape(B * N, -1)  # [B*N, P]
         depth_in = img_feats
         if self.cfg.cam_convs:  # [B*N, C_img + 6, fH, fW]
@@ -111,9 +114,11 @@ class BEVDepthDetector(nn.Module):
         depth_logits = depth_logits.reshape(B, N, D, fH, fW)
         depth_prob = depth_logits.float().softmax(2)  # [B, N, D, fH, fW]
         context = ctx.reshape(B, N, C, fH, fW).permute(0, 1, 3, 4, 2)  # [B, N, fH, fW, C]
-        bev = self.view_transform(depth_prob, context, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale, fixed_cameras,
-                                  plan=plan)
-        heads = self.head(self.bev_encoder(bev))  # each [B, c, Y, X]
+        with record_function("detector/bev_pool"):
+            bev = self.view_transform(depth_prob, context, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale,
+                                      fixed_cameras, plan=plan)
+        with record_function("detector/bev_encoder+head"):
+            heads = self.head(self.bev_encoder(bev))  # each [B, c, Y, X]
         return {"heads": heads, "depth_logits": depth_logits, "img_feats": img_feats, "bev": bev}
 
     def loss(self, out: dict, gt: list[dict], depth_targets: torch.Tensor | None, *,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.profiler import record_function
 
 from ..config import ExperimentConfig, save_config, stored_config_defaults, to_dict
 from ..config.compat import keys_with
@@ -245,16 +246,18 @@ class Trainer:
 
     def train_step(self) -> dict:
         cfg = self.cfg
-        host = self._host_batch_of(self.step)
+        with record_function("step/host_batch"):  # (the wait for the prefetched one, or building it here)
+            host = self._host_batch_of(self.step)
         if self._use_prefetch and self.step + 1 < self._end:  # the next step's host part, while this step's GPU work runs
             self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
-        batch = self.builder.finish(host, self.model.stride)
+        with record_function("step/finish_batch"):
+            batch = self.builder.finish(host, self.model.stride)
         # the run's pseudo-domain histogram (any method), from the host's matrices (no device read)
         self.dg.count_labels(torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float())
         self.model.train()
         if cfg.model.freeze_bn:
             freeze_batchnorm(self.model)
-        with self._autocast():
+        with self._autocast(), record_function("step/forward+loss"):
             # the DIFL head runs inside the (DDP) forward, so DDP sees and averages its gradients
             out = self.ddp_model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
                                  depth_scale=batch.depth_scale,
@@ -264,12 +267,14 @@ class Trainer:
             losses.update(out.pop("extra_losses"))
             total = sum(v for k, v in losses.items() if k.startswith("loss"))
         self.optimizer.zero_grad(set_to_none=True)
-        total.backward()  # also on a non-finite loss: every rank joins DDP's gradient all-reduce, none waits
-        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
-        # Both checks in one host read, after the backward is queued: a read between forward and backward would make
-        # the host wait for the forward on the GPU before it could queue any of the backward. The weights change
-        # only at optimizer.step(), below, so a stop here still leaves them as the last good step made them.
-        flags = torch.stack([torch.isfinite(total.detach()), torch.isfinite(gnorm)]).double().tolist()
+        with record_function("step/backward"):
+            total.backward()  # also on a non-finite loss: every rank joins DDP's gradient all-reduce, none waits
+        with record_function("step/clip+finite_check"):
+            gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
+            # Both checks in one host read, after the backward is queued: a read between forward and backward would
+            # make the host wait for the forward on the GPU before it could queue any of the backward. The weights
+            # change only at optimizer.step(), below, so a stop here still leaves them as the last good step made them.
+            flags = torch.stack([torch.isfinite(total.detach()), torch.isfinite(gnorm)]).double().tolist()
         flags = mean_over_ranks({"loss": flags[0], "grad": flags[1]}, self.info, self.device)  # decided jointly
         if flags["loss"] != 1.0:
             raise NonFiniteLossError(
@@ -279,12 +284,14 @@ class Trainer:
             raise NonFiniteLossError(
                 f"non-finite gradient norm ({float(gnorm)}) at step {self.step} with a finite loss "
                 f"({float(total.detach()):.4g}). Training stopped before the weights changed; {self._last_good()}")
-        self.optimizer.step()
-        self.scheduler.step()
+        with record_function("step/optimizer"):
+            self.optimizer.step()
+            self.scheduler.step()
         self.step += 1
         names = list(losses)  # the logged values in one host read
-        values = torch.stack([losses[k].detach().float() for k in names] + [total.detach().float(),
-                                                                           gnorm.detach().float()]).tolist()
+        with record_function("step/loss_read"):
+            values = torch.stack([losses[k].detach().float() for k in names] + [total.detach().float(),
+                                                                               gnorm.detach().float()]).tolist()
         rec = dict(zip(names + ["total"], values[:-1]))
         rec = mean_over_ranks(rec, self.info, self.device)  # = the global-batch losses (normalisers are global)
         rec.update(grad_norm=values[-1], lr=self.scheduler.get_last_lr()[0])
