@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 
@@ -22,7 +23,7 @@ class BEVGrid:
 
     def __post_init__(self):
         for name in ("xbound", "ybound", "zbound"):
-            lo, hi, step = getattr(self, name)
+            lo, hi, step = _bound(name, getattr(self, name))
             if not all(math.isfinite(v) for v in (lo, hi, step)):
                 raise ValueError(f"BEVGrid.{name} must be (min, max, step) of finite numbers, got {(lo, hi, step)}")
             if not (hi > lo and step > 0):
@@ -50,3 +51,20 @@ class BEVGrid:
     @property
     def shape_zyx(self) -> tuple[int, int, int]:
         return (self.nz, self.ny, self.nx)
+
+
+def _bound(name: str, bound) -> tuple:
+    """``BEVGrid.<name>`` as its three entries: ``ValueError`` unless it is a 3-sequence, ``TypeError`` unless its
+    entries are real numbers (bools and strings refused)."""
+    want = f"BEVGrid.{name} must be (min, max, step) of three real numbers"
+    if isinstance(bound, (str, bytes)):
+        raise TypeError(f"{want}, got {bound!r}")
+    try:
+        values = tuple(bound)
+    except TypeError:
+        raise TypeError(f"{want}, got {type(bound).__name__} {bound!r}") from None
+    if len(values) != 3:
+        raise ValueError(f"{want}, got {len(values)} entries: {bound!r}")
+    if any(isinstance(v, bool) or not isinstance(v, numbers.Real) for v in values):
+        raise TypeError(f"{want}, got {bound!r}")
+    return values

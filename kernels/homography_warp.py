@@ -168,26 +168,28 @@ def invert_homographies(
     bad: wp.array(dtype=wp.int32),  # [1], set to 1 if any matrix is non-finite or singular
 ):
     # closed-form adjugate / determinant, one thread per matrix (a single launch instead of ~30 tiny torch ops).
-    # Singular: |det| <= 1e-12 * |row 0| |row 1| |row 2| (Hadamard's bound: invariant to the scale of H, so a large
-    # translation is not mistaken for a singular matrix), or a zero or non-finite matrix. The inverse is adj / det;
-    # a homography is defined up to scale, and where the largest |entry| of adj / det lies outside [1e-12, 1e12]
-    # (H * 1e50, H * 1e-40: it would under- or overflow float32) the inverse of H / max|H| scaled to largest
-    # |entry| 1 (sign of det kept) is returned instead.
+    # Singular: a zero or non-finite matrix, or |det| <= 1e-12 * perm(|H|), the sum of the magnitudes of det's six
+    # terms (det lost to cancellation; invariant to the scale of H, and a translation's terms do not cancel, so a
+    # large translation passes). The inverse is adj / det; a homography is defined up to scale, and where the
+    # largest |entry| of adj / det lies outside [1e-12, 1e12] (H * 1e50, H * 1e-40: it would under- or overflow
+    # float32) the inverse of H / max|H| scaled to largest |entry| 1 (sign of det kept) is returned instead.
     b = wp.tid()
     a00, a01, a02 = h[b, 0, 0], h[b, 0, 1], h[b, 0, 2]
     a10, a11, a12 = h[b, 1, 0], h[b, 1, 1], h[b, 1, 2]
     a20, a21, a22 = h[b, 2, 0], h[b, 2, 1], h[b, 2, 2]
     scale = wp.max(wp.max(wp.max(wp.abs(a00), wp.abs(a01)), wp.max(wp.abs(a02), wp.abs(a10))),
                    wp.max(wp.max(wp.abs(a11), wp.abs(a12)), wp.max(wp.max(wp.abs(a20), wp.abs(a21)), wp.abs(a22))))
-    total = a00 + a01 + a02 + a10 + a11 + a12 + a20 + a21 + a22
-    ok = wp.isfinite(total) and wp.isfinite(scale) and scale > wp.float64(0.0)
+    finite = (wp.isfinite(a00) and wp.isfinite(a01) and wp.isfinite(a02) and wp.isfinite(a10) and wp.isfinite(a11)
+              and wp.isfinite(a12) and wp.isfinite(a20) and wp.isfinite(a21) and wp.isfinite(a22))
+    ok = finite and scale > wp.float64(0.0)
     s = wp.float64(1.0)
     if ok:
-        s = wp.float64(1.0) / scale
-    # the matrix scaled to largest |entry| 1: the singularity test and the fallback inverse
-    n00, n01, n02 = a00 * s, a01 * s, a02 * s
-    n10, n11, n12 = a10 * s, a11 * s, a12 * s
-    n20, n21, n22 = a20 * s, a21 * s, a22 * s
+        s = scale
+    # the matrix scaled to largest |entry| 1 (a division: 1 / scale overflows for a subnormal scale): the
+    # singularity test and the fallback inverse
+    n00, n01, n02 = a00 / s, a01 / s, a02 / s
+    n10, n11, n12 = a10 / s, a11 / s, a12 / s
+    n20, n21, n22 = a20 / s, a21 / s, a22 / s
     d00 = n11 * n22 - n12 * n21
     d01 = n02 * n21 - n01 * n22
     d02 = n01 * n12 - n02 * n11
@@ -198,10 +200,11 @@ def invert_homographies(
     d21 = n01 * n20 - n00 * n21
     d22 = n00 * n11 - n01 * n10
     ndet = n00 * d00 + n01 * d10 + n02 * d20
-    r0 = wp.sqrt(n00 * n00 + n01 * n01 + n02 * n02)
-    r1 = wp.sqrt(n10 * n10 + n11 * n11 + n12 * n12)
-    r2 = wp.sqrt(n20 * n20 + n21 * n21 + n22 * n22)
-    ok = ok and wp.isfinite(ndet) and wp.abs(ndet) > wp.float64(1e-12) * r0 * r1 * r2
+    p00, p01, p02 = wp.abs(n00), wp.abs(n01), wp.abs(n02)
+    p10, p11, p12 = wp.abs(n10), wp.abs(n11), wp.abs(n12)
+    p20, p21, p22 = wp.abs(n20), wp.abs(n21), wp.abs(n22)
+    perm = (p00 * (p11 * p22 + p12 * p21) + p01 * (p10 * p22 + p12 * p20) + p02 * (p10 * p21 + p11 * p20))
+    ok = ok and wp.isfinite(ndet) and wp.abs(ndet) > wp.float64(1e-12) * perm
     # the plain inverse of H: its own cofactors, not d / s² (adj(sH) = s² adj(H)), so that at ordinary scales the
     # inverse rounds exactly as adj(H) / det(H) does; the scaled cofactors serve only the singularity test and the
     # extreme-scale fallback (nine more products per matrix, one thread each)

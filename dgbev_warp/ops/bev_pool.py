@@ -50,7 +50,6 @@ Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp
 """
 from __future__ import annotations
 
-import operator
 import threading
 
 import torch
@@ -58,14 +57,14 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
+from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2, check_lengths
 from dgbev_warp.ops.eager_pool import EagerProgramPool
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
 from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_reference
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
-from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float
+from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float, int_tuple
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import (BoundLaunch, PartedLaunch, Typed, aligned, balanced_ranges, cpu_parts,
                                     direct_call_ok, init, launch)
@@ -416,7 +415,7 @@ def _to_bev(out: torch.Tensor, bev_shape) -> torch.Tensor:
 def _to_rows(grad: torch.Tensor, bev_shape, C: int) -> torch.Tensor:
     """The inverse of :func:`_to_bev` for a gradient ``[B, nz*C, ny, nx]``: contiguous ``[B*nz*ny*nx, C]``."""
     b, nz, ny, nx = bev_shape
-    return grad.reshape(b, nz, C, ny, nx).permute(0, 1, 3, 4, 2).contiguous().view(-1, C)
+    return grad.reshape(b, nz, C, ny, nx).permute(0, 1, 3, 4, 2).contiguous().view(b * nz * ny * nx, C)
 
 
 # -------------------------------------------------------------------------------------------------- validation helpers
@@ -549,19 +548,25 @@ def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.T
     Convention: ``depth_shape`` is ``(B, N, D, fH, fW)`` of the depth the arrays index, ``bev_feat_shape`` BEVDet's
     ``(B, Z, Y, X, C)``; ranks and intervals as BEVDet builds them (int32 or int64; points sorted by ``ranks_bev``).
     ``bev_pool(depth, feat, plan)`` with ``feat [B, N, fH, fW, C]`` then returns ``[B, Z*C, Y, X]``, i.e.
-    ``torch.cat(bev_pool_v2(...).unbind(2), 1)``. A plan whose arrays do not fit ``depth_shape`` is refused by
-    :meth:`PoolPlan.validate` on first use, naming the array.
+    ``torch.cat(bev_pool_v2(...).unbind(2), 1)``. Refused here, with a ``TypeError``/``ValueError`` naming the
+    argument: shapes that are not sequences of ints (floats and bools refused; ``bev_feat_shape`` of another length
+    than 5), index arrays that are not 1-D int32/int64 tensors on one device, ranks or intervals of different
+    lengths. A plan whose sizes or arrays do not fit ``depth_shape`` is refused by :meth:`PoolPlan.validate` on first
+    use, naming the field or array.
     """
-    B, Z, Y, X, _ = (operator.index(v) for v in bev_feat_shape)
+    # integer sequences here (bev_feat_shape of 5, for its C is dropped); sizes and values are checked by
+    # PoolPlan.validate on first use, naming plan.input_shape / plan.bev_shape
+    input_shape = int_tuple("depth_shape", depth_shape, "5 ints (B, N, D, fH, fW)")
+    B, Z, Y, X, _ = int_tuple("bev_feat_shape", bev_feat_shape, "5 ints (B, Z, Y, X, C)", n=5)
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
         check_index_array(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
                      int64=True)
+    check_lengths(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)
     # int64 values clamped to [-1, 2**31-1] before the int32 conversion (both out of range of any plan): nothing
     # wraps into range, and the plan's validation on first use names the array
     as32 = lambda *ts: torch.stack([t.clamp(-1, _INT32_MAX) if t.dtype == torch.int64 else t  # noqa: E731
                                     for t in ts]).to(torch.int32).contiguous()
     ranks = as32(ranks_depth, ranks_feat, ranks_bev)  # [3, P]
     intervals = as32(interval_starts, interval_lengths)  # [2, M]
-    return PoolPlan(ranks=ranks, intervals=intervals, input_shape=tuple(operator.index(v) for v in depth_shape),
-                    bev_shape=(B, Z, Y, X))
+    return PoolPlan(ranks=ranks, intervals=intervals, input_shape=input_shape, bev_shape=(B, Z, Y, X))

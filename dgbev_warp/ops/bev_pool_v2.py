@@ -20,7 +20,6 @@ Layers: Warp kernels ``v2_*`` in ``dgbev_warp.kernels.bev_pool``; custom ops ``d
 from __future__ import annotations
 
 import collections
-import operator
 import threading
 
 import torch
@@ -28,7 +27,7 @@ import warp as wp
 
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.pool_plan import arange_int32
-from dgbev_warp.ops.validate import check_index_array, check_pool_float
+from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple
 from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
@@ -124,13 +123,32 @@ def _ring(device: torch.device) -> _FlagRing:
 
 
 def check_bev_pool_v2(device=None) -> None:
-    """Wait for the :func:`bev_pool_v2` calls in flight on ``device`` (a CUDA device; default: every device used) and
-    raise :class:`BevPoolV2IndexError` if any of them found an index array that breaks the op's contract (also calls
-    replayed from a CUDA graph). A sync: for tests and for the end of an epoch, not for every step."""
-    devices = list(_RINGS) if device is None else [_cuda_key(torch.device(device))]
+    """Wait for the :func:`bev_pool_v2` calls in flight on ``device`` (a CUDA device: a ``torch.device``, a device
+    string or a CUDA index; default: every device used) and raise :class:`BevPoolV2IndexError` if any of them found an
+    index array that breaks the op's contract (also calls replayed from a CUDA graph). A sync: for tests and for the
+    end of an epoch, not for every step. A device no call has deferred flags on (a CPU, or CUDA that was never used
+    or is absent) has nothing to report."""
+    if device is None:
+        devices = list(_RINGS)
+    else:
+        d = _device_arg(device)
+        if not any(r.type == d.type for r in _RINGS):  # no call deferred flags there (no CUDA query needed)
+            return
+        devices = [_cuda_key(d)]
     for d in devices:
         if d in _RINGS:
             _RINGS[d].wait_all()
+
+
+def _device_arg(device) -> torch.device:
+    """``check_bev_pool_v2``'s ``device`` as a ``torch.device`` (an int is a CUDA index)."""
+    want = "a torch.device, a device string such as 'cuda:0' or a CUDA index (int >= 0)"
+    if isinstance(device, bool) or not isinstance(device, (torch.device, str, int)):
+        raise TypeError(f"device must be {want}, got {type(device).__name__} {device!r}")
+    try:
+        return torch.device("cuda", device) if isinstance(device, int) else torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"device must be {want}, got {device!r}") from None
 
 
 def _cuda_key(device: torch.device) -> torch.device:
@@ -299,15 +317,22 @@ def _index(name: str, t, device: torch.device) -> torch.Tensor:
 
 
 def _shape5(bev_feat_shape) -> tuple[int, int, int, int, int]:
-    try:  # integers only: operator.index refuses floats (5.7 is not truncated to 5); bools are refused below
-        shape = tuple(operator.index(s) for s in bev_feat_shape)
-    except (TypeError, ValueError):
-        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), got {bev_feat_shape!r}") from None
-    if any(isinstance(s, bool) or (isinstance(s, torch.Tensor) and s.dtype == torch.bool) for s in bev_feat_shape):
-        raise TypeError(f"bev_feat_shape must be a sequence of 5 ints (B, Z, Y, X, C), not bools, got {bev_feat_shape!r}")
+    shape = int_tuple("bev_feat_shape", bev_feat_shape, "5 ints (B, Z, Y, X, C)")
     if len(shape) != 5 or min(shape) <= 0:
         raise ValueError(f"bev_feat_shape must be 5 positive ints (B, Z, Y, X, C), got {shape}")
     return shape
+
+
+def check_lengths(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths) -> None:
+    """``ValueError`` naming the arrays unless the three ranks have one length and the two interval arrays another
+    (1-D tensors, already checked)."""
+    n = ranks_bev.shape[0]
+    if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
+        raise ValueError(f"ranks_depth, ranks_feat and ranks_bev must have one length, got {ranks_depth.shape[0]}, "
+                         f"{ranks_feat.shape[0]}, {n}")
+    if interval_lengths.shape[0] != interval_starts.shape[0]:
+        raise ValueError(f"interval_lengths must have interval_starts' length {interval_starts.shape[0]}, got "
+                         f"{interval_lengths.shape[0]}")
 
 
 def bev_pool_v2(
@@ -370,13 +395,8 @@ def bev_pool_v2(
     ranks_bev = _index("ranks_bev", ranks_bev, dev)
     interval_starts = _index("interval_starts", interval_starts, dev)
     interval_lengths = _index("interval_lengths", interval_lengths, dev)
+    check_lengths(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)
     n = ranks_bev.shape[0]
-    if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
-        raise ValueError(f"ranks_depth, ranks_feat and ranks_bev must have one length, got {ranks_depth.shape[0]}, "
-                         f"{ranks_feat.shape[0]}, {n}")
-    if interval_lengths.shape[0] != interval_starts.shape[0]:
-        raise ValueError(f"interval_lengths must have interval_starts' length {interval_starts.shape[0]}, got "
-                         f"{interval_lengths.shape[0]}")
     if interval_starts.shape[0] == 0 and n:
         raise ValueError(f"interval_starts is empty but there are {n} ranks: the intervals must cover every point")
     if interval_starts.shape[0] > n:

@@ -190,45 +190,42 @@ def frustum_points(
     All tensors share one float dtype (float32 or float64) and one device; they must be contiguous. Gradients reach
     every tensor input. ``backend="torch"`` runs the pure-torch reference instead of the Warp kernel.
     Raises ``TypeError``/``ValueError`` naming the bad argument (wrong type, dtype, shape, device, layout, a non-positive
-    size or stride, an unknown backend, a NaN or inf in a tensor input, a singular ``intrinsics``/``img_aug``). The
-    value checks cost one host read (on CUDA one sync); they are skipped while ``torch.compile`` traces.
+    size or stride, an unknown backend, a NaN or inf in a tensor input, a singular ``intrinsics``/``img_aug``, an
+    ``img_aug`` whose inverse sends a feature-cell centre to infinity, finite inputs whose geometry overflows the
+    dtype). The value checks cost one host read (on CUDA one sync; ``backend="torch"``: two, one before the reference
+    and one for its result); they are skipped while ``torch.compile`` traces.
     """
     feat_size, stride = _check_inputs(
         intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
     )
     k_inv, k_det = inverse_3x3(intrinsics)  # [B, N, 3, 3], [B, N]: closed form, differentiable
     a_inv, a_det = inverse_3x3(img_aug)
-    if not torch.compiler.is_compiling() and intrinsics.numel():
-        # non-finite or singular matrices would silently produce inf/NaN geometry. One batched check, one host read
-        # (on CUDA one sync): every input entry and 1 / det of intrinsics and img_aug must be finite (1 / det is inf
-        # or NaN for a singular or non-finite matrix, and inf where det is so small that the inverse overflows);
-        # only when that fails, a look at each argument to name the bad one
-        named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
-                                           ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
-                 if t is not None]
-        # The inverses themselves must be finite too: entries so large that det or the adjugate overflow (f = 1e20 in
-        # float32) give a finite 1 / det of 0 but an inverse of inf / NaN.
-        with torch.no_grad():
-            inv_det = torch.reciprocal(torch.stack((k_det, a_det)))  # [2, B, N]
-            inv = torch.stack((k_inv, a_inv))  # [2, B, N, 3, 3]
-            if not bool(torch.isfinite(torch.cat([t.reshape(-1) for _, t in named] + [inv_det.reshape(-1),
-                                                                                      inv.reshape(-1)])).all()):
-                for name, t in named:
-                    if not bool(torch.isfinite(t).all()):
-                        raise ValueError(f"{name} must be finite, got a tensor with NaN or inf entries")
-                bad = ~(torch.isfinite(inv_det) & torch.isfinite(inv).flatten(3).all(dim=3))  # [2, B, N]
-                which = 0 if bool(bad[0].any()) else 1
-                name = ("intrinsics", "img_aug")[which]
-                b_i, n_i = (int(i) for i in torch.nonzero(bad[which])[0])
-                det = float((k_det, a_det)[which][b_i, n_i])
-                raise ValueError(f"{name} must be invertible with a finite inverse in {str(intrinsics.dtype)[6:]}, "
-                                 f"got a singular or badly scaled 3×3 matrix at [{b_i}, {n_i}] (determinant {det:.3g})")
-    if backend == "torch":
-        return frustum_points_reference(
+    checking = not torch.compiler.is_compiling() and intrinsics.numel() > 0
+    named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
+                                       ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
+             if t is not None]
+    if backend == "torch":  # the reference inverts with torch.linalg.inv: its inputs are checked first
+        if checking:
+            with torch.no_grad():  # the lift's arguments serve the check only
+                lift = _lift_args(k_inv, a_inv, sensor2ego, bev_aug, feat_size, stride, depth_bins, depth_scale)
+            _check_finite(named, k_inv, k_det, a_inv, a_det, lift, None)
+        out = frustum_points_reference(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale
         )
-    b, n = intrinsics.shape[:2]
-    pix = cell_centres(feat_size, stride, intrinsics.dtype, intrinsics.device)  # [fH, fW, 3]
+    else:
+        lift = _lift_args(k_inv, a_inv, sensor2ego, bev_aug, feat_size, stride, depth_bins, depth_scale)
+        out = frustum_lift(*lift[1:])
+    if checking:
+        _check_finite(named, k_inv, k_det, a_inv, a_det, lift, out)
+    return out
+
+
+def _lift_args(k_inv, a_inv, sensor2ego, bev_aug, feat_size, stride, depth_bins, depth_scale):
+    """``(p, rays, depth, mat)``: the original-image pixels of the cell centres ``[B, N, fH, fW, 3]`` (``p_z = 1``),
+    the camera rays ``[B, N, fH, fW, 3]`` (z = 1), the per-bin depths ``[B, N, D]`` and the camera → augmented-ego
+    affine matrix ``[B, N, 3, 4]``; the last three contiguous, :func:`frustum_lift`'s arguments."""
+    b, n = k_inv.shape[:2]
+    pix = cell_centres(feat_size, stride, k_inv.dtype, k_inv.device)  # [fH, fW, 3]
     p = torch.einsum("bnxy,hwy->bnhwx", a_inv, pix)  # [B, N, fH, fW, 3] original-image pixels
     p = p / p[..., 2:3]
     rays = torch.einsum("bnxy,bnhwy->bnhwx", k_inv, p).contiguous()  # [B, N, fH, fW, 3] camera rays, z = 1
@@ -240,4 +237,58 @@ def frustum_points(
     rot = torch.matmul(bev_r, sensor2ego[:, :, :3, :3])  # [B, N, 3, 3]
     trans = torch.matmul(bev_r, sensor2ego[:, :, :3, 3:]) + bev_t  # [B, N, 3, 1]
     mat = torch.cat([rot, trans], dim=-1).contiguous()  # [B, N, 3, 4] camera → augmented ego (affine)
-    return frustum_lift(rays, depth, mat)
+    return p, rays, depth, mat
+
+
+def _check_finite(named, k_inv, k_det, a_inv, a_det, lift, out) -> None:
+    """One host read (on CUDA one sync): every input entry, 1 / det and the inverse of intrinsics and img_aug finite
+    (1 / det is inf or NaN for a singular or non-finite matrix; entries so large that det or the adjugate overflow,
+    f = 1e20 in float32, give a finite 1 / det of 0 but an inverse of inf / NaN), and the geometry ``out`` finite (or,
+    with ``out=None``, the arguments of :func:`frustum_lift` in ``lift``). Only when that fails, a look at each
+    argument and each step to name the bad one (``ValueError``)."""
+    p, rays, depth, mat = lift
+    with torch.no_grad():
+        inv_det = torch.reciprocal(torch.stack((k_det, a_det)))  # [2, B, N]
+        inv = torch.stack((k_inv, a_inv))  # [2, B, N, 3, 3]
+        results = (rays, depth, mat) if out is None else (out,)
+        flags = [torch.isfinite(torch.cat([t.reshape(-1) for _, t in named] + [inv_det.reshape(-1), inv.reshape(-1)]))
+                 .all()] + [torch.isfinite(t).all() for t in results]
+        if bool(torch.stack(flags).all()):
+            return
+        for name, t in named:
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} must be finite, got a tensor with NaN or inf entries")
+        dtype = str(k_inv.dtype).removeprefix("torch.")
+        bad = ~(torch.isfinite(inv_det) & torch.isfinite(inv).flatten(3).all(dim=3))  # [2, B, N]
+        if bool(bad.any()):
+            which = 0 if bool(bad[0].any()) else 1
+            name = ("intrinsics", "img_aug")[which]
+            b_i, n_i = (int(i) for i in torch.nonzero(bad[which])[0])
+            det = float((k_det, a_det)[which][b_i, n_i])
+            raise ValueError(f"{name} must be invertible with a finite inverse in {dtype}, got a singular or badly "
+                             f"scaled 3×3 matrix at [{b_i}, {n_i}] (determinant {det:.3g})")
+
+        def first_bad(t, dims):  # index of the first camera (and cell) with a non-finite entry
+            return tuple(int(i) for i in torch.nonzero(~torch.isfinite(t).flatten(dims).all(dim=-1))[0])
+
+        if not bool(torch.isfinite(p).all()):
+            b_i, n_i, i, j = first_bad(p, 4)
+            raise ValueError(f"img_aug must map every feature-cell centre to a finite original-image pixel, got camera "
+                             f"[{b_i}, {n_i}] cell [{i}, {j}] sent to infinity (img_aug⁻¹ [u, v, 1] has homogeneous w "
+                             f"0, or the divide by it overflows {dtype})")
+        if not bool(torch.isfinite(rays).all()):
+            b_i, n_i, i, j = first_bad(rays, 4)
+            raise ValueError(f"intrinsics and img_aug must give finite camera rays K⁻¹ p in {dtype}, got camera "
+                             f"[{b_i}, {n_i}] cell [{i}, {j}] overflowing (finite inverses, non-finite ray)")
+        if not bool(torch.isfinite(depth).all()):
+            b_i, n_i = first_bad(depth, 2)
+            raise ValueError(f"depth_bins · depth_scale must be finite in {dtype}, got camera [{b_i}, {n_i}] "
+                             "overflowing (finite inputs, non-finite depths)")
+        if not bool(torch.isfinite(mat).all()):
+            b_i, n_i = first_bad(mat, 2)
+            raise ValueError(f"sensor2ego and bev_aug must compose to a finite camera → augmented-ego matrix in "
+                             f"{dtype}, got camera [{b_i}, {n_i}] overflowing (finite inputs, non-finite product)")
+        b_i, n_i = first_bad(out, 2)
+        raise ValueError(f"the geometry must be finite in {dtype}, got camera [{b_i}, {n_i}] overflowing although "
+                         "every input is finite: depth_bins · depth_scale times the rays, rotated and translated by "
+                         "sensor2ego and bev_aug, exceeds the dtype's range")

@@ -265,5 +265,5 @@ def pool_cells_reference(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumP
     inside = keys < plan.num_cells  # [P]
     d = depth.to(acc).reshape(B * N, D, fH * fW).transpose(1, 2).reshape(-1)  # [P] ray order
     rows = torch.arange(keys.shape[0], device=keys.device) // D  # [P] feature row
-    x = d[inside, None] * feat.to(acc).reshape(-1, C)[rows[inside]]  # [P', C]
+    x = d[inside, None] * feat.to(acc).reshape(B * N * fH * fW, C)[rows[inside]]  # [P', C]
     return torch.zeros(plan.num_cells, C, dtype=acc, device=depth.device).index_add(0, keys[inside], x)

@@ -24,15 +24,27 @@ def scaled_inverse_3x3(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     (:func:`inverse_3x3`) where its largest ``|entry|`` lies in ``[1e-12, 1e12]``, else the inverse of ``m`` divided
     by its largest ``|entry|``, scaled to largest ``|entry|`` 1 (the sign of ``1 / det`` kept), so that it fits
     float32 for any scale of ``m``. Returns ``(inverse [..., 3, 3], ok [...])``: ``ok`` is False for a zero,
-    non-finite or singular matrix (``|det| <= 1e-12 · |row 0| |row 1| |row 2|``, Hadamard's bound, invariant to the
-    scale), whose inverse is not meaningful."""
+    non-finite or singular matrix (``|det| <= 1e-12 · perm(|m|)``, :func:`abs_permanent_3x3`: the determinant lost to
+    the cancellation of its terms; invariant to the scale, and passed by a large translation), whose inverse is not
+    meaningful."""
     plain, _ = inverse_3x3(m)
     s = m.abs().amax(dim=(-1, -2), keepdim=True)  # [..., 1, 1]
     a = m / s
     inv, det = inverse_3x3(a)
-    bound = 1e-12 * torch.linalg.vector_norm(a, dim=-1).prod(dim=-1)  # [...]
-    ok = torch.isfinite(s[..., 0, 0]) & (s[..., 0, 0] > 0) & torch.isfinite(det) & (det.abs() > bound)
+    bound = 1e-12 * abs_permanent_3x3(a)  # [...]
+    finite = torch.isfinite(m).flatten(-2).all(dim=-1)  # [...]
+    ok = finite & (s[..., 0, 0] > 0) & torch.isfinite(det) & (det.abs() > bound)
     big = plain.abs().amax(dim=(-1, -2))  # [...]
     use_plain = torch.isfinite(big) & (big >= 1e-12) & (big <= 1e12)
     scaled = inv / inv.abs().amax(dim=(-1, -2), keepdim=True)
     return torch.where(use_plain[..., None, None], plain, scaled), ok
+
+
+def abs_permanent_3x3(m: torch.Tensor) -> torch.Tensor:
+    """``perm(|m|)`` of ``m [..., 3, 3]``: the sum of the magnitudes of the six terms of ``det(m)`` ``[...]``, which
+    bounds the determinant (and its rounding error) and equals ``|det|`` when no terms cancel (a translation)."""
+    p = m.abs()
+    p0, p1, p2 = p[..., 0, :], p[..., 1, :], p[..., 2, :]
+    return (p0[..., 0] * (p1[..., 1] * p2[..., 2] + p1[..., 2] * p2[..., 1])
+            + p0[..., 1] * (p1[..., 0] * p2[..., 2] + p1[..., 2] * p2[..., 0])
+            + p0[..., 2] * (p1[..., 0] * p2[..., 1] + p1[..., 1] * p2[..., 0]))

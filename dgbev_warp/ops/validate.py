@@ -14,6 +14,7 @@ Convention:
 """
 from __future__ import annotations
 
+import operator
 from typing import Iterable, Sequence
 
 import torch
@@ -100,6 +101,22 @@ def check_size2(name: str, value) -> tuple[int, int]:
             raise ValueError(f"{name} must be positive, got {tuple(value)}")
         out.append(int(v))
     return out[0], out[1]
+
+
+def int_tuple(name: str, value, what: str, n: int | None = None) -> tuple[int, ...]:
+    """``value`` (a sequence of integers) as a tuple of Python ints, ``n`` of them when given: ``TypeError`` naming
+    ``name`` for a non-sequence, a float entry (operator.index refuses it: 5.7 is not truncated to 5) or a bool entry,
+    ``ValueError`` for a wrong length. ``what`` describes the expected value, e.g. ``"5 ints (B, Z, Y, X, C)"``."""
+    try:
+        items = list(value)
+        shape = tuple(operator.index(s) for s in items)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a sequence of {what}, got {value!r}") from None
+    if any(isinstance(s, bool) or (isinstance(s, torch.Tensor) and s.dtype == torch.bool) for s in items):
+        raise TypeError(f"{name} must be a sequence of {what}, not bools, got {value!r}")
+    if n is not None and len(shape) != n:
+        raise ValueError(f"{name} must be {what}, got {shape}")
+    return shape
 
 
 def check_positive_int(name: str, value) -> int:

@@ -180,7 +180,8 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     ``[1e-12, 1e12]`` (``H · 1e50``, ``H · 1e-40``: under- or overflow in float32) the inverse up to scale instead (a
     homography is: ``H`` and ``s·H`` warp alike), with largest ``|entry|`` 1 (:func:`scaled_inverse_3x3`). Raises
     ``ValueError`` naming the first bad matrix for a zero, non-finite or singular homography (``|det| <= 1e-12 ·
-    |row 0| |row 1| |row 2|``, Hadamard's bound: invariant to the scale of ``H``, and a large translation passes).
+    perm(|H|)``, the sum of the magnitudes of det's six terms: invariant to the scale of ``H``, and a large
+    translation passes).
 
     Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
     instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP
@@ -200,9 +201,10 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
             b = int(torch.nonzero(~finite)[0]) if not bool(finite.all()) else None
             if b is not None:
                 raise ValueError(f"homographies[{b}] must be finite, got a matrix with NaN or inf entries")
-            b = int(torch.nonzero(~scaled_inverse_3x3(h)[1])[0])
-            raise ValueError(f"homographies[{b}] must be invertible, got a zero or singular 3×3 matrix (rows linearly "
-                             "dependent to within 1e-12 of their lengths)")
+            singular = torch.nonzero(~scaled_inverse_3x3(h)[1])  # [k, 1]: the torch test, rounded differently
+            where = f"homographies[{int(singular[0])}]" if singular.numel() else "homographies (a matrix of the batch)"
+            raise ValueError(f"{where} must be invertible, got a zero or singular 3×3 matrix (determinant within "
+                             "1e-12 of the sum of its terms' magnitudes)")
     return hinv
 
 

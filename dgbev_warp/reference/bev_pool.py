@@ -62,7 +62,7 @@ def bev_pool_from_ranks(
     C = feat.shape[-1]
     acc = _acc_dtype(depth.dtype)
     d = depth.reshape(-1)[ranks_depth.long()].to(acc)  # [P]
-    f = feat.reshape(-1, C)[ranks_feat.long()].to(acc)  # [P, C]
+    f = feat.reshape(feat.shape[:-1].numel(), C)[ranks_feat.long()].to(acc)  # [P, C]
     return torch.zeros(n_cells, C, dtype=acc, device=feat.device).index_add(0, ranks_bev.long(), d[:, None] * f)
 
 
@@ -85,7 +85,7 @@ def bev_pool_cumsum(depth: torch.Tensor, feat: torch.Tensor, plan) -> torch.Tens
     cells = torch.zeros(B * nz * ny * nx, C, dtype=acc, device=feat.device)
     if plan.num_intervals > 0:
         d = depth.reshape(-1)[plan.ranks_depth.long()].to(acc)  # [P]
-        x = d[:, None] * feat.reshape(-1, C)[plan.ranks_feat.long()].to(acc)  # [P, C]
+        x = d[:, None] * feat.reshape(feat.shape[:-1].numel(), C)[plan.ranks_feat.long()].to(acc)  # [P, C]
         # the scan runs along the innermost axis of a [C, P] copy: torch's CUDA cumsum of [P, C] along dim 0 scans
         # each of the C columns serially (with it this op is about 200x slower than the index_add reference at the
         # bench's B = 1 on an H100)
