@@ -50,6 +50,9 @@ MODULES = {
     "table_presets": "dgbev_warp/config/table_presets.py",
     "losses": "dgbev_warp/model/losses.py",
     "difl": "dgbev_warp/dg/difl.py",
+    "grid": "dgbev_warp/grid.py",
+    "mat3": "dgbev_warp/ops/mat3.py",
+    "validate": "dgbev_warp/ops/validate.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -69,6 +72,7 @@ TESTS = [
     "tests/test_oracle_config_typing.py", "tests/test_stored_layout.py", "tests/test_table1_runner.py",
     "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
     "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
+    "tests/test_hostile_pool_ops.py", "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
 ]
 
 
@@ -96,7 +100,10 @@ def _copy_tree(work: Path) -> None:
         "source_paths": ["dgbev_warp"],
         "only_mutate": list(MODULES.values()),
         "also_copy": ["kernels", "docs", "README.md", "scripts", "train"],
-        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-q"],
+        # (torch.compile cannot trace through mutmut's trampolines in the geometry ops: those two tests are left out)
+        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-q",
+                                "--deselect", "tests/test_warp_perspective.py::test_torch_compile",
+                                "--deselect", "tests/test_frustum.py::test_torch_compile"],
         "pytest_add_cli_args_test_selection": TESTS,
         "process_isolation": "forkserver",  # torch is not fork-safe after the stats run
     }
