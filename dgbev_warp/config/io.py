@@ -11,6 +11,7 @@ from pathlib import Path
 from ..doc_files import short_repr as _r
 from ..typed_fields import typed as _typed
 from .compat import stored_defaults
+from .presets import METHOD_SWITCHES, apply_method
 from .schema import ExperimentConfig
 
 def to_dict(cfg: ExperimentConfig) -> dict:
@@ -37,7 +38,9 @@ def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
     """An :class:`ExperimentConfig` from nested mappings (a parsed config file): every value is checked against its
     field's declared type (:func:`~dgbev_warp.typed_fields.typed`: strict, no silent conversions), unknown keys
     are refused; a ``ValueError`` names the key. Values are checked by :meth:`ExperimentConfig.validate`. Missing keys take the dataclass defaults, or with ``stored=True`` (the config a
-    run or checkpoint was trained with) the behaviour of the code before the key existed (``STORED_DEFAULTS``)."""
+    run or checkpoint was trained with) the behaviour of the code before the key existed (``STORED_DEFAULTS``);
+    where ``d`` names its ``method``, a missing component switch (``METHOD_SWITCHES``: ``idd.enabled``, ...,
+    ``model.cam_convs``) takes that method's value (:func:`~dgbev_warp.config.presets.apply_method`)."""
     if stored and isinstance(d, dict):
         d = dict(d)
         for (section, key), value in STORED_DEFAULTS.items():
@@ -62,7 +65,13 @@ def from_dict(d: dict, stored: bool = False) -> ExperimentConfig:
                     build(t, values[f.name], key + ".") if is_dataclass(t) else _typed(values[f.name], t, key))
         return obj
 
-    return build(ExperimentConfig, d, "")
+    cfg = build(ExperimentConfig, d, "")
+    if "method" in d:
+        ref = apply_method(ExperimentConfig(), cfg.method)
+        for section, key in METHOD_SWITCHES:
+            if key not in d.get(section, {}):
+                setattr(getattr(cfg, section), key, getattr(getattr(ref, section), key))
+    return cfg
 
 
 def save_config(cfg: ExperimentConfig, path: Path) -> None:

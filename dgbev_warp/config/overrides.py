@@ -9,10 +9,15 @@ from .presets import apply_method
 from .schema import ExperimentConfig
 
 def apply_override(cfg: ExperimentConfig, assignment: str) -> None:
-    """Apply one ``section.field=value`` (or ``field=value`` for top-level fields) override in place."""
+    """Apply one ``section.field=value`` (or ``field=value`` for top-level fields) override in place. Whitespace
+    around the key and the value is not part of them."""
+    if not isinstance(assignment, str):
+        raise TypeError(f"config override must be a string section.key=value, got {type(assignment).__name__} "
+                        f"{assignment!r}")
     if "=" not in assignment:
         raise ValueError(f"config override must look like section.key=value, got {assignment!r}")
     key, value = assignment.split("=", 1)
+    value = value.strip()
     obj = cfg
     parts = key.strip().split(".")
     for p in parts[:-1]:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import typing
 
+from ..constants import METHODS
 from .schema import DataConfig, ExperimentConfig
 
 _TASKS = {"lyft2nus": ("lyft", "nuscenes"), "nus2lyft": ("nuscenes", "lyft"),
@@ -15,9 +16,16 @@ def _task(name: str, method: str = "dgbev") -> ExperimentConfig:
     return apply_method(cfg, method)
 
 
+# the (section, key) switches apply_method sets
+METHOD_SWITCHES = (("idd", "enabled"), ("dpa", "enabled"), ("difl", "enabled"), ("model", "cam_convs"))
+
+
 def apply_method(cfg: ExperimentConfig, method: str) -> ExperimentConfig:
     """Switch the DG-BEV components on (``dgbev``) or off (``source_only`` / ``oracle`` / ``camconvs``), and the
-    CAM-Convs maps on for ``camconvs`` only (trained on the source, like source only)."""
+    CAM-Convs maps on for ``camconvs`` only (trained on the source, like source only). A ``ValueError`` names an
+    unknown method (``cfg`` unchanged)."""
+    if not isinstance(method, str) or method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
     cfg.method = method
     on = method == "dgbev"
     cfg.idd.enabled = on
@@ -91,6 +99,10 @@ PRESETS: dict[str, typing.Callable[[], ExperimentConfig]] = {
 
 
 def get_preset(name: str) -> ExperimentConfig:
+    """A fresh config of the preset ``name`` (a key of :data:`PRESETS`, exactly); a ``ValueError`` lists the known
+    presets, a ``TypeError`` refuses a name that is not a string."""
+    if not isinstance(name, str):
+        raise TypeError(f"preset name must be a string, got {type(name).__name__} {name!r}")
     if name not in PRESETS:
         if str(name).endswith((".json", ".yaml", ".yml")) or "/" in str(name):
             raise ValueError(f"config file --cfg {name} does not exist (nor is it a preset name; known presets: "

@@ -55,7 +55,7 @@ class DataConfig:
     synth_seed: int = 0
     # renderer device: auto = the training device
     synth_device: str = _m("auto", resume="the device that renders the (same) synthetic data")
-    # (H, W); None = the rig's input size (training.input_size)
+    # (H, W), multiples of 16; None = the rig's input size (training.input_size)
     input_size: tuple[int, int] | None = _m(None, architecture=True)
     input_scale: float = _m(1.0, architecture=True)  # multiplies input_size (CPU presets train on small inputs)
     resize_delta: tuple[float, float] | None = None  # additive offsets at the native width (Rig.resize_range);

@@ -6,13 +6,17 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import fields, is_dataclass
 
 from ..constants import DATASETS, REFERENCE_WIDTH
 from ..doc_files import short_repr as _r
 from ..rigs import rig_digest
-from ..rigs.settings import MAX_INPUT_SIDE
+from ..rigs.settings import MAX_INPUT_SIDE, STRIDE
 from ..typed_fields import check_types as _check_types
+
+_DEVICE = re.compile(r"auto|cpu|cuda(:[0-9]+)?")  # train.device / data.synth_device (cuda:N: a GPU index)
+
 
 def validate_config(cfg):
     """``cfg`` (an :class:`~dgbev_warp.config.ExperimentConfig`) checked: every field's type (as
@@ -32,6 +36,9 @@ def validate_config(cfg):
                              f"different rigs with the same name {src.name!r}: predictions, tables and run "
                              f"folders are named by it, so one would overwrite the other; give one rig file "
                              f"another name")
+    for key, v in (("train.device", cfg.train.device), ("data.synth_device", cfg.data.synth_device)):
+        if not _DEVICE.fullmatch(v):
+            raise ValueError(f"{key} must be 'auto', 'cpu', 'cuda' or 'cuda:N' (N a GPU index >= 0), got {v!r}")
     if cfg.train.steps < 1 or cfg.train.batch_size < 1:
         raise ValueError("train.steps and train.batch_size must be >= 1")
     if cfg.train.compile != "off":
@@ -90,6 +97,9 @@ def _check_values(cfg, rigs) -> None:
     if d.input_size is not None and not all(1 <= v <= MAX_INPUT_SIDE for v in d.input_size):
         raise ValueError(f"data.input_size must be (H, W) of integers in [1, {MAX_INPUT_SIDE}], got "
                          f"{_r(d.input_size)}")
+    if d.input_size is not None and any(v % STRIDE for v in d.input_size):
+        raise ValueError(f"data.input_size must be (H, W) of multiples of {STRIDE} (the network stride; a rig "
+                         f"file's training.input_size too), got {_r(d.input_size)}")
     for rig in rigs.domains():
         hw = cfg.input_size_for(rig)
         if max(hw) > MAX_INPUT_SIDE:

@@ -19,20 +19,32 @@ from dgbev_warp.typed_fields import check_types
 __all__ = ["DPAConfig", "DIFLConfig", "uniform_thresholds"]
 
 
+# the largest |angle| of each DPA range, radians: a yaw or pitch of 90 degrees turns the optical axis into the image
+# plane (the homography sends the principal point to infinity), so those stay below pi/2; a roll turns the image
+# about the principal point, where a half turn either way covers every roll
+MAX_DPA_ANGLE = {"yaw_range": math.pi / 2, "pitch_range": math.pi / 2, "roll_range": math.pi}
+
+
 def _range(where: str, name: str, r) -> tuple[float, float]:
     if isinstance(r, bool):
         raise TypeError(f"{where}.{name} must be a float or a (lo, hi) pair of radians, got {r!r}")
     if isinstance(r, (int, float)):
         if not math.isfinite(r) or r < 0:
             raise ValueError(f"{where}.{name} must be a finite non-negative half-range in radians, got {r!r}")
-        return (-float(r), float(r))
-    if isinstance(r, (tuple, list)) and len(r) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                           for v in r):
+        lo, hi = -float(r), float(r)
+    elif isinstance(r, (tuple, list)) and len(r) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                             for v in r):
         lo, hi = float(r[0]), float(r[1])
         if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
             raise ValueError(f"{where}.{name} must be (lo, hi) of finite radians with lo <= hi, got {r!r}")
-        return (lo, hi)
-    raise TypeError(f"{where}.{name} must be a float or a (lo, hi) pair of radians, got {r!r}")
+    else:
+        raise TypeError(f"{where}.{name} must be a float or a (lo, hi) pair of radians, got {r!r}")
+    limit, reach = MAX_DPA_ANGLE[name], max(abs(lo), abs(hi))
+    if reach > limit or (reach == limit and name != "roll_range"):
+        bound = "at most pi" if name == "roll_range" else "below pi/2"
+        raise ValueError(f"{where}.{name} must stay {bound} ({limit:.4f}) radians either way (the paper's ranges are "
+                         f"0.01 to 0.08: radians, not degrees), got {r!r}")
+    return (lo, hi)
 
 
 def _positive(where: str, obj, names) -> None:
@@ -129,6 +141,9 @@ class DIFLConfig:
             except ValueError as exc:
                 raise ValueError(f"{where}.uniform must be (alpha, beta, K) with alpha < beta and K >= 1: {exc}") \
                     from None
+            if not self.uniform[0] > 0:
+                raise ValueError(f"{where}.uniform must have alpha > 0 (the thresholds are focal lengths in pixels), "
+                                 f"got {self.uniform!r}")
             if self.uniform[2] + 1 > MAX_DIFL_THRESHOLDS:
                 raise ValueError(f"{where}.uniform: at most {MAX_DIFL_THRESHOLDS} thresholds (K <= "
                                  f"{MAX_DIFL_THRESHOLDS - 1}), got K = {self.uniform[2]}")
@@ -137,6 +152,9 @@ class DIFLConfig:
             if len(t) < 1 or not all(math.isfinite(v) for v in t) or any(b <= a for a, b in zip(t, t[1:])):
                 raise ValueError(f"{where}.thresholds must be null (the training rig's) or at least one finite "
                                  f"number, strictly increasing, got {t!r}")
+            if t[0] <= 0:
+                raise ValueError(f"{where}.thresholds must be positive focal lengths in pixels (as a rig file's "
+                                 f"training.difl_thresholds), got {t!r}")
             if len(t) > MAX_DIFL_THRESHOLDS:
                 raise ValueError(f"{where}.thresholds: at most {MAX_DIFL_THRESHOLDS} thresholds, got {len(t)}")
         return self

@@ -77,6 +77,10 @@ class DetectorConfig:
             if not (all(math.isfinite(v) for v in (lo, hi, step)) and hi > lo and step > 0):
                 raise ValueError(f"{where}.{name} must be (min, max, step) of finite numbers with max > min and "
                                  f"step > 0, got {(lo, hi, step)!r}")
+            cells = (hi - lo) / step
+            if not (math.isfinite(cells) and math.isclose(cells, round(cells), rel_tol=1e-6) and round(cells) >= 1):
+                raise ValueError(f"{where}.{name} must span a whole number of cells ((max - min) / step = {cells:.6g}; "
+                                 f"the grid would reach past max), got {(lo, hi, step)!r}")
         lo, hi = self.metric_depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo and hi - lo >= self.depth_step):
             raise ValueError(f"{where}.metric_depth_range must be (min, max) in metres, finite, 0 <= min and max - "
