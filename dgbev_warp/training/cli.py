@@ -14,18 +14,78 @@ from .run_folder import RunFolderError, acquire_lock, check_name, clear_run, eva
 
 def _step_arg(text: str) -> int:
     """--stop-at: a step >= 1 (0 or less would write an untrained model's results)."""
-    v = int(text)
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a step >= 1 (an integer), got {text!r}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be a step >= 1, got {v}")
     return v
 
 
 def _seconds_arg(text: str) -> float:
-    """--budget-s: a positive finite number of seconds (0 or NaN used to mean no budget at all)."""
-    v = float(text)
+    """--budget-s: a positive finite number of seconds (0 or NaN would mean no budget at all)."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
     if not (0 < v < float("inf")):
         raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
     return v
+
+
+def _text_arg(text: str) -> str:
+    """A path, name or device: not empty (an empty value, e.g. an unset shell variable, is not the option left
+    out)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"must not be empty, got {text!r} (leave the option out for its default)")
+    return text
+
+
+def _list_arg(integers: bool = False):
+    """--pairs / --methods / --seeds: comma-separated entries, at least one, none twice (``integers``: each an
+    integer). Returns the text as given."""
+    def parse(text: str) -> str:
+        _text_arg(text)
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"no entries in {text!r} (comma-separated)")
+        if integers:
+            try:
+                items = [str(int(t)) for t in items]
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") from None
+        twice = sorted({t for t in items if items.count(t) > 1})
+        if twice:
+            raise argparse.ArgumentTypeError(f"lists {', '.join(repr(t) for t in twice)} twice in {text!r}; give each "
+                                             "entry once")
+        return text
+
+    return parse
+
+
+# the options of a single run and of --table1: each is refused in the other mode (where nothing reads it).
+# --out, --device and --no-progress apply to both.
+RUN_ONLY = ("--cfg", "--method", "--data-root", "--target-root", "--resume", "--eval-only", "--overwrite",
+            "--stop-at", "--no-eval", "--set")
+TABLE1_ONLY = ("--scale", "--pairs", "--seeds", "--methods", "--collect", "--budget-s")
+
+
+def check_mode(args: argparse.Namespace) -> None:
+    """A ``ValueError`` naming the options of ``args`` that its mode (``--table1`` or a single run) does not read."""
+    def given(flag: str) -> bool:
+        v = getattr(args, flag[2:].replace("-", "_") if flag != "--set" else "overrides")
+        return v not in (None, False, [])
+
+    if args.table1:
+        bad = [f for f in RUN_ONLY if given(f)]
+        if bad:
+            raise ValueError(f"{', '.join(bad)} {'does' if len(bad) == 1 else 'do'} not apply to --table1 (its cells "
+                             f"are the table1_<scale>_<pair> presets; --out, --device and --no-progress apply)")
+    else:
+        bad = [f for f in TABLE1_ONLY if given(f)]
+        if bad:
+            raise ValueError(f"{', '.join(bad)} only {'applies' if len(bad) == 1 else 'apply'} with --table1")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -33,18 +93,19 @@ def parse_args(argv=None) -> argparse.Namespace:
         prog="train/run.py",
         description="Train a BEVDepth-style detector on a source camera rig and evaluate it on source and target "
                     "(DG-BEV, source-only or oracle). Without --data-root the synthetic multi-rig world is used.")
-    p.add_argument("--cfg", help=f"preset name ({', '.join(sorted(PRESETS))}) or a config file (.json / .yaml) "
-                                 "written by an earlier run. Default: with --resume / --eval-only the checkpoint's own "
-                                 "config, else lyft2nus")
+    p.add_argument("--cfg", type=_text_arg,
+                   help=f"preset name ({', '.join(sorted(PRESETS))}) or a config file (.json / .yaml) written by an "
+                        "earlier run. Default: with --resume / --eval-only the checkpoint's own config, else lyft2nus")
     p.add_argument("--method", choices=METHODS, help="source_only | oracle (train on the target) | camconvs | dgbev")
-    p.add_argument("--data-root", help="source-domain data (nuScenes, Lyft or Waymo-v2 format)")
-    p.add_argument("--target-root", help="target-domain data (nuScenes, Lyft or Waymo-v2 format)")
-    p.add_argument("--device", help="auto | cpu | cuda | cuda:N")
-    p.add_argument("--out", help="run folder (default runs/<cfg>-<method>-<time>)")
-    p.add_argument("--resume", help="checkpoint to continue from, or 'auto' = <out>/checkpoints/last.pt (a new run "
-                                    "when there is none)")
-    p.add_argument("--eval-only", metavar="CKPT", help="skip training; evaluate this checkpoint (into a run folder: "
-                                                       "its config.json stays, the evaluation's is eval_config.json)")
+    p.add_argument("--data-root", type=_text_arg, help="source-domain data (nuScenes, Lyft or Waymo-v2 format)")
+    p.add_argument("--target-root", type=_text_arg, help="target-domain data (nuScenes, Lyft or Waymo-v2 format)")
+    p.add_argument("--device", type=_text_arg, help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--out", type=_text_arg, help="run folder (default runs/<cfg>-<method>-<time>)")
+    p.add_argument("--resume", type=_text_arg, help="checkpoint to continue from, or 'auto' = "
+                                                    "<out>/checkpoints/last.pt (a new run when there is none)")
+    p.add_argument("--eval-only", metavar="CKPT", type=_text_arg,
+                   help="skip training; evaluate this checkpoint (into a run folder: its config.json stays, the "
+                        "evaluation's is eval_config.json)")
     p.add_argument("--overwrite", action="store_true", help="replace the run an existing --out holds (without it, "
                                                             "such a folder is refused unless --resume continues it)")
     p.add_argument("--stop-at", type=_step_arg, metavar="STEP", help="stop training at this step (checkpointed; "
@@ -53,14 +114,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-eval", action="store_true", help="train (and checkpoint) only; skip the evaluation")
     p.add_argument("--table1", action="store_true",
                    help="run the paper's Table 1 (source-only, DG-BEV, Oracle per pair; dgbev_warp.training.table1)")
-    p.add_argument("--scale", choices=("cpu", "gpu"), default="cpu", help="--table1: the CPU or the GPU setting")
-    p.add_argument("--pairs", help="--table1: comma-separated pairs (lyft2nus,nus2lyft,nus2waymo,waymo2nus)")
-    p.add_argument("--seeds", help="--table1: comma-separated training seeds (default 0)")
-    p.add_argument("--methods", help="--table1: comma-separated methods (default oracle,source_only,camconvs,dgbev)")
+    p.add_argument("--scale", choices=("cpu", "gpu"), help="--table1: the CPU or the GPU setting (default cpu)")
+    p.add_argument("--pairs", type=_list_arg(),
+                   help="--table1: comma-separated pairs (lyft2nus,nus2lyft,nus2waymo,waymo2nus)")
+    p.add_argument("--seeds", type=_list_arg(integers=True), help="--table1: comma-separated training seeds (default 0)")
+    p.add_argument("--methods", type=_list_arg(),
+                   help="--table1: comma-separated methods (default oracle,source_only,camconvs,dgbev)")
     p.add_argument("--collect", action="store_true", help="--table1: write the tables from every finished cell in "
                                                           "--out; train nothing")
-    p.add_argument("--budget-s", type=_seconds_arg, help="--table1: stop (checkpointed) after this many seconds; the same "
-                                                  "command continues")
+    p.add_argument("--budget-s", type=_seconds_arg, help="--table1: stop (checkpointed) after this many seconds; the "
+                                                         "same command continues")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.steps=100 (repeatable); bare KEY=VALUE "
                         "arguments work too")
@@ -80,6 +143,9 @@ def base_config(spec: str):
     """``--cfg``: a config file (a path ending in .json / .yaml / .yml, or naming a folder) or a preset name."""
     path = Path(spec)
     if path.suffix in (".json", ".yaml", ".yml") or "/" in spec or "\\" in spec:
+        if path.is_dir():
+            raise ValueError(f"--cfg {spec} is a folder, not a config file (a run folder's config is "
+                             f"{path / 'config.json'})")
         if not path.is_file():
             raise FileNotFoundError(f"--cfg {spec}: config file {path} does not exist"
                                     + (" (it is not a preset name either)" if spec not in PRESETS else ""))
@@ -109,8 +175,33 @@ def build_config(args: argparse.Namespace, saved: dict | None = None):
         cfg.train.device = args.device
     for o in args.overrides:
         apply_override(cfg, o)
+    keys = {o.split("=", 1)[0].strip(): o.split("=", 1)[1].strip() for o in args.overrides}
+    for flag, value, key in (("--method", args.method, "method"), ("--data-root", args.data_root, "data.source_root"),
+                             ("--target-root", args.target_root, "data.target_root"),
+                             ("--device", args.device, "train.device")):
+        final = cfg.method if key == "method" else getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1])
+        if value and key in keys and final != value:
+            raise ValueError(f"{flag} {value} and --set {key}={keys[key]} disagree; give one of them")
+    _check_switched_off(cfg, keys)
     check_name(cfg.name)
     return cfg.validate()
+
+
+# settings of a DG component that the run reads with the component off too (the per-camera reports group the
+# cameras by the DIFL thresholds)
+USED_WHEN_OFF = ("difl.thresholds", "difl.uniform")
+
+
+def _check_switched_off(cfg, keys) -> None:
+    """A ``ValueError`` for an override (of ``keys``) of a setting of IDD, DPA or DIFL that ``cfg`` switches off:
+    that component is not built, so the value would change nothing."""
+    for key in keys:
+        section, _, name = key.partition(".")
+        if section in ("idd", "dpa", "difl") and name != "enabled" and key not in USED_WHEN_OFF \
+                and not getattr(cfg, section).enabled:
+            raise ValueError(f"--set {key}: {section}.enabled is false in this run (method {cfg.method}), so {key} "
+                             f"would change nothing; switch it on with --set {section}.enabled=true, or leave "
+                             f"{key} out")
 
 
 @dataclass
@@ -166,7 +257,25 @@ def plan_run(args: argparse.Namespace, out: Path | None) -> RunPlan:
         _check_resume_config(content, cfg, ck_path, out)
     elif mode == "eval":
         check_eval(saved, cfg, ck_path)
+    check_paths(cfg, evaluates=mode == "eval" or not args.no_eval)
     return RunPlan(cfg, mode, ck_path, content, note)
+
+
+def check_paths(cfg, evaluates: bool = True) -> None:
+    """The files a run reads that the config names, checked before any data is read or rendered: the data roots of
+    the domains it reads (the training domain's, and with ``evaluates`` the evaluated domains') and the backbone
+    weights. A ``FileNotFoundError`` names the key."""
+    d = cfg.data
+    domains = [cfg.train_dataset] + ([d.source, d.target] if evaluates else [])
+    for spec in dict.fromkeys(domains):
+        key, flag = ("source_root", "--data-root") if spec == d.source else ("target_root", "--target-root")
+        root = getattr(d, key)
+        if root is not None and not Path(root).exists():
+            raise FileNotFoundError(f"data.{key} ({flag}) {root} does not exist: the {spec} data is read from there")
+    w = cfg.model.backbone_weights
+    if w is not None and not Path(w).is_file():
+        what = "is a folder, not a file" if Path(w).is_dir() else "does not exist"
+        raise FileNotFoundError(f"model.backbone_weights {w} {what}: the backbone is initialised from it")
 
 
 def _check_resume_config(ck, cfg, path: Path, out) -> None:
@@ -215,9 +324,15 @@ def main(argv=None) -> int:
     from .trainer import NonFiniteLossError, Trainer
 
     args = parse_args(argv)
+    try:
+        check_mode(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.table1:
         from .table1 import main as table1_main
 
+        args.scale = args.scale or "cpu"
         return table1_main(args)
     try:
         plan = plan_run(args, Path(args.out) if args.out else None)
