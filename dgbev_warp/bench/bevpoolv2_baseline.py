@@ -42,7 +42,8 @@ from pathlib import Path
 
 import torch
 
-from dgbev_warp.ops.validate import check_index_array  # the op's own index checks
+from dgbev_warp.ops.bev_pool_v2 import check_lengths  # the op's own length and index checks
+from dgbev_warp.ops.validate import check_index_array
 
 __all__ = ["SOURCE", "bevpoolv2", "plan_args", "unavailable_reason", "load_library", "find_nvcc", "nvcc_version",
            "BuildError"]
@@ -415,13 +416,7 @@ def bevpoolv2(depth: torch.Tensor, feat: torch.Tensor, ranks_depth: torch.Tensor
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
         check_index_array(name, t, dev)
-    n = ranks_bev.shape[0]
-    if ranks_depth.shape[0] != n or ranks_feat.shape[0] != n:
-        raise ValueError(f"ranks_depth, ranks_feat and ranks_bev must have one length, got {ranks_depth.shape[0]}, "
-                         f"{ranks_feat.shape[0]}, {n}")
-    if interval_lengths.shape[0] != interval_starts.shape[0]:
-        raise ValueError(f"interval_lengths must have interval_starts' length {interval_starts.shape[0]}, got "
-                         f"{interval_lengths.shape[0]}")
+    check_lengths(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)
     n_cells = shape[0] * shape[1] * shape[2] * shape[3]
     for name, size in (("bev_feat_shape", n_cells * C), ("feat", feat.numel()), ("depth", depth.numel()),
                        ("interval_starts", interval_starts.shape[0] * C)):

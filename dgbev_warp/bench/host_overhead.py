@@ -33,11 +33,10 @@ def best_us(fn, calls: int = 3000, sync=None) -> float:
 def profile_calls(fn, dev, calls: int = 50) -> str:
     """torch.profiler over ``calls`` calls of ``fn`` (after warm-up): the top ops by host self-time per call, and on
     CUDA the synchronising calls of one more call (torch's sync debug mode) with the stack lines that made them."""
-    import traceback
-    import warnings
-
     import torch
     from torch.profiler import ProfilerActivity, profile
+
+    from dgbev_warp.bench.timing import sync_sites
 
     for _ in range(20):
         fn()
@@ -50,25 +49,10 @@ def profile_calls(fn, dev, calls: int = 50) -> str:
     rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:20]
     lines = [f"profile of {calls} calls, bev_pool forward + backward (reused plan): host self-time per call, us"]
     lines += [f"  {e.self_cpu_time_total / calls:8.1f}  {e.count / calls:5.1f}x  {e.key}" for e in rows]
+    sites = sync_sites(fn, dev)
     if dev.type == "cuda":
-        sites: dict[str, int] = {}
-
-        def keep(message, category, filename, lineno, file=None, line=None):
-            frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename]
-            site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:]))
-            sites[site or f"{filename}:{lineno}"] = sites.get(site or f"{filename}:{lineno}", 0) + 1
-
-        torch.cuda.synchronize(dev)
-        with warnings.catch_warnings():
-            warnings.simplefilter("always")
-            warnings.showwarning = keep
-            torch.cuda.set_sync_debug_mode("warn")
-            try:
-                fn()
-            finally:
-                torch.cuda.set_sync_debug_mode(0)
-        lines.append(f"host syncs in one call: {sum(sites.values())}")
-        lines += [f"  {n}  {site}" for site, n in sites.items()]
+        lines.append(f"host syncs in one call: {sum(sites.values()):g}")
+        lines += [f"  {n:g}  {site}" for site, n in sites.items()]
     return "\n".join(lines)
 
 

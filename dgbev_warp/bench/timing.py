@@ -94,3 +94,33 @@ def device_name(device: torch.device) -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def sync_sites(fn: Callable[[], object], device: torch.device, calls: int = 1) -> dict[str, float]:
+    """The host syncs per call of ``fn`` on CUDA ``device``, by the project's source lines that caused each (torch's
+    sync debug mode warns at every synchronising call: ``.item()``, ``.tolist()``, ``bool()``, ``nonzero``, a copy to
+    the host; the site is the innermost three project frames), averaged over ``calls`` calls, most frequent first.
+    Empty on the CPU, where nothing synchronises."""
+    import traceback
+    import warnings
+
+    if device.type != "cuda":
+        return {}
+    sites: dict[str, int] = {}
+
+    def keep(message, category, filename, lineno, file=None, line=None):
+        frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename or "/train/" in f.filename]
+        site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:])) or f"{filename}:{lineno}"
+        sites[site] = sites.get(site, 0) + 1
+
+    torch.cuda.synchronize(device)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = keep
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            for _ in range(calls):
+                fn()
+        finally:
+            torch.cuda.set_sync_debug_mode(0)
+    return {k: v / calls for k, v in sorted(sites.items(), key=lambda kv: -kv[1])}

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from dgbev_warp.bench.timing import device_name
+from dgbev_warp.bench.timing import device_name, sync_sites
 
 
 def profile_table(trainer, steps: int) -> str:
@@ -53,32 +53,9 @@ def phase_table(key_averages, steps: int) -> str:
 
 
 def sync_census(trainer, steps: int = 2) -> dict[str, float]:
-    """The host syncs per training step on CUDA, by the project's source lines that caused each (torch's sync debug
-    mode warns at every synchronising call: ``.item()``, ``.tolist()``, ``bool()``, ``nonzero``, a copy to the host);
-    over ``steps`` steps. Empty on the CPU, where nothing synchronises."""
-    import traceback
-    import warnings
-
-    if trainer.device.type != "cuda":
-        return {}
-    sites: dict[str, int] = {}
-
-    def keep(message, category, filename, lineno, file=None, line=None):
-        frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename or "/train/" in f.filename]
-        site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:])) or f"{filename}:{lineno}"
-        sites[site] = sites.get(site, 0) + 1
-
-    torch.cuda.synchronize(trainer.device)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = keep
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            for _ in range(steps):
-                trainer.train_step()
-        finally:
-            torch.cuda.set_sync_debug_mode(0)
-    return {k: v / steps for k, v in sorted(sites.items(), key=lambda kv: -kv[1])}
+    """The host syncs per training step on CUDA by source line (:func:`~dgbev_warp.bench.timing.sync_sites`), over
+    ``steps`` steps; empty on the CPU."""
+    return sync_sites(trainer.train_step, trainer.device, steps)
 
 
 def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None) -> dict:

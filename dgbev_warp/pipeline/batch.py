@@ -38,6 +38,8 @@ class ModelBatch:
     gt: list[dict]  # per sample, boxes in the augmented ego frame (CPU tensors: targets are assigned on the host)
     tokens: list[str]
     meta: list[dict]  # per sample: sample_token, cameras (original calibrations, image paths), raw ego-frame GT
+    # [B * N] int64 on the host: every training batch's focal-length pseudo-domains (any method; the run's histogram)
+    pseudo_domains: torch.Tensor | None = None
 
 
 def _check_cameras_on_host(host: "HostBatch") -> None:
@@ -165,8 +167,7 @@ class BatchBuilder:
         if with_depth_targets:
             depth_targets = self.dg.depth_targets(items, t_K, t_s2e, t_img_aug, (h_in // stride, w_in // stride),
                                                   stride, depth_scale, self.device, check=False)
-        domain_labels = self.dg.domain_labels(h_K, h_img_aug, w_in) if host.train else None
-        if domain_labels is not None:
-            domain_labels = to_device(domain_labels, self.device)
+        pseudo = self.dg.pseudo_domains(h_K, h_img_aug, w_in) if host.train else None  # [B * N], on the host
+        domain_labels = to_device(pseudo, self.device) if pseudo is not None and self.dg.cfg.difl.enabled else None
         return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, host.gts,
-                          [it["token"] for it in items], host.metas)
+                          [it["token"] for it in items], host.metas, pseudo)

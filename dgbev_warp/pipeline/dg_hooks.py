@@ -124,8 +124,13 @@ class DGHooks:
                                     self.difl_thresholds)
 
     def count_labels(self, K: torch.Tensor, img_aug: torch.Tensor) -> None:
-        """Add a training batch's cameras to :attr:`label_counts` (stays on the device: no host read)."""
-        c = torch.bincount(self.pseudo_domains(K, img_aug), minlength=len(self.difl_thresholds) + 1)
+        """Add a training batch's cameras to :attr:`label_counts` (on the tensors' device: no host read)."""
+        self.add_label_counts(self.pseudo_domains(K, img_aug))
+
+    def add_label_counts(self, labels: torch.Tensor) -> None:
+        """Add pseudo-domain ``labels`` (:meth:`pseudo_domains`, e.g. a training batch's ``pseudo_domains``) to
+        :attr:`label_counts`."""
+        c = torch.bincount(labels, minlength=len(self.difl_thresholds) + 1)
         self.label_counts = c if self.label_counts is None else self.label_counts + c
 
     def extra_losses(self, model, out: dict, batch, step: int) -> dict:

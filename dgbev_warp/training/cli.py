@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from dataclasses import dataclass
@@ -179,8 +180,7 @@ def build_config(args: argparse.Namespace, saved: dict | None = None):
     for flag, value, key in (("--method", args.method, "method"), ("--data-root", args.data_root, "data.source_root"),
                              ("--target-root", args.target_root, "data.target_root"),
                              ("--device", args.device, "train.device")):
-        final = cfg.method if key == "method" else getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1])
-        if value and key in keys and final != value:
+        if value and key in keys and functools.reduce(getattr, key.split("."), cfg) != value:
             raise ValueError(f"{flag} {value} and --set {key}={keys[key]} disagree; give one of them")
     _check_switched_off(cfg, keys)
     check_name(cfg.name)

@@ -252,8 +252,7 @@ class Trainer:
             self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
         with record_function("step/finish_batch"):
             batch = self.builder.finish(host, self.model.stride)
-        # the run's pseudo-domain histogram (any method), from the host's matrices (no device read)
-        self.dg.count_labels(torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float())
+        self.dg.add_label_counts(batch.pseudo_domains)  # the run's pseudo-domain histogram (any method; on the host)
         self.model.train()
         if cfg.model.freeze_bn:
             freeze_batchnorm(self.model)

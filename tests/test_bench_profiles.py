@@ -1,0 +1,43 @@
+"""The benches' profile tables: what they print is what the profiler measured for the ranges and ops named."""
+from __future__ import annotations
+
+import torch
+from torch.profiler import ProfilerActivity, profile, record_function
+
+from dgbev_warp.bench.host_overhead import profile_calls
+from dgbev_warp.bench.timing import sync_sites
+from dgbev_warp.bench.train_throughput import phase_table
+
+
+def test_phase_table_lists_the_step_and_detector_ranges_per_step():
+    x = torch.rand(64, 64)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(4):
+            with record_function("step/forward+loss"):
+                with record_function("detector/plan"):
+                    x @ x
+            with record_function("other/range"):
+                x + x
+    ka = prof.key_averages()
+    text = phase_table(ka, 4)
+    rows = {line.split()[0]: float(line.split()[1]) for line in text.splitlines()[1:]}
+    assert set(rows) == {"step/forward+loss", "detector/plan"}  # other ranges are not phases
+    fwd = next(e for e in ka if e.key == "step/forward+loss")
+    assert rows["step/forward+loss"] == round(fwd.cpu_time_total / 4 / 1e3, 2)  # host ms per step
+    assert rows["step/forward+loss"] >= rows["detector/plan"]  # the inner range is part of the outer
+
+
+def test_profile_calls_names_the_ops_a_call_spends_its_host_time_in():
+    x = torch.rand(32, 32)
+    text = profile_calls(lambda: torch.mm(x, x), torch.device("cpu"), calls=10)
+    lines = text.splitlines()
+    assert lines[0].startswith("profile of 10 calls")
+    mm = [line for line in lines[1:] if line.split()[-1] == "aten::mm"]
+    assert len(mm) == 1 and mm[0].split()[1] == "1.0x"  # one aten::mm per call
+    assert not any("host syncs" in line for line in lines)  # the sync census is CUDA's
+
+
+def test_sync_sites_is_empty_on_the_cpu_without_calling_the_function():
+    calls = []
+    assert sync_sites(lambda: calls.append(1), torch.device("cpu"), calls=3) == {}
+    assert calls == []  # nothing synchronises on the CPU: the census does not run the function there
