@@ -20,7 +20,10 @@ def test_phase_table_lists_the_step_and_detector_ranges_per_step():
                 x + x
     ka = prof.key_averages()
     text = phase_table(ka, 4)
-    rows = {line.split()[0]: float(line.split()[1]) for line in text.splitlines()[1:]}
+    body = text.splitlines()[1:]
+    rows = {line.split()[0]: float(line.split()[1]) for line in body}
+    assert len(body) == len(rows)  # one row per range
+    assert all(line.split()[3] == "-" for line in body)  # no GPU timeline on the CPU
     assert set(rows) == {"step/forward+loss", "detector/plan"}  # other ranges are not phases
     fwd = next(e for e in ka if e.key == "step/forward+loss")
     assert rows["step/forward+loss"] == round(fwd.cpu_time_total / 4 / 1e3, 2)  # host ms per step
@@ -41,3 +44,38 @@ def test_sync_sites_is_empty_on_the_cpu_without_calling_the_function():
     calls = []
     assert sync_sites(lambda: calls.append(1), torch.device("cpu"), calls=3) == {}
     assert calls == []  # nothing synchronises on the CPU: the census does not run the function there
+
+
+def test_backward_breakdown_times_the_body_where_it_runs_and_restores_the_program():
+    import time as _time
+
+    from dgbev_warp.bench.host_overhead import backward_breakdown
+
+    class Prog:  # a program whose backward body sleeps 2 ms: the breakdown must put that time inside the body
+        def backward_of(self, *args):
+            _time.sleep(0.002)
+            return None
+
+    prog = Prog()
+    seen = []
+
+    class Op(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x * 2
+
+        @staticmethod
+        def backward(ctx, g):
+            seen.append(prog.backward_of(g))
+            return g * 2
+
+    x = torch.rand(3, requires_grad=True)
+    text = backward_breakdown(lambda: torch.autograd.grad(Op.apply(x), x, torch.ones(3)), prog, torch.device("cpu"),
+                              calls=5)
+    values = [float(line.split()[-1]) for line in text.splitlines()[1:]]
+    assert len(values) == 4
+    body, direct = values[1], values[3]
+    assert 2000 <= body < 20000 and 2000 <= direct < 20000  # the sleep, in µs, inside autograd and outside
+    assert values[0] < 2000 and values[2] < 2000  # the forward and the hand-back do not hold the sleep
+    assert "backward_of" not in vars(prog)  # the timing wrapper is gone afterwards
+    assert len(seen) == 25  # 20 warm-up calls and 5 timed ones went through the wrapped body

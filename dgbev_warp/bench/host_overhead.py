@@ -56,6 +56,70 @@ def profile_calls(fn, dev, calls: int = 50) -> str:
     return "\n".join(lines)
 
 
+def backward_breakdown(fn, prog, dev, calls: int = 300) -> str:
+    """Where a forward + backward call ``fn`` of a reused plan spends its wall time, in median µs per call: until the
+    op's backward is entered (the forward, and torch handing the backward to its engine: on CUDA the engine's device
+    thread), inside it (``prog.backward_of``, timed where it runs), and after it returns (the engine handing the
+    gradients back); and the same body called on the caller's thread outside autograd. On CUDA a body much slower
+    inside the engine than outside is the device thread's cost, not the op's."""
+    import statistics
+    import threading
+
+    import torch
+
+    marks: list[float] = []
+    inner = prog.backward_of
+    threads: set[int] = set()
+    captured: list = []
+
+    def timed(*args):
+        captured[:] = args
+        marks.append(time.perf_counter())
+        try:
+            return inner(*args)
+        finally:
+            marks.append(time.perf_counter())
+            threads.add(threading.get_ident())
+
+    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+    prog.backward_of = timed
+    try:
+        for _ in range(20):
+            fn()
+        sync()
+        before, body, after = [], [], []
+        for _ in range(calls):
+            marks.clear()
+            t0 = time.perf_counter()
+            fn()
+            t1 = time.perf_counter()
+            before.append(marks[0] - t0)
+            body.append(marks[1] - marks[0])
+            after.append(t1 - marks[1])
+        sync()
+    finally:
+        del prog.backward_of
+    args = captured
+    direct = []
+    for _ in range(20):
+        inner(*args)
+    sync()
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        inner(*args)
+        direct.append(time.perf_counter() - t0)
+    sync()
+    med = lambda xs: statistics.median(xs) * 1e6  # noqa: E731
+    where = "the caller's thread" if threads == {threading.get_ident()} else "another thread (autograd's device thread)"
+    return "\n".join([
+        f"forward + backward of a reused plan, median of {calls} calls, us (the backward ran on {where}):",
+        f"  until the backward is entered (forward + hand-over): {med(before):8.1f}",
+        f"  the op's backward body, inside autograd:            {med(body):8.1f}",
+        f"  after it returns (hand-back, torch.autograd.grad):   {med(after):8.1f}",
+        f"  the same body called outside autograd:              {med(direct):8.1f}",
+    ])
+
+
 def main(argv=None) -> int:
     import argparse
     import functools
@@ -132,7 +196,10 @@ def main(argv=None) -> int:
     print(f"bev_pool_v2 (drop-in) fwd+bwd: "
           f"{timeit(lambda: torch.autograd.grad(bev_pool_v2(dg, fg, *v2), (dg, fg), g5), 1000):.1f} us/call")
     if args.profile:
-        print(profile_calls(lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl), dev))
+        step = lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl)  # noqa: E731
+        print(profile_calls(step, dev))
+        from dgbev_warp.ops.bev_pool import _program
+        print(backward_breakdown(step, _program(plan, dg.dtype, int(fg.shape[-1]), dev), dev))
     m = torch.randn(1, 6, 3, 3, device=dev) + 3 * torch.eye(3, device=dev)
     print(f"inverse_3x3 [1, 6, 3, 3] (the frustum op's): {timeit(lambda: inverse_3x3(m), 5000):.1f} us/call")
     return 0

@@ -43,12 +43,23 @@ def profile_table(trainer, steps: int) -> str:
 
 def phase_table(key_averages, steps: int) -> str:
     """The training step's phases (the ``step/`` and ``detector/`` ranges of ``Trainer.train_step`` and
-    ``Detector.forward``): host time per step, and on CUDA the device time of the kernels they queued."""
-    rows = [e for e in key_averages if e.key.startswith(("step/", "detector/"))]
-    lines = [f"phases per step (host ms, device ms; {steps} steps):"]
-    for e in sorted(rows, key=lambda e: e.key):
-        dev_us = getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))
-        lines.append(f"  {e.key:<28} {e.cpu_time_total / steps / 1e3:8.2f} {dev_us / steps / 1e3:8.2f}")
+    ``Detector.forward``), one row each: host time per step, the device time of the kernels the range queued, and on
+    CUDA the range's span on the GPU's timeline (the profiler's second event of the same name: from the first of its
+    kernels to the end of the last, gaps included)."""
+    host: dict[str, list] = {}
+    for e in key_averages:
+        if e.key.startswith(("step/", "detector/")):
+            host.setdefault(e.key, []).append(e)
+    lines = [f"phases per step (ms; {steps} steps): host, kernels, GPU span"]
+    for key in sorted(host):
+        events = host[key]
+        dev = lambda e: getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))  # noqa: E731
+        cpu_side = [e for e in events if e.cpu_time_total > 0] or events[:1]
+        gpu_side = [e for e in events if e.cpu_time_total == 0 and dev(e) > 0]
+        host_ms = sum(e.cpu_time_total for e in cpu_side) / steps / 1e3
+        kernels_ms = sum(dev(e) for e in cpu_side) / steps / 1e3
+        span = f"{sum(dev(e) for e in gpu_side) / steps / 1e3:8.2f}" if gpu_side else f"{'-':>8}"
+        lines.append(f"  {key:<28} {host_ms:8.2f} {kernels_ms:8.2f} {span}")
     return "\n".join(lines)
 
 

@@ -37,7 +37,7 @@ def box_l1_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
     ``pred, target, weights [T, code]``."""
     with torch.autocast(device_type=pred.device.type, enabled=False):
         diff = (pred.float() - target.float()).abs() * weights.float() * code_weights.float().to(pred.device)
-        num = reduce_mean(torch.tensor(float(pred.shape[0]), device=pred.device))
+        num = reduce_mean(torch.full((), float(pred.shape[0]), device=pred.device))  # a fill: no host-to-device copy
         return diff.sum() / num.clamp(min=1.0)
 
 
