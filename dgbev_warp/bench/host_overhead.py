@@ -199,7 +199,11 @@ def main(argv=None) -> int:
         step = lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl)  # noqa: E731
         print(profile_calls(step, dev))
         from dgbev_warp.ops.bev_pool import _program
-        print(backward_breakdown(step, _program(plan, dg.dtype, int(fg.shape[-1]), dev), dev))
+        prog = _program(plan, dg.dtype, int(fg.shape[-1]), dev)
+        print(backward_breakdown(step, prog, dev))
+        w = torch.empty(prog.runs.shape[1], dtype=torch.float32, device=dev)
+        print(f"one recorded Warp launch (the plan's run weights): {timeit(lambda: prog.weights(depth, w)):.1f} us/call; "
+              f"one torch launch (fill_): {timeit(lambda: w.fill_(0.0)):.1f} us/call")
     m = torch.randn(1, 6, 3, 3, device=dev) + 3 * torch.eye(3, device=dev)
     print(f"inverse_3x3 [1, 6, 3, 3] (the frustum op's): {timeit(lambda: inverse_3x3(m), 5000):.1f} us/call")
     return 0
