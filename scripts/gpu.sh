@@ -2,8 +2,9 @@
 # The CUDA measurements of docs/benchmarks.md on one GPU machine, one stage per command (each fits 10 minutes):
 #
 #   bash scripts/gpu.sh tests [PYTEST ARGS]       # the CUDA tests (default: -k cuda tests)        -> pytest_cuda.txt
-#                                                 # (T_JOBS=N: one pytest process per test file, N at a time,
-#                                                 # all within T_TEST seconds)
+#                                                 # (T_JOBS=N: one pytest process per test file that has a
+#                                                 # selected test, N at a time, all within T_TEST seconds;
+#                                                 # each file's outcome -> pytest_files.txt)
 #   bash scripts/gpu.sh bench [pool,frustum,warp]  # the op benchmarks, the pooling ops' host time per call, the
 #                                                 # pooling-kernel sweep and the renderer -> bench_cuda.json/.txt,
 #                                                 # host_overhead_cuda.txt, pool_sweep.txt, render_cuda.txt; pool
@@ -92,23 +93,37 @@ tests)
   else  # one pytest process per test file, T_JOBS at a time (the kernels compile side by side); options go to each
     opts=(); files=()
     for a in "$@"; do
-      if [ -d "$a" ]; then files+=("$a"/test_*.py); elif [ -f "$a" ]; then files+=("$a"); else opts+=("$a"); fi
+      if [ -d "$a" ]; then files+=("$a"/test_*.py); elif [ -f "$a" ]; then files+=("$a")
+      elif [ "$a" != "-q" ]; then opts+=("$a"); fi  # (-q is this stage's own: twice, pytest prints no summary line)
     done
+    # only the files with a selected test: one collection here instead of a process per file that selects nothing
+    # (with -k cuda most files; each would still import torch and Warp)
+    if [ "${#files[@]}" -gt 1 ]; then
+      mapfile -t picked < <(timeout 180 python3 -m pytest --collect-only -q -p no:cacheprovider "${opts[@]}" "${files[@]}" \
+                            2>/dev/null | grep -oE '^[^ :]+\.py' | sort -u)
+      [ "${#picked[@]}" -gt 0 ] && { echo "files with selected tests: ${#picked[@]} of ${#files[@]}"; files=("${picked[@]}"); }
+    fi
     mkdir -p "$out/pytest_parts"; : > "$out/pytest_cuda.txt"
     deadline=$((SECONDS + ${T_TEST:-300}))  # the whole stage's limit: each file gets the time left
     for f in "${files[@]}"; do
       while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do wait -n; done
-      left=$((deadline - SECONDS)); [ "$left" -gt 5 ] || { echo "$f: not run (T_TEST used up)" >&2; continue; }
-      timeout "$left" python3 -m pytest -q -p no:cacheprovider "${opts[@]}" "$f" \
-        > "$out/pytest_parts/$(basename "$f" .py).txt" 2>&1 &
+      left=$((deadline - SECONDS)); [ "$left" -gt 5 ] || continue
+      part=$out/pytest_parts/$(basename "$f" .py)
+      { timeout "$left" python3 -m pytest -q -p no:cacheprovider "${opts[@]}" "$f" > "$part.txt" 2>&1; echo $? > "$part.rc"; } &
     done
     wait
-    for f in "${files[@]}"; do
-      part=$out/pytest_parts/$(basename "$f" .py).txt
-      if [ ! -f "$part" ]; then echo "$f: not run (T_TEST used up)"
-      elif grep -q " in [0-9.]*s" <(tail -1 "$part"); then echo "$f: $(tail -1 "$part")"
-      else echo "$f: stopped by T_TEST"; fi
-    done | grep -v ": [0-9]* deselected in \|: no tests ran"
+    for f in "${files[@]}"; do  # by pytest's exit status: 0 passed, 1 failed, 5 nothing selected, 124 the time limit
+      part=$out/pytest_parts/$(basename "$f" .py)
+      summary=$(grep -E " in [0-9.]+s" "$part.txt" 2>/dev/null | tail -1)
+      case "$(cat "$part.rc" 2>/dev/null || echo none)" in
+        none) echo "$f: not run (T_TEST used up)" ;;
+        0) echo "$f: passed${summary:+ ($summary)}" ;;
+        5) ;;
+        124|137) echo "$f: stopped by T_TEST" ;;
+        1) echo "$f: FAILED${summary:+ ($summary)}" ;;
+        *) echo "$f: error (exit $(cat "$part.rc"))" ;;
+      esac
+    done | tee "$out/pytest_files.txt"
     for f in "${files[@]}"; do cat "$out/pytest_parts/$(basename "$f" .py).txt" 2>/dev/null; done > "$out/pytest_cuda.txt"
     grep -h "^FAILED\|^ERROR" "$out/pytest_cuda.txt" | cut -c1-200 | head -30
     rm -rf "$out/pytest_parts"
