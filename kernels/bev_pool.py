@@ -263,6 +263,60 @@ def run_grad_depth_vec4_kernel(
         grad_depth[ranks_depth[s + k]] = value
 
 
+@wp.kernel
+def run_grad_depth_weight_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
+    ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel (cell order)
+    feat_start: wp.array(dtype=wp.int32),  # [R], first point of each run in pixel order
+    feat_len: wp.array(dtype=wp.int32),  # [R]
+    covered: wp.array(dtype=wp.uint8),  # [B*N*D*fH*fW], 1 where a point of some run reads that depth entry
+    quads: wp.int32,
+    n_runs: wp.int32,
+    offset: wp.int32,  # the first item of this launch (a CPU part's range starts there)
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, every entry written
+    w: wp.array(dtype=Any),  # [R] run weights in pixel order (accumulator type)
+):
+    # The backward's first launch, three item ranges: [0, R) the depth gradient of run t (run_grad_depth_vec4_kernel),
+    # [R, 2R) the weight of pixel-order run t - R (run_weight_kernel), [2R, 2R + n_depth) a zero for every depth entry
+    # no run covers (so grad_depth needs no fill). The ranges write disjoint entries.
+    t = wp.tid() + offset
+    if t < n_runs:
+        g = runs[2, t] * quads
+        h = runs[3, t] * quads
+        a0 = wp.float32(0.0)
+        a1 = wp.float32(0.0)
+        a2 = wp.float32(0.0)
+        a3 = wp.float32(0.0)
+        q = int(0)
+        while q + 4 <= quads:
+            a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
+            a1 += wp.dot(wp.vec4f(grad_out[g + q + 1]), wp.vec4f(feat[h + q + 1]))
+            a2 += wp.dot(wp.vec4f(grad_out[g + q + 2]), wp.vec4f(feat[h + q + 2]))
+            a3 += wp.dot(wp.vec4f(grad_out[g + q + 3]), wp.vec4f(feat[h + q + 3]))
+            q += 4
+        while q < quads:
+            a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
+            q += 1
+        value = grad_depth.dtype((a0 + a1) + (a2 + a3))
+        s = runs[0, t]
+        for k in range(runs[1, t]):
+            grad_depth[ranks_depth[s + k]] = value
+    elif t < 2 * n_runs:
+        j = t - n_runs
+        s = feat_start[j]
+        acc = w.dtype(0.0)
+        for k in range(feat_len[j]):
+            acc += w.dtype(depth[ranks_depth[s + k]])
+        w[j] = acc
+    else:
+        e = t - 2 * n_runs
+        if covered[e] == wp.uint8(0):
+            grad_depth[e] = grad_depth.dtype(0.0)
+
+
 # ---- bev_pool_v2 on BEVDet's arrays as given: every index checked in the kernel, flags instead of out-of-range access ----
 # v2_flags slots (int32, set to 1 by any thread that finds the violation; the op names the array of each slot):
 V2_FLAG_NAMES = (

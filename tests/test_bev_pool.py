@@ -515,3 +515,38 @@ def test_interval_schedule_is_the_loop_over_intervals(max_chunk, seed):
     for got, want in ((direct, want_d), (chunks, want_c), (long, want_l)):
         assert got.dtype == torch.int32 and got.shape == (3, len(want))
         assert [tuple(c) for c in got.T.tolist()] == want
+
+
+@pytest.mark.parametrize("kind", ["built", "from_bevdet"])
+@pytest.mark.parametrize("shape", [(1, 1, 4, 3, 5), (2, 2, 6, 8, 9)])
+def test_depth_gradient_is_zero_where_no_point_is_kept(device, shape, kind):
+    """The eager backward writes every depth entry without a fill first (a zero wherever no run reads): entries of
+    points outside the grid must come back exactly zero however the gradient's memory was used before. The memory of
+    a NaN-filled tensor of the gradient's size is freed just before each backward, so that an entry left unwritten
+    would show NaN (or the earlier call's values)."""
+    torch.manual_seed(5)
+    C = 8
+    depth0, feat0, geom = make_inputs(shape, C, device, "random")
+    plan = build_pool_plan(geom, GRID)
+    if kind == "from_bevdet":  # the same arrays through BEVDet's entry (its covered entries derived from the ranks)
+        from dgbev_warp.ops.bev_pool import plan_from_bevdet
+        b, nz, ny, nx = plan.bev_shape
+        plan = plan_from_bevdet(shape, plan.ranks_depth.clone(), plan.ranks_feat.clone(), plan.ranks_bev.clone(),
+                                (b, nz, ny, nx, C), plan.interval_starts.clone(), plan.interval_lengths.clone())
+    kept = torch.zeros(depth0.numel(), dtype=torch.bool, device=device)
+    kept[plan.ranks_depth.long()] = True
+    assert 0 < int(kept.sum()) < depth0.numel()  # some points outside: entries no run covers
+    for trial in range(3):
+        d, f = depth0.clone().requires_grad_(), feat0.clone().requires_grad_()
+        out = bev_pool(d, f, plan)
+        g = torch.randn_like(out) * (trial + 1)
+        poison = torch.full_like(depth0, float("nan"))
+        del poison
+        gd, gf = torch.autograd.grad(out, (d, f), g)
+        assert torch.isfinite(gd).all() and torch.isfinite(gf).all()
+        assert torch.count_nonzero(gd.reshape(-1)[~kept]) == 0
+        d2, f2 = depth0.clone().requires_grad_(), feat0.clone().requires_grad_()
+        ref = bev_pool_reference(d2, f2, geom, GRID)
+        rd, rf = torch.autograd.grad(ref, (d2, f2), g)
+        torch.testing.assert_close(gd, rd, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(gf, rf, rtol=1e-5, atol=1e-5)

@@ -340,53 +340,50 @@ class _Program:
                              *self.plan._feat_runs(), need_depth, need_feat)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
-        if not self.recorded:
-            return _bwd_impl(grad_out, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
+        if not self.recorded or not (need_depth and need_feat):  # (one gradient only: the custom op's body)
+            rows = grad_out if grad_out.dim() == 2 else _to_rows(grad_out, self.plan.bev_shape, self.C)
+            return _bwd_impl(rows, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
                              need_feat)
         if self._bwd is None:
             self._bwd = self._record_bwd()
-        depth_launch, weight_launch, sum_launch = self._bwd
+        first, sum_launch = self._bwd
         grad_out, feat = aligned(grad_out), aligned(feat)
-        grad_depth = grad_feat = None  # (what is not asked for is not computed)
-        if need_depth:
-            grad_depth = torch.zeros_like(depth)  # (depth bins outside the grid keep their zero)
-            depth_launch(grad_out, feat, grad_depth)
-        if need_feat:
-            grad_feat = torch.empty_like(feat)  # every pixel's row is written
-            w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
-            weight_launch(depth, w)
-            sum_launch(w, grad_out, grad_feat)
+        grad_depth = torch.empty_like(depth)  # every entry written: the runs' bins and a zero in all others
+        grad_feat = torch.empty_like(feat)  # every pixel's row is written
+        w = torch.empty(self.runs.shape[1], dtype=torch.float32, device=self.device)
+        first(grad_out, feat, depth, grad_depth, w)  # the depth gradient, the run weights by pixel, the zeros
+        sum_launch(w, grad_out, grad_feat)
         return grad_depth, grad_feat
 
     def _record_bwd(self):
+        """The backward's two launches: :func:`run_grad_depth_weight_vec4_kernel` over the runs (depth gradient), the
+        pixel-sorted runs (their weights) and every depth entry (zeros where no run reads), then the feature
+        gradient's sums over the runs by pixel."""
         C, dev = self.C, self.device
         feat_runs = self.plan._feat_runs()[0]
         groups = self.plan._pixel_rows()  # [3, every feature pixel] (built with the pixel-sorted runs)
+        covered = self.plan._covered()  # [B*N*D*fH*fW] uint8
         quads, R = C // 4, self.runs.shape[1]
+        n_depth = covered.shape[0]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
         f32 = torch.empty(0, dtype=torch.float32, device=dev)
         v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
         runs, rd = self.runs, self.ranks_depth
-        kept = self._bwd_arrays = [feat_runs, groups]  # (+ the parts' run columns, copied contiguous below)
+        self._bwd_arrays = [feat_runs, groups, covered]
 
-        def run_columns(a, b):
-            if a == 0 and b == R:
-                return runs
-            kept.append(runs[:, a:b].contiguous())
-            return kept[-1]
+        def work():  # cost per item: a run's quads and points, a pixel-order run's points, one byte per depth entry
+            return torch.cat([runs[1] + quads, feat_runs[1], torch.ones(n_depth, dtype=runs.dtype, device=dev)])
 
-        depth_launch = self._bind(K.run_grad_depth_vec4_kernel, R, 1,
-                                  lambda a, b: [v(stub), v(stub), rd, run_columns(a, b), quads, stub],
-                                  {0: 4, 1: 4, 5: 1}, work=lambda: runs[1] + quads)
-        weight_launch = self._bind(K.run_weight_kernel, R, 1,
-                                   lambda a, b: [stub, rd, feat_runs[0][a:b], feat_runs[1][a:b], f32],
-                                   {0: 1, 4: 1}, sliced={1: 1}, work=lambda: feat_runs[1])
+        first = self._bind(K.run_grad_depth_weight_vec4_kernel, 2 * R + n_depth, 1,
+                           lambda a, b: [v(stub), v(stub), stub, rd, runs, feat_runs[0], feat_runs[1], covered, quads,
+                                         R, a, stub, f32],
+                           {0: 4, 1: 4, 2: 1, 11: 1, 12: 1}, work=work)
         sum_kernel, per_row = _sum_kernel(dev, C)
         sum_launch = self._bind(sum_kernel, groups.shape[1], per_row,
                                 lambda a, b: [f32, v(stub), feat_runs[2], groups[0][a:b], groups[1][a:b],
                                               groups[2][a:b], quads, v(stub)],
                                 {0: 1, 1: 4, 7: 4}, work=lambda: groups[1] + 1)
-        return depth_launch, weight_launch, sum_launch
+        return first, sum_launch
 
 
 def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:

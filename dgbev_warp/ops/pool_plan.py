@@ -268,8 +268,18 @@ class PoolPlan:
                 fr = tuple(runs_by_pixel(runs))
                 B, N, D, fH, fW = self.input_shape
                 self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW)
+                if "covered" not in self._cache:
+                    covered = torch.zeros(B * N * D * fH * fW, dtype=torch.uint8, device=self.device)
+                    covered[self._kernel_ranks()[0].long()] = 1
+                    self._cache["covered"] = covered
                 self._cache["feat_runs"] = fr
         return fr
+
+    def _covered(self) -> torch.Tensor:
+        """``[B*N*D*fH*fW]`` uint8: 1 for the depth entries a point of the plan reads (built with the pixel-sorted
+        runs), so that the backward writes a zero into every other entry instead of filling the gradient first."""
+        self._feat_runs()
+        return self._cache["covered"]
 
     def runs(self) -> torch.Tensor:
         """:func:`runs_of` the points: ``[4, R]`` rows start, length, cell, pixel (cell order). Built once and cached
@@ -335,7 +345,7 @@ class PoolPlan:
     def _seal(self) -> None:
         """Mark the current state as valid: the kernels' private copy of ``ranks`` is taken now, and derived arrays
         built before are dropped."""
-        for key in ("runs", "schedule", "cell_rows", "feat_runs", "pixel_rows", "kranks", "programs"):
+        for key in ("runs", "schedule", "cell_rows", "feat_runs", "pixel_rows", "covered", "kranks", "programs"):
             self._cache.pop(key, None)
         with _tracked_tensors():
             self._cache["kranks"] = self.ranks.clone()
@@ -554,4 +564,6 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
             max_chunk=max_chunk,
         )
         plan._seal()  # in range by construction: kept points only, cells clamped to the grid
+        # the depth entries the plan reads, in depth's layout [B, N, D, fH, fW] (what _covered() would build)
+        plan._cache["covered"] = inside.view(B * N, HW, D).transpose(1, 2).reshape(-1).view(torch.uint8)
     return plan
