@@ -345,3 +345,34 @@ def test_empty_depth_or_feat_with_ranks_is_refused(device):
         bev_pool_v2(depth.new_zeros(0), feat, *ranks)
     with pytest.raises(ValueError, match="feat is empty"):
         bev_pool_v2(depth, feat.new_zeros(0, 4), *ranks)
+
+
+@pytest.mark.parametrize("dtype,C", [(torch.float32, 8), (torch.float32, 5), (torch.float64, 4)])
+def test_feature_gradient_is_zero_for_rows_no_point_reads(device, dtype, C):
+    """The feature gradient is written row by row without a fill first: a feature row that no point reads (all of
+    its depth bins outside the grid) must come back exactly zero however its memory was used before. The memory of a
+    NaN-filled tensor of the gradient's size is freed just before each backward."""
+    torch.manual_seed(11)
+    depth0, feat0, plan, ranks = make_case(device, dtype, shape=(1, 2, 2, 3, 4), C=C)
+    B, N, D, fH, fW = depth0.shape
+    read = torch.zeros(B * N * fH * fW, dtype=torch.bool, device=device)
+    read[plan.ranks_feat.long()] = True
+    assert 0 < int(read.sum()) < read.numel(), "the case needs rows read and rows not read"
+    for trial in range(3):
+        d, f = depth0.clone().requires_grad_(), feat0.clone().requires_grad_()
+        out = bev_pool_v2(d, f, *ranks)
+        g = torch.randn_like(out) * (trial + 1)
+        poison = torch.full_like(feat0, float("nan"))
+        del poison
+        gd, gf = torch.autograd.grad(out, (d, f), g)
+        rows = gf.reshape(-1, C)
+        assert torch.isfinite(rows).all()
+        assert torch.count_nonzero(rows[~read]) == 0
+        # by hand, per point p: grad_feat[rf] += depth[rd] * g[rb], grad_depth[rd] += <feat[rf], g[rb]> (float64)
+        gc = g.double().permute(0, 2, 3, 4, 1).reshape(-1, C)  # [cells, C]
+        rd_, rf_, rb_ = (plan.ranks_depth.long(), plan.ranks_feat.long(), plan.ranks_bev.long())
+        dd, ff = depth0.double().reshape(-1), feat0.double().reshape(-1, C)
+        want_f = torch.zeros_like(ff).index_add_(0, rf_, dd[rd_, None] * gc[rb_])
+        want_d = torch.zeros_like(dd).index_add_(0, rd_, (ff[rf_] * gc[rb_]).sum(1))
+        torch.testing.assert_close(rows.double(), want_f, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(gd.double().reshape(-1), want_d, rtol=1e-5, atol=1e-5)

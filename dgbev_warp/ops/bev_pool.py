@@ -33,7 +33,8 @@ set (``_Program``; on the CPU a launch calls its kernel directly with one argume
 launch of enough items runs as ``torch.get_num_threads()`` concurrent parts over item ranges of about equal work,
 :class:`~dgbev_warp.warp_runtime.PartedLaunch`: every kernel of the plan path writes disjoint rows, so the parts
 give one launch's results bit for bit), so a call checks its inputs, compares the plan's seal, allocates the output (its schedule writes every cell, so there is
-no zero fill; with grad, the gradients asked for) and sets the changing pointers of its recorded launches;
+no zero fill; with grad, the gradients, also written whole) and sets the changing pointers of its recorded launches
+(two for the forward, two for the backward);
 ``docs/benchmarks.md`` has the measurements.
 
 CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
@@ -245,10 +246,12 @@ _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 class _Program:
     """The launches of one plan for one (dtype, C, device, thread) in eager mode, for four-vector rows: recorded once
     with the plan's arrays set (:class:`~dgbev_warp.warp_runtime.BoundLaunch`), so that a call sets only depth, feat,
-    the run weights and the outputs. The same kernels and the same sums, in the same order, as :func:`_fwd_impl` /
-    :func:`_bwd_impl`, so the same results bit for bit; the sums' schedules also cover the rows without runs (cells,
-    feature pixels), written as zeros, so that the outputs need no zero fill. Other rows (float64, C % 4 != 0) go
-    through those functions."""
+    the run weights and the outputs. The same sums, in the same order, as :func:`_fwd_impl` / :func:`_bwd_impl`, so
+    the same results bit for bit. No output needs a zero fill: the sums' schedules also cover the rows without runs
+    (cells, feature pixels), written as zeros, and the backward's first launch
+    (:func:`run_grad_depth_weight_vec4_kernel`: the depth gradient, the pixel-order run weights) writes a zero into
+    every depth entry no run reads; the feature gradient's sums are the second. Other rows (float64, C % 4 != 0) and
+    a backward of one input only go through those functions."""
 
     def __init__(self, plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
