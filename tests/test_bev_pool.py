@@ -550,3 +550,27 @@ def test_depth_gradient_is_zero_where_no_point_is_kept(device, shape, kind):
         rd, rf = torch.autograd.grad(ref, (d2, f2), g)
         torch.testing.assert_close(gd, rd, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(gf, rf, rtol=1e-5, atol=1e-5)
+
+
+def test_backward_too_large_for_one_launch_goes_through_the_ops_body(device, monkeypatch):
+    """A plan whose backward would need more than 2**31-1 items in its first launch (two per run and one per depth
+    entry) takes the custom op's body instead: the same gradients bit for bit. The limit is lowered here so that a
+    small plan crosses it."""
+    import importlib
+
+    bp = importlib.import_module("dgbev_warp.ops.bev_pool")  # (the package's bev_pool attribute is the function)
+    torch.manual_seed(2)
+    depth0, feat0, geom = make_inputs((2, 2, 5, 3, 4), 8, device, "random")
+    g = None
+    grads = []
+    for limit in (bp._MAX_ITEMS, 10):
+        monkeypatch.setattr(bp, "_MAX_ITEMS", limit)
+        plan = build_pool_plan(geom, GRID)
+        d, f = depth0.clone().requires_grad_(), feat0.clone().requires_grad_()
+        out = bev_pool(d, f, plan)
+        g = torch.randn_like(out) if g is None else g
+        grads.append(torch.autograd.grad(out, (d, f), g))
+        prog = bp._program(plan, torch.float32, 8, depth0.device)
+        assert prog.fused_bwd == (limit > 10) and (prog._bwd is not None) == (limit > 10)
+    for a, b in zip(*grads):
+        assert torch.equal(a, b)

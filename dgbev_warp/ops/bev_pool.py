@@ -51,6 +51,7 @@ Layers: Warp kernels in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp
 """
 from __future__ import annotations
 
+import math
 import threading
 
 import torch
@@ -75,6 +76,7 @@ __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"
 
 SUPPORTED_DTYPES = POOL_FLOATS
 _INT32_MAX = 2**31 - 1
+_MAX_ITEMS = _INT32_MAX  # items of one launch (int32 thread numbers)
 
 
 def _zero(dtype: torch.dtype):
@@ -263,6 +265,8 @@ class _Program:
         self.schedule = plan._schedule()
         self.v4 = _vec4(dtype, C)
         self.recorded = self.v4 is not None and self.runs.shape[1] > 0
+        # the backward's first launch has an item per run (twice) and per depth entry: int32 item numbers
+        self.fused_bwd = 2 * self.runs.shape[1] + math.prod(plan.input_shape) <= _MAX_ITEMS
         self._bwd = None
         if not self.recorded:
             return
@@ -343,7 +347,7 @@ class _Program:
                              *self.plan._feat_runs(), need_depth, need_feat)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
-        if not self.recorded or not (need_depth and need_feat):  # (one gradient only: the custom op's body)
+        if not (self.recorded and self.fused_bwd and need_depth and need_feat):  # (one gradient only: the op's body)
             rows = grad_out if grad_out.dim() == 2 else _to_rows(grad_out, self.plan.bev_shape, self.C)
             return _bwd_impl(rows, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
                              need_feat)
