@@ -101,7 +101,11 @@ tests)
     if [ "${#files[@]}" -gt 1 ]; then
       mapfile -t picked < <(timeout 180 python3 -m pytest --collect-only -q -p no:cacheprovider "${opts[@]}" "${files[@]}" \
                             2>/dev/null | grep -oE '^[^ :]+\.py' | sort -u)
-      [ "${#picked[@]}" -gt 0 ] && { echo "files with selected tests: ${#picked[@]} of ${#files[@]}"; files=("${picked[@]}"); }
+      kept=()  # (pytest names them from its rootdir: matched to the files as given by their path's end)
+      for f in "${files[@]}"; do
+        for p in "${picked[@]}"; do [ "$f" = "$p" ] || [[ "$f" == */"$p" ]] && { kept+=("$f"); break; }; done
+      done
+      [ "${#kept[@]}" -gt 0 ] && { echo "files with selected tests: ${#kept[@]} of ${#files[@]}"; files=("${kept[@]}"); }
     fi
     mkdir -p "$out/pytest_parts"; : > "$out/pytest_cuda.txt"
     deadline=$((SECONDS + ${T_TEST:-300}))  # the whole stage's limit: each file gets the time left
