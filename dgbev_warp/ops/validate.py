@@ -107,6 +107,10 @@ def int_tuple(name: str, value, what: str, n: int | None = None) -> tuple[int, .
     """``value`` (a sequence of integers) as a tuple of Python ints, ``n`` of them when given: ``TypeError`` naming
     ``name`` for a non-sequence, a float entry (operator.index refuses it: 5.7 is not truncated to 5) or a bool entry,
     ``ValueError`` for a wrong length. ``what`` describes the expected value, e.g. ``"5 ints (B, Z, Y, X, C)"``."""
+    if type(value) is tuple and all(type(s) is int for s in value):  # the common case, as it is (bool is not int here)
+        if n is not None and len(value) != n:
+            raise ValueError(f"{name} must be {what}, got {value}")
+        return value
     try:
         items = list(value)
         shape = tuple(operator.index(s) for s in items)
