@@ -574,3 +574,18 @@ def test_backward_too_large_for_one_launch_goes_through_the_ops_body(device, mon
         assert prog.fused_bwd == (limit > 10) and (prog._bwd is not None) == (limit > 10)
     for a, b in zip(*grads):
         assert torch.equal(a, b)
+
+
+def test_plans_on_grids_built_alternately_use_their_own_bounds(device):
+    """Plan builds keep each grid's bounds on the device between builds (no host-to-device copy per build): grids
+    that differ only in one bound, built in turn, must each pool as the reference does on its own grid."""
+    grids = [BEVGrid((-4.0, 4.0, 1.0), (-3.0, 3.0, 0.5), (-2.0, 2.0, 4.0)),
+             BEVGrid((-4.0, 4.0, 1.0), (-3.0, 3.0, 0.5), (-1.0, 3.0, 4.0)),  # z shifted: other points inside
+             BEVGrid((-2.0, 6.0, 1.0), (-3.0, 3.0, 0.5), (-2.0, 2.0, 4.0))]  # x shifted
+    torch.manual_seed(9)
+    depth, feat, geom = make_inputs((1, 2, 4, 3, 5), 4, device, "random")
+    for _ in range(2):
+        for grid in grids:
+            got = bev_pool(depth, feat, build_pool_plan(geom, grid))
+            torch.testing.assert_close(got.contiguous(), bev_pool_reference(depth, feat, geom, grid).contiguous(),
+                                       rtol=1e-5, atol=1e-5)

@@ -82,7 +82,9 @@ def runs_of(ranks: torch.Tensor) -> torch.Tensor:
     new = torch.ones(n, dtype=torch.bool, device=ranks.device)  # [P]: point starts a run
     new[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
     start = torch.nonzero(new).squeeze(1)  # [R] int64
-    length = torch.diff(start, append=start.new_tensor([n]))
+    length = torch.empty_like(start)  # (the next start minus this one; n minus the last: no host-to-device copy)
+    length[:-1] = start[1:] - start[:-1]
+    length[-1:] = n - start[-1:]
     return torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
 
 
@@ -501,6 +503,27 @@ def check_geometry(geometry, grid, dtypes: tuple[torch.dtype, ...] | None = None
 
 
 _ARANGE: dict[tuple, torch.Tensor] = {}  # (device, n) -> arange(n) int32, reused by the ops' searchsorted calls
+_GRID_BOUNDS: dict[tuple, tuple[torch.Tensor, ...]] = {}  # (grid bounds, dtype, device) -> lo, hi, step, upper
+
+
+def grid_bounds(grid: BEVGrid, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``(lo, hi, step)`` ``[3]`` of ``dtype`` (x, y, z) and ``upper = (nx-1, ny-1, nz-1)`` int64 of ``grid`` on
+    ``device``, made once per (bounds, dtype, device): on CUDA each made anew would be a host-to-device copy, a sync,
+    at every plan build (callers must not write into them)."""
+    key = (grid.xbound, grid.ybound, grid.zbound, dtype, device)
+    compiling = torch.compiler.is_compiling()  # (a traced call makes its own: no traced tensor in the cache)
+    t = None if compiling else _GRID_BOUNDS.get(key)
+    if t is None:
+        nz, ny, nx = grid.shape_zyx
+        rows = torch.tensor([[grid.xbound[0], grid.ybound[0], grid.zbound[0]],
+                             [grid.xbound[1], grid.ybound[1], grid.zbound[1]],
+                             [grid.xbound[2], grid.ybound[2], grid.zbound[2]]], dtype=dtype).to(device)
+        t = (rows[0], rows[1], rows[2], torch.tensor([nx - 1, ny - 1, nz - 1]).to(device))
+        if not compiling:
+            if len(_GRID_BOUNDS) > 64:
+                _GRID_BOUNDS.clear()
+            _GRID_BOUNDS[key] = t
+    return t
 
 
 def arange_int32(n: int, device: torch.device) -> torch.Tensor:
@@ -539,13 +562,10 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
         # that share a cell are consecutive (the kernels then read that pixel's feature row once per run)
         HW = fH * fW
         pts = geometry.detach().reshape(B * N, D, HW, 3).transpose(1, 2).reshape(-1, 3).to(cdt)  # [P0, 3] (b, n, hw, d)
-        lo = torch.tensor([grid.xbound[0], grid.ybound[0], grid.zbound[0]], dtype=cdt, device=dev)
-        hi = torch.tensor([grid.xbound[1], grid.ybound[1], grid.zbound[1]], dtype=cdt, device=dev)
-        step = torch.tensor([grid.xbound[2], grid.ybound[2], grid.zbound[2]], dtype=cdt, device=dev)
+        lo, hi, step, upper = grid_bounds(grid, cdt, dev)  # [3] each (x, y, z); upper (nx-1, ny-1, nz-1)
         inside = ((pts >= lo) & (pts < hi)).all(dim=1)  # [P0]; NaN compares False
         kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
         cell = torch.floor((pts[kept] - lo) / step).long()  # [P, 3] (x, y, z)
-        upper = torch.tensor([nx - 1, ny - 1, nz - 1], device=dev)
         cell = torch.minimum(cell.clamp_min(0), upper)  # guard against rounding at max
         ray = kept // D  # (b*N + n) * HW + hw: the feature row
         bn = ray // HW
