@@ -42,6 +42,23 @@ from typing import Any
 import warp as wp
 
 
+@wp.func
+def run_weight(
+    depth: wp.array(dtype=Any),
+    ranks_depth: wp.array(dtype=wp.int32),
+    run_start: wp.array(dtype=wp.int32),
+    run_len: wp.array(dtype=wp.int32),
+    j: int,
+    w: wp.array(dtype=Any),
+):
+    # w[j] = the sum of run j's depths, in point order (the accumulator type)
+    s = run_start[j]
+    acc = w.dtype(0.0)
+    for k in range(run_len[j]):
+        acc += w.dtype(depth[ranks_depth[s + k]])
+    w[j] = acc
+
+
 @wp.kernel
 def run_weight_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
@@ -50,12 +67,7 @@ def run_weight_kernel(
     run_len: wp.array(dtype=wp.int32),  # [R]
     w: wp.array(dtype=Any),  # [R] of the accumulator type
 ):
-    j = wp.tid()
-    s = run_start[j]
-    acc = w.dtype(0.0)
-    for k in range(run_len[j]):
-        acc += w.dtype(depth[ranks_depth[s + k]])
-    w[j] = acc
+    run_weight(depth, ranks_depth, run_start, run_len, wp.tid(), w)
 
 
 @wp.kernel
@@ -231,16 +243,18 @@ def chunk_reduce_vec4_kernel(
     out[out_rows[i] * quads + q] = out.dtype(acc)
 
 
-@wp.kernel
-def run_grad_depth_vec4_kernel(
-    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
-    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+@wp.func
+def run_grad_depth_vec4(
+    grad_out: wp.array(dtype=Any),
+    feat: wp.array(dtype=Any),
     ranks_depth: wp.array(dtype=wp.int32),
-    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
+    runs: wp.array2d(dtype=wp.int32),
     quads: wp.int32,
-    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
+    j: int,
+    grad_depth: wp.array(dtype=Any),
 ):
-    j = wp.tid()  # run_grad_depth_kernel, four quads per trip into four accumulators (eight loads in flight)
+    # run j's depth gradient <grad_out[cell], feat[pixel]> into its depth bins: run_grad_depth_kernel, four quads per
+    # trip into four accumulators (eight loads in flight)
     g = runs[2, j] * quads
     h = runs[3, j] * quads
     a0 = wp.float32(0.0)
@@ -264,6 +278,18 @@ def run_grad_depth_vec4_kernel(
 
 
 @wp.kernel
+def run_grad_depth_vec4_kernel(
+    grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
+    feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
+    ranks_depth: wp.array(dtype=wp.int32),
+    runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel
+    quads: wp.int32,
+    grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, pre-zeroed
+):
+    run_grad_depth_vec4(grad_out, feat, ranks_depth, runs, quads, wp.tid(), grad_depth)
+
+
+@wp.kernel
 def run_grad_depth_weight_vec4_kernel(
     grad_out: wp.array(dtype=Any),  # [n_cells * C/4] of 4-vectors of T
     feat: wp.array(dtype=Any),  # [B*N*fH*fW*C/4] of 4-vectors of T
@@ -279,38 +305,14 @@ def run_grad_depth_weight_vec4_kernel(
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, every entry written
     w: wp.array(dtype=Any),  # [R] run weights in pixel order (accumulator type)
 ):
-    # The backward's first launch, three item ranges: [0, R) the depth gradient of run t (run_grad_depth_vec4_kernel),
-    # [R, 2R) the weight of pixel-order run t - R (run_weight_kernel), [2R, 2R + n_depth) a zero for every depth entry
+    # The backward's first launch, three item ranges: [0, R) the depth gradient of run t (run_grad_depth_vec4),
+    # [R, 2R) the weight of pixel-order run t - R (run_weight), [2R, 2R + n_depth) a zero for every depth entry
     # no run covers (so grad_depth needs no fill). The ranges write disjoint entries.
     t = wp.tid() + offset
     if t < n_runs:
-        g = runs[2, t] * quads
-        h = runs[3, t] * quads
-        a0 = wp.float32(0.0)
-        a1 = wp.float32(0.0)
-        a2 = wp.float32(0.0)
-        a3 = wp.float32(0.0)
-        q = int(0)
-        while q + 4 <= quads:
-            a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
-            a1 += wp.dot(wp.vec4f(grad_out[g + q + 1]), wp.vec4f(feat[h + q + 1]))
-            a2 += wp.dot(wp.vec4f(grad_out[g + q + 2]), wp.vec4f(feat[h + q + 2]))
-            a3 += wp.dot(wp.vec4f(grad_out[g + q + 3]), wp.vec4f(feat[h + q + 3]))
-            q += 4
-        while q < quads:
-            a0 += wp.dot(wp.vec4f(grad_out[g + q]), wp.vec4f(feat[h + q]))
-            q += 1
-        value = grad_depth.dtype((a0 + a1) + (a2 + a3))
-        s = runs[0, t]
-        for k in range(runs[1, t]):
-            grad_depth[ranks_depth[s + k]] = value
+        run_grad_depth_vec4(grad_out, feat, ranks_depth, runs, quads, t, grad_depth)
     elif t < 2 * n_runs:
-        j = t - n_runs
-        s = feat_start[j]
-        acc = w.dtype(0.0)
-        for k in range(feat_len[j]):
-            acc += w.dtype(depth[ranks_depth[s + k]])
-        w[j] = acc
+        run_weight(depth, ranks_depth, feat_start, feat_len, t - n_runs, w)
     else:
         e = t - 2 * n_runs
         if covered[e] == wp.uint8(0):

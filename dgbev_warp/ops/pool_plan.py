@@ -506,35 +506,36 @@ _ARANGE: dict[tuple, torch.Tensor] = {}  # (device, n) -> arange(n) int32, reuse
 _GRID_BOUNDS: dict[tuple, tuple[torch.Tensor, ...]] = {}  # (grid bounds, dtype, device) -> lo, hi, step, upper
 
 
+def _device_constant(cache: dict, key: tuple, make):
+    """``cache[key]``, made by ``make()`` on first use: tensors that stay on the device between calls (on CUDA, each
+    made anew would be a host-to-device copy or a launch every time). Not cached while ``torch.compile`` traces (no
+    traced tensor may outlive its trace); at most 64 entries. Callers must not write into them."""
+    if torch.compiler.is_compiling():
+        return make()
+    value = cache.get(key)
+    if value is None:
+        if len(cache) > 64:
+            cache.clear()
+        value = cache[key] = make()
+    return value
+
+
 def grid_bounds(grid: BEVGrid, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, ...]:
     """``(lo, hi, step)`` ``[3]`` of ``dtype`` (x, y, z) and ``upper = (nx-1, ny-1, nz-1)`` int64 of ``grid`` on
-    ``device``, made once per (bounds, dtype, device): on CUDA each made anew would be a host-to-device copy, a sync,
-    at every plan build (callers must not write into them)."""
-    key = (grid.xbound, grid.ybound, grid.zbound, dtype, device)
-    compiling = torch.compiler.is_compiling()  # (a traced call makes its own: no traced tensor in the cache)
-    t = None if compiling else _GRID_BOUNDS.get(key)
-    if t is None:
+    ``device``, made once per (bounds, dtype, device) (:func:`_device_constant`)."""
+    def make():
         nz, ny, nx = grid.shape_zyx
         rows = torch.tensor([[grid.xbound[0], grid.ybound[0], grid.zbound[0]],
                              [grid.xbound[1], grid.ybound[1], grid.zbound[1]],
                              [grid.xbound[2], grid.ybound[2], grid.zbound[2]]], dtype=dtype).to(device)
-        t = (rows[0], rows[1], rows[2], torch.tensor([nx - 1, ny - 1, nz - 1]).to(device))
-        if not compiling:
-            if len(_GRID_BOUNDS) > 64:
-                _GRID_BOUNDS.clear()
-            _GRID_BOUNDS[key] = t
-    return t
+        return rows[0], rows[1], rows[2], torch.tensor([nx - 1, ny - 1, nz - 1]).to(device)
+
+    return _device_constant(_GRID_BOUNDS, (grid.xbound, grid.ybound, grid.zbound, dtype, device), make)
 
 
 def arange_int32(n: int, device: torch.device) -> torch.Tensor:
-    """``torch.arange(n, dtype=int32)`` on ``device``, made once per (device, n) (callers must not write into it)."""
-    key = (device, n)
-    a = _ARANGE.get(key)
-    if a is None:
-        if len(_ARANGE) > 64:
-            _ARANGE.clear()
-        a = _ARANGE[key] = torch.arange(n, dtype=torch.int32, device=device)
-    return a
+    """``torch.arange(n, dtype=int32)`` on ``device``, made once per (device, n) (:func:`_device_constant`)."""
+    return _device_constant(_ARANGE, (device, n), lambda: torch.arange(n, dtype=torch.int32, device=device))
 
 
 def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_CHUNK) -> PoolPlan:
