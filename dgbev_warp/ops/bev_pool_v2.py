@@ -205,12 +205,9 @@ def _bwd_impl(grad_out, depth, feat, ranks_depth, ranks_feat, ranks_bev, need_de
     n_rows = feat.numel() // C if C else 0
     grad_depth = torch.zeros_like(depth)  # (the depth gradient adds into it)
     P = ranks_bev.shape[0]
-    if P == 0 or C == 0 or not need_feat:
-        grad_feat = torch.zeros_like(feat)
-        if P == 0 or C == 0:
-            return grad_depth, grad_feat
-    else:
-        grad_feat = torch.empty_like(feat)  # every (row, channel) is written below
+    if P == 0 or C == 0:
+        return grad_depth, torch.zeros_like(feat)
+    grad_feat = torch.empty_like(feat) if need_feat else torch.zeros_like(feat)  # (every (row, channel) written below)
     dev, v4 = feat.device, _vec4(feat, C)
     per = C // 4 if v4 else C
     if need_depth:
