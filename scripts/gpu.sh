@@ -13,7 +13,8 @@
 #                                                 # torch-profiler table of 5 steps per backend; ARGS go to the bench,
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
-#   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), then train-throughput:
+#   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the drop-in's kernels
+#                                                 # (pool_sweep --dropin, B = 8, 1), then train-throughput:
 #                                                 # one call (about 8 min with its builds) -> measure.tar.gz
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
 #   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS runner
@@ -163,6 +164,9 @@ measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, 
   OUT=$dir DGBEV_BENCH_BATCHES=${DGBEV_BENCH_BATCHES:-1,8} T_BENCH=${T_BENCH:-240} T_SWEEP=${T_SWEEP:-1} \
     T_RENDER=${T_RENDER:-1} bash "$0" bench pool | tail -40
   rm -f "$dir/render_cuda.txt" "$dir/pool_sweep.txt"
+  for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
+    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
+  done
   OUT=$dir T_TRAIN=${T_TRAIN:-200} bash "$0" train-throughput
   grep -A14 "^host syncs" "$dir/train_profile.txt" 2>/dev/null | head -40
   cp "$out/gpu.txt" "$dir/gpu_stage.txt" 2>/dev/null

@@ -17,6 +17,10 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
 * ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
 * ``bwd depth``: one thread per run, a dot product over the channels.
+* ``drop-in fwd``: ``bev_pool_v2``'s forward kernel on BEVDet's arrays (the plan's points as BEVDet's intervals, one
+  per cell), four channels per thread (what the op launches for float32, C % 4 == 0) and one channel per thread
+  (its kernel for other dtypes and channel counts), each with every index check; beside them BEVDet's own forward
+  kernel (the baseline's, built with nvcc; CUDA only) on the same arrays. ``--dropin`` times these rows only.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -69,6 +73,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dgbev_warp.bench.pool_sweep", description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--batch", type=int, default=8, help="samples of the 6-camera rig (default 8)")
+    ap.add_argument("--dropin", action="store_true", help="only the drop-in forward rows")
     a = ap.parse_args(argv)
     dev, B = torch.device(a.device), a.batch
     iters, reps = (ITERS, REPS) if dev.type == "cuda" else (2, 3)
@@ -108,6 +113,9 @@ def main(argv=None) -> int:
 
     v4 = lambda x, vt=wp.vec4f: to_warp(x.view(-1, 4), vt)  # noqa: E731
     out = torch.empty(n_cells, C, device=dev)
+    if a.dropin:
+        dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of)
+        return 0
     show("memset (torch.zeros of the output)", t(lambda: out.zero_()))
 
     w = torch.empty(R, device=dev)
@@ -170,7 +178,40 @@ def main(argv=None) -> int:
                                                 to_warp(gd.view(-1))])
     cmd.launch(stream=stream)
     show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
+    dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of)
     return 0
+
+
+def dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of) -> None:
+    """The drop-in's forward kernels and BEVDet's on BEVDet's arrays of ``plan`` (outputs checked, then timed)."""
+    from dgbev_warp.bench import bevpoolv2_baseline as base
+
+    rd, rf, rb, _shape, starts, lengths = base.plan_args(plan, C)
+    M = starts.shape[0]
+    print(f"  drop-in: {rb.shape[0]} points in {M} intervals (BEVDet's: one per non-empty cell; longest "
+          f"{int(lengths.max())} points)", flush=True)
+    flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=dev)
+    out = torch.zeros(n_cells, C, device=dev)
+    d, f = depth.reshape(-1), feat.reshape(-1)
+    sizes = [d.numel(), f.numel() // C, n_cells]
+    for label, kernel, per, rows in (("4 ch/thread (the op's, float32)", K.v2_fwd_vec4_kernel, 4,
+                                      lambda x: to_warp(x.view(-1, 4), wp.vec4f)),
+                                     ("1 ch/thread", K.v2_fwd_kernel, 1, to_warp)):
+        cmd = rec(kernel, M * (C // per), [to_warp(d), rows(f), to_warp(rd), to_warp(rf), to_warp(rb),
+                                            to_warp(starts), to_warp(lengths), *sizes, C // per, to_warp(flags),
+                                            rows(out.view(-1))])
+        out.zero_()
+        cmd.launch(stream=warp_stream(dev) if dev.type == "cuda" else None)
+        bad = int(flags.sum())
+        show(f"drop-in fwd, {label}", t(lambda: cmd.launch(stream=warp_stream(dev) if dev.type == "cuda" else None)),
+             diff_of(out, ref) if not bad else float("nan"))
+    if dev.type == "cuda" and base.unavailable_reason(dev) is None:
+        args = (C, M, d.data_ptr(), f.data_ptr(), rd.data_ptr(), rf.data_ptr(), rb.data_ptr(), starts.data_ptr(),
+                lengths.data_ptr(), out.data_ptr())
+        out.zero_()
+        base._launch("forward", dev, *args)
+        show("drop-in fwd, BEVDet's kernel (1 ch/thread, no checks)", t(lambda: base._launch("forward", dev, *args)),
+             diff_of(out, ref))
 
 
 if __name__ == "__main__":
