@@ -346,28 +346,30 @@ def v2_interval_place(
     # interval i's place in the partition of [0, P), checked: (start, length, cell, bad). cell is -1 when the interval
     # cannot be summed (out of range, or its cell out of range: flag 0 or 2 raised); bad is 1 when it can be but breaks
     # the partition (flags 1 and 4), so that its cell gets NaN
+    # (loads issued together where they do not depend on each other: this runs before every thread's loop)
     P = ranks_bev.shape[0]
     M = interval_starts.shape[0]
+    h = wp.max(i - 1, 0)
     s = interval_starts[i]
     n = interval_lengths[i]
+    expected = interval_starts[h] + interval_lengths[h]  # where the previous interval ends (i > 0)
     if s < 0 or n < 1 or s > P - n:
         flags[0] = 1
         return s, n, -1, 1
     bad = int(0)
-    expected = int(0)
-    if i > 0:
-        expected = interval_starts[i - 1] + interval_lengths[i - 1]
+    if i == 0:
+        expected = 0
     if s != expected or (i == M - 1 and s + n != P):
         flags[1] = 1
         bad = 1
     cell = ranks_bev[s]
+    before = ranks_bev[wp.max(s - 1, 0)]  # the previous point's cell (s > 0)
     if cell < 0 or cell >= n_cells:
         flags[2] = 1
         return s, n, -1, 1
-    if s > 0:
-        if ranks_bev[s - 1] >= cell:
-            flags[4] = 1
-            bad = 1
+    if s > 0 and before >= cell:
+        flags[4] = 1
+        bad = 1
     return s, n, cell, bad
 
 
@@ -540,8 +542,13 @@ def v2_fwd_vec4_kernel(
         ok1 = d1 >= 0 and d1 < n_depth and f1 >= 0 and f1 < n_rows
         ok2 = d2 >= 0 and d2 < n_depth and f2 >= 0 and f2 < n_rows
         ok3 = d3 >= 0 and d3 < n_depth and f3 >= 0 and f3 < n_rows
-        bad_cell = wp.where(ranks_bev[p] == cell and ranks_bev[p + 1] == cell and ranks_bev[p + 2] == cell
-                            and ranks_bev[p + 3] == cell, bad_cell, 1)
+        # the four cells loaded before they are compared: inside one `and` chain each load would wait for the last
+        # comparison (short-circuit), four dependent loads a trip
+        e0 = ranks_bev[p]
+        e1 = ranks_bev[p + 1]
+        e2 = ranks_bev[p + 2]
+        e3 = ranks_bev[p + 3]
+        bad_cell = wp.where(e0 == cell and e1 == cell and e2 == cell and e3 == cell, bad_cell, 1)
         bad_depth = wp.where(d0 >= 0 and d0 < n_depth and d1 >= 0 and d1 < n_depth and d2 >= 0 and d2 < n_depth
                              and d3 >= 0 and d3 < n_depth, bad_depth, 1)
         bad_feat = wp.where(f0 >= 0 and f0 < n_rows and f1 >= 0 and f1 < n_rows and f2 >= 0 and f2 < n_rows
@@ -621,17 +628,50 @@ def v2_grad_feat_vec4_kernel(
     quads: wp.int32,
     grad_feat: wp.array(dtype=wp.vec4f),  # [n_rows * C/4]
 ):
-    # v2_grad_feat_kernel with one thread per (feature row, channel quad), the row's points in order
+    # v2_grad_feat_kernel with one thread per (feature row, channel quad), the row's points in order. Four points'
+    # loads per trip are issued before any of their terms is added (the chain of three dependent loads per point
+    # overlaps across the four); the terms are still added one by one in point order, so the sum is the loop's. A
+    # point with an index out of range reads entry 0 and adds zero.
     tid = wp.tid()
     r = tid // quads
     q = tid - r * quads
     acc = wp.vec4f()
-    for o in range(wp.int32(row_start[r]), wp.int32(row_start[r + 1])):
+    zero = wp.vec4f()
+    o = wp.int32(row_start[r])
+    end = wp.int32(row_start[r + 1])
+    while o + 4 <= end:
+        p0 = wp.int32(order[o])
+        p1 = wp.int32(order[o + 1])
+        p2 = wp.int32(order[o + 2])
+        p3 = wp.int32(order[o + 3])
+        d0 = ranks_depth[p0]
+        d1 = ranks_depth[p1]
+        d2 = ranks_depth[p2]
+        d3 = ranks_depth[p3]
+        b0 = ranks_bev[p0]
+        b1 = ranks_bev[p1]
+        b2 = ranks_bev[p2]
+        b3 = ranks_bev[p3]
+        ok0 = d0 >= 0 and d0 < n_depth and b0 >= 0 and b0 < n_cells
+        ok1 = d1 >= 0 and d1 < n_depth and b1 >= 0 and b1 < n_cells
+        ok2 = d2 >= 0 and d2 < n_depth and b2 >= 0 and b2 < n_cells
+        ok3 = d3 >= 0 and d3 < n_depth and b3 >= 0 and b3 < n_cells
+        t0 = depth[wp.where(ok0, d0, 0)] * grad_out[wp.where(ok0, b0, 0) * quads + q]
+        t1 = depth[wp.where(ok1, d1, 0)] * grad_out[wp.where(ok1, b1, 0) * quads + q]
+        t2 = depth[wp.where(ok2, d2, 0)] * grad_out[wp.where(ok2, b2, 0) * quads + q]
+        t3 = depth[wp.where(ok3, d3, 0)] * grad_out[wp.where(ok3, b3, 0) * quads + q]
+        acc += wp.where(ok0, t0, zero)
+        acc += wp.where(ok1, t1, zero)
+        acc += wp.where(ok2, t2, zero)
+        acc += wp.where(ok3, t3, zero)
+        o += 4
+    while o < end:
         p = wp.int32(order[o])
         rd = ranks_depth[p]
         rb = ranks_bev[p]
         if rd >= 0 and rd < n_depth and rb >= 0 and rb < n_cells:
             acc += depth[rd] * grad_out[rb * quads + q]
+        o += 1
     grad_feat[tid] = acc
 
 
