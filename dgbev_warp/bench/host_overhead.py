@@ -93,6 +93,9 @@ def backward_breakdown(fn, prog, dev, calls: int = 300) -> str:
             t0 = time.perf_counter()
             fn()
             t1 = time.perf_counter()
+            if len(marks) != 2:
+                raise RuntimeError(f"backward_breakdown: the timed backward ran {len(marks) // 2} times in one call "
+                                   "(expected once): prog is not the program the call uses")
             before.append(marks[0] - t0)
             body.append(marks[1] - marks[0])
             after.append(t1 - marks[1])
@@ -199,7 +202,7 @@ def main(argv=None) -> int:
         step = lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), gcl)  # noqa: E731
         print(profile_calls(step, dev))
         from dgbev_warp.ops.bev_pool import _program
-        prog = _program(plan, dg.dtype, int(fg.shape[-1]), dev)
+        prog = _program(plan, dg.dtype, int(fg.shape[-1]), dg.device)  # the step's own (a device with its index)
         print(backward_breakdown(step, prog, dev))
         w = torch.empty(prog.runs.shape[1], dtype=torch.float32, device=dev)
         print(f"one recorded Warp launch (the plan's run weights): {timeit(lambda: prog.weights(depth, w)):.1f} us/call; "
