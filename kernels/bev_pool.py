@@ -35,7 +35,8 @@ Convention:
 
 The plan kernels do not check bounds: the torch-facing ops in ``dgbev_warp.ops.bev_pool`` validate every plan first.
 The ``v2_*`` kernels (``bev_pool_v2`` on BEVDet's arrays as given) check every index they read against the array sizes
-they are given, skip what is out of range and raise flags (``V2_FLAG_NAMES``) that the op reports.
+they are given, skip what is out of range and raise flags (``V2_FLAG_NAMES``) that the op reports; the forward's
+per-point checks are made once, by ``v2_point_check_kernel`` before it, unless that check fails.
 """
 from typing import Any
 
@@ -331,7 +332,8 @@ V2_FLAG_NAMES = (
     "ranks_depth must lie in [0, depth.numel()) (flat indices into depth)",
     "ranks_feat must lie in [0, feat.numel() // C) (rows of feat.view(-1, C))",
 )
-V2_FLAGS = len(V2_FLAG_NAMES)
+V2_SUSPECT = wp.constant(len(V2_FLAG_NAMES))  # slot set by v2_point_check_kernel: some point's ranks break the contract
+V2_FLAGS = V2_SUSPECT + 1
 
 
 @wp.func
@@ -390,6 +392,31 @@ def v2_point_flags(bad: int, bad_cell: int, bad_depth: int, bad_feat: int, flags
 
 
 @wp.kernel
+def v2_point_check_kernel(
+    ranks_depth: wp.array(dtype=wp.int32),  # [P]
+    ranks_feat: wp.array(dtype=wp.int32),  # [P]
+    ranks_bev: wp.array(dtype=wp.int32),  # [P]
+    n_depth: wp.int32,
+    n_rows: wp.int32,
+    n_cells: wp.int32,
+    flags: wp.array(dtype=wp.int32),  # [V2_FLAGS]
+):
+    # one thread per point, before the forward: flags[V2_SUSPECT] = 1 when a rank is out of range or ranks_bev
+    # decreases at the point. When no point raises it, every rank is in range and ranks_bev is non-decreasing, so
+    # an interval inside [0, P) is constant exactly when its first and last cells agree: the forward then sums
+    # without per-point checks. Any point that raises it also breaks a named check (a rank out of range, a cell
+    # change inside an interval, a cell repeated after an interval, or a point no interval covers), which the
+    # checked forward then reports.
+    p = wp.tid()
+    rd = ranks_depth[p]
+    rf = ranks_feat[p]
+    rb = ranks_bev[p]
+    before = ranks_bev[wp.max(p - 1, 0)]
+    if rd < 0 or rd >= n_depth or rf < 0 or rf >= n_rows or rb < 0 or rb >= n_cells or rb < before:
+        flags[V2_SUSPECT] = 1
+
+
+@wp.kernel
 def v2_fwd_kernel(
     depth: wp.array(dtype=Any),  # [n_depth]
     feat: wp.array(dtype=Any),  # [n_rows * C]
@@ -415,9 +442,19 @@ def v2_fwd_kernel(
     s, n, cell, bad = v2_interval_place(i, interval_starts, interval_lengths, ranks_bev, n_cells, flags)
     if cell < 0:
         return
-    # the loop stores nothing and branches on nothing, so that its loads overlap across points (an index out of
-    # range reads entry 0 and adds zero; the flags are written after the loop)
     acc = out.dtype(0.0)
+    if flags[V2_SUSPECT] == 0:  # every point's ranks checked by v2_point_check_kernel: no per-point checks
+        if ranks_bev[s + n - 1] != cell:
+            flags[3] = 1
+            bad = 1
+        for k in range(n):
+            acc += depth[ranks_depth[s + k]] * feat[ranks_feat[s + k] * channels + c]
+        if bad != 0:
+            acc = out.dtype(wp.nan)
+        out[cell * channels + c] = acc
+        return
+    # the checked loop stores nothing and branches on nothing, so that its loads overlap across points (an index out
+    # of range reads entry 0 and adds zero; the flags are written after the loop)
     bad_depth = int(0)
     bad_feat = int(0)
     bad_cell = int(0)
@@ -494,6 +531,45 @@ def v2_grad_feat_kernel(
 
 
 # ---- bev_pool_v2, four channels per thread (float32, C % 4 == 0): the same checks and flags as the kernels above ----
+@wp.func
+def v2_sum_vec4(
+    depth: wp.array(dtype=wp.float32),
+    feat: wp.array(dtype=wp.vec4f),
+    ranks_depth: wp.array(dtype=wp.int32),
+    ranks_feat: wp.array(dtype=wp.int32),
+    s: int,
+    n: int,
+    quads: int,
+    q: int,
+):
+    # points [s, s + n) of quad q, ranks known to be in range: four points per trip into four accumulators, added as
+    # (a0 + a1) + (a2 + a3), the tail into a0 (the checked loop of v2_fwd_vec4_kernel sums in this same order)
+    a0 = wp.vec4f()
+    a1 = wp.vec4f()
+    a2 = wp.vec4f()
+    a3 = wp.vec4f()
+    k = int(0)
+    while k + 4 <= n:
+        p = s + k
+        d0 = ranks_depth[p]
+        d1 = ranks_depth[p + 1]
+        d2 = ranks_depth[p + 2]
+        d3 = ranks_depth[p + 3]
+        f0 = ranks_feat[p]
+        f1 = ranks_feat[p + 1]
+        f2 = ranks_feat[p + 2]
+        f3 = ranks_feat[p + 3]
+        a0 += depth[d0] * feat[f0 * quads + q]
+        a1 += depth[d1] * feat[f1 * quads + q]
+        a2 += depth[d2] * feat[f2 * quads + q]
+        a3 += depth[d3] * feat[f3 * quads + q]
+        k += 4
+    while k < n:
+        a0 += depth[ranks_depth[s + k]] * feat[ranks_feat[s + k] * quads + q]
+        k += 1
+    return (a0 + a1) + (a2 + a3)
+
+
 @wp.kernel
 def v2_fwd_vec4_kernel(
     depth: wp.array(dtype=wp.float32),  # [n_depth]
@@ -518,6 +594,15 @@ def v2_fwd_vec4_kernel(
     q = tid - i * quads
     s, n, cell, bad = v2_interval_place(i, interval_starts, interval_lengths, ranks_bev, n_cells, flags)
     if cell < 0:
+        return
+    if flags[V2_SUSPECT] == 0:  # every point's ranks checked by v2_point_check_kernel (see there)
+        if ranks_bev[s + n - 1] != cell:
+            flags[3] = 1
+            bad = 1
+        acc = v2_sum_vec4(depth, feat, ranks_depth, ranks_feat, s, n, quads, q)
+        if bad != 0:
+            acc = wp.vec4f(wp.nan)
+        out[cell * quads + q] = acc
         return
     bad_cell = int(0)
     # (an index out of range reads entry 0 and adds zero; no branch in the loop, the flags after it)

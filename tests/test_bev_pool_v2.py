@@ -318,7 +318,7 @@ def test_float32_forward_and_backward_match_index_add(device, C):
 
 @pytest.mark.parametrize("C", [4, 5])
 def test_a_cell_change_inside_an_interval_nans_every_channel_of_that_cell(device, C):
-    from dgbev_warp.kernels.bev_pool import V2_FLAG_NAMES
+    from dgbev_warp.kernels.bev_pool import V2_FLAGS
     from dgbev_warp.ops.bev_pool_v2 import _fwd_impl
 
     depth, feat, ranks = make_dense_case(device, C)
@@ -328,15 +328,58 @@ def test_a_cell_change_inside_an_interval_nans_every_channel_of_that_cell(device
     cell = int(rb[start])
     rb2 = rb.clone()
     rb2[start + n - 2] = cell + 1 if cell + 1 < B * Z * Y * X else cell - 1  # inside the interval, not at its ends
-    flags = torch.zeros(len(V2_FLAG_NAMES), dtype=torch.int32, device=device)
+    flags = torch.zeros(V2_FLAGS, dtype=torch.int32, device=device)
     out = _fwd_impl(depth, feat, rd, rf, rb2, s, l, B * Z * Y * X, flags)  # [cells, C]
-    assert flags.tolist() == [0, 0, 0, 1, 0, 0, 0]
+    assert flags.tolist() == [0, 0, 0, 1, 0, 0, 0, 1]  # (ranks_bev decreases after the changed point: suspect)
     assert torch.isnan(out[cell]).all()
     want = index_add_bev_pool_v2(depth.double(), feat.double(), rd, rf, rb, ranks[3])
     want = want.permute(0, 2, 3, 4, 1).reshape(-1, C)
     others = torch.ones(out.shape[0], dtype=torch.bool, device=device)
     others[cell] = False
     torch.testing.assert_close(out[others].double(), want[others], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("C", [4, 8, 5])
+def test_forward_without_point_checks_sums_as_the_checked_forward(device, C):
+    """Valid arrays pass the point check and are summed without per-point checks; the same call with the point
+    check's flag already raised sums every point checked. Both must give the same bits (and the index-add sums)."""
+    from dgbev_warp.kernels.bev_pool import V2_FLAGS, V2_SUSPECT
+    from dgbev_warp.ops.bev_pool_v2 import _fwd_impl
+
+    depth, feat, ranks = make_dense_case(device, C)
+    rd, rf, rb, (B, Z, Y, X, _), s, l = ranks
+    fast_flags = torch.zeros(V2_FLAGS, dtype=torch.int32, device=device)
+    fast = _fwd_impl(depth, feat, rd, rf, rb, s, l, B * Z * Y * X, fast_flags)
+    assert fast_flags.tolist() == [0] * V2_FLAGS
+    checked_flags = torch.zeros(V2_FLAGS, dtype=torch.int32, device=device)
+    checked_flags[V2_SUSPECT] = 1
+    checked = _fwd_impl(depth, feat, rd, rf, rb, s, l, B * Z * Y * X, checked_flags)
+    assert checked_flags[:V2_SUSPECT].tolist() == [0] * V2_SUSPECT
+    assert torch.equal(fast, checked)
+    want = index_add_bev_pool_v2(depth.double(), feat.double(), rd, rf, rb, ranks[3]).permute(0, 2, 3, 4, 1)
+    torch.testing.assert_close(fast.double(), want.reshape(-1, C), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("C", [4, 5])
+def test_a_cell_change_at_an_intervals_last_point_that_keeps_the_order_is_found(device, C):
+    """The last point of the last interval moved to the next cell: ranks_bev stays non-decreasing and in range, so
+    the point check passes and the forward sums without per-point checks; it must still find the interval not
+    constant (its first and last cells differ), NaN that cell and raise the flag."""
+    from dgbev_warp.kernels.bev_pool import V2_FLAGS
+    from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, _fwd_impl
+
+    depth, feat, ranks = make_dense_case(device, C)
+    rd, rf, rb, (B, Z, Y, X, _), s, l = ranks
+    assert int(l[-1]) >= 2 and int(rb[-1]) + 1 < B * Z * Y * X, "the case needs room after the last cell"
+    cell = int(rb[-1])
+    rb2 = rb.clone()
+    rb2[-1] = cell + 1
+    flags = torch.zeros(V2_FLAGS, dtype=torch.int32, device=device)
+    out = _fwd_impl(depth, feat, rd, rf, rb2, s, l, B * Z * Y * X, flags)
+    assert flags.tolist() == [0, 0, 0, 1, 0, 0, 0, 0]
+    assert torch.isnan(out[cell]).all() and not torch.isnan(out[cell + 1]).any()
+    with pytest.raises(BevPoolV2IndexError, match="constant within each interval"):
+        bev_pool_v2(depth, feat, rd, rf, rb2, ranks[3], s, l, check="sync")
 
 
 def test_empty_depth_or_feat_with_ranks_is_refused(device):

@@ -17,10 +17,12 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
 * ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
 * ``bwd depth``: one thread per run, a dot product over the channels.
-* ``drop-in fwd``: ``bev_pool_v2``'s forward kernel on BEVDet's arrays (the plan's points as BEVDet's intervals, one
-  per cell), four channels per thread (what the op launches for float32, C % 4 == 0) and one channel per thread
-  (its kernel for other dtypes and channel counts), each with every index check; beside them BEVDet's own forward
-  kernel (the baseline's, built with nvcc; CUDA only) on the same arrays. ``--dropin`` times these rows only.
+* ``drop-in fwd``: ``bev_pool_v2``'s forward on BEVDet's arrays (the plan's points as BEVDet's intervals, one per
+  cell): the point check (every rank in range, ``ranks_bev`` non-decreasing), then the interval sums, four channels
+  per thread (what the op launches for float32, C % 4 == 0) or one (other dtypes and channel counts), each as the
+  op runs them after a passed point check and as it runs them for arrays that failed it (every point checked as it
+  is summed); beside them BEVDet's own forward kernel (the baseline's, built with nvcc; CUDA only) on the same
+  arrays. ``--dropin`` times these rows only.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -190,21 +192,28 @@ def dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of) 
     M = starts.shape[0]
     print(f"  drop-in: {rb.shape[0]} points in {M} intervals (BEVDet's: one per non-empty cell; longest "
           f"{int(lengths.max())} points)", flush=True)
-    flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=dev)
     out = torch.zeros(n_cells, C, device=dev)
     d, f = depth.reshape(-1), feat.reshape(-1)
     sizes = [d.numel(), f.numel() // C, n_cells]
-    for label, kernel, per, rows in (("4 ch/thread (the op's, float32)", K.v2_fwd_vec4_kernel, 4,
-                                      lambda x: to_warp(x.view(-1, 4), wp.vec4f)),
+    stream = warp_stream(dev) if dev.type == "cuda" else None
+    flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=dev)
+    check = rec(K.v2_point_check_kernel, rb.shape[0], [to_warp(rd), to_warp(rf), to_warp(rb), *sizes, to_warp(flags)])
+    check.launch(stream=stream)
+    assert int(flags.sum()) == 0, "the plan's arrays must pass the point check"
+    show("drop-in fwd, point check (one thread per point)", t(lambda: check.launch(stream=stream)))
+    for label, kernel, per, rows in (("4 ch/thread", K.v2_fwd_vec4_kernel, 4, lambda x: to_warp(x.view(-1, 4), wp.vec4f)),
                                      ("1 ch/thread", K.v2_fwd_kernel, 1, to_warp)):
-        cmd = rec(kernel, M * (C // per), [to_warp(d), rows(f), to_warp(rd), to_warp(rf), to_warp(rb),
-                                            to_warp(starts), to_warp(lengths), *sizes, C // per, to_warp(flags),
-                                            rows(out.view(-1))])
-        out.zero_()
-        cmd.launch(stream=warp_stream(dev) if dev.type == "cuda" else None)
-        bad = int(flags.sum())
-        show(f"drop-in fwd, {label}", t(lambda: cmd.launch(stream=warp_stream(dev) if dev.type == "cuda" else None)),
-             diff_of(out, ref) if not bad else float("nan"))
+        for suspect, what in ((0, "after the point check (op)"), (1, "every point checked")):
+            flags.zero_()
+            flags[K.V2_SUSPECT] = suspect  # 1: the path of arrays that failed the point check
+            cmd = rec(kernel, M * (C // per), [to_warp(d), rows(f), to_warp(rd), to_warp(rf), to_warp(rb),
+                                                to_warp(starts), to_warp(lengths), *sizes, C // per, to_warp(flags),
+                                                rows(out.view(-1))])
+            out.zero_()
+            cmd.launch(stream=stream)
+            bad = int(flags[:K.V2_SUSPECT].sum())
+            show(f"drop-in fwd, {label}, {what}", t(lambda: cmd.launch(stream=stream)),
+                 diff_of(out, ref) if not bad else float("nan"))
     if dev.type == "cuda" and base.unavailable_reason(dev) is None:
         args = (C, M, d.data_ptr(), f.data_ptr(), rd.data_ptr(), rf.data_ptr(), rb.data_ptr(), starts.data_ptr(),
                 lengths.data_ptr(), out.data_ptr())

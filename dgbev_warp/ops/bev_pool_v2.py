@@ -8,7 +8,9 @@ Convention:
     ``[B, C, Z, Y, X]``, BEVDet's ``permute(0, 4, 1, 2, 3)`` of the cell-major ``[B, Z, Y, X, C]``.
 
 Checks (see :func:`bev_pool_v2`): shapes, dtypes and devices on the host (no device read); every index value inside
-the kernels, which read nothing out of range and raise flags instead. With ``check="deferred"`` (the default) a
+the kernels, which read nothing out of range and raise flags instead. The forward first runs a point check (every
+rank in range, ``ranks_bev`` non-decreasing) and then sums the intervals without per-point checks, or, for arrays that
+fail it, checks every point as it sums; the two give the same bits, flags and NaN cells. With ``check="deferred"`` (the default) a
 CUDA call does not wait for its flags: they are copied to pinned host memory behind the kernels and read by a later
 call once the GPU has passed them (or by :func:`check_bev_pool_v2`, which waits), so the call stays free of host
 syncs and can be captured into a CUDA graph. On the CPU the flags are read at once.
@@ -41,7 +43,9 @@ class BevPoolV2IndexError(ValueError):
 
 
 def _message(flags: list[int], where: str) -> str:
-    broken = [name for name, f in zip(K.V2_FLAG_NAMES, flags) if f]
+    broken = [name for name, f in zip(K.V2_FLAG_NAMES, flags) if f]  # (the last slot, V2_SUSPECT, is not a check)
+    if not broken:
+        broken = ["an index array breaks the op's contract"]
     return (f"bev_pool_v2 ({where}): " + "; ".join(broken) + ". Out-of-range indices were skipped and the intervals "
             "concerned hold NaN: pass the arrays of BEVDet's voxel_pooling_prepare_v2 (points sorted by ranks_bev, "
             "intervals = the runs of equal ranks_bev)")
@@ -173,7 +177,9 @@ def _arrays(dtype: torch.dtype, device: torch.device, vec4: bool):
 
 def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells: int,
               flags: torch.Tensor) -> torch.Tensor:
-    """``[n_cells, C]`` (the inputs' dtype), one launch; violations raise ``flags`` (``[V2_FLAGS]`` int32)."""
+    """``[n_cells, C]`` (the inputs' dtype): the point check, then the forward; violations raise ``flags``
+    (``[V2_FLAGS]`` int32; the last slot, ``V2_SUSPECT``, is set when a point failed the point check, and the
+    forward then checks every point as it sums)."""
     init()
     C = feat.shape[-1]
     feat = aligned(feat)
@@ -182,6 +188,15 @@ def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, 
     if m and C:
         dev, v4 = feat.device, _vec4(feat, C)
         per = C // 4 if v4 else C
+        n_rows = feat.numel() // C
+
+        def check_template():
+            _, _, i32, _ = _arrays(feat.dtype, dev, v4)
+            return [i32, i32, i32, 0, 0, 0, i32]
+
+        # every point's ranks first (flags[V2_SUSPECT]); the forward sums without per-point checks when none failed
+        flat_launch(K.v2_point_check_kernel, check_template, dev, None)(
+            ranks_bev.shape[0], ranks_depth, ranks_feat, ranks_bev, depth.numel(), n_rows, n_cells, flags)
 
         def template():
             f, rows, i32, _ = _arrays(feat.dtype, dev, v4)
@@ -190,7 +205,7 @@ def _fwd_impl(depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, 
         kernel = K.v2_fwd_vec4_kernel if v4 else K.v2_fwd_kernel
         flat_launch(kernel, template, dev, feat.dtype)(
             m * per, depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, depth.numel(),
-            feat.numel() // C, n_cells, per, flags, out)
+            n_rows, n_cells, per, flags, out)
     return out
 
 
@@ -361,8 +376,9 @@ def bev_pool_v2(
     ``bev_feat_shape`` 5 positive integers (floats and bools refused, not truncated); ``depth`` and ``feat`` on one
     device, ``feat.shape[-1] == C``; ranks and intervals 1-D integer tensors on that device, of matching lengths.
 
-    Checked inside the kernels, for every value (nothing out of range is read or written): ranks in range (int64 values
-    are clamped before the int32 conversion, so nothing wraps into range); the intervals partition
+    Checked inside the kernels (a point check, then the sums), for every value (nothing out of range is read or
+    written): ranks in range (int64 values are clamped before the int32 conversion, so nothing wraps into range);
+    the intervals partition
     ``[0, len(ranks))`` in order; ``ranks_bev`` constant within each interval and increasing from one interval to
     the next (so no cell is in two intervals). A violation raises :class:`BevPoolV2IndexError` (a ``ValueError``)
     naming the arrays, and the cells of the intervals concerned hold NaN:
