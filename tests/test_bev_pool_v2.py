@@ -419,3 +419,65 @@ def test_feature_gradient_is_zero_for_rows_no_point_reads(device, dtype, C):
         want_d = torch.zeros_like(dd).index_add_(0, rd_, (ff[rf_] * gc[rb_]).sum(1))
         torch.testing.assert_close(rows.double(), want_f, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(gd.double().reshape(-1), want_d, rtol=1e-5, atol=1e-5)
+
+
+# ------------------------------------------------------------ the forward's two paths agree on every input
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_N_CELLS, _N_DEPTH, _N_ROWS = 12, 30, 6
+_MUTATIONS = ("none", "cell", "inner_cell", "cell_swap", "depth", "feat", "start", "length", "drop")
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(st.lists(st.integers(0, _N_CELLS - 1), min_size=1, max_size=40), st.sampled_from((4, 5)),
+       st.sampled_from(_MUTATIONS), st.integers(0, 10**6), st.integers(-3, _N_CELLS + 2))
+def test_forward_paths_agree_on_valid_and_broken_arrays(cells, C, mutation, seed, value):
+    """For any arrays (BEVDet's, or one of them broken in one place) the op's forward (the point check, then sums
+    without per-point checks where it passes) and the forward that checks every point as it sums give the same cells,
+    NaN cells and flags: the point check may only choose the path, never change the result."""
+    from dgbev_warp.kernels.bev_pool import V2_FLAGS, V2_SUSPECT
+    from dgbev_warp.ops.bev_pool_v2 import _fwd_impl
+
+    g = torch.Generator().manual_seed(seed)
+    rb = torch.tensor(sorted(cells), dtype=torch.int32)
+    P = rb.numel()
+    rd = torch.randint(0, _N_DEPTH, (P,), generator=g, dtype=torch.int32)
+    rf = torch.randint(0, _N_ROWS, (P,), generator=g, dtype=torch.int32)
+    new = torch.ones(P, dtype=torch.bool)
+    new[1:] = rb[1:] != rb[:-1]
+    starts = torch.nonzero(new).flatten().int()
+    lengths = torch.diff(torch.cat([starts, torch.tensor([P], dtype=torch.int32)])).int()
+    p = int(torch.randint(0, P, (1,), generator=g))
+    i = int(torch.randint(0, starts.numel(), (1,), generator=g))
+    if mutation == "cell":
+        rb[p] = value
+    elif mutation == "inner_cell" and int(lengths.max()) >= 3:  # a point strictly inside an interval
+        j = int(torch.nonzero(lengths >= 3)[0])
+        rb[int(starts[j]) + 1] = value
+    elif mutation == "cell_swap" and P > 1:
+        q = int(torch.randint(0, P, (1,), generator=g))
+        rb[p], rb[q] = int(rb[q]), int(rb[p])
+    elif mutation == "depth":
+        rd[p] = value * 3  # in or out of [0, 30)
+    elif mutation == "feat":
+        rf[p] = value - 3  # in or out of [0, 6)
+    elif mutation == "start":
+        starts[i] += 1 if value % 2 else -1
+    elif mutation == "length":
+        lengths[i] += 1 if value % 2 else -1
+    elif mutation == "drop" and starts.numel() > 1:
+        keep = torch.arange(starts.numel()) != i
+        starts, lengths = starts[keep].contiguous(), lengths[keep].contiguous()
+    depth = torch.rand(_N_DEPTH, generator=g)
+    feat = torch.randn(_N_ROWS, C, generator=g)
+    op_flags = torch.zeros(V2_FLAGS, dtype=torch.int32)
+    op = _fwd_impl(depth, feat, rd, rf, rb, starts, lengths, _N_CELLS, op_flags)
+    checked_flags = torch.zeros(V2_FLAGS, dtype=torch.int32)
+    checked_flags[V2_SUSPECT] = 1
+    checked = _fwd_impl(depth, feat, rd, rf, rb, starts, lengths, _N_CELLS, checked_flags)
+    assert op_flags[:V2_SUSPECT].tolist() == checked_flags[:V2_SUSPECT].tolist()
+    assert torch.equal(torch.isnan(op), torch.isnan(checked))
+    assert torch.equal(op.nan_to_num(0.0), checked.nan_to_num(0.0))
+    if mutation == "none":
+        assert op_flags.tolist() == [0] * V2_FLAGS
