@@ -362,18 +362,23 @@ def test_forward_without_point_checks_sums_as_the_checked_forward(device, C):
 
 @pytest.mark.parametrize("C", [4, 5])
 def test_a_cell_change_at_an_intervals_last_point_that_keeps_the_order_is_found(device, C):
-    """The last point of the last interval moved to the next cell: ranks_bev stays non-decreasing and in range, so
-    the point check passes and the forward sums without per-point checks; it must still find the interval not
-    constant (its first and last cells differ), NaN that cell and raise the flag."""
+    """The last point of an interval moved to the next cell, which no interval holds: ranks_bev stays non-decreasing
+    and in range, so the point check passes and the forward sums without per-point checks; it must still find the
+    interval not constant (its first and last cells differ), NaN that cell and raise the flag."""
     from dgbev_warp.kernels.bev_pool import V2_FLAGS
     from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, _fwd_impl
 
+    torch.manual_seed(5)
     depth, feat, ranks = make_dense_case(device, C)
     rd, rf, rb, (B, Z, Y, X, _), s, l = ranks
-    assert int(l[-1]) >= 2 and int(rb[-1]) + 1 < B * Z * Y * X, "the case needs room after the last cell"
-    cell = int(rb[-1])
+    cells = rb[s.long()]  # [M], increasing
+    following = torch.cat([cells[1:], cells.new_tensor([B * Z * Y * X])])  # the next interval's cell (or the end)
+    room = torch.nonzero((l >= 2) & (following >= cells + 2)).flatten()
+    assert room.numel(), "the case needs an interval of two points followed by an empty cell"
+    j = int(room[0])
+    cell = int(cells[j])
     rb2 = rb.clone()
-    rb2[-1] = cell + 1
+    rb2[int(s[j]) + int(l[j]) - 1] = cell + 1
     flags = torch.zeros(V2_FLAGS, dtype=torch.int32, device=device)
     out = _fwd_impl(depth, feat, rd, rf, rb2, s, l, B * Z * Y * X, flags)
     assert flags.tolist() == [0, 0, 0, 1, 0, 0, 0, 0]

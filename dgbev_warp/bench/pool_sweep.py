@@ -201,7 +201,8 @@ def dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of) 
     check.launch(stream=stream)
     assert int(flags.sum()) == 0, "the plan's arrays must pass the point check"
     show("drop-in fwd, point check (one thread per point)", t(lambda: check.launch(stream=stream)))
-    for label, kernel, per, rows in (("4 ch/thread", K.v2_fwd_vec4_kernel, 4, lambda x: to_warp(x.view(-1, 4), wp.vec4f)),
+    vec4 = lambda x: to_warp(x.view(-1, 4), wp.vec4f)  # noqa: E731
+    for label, kernel, per, rows in (("4 ch/thread", K.v2_fwd_vec4_kernel, 4, vec4),
                                      ("1 ch/thread", K.v2_fwd_kernel, 1, to_warp)):
         for suspect, what in ((0, "after the point check (op)"), (1, "every point checked")):
             flags.zero_()

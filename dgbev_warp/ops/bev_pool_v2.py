@@ -10,10 +10,10 @@ Convention:
 Checks (see :func:`bev_pool_v2`): shapes, dtypes and devices on the host (no device read); every index value inside
 the kernels, which read nothing out of range and raise flags instead. The forward first runs a point check (every
 rank in range, ``ranks_bev`` non-decreasing) and then sums the intervals without per-point checks, or, for arrays that
-fail it, checks every point as it sums; the two give the same bits, flags and NaN cells. With ``check="deferred"`` (the default) a
-CUDA call does not wait for its flags: they are copied to pinned host memory behind the kernels and read by a later
-call once the GPU has passed them (or by :func:`check_bev_pool_v2`, which waits), so the call stays free of host
-syncs and can be captured into a CUDA graph. On the CPU the flags are read at once.
+fail it, checks every point as it sums; the two give the same bits, flags and NaN cells. With ``check="deferred"``
+(the default) a CUDA call does not wait for its flags: they are copied to pinned host memory behind the kernels and
+read by a later call once the GPU has passed them (or by :func:`check_bev_pool_v2`, which waits), so the call stays
+free of host syncs and can be captured into a CUDA graph. On the CPU the flags are read at once.
 
 Layers: Warp kernels ``v2_*`` in ``dgbev_warp.kernels.bev_pool``; custom ops ``dgbev_warp::bev_pool_v2_fwd`` /
 ``dgbev_warp::bev_pool_v2_bwd`` (no validation); :class:`_EagerV2` (eager autograd without the custom op's dispatch);
