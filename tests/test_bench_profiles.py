@@ -79,3 +79,19 @@ def test_backward_breakdown_times_the_body_where_it_runs_and_restores_the_progra
     assert values[0] < 2000 and values[2] < 2000  # the forward and the hand-back do not hold the sleep
     assert "backward_of" not in vars(prog)  # the timing wrapper is gone afterwards
     assert len(seen) == 25  # 20 warm-up calls and 5 timed ones went through the wrapped body
+
+
+def test_backward_breakdown_refuses_a_program_the_call_does_not_use():
+    """A program looked up under another key than the op's (``cuda`` against ``cuda:0``) is never entered by the
+    call: the breakdown says so instead of failing on an empty list of marks."""
+    import pytest
+
+    from dgbev_warp.bench.host_overhead import backward_breakdown
+
+    class Prog:
+        def backward_of(self, *args):
+            return None
+
+    x = torch.rand(3, requires_grad=True)
+    with pytest.raises(RuntimeError, match="not the program the call uses"):
+        backward_breakdown(lambda: torch.autograd.grad((x * 2).sum(), x), Prog(), torch.device("cpu"), calls=3)
