@@ -347,7 +347,7 @@ def v2_interval_place(
 ):
     # interval i's place in the partition of [0, P), checked: (start, length, cell, bad). cell is -1 when the interval
     # cannot be summed (out of range, or its cell out of range: flag 0 or 2 raised); bad is 1 when it can be but breaks
-    # the partition (flags 1 and 4), so that its cell gets NaN
+    # the partition (flags 1 and 4) or its cell goes on into the next interval, so that its cell gets NaN
     # (loads issued together where they do not depend on each other: this runs before every thread's loop)
     P = ranks_bev.shape[0]
     M = interval_starts.shape[0]
@@ -366,11 +366,16 @@ def v2_interval_place(
         bad = 1
     cell = ranks_bev[s]
     before = ranks_bev[wp.max(s - 1, 0)]  # the previous point's cell (s > 0)
+    after = ranks_bev[wp.min(s + n, P - 1)]  # the next point's cell (s + n < P)
     if cell < 0 or cell >= n_cells:
         flags[2] = 1
         return s, n, -1, 1
     if s > 0 and before >= cell:
         flags[4] = 1
+        bad = 1
+    # a cell that goes on after this interval is written by the next one too, which raises flag 4: NaN from both,
+    # so that the cell holds NaN whichever write lands last (CUDA orders neither)
+    if s + n < P and after == cell:
         bad = 1
     return s, n, cell, bad
 

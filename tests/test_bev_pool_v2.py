@@ -166,6 +166,42 @@ def test_inconsistent_intervals_rejected(device):
     assert torch.autograd.gradcheck(lambda d, f: _call(d, f, ranks, ranks_depth=rd2), (d, f))
 
 
+@pytest.mark.parametrize("C", [4, 5])
+def test_a_cell_split_into_two_intervals_is_nan_from_each_of_them(device, C):
+    """Both intervals of a split cell write that cell, and CUDA orders neither write: the first must write NaN too,
+    not only the second (which raises the flag). The threads of the intervals up to the first are launched without
+    the second's, so the cell holds what the first wrote."""
+    import warp as wp
+
+    from dgbev_warp.kernels import bev_pool as K
+    from dgbev_warp.warp_runtime import init, to_warp, warp_device
+
+    depth, feat, ranks = make_dense_case(device, C)
+    rd, rf, rb, (B, Z, Y, X, _), s, l = ranks
+    i = int(torch.nonzero(l > 1)[0])
+    cell = int(rb[s[i]])
+    ss = torch.cat([s[:i + 1], s[i:i + 1] + 1, s[i + 1:]]).contiguous()  # interval i split after its first point
+    sl = torch.cat([l[:i], torch.ones_like(l[:1]), l[i:i + 1] - 1, l[i + 1:]]).contiguous()
+    n_cells = B * Z * Y * X
+    v4 = C % 4 == 0
+    per = C // 4 if v4 else C
+    kernel = K.v2_fwd_vec4_kernel if v4 else K.v2_fwd_kernel
+    rows = (lambda x: to_warp(x.reshape(-1, 4), wp.vec4f)) if v4 else (lambda x: to_warp(x.reshape(-1)))
+    init()
+    for suspect in (0, 1):  # the sums after a passed point check, and every point checked
+        flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32, device=device)
+        flags[K.V2_SUSPECT] = suspect
+        out = torch.zeros(n_cells, C, device=device)
+        wp.launch(kernel, dim=(i + 1) * per, device=warp_device(device), inputs=[  # intervals 0 .. i only
+            to_warp(depth.reshape(-1)), rows(feat), to_warp(rd), to_warp(rf), to_warp(rb), to_warp(ss), to_warp(sl),
+            depth.numel(), feat.numel() // C, n_cells, per, to_warp(flags), rows(out)])
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        assert flags[:K.V2_SUSPECT].tolist() == [0] * K.V2_SUSPECT  # (the flag is the second interval's to raise)
+        assert torch.isnan(out[cell]).all(), suspect
+        assert not torch.isnan(out[torch.arange(n_cells, device=device) != cell]).any()
+
+
 def test_bad_values_are_flagged_without_a_host_read_and_reported(device):
     """The default (deferred) check on CUDA: the bad call returns NaN in the cells concerned and the error comes at
     the next call or at check_bev_pool_v2(); on the CPU at once. check="sync" raises in the call itself."""
