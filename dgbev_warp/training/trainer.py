@@ -248,8 +248,6 @@ class Trainer:
         cfg = self.cfg
         with record_function("step/host_batch"):  # (the wait for the prefetched one, or building it here)
             host = self._host_batch_of(self.step)
-        if self._use_prefetch and self.step + 1 < self._end:  # the next step's host part, while this step's GPU work runs
-            self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
         with record_function("step/finish_batch"):
             batch = self.builder.finish(host, self.model.stride)
         self.dg.add_label_counts(batch.pseudo_domains)  # the run's pseudo-domain histogram (any method; on the host)
@@ -267,6 +265,7 @@ class Trainer:
             total = sum(v for k, v in losses.items() if k.startswith("loss"))
         self.optimizer.zero_grad(set_to_none=True)
         with record_function("step/backward"):
+            self._prefetch_next()  # (here: its Python runs beside the backward's C++ nodes, which leave the GIL free)
             total.backward()  # also on a non-finite loss: every rank joins DDP's gradient all-reduce, none waits
         with record_function("step/clip+finite_check"):
             gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.train.grad_clip)
@@ -306,6 +305,15 @@ class Trainer:
         first = self.info.rank * len(idx)  # global-batch slot of this rank's first item: augmentation independent of K
         rngs = [np.random.default_rng([cfg.train.seed, step, first + j, 7]) for j in range(len(idx))]
         return self.builder.prepare(items, rngs)
+
+    def _prefetch_next(self) -> None:
+        """With ``train.prefetch``: start building the next step's host batch in the background thread. Called just
+        before the backward, whose autograd nodes mostly run in C++ without holding the GIL, so the thread's Python
+        runs beside them. Beside the batch's device part and the forward (Python on the main thread) it would compete
+        for the GIL: a thread that waits for it gets it back only after the switch interval (5 ms), so a step that
+        waits for no GPU work there pays for the thread's time instead of hiding it (``docs/benchmarks.md``)."""
+        if self._use_prefetch and self.step + 1 < self._end:
+            self._pending = (self.step + 1, self._prefetcher().submit(self._host_batch, self.step + 1))
 
     def _host_batch_of(self, step: int):
         """Step ``step``'s host batch: the prefetched one when it is for this step, else built now."""
