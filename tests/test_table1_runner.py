@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from dgbev_warp.training import table1
+from dgbev_warp.training.table1_report import cell_curve
 
 KEYS = {"pair", "method", "seed", "domain", "map", "mate", "mase", "maoe", "nds_star", "steps", "wall_s", "device",
         "commit"}
@@ -42,6 +43,10 @@ def test_table_runs_resumes_and_writes_its_files(synth_dir):
     assert len(hist) == len(cell["difl_thresholds"]) + 1 and sum(hist) == 2 * 6  # 2 steps x 1 sample x 6 cameras
     assert (out / "table1.md").read_text().count("| lyft2nus |") >= 4
     assert (out / "table1_curves.png").stat().st_size > 1000
+    # a finished cell's curve comes from its cell.json: committed cells carry no cell_state.json
+    (out / "lyft2nus-dgbev-s0" / "cell_state.json").unlink(missing_ok=True)
+    assert cell_curve(out, ("lyft2nus", "dgbev", 0)) == cell["curve"]
+    assert cell_curve(out, ("lyft2nus", "oracle", 0)) == []
 
 
 def test_unknown_arguments_are_rejected_before_training(synth_dir):

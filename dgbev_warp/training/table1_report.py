@@ -9,7 +9,7 @@ import numpy as np
 
 from .table1_matrix import (ABLATION_METHODS, ALL_METHODS, FLIP_METHODS, PAIRS, SCALES, TABLE_METHODS,
                             TRAIN_SPLIT_SAMPLES)
-from .table1_runner import _check_state, _read_json, run_cell
+from .table1_runner import _check_state, _is_num, _read_json, run_cell
 
 
 def _fmt(v) -> str:
@@ -125,8 +125,30 @@ def _bands(rows) -> list[str]:
     return []
 
 
+def cell_curve(out_root: Path, cell: tuple[str, str, int]) -> list[dict]:
+    """A cell's learning curve (``{step, target_nds_star, ...}`` points): a finished cell's from its ``cell.json``,
+    an unfinished one's from ``cell_state.json``; ``[]`` for a cell with neither."""
+    folder = Path(out_root) / f"{cell[0]}-{cell[1]}-s{cell[2]}"
+    done, state = folder / "cell.json", folder / "cell_state.json"
+    if done.is_file():
+        data = _read_json(done, "a finished cell's rows and curve")
+        path = done
+    elif state.is_file():
+        data = _read_json(state, "an unfinished cell's wall time, curve and label histogram")
+        _check_state(data, state)
+        return data["curve"]
+    else:
+        return []
+    curve = data.get("curve", [])
+    if not isinstance(curve, list) or not all(isinstance(c, dict) and isinstance(c.get("step"), int)
+                                              and _is_num(c.get("target_nds_star")) for c in curve):
+        raise ValueError(f"{path}: curve must be a list of {{step, target_nds_star, ...}} points, got {curve!r:.80}")
+    return curve
+
+
 def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | None:
-    """``table1_curves.png``: target NDS* against training steps of the Table 1 cells, one panel per pair."""
+    """``table1_curves.png``: target NDS* against training steps of the Table 1 cells (:func:`cell_curve`), one
+    panel per pair."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -140,12 +162,9 @@ def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | Non
     colors = {"oracle": "tab:green", "source_only": "tab:red", "camconvs": "tab:brown", "dgbev": "tab:blue"}
     for ax, pair in zip(axes[0], pairs):
         for p, method, seed in cells:
-            f = out_root / f"{p}-{method}-s{seed}" / "cell_state.json"
-            if p != pair or not f.is_file():
+            if p != pair:
                 continue
-            curve = _read_json(f, "an unfinished cell's wall time, curve and label histogram")
-            _check_state(curve, f)
-            curve = curve["curve"]
+            curve = cell_curve(out_root, (p, method, seed))
             if curve:
                 ax.plot([c["step"] for c in curve], [c["target_nds_star"] for c in curve], marker="o",
                         color=colors.get(method), linestyle="-" if seed == 0 else "--", label=f"{method} s{seed}")
