@@ -100,8 +100,8 @@ class Trainer:
                                            fused=self.device.type == "cuda")
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(cfg))
         self.step = 0
-        # train.prefetch: the next step's host batch in a background thread (numpy work and torch calls release the
-        # GIL, so it overlaps the main thread's waits on the GPU); off on the CPU by default, where the cores are busy
+        # train.prefetch: the next step's host batch in a background thread, started before the backward
+        # (_prefetch_next); off on the CPU by default, where the cores are busy
         self._use_prefetch = cfg.train.prefetch == "on" or (cfg.train.prefetch == "auto" and self.device.type == "cuda")
         self._pending = None  # (step, Future of its host batch)
         self._end = cfg.train.steps  # no prefetch past the last step (train(stop_at=...) lowers it)
