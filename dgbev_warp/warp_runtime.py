@@ -384,28 +384,38 @@ class BoundLaunch:
 
 class FlatLaunch:
     """A recorded 1-D launch of one kernel signature whose every argument is set per call: tensors as flat contiguous
-    arrays (:func:`flat_ctype`), Python numbers written into the recorded scalars in place, and the thread count
-    written into the recorded launch bounds in place. For ops whose arrays change every call (no plan to bind them
-    to): a call costs a few attribute writes per argument instead of :func:`launch`'s signature lookup and conversion.
+    arrays, Python numbers written into the recorded scalars in place, and the thread count written into the recorded
+    launch bounds in place. For ops whose arrays change every call (no plan to bind them to): a call costs a few
+    attribute writes per argument instead of :func:`launch`'s signature lookup and conversion.
+
+    Each tensor argument has one kernel-side array struct of its own (1-D, the template's element size), kept in the
+    recorded launch (on the CPU, in its argument struct): a call writes the tensor's data pointer and length into it
+    in place, so no struct is looked up or swapped per call.
 
     ``template`` is an argument list as for :func:`launch` with the types the calls will pass (tensors of the right
     dtype, ``Typed`` for vector elements, any size; Python numbers for scalars); a call passes ``(dim, *args)`` in the
-    same order, the tensors contiguous. Use from one thread (the callers keep one per thread)."""
+    same order, the tensors contiguous and of the template's dtypes. Use from one thread (the callers keep one per
+    thread)."""
 
-    __slots__ = ("cmd", "per", "device", "cuda", "_fallback", "cpu")
+    __slots__ = ("cmd", "per", "device", "cuda", "_fallback", "cpu", "arrays", "scalars")
 
     def __init__(self, kernel, template, device: torch.device):
         self.cpu = None
         self.device = device
         self.cuda = device.type == "cuda"
         per = []
+        sizes = []
         for x in template:
             if isinstance(x, Typed):
-                per.append(int(math.prod(getattr(x.dtype, "_shape_", (1,)))))  # scalars per kernel element
+                n = int(math.prod(getattr(x.dtype, "_shape_", (1,))))  # scalars per kernel element
+                per.append(n)
+                sizes.append(x.tensor.element_size() * n)
             elif isinstance(x, torch.Tensor):
                 per.append(1)
+                sizes.append(x.element_size())
             else:
                 per.append(0)
+                sizes.append(0)
         self.per = tuple(per)
         self._fallback = None
         if _ArrayT is None:  # a Warp release without the array struct: every call through launch()
@@ -416,6 +426,21 @@ class FlatLaunch:
         if any(p == 0 and not plain for p, plain in zip(self.per, self.cmd._dgbev_plain)):
             raise TypeError(f"FlatLaunch: {kernel.key}'s scalar arguments must be plain ctypes numbers")
         self.cpu = cpu_call(self.cmd)
+        # per tensor argument: (index, elements per kernel element, its array struct, written in place per call)
+        arrays = []
+        for i, (p, size) in enumerate(zip(self.per, sizes)):
+            if not p:
+                continue
+            struct = _ArrayT(data=0, grad=0, ndim=1, shape=(0,), strides=(size,))
+            if self.cpu is not None:
+                self.cpu.set(i, struct)
+                struct = getattr(self.cpu.args, self.cpu.names[i])  # (a view into the argument struct)
+            else:
+                self.cmd.set_param_at_index_from_ctype(i, struct)
+                struct = self.cmd.params[i + 1]
+            arrays.append((i, p, struct))
+        self.arrays = tuple(arrays)
+        self.scalars = tuple(i for i, p in enumerate(self.per) if not p)
 
     def __call__(self, dim: int, *args) -> None:
         if dim <= 0:
@@ -432,18 +457,19 @@ class FlatLaunch:
                 raise ValueError(f"{cmd.kernel.key}: {dim} threads, more than 2**31-1")
             bounds.shape[0] = dim
             bounds.size = dim
+        for i, p, struct in self.arrays:
+            t = args[i]
+            struct.data = t.data_ptr()
+            struct.shape[0] = t.numel() // p
         cpu = self.cpu
         if cpu is not None:  # (the struct holds the scalars by value: they are written there)
-            for i, (p, x) in enumerate(zip(self.per, args)):
-                cpu.set(i, flat_ctype(x, p) if p else x)
+            for i in self.scalars:
+                cpu.set(i, args[i])
             cpu()
             return
         params = cmd.params
-        for i, (p, x) in enumerate(zip(self.per, args)):
-            if p:
-                cmd.set_param_at_index_from_ctype(i, flat_ctype(x, p))
-            else:
-                params[i + 1].value = x
+        for i in self.scalars:
+            params[i + 1].value = args[i]
         cmd.launch(stream=warp_stream(self.device) if self.cuda else None)
 
 

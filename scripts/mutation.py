@@ -53,11 +53,12 @@ MODULES = {
     "grid": "dgbev_warp/grid.py",
     "mat3": "dgbev_warp/ops/mat3.py",
     "validate": "dgbev_warp/ops/validate.py",
+    "bev_pool_v2": "dgbev_warp/ops/bev_pool_v2.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
 TABLE1_AGGREGATION = ("seed_spread", "spread_lines", "write_table", "_write", "_fmt", "collect_table", "_check_cell",
-                      "_bands")
+                      "_bands", "cell_curve")
 TESTS = [
     "tests/test_rig_files.py", "tests/test_oracle_rig_files.py",
     "tests/test_eval_visibility.py", "tests/test_oracle_visibility_exports.py", "tests/test_per_camera.py",
