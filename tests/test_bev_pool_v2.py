@@ -113,7 +113,7 @@ def test_bad_inputs(device):
         (ValueError, "bev_feat_shape", dict(bev_feat_shape=shape5[:4])),
         (ValueError, "C=", dict(bev_feat_shape=shape5[:4] + (6,))),
         (ValueError, "ranks_bev", dict(bev_feat_shape=(1,) + shape5[1:])),  # cells now out of range
-        (TypeError, "bev_feat_shape", dict(bev_feat_shape=None)),
+        (TypeError, r"bev_feat_shape must be a sequence of 5 ints \(B, Z, Y, X, C\)", dict(bev_feat_shape=None)),
         # integers only: a float is not truncated (5.7 -> 5 would give a shape that silently fits), bools refused
         (TypeError, "bev_feat_shape", dict(bev_feat_shape=shape5[:4] + (5.7,))),
         (TypeError, "bev_feat_shape", dict(bev_feat_shape=(2.0,) + shape5[1:])),
@@ -212,7 +212,9 @@ def test_bad_values_are_flagged_without_a_host_read_and_reported(device):
     rd_bad = rd.clone()
     rd_bad[0] = depth.numel() + 7
     for check in ("sync", "deferred"):
-        with pytest.raises(BevPoolV2IndexError, match="ranks_depth must lie"):
+        # the message says which call: this one (the CPU, check="sync"), or an earlier one on CUDA (deferred)
+        with pytest.raises(BevPoolV2IndexError,
+                           match=r"^bev_pool_v2 \((this call|an earlier call on cuda:\d+)\): ranks_depth must lie"):
             out = bev_pool_v2(depth, feat, rd_bad, rf, rb, shape5, s, l, check=check)
             assert device.type == "cuda" and check == "deferred"  # only there does the call return
             cell = int(rb[0])
@@ -522,3 +524,21 @@ def test_forward_paths_agree_on_valid_and_broken_arrays(cells, C, mutation, seed
     assert torch.equal(op.nan_to_num(0.0), checked.nan_to_num(0.0))
     if mutation == "none":
         assert op_flags.tolist() == [0] * V2_FLAGS
+
+
+class _Tagged(torch.Tensor):
+    """A tensor subclass (no behaviour of its own): what a user's wrapper type looks like to the ops."""
+
+
+def test_a_tensor_subclass_in_either_input_goes_through_the_custom_op(device):
+    # A subclass input is not a plain tensor: the op runs as its custom op (torch's dispatch, which keeps the
+    # subclass in the output, as torch's own ops do) and gives the plain call's values, for either input.
+    depth, feat, plan, ranks = make_case(device, dtype=torch.float32)
+    want_v2, want_plan = bev_pool_v2(depth, feat, *ranks), bev_pool(depth, feat, plan)
+    for d, f in ((depth.as_subclass(_Tagged), feat), (depth, feat.as_subclass(_Tagged))):
+        out = bev_pool_v2(d, f, *ranks)
+        assert type(out) is _Tagged
+        assert torch.equal(out.as_subclass(torch.Tensor), want_v2)
+        out = bev_pool(d, f, plan)
+        assert type(out) is _Tagged
+        assert torch.equal(out.as_subclass(torch.Tensor), want_plan)

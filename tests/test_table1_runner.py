@@ -47,6 +47,14 @@ def test_table_runs_resumes_and_writes_its_files(synth_dir):
     (out / "lyft2nus-dgbev-s0" / "cell_state.json").unlink(missing_ok=True)
     assert cell_curve(out, ("lyft2nus", "dgbev", 0)) == cell["curve"]
     assert cell_curve(out, ("lyft2nus", "oracle", 0)) == []
+    # a finished cell's curve is checked as an unfinished one's: a list of {step, target_nds_star} points
+    done = out / "lyft2nus-dgbev-s0" / "cell.json"
+    for bad in ([{"step": "1", "target_nds_star": 0.1}], {"step": 1}, [{"step": 1}]):
+        broken = dict(cell, curve=bad)
+        done.write_text(json.dumps(broken))
+        with pytest.raises(ValueError, match=r"cell\.json: curve must be a list"):
+            cell_curve(out, ("lyft2nus", "dgbev", 0))
+    done.write_text(json.dumps(cell))
 
 
 def test_unknown_arguments_are_rejected_before_training(synth_dir):
@@ -90,6 +98,7 @@ def test_collect_writes_the_tables_of_finished_cells_and_trains_nothing(synth_di
     assert [(r["pair"], r["method"], r["seed"], r["domain"]) for r in rows] == [
         ("nus2waymo", "source_only", 1, "source"), ("nus2waymo", "source_only", 1, "target")]
     assert not any((out / "lyft2nus-dgbev-s0").iterdir())
+    assert (out / "table1.md").read_text().startswith("# Table 1 on the synthetic cross-rig benchmark (tiny scale)")
     with pytest.raises(ValueError, match="another configuration"):  # the cells are checked against the scale
         table1.collect_table("cpu", out, log=lambda *a: None)
 
