@@ -260,23 +260,6 @@ def launch(kernel, dim, inputs, device: torch.device) -> None:
     cmd.launch(stream=warp_stream(device) if device.type == "cuda" else None)
 
 
-_FLAT: dict[tuple, object] = {}  # (pointer, elements, element bytes) -> the struct of a flat contiguous array
-
-
-def flat_ctype(t: torch.Tensor, per_element: int = 1):
-    """The kernel-side struct of contiguous ``t`` as a flat 1-D array of ``numel / per_element`` elements (a
-    ``per_element``-vector each), without making the ``.view(-1, per_element)``; cached like :func:`_array_ctype`."""
-    size = t.element_size() * per_element
-    key = (t.data_ptr(), t.numel() // per_element, size)
-    struct = _FLAT.get(key)
-    if struct is None:
-        struct = _ArrayT(data=key[0], grad=0, ndim=1, shape=(key[1],), strides=(size,))
-        if len(_FLAT) >= _STRUCTS_MAX:
-            _FLAT.clear()
-        _FLAT[key] = struct
-    return struct
-
-
 _ARG_STRUCTS: dict[tuple, type] = {}  # (kernel, parameter ctypes) -> the argument struct class of its CPU function
 
 
@@ -322,14 +305,16 @@ def cpu_call(cmd):
 
 class BoundLaunch:
     """A recorded launch whose fixed arguments (a plan's index arrays, sizes) are set once: a call sets only the
-    arguments that change (flat contiguous tensors, see :func:`flat_ctype`) and launches on torch's current stream.
+    arguments that change (flat contiguous tensors) and launches on torch's current stream. Each changing argument
+    has one kernel-side array struct of its own in the recorded launch (on the CPU, in its argument struct), into
+    which a call writes the tensor's data pointer and length in place.
 
     ``inputs`` is a full argument list as for :func:`launch` (the changing tensors included, with the dtypes and
-    element types they will have); ``variable`` maps each changing argument's index to its elements per kernel
-    element (1, or 4 for a 4-vector array). The caller keeps the fixed tensors alive as long as the object and uses
-    it from one thread."""
+    element types they will have: a call passes tensors of those dtypes); ``variable`` maps each changing argument's
+    index to its elements per kernel element (1, or 4 for a 4-vector array). The caller keeps the fixed tensors alive
+    as long as the object and uses it from one thread."""
 
-    __slots__ = ("cmd", "slots", "device", "cuda", "_fallback", "cpu")
+    __slots__ = ("cmd", "slots", "device", "cuda", "_fallback", "cpu", "arrays")
 
     def __init__(self, kernel, dim, inputs, device: torch.device, variable: dict[int, int]):
         self.cpu = None
@@ -359,6 +344,7 @@ class BoundLaunch:
                 self.cmd.set_param_at_index(i, x)
         self.slots = tuple(variable.items())
         self.cpu = cpu_call(self.cmd)
+        self.arrays = tuple(_in_place_array(self.cmd, self.cpu, i, per, inputs[i]) for i, per in self.slots)
 
     def __call__(self, *tensors: torch.Tensor) -> None:
         cmd = self.cmd
@@ -371,15 +357,30 @@ class BoundLaunch:
                     args[i] = Typed(t.reshape(-1, per), x.dtype) if isinstance(x, Typed) else t.reshape(-1)
                 launch(kernel, dim, args, self.device)
             return
-        cpu = self.cpu
-        if cpu is not None:
-            for (i, per), t in zip(self.slots, tensors):
-                cpu.set(i, flat_ctype(t, per))
-            cpu()
+        for (struct, per), t in zip(self.arrays, tensors):
+            struct.data = t.data_ptr()
+            struct.shape[0] = t.numel() // per
+        if self.cpu is not None:
+            self.cpu()
             return
-        for (i, per), t in zip(self.slots, tensors):
-            cmd.set_param_at_index_from_ctype(i, flat_ctype(t, per))
         cmd.launch(stream=warp_stream(self.device) if self.cuda else None)
+
+
+def _in_place_array(cmd, cpu, i: int, per: int, template):
+    """A flat 1-D array struct for argument ``i`` of a recorded launch, installed in it (on the CPU, in the argument
+    struct of ``cpu``), with the element size of ``template`` (a tensor or ``Typed``) times ``per``: ``(struct,
+    per)``, the struct being the one the launch reads, so that writing its ``data`` and ``shape[0]`` sets the
+    argument."""
+    t = template.tensor if isinstance(template, Typed) else template
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{cmd.kernel.key}: a changing argument ({i}) must be given as a tensor of its dtype, got "
+                        f"{type(template).__name__}")
+    struct = _ArrayT(data=0, grad=0, ndim=1, shape=(0,), strides=(t.element_size() * per,))
+    if cpu is not None:
+        cpu.set(i, struct)
+        return getattr(cpu.args, cpu.names[i]), per  # (a view into the argument struct)
+    cmd.set_param_at_index_from_ctype(i, struct)
+    return cmd.params[i + 1], per
 
 
 class FlatLaunch:
@@ -404,18 +405,13 @@ class FlatLaunch:
         self.device = device
         self.cuda = device.type == "cuda"
         per = []
-        sizes = []
         for x in template:
             if isinstance(x, Typed):
-                n = int(math.prod(getattr(x.dtype, "_shape_", (1,))))  # scalars per kernel element
-                per.append(n)
-                sizes.append(x.tensor.element_size() * n)
+                per.append(int(math.prod(getattr(x.dtype, "_shape_", (1,)))))  # scalars per kernel element
             elif isinstance(x, torch.Tensor):
                 per.append(1)
-                sizes.append(x.element_size())
             else:
                 per.append(0)
-                sizes.append(0)
         self.per = tuple(per)
         self._fallback = None
         if _ArrayT is None:  # a Warp release without the array struct: every call through launch()
@@ -426,20 +422,9 @@ class FlatLaunch:
         if any(p == 0 and not plain for p, plain in zip(self.per, self.cmd._dgbev_plain)):
             raise TypeError(f"FlatLaunch: {kernel.key}'s scalar arguments must be plain ctypes numbers")
         self.cpu = cpu_call(self.cmd)
-        # per tensor argument: (index, elements per kernel element, its array struct, written in place per call)
-        arrays = []
-        for i, (p, size) in enumerate(zip(self.per, sizes)):
-            if not p:
-                continue
-            struct = _ArrayT(data=0, grad=0, ndim=1, shape=(0,), strides=(size,))
-            if self.cpu is not None:
-                self.cpu.set(i, struct)
-                struct = getattr(self.cpu.args, self.cpu.names[i])  # (a view into the argument struct)
-            else:
-                self.cmd.set_param_at_index_from_ctype(i, struct)
-                struct = self.cmd.params[i + 1]
-            arrays.append((i, p, struct))
-        self.arrays = tuple(arrays)
+        # per tensor argument: (index, its array struct, written in place per call, elements per kernel element)
+        self.arrays = tuple((i,) + _in_place_array(self.cmd, self.cpu, i, p, template[i])
+                            for i, p in enumerate(self.per) if p)
         self.scalars = tuple(i for i, p in enumerate(self.per) if not p)
 
     def __call__(self, dim: int, *args) -> None:
@@ -457,10 +442,10 @@ class FlatLaunch:
                 raise ValueError(f"{cmd.kernel.key}: {dim} threads, more than 2**31-1")
             bounds.shape[0] = dim
             bounds.size = dim
-        for i, p, struct in self.arrays:
+        for i, struct, per in self.arrays:
             t = args[i]
             struct.data = t.data_ptr()
-            struct.shape[0] = t.numel() // p
+            struct.shape[0] = t.numel() // per
         cpu = self.cpu
         if cpu is not None:  # (the struct holds the scalars by value: they are written there)
             for i in self.scalars:
