@@ -149,3 +149,29 @@ def test_a_dropped_binding_keeps_none_of_its_tensors(device):
     second = BoundLaunch(scale_kernel, 4, [x2, 3.0, torch.empty(0, device=dev)], dev, {2: 1})
     second(y2)
     torch.testing.assert_close(y2, torch.full((4,), 3.0, device=dev))
+
+
+def test_launch_objects_read_the_structs_written_in_place(device, monkeypatch):
+    """BoundLaunch and FlatLaunch write each call's tensors into array structs kept in the recorded launch. With the
+    direct CPU call switched off, a launch goes through Warp's own launch object (as every CUDA launch does), which
+    reads those structs from its parameter list: several bindings of one signature, called in any order with new
+    tensors, each compute with their own."""
+    import dgbev_warp.warp_runtime as wr
+
+    monkeypatch.setattr(wr, "cpu_call", lambda cmd: None)
+    dev = torch.device(device)
+    xs = [torch.arange(n, dtype=torch.float32, device=dev) * (k + 1) for k, n in enumerate((5, 9, 3))]
+    scales = (2.0, -1.0, 0.25)
+    stub = torch.empty(0, device=dev)
+    bound = [wr.BoundLaunch(axpy_kernel, x.shape[0], [x, a, stub], dev, {2: 1}) for x, a in zip(xs, scales)]
+    assert all(b.cpu is None for b in bound)
+    flat = wr.FlatLaunch(axpy_kernel, [stub, 0.0, stub], dev)
+    assert flat.cpu is None
+    for order in ((0, 1, 2), (2, 0, 1), (1, 1, 0, 2)):
+        for k in order:
+            y = torch.ones(xs[k].shape[0] + 2, device=dev)[:-2]
+            bound[k](y)
+            torch.testing.assert_close(y, scales[k] * xs[k] + 1)
+            z = torch.ones_like(xs[k])
+            flat(xs[k].shape[0], xs[k], scales[k] * 2, z)
+            torch.testing.assert_close(z, 2 * scales[k] * xs[k] + 1)
