@@ -54,6 +54,7 @@ MODULES = {
     "mat3": "dgbev_warp/ops/mat3.py",
     "validate": "dgbev_warp/ops/validate.py",
     "bev_pool_v2": "dgbev_warp/ops/bev_pool_v2.py",
+    "pool_plan": "dgbev_warp/ops/pool_plan.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -73,7 +74,8 @@ TESTS = [
     "tests/test_oracle_config_typing.py", "tests/test_stored_layout.py", "tests/test_table1_runner.py",
     "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
     "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
-    "tests/test_hostile_pool_ops.py", "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
+    "tests/test_hostile_pool_ops.py", "tests/test_pool_plan_safety.py", "tests/test_bev_pool_cuda_graph.py",
+    "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
 ]
 
 

@@ -585,3 +585,22 @@ def test_the_built_plan_is_the_loop_over_the_points_and_the_validated_path_agree
     for a, b in zip(plan.schedule() + plan.feat_runs(), other.schedule() + other.feat_runs()):
         assert a.dtype == b.dtype == torch.int32 and torch.equal(a, b)
     assert torch.equal(plan._cell_rows(), other._cell_rows()) and torch.equal(plan._pixel_rows(), other._pixel_rows())
+
+
+def test_device_constants_are_made_once_per_key(device):
+    """The grid's bounds and the aranges the ops search in stay on the device between calls (on CUDA each made anew
+    would be a copy or a launch per call): the same tensors for the same key, new ones for another key, and the
+    values asked for."""
+    from dgbev_warp.ops.pool_plan import arange_int32, grid_bounds
+
+    grid = BEVGrid((-4.0, 4.0, 1.0), (-3.0, 3.0, 0.5), (-2.0, 2.0, 4.0))
+    first = grid_bounds(grid, torch.float32, device)
+    again = grid_bounds(grid, torch.float32, device)
+    assert all(a is b for a, b in zip(first, again))
+    lo, hi, step, upper = first
+    assert lo.tolist() == [-4.0, -3.0, -2.0] and hi.tolist() == [4.0, 3.0, 2.0] and step.tolist() == [1.0, 0.5, 4.0]
+    assert upper.tolist() == [7, 11, 0] and lo.device.type == torch.device(device).type
+    other = grid_bounds(grid, torch.float64, device)
+    assert other[0].dtype == torch.float64 and other[0] is not first[0]
+    assert arange_int32(5, device) is arange_int32(5, device)
+    assert arange_int32(5, device).tolist() == list(range(5)) and arange_int32(6, device).shape == (6,)
