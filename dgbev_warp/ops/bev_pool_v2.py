@@ -379,10 +379,10 @@ def bev_pool_v2(
     Checked inside the kernels (a point check, then the sums), for every value (nothing out of range is read or
     written): ranks in range (int64 values are clamped before the int32 conversion, so nothing wraps into range);
     the intervals partition ``[0, len(ranks))`` in order; ``ranks_bev`` constant within each interval and increasing
-    from one interval to the next (so no cell is in two intervals). A violation raises :class:`BevPoolV2IndexError` (a ``ValueError``)
-    naming the arrays, and the cells of the intervals concerned hold NaN (on CUDA a cell that two intervals far apart
-    both write, ``ranks_bev`` not sorted, may keep the unflagged interval's sum; a cell split into two neighbouring
-    intervals is NaN from both):
+    from one interval to the next (so no cell is in two intervals). A violation raises :class:`BevPoolV2IndexError`
+    (a ``ValueError``) naming the arrays, and the cells of the intervals concerned hold NaN (on CUDA a cell that two
+    intervals far apart both write, ``ranks_bev`` not sorted, may keep the unflagged interval's sum; a cell split into
+    two neighbouring intervals is NaN from both):
 
     * ``check="deferred"`` (default): on the CPU at once; on CUDA without waiting for the GPU, by the first later
       ``bev_pool_v2`` call that finds this call's flags arrived (typically the next one), or by

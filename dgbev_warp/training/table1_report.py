@@ -9,7 +9,7 @@ import numpy as np
 
 from .table1_matrix import (ABLATION_METHODS, ALL_METHODS, FLIP_METHODS, PAIRS, SCALES, TABLE_METHODS,
                             TRAIN_SPLIT_SAMPLES)
-from .table1_runner import _check_state, _is_num, _read_json, run_cell
+from .table1_runner import _check_state, _read_json, check_curve, run_cell
 
 
 def _fmt(v) -> str:
@@ -131,19 +131,14 @@ def cell_curve(out_root: Path, cell: tuple[str, str, int]) -> list[dict]:
     folder = Path(out_root) / f"{cell[0]}-{cell[1]}-s{cell[2]}"
     done, state = folder / "cell.json", folder / "cell_state.json"
     if done.is_file():
-        data = _read_json(done, "a finished cell's rows and curve")
-        path = done
-    elif state.is_file():
+        curve = _read_json(done, "a finished cell's rows and curve").get("curve", [])
+        check_curve(curve, done)
+        return curve
+    if state.is_file():
         data = _read_json(state, "an unfinished cell's wall time, curve and label histogram")
         _check_state(data, state)
         return data["curve"]
-    else:
-        return []
-    curve = data.get("curve", [])
-    if not isinstance(curve, list) or not all(isinstance(c, dict) and isinstance(c.get("step"), int)
-                                              and _is_num(c.get("target_nds_star")) for c in curve):
-        raise ValueError(f"{path}: curve must be a list of {{step, target_nds_star, ...}} points, got {curve!r:.80}")
-    return curve
+    return []
 
 
 def plot_curves(out_root: Path, cells: list[tuple[str, str, int]]) -> Path | None:

@@ -111,15 +111,20 @@ def _check_cell(cell: dict, path: Path, pair: str, method: str, seed: int) -> No
                 raise ValueError(f"{path}: rows[{i}].{k} must be a string, got {r.get(k)!r}")
 
 
+def check_curve(curve, path: Path) -> None:
+    """A learning curve as a cell's files hold it: a list of ``{step, target_nds_star, ...}`` points; ``ValueError``
+    naming the file otherwise."""
+    if not isinstance(curve, list) or not all(isinstance(c, dict) and isinstance(c.get("step"), int)
+                                              and _is_num(c.get("target_nds_star")) for c in curve):
+        raise ValueError(f"{path}: curve must be a list of {{step, target_nds_star, ...}} points, got {curve!r:.80}")
+
+
 def _check_state(state: dict, path: Path) -> None:
     """``cell_state.json`` of an unfinished cell: ``wall_s``, the ``curve`` points, the ``labels`` histogram and the
     ``step`` they count up to; ``ValueError`` naming the file and the key otherwise."""
     if not (_is_num(state.get("wall_s")) and np.isfinite(state["wall_s"]) and state["wall_s"] >= 0):
         raise ValueError(f"{path}: wall_s must be a finite number >= 0, got {state.get('wall_s')!r}")
-    curve = state.get("curve")
-    if not isinstance(curve, list) or not all(isinstance(c, dict) and isinstance(c.get("step"), int)
-                                              and _is_num(c.get("target_nds_star")) for c in curve):
-        raise ValueError(f"{path}: curve must be a list of {{step, target_nds_star, ...}} points, got {curve!r:.80}")
+    check_curve(state.get("curve"), path)
     labels = state.get("labels")
     if labels is not None and not (isinstance(labels, list) and all(isinstance(v, int) and not isinstance(v, bool)
                                                                       and v >= 0 for v in labels)):
