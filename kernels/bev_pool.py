@@ -472,8 +472,10 @@ def v2_fwd_kernel(
         bad_depth = wp.where(ok_d, bad_depth, 1)
         bad_feat = wp.where(ok_f, bad_feat, 1)
         bad_cell = wp.where(ranks_bev[p] == cell, bad_cell, 1)
-        term = depth[wp.where(ok_d, rd, 0)] * feat[wp.where(ok_f, rf, 0) * channels + c]
-        acc += wp.where(ok_d and ok_f, term, out.dtype(0.0))
+        # (the depth factor is zeroed, not the product: `acc += d * f` as in the loop above, so that a compiler that
+        # fuses the multiply-add (nvcc does) fuses both loops alike and they give the same bits)
+        acc += wp.where(ok_d and ok_f, depth[wp.where(ok_d, rd, 0)], out.dtype(0.0)) * feat[
+            wp.where(ok_f, rf, 0) * channels + c]
     bad = v2_point_flags(bad, bad_cell, bad_depth, bad_feat, flags)
     if bad != 0:
         acc = out.dtype(wp.nan)
