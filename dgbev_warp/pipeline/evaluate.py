@@ -34,6 +34,11 @@ class Predictions:
 
 
 @torch.no_grad()
+def _float32(values):
+    """``values`` as a float32 array (None stays None)."""
+    return None if values is None else np.asarray(values, dtype=np.float32)
+
+
 def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: DomainData, indices,
             device: torch.device, autocast=contextlib.nullcontext) -> tuple[Predictions, DepthErrorBands, tuple]:
     """The model's predictions on ``domain``'s samples ``indices`` (batches of ``train.batch_size``), the depth
@@ -59,8 +64,9 @@ def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: Domain
         for det, meta in zip(dets, batch.meta):
             out_p.preds.append({"sample_token": meta["sample_token"],
                                 **{k: v.float().cpu().numpy() for k, v in det.items()}})
-            out_p.gts.append({"sample_token": meta["sample_token"], "centers": meta["gt_centers"],
-                              "sizes": meta["gt_sizes"], "yaws": meta["gt_yaws"], "velocities": meta["gt_velocities"],
+            # the GT boxes as a predictions file stores them (float32): a report recomputed from the file is this one
+            out_p.gts.append({"sample_token": meta["sample_token"],
+                              **{k: _float32(meta[f"gt_{k}"]) for k in ("centers", "sizes", "yaws", "velocities")},
                               "labels": meta["gt_labels"], "attributes": meta["gt_attributes"],
                               **{k: meta[f"gt_{k}"] for k in ("num_lidar_pts", "num_radar_pts")
                                  if meta.get(f"gt_{k}") is not None}})
