@@ -77,6 +77,7 @@ def test_yaw_labels_follow_every_augmentation(rendered):
     cfg = apply_method(get_preset("lyft2nus"), "dgbev")
     cfg.data.input_scale = 0.5
     cfg.dpa.yaw_range, cfg.dpa.pitch_range, cfg.dpa.roll_range = 0.03, 0.03, 0.03  # DPA on every axis
+    cfg.data.bev_flip = True  # (off in the presets)
     d = cfg.data
     assert d.flip and d.bev_flip and d.rot_range_deg > 0 and d.bev_rot_range_deg > 0 and d.bev_scale_range != (1, 1)
     dev = torch.device("cpu")

@@ -59,7 +59,10 @@ def test_the_architecture_keys_are_the_sections_and_fields_that_shape_the_networ
 
 
 def test_stored_defaults_fill_the_keys_a_stored_config_lacks():
-    assert stored_defaults() == {("model", "heading_frame"): "ego"}
+    assert stored_defaults() == {("model", "heading_frame"): "ego", ("data", "bev_flip"): True}
     d = to_dict(get_preset("cpu_smoke"))
-    del d["model"]["heading_frame"]
+    assert d["data"]["bev_flip"] is False  # today's default, which a stored config without the key did not train with
+    del d["model"]["heading_frame"], d["data"]["bev_flip"]
     assert from_dict(d, stored=True).model.heading_frame == stored_config_defaults()["model"]["heading_frame"]
+    assert from_dict(d, stored=True).data.bev_flip is True
+    assert from_dict(d).data.bev_flip is False  # (a config file, not a stored run: today's default)

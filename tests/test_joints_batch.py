@@ -38,7 +38,8 @@ def setup(tmp_path_factory):
               "model.context_channels=8", "model.neck_channels=16", "model.depthnet_channels=16",
               "model.bev_channels=16", "model.bev_neck_channels=8", "model.head_channels=8",
               # DPA on all three axes (the preset perturbs pitch only): every joint of the camera update is exercised
-              "dpa.yaw_range=0.03", "dpa.pitch_range=0.03", "dpa.roll_range=0.03"):
+              "dpa.yaw_range=0.03", "dpa.pitch_range=0.03", "dpa.roll_range=0.03",
+              "data.bev_flip=true"):  # (and the BEV flip, off in the presets)
         apply_override(cfg, o)
     assert cfg.train_dataset == SOURCE and cfg.idd.enabled and cfg.dpa.enabled and cfg.difl.enabled
     d = cfg.data

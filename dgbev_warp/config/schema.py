@@ -64,7 +64,9 @@ class DataConfig:
     flip: bool = True
     bev_rot_range_deg: float = 22.5
     bev_scale_range: tuple[float, float] = (0.95, 1.05)
-    bev_flip: bool = True
+    # BEVDepth's BEV flip: off by default; it costs heading accuracy (it mirrors where the lifted features land, not
+    # what they show; docs/method.md, "BEV flips and the heading"). The benchmark tables keep it on (table_presets)
+    bev_flip: bool = _m(False, stored=True)  # (a stored config without the key was trained with it on)
     # evaluate on at most this many validation samples per domain
     max_val_samples: int | None = _m(None, resume=EVAL_ONLY)
     camera_visible_gt: bool = True  # GT boxes that no camera of the rig sees are neither training targets nor

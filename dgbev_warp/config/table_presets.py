@@ -39,6 +39,7 @@ def _cpu(cfg: ExperimentConfig) -> None:
     t.lr, t.lr_reference_batch = 1e-3, 4
     t.amp = "none"
     t.device = "cpu"
+    d.bev_flip = True  # the setting the committed tables were trained with (docs/results.md, the flip check)
 
 
 def _gpu(cfg: ExperimentConfig) -> None:
@@ -51,6 +52,7 @@ def _gpu(cfg: ExperimentConfig) -> None:
     t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1000, 8, 100, 250, 50
     t.lr, t.lr_reference_batch = 4e-4, 8
     t.device = "cuda"
+    d.bev_flip = True  # as at the CPU scale
 
 
 def _tiny(cfg: ExperimentConfig) -> None:
