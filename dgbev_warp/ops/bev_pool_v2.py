@@ -331,6 +331,26 @@ def _index(name: str, t, device: torch.device) -> torch.Tensor:
     return t if t.is_contiguous() else t.contiguous()
 
 
+def _as_work(t: torch.Tensor, work: torch.dtype) -> torch.Tensor:
+    """``t`` as a contiguous tensor of ``work``: itself when it is one (``.to`` and ``.contiguous`` cost host time
+    even when they return it)."""
+    if t.dtype != work:
+        t = t.to(work)
+    return t if t.is_contiguous() else t.contiguous()
+
+
+_CPU_FLAGS = threading.local()
+
+
+def _cpu_flags() -> torch.Tensor:
+    """This thread's ``[V2_FLAGS]`` int32 flags for a CPU call: zero between calls (a call that raises clears them
+    first), so no call allocates or fills its own."""
+    flags = getattr(_CPU_FLAGS, "flags", None)
+    if flags is None:
+        flags = _CPU_FLAGS.flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32)
+    return flags
+
+
 def _shape5(bev_feat_shape) -> tuple[int, int, int, int, int]:
     shape = int_tuple("bev_feat_shape", bev_feat_shape, "5 ints (B, Z, Y, X, C)")
     if len(shape) != 5 or min(shape) <= 0:
@@ -424,8 +444,8 @@ def bev_pool_v2(
     if n and feat.numel() == 0:
         raise ValueError(f"feat is empty (shape {tuple(feat.shape)}) but there are {n} ranks to read from it")
     work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
-    depth = depth.to(work).contiguous()  # (differentiable: the gradient returns in the input's dtype and strides)
-    feat = feat.to(work).contiguous()
+    depth = _as_work(depth, work)  # (differentiable: the gradient returns in the input's dtype and strides)
+    feat = _as_work(feat, work)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     args = (depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells)
     if direct_call_ok(depth, feat):
@@ -442,7 +462,7 @@ def bev_pool_v2(
             k = ring.take()
             flags = ring.flags[k]
         else:
-            flags = torch.zeros(K.V2_FLAGS, dtype=torch.int32)
+            flags = _cpu_flags()
         if needs_grad:
             out = _EagerV2.apply(*args[:-1], shape, flags)  # [B, C, Z, Y, X]
         else:
@@ -458,6 +478,7 @@ def bev_pool_v2(
         elif dev.type != "cuda":
             row = flags.tolist()
             if any(row):
+                flags.zero_()  # (this thread's buffer, for its next call)
                 raise BevPoolV2IndexError(_message(row, "this call"))
     else:  # traced (torch.compile) or a tensor subclass: the custom op
         out = _to_bevdet(_v2_fwd(*args)[0], shape)
