@@ -56,7 +56,7 @@ def profile_calls(fn, dev, calls: int = 50) -> str:
     return "\n".join(lines)
 
 
-def backward_breakdown(fn, prog, dev, calls: int = 300) -> str:
+def backward_breakdown(fn, prog, dev, calls: int = 300, what: str = "forward + backward of a reused plan") -> str:
     """Where a forward + backward call ``fn`` of a reused plan spends its wall time, in median µs per call: until the
     op's backward is entered (the forward, and torch handing the backward to its engine: on CUDA the engine's device
     thread), inside it (``prog.backward_of``, timed where it runs), and after it returns (the engine handing the
@@ -115,7 +115,7 @@ def backward_breakdown(fn, prog, dev, calls: int = 300) -> str:
     med = lambda xs: statistics.median(xs) * 1e6  # noqa: E731
     where = "the caller's thread" if threads == {threading.get_ident()} else "another thread (autograd's device thread)"
     return "\n".join([
-        f"forward + backward of a reused plan, median of {calls} calls, us (the backward ran on {where}):",
+        f"{what}, median of {calls} calls, us (the backward ran on {where}):",
         f"  until the backward is entered (forward + hand-over): {med(before):8.1f}",
         f"  the op's backward body, inside autograd:            {med(body):8.1f}",
         f"  after it returns (hand-back, torch.autograd.grad):   {med(after):8.1f}",
@@ -204,6 +204,9 @@ def main(argv=None) -> int:
         from dgbev_warp.ops.bev_pool import _program
         prog = _program(plan, dg.dtype, int(fg.shape[-1]), dg.device)  # the step's own (a device with its index)
         print(backward_breakdown(step, prog, dev))
+        step_contiguous = lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), g)  # noqa: E731
+        print(backward_breakdown(step_contiguous, prog, dev,
+                                 what="the same with a contiguous gradient (the output is channels_last)"))
         w = torch.empty(prog.runs.shape[1], dtype=torch.float32, device=dev)
         print(f"one recorded Warp launch (the plan's run weights): {timeit(lambda: prog.weights(depth, w)):.1f} us/call; "
               f"one torch launch (fill_): {timeit(lambda: w.fill_(0.0)):.1f} us/call")
