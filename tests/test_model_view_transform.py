@@ -142,3 +142,25 @@ def test_plan_kind_by_device_and_override(monkeypatch):
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "fast")
     with pytest.raises(ValueError, match="DGBEV_WARP_POOL_PLAN must be one of"):
         plan_kind("warp", torch.device("cpu"))
+
+
+def test_a_new_plan_is_prepared_before_the_pooling(device, monkeypatch):
+    """The view transform builds a new Warp plan's derived arrays (the host reads of a first pooling call) where it
+    builds the plan, before the detector queues its backbone: the pooling that follows reads nothing back. Under
+    no_grad the backward's arrays are left out."""
+    monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
+    K, E, A, bev_aug = rig(device=device)
+    vt = ViewTransform(GRID, BINS, backend="warp").to(device)
+    plan = vt.plan(K, E, A, bev_aug, (4, 11))
+    assert plan.unprepared(backward=True) == []
+    with torch.no_grad():
+        K2 = K.clone()
+        K2[..., 0, 0] *= 1.1
+        plan = vt.plan(K2, E, A, bev_aug, (4, 11))
+    assert plan.unprepared(backward=False) == [] and plan.unprepared(backward=True) == ["feat_runs"]
+    depth = torch.rand(2, 2, 16, 4, 11, device=device)
+    ctx = torch.rand(2, 2, 4, 11, 8, device=device)
+    with torch.no_grad():
+        out = vt(depth, ctx, K2, E, A, bev_aug, plan=plan)
+    ref = ViewTransform(GRID, BINS, backend="torch").to(device)(depth, ctx, K2, E, A, bev_aug)
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)

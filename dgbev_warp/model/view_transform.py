@@ -108,8 +108,12 @@ class ViewTransform(nn.Module):
             if fixed_cameras or self._same_cameras(cams):
                 return self._cache_plan
         geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
+        backward = torch.is_grad_enabled()  # (a training forward: the pooling's backward arrays too)
         with torch.no_grad():
             plan = build_plan(geom, self.grid, self.backend)
+            prepare = getattr(plan, "prepare", None)  # a PoolPlan: the arrays its first pooling call would build
+            if prepare is not None and self.backend == "warp":  # with host reads, built here, before the caller
+                prepare(backward=backward)  # queues its image backbone, so that those reads do not wait for it
         self.plan_builds += 1
         self._cache_key, self._cache_plan = key, plan
         self._cache_cams = tuple(None if t is None else t.clone() for t in cams)
