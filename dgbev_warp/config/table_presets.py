@@ -39,7 +39,6 @@ def _cpu(cfg: ExperimentConfig) -> None:
     t.lr, t.lr_reference_batch = 1e-3, 4
     t.amp = "none"
     t.device = "cpu"
-    d.bev_flip = True  # the setting the committed tables were trained with (docs/results.md, the flip check)
 
 
 def _gpu(cfg: ExperimentConfig) -> None:
@@ -52,7 +51,6 @@ def _gpu(cfg: ExperimentConfig) -> None:
     t.steps, t.batch_size, t.warmup_steps, t.ckpt_every, t.log_every = 1000, 8, 100, 250, 50
     t.lr, t.lr_reference_batch = 4e-4, 8
     t.device = "cuda"
-    d.bev_flip = True  # as at the CPU scale
 
 
 def _tiny(cfg: ExperimentConfig) -> None:
@@ -94,6 +92,9 @@ def table_preset(scale: str, pair: str) -> ExperimentConfig:
         raise ValueError(f"--scale must be one of {SCALES}, got {scale!r}")
     cfg = get_preset(pair)
     cfg.name = f"table1_{scale}_{pair}"
+    # BEVDepth's BEV flip, off in the presets: every committed cell of the tables was trained with it (the flip check
+    # of docs/results.md measures what it costs)
+    cfg.data.bev_flip = True
     SCALE_SETTINGS[scale](cfg)
     return cfg
 
