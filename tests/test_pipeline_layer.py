@@ -124,3 +124,22 @@ def test_inference_takes_a_rig_file_for_its_images(domain, detector):
     np.testing.assert_array_equal(boxes.scores, same.scores)
     with pytest.raises(ValueError, match=r"rig must be one of nuscenes, lyft, waymo or a rig file.*nope\.yaml"):
         Inference(cfg, det.model.state_dict(), det.class_names, True, "nuscenes", rig="nope.yaml")
+
+
+def test_prediction_runs_without_autograd_and_keeps_the_gt_as_stored(domain, detector, monkeypatch):
+    """predict runs the model with grad off (no graph is kept across an evaluation), and the GT boxes it returns are
+    float32, as a predictions file stores them, so that a report recomputed from the file is the same report."""
+    cfg, det = detector
+    seen = []
+    forward = type(det.model).forward
+
+    def spy(self, *args, **kwargs):
+        seen.append(torch.is_grad_enabled())
+        return forward(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(det.model), "forward", spy)
+    with torch.enable_grad():
+        p, _, _ = predict(det.model, det.hooks, cfg, domain, np.arange(2), CPU)
+    assert seen and not any(seen)
+    for g in p.gts:
+        assert all(g[k].dtype == np.float32 for k in ("centers", "sizes", "yaws"))

@@ -33,12 +33,12 @@ class Predictions:
         return self
 
 
-@torch.no_grad()
 def _float32(values):
     """``values`` as a float32 array (None stays None)."""
     return None if values is None else np.asarray(values, dtype=np.float32)
 
 
+@torch.no_grad()
 def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: DomainData, indices,
             device: torch.device, autocast=contextlib.nullcontext) -> tuple[Predictions, DepthErrorBands, tuple]:
     """The model's predictions on ``domain``'s samples ``indices`` (batches of ``train.batch_size``), the depth
