@@ -55,6 +55,8 @@ MODULES = {
     "validate": "dgbev_warp/ops/validate.py",
     "bev_pool_v2": "dgbev_warp/ops/bev_pool_v2.py",
     "pool_plan": "dgbev_warp/ops/pool_plan.py",
+    "view_transform": "dgbev_warp/model/view_transform.py",
+    "evaluate": "dgbev_warp/pipeline/evaluate.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -76,6 +78,7 @@ TESTS = [
     "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
     "tests/test_hostile_pool_ops.py", "tests/test_pool_plan_safety.py", "tests/test_bev_pool_cuda_graph.py",
     "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
+    "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py",
 ]
 
 

@@ -164,3 +164,25 @@ def test_a_new_plan_is_prepared_before_the_pooling(device, monkeypatch):
         out = vt(depth, ctx, K2, E, A, bev_aug, plan=plan)
     ref = ViewTransform(GRID, BINS, backend="torch").to(device)(depth, ctx, K2, E, A, bev_aug)
     torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_the_plan_places_the_points_at_the_scaled_depths(device, backend):
+    """With ``depth_scale`` (DG-BEV's intrinsics-decoupled depth) the pooled mass lands where the scaled frustum
+    points lie: the BEV mass per sample equals the number of scaled points inside the grid (and not the unscaled
+    count, which differs for these scales)."""
+    K, E, A, bev_aug = rig(device=device)
+    scale = torch.tensor([[0.5, 0.7], [1.6, 0.6]], device=device)
+    vt = ViewTransform(GRID, BINS, backend=backend).to(device)
+    depth = torch.ones(2, 2, 16, 4, 11, device=device)
+    ctx = torch.ones(2, 2, 4, 11, 1, device=device)
+    bev = vt(depth, ctx, K, E, A, bev_aug, depth_scale=scale)
+
+    def inside(pts):
+        return ((pts[..., 0] >= -16) & (pts[..., 0] < 16) & (pts[..., 1] >= -16) & (pts[..., 1] < 16)
+                & (pts[..., 2] >= -5) & (pts[..., 2] < 3)).flatten(1).sum(1).float()
+
+    scaled = inside(vt.geometry(K, E, A, bev_aug, (4, 11), depth_scale=scale))
+    unscaled = inside(vt.geometry(K, E, A, bev_aug, (4, 11)))
+    assert not torch.equal(scaled, unscaled)
+    assert torch.allclose(bev.sum((1, 2, 3)), scaled)

@@ -98,6 +98,8 @@ def test_evaluate_is_the_union_of_process_shares(domain, detector):
     for rank in range(2):
         part, _, _ = predict(det.model, det.hooks, cfg, domain, np.arange(n)[rank::2], CPU)
         parts.extend(part)
+    assert len(parts.preds) == len(parts.gts) == len(parts.metas) == n  # every list holds both shares
+    assert sorted(m["sample_token"] for m in parts.metas) == sorted(p["sample_token"] for p in preds.preds)
     order = np.argsort([p["sample_token"] for p in parts.preds], kind="stable")
     ref = np.argsort([p["sample_token"] for p in preds.preds], kind="stable")
     for i, j in zip(order, ref):
@@ -143,3 +145,34 @@ def test_prediction_runs_without_autograd_and_keeps_the_gt_as_stored(domain, det
     assert seen and not any(seen)
     for g in p.gts:
         assert all(g[k].dtype == np.float32 for k in ("centers", "sizes", "yaws"))
+
+
+def test_score_evaluates_velocity_and_attributes_only_where_both_sides_have_them(domain, detector):
+    """Velocity is scored when the domain has velocity labels and the model predicts velocity; the predicted
+    attributes (a dataset with vehicle attributes only) follow the predicted speed; a domain of another format is
+    scored without attributes."""
+    import copy
+    import dataclasses
+
+    from dgbev_warp.eval.attributes import VEHICLE_ATTRIBUTES
+
+    cfg, det = detector
+    assert det.model.dims.with_velocity and domain.has_velocity and domain.format == "nuscenes"
+    p, _, _ = predict(det.model, det.hooks, cfg, domain, np.arange(len(domain.dataset)), CPU)
+    assert sum(len(q["scores"]) for q in p.preds) > 0
+    moving, parked = VEHICLE_ATTRIBUTES["nuscenes"]
+    fast = copy.deepcopy(p)
+    for q in fast.preds:  # every predicted vehicle at 10 m/s
+        q["velocities"] = np.full((len(q["scores"]), 2), 10.0, dtype=np.float32)
+    rep = score(det.model, domain, fast)
+    assert rep["config"]["with_velocity"] and rep["config"]["with_attributes"]
+    assert all(a == moving for q in fast.preds for a in q["attributes"])
+    still = copy.deepcopy(p)
+    for q in still.preds:
+        q["velocities"] = np.zeros((len(q["scores"]), 2), dtype=np.float32)
+    score(det.model, domain, still)
+    assert all(a == parked for q in still.preds for a in q["attributes"])
+    no_vel = score(det.model, dataclasses.replace(domain, has_velocity=False), copy.deepcopy(p))
+    assert not no_vel["config"]["with_velocity"]
+    other = score(det.model, dataclasses.replace(domain, format="waymo"), copy.deepcopy(p))
+    assert not other["config"]["with_attributes"] and other["NDS"] is None

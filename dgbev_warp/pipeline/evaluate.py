@@ -33,9 +33,9 @@ class Predictions:
         return self
 
 
-def _float32(values):
-    """``values`` as a float32 array (None stays None)."""
-    return None if values is None else np.asarray(values, dtype=np.float32)
+def _float32(values) -> np.ndarray:
+    """``values`` as a float32 array."""
+    return np.asarray(values, dtype=np.float32)
 
 
 @torch.no_grad()
