@@ -33,11 +33,6 @@ class Predictions:
         return self
 
 
-def _float32(values) -> np.ndarray:
-    """``values`` as a float32 array."""
-    return np.asarray(values, dtype=np.float32)
-
-
 @torch.no_grad()
 def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: DomainData, indices,
             device: torch.device, autocast=contextlib.nullcontext) -> tuple[Predictions, DepthErrorBands, tuple]:
@@ -66,7 +61,8 @@ def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: Domain
                                 **{k: v.float().cpu().numpy() for k, v in det.items()}})
             # the GT boxes as a predictions file stores them (float32): a report recomputed from the file is this one
             out_p.gts.append({"sample_token": meta["sample_token"],
-                              **{k: _float32(meta[f"gt_{k}"]) for k in ("centers", "sizes", "yaws", "velocities")},
+                              **{k: np.asarray(meta[f"gt_{k}"], dtype=np.float32)
+                                 for k in ("centers", "sizes", "yaws", "velocities")},
                               "labels": meta["gt_labels"], "attributes": meta["gt_attributes"],
                               **{k: meta[f"gt_{k}"] for k in ("num_lidar_pts", "num_radar_pts")
                                  if meta.get(f"gt_{k}") is not None}})
