@@ -297,6 +297,7 @@ def run_grad_depth_weight_vec4_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T
     ranks_depth: wp.array(dtype=wp.int32),  # [P], cell order
     runs: wp.array2d(dtype=wp.int32),  # [4, R]: start, length, cell, pixel (cell order)
+    run_order: wp.array(dtype=wp.int32),  # [R], the order the depth gradient takes the runs in (a permutation)
     feat_start: wp.array(dtype=wp.int32),  # [R], first point of each run in pixel order
     feat_len: wp.array(dtype=wp.int32),  # [R]
     covered: wp.array(dtype=wp.uint8),  # [B*N*D*fH*fW], 1 where a point of some run reads that depth entry
@@ -306,12 +307,13 @@ def run_grad_depth_weight_vec4_kernel(
     grad_depth: wp.array(dtype=Any),  # [B*N*D*fH*fW] of T, every entry written
     w: wp.array(dtype=Any),  # [R] run weights in pixel order (accumulator type)
 ):
-    # The backward's first launch, three item ranges: [0, R) the depth gradient of run t (run_grad_depth_vec4),
+    # The backward's first launch, three item ranges: [0, R) the depth gradient of run run_order[t]
+    # (run_grad_depth_vec4; runs whose feature and gradient rows neighbouring items also read, side by side),
     # [R, 2R) the weight of pixel-order run t - R (run_weight), [2R, 2R + n_depth) a zero for every depth entry
     # no run covers (so grad_depth needs no fill). The ranges write disjoint entries.
     t = wp.tid() + offset
     if t < n_runs:
-        run_grad_depth_vec4(grad_out, feat, ranks_depth, runs, quads, t, grad_depth)
+        run_grad_depth_vec4(grad_out, feat, ranks_depth, runs, quads, run_order[t], grad_depth)
     elif t < 2 * n_runs:
         run_weight(depth, ranks_depth, feat_start, feat_len, t - n_runs, w)
     else:

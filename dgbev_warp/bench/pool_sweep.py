@@ -17,6 +17,10 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``fwd total``: memset + weights + sums at the op's ``max_chunk`` and channel grouping for this device.
 * ``bwd feat``: weights in pixel order + one thread per (pixel, 4 channels) over the pixel's runs.
 * ``bwd depth``: one thread per run, a dot product over the channels.
+* ``… plan order`` / ``… locality order``: the op's schedules (every cell or pixel, no memset), the cells, pixels and
+  runs taken in plan order or in the op's locality order (``cell_locality_order``, ``pixel_locality_order``,
+  ``runs_in_cell_order``: neighbouring threads read the same rows), and the backward's first launch as the op
+  launches it.
 * ``drop-in fwd``: ``bev_pool_v2``'s forward on BEVDet's arrays (the plan's points as BEVDet's intervals, one per
   cell): the point check (every rank in range, ``ranks_bev`` non-decreasing), then the interval sums, four channels
   per thread (what the op launches for float32, C % 4 == 0) or one (other dtypes and channel counts), each as the
@@ -40,7 +44,8 @@ from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
-from dgbev_warp.ops.pool_plan import MAX_CHUNK, build_pool_plan, cell_schedule
+from dgbev_warp.ops.pool_plan import (MAX_CHUNK, build_pool_plan, cell_intervals, cell_locality_order, cell_schedule,
+                                      every_row, pixel_locality_order, runs_in_cell_order)
 from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
 
 ITERS, REPS = 100, 7  # CUDA; the CPU takes 2 x 3
@@ -164,6 +169,17 @@ def main(argv=None) -> int:
     if op_cmds is not None:
         show(f"fwd total (memset + weights + sums, max_chunk {MAX_CHUNK})",
              t(lambda: [out.zero_(), cmd_w.launch(stream=stream), launch_all(op_cmds)]))
+    # the op's schedule: every cell (no memset), the cells in plan (row-major) order or in locality order
+    direct, chunks, long = cell_schedule(runs, MAX_CHUNK)
+    every = every_row(direct, n_cells)
+    cells, starts, lengths = cell_intervals(runs)
+    order = cell_locality_order(cells, runs[0][starts.long()], plan.ranks_depth, plan.input_shape, n_cells)
+    for label, rows_sched in (("plan order", every), ("locality order (op)", every.index_select(1, order))):
+        cmds = sum_cmds(op_kernel[0], op_kernel[1], feat, wp.vec4f, runs[3], (rows_sched, chunks, long), out,
+                        wp.vec4f)
+        out.fill_(float("nan"))
+        launch_all(cmds)
+        show(f"fwd sums, every cell, {label}", t(lambda: launch_all(cmds)), diff_of(out, ref))
 
     feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
     w_f = torch.empty(R, device=dev)
@@ -175,6 +191,27 @@ def main(argv=None) -> int:
                               (groups, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)]
     launch_all(cmds)
     show("bwd feat (weights + sums by pixel)", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
+    every_pixel = every_row(groups, feat.shape[0] * feat.shape[1] * feat.shape[2] * feat.shape[3])
+    pixels = pixel_locality_order(plan.input_shape).to(dev)
+    for label, rows_sched in (("row order", every_pixel), ("column order (op)", every_pixel.index_select(1, pixels))):
+        cmds = sum_cmds(op_kernel[0], op_kernel[1], grad_out, wp.vec4f, feat_runs[2],
+                        (rows_sched, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)
+        gf.fill_(float("nan"))
+        launch_all(cmds)
+        show(f"bwd feat sums, every pixel, {label}", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
+    # the op's first backward launch: depth gradient (runs in plan order or cell by cell in locality order), the
+    # pixel-order run weights, zeros where no run reads
+    covered = plan._covered()
+    for label, run_order in (("plan order", torch.arange(R, dtype=torch.int32, device=dev)),
+                             ("locality order (op)", runs_in_cell_order(cells, starts, lengths, order, R))):
+        gd = torch.full_like(depth, float("nan"))
+        cmd = rec(K.run_grad_depth_weight_vec4_kernel, 2 * R + covered.shape[0],
+                  [v4(grad_out), v4(feat), to_warp(depth.view(-1)), ranks_depth, to_warp(runs), to_warp(run_order),
+                   to_warp(feat_runs[0]), to_warp(feat_runs[1]), to_warp(covered), quads, R, 0, to_warp(gd.view(-1)),
+                   to_warp(w_f)])
+        cmd.launch(stream=stream)
+        show(f"bwd launch 1 (depth grad, weights, zeros), {label}", t(lambda: cmd.launch(stream=stream)),
+             diff_of(gd, gd_ref))
     gd = torch.zeros_like(depth)
     cmd = rec(K.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
                                                 to_warp(gd.view(-1))])

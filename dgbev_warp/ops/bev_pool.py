@@ -370,21 +370,23 @@ class _Program:
         feat_runs = self.plan._feat_runs()[0]
         groups = self.plan._pixel_rows()  # [3, every feature pixel] (built with the pixel-sorted runs)
         covered = self.plan._covered()  # [B*N*D*fH*fW] uint8
+        run_order = self.plan._run_order()  # [R] the runs cell by cell, the cells in locality order
         quads, R = C // 4, self.runs.shape[1]
         n_depth = covered.shape[0]
         stub = torch.empty(0, dtype=self.dtype, device=dev)
         f32 = torch.empty(0, dtype=torch.float32, device=dev)
         v = lambda t: Typed(t.view(-1, 4), self.v4)  # noqa: E731
         runs, rd = self.runs, self.ranks_depth
-        self._bwd_arrays = [feat_runs, groups, covered]
+        self._bwd_arrays = [feat_runs, groups, covered, run_order]
 
         def work():  # cost per item: a run's quads and points, a pixel-order run's points, one byte per depth entry
-            return torch.cat([runs[1] + quads, feat_runs[1], torch.ones(n_depth, dtype=runs.dtype, device=dev)])
+            return torch.cat([runs[1][run_order.long()] + quads, feat_runs[1],
+                              torch.ones(n_depth, dtype=runs.dtype, device=dev)])
 
         first = self._bind(K.run_grad_depth_weight_vec4_kernel, 2 * R + n_depth, 1,
-                           lambda a, b: [v(stub), v(stub), stub, rd, runs, feat_runs[0], feat_runs[1], covered, quads,
-                                         R, a, stub, f32],
-                           {0: 4, 1: 4, 2: 1, 11: 1, 12: 1}, work=work)
+                           lambda a, b: [v(stub), v(stub), stub, rd, runs, run_order, feat_runs[0], feat_runs[1],
+                                         covered, quads, R, a, stub, f32],
+                           {0: 4, 1: 4, 2: 1, 12: 1, 13: 1}, work=work)
         sum_kernel, per_row = _sum_kernel(dev, C)
         sum_launch = self._bind(sum_kernel, groups.shape[1], per_row,
                                 lambda a, b: [f32, v(stub), feat_runs[2], groups[0][a:b], groups[1][a:b],

@@ -42,6 +42,7 @@ What is and is not detected (the one list; :class:`PoolPlan` points here):
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -126,6 +127,58 @@ def every_row(direct: torch.Tensor, n_rows: int) -> torch.Tensor:
     return torch.stack((starts, lengths, torch.arange(n_rows, dtype=torch.int32, device=dev)))
 
 
+def ray_major_key(ranks_depth: torch.Tensor, input_shape: tuple[int, int, int, int, int]) -> torch.Tensor:
+    """``[P]`` int64: each depth index of ``ranks_depth`` renumbered ``((b*N + n)*fW + w)*D + d)*fH + h`` — by camera,
+    image column, depth bin, image row. Under a camera without roll, the rows of one image column at one depth bin
+    land in one BEV cell, so cells or pixels taken in this order read the same few rows of the other operand one
+    after another (:func:`cell_locality_order`, :func:`pixel_locality_order`)."""
+    _, _, D, fH, fW = input_shape
+    HW = fH * fW
+    rd = ranks_depth.long()
+    bn, rest = rd // (D * HW), rd % (D * HW)
+    d, hw = rest // HW, rest % HW
+    h, w = hw // fW, hw % fW
+    return (((bn * fW + w) * D + d) * fH + h)
+
+
+def cell_locality_order(cells: torch.Tensor, first_points: torch.Tensor, ranks_depth: torch.Tensor, input_shape,
+                        n_cells: int) -> torch.Tensor:
+    """``[n_cells]`` int64: the cells ordered by the :func:`ray_major_key` of their first points (the non-empty
+    ``cells [M]``, whose first points are ``first_points [M]``; cells without points last, in index order). Cells in
+    this order follow each image column's rays outwards, so the cell sums that read feature rows run, side by side,
+    over the same few rows (cache hits instead of gathers from memory); the sums themselves, and so the results, do
+    not depend on the order the cells are taken in. No host read."""
+    key = math.prod(input_shape) + torch.arange(n_cells, dtype=torch.int64, device=cells.device)  # [n_cells]
+    if cells.numel():  # (every key is distinct: a point is in one cell, an empty cell's key is its own)
+        key[cells.long()] = ray_major_key(ranks_depth[first_points.long()], input_shape)
+    return torch.argsort(key)
+
+
+def pixel_locality_order(input_shape) -> torch.Tensor:
+    """``[B*N*fH*fW]`` int64 (on the CPU): the feature pixels column by column (camera, column, row), the order in
+    which the backward's per-pixel sums over grad_out's cell rows read the same cells one after another (all rows of
+    a column land in the same cells)."""
+    B, N, _, fH, fW = input_shape
+    return torch.arange(B * N * fH * fW).view(B * N, fH, fW).transpose(1, 2).reshape(-1)
+
+
+def runs_in_cell_order(cells: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, order: torch.Tensor,
+                       n_runs: int) -> torch.Tensor:
+    """``[n_runs]`` int32: the run numbers taken cell by cell in ``order`` (a permutation of all cells), each cell's
+    runs in plan order; the non-empty ``cells [M]`` hold the runs ``starts[i] .. starts[i] + lengths[i] - 1``. No
+    host read."""
+    dev = order.device
+    if n_runs == 0:
+        return torch.zeros(0, dtype=torch.int32, device=dev)
+    counts = torch.zeros(order.shape[0], dtype=torch.int64, device=dev)
+    first = torch.zeros(order.shape[0], dtype=torch.int64, device=dev)
+    counts[cells.long()] = lengths.long()
+    first[cells.long()] = starts.long()
+    c, f = counts[order], first[order]  # [n_cells] in the order
+    shift = f - (torch.cumsum(c, 0) - c)  # where each cell's runs start, minus where they go
+    return (torch.repeat_interleave(shift, c, output_size=n_runs) + torch.arange(n_runs, device=dev)).to(torch.int32)
+
+
 MAX_CHUNK = 64  # runs per thread chain in the cell sums (see ``interval_schedule``)
 
 
@@ -168,6 +221,13 @@ def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> tuple[torch
     cells = runs[2]
     starts, lengths = intervals_of(cells)
     return interval_schedule(starts, lengths, cells, max_chunk)
+
+
+def cell_intervals(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cells of cell-sorted ``runs [4, R]``: ``(cells, starts, lengths)`` ``[M]`` int32, the non-empty cells and
+    where their runs start and how many there are (one host read: M)."""
+    starts, lengths = intervals_of(runs[2])
+    return runs[2][starts.long()], starts, lengths
 
 
 @dataclass(frozen=True)
@@ -246,21 +306,34 @@ class PoolPlan:
         if sched is None:
             runs = self._runs()
             with _tracked_tensors():
-                sched = tuple(cell_schedule(runs, self.max_chunk))
+                cells, starts, lengths = cell_intervals(runs)
+                sched = tuple(interval_schedule(starts, lengths, runs[2], self.max_chunk))
                 b, nz, ny, nx = self.bev_shape
-                self._cache["cell_rows"] = every_row(sched[0], b * nz * ny * nx)
+                n_cells = b * nz * ny * nx
+                order = cell_locality_order(cells, runs[0][starts.long()], self._kernel_ranks()[0], self.input_shape,
+                                            n_cells)
+                self._cache["cell_order"] = (cells, starts, lengths, order)
+                self._cache["cell_rows"] = every_row(sched[0], n_cells).index_select(1, order)
                 self._cache["schedule"] = sched
         return sched
 
     def _cell_rows(self) -> torch.Tensor:
-        """:func:`every_row` of the schedule's one-pass part over all cells (built with the schedule)."""
+        """:func:`every_row` of the schedule's one-pass part over all cells, the cells in
+        :func:`cell_locality_order` (built with the schedule)."""
         self._schedule()
         return self._cache["cell_rows"]
 
     def _pixel_rows(self) -> torch.Tensor:
-        """:func:`every_row` of the runs' groups by pixel over all feature pixels (built with them)."""
+        """:func:`every_row` of the runs' groups by pixel over all feature pixels, the pixels in
+        :func:`pixel_locality_order` (built with them)."""
         self._feat_runs()
         return self._cache["pixel_rows"]
+
+    def _run_order(self) -> torch.Tensor:
+        """``[R]`` int32: the runs cell by cell in :func:`cell_locality_order` (:func:`runs_in_cell_order`), the order
+        the backward's depth gradient takes them in (built with the pixel-sorted runs)."""
+        self._feat_runs()
+        return self._cache["run_order"]
 
     def _feat_runs(self) -> tuple[torch.Tensor, torch.Tensor]:
         fr = self._cache.get("feat_runs")
@@ -269,7 +342,10 @@ class PoolPlan:
             with _tracked_tensors():
                 fr = tuple(runs_by_pixel(runs))
                 B, N, D, fH, fW = self.input_shape
-                self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW)
+                pixels = pixel_locality_order(self.input_shape).to(self.device)
+                self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW).index_select(1, pixels)
+                self._schedule()
+                self._cache["run_order"] = runs_in_cell_order(*self._cache["cell_order"], runs.shape[1])
                 if "covered" not in self._cache:
                     covered = torch.zeros(B * N * D * fH * fW, dtype=torch.uint8, device=self.device)
                     covered[self._kernel_ranks()[0].long()] = 1
@@ -347,7 +423,8 @@ class PoolPlan:
     def _seal(self) -> None:
         """Mark the current state as valid: the kernels' private copy of ``ranks`` is taken now, and derived arrays
         built before are dropped."""
-        for key in ("runs", "schedule", "cell_rows", "feat_runs", "pixel_rows", "covered", "kranks", "programs"):
+        for key in ("runs", "schedule", "cell_order", "cell_rows", "feat_runs", "pixel_rows", "run_order", "covered",
+                    "kranks", "programs"):
             self._cache.pop(key, None)
         with _tracked_tensors():
             self._cache["kranks"] = self.ranks.clone()
