@@ -30,7 +30,8 @@ def best_us(fn, calls: int = 3000, sync=None) -> float:
     return best * 1e6
 
 
-def profile_calls(fn, dev, calls: int = 50) -> str:
+def profile_calls(fn, dev, calls: int = 50,
+                  what: str = "bev_pool forward + backward (reused plan)") -> str:
     """torch.profiler over ``calls`` calls of ``fn`` (after warm-up): the top ops by host self-time per call, and on
     CUDA the synchronising calls of one more call (torch's sync debug mode) with the stack lines that made them."""
     import torch
@@ -47,7 +48,7 @@ def profile_calls(fn, dev, calls: int = 50) -> str:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
     rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:20]
-    lines = [f"profile of {calls} calls, bev_pool forward + backward (reused plan): host self-time per call, us"]
+    lines = [f"profile of {calls} calls, {what}: host self-time per call, us"]
     lines += [f"  {e.self_cpu_time_total / calls:8.1f}  {e.count / calls:5.1f}x  {e.key}" for e in rows]
     sites = sync_sites(fn, dev)
     if dev.type == "cuda":
@@ -207,6 +208,9 @@ def main(argv=None) -> int:
         step_contiguous = lambda: torch.autograd.grad(bev_pool(dg, fg, plan), (dg, fg), g)  # noqa: E731
         print(backward_breakdown(step_contiguous, prog, dev,
                                  what="the same with a contiguous gradient (the output is channels_last)"))
+        print(profile_calls(step_contiguous, dev, what="bev_pool forward + backward, a contiguous gradient"))
+        print(profile_calls(lambda: torch.autograd.grad(bev_pool_v2(dg, fg, *v2), (dg, fg), g5), dev,
+                            what="bev_pool_v2 (drop-in) forward + backward"))
         w = torch.empty(prog.runs.shape[1], dtype=torch.float32, device=dev)
         print(f"one recorded Warp launch (the plan's run weights): {timeit(lambda: prog.weights(depth, w)):.1f} us/call; "
               f"one torch launch (fill_): {timeit(lambda: w.fill_(0.0)):.1f} us/call")
