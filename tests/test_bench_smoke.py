@@ -201,3 +201,29 @@ def test_pool_sweep_dropin_rows_run_and_agree_with_the_op(capsys):
         assert m and math.isfinite(float(m.group(1))) and float(m.group(1)) > 0, ln
         if "ch/thread" in ln:
             assert m.group(2) is not None and float(m.group(2)) < 1e-5, ln
+
+
+def test_pool_sweep_order_rows_run_and_match_the_op_bit_for_bit(capsys):
+    """``pool_sweep --orders``: the op's schedules timed in plan order and in its locality order (the rows a GPU call
+    compares); each is the same sums in another order, so each output equals the op's exactly. B = 1, CPU."""
+    from dgbev_warp.bench.pool_sweep import main as sweep
+
+    assert sweep(["--device", "cpu", "--batch", "1", "--orders"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if " order" in ln]
+    assert len(lines) == 6, lines  # forward sums, feature-gradient sums, the backward's first launch: two orders each
+    for ln in lines:
+        m = re.search(r"\s([0-9.]+)\s+max\|diff\| ([0-9.e+-]+|nan)\s*$", ln)
+        assert m and math.isfinite(float(m.group(1))) and float(m.group(1)) > 0, ln
+        assert float(m.group(2)) == 0.0, ln
+
+
+def test_pooling_rows_floor_counts_what_each_pass_must_move(monkeypatch):
+    from dgbev_warp.bench import bench_pool as bp
+
+    assert bp.floor_mb("fwd", 10.0, 40.0) == 50.0  # read depth + feat, write the output
+    assert bp.floor_mb("fwd+bwd", 10.0, 50.0) == 110.0  # + read grad (40), depth + feat (10); write the grads (10)
+    assert bp.hbm_gbps(torch.device("cpu")) is None
+    for name, want in (("NVIDIA H100 80GB HBM3", 3350.0), ("NVIDIA H200", 4800.0), ("NVIDIA H100 PCIe", 2000.0),
+                       ("NVIDIA A100-SXM4-80GB", 2039.0), ("Tesla T4", None)):
+        monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None, n=name: n)
+        assert bp.hbm_gbps(torch.device("cuda", 0)) == want, name

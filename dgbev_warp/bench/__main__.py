@@ -25,8 +25,8 @@ MODULES = ("pool", "frustum", "warp")  # dgbev_warp.bench.bench_<name>
 # ``speedup`` is always "baseline median / this median" against the row named in ``baseline`` (each op has its own:
 # the torch reference for pooling and frustum, grid_sample for the warp); the ``vs_*`` columns are "this median /
 # that one's" (below 1: this row is faster)
-COLUMNS = ("op", "impl", "B", "pass", "dtype", "mode", "median_us", "p10_us", "p90_us", "peak_extra_mb", "speedup",
-           "baseline", "vs_plan", "vs_bevpoolv2", "vs_cv2", "vs_cv2_interleaved", "hom")
+COLUMNS = ("op", "impl", "B", "pass", "dtype", "mode", "median_us", "p10_us", "p90_us", "floor_us", "peak_extra_mb",
+           "speedup", "baseline", "vs_plan", "vs_bevpoolv2", "vs_cv2", "vs_cv2_interleaved", "hom")
 
 
 def git_commit() -> str | None:

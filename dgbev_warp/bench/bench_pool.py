@@ -25,7 +25,8 @@ Convention: rows are dicts ``op, impl, B, pass, dtype, mode, median_us, p10_us, 
 ``speedup`` (reference median / this median, same B, pass and mode; ``baseline`` names that reference,
 ``torch_reference``), ``iters``, ``inputs_mb`` (depth + feat) and
 ``result_mb`` (the output, plus the two input gradients for ``fwd+bwd``), so that ``peak_extra_mb - result_mb`` is
-the op's scratch. ``warp_bev_pool_v2`` rows carry ``vs_plan`` (this median / the float32 ``warp`` row's: what the
+the op's scratch; pooling rows carry ``floor_mb`` (:func:`floor_mb`: the bytes the pass must move at least) and
+``floor_us`` (that at the card's peak memory bandwidth, :data:`HBM_GBPS`; None on a CPU or an unlisted card). ``warp_bev_pool_v2`` rows carry ``vs_plan`` (this median / the float32 ``warp`` row's: what the
 drop-in's per-call checks and run building cost over the plan path). Warp rows also carry ``vs_bevpoolv2`` (this median / the baseline's median, same B, pass, dtype
 and mode: below 1 the project's op is faster), graph rows ``max_abs_diff`` (replay against an eager call) and
 baseline rows ``max_abs_err``. An entry with ``skipped`` (a reason) instead of timings stands for rows not measured.
@@ -122,6 +123,26 @@ def bevdet_prepare(geom: torch.Tensor, grid: BEVGrid):
             lengths.contiguous())
 
 
+# peak memory bandwidth of the cards the bench runs on, GB/s (NVIDIA's data sheets), by a part of torch's device name
+HBM_GBPS = (("H200", 4800.0), ("H100 NVL", 3900.0), ("H100 PCIe", 2000.0), ("H100", 3350.0),
+            ("A100-SXM4-80GB", 2039.0), ("A100", 1555.0))
+
+
+def hbm_gbps(device: torch.device) -> float | None:
+    """The peak memory bandwidth of ``device`` from :data:`HBM_GBPS` (None for a CPU or a card not listed)."""
+    if device.type != "cuda":
+        return None
+    name = torch.cuda.get_device_name(device)
+    return next((gbps for part, gbps in HBM_GBPS if part in name), None)
+
+
+def floor_mb(pas: str, inputs_mb: float, result_mb: float) -> float:
+    """What a pooling pass must move through memory at least, MB: the forward reads depth and feat (``inputs_mb``) and
+    writes the output (``result_mb``); forward+backward (``result_mb`` = output + the two input gradients) also reads
+    the output's gradient, depth and feat and writes the two gradients: inputs + 2 × result."""
+    return inputs_mb + (2 * result_mb if pas == "fwd+bwd" else result_mb)
+
+
 def _mb(*ts) -> float:
     return sum(t.numel() * t.element_size() for t in ts) / 2**20
 
@@ -184,12 +205,16 @@ def run(device: torch.device, quick: bool) -> list[dict]:
     timed_modes = ("throughput", "latency") if cuda else ("throughput",)  # the CPU: latency = throughput
     dtypes = [torch.float32, torch.float16, torch.bfloat16]
     rows: list[dict] = []
+    gbps = hbm_gbps(device)
 
     def add(op, impl, B, pas, dtype, mode, stats, inputs_mb, result_mb, ref=None, **extra):
         row = {"op": op, "impl": impl, "B": B, "pass": pas, "dtype": _dt(dtype), "mode": mode, **stats,
                "inputs_mb": round(inputs_mb, 2), "result_mb": round(result_mb, 2), **extra}
         row["speedup"] = (ref / stats["median_us"]) if ref else None
         row["baseline"] = "torch_reference" if op == "bev_pool" else None
+        if op == "bev_pool":  # the memory floor of the pass (on a card of known bandwidth, in µs too)
+            row["floor_mb"] = round(floor_mb(pas, inputs_mb, result_mb), 2)
+            row["floor_us"] = round(row["floor_mb"] * 2**20 / (gbps * 1e3), 1) if gbps else None
         rows.append(row)
         return row
 

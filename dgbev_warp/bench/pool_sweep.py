@@ -20,7 +20,8 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
 * ``… plan order`` / ``… locality order``: the op's schedules (every cell or pixel, no memset), the cells, pixels and
   runs taken in plan order or in the op's locality order (``cell_locality_order``, ``pixel_locality_order``,
   ``runs_in_cell_order``: neighbouring threads read the same rows), and the backward's first launch as the op
-  launches it.
+  launches it; the same sums in another order, so each row must match the op's output bit for bit. ``--orders``
+  times these rows only.
 * ``drop-in fwd``: ``bev_pool_v2``'s forward on BEVDet's arrays (the plan's points as BEVDet's intervals, one per
   cell): the point check (every rank in range, ``ranks_bev`` non-decreasing), then the interval sums, four channels
   per thread (what the op launches for float32, C % 4 == 0) or one (other dtypes and channel counts), each as the
@@ -81,6 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--batch", type=int, default=8, help="samples of the 6-camera rig (default 8)")
     ap.add_argument("--dropin", action="store_true", help="only the drop-in forward rows")
+    ap.add_argument("--orders", action="store_true",
+                    help="only the rows that time the op's schedules in plan order and in locality order")
     a = ap.parse_args(argv)
     dev, B = torch.device(a.device), a.batch
     iters, reps = (ITERS, REPS) if dev.type == "cuda" else (2, 3)
@@ -148,6 +151,10 @@ def main(argv=None) -> int:
         return cmds
 
     op_kernel = (K.run_sum_vec4x4_kernel, 16) if dev.type == "cpu" else (K.run_sum_vec4_kernel, 4)
+    if a.orders:
+        order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C, rec, t, show, diff_of, sum_cmds,
+                   op_kernel, launch_all, stream)
+        return 0
     op_cmds = None
     for kernel, per, label in ((K.run_sum_vec4_kernel, 4, "4 ch/thread"), (K.run_sum_vec4x4_kernel, 16,
                                                                              "16 ch/thread")):
@@ -169,6 +176,36 @@ def main(argv=None) -> int:
     if op_cmds is not None:
         show(f"fwd total (memset + weights + sums, max_chunk {MAX_CHUNK})",
              t(lambda: [out.zero_(), cmd_w.launch(stream=stream), launch_all(op_cmds)]))
+    feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
+    w_f = torch.empty(R, device=dev)
+    cmd_wf = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]),
+                                          to_warp(feat_runs[1]), to_warp(w_f)])
+    gf = torch.zeros_like(feat)
+    no_chunks = groups[:, :0]
+    cmds = [cmd_wf, *sum_cmds(op_kernel[0], op_kernel[1], grad_out, wp.vec4f, feat_runs[2],
+                              (groups, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)]
+    launch_all(cmds)
+    show("bwd feat (weights + sums by pixel)", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
+    gd = torch.zeros_like(depth)
+    cmd = rec(K.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
+                                                to_warp(gd.view(-1))])
+    cmd.launch(stream=stream)
+    show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
+    order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C, rec, t, show, diff_of, sum_cmds,
+               op_kernel, launch_all, stream)
+    dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of)
+    return 0
+
+
+def order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C, rec, t, show, diff_of, sum_cmds,
+               op_kernel, launch_all, stream) -> None:
+    """The op's schedules (every cell or pixel, no memset) with the cells, pixels and runs in plan order and in the
+    op's locality order, and the backward's first launch as the op launches it."""
+    v4 = lambda x, vt=wp.vec4f: to_warp(x.view(-1, 4), vt)  # noqa: E731
+    runs = plan.runs()
+    R, quads = runs.shape[1], C // 4
+    out = torch.empty(n_cells, C, device=dev)
+    ranks_depth = to_warp(plan.ranks_depth)
     # the op's schedule: every cell (no memset), the cells in plan (row-major) order or in locality order
     direct, chunks, long = cell_schedule(runs, MAX_CHUNK)
     every = every_row(direct, n_cells)
@@ -181,16 +218,12 @@ def main(argv=None) -> int:
         launch_all(cmds)
         show(f"fwd sums, every cell, {label}", t(lambda: launch_all(cmds)), diff_of(out, ref))
 
-    feat_runs, groups = plan.feat_runs()  # [3, R] start, length, cell in pixel order; [3, M'] groups by pixel
+    feat_runs, groups = plan.feat_runs()
     w_f = torch.empty(R, device=dev)
-    cmd_wf = rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]),
-                                          to_warp(feat_runs[1]), to_warp(w_f)])
-    gf = torch.zeros_like(feat)
+    rec(K.run_weight_kernel, R, [to_warp(depth.view(-1)), ranks_depth, to_warp(feat_runs[0]), to_warp(feat_runs[1]),
+                                 to_warp(w_f)]).launch(stream=stream)
+    gf = torch.empty_like(feat)
     no_chunks = groups[:, :0]
-    cmds = [cmd_wf, *sum_cmds(op_kernel[0], op_kernel[1], grad_out, wp.vec4f, feat_runs[2],
-                              (groups, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)]
-    launch_all(cmds)
-    show("bwd feat (weights + sums by pixel)", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
     every_pixel = every_row(groups, feat.shape[0] * feat.shape[1] * feat.shape[2] * feat.shape[3])
     pixels = pixel_locality_order(plan.input_shape).to(dev)
     for label, rows_sched in (("row order", every_pixel), ("column order (op)", every_pixel.index_select(1, pixels))):
@@ -212,13 +245,6 @@ def main(argv=None) -> int:
         cmd.launch(stream=stream)
         show(f"bwd launch 1 (depth grad, weights, zeros), {label}", t(lambda: cmd.launch(stream=stream)),
              diff_of(gd, gd_ref))
-    gd = torch.zeros_like(depth)
-    cmd = rec(K.run_grad_depth_vec4_kernel, R, [v4(grad_out), v4(feat), ranks_depth, to_warp(runs), quads,
-                                                to_warp(gd.view(-1))])
-    cmd.launch(stream=stream)
-    show("bwd depth (one thread per run)", t(lambda: cmd.launch(stream=stream)), diff_of(gd, gd_ref))
-    dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of)
-    return 0
 
 
 def dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of) -> None:

@@ -421,6 +421,8 @@ def _to_bev(out: torch.Tensor, bev_shape) -> torch.Tensor:
 def _to_rows(grad: torch.Tensor, bev_shape, C: int) -> torch.Tensor:
     """The inverse of :func:`_to_bev` for a gradient ``[B, nz*C, ny, nx]``: contiguous ``[B*nz*ny*nx, C]``."""
     b, nz, ny, nx = bev_shape
+    if nz == 1:  # (one copy of a permuted view: fewer torch calls than the general case's)
+        return grad.permute(0, 2, 3, 1).contiguous().view(b * ny * nx, C)
     return grad.reshape(b, nz, C, ny, nx).permute(0, 1, 3, 4, 2).contiguous().view(b * nz * ny * nx, C)
 
 
