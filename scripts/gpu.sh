@@ -14,8 +14,9 @@
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
 #   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the drop-in's kernels
-#                                                 # (pool_sweep --dropin, B = 8, 1), then train-throughput (and
-#                                                 # again with train.prefetch=off):
+#                                                 # (pool_sweep --dropin, B = 8, 1), the op's cell orders
+#                                                 # (pool_sweep --orders), then train-throughput (again with
+#                                                 # train.prefetch=off, and with DGBEV_WARP_POOL_PLAN=frustum):
 #                                                 # one call (about 8 min with its builds) -> measure.tar.gz
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
 #   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS runner
@@ -168,9 +169,14 @@ measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, 
   for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
     timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
   done
+  for b in 8 1; do  # the op's schedules in plan order and in its locality order, kernel only
+    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --orders 2>&1 | tee -a "$dir/order_sweep.txt"
+  done
   OUT=$dir T_TRAIN=${T_TRAIN:-200} bash "$0" train-throughput
   # the same without the prefetch thread: what the thread's placement in the step is worth
   OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_prefetch_off bash "$0" train-throughput --set train.prefetch=off
+  # and with the frustum plan (no host read in the pooling's plan), against the default PoolPlan above
+  DGBEV_WARP_POOL_PLAN=frustum OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_frustum bash "$0" train-throughput
   grep -A14 "^host syncs" "$dir/train_profile.txt" 2>/dev/null | head -40
   cp "$out/gpu.txt" "$dir/gpu_stage.txt" 2>/dev/null
   (cd "$dir" && tar czf "$(cd "$out" && pwd)/measure.tar.gz" ./*) && echo "packed $out/measure.tar.gz: $(ls "$dir" | tr '\n' ' ')"

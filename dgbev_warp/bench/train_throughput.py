@@ -98,7 +98,10 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
             f.write(profile_table(trainer, 5) + "\n\n")
             f.write(f"host syncs per step, backend {cfg.model.ops_backend}: {sum(syncs.values()):g}\n"
                     + "".join(f"  {n:g}  {site}\n" for site, n in syncs.items()) + "\n")
-    return {"backend": cfg.model.ops_backend, "steps": steps, "batch_size": cfg.train.batch_size,
+    from ..model.view_transform import plan_kind
+
+    return {"backend": cfg.model.ops_backend, "pool_plan": plan_kind(cfg.model.ops_backend, torch.device(trainer.device)),
+            "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
             "cache_fill_s": t_cache, "dataset_samples": len(ds),
             "host_syncs_per_step": sum(syncs.values()) if syncs else None}
