@@ -76,7 +76,8 @@ def test_runs_in_cell_order_walks_each_cell_in_turn(mode):
 
 def _plain_orders(monkeypatch):
     monkeypatch.setattr(PP, "cell_locality_order", lambda cells, first, rd, shape, n: torch.arange(n, device=rd.device))
-    monkeypatch.setattr(PP, "pixel_locality_order", lambda shape: torch.arange(shape[0] * shape[1] * shape[3] * shape[4]))
+    monkeypatch.setattr(PP, "pixel_locality_order",
+                        lambda shape, device: torch.arange(shape[0] * shape[1] * shape[3] * shape[4], device=device))
     monkeypatch.setattr(PP, "runs_in_cell_order",
                         lambda cells, starts, lengths, order, R: torch.arange(R, dtype=torch.int32, device=order.device))
 

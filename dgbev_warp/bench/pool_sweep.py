@@ -225,7 +225,7 @@ def order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C
     gf = torch.empty_like(feat)
     no_chunks = groups[:, :0]
     every_pixel = every_row(groups, feat.shape[0] * feat.shape[1] * feat.shape[2] * feat.shape[3])
-    pixels = pixel_locality_order(plan.input_shape).to(dev)
+    pixels = pixel_locality_order(plan.input_shape, dev)
     for label, rows_sched in (("row order", every_pixel), ("column order (op)", every_pixel.index_select(1, pixels))):
         cmds = sum_cmds(op_kernel[0], op_kernel[1], grad_out, wp.vec4f, feat_runs[2],
                         (rows_sched, no_chunks, no_chunks), gf, wp.vec4f, weights=w_f)

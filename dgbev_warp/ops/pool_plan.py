@@ -14,7 +14,14 @@ Cameras that do not move between calls can reuse one plan and skip the sort. The
 pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan. Building them
 (and validating an unsealed plan) reads values back to the host; :meth:`PoolPlan.prepare` does it up front, after
 which a call reads nothing from the device and can be captured into a CUDA graph (:meth:`PoolPlan.unprepared` says
-what is still missing).
+what is still missing). On CUDA the builders count what they will gather first and read all the counts at once
+(:func:`counts_first`): :func:`build_pool_plan` reads once, the runs with their schedules and pixel-sorted runs once
+more (:func:`derive_runs`).
+
+Order: the kernels take the cells, the feature pixels and (for the depth gradient) the runs in an order that follows
+each image column's rays (:func:`cell_locality_order`, :func:`pixel_locality_order`, :func:`runs_in_cell_order`),
+so that neighbouring threads read the same feature or gradient rows; every sum runs over its runs in plan order
+whatever order its thread comes in, so the results are those of the plain order bit for bit.
 
 Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
 known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
@@ -70,6 +77,93 @@ def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return starts.to(torch.int32).contiguous(), counts.to(torch.int32).contiguous()
 
 
+SCAN_ON_CPU = False  # the CPU takes nonzero/unique (no sync to save there); tests set this to run the scans there
+
+
+def counts_first(device: torch.device) -> bool:
+    """Whether the plan's builders count what they will gather first and read all the counts at once (on CUDA, where
+    every read is a device sync), instead of ``nonzero`` / ``unique_consecutive`` per array (on the CPU, where those
+    cost no sync and run faster than the scans that replace them)."""
+    return device.type != "cpu" or SCAN_ON_CPU
+
+
+def where_true(flags: torch.Tensor, n: int) -> torch.Tensor:
+    """``torch.nonzero(flags).squeeze(1)`` (int64, ascending) when the caller already knows its length ``n`` (the
+    number of true entries): made by a scan and a scatter, with no host read (``nonzero`` reads its length back)."""
+    dev = flags.device
+    pos = torch.where(flags, torch.cumsum(flags, 0) - 1, n)  # [L]: each true entry's place; n for the others
+    out = torch.empty(n + 1, dtype=torch.int64, device=dev)
+    out.index_put_((pos,), torch.arange(flags.shape[0], device=dev))  # (slot n takes the false entries: dropped)
+    return out[:n]
+
+
+def intervals_known(sorted_keys: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`intervals_of` of ``sorted_keys`` when the caller knows that it has ``m`` intervals: no host read."""
+    n = sorted_keys.shape[0]
+    if n == 0 or m == 0:
+        empty = torch.zeros(0, dtype=torch.int32, device=sorted_keys.device)
+        return empty, empty.clone()
+    new = torch.ones(n, dtype=torch.bool, device=sorted_keys.device)  # [n]: entry starts an interval
+    new[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    starts = where_true(new, m)  # [m]
+    lengths = torch.empty_like(starts)
+    lengths[:-1] = starts[1:] - starts[:-1]
+    lengths[-1:] = n - starts[-1:]
+    return starts.to(torch.int32), lengths.to(torch.int32)
+
+
+def derive_runs(ranks: torch.Tensor, n_cells: int, n_pixels: int, max_chunk: int):
+    """The runs of a cell-sorted point list ``ranks [3, P]`` with :func:`runs_of`'s result, and what the schedules
+    built from them need to know, with **one** host read (the run count, the chunked schedule's sizes and the number of
+    feature pixels the runs read). Returns ``(runs [4, R], (cells, starts, lengths), (n_long, n_chunks), n_groups)``:
+    the non-empty cells ``[M]`` with where their runs start and how many they have (int32), the numbers of cells of
+    more than ``max_chunk`` runs and of their chunks (:func:`interval_schedule`'s ``sizes``), and the number of pixel
+    groups (:func:`runs_by_pixel`'s ``n_groups``). Where :func:`counts_first` is false (the CPU) the last two are
+    None: the schedules read them themselves."""
+    dev = ranks.device
+    P = ranks.shape[1]
+    if P == 0:
+        empty = torch.zeros(0, dtype=torch.int32, device=dev)
+        return torch.zeros(4, 0, dtype=torch.int32, device=dev), (empty, empty.clone(), empty.clone()), (0, 0), 0
+    if not counts_first(dev):  # the CPU: the sizes are read where they are needed (no sync to save)
+        runs = runs_of(ranks)
+        return runs, cell_intervals(runs), None, None
+    rf, rb = ranks[1], ranks[2]
+    new_run = torch.ones(P, dtype=torch.bool, device=dev)  # [P]: point starts a run
+    new_run[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
+    new_cell = torch.ones(P, dtype=torch.bool, device=dev)  # [P]: point starts a cell's points
+    new_cell[1:] = rb[1:] != rb[:-1]
+    run_id = torch.cumsum(new_run, 0) - 1  # [P] each point's run
+    cell_id = torch.cumsum(new_cell, 0) - 1  # [P] each point's place among the non-empty cells
+    n_runs = run_id[-1:] + 1  # [1], on the device
+    # runs per non-empty cell, without knowing M yet: the run of each cell's last point minus that of its first,
+    # scattered to the cell's place (slot P takes the other points: dropped)
+    last_point = torch.ones(P, dtype=torch.bool, device=dev)  # [P]: point ends a cell's points
+    last_point[:-1] = new_cell[1:]
+    first_run = torch.zeros(P + 1, dtype=torch.int64, device=dev)
+    first_run.index_put_((torch.where(new_cell, cell_id, P),), run_id)
+    last_run = torch.zeros(P + 1, dtype=torch.int64, device=dev)
+    last_run.index_put_((torch.where(last_point, cell_id, P),), run_id)
+    per_cell = (last_run - first_run + 1)[:P]  # [P]: the first M entries are the cells' run counts, the rest 1
+    if max_chunk > 0:  # (the entries past M hold 1 run: never long)
+        is_long = per_cell > max_chunk
+        chunk_sizes = (is_long.sum(), torch.where(is_long, (per_cell + max_chunk - 1) // max_chunk, 0).sum())
+    else:
+        chunk_sizes = (per_cell[:0].sum(), per_cell[:0].sum())
+    read_pixel = torch.zeros(n_pixels, dtype=torch.bool, device=dev).index_fill_(0, rf.long(), True)
+    R, M, n_long, n_chunks, n_groups = torch.stack(  # the one host read
+        (n_runs[0], cell_id[-1] + 1, *chunk_sizes, read_pixel.sum())).tolist()
+    start = where_true(new_run, R)  # [R]
+    length = torch.empty_like(start)
+    length[:-1] = start[1:] - start[:-1]
+    length[-1:] = P - start[-1:]
+    runs = torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
+    cells = rb[where_true(new_cell, M)].contiguous()  # [M]
+    cell_starts = first_run[:M].to(torch.int32)
+    cell_lengths = per_cell[:M].to(torch.int32)
+    return runs, (cells, cell_starts, cell_lengths), (n_long, n_chunks), n_groups
+
+
 def runs_of(ranks: torch.Tensor) -> torch.Tensor:
     """The runs of a cell-sorted point list ``ranks [3, P]`` (rows ranks_depth, ranks_feat, ranks_bev).
 
@@ -89,8 +183,9 @@ def runs_of(ranks: torch.Tensor) -> torch.Tensor:
     return torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
 
 
-def runs_by_pixel(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The runs re-sorted by feature pixel (stable) for the backward of ``feat``.
+def runs_by_pixel(runs: torch.Tensor, n_groups: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The runs re-sorted by feature pixel (stable) for the backward of ``feat`` (``n_groups``: the number of distinct
+    pixels, when known: then no host read).
 
     Returns ``(feat_runs [3, R], pixel_groups [3, M'])``, int32: rows ``start, length, cell`` of each run in pixel
     order, and rows ``start, length, pixel`` of the groups of runs that read one pixel (the ``direct`` part of an
@@ -100,7 +195,7 @@ def runs_by_pixel(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     order = torch.argsort(runs[3], stable=True)  # [R]
     feat_runs = gather_rows((runs[0], runs[1], runs[2]), order)  # [3, R]
     pixel = runs[3][order].contiguous()  # [R]
-    starts, lengths = intervals_of(pixel)
+    starts, lengths = intervals_of(pixel) if n_groups is None else intervals_known(pixel, n_groups)
     return feat_runs, interval_schedule(starts, lengths, pixel, 0)[0]
 
 
@@ -154,12 +249,12 @@ def cell_locality_order(cells: torch.Tensor, first_points: torch.Tensor, ranks_d
     return torch.argsort(key)
 
 
-def pixel_locality_order(input_shape) -> torch.Tensor:
-    """``[B*N*fH*fW]`` int64 (on the CPU): the feature pixels column by column (camera, column, row), the order in
+def pixel_locality_order(input_shape, device: torch.device | str = "cpu") -> torch.Tensor:
+    """``[B*N*fH*fW]`` int64 on ``device``: the feature pixels column by column (camera, column, row), the order in
     which the backward's per-pixel sums over grad_out's cell rows read the same cells one after another (all rows of
     a column land in the same cells)."""
     B, N, _, fH, fW = input_shape
-    return torch.arange(B * N * fH * fW).view(B * N, fH, fW).transpose(1, 2).reshape(-1)
+    return torch.arange(B * N * fH * fW, device=device).view(B * N, fH, fW).transpose(1, 2).reshape(-1)
 
 
 def runs_in_cell_order(cells: torch.Tensor, starts: torch.Tensor, lengths: torch.Tensor, order: torch.Tensor,
@@ -183,7 +278,8 @@ MAX_CHUNK = 64  # runs per thread chain in the cell sums (see ``interval_schedul
 
 
 def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.Tensor,
-                      max_chunk: int = MAX_CHUNK) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                      max_chunk: int = MAX_CHUNK,
+                      sizes: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """How the kernels sum a set of intervals: ``(direct [3, Md], chunks [3, Mc], long [3, Ml])`` (int32).
 
     An interval is ``lengths[i]`` consecutive items (runs, in the op) from ``starts[i]``; ``keys`` (one per item,
@@ -191,7 +287,8 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
     ``(start, length, out_row)``: intervals of at most ``max_chunk`` items, summed in one pass. Longer intervals are
     split into chunks of at most ``max_chunk`` items, ``chunks`` rows ``(start, length, j)`` (``j`` numbers the
     chunks, the row of the partial sums), and ``long`` rows ``(out_row, first_chunk, n_chunks)`` add each long
-    interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass.
+    interval's chunks in order. ``max_chunk = 0`` sums every interval in one pass. ``sizes``: the numbers of
+    long intervals and of their chunks when the caller knows them (then no host read).
     """
     dev = starts.device
     out_rows = keys[starts.long()]  # [M]
@@ -200,8 +297,8 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
         return torch.stack((starts, lengths, out_rows)).to(torch.int32), empty, empty.clone()
     is_long = lengths > max_chunk  # [M]
     n_per = torch.where(is_long, (lengths.long() + max_chunk - 1) // max_chunk, 0)  # [M] chunks of each interval
-    # the one host read: how many long intervals and chunks (the sizes of what follows; a sync on CUDA)
-    n_long, n_chunks = torch.stack((is_long.sum(), n_per.sum())).tolist()
+    # the one host read unless given: how many long intervals and chunks (the sizes of what follows; a sync on CUDA)
+    n_long, n_chunks = torch.stack((is_long.sum(), n_per.sum())).tolist() if sizes is None else sizes
     # short intervals first, long ones after, each in their order (a stable sort of the flags, no boolean indexing)
     order = torch.argsort(is_long.to(torch.uint8), stable=True)  # [M]
     short_i, long_i = order[:order.shape[0] - n_long], order[order.shape[0] - n_long:]
@@ -295,10 +392,17 @@ class PoolPlan:
         return self._cache["kranks"]
 
     def _runs(self) -> torch.Tensor:
+        """:func:`runs_of` the sealed points, built by :func:`derive_runs` with what the schedules need (one host
+        read for all of it)."""
         runs = self._cache.get("runs")
         if runs is None:
+            B, N, _, fH, fW = self.input_shape
+            b, nz, ny, nx = self.bev_shape
             with _tracked_tensors():
-                runs = self._cache["runs"] = runs_of(self._kernel_ranks())
+                runs, cell_runs, chunk_sizes, n_groups = derive_runs(self._kernel_ranks(), b * nz * ny * nx,
+                                                                     B * N * fH * fW, self.max_chunk)
+            self._cache["run_cells"] = (cell_runs, chunk_sizes, n_groups)
+            self._cache["runs"] = runs
         return runs
 
     def _schedule(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -306,8 +410,8 @@ class PoolPlan:
         if sched is None:
             runs = self._runs()
             with _tracked_tensors():
-                cells, starts, lengths = cell_intervals(runs)
-                sched = tuple(interval_schedule(starts, lengths, runs[2], self.max_chunk))
+                (cells, starts, lengths), chunk_sizes, _ = self._cache["run_cells"]
+                sched = tuple(interval_schedule(starts, lengths, runs[2], self.max_chunk, sizes=chunk_sizes))
                 b, nz, ny, nx = self.bev_shape
                 n_cells = b * nz * ny * nx
                 order = cell_locality_order(cells, runs[0][starts.long()], self._kernel_ranks()[0], self.input_shape,
@@ -340,9 +444,9 @@ class PoolPlan:
         if fr is None:
             runs = self._runs()
             with _tracked_tensors():
-                fr = tuple(runs_by_pixel(runs))
+                fr = tuple(runs_by_pixel(runs, n_groups=self._cache["run_cells"][2]))
                 B, N, D, fH, fW = self.input_shape
-                pixels = pixel_locality_order(self.input_shape).to(self.device)
+                pixels = pixel_locality_order(self.input_shape, self.device)
                 self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW).index_select(1, pixels)
                 self._schedule()
                 self._cache["run_order"] = runs_in_cell_order(*self._cache["cell_order"], runs.shape[1])
@@ -423,8 +527,8 @@ class PoolPlan:
     def _seal(self) -> None:
         """Mark the current state as valid: the kernels' private copy of ``ranks`` is taken now, and derived arrays
         built before are dropped."""
-        for key in ("runs", "schedule", "cell_order", "cell_rows", "feat_runs", "pixel_rows", "run_order", "covered",
-                    "kranks", "programs"):
+        for key in ("runs", "run_cells", "schedule", "cell_order", "cell_rows", "feat_runs", "pixel_rows", "run_order",
+                    "covered", "kranks", "programs"):
             self._cache.pop(key, None)
         with _tracked_tensors():
             self._cache["kranks"] = self.ranks.clone()
@@ -622,6 +726,8 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
     (0: never split; see :func:`interval_schedule`).
 
     Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort).
+    On CUDA one host read (the numbers of kept points and of the cells they fill), and :meth:`PoolPlan.prepare` (or
+    the first pooling call) builds the runs and their schedules with one more (:func:`counts_first`).
     """
     check_geometry(geometry, grid)
     if not isinstance(max_chunk, int) or isinstance(max_chunk, bool) or max_chunk < 0:
@@ -642,21 +748,35 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
         pts = geometry.detach().reshape(B * N, D, HW, 3).transpose(1, 2).reshape(-1, 3).to(cdt)  # [P0, 3] (b, n, hw, d)
         lo, hi, step, upper = grid_bounds(grid, cdt, dev)  # [3] each (x, y, z); upper (nx-1, ny-1, nz-1)
         inside = ((pts >= lo) & (pts < hi)).all(dim=1)  # [P0]; NaN compares False
-        kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
-        cell = torch.floor((pts[kept] - lo) / step).long()  # [P, 3] (x, y, z)
-        cell = torch.minimum(cell.clamp_min(0), upper)  # guard against rounding at max
+
+        def cells_of(p: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # flat cells of points p [*, 3] of samples b
+            cell = torch.minimum(torch.floor((p - lo) / step).long().clamp_min(0), upper)  # (clamp: rounding at max)
+            return ((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]
+
+        if counts_first(dev):
+            # every point's cell (the points outside: one past the last cell), so that the kept points and the
+            # cells they fill are counted before either is gathered: the build's one host read
+            n_cells = B * nz * ny * nx
+            b_all = torch.arange(B, device=dev).repeat_interleave(N * HW * D)  # [P0] each point's sample
+            rank_all = torch.where(inside, cells_of(pts, b_all), n_cells)  # [P0]
+            filled = torch.zeros(n_cells + 1, dtype=torch.bool, device=dev).index_fill_(0, rank_all, True)
+            P, M = torch.stack((inside.sum(), filled[:n_cells].sum())).tolist()  # the one host read
+            kept = where_true(inside, P)  # [P] int64, ascending = ray order
+            rank = rank_all[kept]
+        else:
+            kept = torch.nonzero(inside).squeeze(1)  # [P] int64, ascending = ray order
+            rank, M = cells_of(pts[kept], kept // (N * HW * D)), None
         ray = kept // D  # (b*N + n) * HW + hw: the feature row
         bn = ray // HW
-        b = bn // N
         ranks_feat = ray.to(torch.int32)
         ranks_depth = (bn * D + kept % D) * HW + ray % HW  # flat index into depth [B, N, D, fH, fW]
         # int32 keys (the counts were checked above): a radix sort over 32 instead of 64 key bits
-        ranks_bev = (((b * nz + cell[:, 2]) * ny + cell[:, 1]) * nx + cell[:, 0]).to(torch.int32)
+        ranks_bev = rank.to(torch.int32)
         order = torch.argsort(ranks_bev, stable=True)
         ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
         plan = PoolPlan(
             ranks=ranks,
-            intervals=torch.stack(intervals_of(ranks[2])),
+            intervals=torch.stack(intervals_of(ranks[2]) if M is None else intervals_known(ranks[2], M)),
             input_shape=(B, N, D, fH, fW),
             bev_shape=(B, nz, ny, nx),
             max_chunk=max_chunk,
