@@ -1,7 +1,7 @@
 """Generated mutants (mutmut 3) on the modules a user's result flows through, a fixed random sample per module.
 
     python scripts/mutation.py [--work /tmp/dgbev-mutation] [--per-module 40] [--seed 39] [--only rig_file,...]
-                               [--max-children 2] [--report docs/mutation_results.json]
+                               [--functions f,...] [--max-children 2] [--report docs/mutation_results.json]
 
 Steps (docs/testing.md, "Generated mutants"):
 
@@ -77,6 +77,7 @@ TESTS = [
     "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
     "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
     "tests/test_hostile_pool_ops.py", "tests/test_pool_plan_safety.py", "tests/test_bev_pool_cuda_graph.py",
+    "tests/test_pool_locality.py", "tests/test_pool_plan_host_reads.py",
     "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
     "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py",
 ]
@@ -145,11 +146,15 @@ def main(argv=None) -> int:
     p.add_argument("--per-module", type=int, default=40)
     p.add_argument("--seed", type=int, default=39)
     p.add_argument("--only", default="", help="comma-separated module keys of MODULES (default: all)")
+    p.add_argument("--functions", default="",
+                   help="comma-separated function names (as in the mutant names, e.g. derive_runs or "
+                        "PoolPlan._runs): sample the --only modules' mutants of these functions only")
     p.add_argument("--max-children", type=int, default=2)
     p.add_argument("--report", type=Path, default=None, help="JSON report (default: WORK/mutation_report.json)")
     p.add_argument("--reuse", action="store_true", help="keep WORK's mutants and stats from an earlier run")
     a = p.parse_args(argv)
     only = [m for m in a.only.split(",") if m] or list(MODULES)
+    functions = {f for f in a.functions.split(",") if f}
     t0 = time.time()
     work = a.work.resolve()
     log = open(work.parent / (work.name + ".log"), "w") if work.parent.is_dir() else None
@@ -173,6 +178,9 @@ def main(argv=None) -> int:
             names = [n for n in names if _function(n) in TABLE1_AGGREGATION]
         totals[key] = len(names)
         pick = sorted(rng.sample(names, min(a.per_module, len(names))))
+        if key in only and functions:  # (a draw of its own, so that the other modules' samples stay the same)
+            names = [n for n in names if _function(n) in functions]
+            pick = sorted(random.Random(a.seed).sample(names, min(a.per_module, len(names))))
         if key in only:
             sample[key] = pick
     chosen = [n for v in sample.values() for n in v]
@@ -182,7 +190,7 @@ def main(argv=None) -> int:
     _mutmut(work, "run", "--max-children", str(a.max_children), *chosen, check=False, log=log)
     t_run = time.time() - t1
     report = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seed": a.seed, "per_module": a.per_module,
-              "stats_and_generation_s": round(t_stats, 1), "mutant_run_s": round(t_run, 1), "modules": {}}
+              "functions": sorted(functions), "stats_and_generation_s": round(t_stats, 1), "mutant_run_s": round(t_run, 1), "modules": {}}
     for key, names in sample.items():
         meta = json.loads((work / "mutants" / (MODULES[key] + ".meta")).read_text())["exit_code_by_key"]
         status = {n: STATUS.get(meta.get(n), "suspicious") for n in names}

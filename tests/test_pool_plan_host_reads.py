@@ -1,5 +1,5 @@
 """How often a plan's build and preparation read values back to the host (each read is a device sync on CUDA),
-counted on the CPU with the builders' CUDA algorithm (``pool_plan.SCAN_ON_CPU``: counts first, then scans, as
+counted on the CPU with the builders' CUDA algorithm (``plan_arrays.SCAN_ON_CPU``: counts first, then scans, as
 :func:`~dgbev_warp.ops.pool_plan.counts_first` picks on CUDA): every torch call that hands a value to Python
 (``tolist``, ``item``, ``bool``/``int``/``float`` of a tensor) and every op whose output size depends on values
 (``nonzero``, ``unique``, boolean-mask indexing, ``repeat_interleave`` without ``output_size``, ``masked_select``),
@@ -15,6 +15,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from dgbev_warp.bench import bench_pool
 from dgbev_warp.grid import BEVGrid
+import dgbev_warp.ops.plan_arrays as PA
 import dgbev_warp.ops.pool_plan as PP
 from dgbev_warp.ops.bev_pool import bev_pool
 from dgbev_warp.ops.pool_plan import build_pool_plan
@@ -47,7 +48,7 @@ def counted(monkeypatch):
     """Count the host reads inside the block, the builders running their CUDA algorithm: ``reads.ops`` lists each
     read with what made it."""
     reads = _Reads()
-    monkeypatch.setattr(PP, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
     for name in ("tolist", "item", "__bool__", "__int__", "__float__", "__index__"):
         original = getattr(torch.Tensor, name)
 
@@ -118,9 +119,9 @@ def _plan_arrays(plan):
 def test_both_algorithms_build_the_same_plan(monkeypatch, mode, max_chunk):
     torch.manual_seed(11)
     _, _, geom = make_inputs((2, 3, 5, 3, 4), 4, torch.device("cpu"), mode)
-    monkeypatch.setattr(PP, "SCAN_ON_CPU", False)
+    monkeypatch.setattr(PA, "SCAN_ON_CPU", False)
     plain = _plan_arrays(build_pool_plan(geom, GRID, max_chunk=max_chunk))
-    monkeypatch.setattr(PP, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
     scanned = _plan_arrays(build_pool_plan(geom, GRID, max_chunk=max_chunk))
     for a, b in zip(plain, scanned, strict=True):
         assert a.dtype == b.dtype and torch.equal(a, b)
@@ -128,9 +129,9 @@ def test_both_algorithms_build_the_same_plan(monkeypatch, mode, max_chunk):
 
 def test_both_algorithms_build_the_same_plan_of_the_bench_rig(monkeypatch):
     geom = bench_pool.geometry(1, torch.device("cpu"))
-    monkeypatch.setattr(PP, "SCAN_ON_CPU", False)
+    monkeypatch.setattr(PA, "SCAN_ON_CPU", False)
     plain = _plan_arrays(build_pool_plan(geom, BEVGrid()))
-    monkeypatch.setattr(PP, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
     scanned = _plan_arrays(build_pool_plan(geom, BEVGrid()))
     assert plain[4].shape[1] > 0  # (chunked cells among them)
     for a, b in zip(plain, scanned, strict=True):

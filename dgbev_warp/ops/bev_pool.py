@@ -21,7 +21,9 @@ Determinism: the kernels work on the plan's *runs* (the depth bins of one camera
 run), then runs one thread per (cell, channel) over the cell's runs in plan order (cells with more than
 ``plan.max_chunk`` runs in chunks, then the chunks in order); the backward of ``depth`` is one thread per run (a dot
 product over channels, written to the run's depth bins), the backward of ``feat`` one thread per (feature pixel,
-channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. float16 /
+channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. The threads
+take the cells, pixels and runs in the plan's locality order (:mod:`~dgbev_warp.ops.pool_plan`, "Order"), which
+decides which thread sums what, not what a sum adds or in which order. float16 /
 bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary), float32 and float64 inputs
 are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
 ``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows. (Summing
