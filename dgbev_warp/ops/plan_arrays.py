@@ -15,6 +15,7 @@ import math
 
 import torch
 
+
 def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Runs of equal consecutive values of a sorted 1-D tensor: ``(starts, lengths)`` as int32 ``[M]``."""
     if sorted_keys.numel() == 0:
