@@ -57,6 +57,7 @@ MODULES = {
     "pool_plan": "dgbev_warp/ops/pool_plan.py",
     "view_transform": "dgbev_warp/model/view_transform.py",
     "evaluate": "dgbev_warp/pipeline/evaluate.py",
+    "plan_arrays": "dgbev_warp/ops/plan_arrays.py",  # (last: the modules above keep their samples)
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
