@@ -8,6 +8,7 @@ import itertools
 import pytest
 import torch
 
+import dgbev_warp.ops.plan_arrays as PA
 import dgbev_warp.ops.pool_plan as PP
 from dgbev_warp.bench import bench_pool
 from dgbev_warp.grid import BEVGrid
@@ -22,7 +23,7 @@ def test_ray_major_key_numbers_camera_column_depth_row():
     for b, n, d, h, w in itertools.product(range(B), range(N), range(D), range(fH), range(fW)):
         flat.append((((b * N + n) * D + d) * fH + h) * fW + w)  # depth's own layout [B, N, D, fH, fW]
         want.append((((b * N + n) * fW + w) * D + d) * fH + h)
-    got = PP.ray_major_key(torch.tensor(flat, dtype=torch.int32), shape)
+    got = PA.ray_major_key(torch.tensor(flat, dtype=torch.int32), shape)
     assert got.tolist() == want
     assert sorted(want) == list(range(B * N * D * fH * fW))  # a renumbering: every key once
 
@@ -31,7 +32,7 @@ def test_pixel_locality_order_goes_column_by_column():
     shape = (2, 2, 3, 4, 5)
     B, N, _, fH, fW = shape
     want = [(bn * fH + h) * fW + w for bn in range(B * N) for w in range(fW) for h in range(fH)]
-    assert PP.pixel_locality_order(shape).tolist() == want
+    assert PA.pixel_locality_order(shape).tolist() == want
 
 
 def _plan(seed=0, mode="random", shape=(2, 3, 4, 3, 5)):
@@ -46,13 +47,13 @@ def test_cell_order_puts_cells_by_their_first_points_key_then_the_empty_ones(mod
     runs, rd = plan.runs(), plan.ranks_depth
     b, nz, ny, nx = plan.bev_shape
     n_cells = b * nz * ny * nx
-    cells, starts, lengths = PP.cell_intervals(runs)
-    order = PP.cell_locality_order(cells, runs[0][starts.long()], rd, plan.input_shape, n_cells).tolist()
+    cells, starts, lengths = PA.cell_intervals(runs)
+    order = PA.cell_locality_order(cells, runs[0][starts.long()], rd, plan.input_shape, n_cells).tolist()
     # oracle: each non-empty cell's first point (the first point of its first run, runs sorted by cell)
     first_point = {}
     for j in range(runs.shape[1]):
         first_point.setdefault(int(runs[2, j]), int(runs[0, j]))
-    keys = PP.ray_major_key(rd, plan.input_shape).tolist()
+    keys = PA.ray_major_key(rd, plan.input_shape).tolist()
     full = sorted(first_point, key=lambda c: keys[first_point[c]]) + [c for c in range(n_cells) if c not in first_point]
     assert order == full
 
@@ -64,9 +65,9 @@ def test_runs_in_cell_order_walks_each_cell_in_turn(mode):
     R = runs.shape[1]
     b, nz, ny, nx = plan.bev_shape
     n_cells = b * nz * ny * nx
-    cells, starts, lengths = PP.cell_intervals(runs)
+    cells, starts, lengths = PA.cell_intervals(runs)
     order = torch.randperm(n_cells, generator=torch.Generator().manual_seed(1))
-    got = PP.runs_in_cell_order(cells, starts, lengths, order, R).tolist()
+    got = PA.runs_in_cell_order(cells, starts, lengths, order, R).tolist()
     by_cell = {}
     for j in range(R):
         by_cell.setdefault(int(runs[2, j]), []).append(j)
@@ -110,8 +111,8 @@ def test_the_order_groups_cells_that_read_the_same_feature_rows():
     runs = plan.runs()
     b, nz, ny, nx = plan.bev_shape
     n_cells = b * nz * ny * nx
-    cells, starts, lengths = PP.cell_intervals(runs)
-    order = PP.cell_locality_order(cells, runs[0][starts.long()], plan.ranks_depth, plan.input_shape, n_cells)
+    cells, starts, lengths = PA.cell_intervals(runs)
+    order = PA.cell_locality_order(cells, runs[0][starts.long()], plan.ranks_depth, plan.input_shape, n_cells)
     pixels_of = [set() for _ in range(n_cells)]
     for cell, pixel in zip(runs[2].tolist(), runs[3].tolist()):
         pixels_of[cell].add(pixel)

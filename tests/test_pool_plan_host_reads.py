@@ -16,7 +16,6 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from dgbev_warp.bench import bench_pool
 from dgbev_warp.grid import BEVGrid
 import dgbev_warp.ops.plan_arrays as PA
-import dgbev_warp.ops.pool_plan as PP
 from dgbev_warp.ops.bev_pool import bev_pool
 from dgbev_warp.ops.pool_plan import build_pool_plan
 from test_bev_pool import GRID, make_inputs
@@ -141,7 +140,7 @@ def test_both_algorithms_build_the_same_plan_of_the_bench_rig(monkeypatch):
 @pytest.mark.parametrize("n,seed", [(0, 0), (1, 1), (7, 2), (1000, 3)])
 def test_where_true_is_nonzero(n, seed):
     flags = torch.rand(n, generator=torch.Generator().manual_seed(seed)) < 0.3
-    assert torch.equal(PP.where_true(flags, int(flags.sum())), torch.nonzero(flags).squeeze(1))
+    assert torch.equal(PA.where_true(flags, int(flags.sum())), torch.nonzero(flags).squeeze(1))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="device syncs are a CUDA matter")

@@ -45,8 +45,9 @@ from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool import bev_pool
-from dgbev_warp.ops.pool_plan import (MAX_CHUNK, build_pool_plan, cell_intervals, cell_locality_order, cell_schedule,
-                                      every_row, pixel_locality_order, runs_in_cell_order)
+from dgbev_warp.ops.plan_arrays import (MAX_CHUNK, cell_intervals, cell_locality_order, cell_schedule, every_row,
+                                        pixel_locality_order, runs_in_cell_order)
+from dgbev_warp.ops.pool_plan import build_pool_plan
 from dgbev_warp.warp_runtime import init, to_warp, warp_device, warp_stream
 
 ITERS, REPS = 100, 7  # CUDA; the CPU takes 2 x 3

@@ -5,8 +5,8 @@ locality orders, and compaction with known counts (what :mod:`~dgbev_warp.ops.po
 Convention: as :mod:`~dgbev_warp.ops.pool_plan` (points sorted by cell, ``ranks [3, P]`` rows ranks_depth,
 ranks_feat, ranks_bev; runs ``[4, R]`` rows start, length, cell, pixel; all index arrays int32).
 
-Host reads: :func:`intervals_of`, :func:`runs_of` and :func:`interval_schedule` without ``sizes`` read their output
-sizes back (a device sync each on CUDA); :func:`derive_runs` reads everything its schedules need at once where
+Host reads: :func:`intervals_of`, :func:`runs_of` and :func:`interval_schedule` read their output sizes back unless
+given them (a device sync each on CUDA); :func:`derive_runs` reads everything its schedules need at once where
 :func:`counts_first` holds; the rest read nothing.
 """
 from __future__ import annotations
@@ -16,14 +16,30 @@ import math
 import torch
 
 
-def intervals_of(sorted_keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Runs of equal consecutive values of a sorted 1-D tensor: ``(starts, lengths)`` as int32 ``[M]``."""
-    if sorted_keys.numel() == 0:
+def intervals_of(sorted_keys: torch.Tensor, m: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Runs of equal consecutive values of a sorted 1-D tensor: ``(starts, lengths)`` as int32 ``[M]``. ``m``: the
+    number of runs when the caller knows it (then no host read); otherwise ``unique_consecutive`` finds it."""
+    n = sorted_keys.shape[0]
+    if n == 0 or m == 0:
         empty = torch.zeros(0, dtype=torch.int32, device=sorted_keys.device)
         return empty, empty.clone()
-    _, counts = torch.unique_consecutive(sorted_keys, return_counts=True)  # [M]
-    starts = torch.cumsum(counts, 0) - counts
-    return starts.to(torch.int32).contiguous(), counts.to(torch.int32).contiguous()
+    if m is None:
+        _, counts = torch.unique_consecutive(sorted_keys, return_counts=True)  # [M]
+        starts = torch.cumsum(counts, 0) - counts
+        return starts.to(torch.int32).contiguous(), counts.to(torch.int32).contiguous()
+    new = torch.ones(n, dtype=torch.bool, device=sorted_keys.device)  # [n]: entry starts an interval
+    new[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    starts = where_true(new, m)  # [m]
+    return starts.to(torch.int32), _lengths(starts, n).to(torch.int32)
+
+
+def _lengths(starts: torch.Tensor, n: int) -> torch.Tensor:
+    """The lengths of the intervals that start at ascending ``starts`` and end at the next start (the last at ``n``),
+    on the device (no host-to-device copy)."""
+    lengths = torch.empty_like(starts)
+    lengths[:-1] = starts[1:] - starts[:-1]
+    lengths[-1:] = n - starts[-1:]
+    return lengths
 
 
 SCAN_ON_CPU = False  # the CPU takes nonzero/unique (no sync to save there); tests set this to run the scans there
@@ -46,21 +62,6 @@ def where_true(flags: torch.Tensor, n: int) -> torch.Tensor:
     return out[:n]
 
 
-def intervals_known(sorted_keys: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`intervals_of` of ``sorted_keys`` when the caller knows that it has ``m`` intervals: no host read."""
-    n = sorted_keys.shape[0]
-    if n == 0 or m == 0:
-        empty = torch.zeros(0, dtype=torch.int32, device=sorted_keys.device)
-        return empty, empty.clone()
-    new = torch.ones(n, dtype=torch.bool, device=sorted_keys.device)  # [n]: entry starts an interval
-    new[1:] = sorted_keys[1:] != sorted_keys[:-1]
-    starts = where_true(new, m)  # [m]
-    lengths = torch.empty_like(starts)
-    lengths[:-1] = starts[1:] - starts[:-1]
-    lengths[-1:] = n - starts[-1:]
-    return starts.to(torch.int32), lengths.to(torch.int32)
-
-
 def derive_runs(ranks: torch.Tensor, n_cells: int, n_pixels: int, max_chunk: int):
     """The runs of a cell-sorted point list ``ranks [3, P]`` with :func:`runs_of`'s result, and what the schedules
     built from them need to know, with **one** host read (the run count, the chunked schedule's sizes and the number of
@@ -78,8 +79,7 @@ def derive_runs(ranks: torch.Tensor, n_cells: int, n_pixels: int, max_chunk: int
         runs = runs_of(ranks)
         return runs, cell_intervals(runs), None, None
     rf, rb = ranks[1], ranks[2]
-    new_run = torch.ones(P, dtype=torch.bool, device=dev)  # [P]: point starts a run
-    new_run[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
+    new_run = _run_starts(ranks)  # [P]
     new_cell = torch.ones(P, dtype=torch.bool, device=dev)  # [P]: point starts a cell's points
     new_cell[1:] = rb[1:] != rb[:-1]
     run_id = torch.cumsum(new_run, 0) - 1  # [P] each point's run
@@ -102,34 +102,35 @@ def derive_runs(ranks: torch.Tensor, n_cells: int, n_pixels: int, max_chunk: int
     read_pixel = torch.zeros(n_pixels, dtype=torch.bool, device=dev).index_fill_(0, rf.long(), True)
     R, M, n_long, n_chunks, n_groups = torch.stack(  # the one host read
         (n_runs[0], cell_id[-1] + 1, *chunk_sizes, read_pixel.sum())).tolist()
-    start = where_true(new_run, R)  # [R]
-    length = torch.empty_like(start)
-    length[:-1] = start[1:] - start[:-1]
-    length[-1:] = P - start[-1:]
-    runs = torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
+    runs = runs_of(ranks, R, new_run)
     cells = rb[where_true(new_cell, M)].contiguous()  # [M]
     cell_starts = first_run[:M].to(torch.int32)
     cell_lengths = per_cell[:M].to(torch.int32)
     return runs, (cells, cell_starts, cell_lengths), (n_long, n_chunks), n_groups
 
 
-def runs_of(ranks: torch.Tensor) -> torch.Tensor:
+def _run_starts(ranks: torch.Tensor) -> torch.Tensor:
+    """``[P]`` bool: the points of cell-sorted ``ranks [3, P]`` that start a run (a new cell or a new pixel)."""
+    rf, rb = ranks[1], ranks[2]
+    new = torch.ones(ranks.shape[1], dtype=torch.bool, device=ranks.device)
+    new[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
+    return new
+
+
+def runs_of(ranks: torch.Tensor, n_runs: int | None = None, starts: torch.Tensor | None = None) -> torch.Tensor:
     """The runs of a cell-sorted point list ``ranks [3, P]`` (rows ranks_depth, ranks_feat, ranks_bev).
 
     A run is a maximal stretch of consecutive points with one cell and one feature pixel (depth bins of one ray that
     fall into one cell). Returns int32 ``[4, R]``: rows ``start`` (first point), ``length``, ``cell``, ``pixel``.
+    ``n_runs``: R when the caller knows it (then no host read; ``starts``: the run-start flags, if already made).
     """
     n = ranks.shape[1]
     if n == 0:
         return torch.zeros(4, 0, dtype=torch.int32, device=ranks.device)
     rf, rb = ranks[1], ranks[2]
-    new = torch.ones(n, dtype=torch.bool, device=ranks.device)  # [P]: point starts a run
-    new[1:] = (rb[1:] != rb[:-1]) | (rf[1:] != rf[:-1])
-    start = torch.nonzero(new).squeeze(1)  # [R] int64
-    length = torch.empty_like(start)  # (the next start minus this one; n minus the last: no host-to-device copy)
-    length[:-1] = start[1:] - start[:-1]
-    length[-1:] = n - start[-1:]
-    return torch.stack((start, length, rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
+    new = _run_starts(ranks) if starts is None else starts  # [P]
+    start = torch.nonzero(new).squeeze(1) if n_runs is None else where_true(new, n_runs)  # [R] int64
+    return torch.stack((start, _lengths(start, n), rb[start].long(), rf[start].long())).to(torch.int32).contiguous()
 
 
 def runs_by_pixel(runs: torch.Tensor, n_groups: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -144,7 +145,7 @@ def runs_by_pixel(runs: torch.Tensor, n_groups: int | None = None) -> tuple[torc
     order = torch.argsort(runs[3], stable=True)  # [R]
     feat_runs = gather_rows((runs[0], runs[1], runs[2]), order)  # [3, R]
     pixel = runs[3][order].contiguous()  # [R]
-    starts, lengths = intervals_of(pixel) if n_groups is None else intervals_known(pixel, n_groups)
+    starts, lengths = intervals_of(pixel, n_groups)
     return feat_runs, interval_schedule(starts, lengths, pixel, 0)[0]
 
 
@@ -264,9 +265,8 @@ def interval_schedule(starts: torch.Tensor, lengths: torch.Tensor, keys: torch.T
 
 def cell_schedule(runs: torch.Tensor, max_chunk: int = MAX_CHUNK) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`interval_schedule` of cell-sorted ``runs [4, R]`` grouped by cell (output rows: the cells)."""
-    cells = runs[2]
-    starts, lengths = intervals_of(cells)
-    return interval_schedule(starts, lengths, cells, max_chunk)
+    _, starts, lengths = cell_intervals(runs)
+    return interval_schedule(starts, lengths, runs[2], max_chunk)
 
 
 def cell_intervals(runs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

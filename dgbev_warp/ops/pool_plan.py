@@ -54,11 +54,9 @@ from dataclasses import dataclass, field
 import torch
 
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.ops.plan_arrays import (  # noqa: F401 (re-exported: the plan's array helpers)
-    MAX_CHUNK, cell_intervals, cell_locality_order, cell_schedule, counts_first, derive_runs, every_row, gather_rows,
-    interval_schedule, intervals_known, intervals_of, pixel_locality_order, ray_major_key, runs_by_pixel,
-    runs_in_cell_order, runs_of, where_true,
-)
+from dgbev_warp.ops.plan_arrays import (MAX_CHUNK, cell_locality_order, counts_first, derive_runs, every_row,
+                                        gather_rows, interval_schedule, intervals_of, pixel_locality_order,
+                                        runs_by_pixel, runs_in_cell_order, where_true)
 
 _INT32_MAX = 2**31 - 1
 
@@ -160,7 +158,7 @@ class PoolPlan:
                 n_cells = b * nz * ny * nx
                 order = cell_locality_order(cells, runs[0][starts.long()], self._kernel_ranks()[0], self.input_shape,
                                             n_cells)
-                self._cache["cell_order"] = (cells, starts, lengths, order)
+                self._cache["cell_order"] = order
                 self._cache["cell_rows"] = every_row(sched[0], n_cells).index_select(1, order)
                 self._cache["schedule"] = sched
         return sched
@@ -193,7 +191,8 @@ class PoolPlan:
                 pixels = pixel_locality_order(self.input_shape, self.device)
                 self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW).index_select(1, pixels)
                 self._schedule()
-                self._cache["run_order"] = runs_in_cell_order(*self._cache["cell_order"], runs.shape[1])
+                self._cache["run_order"] = runs_in_cell_order(*self._cache["run_cells"][0], self._cache["cell_order"],
+                                                              runs.shape[1])
                 if "covered" not in self._cache:
                     covered = torch.zeros(B * N * D * fH * fW, dtype=torch.uint8, device=self.device)
                     covered[self._kernel_ranks()[0].long()] = 1
@@ -520,7 +519,7 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
         ranks = gather_rows((ranks_depth, ranks_feat, ranks_bev), order)  # [3, P]
         plan = PoolPlan(
             ranks=ranks,
-            intervals=torch.stack(intervals_of(ranks[2]) if M is None else intervals_known(ranks[2], M)),
+            intervals=torch.stack(intervals_of(ranks[2], M)),
             input_shape=(B, N, D, fH, fW),
             bev_shape=(B, nz, ny, nx),
             max_chunk=max_chunk,
