@@ -13,11 +13,12 @@
 #                                                 # torch-profiler table of 5 steps per backend; ARGS go to the bench,
 #                                                 # e.g. NAME=train_throughput_compiled ... --set train.compile=inductor
 #                                                 # -> NAME.json/.txt (default train_throughput), train_profile.txt
-#   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the drop-in's kernels
-#                                                 # (pool_sweep --dropin, B = 8, 1), the op's cell orders
-#                                                 # (pool_sweep --orders), then train-throughput (again with
+#   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the op's cell orders
+#                                                 # (pool_sweep --orders, B = 8, 1), the drop-in's kernels
+#                                                 # (pool_sweep --dropin), then train-throughput (again with
 #                                                 # train.prefetch=off, and with DGBEV_WARP_POOL_PLAN=frustum):
-#                                                 # one call (about 8 min with its builds) -> measure.tar.gz
+#                                                 # one call (about 8 min with its builds) -> measure.tar.gz, packed
+#                                                 # again after each stage (a call stopped by its limit keeps them)
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
 #   bash scripts/gpu.sh table1-cpu [BUDGET_S]     # the CPU-scale Table 1 trained on this GPU: WORKERS runner
 #                                                 # processes side by side (default 6; at T1_SCALE=gpu one per 16 GiB
@@ -166,20 +167,28 @@ measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, 
   OUT=$dir DGBEV_BENCH_BATCHES=${DGBEV_BENCH_BATCHES:-1,8} T_BENCH=${T_BENCH:-240} T_SWEEP=${T_SWEEP:-1} \
     T_RENDER=${T_RENDER:-1} bash "$0" bench pool | tail -40
   rm -f "$dir/render_cuda.txt" "$dir/pool_sweep.txt"
-  for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
-    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
-  done
+  pack() {  # after every stage, so that a call stopped by its time limit still brings back what ran
+    cp "$out/gpu.txt" "$dir/gpu_stage.txt" 2>/dev/null
+    (cd "$dir" && tar czf "$(cd "$out" && pwd)/measure.tar.gz" ./*) && echo "packed $out/measure.tar.gz: $(ls "$dir" | tr '\n' ' ')"
+  }
+  pack
   for b in 8 1; do  # the op's schedules in plan order and in its locality order, kernel only
     timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --orders 2>&1 | tee -a "$dir/order_sweep.txt"
   done
+  pack
+  for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
+    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
+  done
+  pack
   OUT=$dir T_TRAIN=${T_TRAIN:-200} bash "$0" train-throughput
+  pack
   # the same without the prefetch thread: what the thread's placement in the step is worth
   OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_prefetch_off bash "$0" train-throughput --set train.prefetch=off
+  pack
   # and with the frustum plan (no host read in the pooling's plan), against the default PoolPlan above
   DGBEV_WARP_POOL_PLAN=frustum OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_frustum bash "$0" train-throughput
   grep -A14 "^host syncs" "$dir/train_profile.txt" 2>/dev/null | head -40
-  cp "$out/gpu.txt" "$dir/gpu_stage.txt" 2>/dev/null
-  (cd "$dir" && tar czf "$(cd "$out" && pwd)/measure.tar.gz" ./*) && echo "packed $out/measure.tar.gz: $(ls "$dir" | tr '\n' ' ')"
+  pack
   ;;
 table1)
   describe "$@"
