@@ -57,7 +57,9 @@ MODULES = {
     "pool_plan": "dgbev_warp/ops/pool_plan.py",
     "view_transform": "dgbev_warp/model/view_transform.py",
     "evaluate": "dgbev_warp/pipeline/evaluate.py",
-    "plan_arrays": "dgbev_warp/ops/plan_arrays.py",  # (last: the modules above keep their samples)
+    "plan_arrays": "dgbev_warp/ops/plan_arrays.py",
+    "bev_pool": "dgbev_warp/ops/bev_pool.py",
+    "frustum_plan": "dgbev_warp/ops/frustum_plan.py",  # (new modules last: the modules above keep their samples)
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -78,7 +80,7 @@ TESTS = [
     "tests/test_model_detector.py", "tests/test_table_presets.py", "tests/test_settings_edges.py",
     "tests/test_cpu_parts.py", "tests/test_model_losses.py", "tests/test_joints_batch.py",
     "tests/test_hostile_pool_ops.py", "tests/test_pool_plan_safety.py", "tests/test_bev_pool_cuda_graph.py",
-    "tests/test_pool_locality.py", "tests/test_pool_plan_host_reads.py",
+    "tests/test_pool_locality.py", "tests/test_pool_plan_host_reads.py", "tests/test_frustum_plan.py",
     "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
     "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py",
 ]
