@@ -106,6 +106,26 @@ def test_one_sided_gradients(device):
     assert err(gd, rgd) < 1e-5 and err(gf, rgf) < 1e-5
 
 
+@pytest.mark.parametrize("C", [8, 5], ids=["vec4", "scalar-C5"])
+def test_backward_op_writes_zeros_for_the_gradient_not_asked_for(device, C):
+    """The backward custom op's contract (what ``torch.compile`` and ``opcheck`` call): the wanted gradient as the
+    reference's, the other all zeros (its launch skips those threads), whichever one is asked for."""
+    from dgbev_warp.ops.frustum_plan import _frustum_pool_bwd
+
+    depth, feat, geom = inputs(device, C, torch.float32)
+    plan = build_frustum_plan(geom, GRID)
+    d, f = depth.clone().requires_grad_(True), feat.clone().requires_grad_(True)
+    ref = bev_pool_reference(d, f, geom, GRID)  # [B, C, ny, nx]
+    g = torch.randn_like(ref)
+    rgd, rgf = torch.autograd.grad(ref, (d, f), g)
+    rows = g.permute(0, 2, 3, 1).reshape(-1, C).contiguous()  # [B*ny*nx, C] the cells' rows (nz = 1)
+    for need_depth, need_feat in ((True, False), (False, True)):
+        gd, gf = _frustum_pool_bwd(rows, depth, feat, plan._keys, need_depth, need_feat)
+        wanted, other, ref_wanted = (gd, gf, rgd) if need_depth else (gf, gd, rgf)
+        assert err(wanted, ref_wanted) < 1e-5, (need_depth, need_feat)
+        assert torch.count_nonzero(other) == 0, (need_depth, need_feat)
+
+
 def test_refuses_what_it_cannot_check(device):
     depth, feat, geom = inputs(device, 8, torch.float32)
     plan = build_frustum_plan(geom, GRID)
