@@ -457,7 +457,8 @@ def _check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
 def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPlan,
              backend: str = "warp") -> torch.Tensor:
     """Pool ``depth ⊗ feat`` into BEV cells with a :class:`PoolPlan` or a
-    :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`; differentiable w.r.t. ``depth`` and ``feat``.
+    :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`; differentiable w.r.t. ``depth`` and ``feat`` (the Warp
+    backend to first order: a gradient of its gradient raises a ``RuntimeError``; ``backend="torch"`` has both).
 
     Convention: see the module docstring; output ``[B, nz*C, ny, nx]`` in the input dtype, channel ``z*C + c``.
 

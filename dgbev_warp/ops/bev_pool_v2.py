@@ -28,6 +28,7 @@ import torch
 import warp as wp
 
 from dgbev_warp.kernels import bev_pool as K
+from dgbev_warp.ops.eager_pool import first_order_only
 from dgbev_warp.ops.pool_plan import arange_int32
 from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple
 from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
@@ -312,7 +313,9 @@ class _EagerV2(torch.autograd.Function):
         body = _bwd_impl if direct_call_ok(grad, depth, feat) else _v2_bwd
         rows = grad.permute(0, 2, 3, 4, 1).contiguous().view(-1, grad.shape[1])  # [B*Z*Y*X, C]
         gd, gf = body(rows, depth, feat, ranks_depth, ranks_feat, ranks_bev, nd, nf)
-        return (gd if nd else None, gf if nf else None) + (None,) * 7
+        gd, gf = first_order_only("bev_pool_v2", (gd if nd else None, gf if nf else None), (grad, depth, feat),
+                                  "call bev_pool(depth, feat, plan_from_bevdet(...), backend='torch')")
+        return (gd, gf) + (None,) * 7
 
 
 def _to_bevdet(out: torch.Tensor, shape) -> torch.Tensor:
@@ -381,7 +384,8 @@ def bev_pool_v2(
     interval_lengths: torch.Tensor,
     check: str = "deferred",
 ) -> torch.Tensor:
-    """Drop-in for BEVDet/mmdet3d's ``bev_pool_v2``: ``[B, C, Z, Y, X]``, differentiable w.r.t. ``depth`` and ``feat``.
+    """Drop-in for BEVDet/mmdet3d's ``bev_pool_v2``: ``[B, C, Z, Y, X]``, differentiable w.r.t. ``depth`` and ``feat``
+    (first order: a gradient of its gradient raises a ``RuntimeError``, as BEVDet's op has no second order either).
 
     Convention: see the module docstring. Each interval's sum runs over its points in order (float32; float64 when
     both inputs are float64); the forward is deterministic, and so is the backward unless ``ranks_depth`` repeats a

@@ -5,10 +5,48 @@ custom op's dispatch.
 A program has ``forward(depth, feat)`` and ``backward_of(grad, depth, feat, need_depth, need_feat)``: the gradients
 of an output gradient in the layout ``forward`` returned (its recorded launches for a plain tensor, its custom op
 otherwise), ``None`` or a tensor for each of depth and feat.
+
+The Warp backwards are first-order only: a backward run with ``create_graph=True`` returns gradients whose own
+backward raises (:func:`first_order_only`), so that a second-order gradient through them is refused rather than
+silently missing the op's part (the ``backend="torch"`` references are differentiable twice).
 """
 from __future__ import annotations
 
 import torch
+
+
+class _SecondOrderRefused(torch.autograd.Function):
+    """Copies of the first ``n`` tensors (first-order gradients) as outputs of a node whose inputs are also the
+    tensors they depend on (the rest), so that any second-order gradient that reaches them (towards those tensors or
+    anything before them) runs its backward, which raises, naming the op."""
+
+    @staticmethod
+    def forward(ctx, op: str, remedy: str, n: int, *tensors):
+        ctx.op, ctx.remedy = op, remedy
+        return tuple(g.clone() for g in tensors[:n])
+
+    @staticmethod
+    def backward(ctx, *_):
+        raise RuntimeError(f"{ctx.op}: its Warp backward is first-order only, so a gradient of its gradient "
+                           f"(create_graph=True, then backward through the result) is not available; for "
+                           f"second-order gradients {ctx.remedy}")
+
+
+def first_order_only(op: str, grads: tuple, inputs: tuple,
+                     remedy: str = "call it with backend='torch' (the differentiable reference)") -> tuple:
+    """``grads`` as they are, unless the backward runs with ``create_graph=True`` and one of ``inputs`` (what the
+    gradients depend on: the output gradient, the saved inputs) requires grad: then copies whose backward raises a
+    ``RuntimeError`` naming ``op`` and saying what to call instead (``remedy``). (Without this the Warp gradients
+    carry no graph, and a second-order gradient would leave the op's part out without a word.)"""
+    if not torch.is_grad_enabled():  # (a backward without create_graph: the usual case, one check)
+        return grads
+    deps = [t for t in inputs if isinstance(t, torch.Tensor) and t.requires_grad]
+    kept = [g for g in grads if g is not None]
+    if not deps or not kept:
+        return grads
+    refused = _SecondOrderRefused.apply(op, remedy, len(kept), *kept, *deps)
+    refused = iter(refused if isinstance(refused, tuple) else (refused,))
+    return tuple(None if g is None else next(refused) for g in grads)
 
 
 class EagerProgramPool(torch.autograd.Function):
@@ -23,4 +61,6 @@ class EagerProgramPool(torch.autograd.Function):
         depth, feat = ctx.saved_tensors
         need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gd, gf = ctx.prog.backward_of(grad, depth, feat, need_depth, need_feat)
-        return gd if need_depth else None, gf if need_feat else None, None
+        gd, gf = first_order_only("bev_pool", (gd if need_depth else None, gf if need_feat else None),
+                                  (grad, depth, feat))
+        return gd, gf, None
