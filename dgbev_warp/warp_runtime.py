@@ -78,9 +78,17 @@ def warp_device(device: torch.device) -> str:
     raise ValueError(f"dgbev_warp ops run on cpu or cuda tensors, got device {device}")
 
 
+functorch_wrapped = torch._C._functorch.is_functorch_wrapped_tensor  # vmap / grad / jvp wrappers
+
+
 def to_warp(t: torch.Tensor, dtype=None, requires_grad: bool = False) -> wp.array:
-    """Zero-copy view of a contiguous torch tensor as a Warp array (the caller keeps ``t`` alive)."""
+    """Zero-copy view of a contiguous torch tensor as a Warp array (the caller keeps ``t`` alive). A tensor that a
+    ``torch.func`` transform wraps (``vmap``, ``grad``, ``jvp``) has no memory of its own to view: refused."""
     init()
+    if functorch_wrapped(t):
+        raise RuntimeError("a tensor wrapped by a torch.func transform (vmap, grad, jvp) reached a Warp kernel, which "
+                           "cannot read it: call the op with backend='torch' (the reference) inside torch.func "
+                           "transforms")
     return wp.from_torch(t, dtype=dtype, requires_grad=requires_grad)
 
 
@@ -484,11 +492,14 @@ def aligned(t: torch.Tensor, nbytes: int = 16) -> torch.Tensor:
 def direct_call_ok(*tensors: torch.Tensor) -> bool:
     """True when an op may run its implementation directly instead of through its ``torch.library`` custom op:
     eager mode (not traced by ``torch.compile``/``torch.export``) and plain tensors only (no FakeTensor or other
-    subclass). Callers also require that no autograd graph is needed. The custom op's dispatch and autograd wrapper
-    cost ≈ 20–45 µs per call on the CPU of the CI VM, as much as a small kernel; a direct call skips them."""
+    subclass, and none wrapped by a ``torch.func`` transform: a ``vmap`` batch has no storage for a kernel to read,
+    and the custom op runs it sample by sample). Callers also require that no autograd graph is needed. The custom
+    op's dispatch and autograd wrapper cost ≈ 20–45 µs per call on the CPU of the CI VM, as much as a small kernel; a
+    direct call skips them."""
     if torch.compiler.is_compiling():
         return False
-    return all(type(t) is torch.Tensor for t in tensors)
+    return all(type(t) is torch.Tensor and not functorch_wrapped(t) for t in tensors)
+
 
 
 # ---------------------------------------------------------------------------------- CPU launches in concurrent parts

@@ -63,6 +63,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2, check_lengths
 from dgbev_warp.ops.eager_pool import EagerProgramPool
+from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
@@ -509,6 +510,10 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
     if b * nz * C * ny * nx > _INT32_MAX:
         raise ValueError(f"feat has C={C} channels: the output {list(plan.output_shape(C))} would have more than "
                          "2**31-1 elements")
+    if backend == "warp":  # forward-mode tangents (none without an open dual level: one attribute read)
+        found = tangents_of(depth=depth, feat=feat)
+        if found:
+            return bilinear_dual(lambda d, f: bev_pool(d, f, plan), depth, feat, found)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     if frustum:
         if backend == "torch":

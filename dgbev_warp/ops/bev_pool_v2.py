@@ -29,6 +29,7 @@ import warp as wp
 
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.eager_pool import first_order_only
+from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.pool_plan import arange_int32
 from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple
 from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
@@ -450,6 +451,10 @@ def bev_pool_v2(
     work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
     depth = _as_work(depth, work)  # (differentiable: the gradient returns in the input's dtype and strides)
     feat = _as_work(feat, work)
+    found = tangents_of(depth=depth, feat=feat)  # forward-mode tangents (none without an open dual level)
+    if found:
+        return bilinear_dual(lambda d, f: bev_pool_v2(d, f, ranks_depth, ranks_feat, ranks_bev, shape, interval_starts,
+                                                      interval_lengths, check), depth, feat, found)
     needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
     args = (depth, feat, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, n_cells)
     if direct_call_ok(depth, feat):

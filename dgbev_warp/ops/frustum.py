@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from dgbev_warp.kernels import frustum as _k
+from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
@@ -213,6 +214,7 @@ def frustum_points(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale
         )
     else:
+        refuse_tangents("frustum_points", tangents_of(**dict(named)))
         lift = _lift_args(k_inv, a_inv, sensor2ego, bev_aug, feat_size, stride, depth_bins, depth_scale)
         out = frustum_lift(*lift[1:])
     if checking:

@@ -16,15 +16,17 @@ from __future__ import annotations
 import functools
 
 import torch
+import torch.autograd.forward_ad as fwAD
 
 from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
+from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import scaled_inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
 from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
-from dgbev_warp.warp_runtime import direct_call_ok, init, launch, run_side_by_side
+from dgbev_warp.warp_runtime import direct_call_ok, functorch_wrapped, init, launch, run_side_by_side
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -186,10 +188,11 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
     instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP
     threads then spin for a while and take the cores from the CPU row launches that follow (measured: the warp 1.5×
-    slower right after it). Under ``torch.compile`` the same formula runs as torch ops, unchecked.
+    slower right after it). Under ``torch.compile`` and inside ``torch.func`` transforms the same formula runs as
+    torch ops, unchecked.
     """
     h = homographies.detach().to(torch.float64).contiguous()  # [B, 3, 3]
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or functorch_wrapped(h):  # (inside torch.func transforms every tensor is)
         return scaled_inverse_3x3(h)[0]
     hinv = torch.empty_like(h)
     if h.shape[0]:
@@ -241,6 +244,13 @@ def warp_perspective(
     non-finite homography, a non-positive ``out_size``, an unknown ``padding``/``backend``/``out_dtype``).
     """
     out_size = _check_inputs(images, homographies, out_size, padding, out_dtype, backend)
+    found = tangents_of(images=images, homographies=homographies) if backend == "warp" else {}
+    if found:  # forward-mode tangents: the warp is linear in the image for a float output, and has no homography rule
+        if "homographies" in found or not out_dtype.is_floating_point:
+            refuse_tangents("warp_perspective", found)
+        primal = warp_perspective(fwAD.unpack_dual(images).primal, homographies, out_size, padding, out_dtype)
+        tangent = warp_perspective(found["images"].contiguous(), homographies, out_size, padding, out_dtype)
+        return fwAD.make_dual(primal, tangent)
     hinv = _inverse(homographies)  # on the homographies' device: CPU ones are checked without a device sync
     if backend == "torch":
         return warp_perspective_reference(images, homographies.to(images.device), out_size, padding, out_dtype)
