@@ -132,8 +132,11 @@ def test_refuses_what_it_cannot_check(device):
     forged = FrustumPlan(plan.input_shape, plan.bev_shape, plan._keys, plan._order, plan._cell_start)
     with pytest.raises(TypeError, match="must come from build_frustum_plan"):
         bev_pool(depth, feat, forged)
-    with pytest.raises(TypeError, match="must come from build_frustum_plan"):
-        bev_pool(depth, feat, dataclasses.replace(plan, _token=None))
+    # a dataclasses.replace copy, whatever it replaces, is not a plan build_frustum_plan made (arrays out of range
+    # there would be read unchecked)
+    for changes in ({}, {"_order": torch.full_like(plan._order, 10**7)}, {"_keys": plan._keys.flip(0)}):
+        with pytest.raises(TypeError, match="must come from build_frustum_plan"):
+            bev_pool(depth, feat, dataclasses.replace(plan, **changes))
     with pytest.raises(ValueError, match="depth must have the plan's shape"):
         bev_pool(depth[:, :, :4].contiguous(), feat, plan)
     with pytest.raises(ValueError, match=r"geometry must have shape \[B, N, D, fH, fW, 3\]"):

@@ -17,11 +17,13 @@ every step (training with augmentation) this is the plan to build; :func:`~dgbev
 either.
 
 Trust: the kernels read the plan's arrays unchecked, so a plan comes only from :func:`build_frustum_plan` (a
-hand-made one is refused by ``bev_pool``); its arrays are private (``_keys``, ``_order``, ``_cell_start``) and in
-range by construction.
+hand-made one or a ``dataclasses.replace`` copy is refused by ``bev_pool``); its arrays are private (``_keys``,
+``_order``, ``_cell_start``) and in range by construction. A pickled, copied or ``torch.save``-d plan keeps its
+shapes and cells only; loading checks the cells' range and sorts them again.
 """
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -51,7 +53,9 @@ class FrustumPlan:
     _keys: torch.Tensor = field(repr=False)  # [P] int32, ray order
     _order: torch.Tensor = field(repr=False)  # [P] int32, points sorted by cell
     _cell_start: torch.Tensor = field(repr=False)  # [n_cells + 1] int32
-    _token: object = field(default=None, repr=False, compare=False)
+    # the mark of the plans made here: not an __init__ argument, so that neither a hand-made plan nor a
+    # dataclasses.replace copy (whose arrays may be anything) carries it
+    _token: object = field(default=None, init=False, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
     @property
@@ -66,6 +70,12 @@ class FrustumPlan:
     def output_shape(self, channels: int) -> tuple[int, int, int, int]:
         b, nz, ny, nx = self.bev_shape
         return (b, nz * channels, ny, nx)
+
+    def __reduce__(self):
+        """For pickle, ``copy`` and ``torch.save``: the shapes and the points' cells only (not the recorded launches,
+        whose ctypes pointers do not pickle). Loading checks the cells and sorts them again
+        (:func:`_frustum_plan_of_keys`), so that the kernels read only arrays made here."""
+        return (_frustum_plan_of_keys, (self.input_shape, self.bev_shape, self._keys))
 
 
 def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
@@ -91,11 +101,48 @@ def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     with _tracked_tensors():
         keys = torch.empty(P, dtype=torch.int32, device=dev)
         launch(K.frustum_keys_kernel, P, [g.view(-1), D, fH * fW, N, lo, hi, step, nx, ny, nz, n_cells, keys], dev)
+    return _plan_of_keys((B, N, D, fH, fW), (B, nz, ny, nx), keys)
+
+
+def _plan_of_keys(input_shape, bev_shape, keys: torch.Tensor) -> FrustumPlan:
+    """The plan of in-range ``keys [P]`` (int32, each point's cell or ``n_cells`` outside): one stable sort and one
+    ``searchsorted``."""
+    b, nz, ny, nx = bev_shape
+    n_cells = b * nz * ny * nx
+    with _tracked_tensors():
         sorted_keys, order = torch.sort(keys, stable=True)
         order = order.to(torch.int32)
-        cell_start = torch.searchsorted(sorted_keys, arange_int32(n_cells + 1, dev), out_int32=True)
-    return FrustumPlan(input_shape=(B, N, D, fH, fW), bev_shape=(B, nz, ny, nx), _keys=keys, _order=order,
-                       _cell_start=cell_start, _token=_TOKEN)
+        cell_start = torch.searchsorted(sorted_keys, arange_int32(n_cells + 1, keys.device), out_int32=True)
+    plan = FrustumPlan(input_shape=input_shape, bev_shape=bev_shape, _keys=keys, _order=order, _cell_start=cell_start)
+    object.__setattr__(plan, "_token", _TOKEN)
+    return plan
+
+
+def _frustum_plan_of_keys(input_shape, bev_shape, keys) -> FrustumPlan:
+    """A pickled or copied :class:`FrustumPlan` loaded: its shapes and cells checked (one host read), then sorted as
+    :func:`build_frustum_plan` sorts them. Raises ``TypeError``/``ValueError`` naming the field."""
+    for name, shape, n in (("input_shape", input_shape, 5), ("bev_shape", bev_shape, 4)):
+        if (not isinstance(shape, tuple) or len(shape) != n
+                or not all(type(s) is int and 0 < s <= _INT32_MAX for s in shape)):
+            raise ValueError(f"a loaded FrustumPlan's {name} must be a tuple of {n} positive ints, got {shape!r}")
+    if bev_shape[0] != input_shape[0]:
+        raise ValueError(f"a loaded FrustumPlan's bev_shape {bev_shape} must have input_shape's batch size "
+                         f"{input_shape[0]}")
+    P = math.prod(input_shape)
+    n_cells = math.prod(bev_shape)
+    if 3 * P > _INT32_MAX or n_cells + 1 > _INT32_MAX:
+        raise ValueError(f"a loaded FrustumPlan's input_shape {input_shape} / bev_shape {bev_shape} are too large: "
+                         "point and cell counts must fit int32")
+    if not isinstance(keys, torch.Tensor) or keys.dtype != torch.int32 or keys.shape != (P,):
+        got = f"{keys.dtype} {tuple(keys.shape)}" if isinstance(keys, torch.Tensor) else type(keys).__name__
+        raise ValueError(f"a loaded FrustumPlan's keys must be an int32 tensor of shape ({P},) (one per point of "
+                         f"input_shape {input_shape}), got {got}")
+    lo, hi = torch.aminmax(keys)
+    lo, hi = int(lo), int(hi)
+    if lo < 0 or hi > n_cells:
+        raise ValueError(f"a loaded FrustumPlan's keys must lie in [0, {n_cells}] (a cell of bev_shape {bev_shape}, "
+                         f"or {n_cells} outside the grid), got values in [{lo}, {hi}]")
+    return _plan_of_keys(input_shape, bev_shape, keys.contiguous())
 
 
 # ---------------------------------------------------------------------------------------------------------- kernels

@@ -89,6 +89,12 @@ class PoolPlan:
     # dataclasses.replace starts empty (unsealed) instead of sharing the original's
     _cache: dict = field(default_factory=dict, init=False, compare=False, repr=False)
 
+    def __getstate__(self) -> dict:
+        """For pickle, ``copy`` and ``torch.save``: the fields without the derived arrays, the recorded launches
+        (ctypes pointers, which do not pickle) and the seal, so that a loaded or copied plan is checked in full on its
+        first use (:meth:`validate`) and derives them again."""
+        return {**self.__dict__, "_cache": {}}
+
     # the rows as 1-D views (BEVDet's names); packed so that the custom op takes few arguments (torch's autograd
     # wrapper of a custom op costs time quadratic in its argument count)
     @property
