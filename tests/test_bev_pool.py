@@ -335,6 +335,29 @@ def test_torch_compile_matches_eager(device):
     torch.testing.assert_close(gc, ge)
 
 
+def test_a_new_plan_under_torch_compile_is_prepared_outside_the_trace(device):
+    """A plan's first use inside a compiled function: with graph breaks allowed it is prepared eagerly (one break) and
+    pools as eager; with ``fullgraph=True`` the error says to prepare it first, and after ``prepare()`` the same
+    function compiles whole."""
+    depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")
+    d = depth.clone().requires_grad_(True)
+    want = bev_pool(d, feat, build_pool_plan(geom, GRID))
+    (want_g,) = torch.autograd.grad(want.square().sum(), (d,))
+    for fullgraph in (False, True):
+        torch._dynamo.reset()
+        plan = build_pool_plan(geom, GRID)
+        fn = torch.compile(lambda a, b: bev_pool(a, b, plan), fullgraph=fullgraph, backend="aot_eager")
+        if fullgraph:
+            with pytest.raises(Exception, match=r"call plan\.prepare\(\) before torch\.compile"):
+                fn(d, feat)
+            plan.prepare()
+        out = fn(d, feat)
+        (g,) = torch.autograd.grad(out.square().sum(), (d,))
+        torch.testing.assert_close(out, want, rtol=0, atol=0)
+        torch.testing.assert_close(g, want_g, rtol=0, atol=0)
+        assert plan.unprepared() == []
+
+
 # ----------------------------------------------------------------------------------------------------------- bad input
 def test_bad_inputs(device):
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")

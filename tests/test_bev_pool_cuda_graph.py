@@ -21,7 +21,8 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from dgbev_warp.grid import BEVGrid
-from dgbev_warp.ops.bev_pool import _check_capturable, bev_pool, bev_pool_v2
+from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_v2
+from dgbev_warp.ops.plan_use import check_capturable
 from dgbev_warp.ops.pool_plan import build_pool_plan
 
 CUDA_ONLY = [pytest.param("cuda", marks=pytest.mark.skipif(
@@ -157,12 +158,12 @@ def test_prepare_builds_what_a_call_needs(device):
     depth, feat, _ = inputs(device, torch.float32, torch.Generator(device=device).manual_seed(3))
     # what bev_pool checks when it runs inside a capture (on a CUDA stream; the check itself reads the host only)
     with pytest.raises(RuntimeError, match=r"^plan: .* still needs runs, schedule \(.* plan\.prepare\(backward=False\)"):
-        _check_capturable(plan, depth, feat, "warp")
-    _check_capturable(plan, depth, feat, "torch")  # the reference reads the sealed ranks only
+        check_capturable(plan, depth, feat, "warp")
+    check_capturable(plan, depth, feat, "torch")  # the reference reads the sealed ranks only
     with pytest.raises(RuntimeError, match=r"runs, schedule, feat_runs .* plan\.prepare\(backward=True\)"):
-        _check_capturable(plan, depth, feat.requires_grad_(True), "warp")
+        check_capturable(plan, depth, feat.requires_grad_(True), "warp")
     with torch.no_grad():
-        _check_capturable(plan, depth, feat, "torch")
+        check_capturable(plan, depth, feat, "torch")
     plan.prepare(backward=False)
     assert plan.unprepared(backward=False) == [] and plan.unprepared(backward=True) == ["feat_runs"]
     plan.prepare()

@@ -68,6 +68,7 @@ from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
 from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_reference
+from dgbev_warp.ops.plan_use import capturing, check_capturable, prepare_outside_trace
 from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
 from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float, int_tuple
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
@@ -436,24 +437,6 @@ def _mismatch(letters: str, got, want) -> str:
     return ", ".join(f"{names.get(k, k)} is {g}, not {w}" for k, g, w in zip(letters, got, want) if g != w)
 
 
-def _capturing(t) -> bool:
-    """True when ``t`` is a CUDA tensor and torch's current stream is capturing a CUDA graph (eager mode only)."""
-    return (isinstance(t, torch.Tensor) and t.is_cuda and not torch.compiler.is_compiling()
-            and torch.cuda.is_current_stream_capturing())
-
-
-def _check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
-    """Inside a CUDA graph capture: refuse a plan that a call would still validate or build arrays for (host reads)."""
-    needs_grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (depth, feat))
-    missing = plan.unprepared(backward=needs_grad)
-    if backend == "torch":  # the reference reads the ranks only
-        missing = [m for m in missing if m == "validation"]
-    if missing:
-        raise RuntimeError(f"plan: bev_pool is being captured into a CUDA graph, but the plan still needs "
-                           f"{', '.join(missing)} (host reads, which a capture cannot hold): call "
-                           f"plan.prepare(backward={needs_grad}) before the capture (or run the call once eagerly)")
-
-
 # ---------------------------------------------------------------------------------------------------------- public API
 def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPlan,
              backend: str = "warp") -> torch.Tensor:
@@ -486,8 +469,10 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
     elif not isinstance(plan, PoolPlan):
         raise TypeError(f"plan must be a PoolPlan (from build_pool_plan) or a FrustumPlan (from build_frustum_plan), "
                         f"got {type(plan).__name__}")
-    elif _capturing(depth):
-        _check_capturable(plan, depth, feat, backend)
+    elif capturing(depth):
+        check_capturable(plan, depth, feat, backend)
+    elif torch.compiler.is_compiling() and backend == "warp":
+        prepare_outside_trace(plan, depth, feat)
     if not frustum:  # host reads only for a sealed, unchanged plan; a full check of its indices once for any other
         plan.ensure_valid()
     check_pool_float("depth", depth, 5)
