@@ -120,7 +120,7 @@ def _plan_of_keys(input_shape, bev_shape, keys: torch.Tensor) -> FrustumPlan:
 
 def _frustum_plan_of_keys(input_shape, bev_shape, keys) -> FrustumPlan:
     """A pickled or copied :class:`FrustumPlan` loaded: its shapes and cells checked (one host read), then sorted as
-    :func:`build_frustum_plan` sorts them. Raises ``TypeError``/``ValueError`` naming the field."""
+    :func:`build_frustum_plan` sorts them. Raises ``ValueError`` naming the field."""
     for name, shape, n in (("input_shape", input_shape, 5), ("bev_shape", bev_shape, 4)):
         if (not isinstance(shape, tuple) or len(shape) != n
                 or not all(type(s) is int and 0 < s <= _INT32_MAX for s in shape)):
