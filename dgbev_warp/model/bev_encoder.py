@@ -47,6 +47,11 @@ class BEVEncoder(nn.Module):
         self.out_channels = 4 * neck_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # the pooling's channels_last BEV as contiguous NCHW: on an AVX-512 CPU with two threads, torch 2.13's
+            # bfloat16 backward of these layers on a channels_last input corrupts the heap (the process aborts);
+            # NCHW, fp32 and one thread do not (tests/test_model_detector.py::test_bf16_autocast_forward_loss_backward)
+            x = x.contiguous()
         size = x.shape[-2:]
         feats = [x]
         y = self.stem(x)  # [B, base, Y/2, X/2]
