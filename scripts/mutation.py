@@ -59,7 +59,10 @@ MODULES = {
     "evaluate": "dgbev_warp/pipeline/evaluate.py",
     "plan_arrays": "dgbev_warp/ops/plan_arrays.py",
     "bev_pool": "dgbev_warp/ops/bev_pool.py",
-    "frustum_plan": "dgbev_warp/ops/frustum_plan.py",  # (new modules last: the modules above keep their samples)
+    "frustum_plan": "dgbev_warp/ops/frustum_plan.py",
+    "eager_pool": "dgbev_warp/ops/eager_pool.py",
+    "forward_ad": "dgbev_warp/ops/forward_ad.py",
+    "plan_use": "dgbev_warp/ops/plan_use.py",  # (new modules last: the modules above keep their samples)
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
