@@ -118,3 +118,17 @@ def test_a_transformed_tensor_that_reaches_a_warp_launch_is_refused_naming_the_r
 
     with pytest.raises(RuntimeError, match=r"torch\.func transform.*backend='torch'"):
         torch.func.vmap(to_warp)(torch.rand(3, 4, device=device))
+
+
+@pytest.mark.parametrize("which", WHICH)
+def test_func_grad_through_a_pooling_op_raises_or_is_the_references(device, which):
+    # torch.func.grad reaches the custom op's autograd, which torch's functorch refuses today; whatever it does, it
+    # must not return a gradient other than the reference's
+    depth, feat, op, ref = _ops(device, which)
+    want = torch.func.grad(lambda d: ref(d, feat).square().sum())(depth)
+    try:
+        got = torch.func.grad(lambda d: op(d, feat).square().sum())(depth)
+    except RuntimeError as e:
+        assert "functorch" in str(e) or "torch.func" in str(e) or "autograd" in str(e), e
+    else:
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
