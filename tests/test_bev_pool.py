@@ -1,4 +1,6 @@
 """BEV pooling (plan + Warp op): forward/backward vs the pure-torch references, gradcheck, opcheck, compile, dtypes."""
+import os
+
 import pytest
 import torch
 
@@ -335,27 +337,43 @@ def test_torch_compile_matches_eager(device):
     torch.testing.assert_close(gc, ge)
 
 
-def test_a_new_plan_under_torch_compile_is_prepared_outside_the_trace(device):
-    """A plan's first use inside a compiled function: with graph breaks allowed it is prepared eagerly (one break) and
-    pools as eager; with ``fullgraph=True`` the error says to prepare it first, and after ``prepare()`` the same
-    function compiles whole."""
+def _fresh_plan_case(device):
     depth, feat, geom = make_inputs((1, 2, 3, 2, 3), 4, device, "random")
     d = depth.clone().requires_grad_(True)
     want = bev_pool(d, feat, build_pool_plan(geom, GRID))
     (want_g,) = torch.autograd.grad(want.square().sum(), (d,))
-    for fullgraph in (False, True):
-        torch._dynamo.reset()
-        plan = build_pool_plan(geom, GRID)
-        fn = torch.compile(lambda a, b: bev_pool(a, b, plan), fullgraph=fullgraph, backend="aot_eager")
-        if fullgraph:
-            with pytest.raises(Exception, match=r"call plan\.prepare\(\) before torch\.compile"):
-                fn(d, feat)
-            plan.prepare()
-        out = fn(d, feat)
-        (g,) = torch.autograd.grad(out.square().sum(), (d,))
-        torch.testing.assert_close(out, want, rtol=0, atol=0)
-        torch.testing.assert_close(g, want_g, rtol=0, atol=0)
-        assert plan.unprepared() == []
+    return d, feat, geom, want, want_g
+
+
+def _check_compiled(fn, plan, d, feat, want, want_g):
+    out = fn(d, feat)
+    (g,) = torch.autograd.grad(out.square().sum(), (d,))
+    torch.testing.assert_close(out, want, rtol=0, atol=0)
+    torch.testing.assert_close(g, want_g, rtol=0, atol=0)
+    assert plan.unprepared() == []
+
+
+def test_a_new_plan_under_torch_compile_is_prepared_outside_the_trace(device):
+    """A plan's first use inside a compiled function is prepared eagerly (one graph break) and pools as eager."""
+    d, feat, geom, want, want_g = _fresh_plan_case(device)
+    torch._dynamo.reset()
+    plan = build_pool_plan(geom, GRID)
+    _check_compiled(torch.compile(lambda a, b: bev_pool(a, b, plan), backend="aot_eager"), plan, d, feat, want, want_g)
+
+
+@pytest.mark.skipif("MUTANT_UNDER_TEST" in os.environ,
+                    reason="mutmut's trampolines (a ContextVar lookup) cannot be traced with fullgraph=True")
+def test_a_new_plan_under_fullgraph_compile_says_to_prepare_it(device):
+    """With ``fullgraph=True`` (no graph break allowed) the error says to prepare the plan first; after
+    ``prepare()`` the same function compiles whole."""
+    d, feat, geom, want, want_g = _fresh_plan_case(device)
+    torch._dynamo.reset()
+    plan = build_pool_plan(geom, GRID)
+    fn = torch.compile(lambda a, b: bev_pool(a, b, plan), fullgraph=True, backend="aot_eager")
+    with pytest.raises(Exception, match=r"call plan\.prepare\(\) before torch\.compile"):
+        fn(d, feat)
+    plan.prepare()
+    _check_compiled(fn, plan, d, feat, want, want_g)
 
 
 # ----------------------------------------------------------------------------------------------------------- bad input
