@@ -32,12 +32,10 @@ def check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
 
 
 def prepare_outside_trace(plan: PoolPlan, depth, feat) -> None:
-    """Inside a ``torch.compile`` trace: a plan not yet prepared is prepared outside it (:func:`_prepare_untraced`).
-    Prepared as a trace can see it: the seal present (whose static part ``ensure_valid`` compares there) and the
-    derived arrays built."""
+    """Inside a ``torch.compile`` trace: a plan not yet prepared (:meth:`PoolPlan.unprepared`, which compares the
+    seal's static part there) is prepared outside it (:func:`_prepare_untraced`)."""
     backward = _needs_backward(depth, feat)
-    wanted = ("seal", "runs", "schedule") + (("feat_runs",) if backward else ())
-    if any(k not in plan._cache for k in wanted):
+    if plan.unprepared(backward=backward):
         _prepare_untraced(plan, backward)
 
 

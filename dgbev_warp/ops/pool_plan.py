@@ -248,16 +248,10 @@ class PoolPlan:
         order: ``"validation"`` (not sealed, or changed since), ``"runs"``, ``"schedule"`` and, with ``backward``,
         ``"feat_runs"``. Empty after :meth:`prepare`, until the plan's tensors are written in place. Host reads
         only."""
-        cache = self._cache
         keys = ["runs", "schedule"] + (["feat_runs"] if backward else [])
-        seal = cache.get("seal")
-        try:
-            sealed = seal is not None and seal[0] == self._fingerprint()
-        except (AttributeError, TypeError, RuntimeError):  # a field replaced by something that is not a tensor
-            sealed = False
-        if not sealed:
+        if not self._sealed():
             return ["validation", *keys]  # validation (re)seals the plan, which drops the derived arrays
-        return [k for k in keys if k not in cache]
+        return [k for k in keys if k not in self._cache]
 
     # ------------------------------------------------------------------------------------------------ seal / checks
     def _fingerprint(self) -> tuple:
@@ -291,20 +285,23 @@ class PoolPlan:
         While ``torch.compile`` traces, only the ``static`` part of the seal is compared (the tracer cannot read
         version counters or storage pointers as constants): in-place writes to a sealed plan's index tensors between
         calls of a compiled function are not seen there (the kernels keep reading the sealed copy)."""
+        if not self._sealed():
+            self.validate()
+
+    def _sealed(self) -> bool:
+        """Whether the seal matches the plan now (host reads only): its whole fingerprint, or while ``torch.compile``
+        traces its ``static`` part (see :meth:`ensure_valid`)."""
         seal = self._cache.get("seal")
         try:
             if seal is None:
-                sealed = False
-            elif torch.compiler.is_compiling():
-                sealed = seal[0][0] == self._static_fingerprint()
-            else:
-                r, iv = self.ranks, self.intervals
-                sealed = seal[0] == ((id(r), r.shape, id(iv), iv.shape, self.input_shape, self.bev_shape,
-                                      self.max_chunk), (r._version, r.data_ptr(), iv._version, iv.data_ptr()))
+                return False
+            if torch.compiler.is_compiling():
+                return seal[0][0] == self._static_fingerprint()
+            r, iv = self.ranks, self.intervals
+            return seal[0] == ((id(r), r.shape, id(iv), iv.shape, self.input_shape, self.bev_shape, self.max_chunk),
+                               (r._version, r.data_ptr(), iv._version, iv.data_ptr()))
         except (AttributeError, TypeError, RuntimeError):  # a field replaced by something that is not a tensor
-            sealed = False
-        if not sealed:
-            self.validate()
+            return False
 
     def validate(self) -> None:
         """Check every invariant the kernels of :func:`~dgbev_warp.ops.bev_pool.bev_pool` rely on, then seal the plan.
