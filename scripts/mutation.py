@@ -86,7 +86,7 @@ TESTS = [
     "tests/test_pool_locality.py", "tests/test_pool_plan_host_reads.py", "tests/test_frustum_plan.py",
     "tests/test_second_order_gradients.py", "tests/test_forward_ad_and_transforms.py", "tests/test_plan_serialization.py",
     "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
-    "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py",
+    "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py", "tests/test_traced_graphs.py",
 ]
 
 

@@ -178,7 +178,7 @@ def test_opcheck_custom_ops(device, max_chunk):
     b, nz, ny, nx = plan.bev_shape
     f_runs, groups = plan.feat_runs()
     args = (depth.requires_grad_(True), feat.requires_grad_(True), plan.ranks_depth, plan.runs(), *plan.schedule(),
-            f_runs, groups, b * nz * ny * nx)
+            f_runs, groups, b * nz * ny * nx, list(plan.input_shape))
     torch.library.opcheck(torch.ops.dgbev_warp.bev_pool_fwd.default, args)
     grad = torch.randn(b * nz * ny * nx, 4, device=device)  # [cells, C]
     bwd_args = (grad, depth.detach(), feat.detach(), plan.ranks_depth, plan.runs(), f_runs, groups, True, True)
@@ -275,7 +275,7 @@ def test_direct_call_without_graph_equals_custom_op(device):
     b, nz, ny, nx = plan.bev_shape
     empty = torch.zeros(3, 0, dtype=torch.int32, device=device)
     via_op = torch.ops.dgbev_warp.bev_pool_fwd(depth, feat, plan.ranks_depth, plan.runs(), *plan.schedule(), empty,
-                                               empty, b * nz * ny * nx)  # [cells, C]
+                                               empty, b * nz * ny * nx, list(plan.input_shape))  # [cells, C]
     with torch.no_grad():
         direct = bev_pool(depth, feat, plan)
     torch.testing.assert_close(direct.permute(0, 2, 3, 1).reshape(-1, 8), via_op, rtol=0, atol=0)
@@ -300,7 +300,7 @@ def test_eager_autograd_path_equals_custom_op(device, wrt):
 
     def via_op(d, f):
         return torch.ops.dgbev_warp.bev_pool_fwd(d, f, plan.ranks_depth, plan.runs(), *plan.schedule(),
-                                                 *plan.feat_runs(), b * nz * ny * nx)
+                                                 *plan.feat_runs(), b * nz * ny * nx, list(plan.input_shape))
 
     def eager(d, f):  # the public function, back in the op's [cells, C] layout
         out = bev_pool(d, f, plan)

@@ -2,6 +2,7 @@
 gradients, gradcheck, opcheck, torch.compile, the CPU row path vs the per-pixel kernel, and argument validation."""
 import importlib
 import threading
+import warnings
 
 import cv2
 import numpy as np
@@ -511,3 +512,35 @@ def test_large_translation_is_not_singular(device, backend):
     shifted = torch.tensor([[1.0, 0, 1e4], [0, 1, 0], [0, 0, 1]]).view(1, 3, 3)
     out = warp_perspective(images, shifted, (8, 10_010), out_dtype=torch.float64, backend=backend)  # a wide output
     torch.testing.assert_close(out[..., 10_000:10_009], images, rtol=1e-9, atol=1e-9)
+
+
+def test_backward_under_deterministic_algorithms(device):
+    """torch.use_deterministic_algorithms(True): the CPU backward (its adds in one order) runs and repeats bit for
+    bit; the CUDA backward (atomic adds) raises as torch's own grid_sample backward does, or warns with warn_only."""
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(2, 3, 20, 24, generator=g).to(device).requires_grad_(True)
+    h = torch.eye(3).repeat(2, 1, 1)
+    h[:, 0, 0], h[:, 0, 2] = 1.3, -2.5  # an upscale: several destination pixels per source pixel
+    up = torch.rand(2, 3, 16, 16, generator=g).to(device)
+
+    def grad():
+        return torch.autograd.grad(warp_perspective(img, h.to(device), (16, 16)), img, up)[0]
+
+    was, warn_only = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    try:
+        torch.use_deterministic_algorithms(True)
+        if device.type == "cpu":
+            assert torch.equal(grad(), grad())
+        else:
+            with pytest.raises(RuntimeError, match=r"^warp_perspective's backward on CUDA .* does not have a "
+                                                   r"deterministic implementation"):
+                grad()
+            torch.use_deterministic_algorithms(True, warn_only=True)
+            with pytest.warns(UserWarning, match="does not have a deterministic implementation"):
+                grad()
+        torch.use_deterministic_algorithms(False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            grad()  # no alert without the setting
+    finally:
+        torch.use_deterministic_algorithms(was, warn_only=warn_only)

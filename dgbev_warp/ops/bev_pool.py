@@ -61,7 +61,8 @@ import warp as wp
 
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
-from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2, check_lengths
+from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
+from dgbev_warp.ops.bevdet_plan import plan_from_bevdet
 from dgbev_warp.ops.eager_pool import EagerProgramPool
 from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
@@ -69,11 +70,11 @@ from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
 from dgbev_warp.ops.frustum_plan import pool_cells as frustum_cells
 from dgbev_warp.ops.frustum_plan import pool_cells_reference as frustum_cells_reference
 from dgbev_warp.ops.plan_use import capturing, check_capturable, prepare_outside_trace
-from dgbev_warp.ops.pool_plan import PoolPlan, build_pool_plan
-from dgbev_warp.ops.validate import POOL_FLOATS, check_index_array, check_pool_float, int_tuple
+from dgbev_warp.ops.pool_plan import PoolPlan, _device_constant, build_pool_plan
+from dgbev_warp.ops.validate import POOL_FLOATS, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
 from dgbev_warp.warp_runtime import (BoundLaunch, PartedLaunch, Typed, aligned, balanced_ranges, cpu_parts,
-                                    direct_call_ok, init, launch)
+                                    direct_call_ok, init, jit_trace_paused, launch)
 
 __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
            "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]
@@ -174,14 +175,28 @@ def _bev_pool_fwd(
     feat_runs: torch.Tensor,  # [3, R], pixel order (only kept for the backward; [3, 0] when none is needed)
     pixel_groups: torch.Tensor,  # [3, M'] feat_runs grouped by pixel ([3, 0] when none is needed)
     n_cells: int,
+    input_shape: list[int],  # the plan's (B, N, D, fH, fW)
 ) -> torch.Tensor:
-    """Forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_fwd_impl`."""
+    """Forward as a custom op (autograd, ``torch.compile``, ``opcheck``): :func:`_fwd_impl`, after a check of the
+    inputs' shapes against the plan's (host metadata only). :func:`bev_pool` checks them before the call; a graph
+    recorded by ``torch.jit.trace`` replays the op without that Python, so the op checks them itself."""
+    _check_replayed_shapes(depth, feat, input_shape)
     return _fwd_impl(depth, feat, ranks_depth, runs, direct, chunks, long, n_cells)
 
 
 @_bev_pool_fwd.register_fake
-def _(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells):
+def _(depth, feat, ranks_depth, runs, direct, chunks, long, feat_runs, pixel_groups, n_cells, input_shape):
     return feat.new_empty((n_cells, feat.shape[-1]))
+
+
+def _check_replayed_shapes(depth: torch.Tensor, feat: torch.Tensor, input_shape) -> None:
+    """``depth [B, N, D, fH, fW]`` and ``feat [B, N, fH, fW, C]`` of the plan's ``input_shape``, else a ``ValueError``
+    (the plan's indices would reach past them)."""
+    B, N, D, fH, fW = input_shape
+    if tuple(depth.shape) != (B, N, D, fH, fW) or tuple(feat.shape[:-1]) != (B, N, fH, fW) or feat.ndim != 5:
+        raise ValueError(f"bev_pool: depth {list(depth.shape)} and feat {list(feat.shape)} do not fit the plan's "
+                         f"[B, N, D, fH, fW] = {list(input_shape)} (depth [B, N, D, fH, fW], feat [B, N, fH, fW, C]); "
+                         "a graph traced with one shape was called with another?")
 
 
 @torch.library.custom_op("dgbev_warp::bev_pool_bwd", mutates_args=())
@@ -234,7 +249,7 @@ def _(grad_out, depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_de
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, ranks_depth, runs, _, _, _, feat_runs, pixel_groups, _ = inputs
+    depth, feat, ranks_depth, runs, _, _, _, feat_runs, pixel_groups, _, _ = inputs
     ctx.save_for_backward(depth, feat, ranks_depth, runs, feat_runs, pixel_groups)
 
 
@@ -243,7 +258,7 @@ def _backward(ctx, grad):
     need_depth, need_feat = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
     gd, gf = _bev_pool_bwd(grad.contiguous(), depth, feat, ranks_depth, runs, feat_runs, pixel_groups, need_depth,
                            need_feat)
-    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 8
+    return (gd if need_depth else None, gf if need_feat else None) + (None,) * 9
 
 
 _bev_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -460,6 +475,25 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
     Raises ``TypeError``/``ValueError`` naming the argument (``depth``, ``feat``, ``plan.<field>``) and what was
     expected: a bad plan, or inputs whose dtype, device or ``(B, N, D, fH, fW)`` do not match it.
     """
+    if torch.jit.is_tracing():  # the checks (and the plan's preparation) on the trace-time inputs, outside the graph
+        with jit_trace_paused(), torch.no_grad():
+            C, frustum = _checked(depth, feat, plan, backend)
+            if not frustum and backend == "warp":
+                plan.prepare(backward=True)
+        # recorded: the custom ops (or torch), the same graph with or without grad (the trace's check runs without)
+        return _pooled(depth, feat, plan, backend, frustum, C, True)
+    C, frustum = _checked(depth, feat, plan, backend)
+    if backend == "warp":  # forward-mode tangents (none without an open dual level: one attribute read)
+        found = tangents_of(depth=depth, feat=feat)
+        if found:
+            return bilinear_dual(lambda d, f: bev_pool(d, f, plan), depth, feat, found)
+    needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
+    return _pooled(depth, feat, plan, backend, frustum, C, needs_grad)
+
+
+def _checked(depth, feat, plan, backend: str) -> tuple[int, bool]:
+    """:func:`bev_pool`'s checks (the plan validated once, prepared outside a ``torch.compile`` trace, refused in a
+    CUDA graph capture if it still needs host reads): ``(C, whether plan is a FrustumPlan)``."""
     if backend not in ("warp", "torch"):
         raise ValueError(f"backend must be 'warp' or 'torch', got {backend!r}")
     frustum = isinstance(plan, FrustumPlan)
@@ -495,11 +529,12 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
     if b * nz * C * ny * nx > _INT32_MAX:
         raise ValueError(f"feat has C={C} channels: the output {list(plan.output_shape(C))} would have more than "
                          "2**31-1 elements")
-    if backend == "warp":  # forward-mode tangents (none without an open dual level: one attribute read)
-        found = tangents_of(depth=depth, feat=feat)
-        if found:
-            return bilinear_dual(lambda d, f: bev_pool(d, f, plan), depth, feat, found)
-    needs_grad = torch.is_grad_enabled() and (depth.requires_grad or feat.requires_grad)
+    return C, frustum
+
+
+def _pooled(depth, feat, plan, backend: str, frustum: bool, C: int, needs_grad: bool) -> torch.Tensor:
+    """The pooled BEV of checked inputs: the reference, the recorded launches (eager) or the custom ops."""
+    b, nz, ny, nx = plan.bev_shape
     if frustum:
         if backend == "torch":
             out = frustum_cells_reference(depth, feat, plan).to(depth.dtype)
@@ -512,26 +547,23 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
         if needs_grad:
             return EagerProgramPool.apply(depth, feat, prog)
         return prog.forward(depth, feat)
-    elif needs_grad:  # traced (torch.compile) or a tensor subclass: the custom ops
+    elif needs_grad:  # traced (torch.compile, torch.jit.trace) or a tensor subclass: the custom ops
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
-                            *plan._feat_runs(), b * nz * ny * nx)  # [B*nz*ny*nx, C]
+                            *plan._feat_runs(), b * nz * ny * nx, list(plan.input_shape))  # [B*nz*ny*nx, C]
     else:
         out = _bev_pool_fwd(depth, feat, plan._kernel_ranks()[0], plan._runs(), *plan._schedule(),
-                            *_empty_feat_runs(plan.device), b * nz * ny * nx)
+                            *_empty_feat_runs(plan.device), b * nz * ny * nx, list(plan.input_shape))
     return _to_bev(out, plan.bev_shape)  # [B*nz*ny*nx, C] -> [B, nz*C, ny, nx]
 
 
-_EMPTY: dict[torch.device, tuple[torch.Tensor, torch.Tensor]] = {}
+_EMPTY: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
 
 def _empty_feat_runs(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Empty ``(feat_runs [3, 0], pixel_groups [3, 0])``: the pixel-sorted runs of a call that needs no backward (made
-    once per device)."""
-    empty = _EMPTY.get(device)
-    if empty is None:
-        empty = _EMPTY[device] = (torch.zeros(3, 0, dtype=torch.int32, device=device),
-                                  torch.zeros(3, 0, dtype=torch.int32, device=device))
-    return empty
+    once per device, except while a graph is traced: ``torch.export`` would keep its fake tensors)."""
+    return _device_constant(_EMPTY, (device,), lambda: (torch.zeros(3, 0, dtype=torch.int32, device=device),
+                                                        torch.zeros(3, 0, dtype=torch.int32, device=device)))
 
 
 def bev_pool_from_geometry(
@@ -540,34 +572,3 @@ def bev_pool_from_geometry(
     """:func:`build_pool_plan` + :func:`bev_pool`: ``[B, nz*C, ny, nx]``."""
     return bev_pool(depth, feat, build_pool_plan(geometry, grid), backend=backend)
 
-
-def plan_from_bevdet(depth_shape, ranks_depth: torch.Tensor, ranks_feat: torch.Tensor, ranks_bev: torch.Tensor,
-                     bev_feat_shape, interval_starts: torch.Tensor, interval_lengths: torch.Tensor) -> PoolPlan:
-    """BEVDet's ``voxel_pooling_prepare_v2`` arrays as a :class:`PoolPlan` for :func:`bev_pool` (the fast path of
-    :func:`bev_pool_v2`: checked once, on its first use, then reused with its runs and backward arrays).
-
-    Convention: ``depth_shape`` is ``(B, N, D, fH, fW)`` of the depth the arrays index, ``bev_feat_shape`` BEVDet's
-    ``(B, Z, Y, X, C)``; ranks and intervals as BEVDet builds them (int32 or int64; points sorted by ``ranks_bev``).
-    ``bev_pool(depth, feat, plan)`` with ``feat [B, N, fH, fW, C]`` then returns ``[B, Z*C, Y, X]``, i.e.
-    ``torch.cat(bev_pool_v2(...).unbind(2), 1)``. Refused here, with a ``TypeError``/``ValueError`` naming the
-    argument: shapes that are not sequences of ints (floats and bools refused; ``bev_feat_shape`` of another length
-    than 5), index arrays that are not 1-D int32/int64 tensors on one device, ranks or intervals of different
-    lengths. A plan whose sizes or arrays do not fit ``depth_shape`` is refused by :meth:`PoolPlan.validate` on first
-    use, naming the field or array.
-    """
-    # integer sequences here (bev_feat_shape of 5, for its C is dropped); sizes and values are checked by
-    # PoolPlan.validate on first use, naming plan.input_shape / plan.bev_shape
-    input_shape = int_tuple("depth_shape", depth_shape, "5 ints (B, N, D, fH, fW)")
-    B, Z, Y, X, _ = int_tuple("bev_feat_shape", bev_feat_shape, "5 ints (B, Z, Y, X, C)", n=5)
-    for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
-                    ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
-        check_index_array(name, t, ranks_bev.device if isinstance(ranks_bev, torch.Tensor) else torch.device("cpu"),
-                     int64=True)
-    check_lengths(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)
-    # int64 values clamped to [-1, 2**31-1] before the int32 conversion (both out of range of any plan): nothing
-    # wraps into range, and the plan's validation on first use names the array
-    as32 = lambda *ts: torch.stack([t.clamp(-1, _INT32_MAX) if t.dtype == torch.int64 else t  # noqa: E731
-                                    for t in ts]).to(torch.int32).contiguous()
-    ranks = as32(ranks_depth, ranks_feat, ranks_bev)  # [3, P]
-    intervals = as32(interval_starts, interval_lengths)  # [2, M]
-    return PoolPlan(ranks=ranks, intervals=intervals, input_shape=input_shape, bev_shape=(B, Z, Y, X))

@@ -31,8 +31,8 @@ from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.eager_pool import first_order_only
 from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.pool_plan import arange_int32
-from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple
-from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
+from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple, traced_sizes
+from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init, jit_trace_paused
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]
 
@@ -330,6 +330,10 @@ def _index(name: str, t, device: torch.device) -> torch.Tensor:
     """An index array as contiguous int32 whose values are in range exactly when the original's are: int64 values
     are clamped to [-1, 2**31-1] first (both out of range of any array here), so nothing wraps into range."""
     check_index_array(name, t, device, int64=True)
+    return _as_int32(t)
+
+
+def _as_int32(t: torch.Tensor) -> torch.Tensor:
     if t.dtype == torch.int64:
         t = t.clamp(-1, _INT32_MAX).to(torch.int32)
     return t if t.is_contiguous() else t.contiguous()
@@ -418,6 +422,9 @@ def bev_pool_v2(
     For cameras that do not move between calls, a plan (:func:`~dgbev_warp.ops.bev_pool.plan_from_bevdet` +
     :func:`~dgbev_warp.ops.bev_pool.bev_pool`) skips even the sort of the backward.
     """
+    if torch.jit.is_tracing():
+        return _traced(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape, interval_starts,
+                       interval_lengths, check)
     if check not in CHECK_MODES:
         raise ValueError(f"check must be one of {CHECK_MODES}, got {check!r}")
     check_pool_float("depth", depth, contiguous=False)
@@ -492,3 +499,20 @@ def bev_pool_v2(
     else:  # traced (torch.compile) or a tensor subclass: the custom op
         out = _to_bevdet(_v2_fwd(*args)[0], shape)
     return out
+
+
+def _traced(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape, interval_starts, interval_lengths,
+            check: str) -> torch.Tensor:
+    """:func:`bev_pool_v2` inside ``torch.jit.trace``: every check of an eager call (``check="sync"``) made on the
+    trace-time inputs with the trace paused, then what the graph records: the conversions, the custom op (whose
+    kernels check every index of a replay's arrays: a violation shows as NaN cells) and the layout."""
+    with jit_trace_paused(), torch.no_grad():
+        bev_feat_shape = traced_sizes(bev_feat_shape)  # (BEVDet reads B and C off the tensors' traced shapes)
+        bev_pool_v2(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape, interval_starts, interval_lengths,
+                    "sync" if check in CHECK_MODES else check)
+        shape = _shape5(bev_feat_shape)
+    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32
+    B, Z, Y, X, _ = shape
+    out = _v2_fwd(_as_work(depth, work), _as_work(feat, work), *(_as_int32(t) for t in (
+        ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)), B * Z * Y * X)[0]
+    return _to_bevdet(out, shape)

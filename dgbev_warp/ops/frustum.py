@@ -19,9 +19,9 @@ import torch
 from dgbev_warp.kernels import frustum as _k
 from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import inverse_3x3
-from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor
+from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor, traced_sizes
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
-from dgbev_warp.warp_runtime import init, launch
+from dgbev_warp.warp_runtime import init, jit_trace_paused, launch, traced
 
 __all__ = ["frustum_points", "frustum_lift"]
 
@@ -194,14 +194,20 @@ def frustum_points(
     size or stride, an unknown backend, a NaN or inf in a tensor input, a singular ``intrinsics``/``img_aug``, an
     ``img_aug`` whose inverse sends a feature-cell centre to infinity, finite inputs whose geometry overflows the
     dtype). The value checks cost one host read (on CUDA one sync; ``backend="torch"``: two, one before the reference
-    and one for its result); they are skipped while ``torch.compile`` traces.
+    and one for its result); they are skipped while ``torch.compile`` or ``torch.jit.trace`` records the call.
     """
-    feat_size, stride = _check_inputs(
-        intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
-    )
+    if torch.jit.is_tracing():  # every check on the trace-time inputs, unrecorded; the graph records the lift
+        with jit_trace_paused(), torch.no_grad():
+            feat_size, stride = traced_sizes(feat_size), traced_sizes(stride)  # (sizes read off traced shapes)
+            frustum_points(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale,
+                           backend)
+    else:
+        feat_size, stride = _check_inputs(
+            intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
+        )
     k_inv, k_det = inverse_3x3(intrinsics)  # [B, N, 3, 3], [B, N]: closed form, differentiable
     a_inv, a_det = inverse_3x3(img_aug)
-    checking = not torch.compiler.is_compiling() and intrinsics.numel() > 0
+    checking = not traced() and intrinsics.numel() > 0
     named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
                                        ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
              if t is not None]

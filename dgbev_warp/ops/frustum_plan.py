@@ -35,6 +35,7 @@ from dgbev_warp.kernels import frustum_pool as K
 from dgbev_warp.kernels.bev_pool import vec4_type
 from dgbev_warp.ops.eager_pool import EagerProgramPool
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
+from dgbev_warp.ops.validate import refuse_trace
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
 
 __all__ = ["FrustumPlan", "build_frustum_plan"]
@@ -81,6 +82,7 @@ class FrustumPlan:
 def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     """The :class:`FrustumPlan` of ``geometry [B, N, D, fH, fW, 3]`` (float32 or float64, augmented-ego-frame points)
     on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``; no host read."""
+    refuse_trace("build_frustum_plan")
     check_geometry(geometry, grid, dtypes=(torch.float32, torch.float64))
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
     nz, ny, nx = grid.shape_zyx
@@ -200,7 +202,14 @@ def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
 @torch.library.custom_op("dgbev_warp::frustum_pool_fwd", mutates_args=())
 def _frustum_pool_fwd(depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tensor, order: torch.Tensor,
                       cell_start: torch.Tensor, n_cells: int) -> torch.Tensor:
-    """:func:`_fwd_impl` as a custom op (autograd, ``torch.compile``, ``opcheck``)."""
+    """:func:`_fwd_impl` as a custom op (autograd, ``torch.compile``, ``opcheck``), after a check of the inputs'
+    shapes against the plan's keys (host metadata only: a graph recorded by ``torch.jit.trace`` replays the op without
+    :func:`~dgbev_warp.ops.bev_pool.bev_pool`'s checks)."""
+    if (depth.ndim != 5 or feat.ndim != 5 or keys.shape[0] != depth.numel()
+            or tuple(feat.shape[:-1]) != (depth.shape[0], depth.shape[1], depth.shape[3], depth.shape[4])):
+        raise ValueError(f"bev_pool: depth {list(depth.shape)} and feat {list(feat.shape)} do not fit the frustum "
+                         f"plan's {keys.shape[0]} points (depth [B, N, D, fH, fW], feat [B, N, fH, fW, C]); a graph "
+                         "traced with one shape was called with another?")
     return _fwd_impl(depth, feat, keys, order, cell_start, n_cells)
 
 

@@ -33,9 +33,15 @@ def check_capturable(plan: PoolPlan, depth, feat, backend: str) -> None:
 
 def prepare_outside_trace(plan: PoolPlan, depth, feat) -> None:
     """Inside a ``torch.compile`` trace: a plan not yet prepared (:meth:`PoolPlan.unprepared`, which compares the
-    seal's static part there) is prepared outside it (:func:`_prepare_untraced`)."""
+    seal's static part there) is prepared outside it (:func:`_prepare_untraced`); inside ``torch.export``, refused
+    with what to do."""
     backward = _needs_backward(depth, feat)
     if plan.unprepared(backward=backward):
+        if torch.compiler.is_exporting():  # (export traces through torch.compiler.disable)
+            raise RuntimeError(f"plan: bev_pool is being exported by torch.export, but the plan still needs "
+                               f"{', '.join(plan.unprepared(backward=backward))} (host reads, which an exported graph "
+                               f"cannot hold): call plan.prepare(backward={backward}) before torch.export.export (the "
+                               "graph then holds the plan's arrays as constants)")
         _prepare_untraced(plan, backward)
 
 

@@ -57,6 +57,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.ops.plan_arrays import (MAX_CHUNK, cell_locality_order, counts_first, derive_runs, every_row,
                                         gather_rows, interval_schedule, intervals_of, pixel_locality_order,
                                         runs_by_pixel, runs_in_cell_order, where_true)
+from dgbev_warp.ops.validate import refuse_trace
 
 _INT32_MAX = 2**31 - 1
 
@@ -475,6 +476,7 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
     On CUDA one host read (the numbers of kept points and of the cells they fill), and :meth:`PoolPlan.prepare` (or
     the first pooling call) builds the runs and their schedules with one more (:func:`counts_first`).
     """
+    refuse_trace("build_pool_plan")
     check_geometry(geometry, grid)
     if not isinstance(max_chunk, int) or isinstance(max_chunk, bool) or max_chunk < 0:
         raise ValueError(f"max_chunk must be an int >= 0 (0: never split a cell's runs), got {max_chunk!r}")

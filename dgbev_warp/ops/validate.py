@@ -182,3 +182,28 @@ def check_index_array(name: str, t, device: torch.device, int64: bool = False) -
         raise ValueError(f"{name} must be on {device} (the device of depth/feat), got {t.device}")
     if not int64 and not t.is_contiguous():
         raise ValueError(f"{name} must be contiguous (call .contiguous() first)")
+
+
+def refuse_trace(builder: str) -> None:
+    """A plan builder inside ``torch.jit.trace`` (or ``torch.onnx.export``'s TorchScript exporter) or
+    ``torch.export``: refused. A plan's sizes and order come from the values of its inputs, which a trace would fix
+    at the traced call's, so a replay with other cameras would pool with the trace-time plan without a word (and
+    ``torch.export`` cannot hold the sizes at all)."""
+    recorder = "torch.jit.trace" if torch.jit.is_tracing() else "torch.export" if torch.compiler.is_exporting() else None
+    if recorder is not None:
+        raise RuntimeError(
+            f"{builder} cannot be recorded by {recorder}: the plan's sizes and order depend on the values of its "
+            "inputs, which the graph would fix at this call's (a replay with other cameras would pool with this "
+            "plan). Build the plan outside the traced function and pool with it inside (the graph then holds its "
+            "arrays as constants: right for cameras that stay put), or use torch.compile, which builds it anew "
+            "per call")
+
+
+def traced_sizes(v):
+    """A size as ``torch.jit.trace`` hands it over when it was read off a tensor's shape (a 0-d integer tensor, or a
+    sequence of them) as ints; anything else as it is, for the checks to judge."""
+    if isinstance(v, torch.Tensor) and v.ndim == 0 and not v.is_floating_point() and v.dtype != torch.bool:
+        return int(v)
+    if isinstance(v, (tuple, list)):
+        return type(v)(traced_sizes(x) for x in v)
+    return v

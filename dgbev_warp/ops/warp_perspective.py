@@ -22,11 +22,12 @@ from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import scaled_inverse_3x3
-from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor
+from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_tensor, traced_sizes
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
 from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
-from dgbev_warp.warp_runtime import direct_call_ok, functorch_wrapped, init, launch, run_side_by_side
+from dgbev_warp.warp_runtime import (alert_not_deterministic, direct_call_ok, functorch_wrapped, init, jit_trace_paused,
+                                    launch, run_side_by_side, traced)
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
@@ -117,8 +118,13 @@ def _warp_perspective_fwd_fake(images, hinv, out_h, out_w, border, out_dtype):
 def warp_perspective_bwd(grad_out: torch.Tensor, hinv: torch.Tensor, in_h: int, in_w: int, border: int) -> torch.Tensor:
     """Gradient w.r.t. the source image: grad_out ``[B, C, H_out, W_out]`` (hinv's dtype) → ``[B, C, in_h, in_w]``.
 
-    A scatter of the bilinear weights with atomic adds (CUDA: the summation order, hence the last bits, may vary).
+    A scatter of the bilinear weights with atomic adds (CUDA: the summation order, hence the last bits, may vary, so
+    under ``torch.use_deterministic_algorithms(True)`` a CUDA call raises, or warns with ``warn_only=True``, as
+    torch's own ``grid_sample`` backward does; the CPU runs the adds in one order).
     """
+    if grad_out.is_cuda:
+        alert_not_deterministic("warp_perspective's backward on CUDA (a scatter with atomic adds)",
+                                "warp images that do not require grad, or warp on the CPU")
     init()
     grad_out, hinv = grad_out.to(hinv.dtype).contiguous(), hinv.contiguous()
     b, c, ho, wo = grad_out.shape
@@ -188,11 +194,11 @@ def _inverse(homographies: torch.Tensor) -> torch.Tensor:
     Eagerly this is one Warp launch (``invert_homographies``) and one read of its flag — on CUDA one device sync —
     instead of ~30 tiny torch ops. Closed form on purpose: ``torch.linalg.inv`` goes through MKL/LAPACK, whose OpenMP
     threads then spin for a while and take the cores from the CPU row launches that follow (measured: the warp 1.5×
-    slower right after it). Under ``torch.compile`` and inside ``torch.func`` transforms the same formula runs as
-    torch ops, unchecked.
+    slower right after it). Under ``torch.compile`` or ``torch.jit.trace`` and inside ``torch.func`` transforms the
+    same formula runs as torch ops, unchecked.
     """
     h = homographies.detach().to(torch.float64).contiguous()  # [B, 3, 3]
-    if torch.compiler.is_compiling() or functorch_wrapped(h):  # (inside torch.func transforms every tensor is)
+    if traced() or functorch_wrapped(h):  # (a graph records the formula; inside torch.func transforms every tensor is)
         return scaled_inverse_3x3(h)[0]
     hinv = torch.empty_like(h)
     if h.shape[0]:
@@ -243,8 +249,15 @@ def warp_perspective(
     Raises ``TypeError``/``ValueError`` naming the bad argument (type, dtype, shape, device, layout, a singular or
     non-finite homography, a non-positive ``out_size``, an unknown ``padding``/``backend``/``out_dtype``).
     """
-    out_size = _check_inputs(images, homographies, out_size, padding, out_dtype, backend)
-    found = tangents_of(images=images, homographies=homographies) if backend == "warp" else {}
+    if torch.jit.is_tracing():  # every check (a singular homography included) on the trace-time inputs, unrecorded
+        with jit_trace_paused(), torch.no_grad():
+            out_size = traced_sizes(out_size)  # (sizes read off traced shapes)
+            warp_perspective(images, homographies, out_size, padding, out_dtype, backend)
+            out_size = check_size2("out_size", out_size)
+        found = {}
+    else:
+        out_size = _check_inputs(images, homographies, out_size, padding, out_dtype, backend)
+        found = tangents_of(images=images, homographies=homographies) if backend == "warp" else {}
     if found:  # forward-mode tangents: the warp is linear in the image for a float output, and has no homography rule
         if "homographies" in found or not out_dtype.is_floating_point:
             refuse_tangents("warp_perspective", found)
