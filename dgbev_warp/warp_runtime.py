@@ -9,7 +9,6 @@ Every op in ``dgbev_warp.ops`` launches its kernels through :func:`launch` so th
 """
 from __future__ import annotations
 
-import contextlib
 import copy
 import ctypes
 import functools
@@ -17,10 +16,11 @@ import math
 import os
 import threading
 import typing
-import warnings
 
 import torch
 import warp as wp
+
+from dgbev_warp.graph_modes import traced
 
 
 # printed by Warp's native library (to file descriptor 2) on every machine without an NVIDIA driver
@@ -489,42 +489,6 @@ def aligned(t: torch.Tensor, nbytes: int = 16) -> torch.Tensor:
     four-channel kernels read rows as 8- or 16-byte vectors, which CUDA needs aligned. A contiguous tensor may start
     anywhere in its storage (``x[1:]`` of a flat buffer: 4 bytes in)."""
     return t if t.data_ptr() % nbytes == 0 else t.clone()
-
-
-def traced() -> bool:
-    """True while the call is being recorded into a graph: traced by ``torch.compile``/``torch.export`` (dynamo) or
-    by ``torch.jit.trace`` (and so by ``torch.onnx.export``'s TorchScript exporter). A Warp launch made directly
-    there is not in the graph: the graph would replay its trace-time result as a constant. The ops then go through
-    their ``torch.library`` custom ops, which the graph records."""
-    return torch.compiler.is_compiling() or torch.jit.is_tracing()
-
-
-@contextlib.contextmanager
-def jit_trace_paused():
-    """Inside ``torch.jit.trace``: the torch ops of the block are run, not recorded (a plan's one-time validation and
-    derived arrays, whose results the trace then holds as constants). Elsewhere a no-op."""
-    state = torch._C._get_tracing_state()
-    if state is None:
-        yield
-        return
-    torch._C._set_tracing_state(None)
-    try:
-        yield
-    finally:
-        torch._C._set_tracing_state(state)
-
-
-def alert_not_deterministic(what: str, instead: str) -> None:
-    """What torch's own ops do for a path whose results may vary between runs (float atomic adds on CUDA) while
-    ``torch.use_deterministic_algorithms(True)`` is set: raise a ``RuntimeError``, or warn with ``warn_only=True``
-    (``instead``: what the user can do)."""
-    if torch.are_deterministic_algorithms_enabled():
-        message = (f"{what} does not have a deterministic implementation, but torch.use_deterministic_algorithms(True) "
-                   f"is set: {instead}, or pass warn_only=True")
-        if torch.is_deterministic_algorithms_warn_only_enabled():
-            warnings.warn(message, UserWarning, stacklevel=3)
-        else:
-            raise RuntimeError(message)
 
 
 def direct_call_ok(*tensors: torch.Tensor) -> bool:

@@ -73,8 +73,9 @@ from dgbev_warp.ops.plan_use import capturing, check_capturable, prepare_outside
 from dgbev_warp.ops.pool_plan import PoolPlan, _device_constant, build_pool_plan
 from dgbev_warp.ops.validate import POOL_FLOATS, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
+from dgbev_warp.graph_modes import jit_trace_paused
 from dgbev_warp.warp_runtime import (BoundLaunch, PartedLaunch, Typed, aligned, balanced_ranges, cpu_parts,
-                                    direct_call_ok, init, jit_trace_paused, launch)
+                                    direct_call_ok, init, launch)
 
 __all__ = ["bev_pool", "bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError", "plan_from_bevdet",
            "bev_pool_from_geometry", "build_frustum_plan", "FrustumPlan", "SUPPORTED_DTYPES"]

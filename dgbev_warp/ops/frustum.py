@@ -21,7 +21,8 @@ from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor, traced_sizes
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
-from dgbev_warp.warp_runtime import init, jit_trace_paused, launch, traced
+from dgbev_warp.graph_modes import jit_trace_paused, traced
+from dgbev_warp.warp_runtime import init, launch
 
 __all__ = ["frustum_points", "frustum_lift"]
 

@@ -26,8 +26,8 @@ from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_ten
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
 from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
-from dgbev_warp.warp_runtime import (alert_not_deterministic, direct_call_ok, functorch_wrapped, init, jit_trace_paused,
-                                    launch, run_side_by_side, traced)
+from dgbev_warp.graph_modes import alert_not_deterministic, jit_trace_paused, traced
+from dgbev_warp.warp_runtime import direct_call_ok, functorch_wrapped, init, launch, run_side_by_side
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
 
