@@ -62,7 +62,13 @@ MODULES = {
     "frustum_plan": "dgbev_warp/ops/frustum_plan.py",
     "eager_pool": "dgbev_warp/ops/eager_pool.py",
     "forward_ad": "dgbev_warp/ops/forward_ad.py",
-    "plan_use": "dgbev_warp/ops/plan_use.py",  # (new modules last: the modules above keep their samples)
+    "plan_use": "dgbev_warp/ops/plan_use.py",
+    "graph_modes": "dgbev_warp/graph_modes.py",
+    "dpa": "dgbev_warp/dg/dpa.py",
+    "dg_homography": "dgbev_warp/dg/homography.py",
+    "idd": "dgbev_warp/dg/idd.py",
+    "eval_metrics": "dgbev_warp/eval/metrics.py",
+    "eval_boxes": "dgbev_warp/eval/boxes.py",  # (new modules last: the modules above keep their samples)
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -87,6 +93,10 @@ TESTS = [
     "tests/test_second_order_gradients.py", "tests/test_forward_ad_and_transforms.py", "tests/test_plan_serialization.py",
     "tests/test_mat3.py", "tests/test_warp_perspective.py", "tests/test_frustum.py",
     "tests/test_model_view_transform.py", "tests/test_pipeline_layer.py", "tests/test_traced_graphs.py",
+    "tests/test_joints_dlt.py", "tests/test_oracle_aug_ranges.py", "tests/test_oracle_augmentation_points.py",
+    "tests/test_eval_attributes.py", "tests/test_eval_devkit_parity.py", "tests/test_eval_heading.py",
+    "tests/test_eval_metrics.py", "tests/test_hostile_eval_infer.py", "tests/test_joints_eval.py",
+    "tests/test_oracle_nds.py",
 ]
 
 
