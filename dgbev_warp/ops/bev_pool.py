@@ -59,6 +59,7 @@ import threading
 import torch
 import warp as wp
 
+from dgbev_warp.graph_modes import jit_trace_paused
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
@@ -73,7 +74,6 @@ from dgbev_warp.ops.plan_use import capturing, check_capturable, prepare_outside
 from dgbev_warp.ops.pool_plan import PoolPlan, _device_constant, build_pool_plan
 from dgbev_warp.ops.validate import POOL_FLOATS, check_pool_float
 from dgbev_warp.reference.bev_pool import bev_pool_plan_reference
-from dgbev_warp.graph_modes import jit_trace_paused
 from dgbev_warp.warp_runtime import (BoundLaunch, PartedLaunch, Typed, aligned, balanced_ranges, cpu_parts,
                                     direct_call_ok, init, launch)
 
@@ -475,6 +475,10 @@ def bev_pool(depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan | FrustumPl
 
     Raises ``TypeError``/``ValueError`` naming the argument (``depth``, ``feat``, ``plan.<field>``) and what was
     expected: a bad plan, or inputs whose dtype, device or ``(B, N, D, fH, fW)`` do not match it.
+
+    Inside ``torch.jit.trace`` the checks run once, on the trace-time inputs, and the graph records the custom op
+    with the plan's arrays as constants (the op itself refuses a replay whose shapes do not fit the plan); inside
+    ``torch.export`` a ``PoolPlan`` must be prepared first (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`).
     """
     if torch.jit.is_tracing():  # the checks (and the plan's preparation) on the trace-time inputs, outside the graph
         with jit_trace_paused(), torch.no_grad():

@@ -27,12 +27,12 @@ import threading
 import torch
 import warp as wp
 
+from dgbev_warp.graph_modes import jit_trace_paused
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.eager_pool import first_order_only
 from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.pool_plan import arange_int32
 from dgbev_warp.ops.validate import check_index_array, check_pool_float, int_tuple, traced_sizes
-from dgbev_warp.graph_modes import jit_trace_paused
 from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init
 
 __all__ = ["bev_pool_v2", "check_bev_pool_v2", "BevPoolV2IndexError"]

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import torch
 
+from dgbev_warp.graph_modes import jit_trace_paused, traced
 from dgbev_warp.kernels import frustum as _k
 from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
 from dgbev_warp.ops.mat3 import inverse_3x3
 from dgbev_warp.ops.validate import FLOATS, check_choice, check_positive_int, check_size2, check_tensor, traced_sizes
 from dgbev_warp.reference.frustum import cell_centres, frustum_points_reference
-from dgbev_warp.graph_modes import jit_trace_paused, traced
 from dgbev_warp.warp_runtime import init, launch
 
 __all__ = ["frustum_points", "frustum_lift"]

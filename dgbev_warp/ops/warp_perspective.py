@@ -18,6 +18,7 @@ import functools
 import torch
 import torch.autograd.forward_ad as fwAD
 
+from dgbev_warp.graph_modes import alert_not_deterministic, jit_trace_paused, traced
 from dgbev_warp.kernels import homography_warp as _k
 from dgbev_warp.kernels import homography_warp_cpu as _kcpu
 from dgbev_warp.ops.forward_ad import refuse_tangents, tangents_of
@@ -26,7 +27,6 @@ from dgbev_warp.ops.validate import FLOATS, check_choice, check_size2, check_ten
 from dgbev_warp.reference.warp_perspective import compute_dtype, warp_perspective_reference
 from dgbev_warp.transfer import to_device
 from dgbev_warp.warp_runtime import cpu_parts as _cpu_parts
-from dgbev_warp.graph_modes import alert_not_deterministic, jit_trace_paused, traced
 from dgbev_warp.warp_runtime import direct_call_ok, functorch_wrapped, init, launch, run_side_by_side
 
 __all__ = ["warp_perspective", "IMAGE_DTYPES", "OUT_DTYPES"]
