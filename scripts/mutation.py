@@ -96,7 +96,7 @@ TESTS = [
     "tests/test_joints_dlt.py", "tests/test_oracle_aug_ranges.py", "tests/test_oracle_augmentation_points.py",
     "tests/test_eval_attributes.py", "tests/test_eval_devkit_parity.py", "tests/test_eval_heading.py",
     "tests/test_eval_metrics.py", "tests/test_hostile_eval_infer.py", "tests/test_joints_eval.py",
-    "tests/test_oracle_nds.py",
+    "tests/test_oracle_nds.py", "tests/test_graph_modes.py",
 ]
 
 

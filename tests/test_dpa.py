@@ -277,10 +277,47 @@ def test_many_samples_at_once_match_one_at_a_time():
         assert s1.statuses == sm.statuses and np.array_equal(s1.deltas, sm.deltas)
         for f in ("image_aug", "sensor2ego", "homography"):
             assert np.allclose(getattr(s1, f), getattr(sm, f), rtol=1e-9, atol=1e-9), f
-    with pytest.raises(ValueError, match="deltas"):
-        many.apply_many([(k, e, a, HW, boxes[0])], [deltas[0][:2]])
+    with pytest.raises(ValueError, match=r"^deltas\[0\] must be a finite \[4, 3\] array, got shape \(2, 3\)"):
+        many.apply_many([(k, e, a, HW, boxes[0])], [deltas[0][:2]])  # (4 cameras; the sample's 6 boxes do not count)
     with pytest.raises(ValueError, match="deltas"):
         many.apply_many([(k, e, a, HW, boxes[0])], [])
+
+
+def test_box_bottom_points_are_each_boxs_bottom_centre_and_corners():
+    """Independent of the code's corner list: over random boxes, the four corners lie on the box's bottom face
+    (z = centre − height/2), around the bottom centre (their mean), at half the diagonal from it, with adjacent
+    corners one length or one width apart along the box's own axes (yaw: its length axis from ego +x)."""
+    rng = np.random.default_rng(11)
+    m = 50
+    centers = rng.uniform(-40, 40, (m, 3))
+    sizes = rng.uniform(0.3, 12.0, (m, 3))
+    yaws = rng.uniform(-math.pi, math.pi, m)
+    pts = box_bottom_points(centers, sizes, yaws)  # [M, 5, 3]
+    assert pts.shape == (m, 5, 3)
+    bottom = centers[:, 2] - sizes[:, 2] / 2
+    assert np.allclose(pts[..., 2], bottom[:, None])
+    assert np.allclose(pts[:, 0, :2], centers[:, :2])
+    corners = pts[:, 1:, :2]  # [M, 4, 2]
+    assert np.allclose(corners.mean(axis=1), centers[:, :2])
+    axes = np.stack([np.stack([np.cos(yaws), np.sin(yaws)], 1), np.stack([-np.sin(yaws), np.cos(yaws)], 1)], 1)
+    local = np.einsum("mij,mkj->mki", axes, corners - centers[:, None, :2])  # [M, 4, (along length, along width)]
+    assert np.allclose(np.abs(local), sizes[:, None, :2] / 2)  # every corner at (±l/2, ±w/2)
+    signs = {tuple(r) for r in np.sign(local).reshape(-1, 2).astype(int).tolist()}
+    assert signs == {(1, 1), (1, -1), (-1, 1), (-1, -1)}  # the four distinct corners
+    side = np.linalg.norm(np.diff(np.concatenate([corners, corners[:, :1]], axis=1), axis=1), axis=2)  # [M, 4]
+    assert np.allclose(np.sort(side, axis=1), np.sort(np.repeat(sizes[:, :2], 2, axis=1), axis=1))
+
+
+def test_dpa_results_follow_the_input_tensors_device_and_dtype(device):
+    k, e, a = _cams()
+    rng = np.random.default_rng(7)
+    boxes = _boxes_around((0.0, -55.0, 180.0), rng)
+    dpa = DynamicPerspectiveAugmentation(DPAConfig(enabled=True, yaw_range=0.02, pitch_range=0.02, roll_range=0.0))
+    res = dpa.apply(*(torch.tensor(x, dtype=torch.float64, device=device) for x in (k, e, a)), HW, boxes, rng)
+    for name in ("image_aug", "sensor2ego", "homography", "applied"):
+        t = getattr(res, name)
+        assert isinstance(t, torch.Tensor) and t.device.type == device.type, name
+        assert t.dtype == (torch.bool if name == "applied" else torch.float64), name
 
 
 def test_torch_in_torch_out_and_bad_input():

@@ -354,3 +354,51 @@ def test_per_class_split_matches_devkit_on_joint_boxes():
         for metric, short in (("trans_err", "ATE"), ("scale_err", "ASE"), ("orient_err", "AOE")):
             assert r["per_class"][name][short] == pytest.approx(calc_tp(md, 0.1, metric), abs=1e-12)
     assert 0.05 < r["mAP"] < 0.95  # a non-trivial case
+
+
+@pytest.mark.parametrize("field, good, bad", [
+    ("min_recall", (0.0, 0.1, 1.0), (-1e-9, 1.0 + 1e-9, 1.5, float("nan"))),
+    ("min_precision", (0.0, 0.1, 0.999), (-1e-9, 1.0, float("nan"))),
+    ("max_range", (1e-3, 50.0), (0.0, -1.0, float("nan"))),
+    ("max_boxes_per_sample", (1, 500), (0, float("nan"))),
+])
+def test_eval_config_bounds_at_their_edges(field, good, bad):
+    """Every bound of EvalConfig at its edge: the values just inside are taken, those just outside (and NaN) are
+    refused, naming the field and its interval."""
+    for v in good:
+        assert getattr(EvalConfig(**{field: v}), field) == v
+    for v in bad:
+        with pytest.raises(ValueError, match=rf"^EvalConfig\.{field} must be"):
+            EvalConfig(**{field: v})
+
+
+def test_more_attribute_names_than_the_devkit_has_are_refused_naming_the_count():
+    """Up to the devkit's 8 attribute names, names of one's own are mapped onto them one to one (the attribute error
+    only compares names); a ninth distinct name cannot be and is refused, saying how many there are."""
+    from nuscenes.eval.detection.constants import ATTRIBUTE_NAMES
+
+    cfg = EvalConfig(with_attributes=True)
+    own = [f"state_{i}" for i in range(len(ATTRIBUTE_NAMES) + 1)]
+    centers = [[5.0 + 3 * i, 0.0, 0.0] for i in range(len(own))]
+    g = [gt("a", centers, attributes=own)]
+    p = [pred("a", centers, [0.9] * len(own), attributes=own)]
+    with pytest.raises(ValueError, match=rf"^at most {len(ATTRIBUTE_NAMES)} distinct attribute names can be "
+                                         rf"evaluated .*got {len(own)}: "):
+        evaluate_detections(p, g, ["vehicle"], cfg)
+    n = len(ATTRIBUTE_NAMES)  # the devkit's count exactly: mapped, and perfect predictions score no attribute error
+    r = evaluate_detections([pred("a", centers[:n], [0.9] * n, attributes=own[:n])],
+                            [gt("a", centers[:n], attributes=own[:n])], ["vehicle"], cfg)
+    assert r["mAAE"] == pytest.approx(0.0)
+
+
+def test_ground_truth_boxes_carry_the_devkits_score_of_minus_one():
+    """normalize_boxes gives ground truth the score the devkit's DetectionBox defaults to (its load_gt passes none)."""
+    import inspect
+
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    from dgbev_warp.eval.boxes import normalize_boxes
+
+    default = inspect.signature(DetectionBox.__init__).parameters["detection_score"].default
+    out = normalize_boxes(gt("a", [[5.0, 0.0, 0.0], [9.0, 1.0, 0.0]]), "gts[0]", 1, True, False, False)
+    assert out["scores"].tolist() == [default, default]
