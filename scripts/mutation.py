@@ -68,7 +68,13 @@ MODULES = {
     "dg_homography": "dgbev_warp/dg/homography.py",
     "idd": "dgbev_warp/dg/idd.py",
     "eval_metrics": "dgbev_warp/eval/metrics.py",
-    "eval_boxes": "dgbev_warp/eval/boxes.py",  # (new modules last: the modules above keep their samples)
+    "eval_boxes": "dgbev_warp/eval/boxes.py",
+    "devkit_reader": "dgbev_warp/data/formats/devkit_reader.py",
+    "devkit_tables": "dgbev_warp/data/formats/devkit_tables.py",
+    "waymo_reader": "dgbev_warp/data/formats/waymo_reader.py",
+    "center_targets": "dgbev_warp/model/center_targets.py",
+    "augment": "dgbev_warp/pipeline/augment.py",
+    "batch": "dgbev_warp/pipeline/batch.py",  # (new modules last: the modules above keep their samples)
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -97,6 +103,9 @@ TESTS = [
     "tests/test_eval_attributes.py", "tests/test_eval_devkit_parity.py", "tests/test_eval_heading.py",
     "tests/test_eval_metrics.py", "tests/test_hostile_eval_infer.py", "tests/test_joints_eval.py",
     "tests/test_oracle_nds.py", "tests/test_graph_modes.py",
+    "tests/test_formats_lyft.py", "tests/test_formats_nuscenes.py", "tests/test_formats_waymo.py",
+    "tests/test_reader_hostile_tables.py", "tests/test_oracle_reader_ego_poses.py", "tests/test_synth_devkits.py",
+    "tests/test_augment.py", "tests/test_augment_heading.py", "tests/test_hostile_rig_files.py",
 ]
 
 
