@@ -1,6 +1,7 @@
 """``dgbev_warp.graph_modes`` on its own: what ``traced()`` says in eager mode, inside ``torch.jit.trace`` and
 inside ``torch.compile``; ``jit_trace_paused`` keeps a block's ops out of a trace (and is a no-op elsewhere); and
 ``alert_not_deterministic`` follows ``torch.use_deterministic_algorithms`` as torch's own ops do."""
+import os
 import warnings
 
 import pytest
@@ -20,8 +21,20 @@ def test_traced_says_when_a_graph_records_the_call():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.trace(fn, (torch.zeros(2),), check_trace=False)
+    assert seen == [False, True]
+
+
+@pytest.mark.skipif("MUTANT_UNDER_TEST" in os.environ,
+                    reason="mutmut's trampolines (a ContextVar lookup) cannot be traced with fullgraph=True")
+def test_traced_is_true_inside_torch_compile():
+    seen = []
+
+    def fn(x):
+        seen.append(traced())
+        return x + 1
+
     torch.compile(fn, backend="eager", fullgraph=True)(torch.zeros(3))
-    assert seen == [False, True, True]
+    assert seen == [True]
 
 
 def test_jit_trace_paused_keeps_the_block_out_of_the_graph():
