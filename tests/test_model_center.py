@@ -109,3 +109,17 @@ def test_gaussian_radius_and_draw():
     assert heat[4, 1] == 1.0 and heat.argmax() == 4 * 9 + 1
     assert heat[4, 4] == 0.0 and 0 < heat[4, 3] < heat[4, 2] < 1
     assert torch.allclose(heat, heat.flip(0))  # symmetric about the centre row
+
+
+def test_targets_of_an_empty_batch_and_float_labels():
+    """A batch of no samples gets empty targets of the documented shapes; labels that are not int64 are refused,
+    naming the sample, the key and the dtype."""
+    t = assign_targets([], GRID, 2, torch.device("cpu"))
+    assert t["heatmap"].shape == (0, 2, GRID.ny, GRID.nx)
+    for k, dt in (("batch", torch.int64), ("index", torch.int64), ("labels", torch.int64), ("vel_valid", torch.bool)):
+        assert t[k].shape == (0,) and t[k].dtype == dt, k
+    assert t["boxes"].shape[0] == 0 and t["boxes"].dtype == torch.float32
+    g = _gt()
+    g["labels"] = g["labels"].float()
+    with pytest.raises(TypeError, match=r"^gt\[0\]\['labels'\] must be int64, got torch.float32"):
+        assign_targets([g], GRID, 2, torch.device("cpu"))
