@@ -340,6 +340,11 @@ def _as_int32(t: torch.Tensor) -> torch.Tensor:
     return t if t.is_contiguous() else t.contiguous()
 
 
+def _work_dtype(depth: torch.Tensor, feat: torch.Tensor) -> torch.dtype:
+    """float32, as BEVDet's ``.float()``; float64 when both inputs are (gradcheck)."""
+    return torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32
+
+
 def _as_work(t: torch.Tensor, work: torch.dtype) -> torch.Tensor:
     """``t`` as a contiguous tensor of ``work``: itself when it is one (``.to`` and ``.contiguous`` cost host time
     even when they return it)."""
@@ -456,7 +461,7 @@ def bev_pool_v2(
         raise ValueError(f"depth is empty (shape {tuple(depth.shape)}) but there are {n} ranks to read from it")
     if n and feat.numel() == 0:
         raise ValueError(f"feat is empty (shape {tuple(feat.shape)}) but there are {n} ranks to read from it")
-    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32  # BEVDet: .float()
+    work = _work_dtype(depth, feat)
     depth = _as_work(depth, work)  # (differentiable: the gradient returns in the input's dtype and strides)
     feat = _as_work(feat, work)
     found = tangents_of(depth=depth, feat=feat)  # forward-mode tangents (none without an open dual level)
@@ -512,7 +517,7 @@ def _traced(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape, int
         bev_pool_v2(depth, feat, ranks_depth, ranks_feat, ranks_bev, bev_feat_shape, interval_starts, interval_lengths,
                     "sync" if check in CHECK_MODES else check)
         shape = _shape5(bev_feat_shape)
-    work = torch.float64 if depth.dtype == feat.dtype == torch.float64 else torch.float32
+    work = _work_dtype(depth, feat)
     B, Z, Y, X, _ = shape
     out = _v2_fwd(_as_work(depth, work), _as_work(feat, work), *(_as_int32(t) for t in (
         ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths)), B * Z * Y * X)[0]

@@ -36,10 +36,11 @@ def prepare_outside_trace(plan: PoolPlan, depth, feat) -> None:
     seal's static part there) is prepared outside it (:func:`_prepare_untraced`); inside ``torch.export``, refused
     with what to do."""
     backward = _needs_backward(depth, feat)
-    if plan.unprepared(backward=backward):
+    missing = plan.unprepared(backward=backward)
+    if missing:
         if torch.compiler.is_exporting():  # (export traces through torch.compiler.disable)
             raise RuntimeError(f"plan: bev_pool is being exported by torch.export, but the plan still needs "
-                               f"{', '.join(plan.unprepared(backward=backward))} (host reads, which an exported graph "
+                               f"{', '.join(missing)} (host reads, which an exported graph "
                                f"cannot hold): call plan.prepare(backward={backward}) before torch.export.export (the "
                                "graph then holds the plan's arrays as constants)")
         _prepare_untraced(plan, backward)
