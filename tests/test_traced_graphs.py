@@ -7,6 +7,7 @@ plan's sizes come from its inputs' values, which a graph would fix), and so is a
 ``torch.export``, each naming what to do instead."""
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
@@ -229,3 +230,28 @@ def test_export_refuses_an_unprepared_plan_and_the_plan_builders(device):
     for name, build in (("build_pool_plan", build_pool_plan), ("build_frustum_plan", build_frustum_plan)):
         with pytest.raises(RuntimeError, match=rf"^{name} cannot be recorded by torch.export: "):
             _export(lambda g: bev_pool(depth, feat, build(g, GRID)), (geom,))
+
+
+@pytest.mark.skipif("MUTANT_UNDER_TEST" in os.environ,
+                    reason="mutmut's trampolines (a ContextVar lookup) cannot be traced with fullgraph=True")
+@pytest.mark.parametrize("answer", ["torch", "dynamo_before_2_14"])
+def test_torch_compile_is_not_taken_for_an_export(device, monkeypatch, answer):
+    """Before torch 2.14 dynamo answers ``torch.compiler.is_exporting()`` with True under ``torch.compile`` too
+    (pytorch/pytorch#176347); emulated here by an ``is_exporting`` that is True exactly inside dynamo. Under
+    ``torch.compile`` either way: a new plan gets the compile advice (not the export refusal), and plan builders
+    inside a compiled function build and pool as eager."""
+    if answer == "dynamo_before_2_14":
+        monkeypatch.setattr(torch.compiler, "is_exporting", lambda: torch.compiler.is_dynamo_compiling())
+    torch._dynamo.reset()
+    geom = _geometry(device)
+    depth, feat = _inputs(device, 3)
+    plan = build_pool_plan(geom, GRID)
+    fn = torch.compile(lambda d, f: bev_pool(d, f, plan), fullgraph=True, backend="aot_eager")
+    with pytest.raises(Exception, match=r"call plan\.prepare\(\) before torch\.compile") as caught:
+        fn(depth, feat)
+    assert "torch.export" not in str(caught.value).split("from user code")[0]
+    for build in (build_pool_plan, build_frustum_plan):
+        torch._dynamo.reset()
+        compiled = torch.compile(lambda g, d, f: bev_pool(d, f, build(g, GRID)), backend="aot_eager")
+        torch.testing.assert_close(compiled(geom, depth, feat), bev_pool(depth, feat, build(geom, GRID)),
+                                   rtol=1e-5, atol=1e-5)

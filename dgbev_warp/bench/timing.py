@@ -108,7 +108,11 @@ def sync_sites(fn: Callable[[], object], device: torch.device, calls: int = 1) -
         return {}
     sites: dict[str, int] = {}
 
+    armed = False  # (torch may warn at the mode switch itself: only what fn() causes counts)
+
     def keep(message, category, filename, lineno, file=None, line=None):
+        if not armed:
+            return
         frames = [f for f in traceback.extract_stack()[:-1] if "dgbev_warp" in f.filename or "/train/" in f.filename]
         site = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(frames[-3:])) or f"{filename}:{lineno}"
         sites[site] = sites.get(site, 0) + 1
@@ -118,9 +122,11 @@ def sync_sites(fn: Callable[[], object], device: torch.device, calls: int = 1) -
         warnings.simplefilter("always")
         warnings.showwarning = keep
         torch.cuda.set_sync_debug_mode("warn")
+        armed = True
         try:
             for _ in range(calls):
                 fn()
         finally:
+            armed = False
             torch.cuda.set_sync_debug_mode(0)
     return {k: v / calls for k, v in sorted(sites.items(), key=lambda kv: -kv[1])}

@@ -38,7 +38,10 @@ def prepare_outside_trace(plan: PoolPlan, depth, feat) -> None:
     backward = _needs_backward(depth, feat)
     missing = plan.unprepared(backward=backward)
     if missing:
-        if torch.compiler.is_exporting():  # (export traces through torch.compiler.disable)
+        # (non-strict export runs this Python under fake tensors, through torch.compiler.disable; inside dynamo --
+        # torch.compile or a strict export -- the disable below is a graph break, and before torch 2.14 dynamo
+        # answers is_exporting() with True under torch.compile too, so it is not asked there)
+        if torch.compiler.is_exporting() and not torch.compiler.is_dynamo_compiling():
             raise RuntimeError(f"plan: bev_pool is being exported by torch.export, but the plan still needs "
                                f"{', '.join(missing)} (host reads, which an exported graph "
                                f"cannot hold): call plan.prepare(backward={backward}) before torch.export.export (the "

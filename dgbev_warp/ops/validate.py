@@ -189,7 +189,10 @@ def refuse_trace(builder: str) -> None:
     ``torch.export``: refused. A plan's sizes and order come from the values of its inputs, which a trace would fix
     at the traced call's, so a replay with other cameras would pool with the trace-time plan without a word (and
     ``torch.export`` cannot hold the sizes at all)."""
-    recorder = "torch.jit.trace" if torch.jit.is_tracing() else "torch.export" if torch.compiler.is_exporting() else None
+    # (inside dynamo, torch.compile's tracer, is_exporting() is not asked: before torch 2.14 dynamo answers it with
+    # True under torch.compile too; a non-strict torch.export runs this Python outside dynamo)
+    exporting = torch.compiler.is_exporting() and not torch.compiler.is_dynamo_compiling()
+    recorder = "torch.jit.trace" if torch.jit.is_tracing() else "torch.export" if exporting else None
     if recorder is not None:
         raise RuntimeError(
             f"{builder} cannot be recorded by {recorder}: the plan's sizes and order depend on the values of its "
