@@ -1,6 +1,7 @@
-"""The order the pooling kernels take cells, pixels and runs in (pool_plan.cell_locality_order, pixel_locality_order,
-runs_in_cell_order): permutations that follow the image columns' rays, checked against loops written here, and the
-op's results, which must not depend on them (the same bits as with the plain orders)."""
+"""The order the pooling kernels can take cells, pixels and runs in (``plan_arrays.LOCALITY_ORDER``:
+cell_locality_order, pixel_locality_order, runs_in_cell_order): permutations that follow the image columns' rays,
+checked against loops written here, and the op's results, which must not depend on them (the same bits as in plan
+order, the default)."""
 from __future__ import annotations
 
 import itertools
@@ -75,23 +76,15 @@ def test_runs_in_cell_order_walks_each_cell_in_turn(mode):
     assert sorted(got) == list(range(R))
 
 
-def _plain_orders(monkeypatch):
-    monkeypatch.setattr(PP, "cell_locality_order", lambda cells, first, rd, shape, n: torch.arange(n, device=rd.device))
-    monkeypatch.setattr(PP, "pixel_locality_order",
-                        lambda shape, device: torch.arange(shape[0] * shape[1] * shape[3] * shape[4], device=device))
-    monkeypatch.setattr(PP, "runs_in_cell_order",
-                        lambda cells, starts, lengths, order, R: torch.arange(R, dtype=torch.int32, device=order.device))
-
-
 @pytest.mark.parametrize("mode,C", [("random", 8), ("dense", 8), ("random", 16), ("random", 5)])
 def test_results_do_not_depend_on_the_order_bit_for_bit(device, monkeypatch, mode, C):
     shape = (2, 3, 6, 3, 5)
     torch.manual_seed(7)
     depth, feat, geom = make_inputs(shape, C, device, mode)
-    plans = {"locality": PP.build_pool_plan(geom, GRID, max_chunk=4).prepare()}
     with monkeypatch.context() as m:
-        _plain_orders(m)
-        plans["plain"] = PP.build_pool_plan(geom, GRID, max_chunk=4).prepare()
+        m.setattr(PA, "LOCALITY_ORDER", True)
+        plans = {"locality": PP.build_pool_plan(geom, GRID, max_chunk=4).prepare()}
+    plans["plain"] = PP.build_pool_plan(geom, GRID, max_chunk=4).prepare()  # (the default: plan order)
     # the two plans really take their cells in different orders
     assert not torch.equal(plans["locality"]._cell_rows(), plans["plain"]._cell_rows())
     results = {}

@@ -1,10 +1,10 @@
 """How often a plan's build and preparation read values back to the host (each read is a device sync on CUDA),
-counted on the CPU with the builders' CUDA algorithm (``plan_arrays.SCAN_ON_CPU``: counts first, then scans, as
-:func:`~dgbev_warp.ops.pool_plan.counts_first` picks on CUDA): every torch call that hands a value to Python
-(``tolist``, ``item``, ``bool``/``int``/``float`` of a tensor) and every op whose output size depends on values
-(``nonzero``, ``unique``, boolean-mask indexing, ``repeat_interleave`` without ``output_size``, ``masked_select``),
-which on CUDA reads that size back. A build is one read, a preparation one more, a pooling call with the prepared
-plan none. And the two algorithms build the same arrays."""
+counted on the CPU for both of the builders' algorithms (``plan_arrays.COUNTS_FIRST``): every torch call that hands a
+value to Python (``tolist``, ``item``, ``bool``/``int``/``float`` of a tensor) and every op whose output size depends
+on values (``nonzero``, ``unique``, boolean-mask indexing, ``repeat_interleave`` without ``output_size``,
+``masked_select``), which on CUDA reads that size back. Counting first, a build is one read and a preparation one
+more; reading per array (the default), the bench rig's build and preparation read six times; a pooling call with the
+prepared plan reads nothing either way. And the two algorithms build the same arrays."""
 from __future__ import annotations
 
 import contextlib
@@ -43,11 +43,11 @@ class _Reads(TorchDispatchMode):
 
 
 @contextlib.contextmanager
-def counted(monkeypatch):
-    """Count the host reads inside the block, the builders running their CUDA algorithm: ``reads.ops`` lists each
-    read with what made it."""
+def counted(monkeypatch, counts_first: bool = True):
+    """Count the host reads inside the block, the builders counting first (or not): ``reads.ops`` lists each read
+    with what made it."""
     reads = _Reads()
-    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "COUNTS_FIRST", counts_first)
     for name in ("tolist", "item", "__bool__", "__int__", "__float__", "__index__"):
         original = getattr(torch.Tensor, name)
 
@@ -91,6 +91,36 @@ def test_the_bench_rigs_plan_reads_twice_in_all():
     assert reads.ops == ["Tensor.tolist", "Tensor.tolist"], reads.ops
 
 
+@pytest.mark.parametrize("counts_first", [False, True])
+def test_a_pooling_call_with_a_prepared_plan_reads_nothing(monkeypatch, counts_first):
+    torch.manual_seed(3)
+    depth, feat, geom = make_inputs((2, 3, 6, 3, 5), 8, torch.device("cpu"), "random")
+    monkeypatch.setattr(PA, "COUNTS_FIRST", counts_first)
+    plan = build_pool_plan(geom, GRID).prepare(backward=True)
+    d, f = depth.clone().requires_grad_(), feat.clone().requires_grad_()
+    with counted(monkeypatch, counts_first) as reads:
+        out = bev_pool(d, f, plan)
+        torch.autograd.grad(out, (d, f), torch.ones_like(out))
+    assert reads.ops == [], reads.ops
+
+
+def test_reading_per_array_the_bench_rigs_plan_reads_six_times():
+    """The default algorithm on the bench rig: the build reads the kept points' and the cells' counts where
+    ``nonzero`` and ``unique_consecutive`` make them, the preparation the runs', the schedule's and the pixel groups'
+    (a sync each on CUDA; a regression that adds one shows here)."""
+    geom = bench_pool.geometry(1, torch.device("cpu"))
+    mp = pytest.MonkeyPatch()
+    try:
+        with counted(mp, counts_first=False) as reads:
+            plan = build_pool_plan(geom, BEVGrid())
+        assert len(reads.ops) == 2, reads.ops
+        with counted(mp, counts_first=False) as reads:
+            plan.prepare(backward=True)
+        assert len(reads.ops) == 4, reads.ops
+    finally:
+        mp.undo()
+
+
 def test_the_counter_sees_the_reads_it_is_meant_to(monkeypatch):
     """The counter itself: each kind of read it claims to see, seen."""
     x = torch.tensor([0, 1, 1, 3])
@@ -118,9 +148,9 @@ def _plan_arrays(plan):
 def test_both_algorithms_build_the_same_plan(monkeypatch, mode, max_chunk):
     torch.manual_seed(11)
     _, _, geom = make_inputs((2, 3, 5, 3, 4), 4, torch.device("cpu"), mode)
-    monkeypatch.setattr(PA, "SCAN_ON_CPU", False)
+    monkeypatch.setattr(PA, "COUNTS_FIRST", False)
     plain = _plan_arrays(build_pool_plan(geom, GRID, max_chunk=max_chunk))
-    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "COUNTS_FIRST", True)
     scanned = _plan_arrays(build_pool_plan(geom, GRID, max_chunk=max_chunk))
     for a, b in zip(plain, scanned, strict=True):
         assert a.dtype == b.dtype and torch.equal(a, b)
@@ -128,9 +158,9 @@ def test_both_algorithms_build_the_same_plan(monkeypatch, mode, max_chunk):
 
 def test_both_algorithms_build_the_same_plan_of_the_bench_rig(monkeypatch):
     geom = bench_pool.geometry(1, torch.device("cpu"))
-    monkeypatch.setattr(PA, "SCAN_ON_CPU", False)
+    monkeypatch.setattr(PA, "COUNTS_FIRST", False)
     plain = _plan_arrays(build_pool_plan(geom, BEVGrid()))
-    monkeypatch.setattr(PA, "SCAN_ON_CPU", True)
+    monkeypatch.setattr(PA, "COUNTS_FIRST", True)
     scanned = _plan_arrays(build_pool_plan(geom, BEVGrid()))
     assert plain[4].shape[1] > 0  # (chunked cells among them)
     for a, b in zip(plain, scanned, strict=True):
@@ -144,13 +174,20 @@ def test_where_true_is_nonzero(n, seed):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="device syncs are a CUDA matter")
-def test_on_cuda_a_build_and_a_preparation_sync_once_each():
-    """The same count on CUDA, by torch's sync debug mode (each synchronising call, wherever torch makes it)."""
+def test_on_cuda_a_build_and_a_preparation_sync_as_counted_on_the_cpu():
+    """The same counts on CUDA, by torch's sync debug mode (each synchronising call, wherever torch makes it):
+    counting first one and one, reading per array two and four."""
     from dgbev_warp.bench.timing import sync_sites
 
     dev = torch.device("cuda")
     geom = bench_pool.geometry(1, dev)
     build_pool_plan(geom, BEVGrid()).prepare()  # (warm-up: Warp and torch initialised, kernels loaded)
-    plans = []
-    assert sum(sync_sites(lambda: plans.append(build_pool_plan(geom, BEVGrid())), dev).values()) == 1
-    assert sum(sync_sites(lambda: plans[0].prepare(backward=True), dev).values()) == 1
+    for counts_first, want in ((True, (1, 1)), (False, (2, 4))):
+        PA.COUNTS_FIRST = counts_first
+        try:
+            plans = []
+            got = (sum(sync_sites(lambda: plans.append(build_pool_plan(geom, BEVGrid())), dev).values()),
+                   sum(sync_sites(lambda: plans[0].prepare(backward=True), dev).values()))
+        finally:
+            PA.COUNTS_FIRST = False
+        assert got == want, (counts_first, got)

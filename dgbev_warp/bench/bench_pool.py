@@ -18,8 +18,12 @@ baseline needs CUDA and nvcc: elsewhere its rows are left out and one ``skipped`
 Modes (``mode``, :mod:`dgbev_warp.bench.modes`): ``throughput`` (back-to-back calls, one sync per window),
 ``latency`` (one call, then a sync; CUDA only: on the CPU the two are one measurement) and ``graph`` (replays of
 the call captured into a CUDA graph; the Warp rows, and the baseline's forward; its backward reads a count on the
-host and cannot be captured). Each mode is its own row; ``median_us`` is that mode's number, so the throughput rows
-carry what the rows of earlier trees called ``median_us``.
+host and cannot be captured). Plan builds (``op`` ``pool_plan``, latency): ``torch-sort`` (:func:`build_pool_plan`
+with what a forward needs, ``build``, then the backward's arrays, ``build_bwd_arrays``), ``torch-sort-counts-first``
+(the same with ``plan_arrays.COUNTS_FIRST``: one host read each instead of several, more launches), ``frustum``
+(:func:`build_frustum_plan`) and ``bevdet_prepare`` (BEVDet's ``voxel_pooling_prepare_v2`` as torch ops). Each mode
+is its own row; ``median_us`` is that mode's number, so the throughput rows carry what the rows of earlier trees
+called ``median_us``.
 
 Convention: rows are dicts ``op, impl, B, pass, dtype, mode, median_us, p10_us, p90_us, peak_extra_mb`` plus
 ``speedup`` (reference median / this median, same B, pass and mode; ``baseline`` names that reference,
@@ -40,6 +44,7 @@ import torch
 
 from dgbev_warp.bench import bevpoolv2_baseline, modes
 from dgbev_warp.grid import BEVGrid
+from dgbev_warp.ops import plan_arrays
 from dgbev_warp.ops.bev_pool import bev_pool, bev_pool_v2
 from dgbev_warp.ops.frustum_plan import build_frustum_plan
 from dgbev_warp.ops.pool_plan import build_pool_plan
@@ -236,21 +241,29 @@ def run(device: torch.device, quick: bool) -> list[dict]:
     grid = BEVGrid()
     for B in batches:
         geom = geometry(B, device)
+        # the plan with what a forward needs (the sort, its runs and their schedule), then the backward's runs; by
+        # the builders' default algorithm (reads per array) and counting first (plan_arrays.COUNTS_FIRST)
+        for impl, counts_first in (("torch-sort", False), ("torch-sort-counts-first", True)):
+            plan_arrays.COUNTS_FIRST = counts_first
+            try:
+                plan = build_pool_plan(geom, grid)
+                st = modes.latency(lambda: build_pool_plan(geom, grid).schedule(), device, warmup=warmup,
+                                   iters=lat_iters)
+                add("pool_plan", impl, B, "build", torch.float32, "latency", st, _mb(geom),
+                    _mb(plan.ranks, plan.runs()))
+                rows[-1].update(points_in_grid=plan.num_points, cells_hit=plan.num_intervals,
+                                points_total=geom[..., 0].numel(), runs=int(plan.runs().shape[1]))
+
+                def rebuild_feat_runs():
+                    plan._cache.pop("feat_runs", None)
+                    return plan.feat_runs()
+
+                st = modes.latency(rebuild_feat_runs, device, warmup=warmup, iters=lat_iters)
+                add("pool_plan", impl, B, "build_bwd_arrays", torch.float32, "latency", st, _mb(geom),
+                    _mb(plan.feat_runs()[0]))
+            finally:
+                plan_arrays.COUNTS_FIRST = False
         plan = build_pool_plan(geom, grid)
-        # the plan with what a forward needs (the sort, its runs and their schedule), then the backward's runs
-        st = modes.latency(lambda: build_pool_plan(geom, grid).schedule(), device, warmup=warmup, iters=lat_iters)
-        add("pool_plan", "torch-sort", B, "build", torch.float32, "latency", st, _mb(geom),
-            _mb(plan.ranks, plan.runs()))
-        rows[-1].update(points_in_grid=plan.num_points, cells_hit=plan.num_intervals, points_total=geom[..., 0].numel(),
-                        runs=int(plan.runs().shape[1]))
-
-        def rebuild_feat_runs():
-            plan._cache.pop("feat_runs", None)
-            return plan.feat_runs()
-
-        st = modes.latency(rebuild_feat_runs, device, warmup=warmup, iters=lat_iters)
-        add("pool_plan", "torch-sort", B, "build_bwd_arrays", torch.float32, "latency", st, _mb(geom),
-            _mb(plan.feat_runs()[0]))
         st = modes.latency(lambda: build_frustum_plan(geom, grid), device, warmup=warmup, iters=lat_iters)
         add("pool_plan", "frustum", B, "build", torch.float32, "latency", st, _mb(geom), 0.0)
         st = modes.latency(lambda: bevdet_prepare(geom, grid), device, warmup=warmup, iters=lat_iters)

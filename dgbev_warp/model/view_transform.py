@@ -47,8 +47,9 @@ PLAN_KINDS = ("auto", "sorted", "frustum")
 
 def plan_kind(backend: str, device: torch.device) -> str:
     """Which plan the view transform builds: ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`) by default,
-    on every device: its run kernels made lyft2nus training faster than the frustum plan's on an H200
-    (``docs/benchmarks.md``), although a frustum plan is built without a host read. ``DGBEV_WARP_POOL_PLAN=frustum``
+    on every device: its run kernels are faster than the frustum plan's, while a frustum plan is built without a host
+    read and with far fewer launches; which makes lyft2nus training faster depends on the plan build's host time
+    (``docs/benchmarks.md``, "Training throughput"). ``DGBEV_WARP_POOL_PLAN=frustum``
     selects :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for the Warp backend (``sorted`` / ``auto``: the
     default); the benchmarks compare the two with it."""
     if backend != "warp":

@@ -22,8 +22,8 @@ run), then runs one thread per (cell, channel) over the cell's runs in plan orde
 ``plan.max_chunk`` runs in chunks, then the chunks in order); the backward of ``depth`` is one thread per run (a dot
 product over channels, written to the run's depth bins), the backward of ``feat`` one thread per (feature pixel,
 channel) over the runs sorted by pixel. No float atomics anywhere, so results are bitwise reproducible. The threads
-take the cells, pixels and runs in the plan's locality order (:mod:`~dgbev_warp.ops.pool_plan`, "Order"), which
-decides which thread sums what, not what a sum adds or in which order. float16 /
+take the cells, pixels and runs in the plan's order (:mod:`~dgbev_warp.ops.pool_plan`, "Order"), which decides which
+thread sums what, not what a sum adds or in which order. float16 /
 bfloat16 (Warp's native ``wp.float16`` / ``wp.bfloat16``, no conversion at the boundary), float32 and float64 inputs
 are accepted; sums run in float32 (float64 for float64 inputs) and the output has the input dtype. No
 ``[points, C]`` tensor is materialised; the scratch is one weight per run plus the chunks' partial rows. (Summing
@@ -390,7 +390,7 @@ class _Program:
         feat_runs = self.plan._feat_runs()[0]
         groups = self.plan._pixel_rows()  # [3, every feature pixel] (built with the pixel-sorted runs)
         covered = self.plan._covered()  # [B*N*D*fH*fW] uint8
-        run_order = self.plan._run_order()  # [R] the runs cell by cell, the cells in locality order
+        run_order = self.plan._run_order()  # [R] the runs in the order the depth gradient takes them
         quads, R = C // 4, self.runs.shape[1]
         n_depth = covered.shape[0]
         stub = torch.empty(0, dtype=self.dtype, device=dev)

@@ -42,14 +42,28 @@ def _lengths(starts: torch.Tensor, n: int) -> torch.Tensor:
     return lengths
 
 
-SCAN_ON_CPU = False  # the CPU takes nonzero/unique (no sync to save there); tests set this to run the scans there
+COUNTS_FIRST = False
+"""Whether the builders count what they will gather first and read all the counts at once (a build one host read,
+its preparation one more, on any device) instead of reading each array's size where it is made (``nonzero`` /
+``unique_consecutive``: about six reads). Counting first saves device syncs but takes more torch launches: 100
+against 61 for the bench rig's build and 176 + 79 against 124 + 58 for its preparation (counted on the CPU,
+2026-12-25). On an H100 (2026-12-25, ``docs/benchmarks.md``) a build and its preparation at B = 1 took 1.7 ms
+with reads per array and plan order (tree a52ae76) and 2.9 ms counting first in locality order (6662d43). Off by
+default; ``python -m dgbev_warp.bench --only pool`` times both (``pool_plan`` rows ``torch-sort`` and
+``torch-sort-counts-first``) so that the choice is measured."""
+
+LOCALITY_ORDER = False
+"""Whether a plan's kernels take the cells, pixels and the depth gradient's runs in :func:`cell_locality_order`,
+:func:`pixel_locality_order` and :func:`runs_in_cell_order` (else in plan order; the results are the same bits
+either way). Measured kernel by kernel on an H200 (2026-12-25, ``pool_sweep --orders``) within ±5 % of plan order,
+faster in some kernels and slower in others, while building the orders adds about 40 torch launches to a
+preparation: off by default."""
 
 
 def counts_first(device: torch.device) -> bool:
-    """Whether the plan's builders count what they will gather first and read all the counts at once (on CUDA, where
-    every read is a device sync), instead of ``nonzero`` / ``unique_consecutive`` per array (on the CPU, where those
-    cost no sync and run faster than the scans that replace them)."""
-    return device.type != "cpu" or SCAN_ON_CPU
+    """Whether the plan's builders on ``device`` count what they will gather first and read all the counts at once
+    (:data:`COUNTS_FIRST`), instead of ``nonzero`` / ``unique_consecutive`` per array."""
+    return COUNTS_FIRST
 
 
 def where_true(flags: torch.Tensor, n: int) -> torch.Tensor:

@@ -14,14 +14,16 @@ Cameras that do not move between calls can reuse one plan and skip the sort. The
 pixel-sorted runs the backward of ``feat`` needs are built lazily on first use and cached in the plan. Building them
 (and validating an unsealed plan) reads values back to the host; :meth:`PoolPlan.prepare` does it up front, after
 which a call reads nothing from the device and can be captured into a CUDA graph (:meth:`PoolPlan.unprepared` says
-what is still missing). On CUDA the builders count what they will gather first and read all the counts at once
-(:func:`counts_first`): :func:`build_pool_plan` reads once, the runs with their schedules and pixel-sorted runs once
-more (:func:`derive_runs`).
+what is still missing). The builders read each array's size where ``nonzero`` / ``unique_consecutive`` make it
+(the bench rig: two reads for :func:`build_pool_plan`, four for the preparation); with
+``plan_arrays.COUNTS_FIRST`` they count what they will gather first and read all the counts at once (one read each,
+:func:`counts_first`, :func:`derive_runs`), at the price of more launches.
 
-Order: the kernels take the cells, the feature pixels and (for the depth gradient) the runs in an order that follows
-each image column's rays (:func:`cell_locality_order`, :func:`pixel_locality_order`, :func:`runs_in_cell_order`),
-so that neighbouring threads read the same feature or gradient rows; every sum runs over its runs in plan order
-whatever order its thread comes in, so the results are those of the plain order bit for bit.
+Order: the kernels take the cells, the feature pixels and (for the depth gradient) the runs in plan order; with
+``plan_arrays.LOCALITY_ORDER`` in an order that follows each image column's rays (:func:`cell_locality_order`,
+:func:`pixel_locality_order`, :func:`runs_in_cell_order`), so that neighbouring threads read the same feature or
+gradient rows. Every sum runs over its runs in plan order whatever order its thread comes in, so the results are the
+same bits either way.
 
 Trust: the Warp kernels index memory with the plan's values unchecked, so a plan is *sealed* once its index values are
 known to fit its shapes. :func:`build_pool_plan` seals the plans it builds (correct by construction);
@@ -54,6 +56,7 @@ from dataclasses import dataclass, field
 import torch
 
 from dgbev_warp.grid import BEVGrid
+from dgbev_warp.ops import plan_arrays
 from dgbev_warp.ops.plan_arrays import (MAX_CHUNK, cell_locality_order, counts_first, derive_runs, every_row,
                                         gather_rows, interval_schedule, intervals_of, pixel_locality_order,
                                         runs_by_pixel, runs_in_cell_order, where_true)
@@ -163,28 +166,32 @@ class PoolPlan:
                 sched = tuple(interval_schedule(starts, lengths, runs[2], self.max_chunk, sizes=chunk_sizes))
                 b, nz, ny, nx = self.bev_shape
                 n_cells = b * nz * ny * nx
-                order = cell_locality_order(cells, runs[0][starts.long()], self._kernel_ranks()[0], self.input_shape,
-                                            n_cells)
-                self._cache["cell_order"] = order
-                self._cache["cell_rows"] = every_row(sched[0], n_cells).index_select(1, order)
+                rows = every_row(sched[0], n_cells)
+                if plan_arrays.LOCALITY_ORDER:
+                    order = cell_locality_order(cells, runs[0][starts.long()], self._kernel_ranks()[0],
+                                                self.input_shape, n_cells)
+                    self._cache["cell_order"] = order
+                    rows = rows.index_select(1, order)
+                self._cache["cell_rows"] = rows
                 self._cache["schedule"] = sched
         return sched
 
     def _cell_rows(self) -> torch.Tensor:
-        """:func:`every_row` of the schedule's one-pass part over all cells, the cells in
-        :func:`cell_locality_order` (built with the schedule)."""
+        """:func:`every_row` of the schedule's one-pass part over all cells, the cells in plan order or in
+        :func:`cell_locality_order` (``plan_arrays.LOCALITY_ORDER``; built with the schedule)."""
         self._schedule()
         return self._cache["cell_rows"]
 
     def _pixel_rows(self) -> torch.Tensor:
-        """:func:`every_row` of the runs' groups by pixel over all feature pixels, the pixels in
-        :func:`pixel_locality_order` (built with them)."""
+        """:func:`every_row` of the runs' groups by pixel over all feature pixels, the pixels in plan order or in
+        :func:`pixel_locality_order` (``plan_arrays.LOCALITY_ORDER``; built with them)."""
         self._feat_runs()
         return self._cache["pixel_rows"]
 
     def _run_order(self) -> torch.Tensor:
-        """``[R]`` int32: the runs cell by cell in :func:`cell_locality_order` (:func:`runs_in_cell_order`), the order
-        the backward's depth gradient takes them in (built with the pixel-sorted runs)."""
+        """``[R]`` int32: the order the backward's depth gradient takes the runs in: ``0 .. R-1``, or cell by cell in
+        :func:`cell_locality_order` (:func:`runs_in_cell_order`, ``plan_arrays.LOCALITY_ORDER``; built with the
+        pixel-sorted runs)."""
         self._feat_runs()
         return self._cache["run_order"]
 
@@ -195,11 +202,17 @@ class PoolPlan:
             with _tracked_tensors():
                 fr = tuple(runs_by_pixel(runs, n_groups=self._cache["run_cells"][2]))
                 B, N, D, fH, fW = self.input_shape
-                pixels = pixel_locality_order(self.input_shape, self.device)
-                self._cache["pixel_rows"] = every_row(fr[1], B * N * fH * fW).index_select(1, pixels)
+                rows = every_row(fr[1], B * N * fH * fW)
                 self._schedule()
-                self._cache["run_order"] = runs_in_cell_order(*self._cache["run_cells"][0], self._cache["cell_order"],
-                                                              runs.shape[1])
+                if "cell_order" in self._cache:  # (the schedule's choice of order, made once per plan)
+                    rows = rows.index_select(1, pixel_locality_order(self.input_shape, self.device))
+                    run_order = runs_in_cell_order(*self._cache["run_cells"][0], self._cache["cell_order"],
+                                                   runs.shape[1])
+                else:
+                    run_order = torch.arange(runs.shape[1], dtype=torch.int32, device=self.device)  # (its own:
+                    # a plan's run count is its own, so a shared constant per count would pile up)
+                self._cache["pixel_rows"] = rows
+                self._cache["run_order"] = run_order
                 if "covered" not in self._cache:
                     covered = torch.zeros(B * N * D * fH * fW, dtype=torch.uint8, device=self.device)
                     covered[self._kernel_ranks()[0].long()] = 1
@@ -472,9 +485,9 @@ def build_pool_plan(geometry: torch.Tensor, grid: BEVGrid, max_chunk: int = MAX_
     ``max_chunk``: cells with more runs (see :func:`runs_of`) are summed in chunks of this many runs and then added
     (0: never split; see :func:`interval_schedule`).
 
-    Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort).
-    On CUDA one host read (the numbers of kept points and of the cells they fill), and :meth:`PoolPlan.prepare` (or
-    the first pooling call) builds the runs and their schedules with one more (:func:`counts_first`).
+    Convention: see the module docstring. Everything runs as torch ops on ``geometry``'s device (one stable sort),
+    with two host reads (the kept points, the cells they fill; one with ``plan_arrays.COUNTS_FIRST``);
+    :meth:`PoolPlan.prepare` (or the first pooling call) builds the runs and their schedules with a few more.
     """
     refuse_trace("build_pool_plan")
     check_geometry(geometry, grid)
