@@ -108,6 +108,36 @@ def test_timing_modes_cpu():
         modes.capture(lambda: None, cpu)
 
 
+def test_capture_or_explain_tries_each_way_and_says_where_each_failed(monkeypatch):
+    """Each try runs with its setting, a failed one is recovered from and reported with its raise site, and the first
+    that captures is taken; the cycle collector is on again afterwards whatever happened."""
+    import gc
+
+    from dgbev_warp.bench import modes
+
+    cpu = torch.device("cpu")
+    recovered = []
+    cap, name, failed = modes.capture_or_explain(lambda: None, cpu, 1, lambda: recovered.append(1))
+    assert cap is None and name is None and len(failed) == len(modes.CAPTURE_TRIES) == len(recovered) == 3
+    assert failed[0].startswith("global: ValueError: device must be a CUDA device")
+    assert "raised at modes.py:" in failed[0] and " capture" in failed[0]
+    assert gc.isenabled()
+
+    seen = []
+
+    def fake_capture(fn, device, warmup, error_mode):
+        seen.append((error_mode, gc.isenabled()))
+        if gc.isenabled():
+            raise RuntimeError("operation failed due to a previous error during capture")
+        return "captured"
+
+    monkeypatch.setattr(modes, "capture", fake_capture)
+    cap, name, failed = modes.capture_or_explain(lambda: None, cpu, 1, lambda: None)
+    assert (cap, name) == ("captured", "global, gc off")
+    assert seen == [("global", True), ("relaxed", True), ("global", False)]
+    assert [f.split(":")[0] for f in failed] == ["global", "relaxed"] and gc.isenabled()
+
+
 def test_pool_ratio_table():
     from dgbev_warp.bench.bench_pool import ratio_table
 

@@ -328,14 +328,9 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                         ref_us[mode] = st["median_us"]
                         row["speedup"] = 1.0
                 if cuda and impl in GRAPH_IMPLS and not (impl == "bevpoolv2" and pas == "fwd+bwd"):
-                    cap, failed = None, []
-                    for error_mode in ("global", "relaxed"):  # relaxed: allows e.g. an allocation inside the call
-                        try:
-                            cap = modes.capture(call, device, warmup=warmup, error_mode=error_mode)
-                            break
-                        except Exception as e:  # noqa: BLE001 - not capturable on this tree/device: say why, go on
-                            failed.append(f"{error_mode}: {type(e).__name__}: {str(e).splitlines()[0]}")
-                            _recover_after_capture(device)
+                    # global, then relaxed (allows e.g. an allocation inside the call), then two diagnostic tries
+                    cap, error_mode, failed = modes.capture_or_explain(call, device, warmup,
+                                                                       lambda: _recover_after_capture(device))
                     if cap is None:
                         skip(impl, "CUDA graph capture failed (" + "; ".join(failed) + ")", B=B, **{"pass": pas},
                              dtype=_dt(dt), mode="graph")

@@ -147,6 +147,56 @@ def capture(fn: Callable[[], object], device: torch.device, warmup: int = 3,
     return Captured(graph, out, peak.mb)
 
 
+class _GcOff:
+    """Python's cycle collector off inside the block (a collection during a capture can free objects whose CUDA
+    resources are released by capture-unsafe calls)."""
+
+    def __enter__(self):
+        import gc
+        self.was = gc.isenabled()
+        gc.disable()
+
+    def __exit__(self, *exc):
+        import gc
+        if self.was:
+            gc.enable()
+        return False
+
+
+CAPTURE_TRIES = (("global", None), ("relaxed", None), ("global, gc off", _GcOff))
+
+
+def raise_site(e: BaseException, frames: int = 3) -> str:
+    """Where ``e`` was raised: the innermost ``frames`` Python frames, ``file:line function`` (innermost last)."""
+    import os
+    import traceback
+
+    tb = traceback.extract_tb(e.__traceback__)[-frames:]
+    return " <- ".join(f"{os.path.basename(f.filename)}:{f.lineno} {f.name}" for f in reversed(tb))
+
+
+def capture_or_explain(fn: Callable[[], object], device: torch.device, warmup: int, recover: Callable[[], None],
+                       tries=CAPTURE_TRIES) -> tuple[Captured | None, str | None, list[str]]:
+    """:func:`capture` tried in turn as ``tries`` say (a ``capture_error_mode``, and a setting around the whole try:
+    the cycle collector off), until one captures: ``(captured or None, the try that captured, what each failed try
+    raised and where)``. ``recover`` runs after each failure (it must leave the device usable). A capture that fails
+    in the first two tries and passes with the collector off points at a collection inside the capture; the raise
+    site names the first call that found the capture broken (the call that broke it came before)."""
+    failed: list[str] = []
+    for name, setting in tries:
+        mode = name.split(",")[0]
+        try:
+            if setting is None:
+                return capture(fn, device, warmup=warmup, error_mode=mode), name, failed
+            with setting():
+                return capture(fn, device, warmup=warmup, error_mode=mode), name, failed
+        except Exception as e:  # noqa: BLE001 - say why, try the next way
+            first = str(e).splitlines()[0] if str(e) else ""
+            failed.append(f"{name}: {type(e).__name__}: {first} (raised at {raise_site(e)})")
+            recover()
+    return None, None, failed
+
+
 def graph_replay(captured: Captured, device: torch.device, n: int = 20, reps: int = 10,
                  budget_s: float | None = None) -> dict:
     """``reps`` windows of ``n`` back-to-back replays of a :func:`capture` and one synchronize."""
