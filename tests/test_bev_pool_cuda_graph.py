@@ -109,6 +109,58 @@ def test_graph_replay_matches_eager(dev, dtype, max_chunk, backward):
         previous = static_out[0].clone()
 
 
+FLAT = BEVGrid((-8.0, 8.0, 1.0), (-6.0, 6.0, 1.0), (-2.0, 2.0, 4.0))  # nz = 1: the output is channels_last
+
+
+@pytest.mark.parametrize("grad_layout", ["contiguous", "channels_last"])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32], ids=str)
+@pytest.mark.parametrize("dev", CUDA_ONLY)
+def test_graph_replay_of_a_one_level_grid_matches_eager(dev, dtype, grad_layout):
+    """The layout the detector and the bench use (nz = 1: a channels_last output, whose gradient arrives contiguous
+    or channels_last), forward + backward in each float type, fresh plan and a prepared one: a replay gives the eager
+    call's results bit for bit."""
+    device = torch.device(dev)
+    B, N, D, fH, fW = SHAPE
+    gen = torch.Generator(device=device).manual_seed(4)
+    lo = torch.tensor([-8.0, -6.0, -2.0], device=device)
+    hi = torch.tensor([8.0, 6.0, 2.0], device=device)
+    geom = lo + (hi - lo) * (torch.rand(B, N, D, fH, fW, 3, device=device, generator=gen) * 1.2 - 0.1)
+    plan = build_pool_plan(geom, FLAT).prepare(backward=True)
+
+    def draw():
+        depth = torch.rand(SHAPE, device=device, generator=gen).to(dtype)
+        feat = torch.randn(B, N, fH, fW, C, device=device, generator=gen).to(dtype)
+        grad = torch.randn(B, C, FLAT.ny, FLAT.nx, device=device, generator=gen).to(dtype)
+        if grad_layout == "channels_last":
+            grad = grad.contiguous(memory_format=torch.channels_last)
+        return depth, feat, grad
+
+    d0, f0, g0 = draw()
+    static_depth, static_feat, static_grad = d0.requires_grad_(True), f0.requires_grad_(True), g0
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        for _ in range(3):
+            pool(static_depth, static_feat, static_grad, plan, True)
+    torch.cuda.current_stream(device).wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=stream):
+        static_out = pool(static_depth, static_feat, static_grad, plan, True)
+    depth, feat, grad = draw()
+    with torch.no_grad():
+        static_depth.copy_(depth)
+        static_feat.copy_(feat)
+        static_grad.copy_(grad)
+    for t in static_out:
+        t.zero_()
+    graph.replay()
+    torch.cuda.synchronize(device)
+    eager = pool(depth.requires_grad_(True), feat.requires_grad_(True), grad, plan, True)
+    for name, got, want in zip(("out", "grad_depth", "grad_feat"), static_out, eager):
+        assert torch.equal(got, want), f"{name}: replay differs from eager by {(got - want).abs().max()}"
+    assert static_out[0].abs().max() > 0.1 and static_out[2].abs().max() > 0.1
+
+
 @pytest.mark.parametrize("dev", CUDA_ONLY)
 def test_capture_needs_a_prepared_plan(dev):
     """Inside a capture, a plan whose derived arrays are not built yet is refused with a RuntimeError that says what
