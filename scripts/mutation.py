@@ -75,6 +75,10 @@ MODULES = {
     "center_targets": "dgbev_warp/model/center_targets.py",
     "augment": "dgbev_warp/pipeline/augment.py",
     "batch": "dgbev_warp/pipeline/batch.py",  # (new modules last: the modules above keep their samples)
+    "warp_perspective": "dgbev_warp/ops/warp_perspective.py",
+    "frustum": "dgbev_warp/ops/frustum.py",
+    "overrides": "dgbev_warp/config/overrides.py",
+    "nds_star": "dgbev_warp/eval/nds_star.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
