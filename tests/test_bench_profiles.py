@@ -95,3 +95,27 @@ def test_backward_breakdown_refuses_a_program_the_call_does_not_use():
     x = torch.rand(3, requires_grad=True)
     with pytest.raises(RuntimeError, match="not the program the call uses"):
         backward_breakdown(lambda: torch.autograd.grad((x * 2).sum(), x), Prog(), torch.device("cpu"), calls=3)
+
+
+def test_autograd_floors_run_each_piece_where_it_says():
+    from dgbev_warp.bench.host_overhead import autograd_floors
+
+    d, f = torch.rand(2, requires_grad=True), torch.rand(3, requires_grad=True)
+    g = torch.rand(1, 4, 2, 2)
+    launches, timed = [], []
+
+    def timeit(fn, calls):
+        before = len(launches)
+        fn()
+        timed.append(len(launches) - before)
+        return 7.0
+
+    text = autograd_floors(d, f, g, lambda: launches.append(torch.is_grad_enabled()), timeit)
+    lines = text.splitlines()
+    assert lines[0].startswith("autograd floors") and len(lines) == 6
+    assert [line.split(":")[0].strip() for line in lines[1:]] == [
+        "plain", "output channels_last", "one torch launch in the backward", "one Warp launch in the backward",
+        "one Warp launch in the forward"]
+    assert all(line.endswith(": 7.0") for line in lines[1:])
+    assert timed == [0, 0, 0, 1, 1]  # one launch per call, in the two cases that name it
+    assert launches == [False, False]  # inside autograd.Function's forward and backward grad mode is off

@@ -124,6 +124,43 @@ def backward_breakdown(fn, prog, dev, calls: int = 300, what: str = "forward + b
     ])
 
 
+def autograd_floors(dg, fg, g, launch, timeit) -> str:
+    """What torch's autograd costs around a Python node on this device, piece by piece (µs per forward + backward
+    call of an ``autograd.Function`` that does nearly nothing): the plain floor; the same with a channels_last output
+    (as :func:`~dgbev_warp.ops.bev_pool.bev_pool` returns for nz = 1); with one torch launch in the backward; with
+    one recorded Warp launch (``launch()``) in the backward, and in the forward. On CUDA the backward runs on
+    autograd's device thread: a piece far above the plain floor names what a call pays there."""
+    import torch
+
+    cl = torch.channels_last
+
+    def node(out_cl: bool, fwd_launch: bool, bwd: str):
+        class Floor(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, d, f):
+                if fwd_launch:
+                    launch()
+                return torch.empty_like(g, memory_format=cl) if out_cl else torch.empty_like(g)
+
+            @staticmethod
+            def backward(ctx, grad):
+                if bwd == "torch":
+                    grad.new_empty(1).fill_(0.0)
+                elif bwd == "warp":
+                    launch()
+                return None, None
+
+        return lambda: torch.autograd.grad(Floor.apply(dg, fg), (dg, fg), g, allow_unused=True)
+
+    cases = [("plain", node(False, False, "")), ("output channels_last", node(True, False, "")),
+             ("one torch launch in the backward", node(False, False, "torch")),
+             ("one Warp launch in the backward", node(False, False, "warp")),
+             ("one Warp launch in the forward", node(False, True, ""))]
+    lines = ["autograd floors, forward + backward of a nearly empty autograd.Function, us/call:"]
+    lines += [f"  {name}: {timeit(fn, 1000):.1f}" for name, fn in cases]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     import argparse
     import functools
@@ -214,6 +251,7 @@ def main(argv=None) -> int:
         w = torch.empty(prog.runs.shape[1], dtype=torch.float32, device=dev)
         print(f"one recorded Warp launch (the plan's run weights): {timeit(lambda: prog.weights(depth, w)):.1f} us/call; "
               f"one torch launch (fill_): {timeit(lambda: w.fill_(0.0)):.1f} us/call")
+        print(autograd_floors(dg, fg, g, lambda: prog.weights(depth, w), timeit))
     m = torch.randn(1, 6, 3, 3, device=dev) + 3 * torch.eye(3, device=dev)
     print(f"inverse_3x3 [1, 6, 3, 3] (the frustum op's): {timeit(lambda: inverse_3x3(m), 5000):.1f} us/call")
     return 0
