@@ -37,7 +37,8 @@ launch of enough items runs as ``torch.get_num_threads()`` concurrent parts over
 give one launch's results bit for bit), so a call checks its inputs, compares the plan's seal, allocates the output (its schedule writes every cell, so there is
 no zero fill; with grad, the gradients, also written whole) and sets the changing pointers of its recorded launches
 (two for the forward, two for the backward);
-``docs/benchmarks.md`` has the measurements.
+``docs/benchmarks.md`` has the measurements. A program holds its plan weakly (:mod:`~dgbev_warp.ops.eager_pool`): a
+plan that is dropped, such as the last step's in training, is freed at once with its device arrays.
 
 CUDA graphs: with a plan that needs no host reads (:meth:`~dgbev_warp.ops.pool_plan.PoolPlan.prepare`, or one eager
 call that built what the capture's calls need), a :func:`bev_pool` call is only launches on torch's current stream and
@@ -55,6 +56,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 
 import torch
 import warp as wp
@@ -277,7 +279,8 @@ class _Program:
 
     def __init__(self, plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
-        self.plan, self.dtype, self.C, self.device = plan, dtype, C, device
+        self._plan = weakref.ref(plan)  # (the plan holds its programs: a strong reference back would be a cycle)
+        self.dtype, self.C, self.device, self.bev_shape = dtype, C, device, plan.bev_shape
         b, nz, ny, nx = plan.bev_shape
         self.n_cells = b * nz * ny * nx
         self.ranks_depth = plan._kernel_ranks()[0]
@@ -313,6 +316,11 @@ class _Program:
                                                v(stub)],
                                  {0: 4, 5: 4}, work=lambda: long[2]) if long.shape[1] else None
 
+    @property
+    def plan(self) -> PoolPlan:
+        """The plan this program was recorded for (held weakly: whoever calls the program holds the plan)."""
+        return _alive(self._plan)
+
     def _bind(self, kernel, n_items: int, per_item: int, inputs_for, variable: dict[int, int],
               sliced: dict[int, int] | None = None, work=None):
         """The recorded launch of ``kernel`` over ``n_items`` items of ``per_item`` threads: one
@@ -331,9 +339,9 @@ class _Program:
         """The pooled BEV ``[B, nz*C, ny, nx]`` (as :func:`_to_bev` lays it out)."""
         if not self.recorded:
             return _to_bev(_fwd_impl(depth, feat, self.ranks_depth, self.runs, *self.schedule, self.n_cells),
-                           self.plan.bev_shape)
+                           self.bev_shape)
         feat = aligned(feat)
-        b, nz, ny, nx = self.plan.bev_shape
+        b, nz, ny, nx = self.bev_shape
         if nz == 1:  # the kernels' cell rows are this tensor's memory: no view or copy to make
             out = torch.empty((b, self.C, ny, nx), dtype=self.dtype, device=self.device,
                               memory_format=torch.channels_last)
@@ -348,27 +356,27 @@ class _Program:
             launch_sum(w, feat, out if to_out else partial)
         if self.reduce is not None:
             self.reduce(partial, out)
-        return out if nz == 1 else _to_bev(out, self.plan.bev_shape)
+        return out if nz == 1 else _to_bev(out, self.bev_shape)
 
     def grad_rows(self, grad: torch.Tensor) -> torch.Tensor:
         """A gradient of the forward's output as what :meth:`backward` reads: itself when it is laid out as the
         forward's output (channels_last, nz == 1; the kernels read its memory as cell rows), else contiguous
         ``[B*nz*ny*nx, C]`` rows."""
-        if self.recorded and self.plan.bev_shape[1] == 1 and grad.is_contiguous(memory_format=torch.channels_last):
+        if self.recorded and self.bev_shape[1] == 1 and grad.is_contiguous(memory_format=torch.channels_last):
             return grad
-        return _to_rows(grad, self.plan.bev_shape, self.C)
+        return _to_rows(grad, self.bev_shape, self.C)
 
     def backward_of(self, grad, depth, feat, need_depth: bool, need_feat: bool):
         """The gradients of ``grad`` (the layout :meth:`forward` returned), for :class:`EagerProgramPool`: the recorded
         launches for a plain tensor, the custom op otherwise."""
         if direct_call_ok(grad, depth, feat):
             return self.backward(self.grad_rows(grad), depth, feat, need_depth, need_feat)
-        return _bev_pool_bwd(_to_rows(grad, self.plan.bev_shape, self.C), depth, feat, self.ranks_depth, self.runs,
+        return _bev_pool_bwd(_to_rows(grad, self.bev_shape, self.C), depth, feat, self.ranks_depth, self.runs,
                              *self.plan._feat_runs(), need_depth, need_feat)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if not (self.recorded and self.fused_bwd and need_depth and need_feat):  # (one gradient only: the op's body)
-            rows = grad_out if grad_out.dim() == 2 else _to_rows(grad_out, self.plan.bev_shape, self.C)
+            rows = grad_out if grad_out.dim() == 2 else _to_rows(grad_out, self.bev_shape, self.C)
             return _bwd_impl(rows, depth, feat, self.ranks_depth, self.runs, *self.plan._feat_runs(), need_depth,
                              need_feat)
         if self._bwd is None:
@@ -413,6 +421,16 @@ class _Program:
                                               groups[2][a:b], quads, v(stub)],
                                 {0: 1, 1: 4, 7: 4}, work=lambda: groups[1] + 1)
         return first, sum_launch
+
+
+def _alive(ref: weakref.ref):
+    """The plan behind a program's weak reference; a program outlives its plan only if a caller kept the program
+    and dropped the plan (the pooling calls and their autograd nodes hold both)."""
+    plan = ref()
+    if plan is None:
+        raise RuntimeError("a pooling program was used after its plan was freed: keep the plan while its programs "
+                           "are in use")
+    return plan
 
 
 def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:

@@ -2,9 +2,11 @@
 :mod:`dgbev_warp.ops.frustum_plan`): one autograd node that returns the program's output layout itself, without the
 custom op's dispatch.
 
-A program has ``forward(depth, feat)`` and ``backward_of(grad, depth, feat, need_depth, need_feat)``: the gradients
-of an output gradient in the layout ``forward`` returned (its recorded launches for a plain tensor, its custom op
-otherwise), ``None`` or a tensor for each of depth and feat.
+A program has ``forward(depth, feat)``, ``backward_of(grad, depth, feat, need_depth, need_feat)`` (the gradients of an
+output gradient in the layout ``forward`` returned: its recorded launches for a plain tensor, its custom op otherwise;
+``None`` or a tensor for each of depth and feat) and ``plan``. A plan keeps its programs and a program refers to its
+plan weakly, so that a plan nobody holds is freed by reference counting (with its device arrays) instead of waiting
+for Python's cycle collector; the autograd node holds the plan until its backward has run.
 
 The Warp backwards are first-order only: a backward run with ``create_graph=True`` returns gradients whose own
 backward raises (:func:`first_order_only`), so that a second-order gradient through them is refused rather than
@@ -53,7 +55,7 @@ class EagerProgramPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, depth, feat, prog):
         ctx.save_for_backward(depth, feat)
-        ctx.prog = prog
+        ctx.prog, ctx.plan = prog, prog.plan  # (the program holds its plan weakly: the backward needs it alive)
         return prog.forward(depth, feat)
 
     @staticmethod

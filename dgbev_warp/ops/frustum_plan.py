@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 from dataclasses import dataclass, field
 
 import torch
@@ -250,7 +251,8 @@ class _Program:
 
     def __init__(self, plan: FrustumPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
-        self.plan, self.dtype, self.C, self.device = plan, dtype, C, device
+        self._plan = weakref.ref(plan)  # (the plan holds its programs: a strong reference back would be a cycle)
+        self.dtype, self.C, self.device = dtype, C, device
         B, N, D, fH, fW = plan.input_shape
         self.n_cells, self.D, self.HW = plan.num_cells, D, fH * fW
         self.per, self.v4, self.zero, self.wzero = _layout(dtype, C)
@@ -263,6 +265,15 @@ class _Program:
         self.fwd = BoundLaunch(K.frustum_fwd_kernel, self.n_cells * self.per,
                                [stub, _rows(stub, self.v4), plan._order, plan._cell_start, D, self.HW, self.per,
                                 self.wzero, self.zero, _rows(stub, self.v4)], device, {0: 1, 1: rows, 9: rows})
+
+    @property
+    def plan(self) -> FrustumPlan:
+        """The plan this program was recorded for (held weakly, as ``bev_pool``'s programs hold theirs)."""
+        plan = self._plan()
+        if plan is None:
+            raise RuntimeError("a pooling program was used after its plan was freed: keep the plan while its "
+                               "programs are in use")
+        return plan
 
     def forward(self, depth, feat):
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
