@@ -125,3 +125,33 @@ def test_a_training_view_transform_holds_one_plan_at_a_time(device, kind, monkey
             refs.append(weakref.ref(vt._cache_plan))
         assert vt.plan_builds == 3
         assert [r() is None for r in refs] == [True, True, False]
+
+
+def test_training_steps_leave_nothing_for_the_cycle_collector(tmp_path):
+    """Whole DG-BEV training steps (the trainer's own, cpu_smoke at a small size): everything a step makes is freed by
+    reference counting. A reference cycle per step would hold its tensors (a step's plan alone is tens of MB at the
+    GPU presets) until Python's cycle collector happens to run."""
+    from dgbev_warp.config import apply_method, apply_override, get_preset
+    from dgbev_warp.training.trainer import Trainer
+
+    cfg = apply_method(get_preset("cpu_smoke"), "dgbev")
+    for o in (f"data.synth_dir={tmp_path / 'synth'}", "data.synth_scenes=1", "data.synth_val_scenes=1",
+              "data.synth_samples_per_scene=4", "data.input_scale=0.25", "train.batch_size=2"):
+        apply_override(cfg, o)
+    tr = Trainer(cfg, tmp_path / "run", log=lambda *a, **k: None)
+    tr.train_step()
+    tr.train_step()  # (first-use caches: recorded launches, Warp modules)
+    flags = gc.get_debug()
+    with collector_off():
+        gc.set_debug(gc.DEBUG_SAVEALL)  # what a collection finds unreachable is kept in gc.garbage, to be named
+        try:
+            for _ in range(3):
+                tr.train_step()
+            gc.collect()
+            found = list(gc.garbage)
+        finally:
+            gc.set_debug(flags)
+            gc.garbage.clear()
+    kinds = sorted({type(o).__name__ for o in found})
+    tensors = [o for o in found if isinstance(o, torch.Tensor)]
+    assert not found, f"{len(found)} objects in reference cycles after 3 steps ({len(tensors)} tensors): {kinds}"
