@@ -312,6 +312,10 @@ def test_custom_op_checks_dtypes_and_shapes():
         frustum_lift(rays, depth, mat[..., :3])
     with pytest.raises(ValueError, match=r"grad must have shape \[B, N, D, fH, fW, 3\] with D=4"):
         frustum_lift_backward(torch.rand(1, 2, 3, 2, 3, 3), rays, depth, mat)
+    with pytest.raises(ValueError, match=r"^rays must have shape \[B, N, fH, fW, 3\], got \[1, 2, 2, 3, 2\]"):
+        frustum_lift(rays[..., :2], depth, mat)
+    with pytest.raises(TypeError, match=r"^rays must have dtype in \(float32, float64\), got int32"):
+        frustum_lift(rays.int(), depth, mat)
     assert frustum_lift(rays, depth, mat).shape == (1, 2, 4, 2, 3, 3)
 
 

@@ -34,6 +34,22 @@ def test_malformed_override_keys_are_named(assignment, key):
         apply_override(get_preset("lyft2nus"), assignment)
 
 
+def test_an_unknown_section_lists_the_sections_and_a_field_used_as_one_is_named():
+    """The two messages say what the user can type instead: every section of the config, and which part of the key
+    is a field (a section's name cut short, or one dot too many)."""
+    from dataclasses import fields, is_dataclass
+
+    cfg = get_preset("lyft2nus")
+    sections = [f.name for f in fields(ExperimentConfig) if is_dataclass(getattr(cfg, f.name))]
+    assert {"data", "model", "train", "dpa", "difl"} <= set(sections)
+    with pytest.raises(ValueError) as e:
+        apply_override(cfg, "trian.steps=3")
+    assert str(e.value) == f"unknown config key 'trian.steps' (no section 'trian'); sections: {sections}"
+    with pytest.raises(ValueError) as e:
+        apply_override(cfg, "train.steps.warmup=3")
+    assert str(e.value) == "unknown config key 'train.steps.warmup': train.steps is a field, not a section"
+
+
 @pytest.mark.parametrize("assignment, message", [
     ("train.steps=", "train.steps: expected int, got ''"),
     ("train.steps=1e3", "train.steps: expected int, got '1e3'"),
