@@ -1,7 +1,7 @@
 """Host time per call of the torch-facing ops on tiny inputs, so that only the Python, validation and launch
 overhead is timed (on CUDA this is what a small op costs however fast its kernel is).
 
-    python -m dgbev_warp.bench.host_overhead [--device cuda]
+    python -m dgbev_warp.bench.host_overhead [--device cuda] [--profile] [--live-objects N]
 
 One thread; each line is the best of 5 rounds of many calls (wall time, so run it on an idle machine). On CUDA the
 inputs are as tiny, so the kernels take a few µs and a round of back-to-back calls is bound by the host: its time per
@@ -161,6 +161,9 @@ def autograd_floors(dg, fg, g, launch, timeit) -> str:
     return "\n".join(lines)
 
 
+_LIVE: list = []  # --live-objects
+
+
 def main(argv=None) -> int:
     import argparse
     import functools
@@ -172,7 +175,13 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", action="store_true",
                     help="also: where a reused plan's forward + backward spends its host time (torch.profiler, top ops "
                          "by host self-time), and on CUDA the calls in it that synchronise with the device")
+    ap.add_argument("--live-objects", type=int, default=0, metavar="N",
+                    help="hold N small Python objects alive while timing, as a training process holds its dataset "
+                         "tables and modules (the cost of Python's cycle collector grows with them; default 0)")
     args = ap.parse_args(argv)
+    if args.live_objects < 0:
+        ap.error(f"--live-objects must be >= 0, got {args.live_objects}")
+    _LIVE[:] = [{"i": i} for i in range(args.live_objects)]  # (held until the next main)
     dev = torch.device(args.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device here")
@@ -187,7 +196,8 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     print(f"dgbev_warp from {Path(dgbev_warp.__file__).parent}, device {dev}"
-          + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""))
+          + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else "")
+          + (f", {args.live_objects} live objects held" if args.live_objects else ""))
     grid = BEVGrid((-4.0, 4.0, 1.0), (-4.0, 4.0, 1.0), (-2.0, 2.0, 4.0))
     geom = torch.rand(1, 1, 2, 2, 3, 3, device=dev) * 8 - 4
     plan = build_pool_plan(geom, grid)
