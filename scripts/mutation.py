@@ -79,6 +79,10 @@ MODULES = {
     "frustum": "dgbev_warp/ops/frustum.py",
     "overrides": "dgbev_warp/config/overrides.py",
     "nds_star": "dgbev_warp/eval/nds_star.py",
+    "depthnet": "dgbev_warp/model/depthnet.py",
+    "cam_convs": "dgbev_warp/model/cam_convs.py",
+    "center_head": "dgbev_warp/model/center_head.py",
+    "detector": "dgbev_warp/model/detector.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -110,6 +114,8 @@ TESTS = [
     "tests/test_formats_lyft.py", "tests/test_formats_nuscenes.py", "tests/test_formats_waymo.py",
     "tests/test_reader_hostile_tables.py", "tests/test_oracle_reader_ego_poses.py", "tests/test_synth_devkits.py",
     "tests/test_augment.py", "tests/test_augment_heading.py", "tests/test_hostile_rig_files.py",
+    "tests/test_model_cam_convs.py", "tests/test_model_modules.py", "tests/test_model_heading_frame.py",
+    "tests/test_model_resnet.py", "tests/test_pipeline_overfit.py",
 ]
 
 
