@@ -95,10 +95,12 @@ def test_a_plan_built_inline_lives_until_its_backward(device, kind):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_a_program_kept_past_its_plan_says_so():
+@pytest.mark.parametrize("kind", ["sorted", "frustum"])
+def test_a_program_kept_past_its_plan_says_so(kind):
     depth, feat, geom = make_inputs(SHAPE, 8, torch.device("cpu"))
-    plan = build_pool_plan(geom, GRID)
-    prog = bp._program(plan, torch.float32, 8, torch.device("cpu"))
+    plan = BUILDERS[kind](geom, GRID)
+    module = bp if kind == "sorted" else importlib.import_module("dgbev_warp.ops.frustum_plan")
+    prog = module._program(plan, torch.float32, 8, torch.device("cpu"))
     assert prog.plan is plan
     del plan
     gc.collect()

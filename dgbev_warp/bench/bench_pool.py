@@ -328,7 +328,7 @@ def run(device: torch.device, quick: bool) -> list[dict]:
                         ref_us[mode] = st["median_us"]
                         row["speedup"] = 1.0
                 if cuda and impl in GRAPH_IMPLS and not (impl == "bevpoolv2" and pas == "fwd+bwd"):
-                    # global, then relaxed (allows e.g. an allocation inside the call), then two diagnostic tries
+                    # global, then relaxed (allows e.g. an allocation inside the call), then global with the cycle collector off
                     cap, error_mode, failed = modes.capture_or_explain(call, device, warmup,
                                                                        lambda: _recover_after_capture(device))
                     if cap is None:

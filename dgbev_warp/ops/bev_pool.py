@@ -66,7 +66,7 @@ from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
 from dgbev_warp.ops.bev_pool_v2 import BevPoolV2IndexError, bev_pool_v2, check_bev_pool_v2
 from dgbev_warp.ops.bevdet_plan import plan_from_bevdet
-from dgbev_warp.ops.eager_pool import EagerProgramPool
+from dgbev_warp.ops.eager_pool import EagerProgramPool, plan_of
 from dgbev_warp.ops.forward_ad import bilinear_dual, tangents_of
 from dgbev_warp.ops.frustum_plan import _TOKEN as _FRUSTUM_TOKEN
 from dgbev_warp.ops.frustum_plan import FrustumPlan, build_frustum_plan
@@ -319,7 +319,7 @@ class _Program:
     @property
     def plan(self) -> PoolPlan:
         """The plan this program was recorded for (held weakly: whoever calls the program holds the plan)."""
-        return _alive(self._plan)
+        return plan_of(self._plan)
 
     def _bind(self, kernel, n_items: int, per_item: int, inputs_for, variable: dict[int, int],
               sliced: dict[int, int] | None = None, work=None):
@@ -421,16 +421,6 @@ class _Program:
                                               groups[2][a:b], quads, v(stub)],
                                 {0: 1, 1: 4, 7: 4}, work=lambda: groups[1] + 1)
         return first, sum_launch
-
-
-def _alive(ref: weakref.ref):
-    """The plan behind a program's weak reference; a program outlives its plan only if a caller kept the program
-    and dropped the plan (the pooling calls and their autograd nodes hold both)."""
-    plan = ref()
-    if plan is None:
-        raise RuntimeError("a pooling program was used after its plan was freed: keep the plan while its programs "
-                           "are in use")
-    return plan
 
 
 def _program(plan: PoolPlan, dtype: torch.dtype, C: int, device: torch.device) -> _Program:

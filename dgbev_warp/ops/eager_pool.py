@@ -51,6 +51,16 @@ def first_order_only(op: str, grads: tuple, inputs: tuple,
     return tuple(None if g is None else next(refused) for g in grads)
 
 
+def plan_of(ref):
+    """The plan behind a program's weak reference (``weakref.ref``). A program outlives its plan only if a caller kept
+    the program and dropped the plan (the pooling calls and their autograd nodes hold both): a ``RuntimeError``."""
+    plan = ref()
+    if plan is None:
+        raise RuntimeError("a pooling program was used after its plan was freed: keep the plan while its programs "
+                           "are in use")
+    return plan
+
+
 class EagerProgramPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, depth, feat, prog):

@@ -34,7 +34,7 @@ import warp as wp
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import frustum_pool as K
 from dgbev_warp.kernels.bev_pool import vec4_type
-from dgbev_warp.ops.eager_pool import EagerProgramPool
+from dgbev_warp.ops.eager_pool import EagerProgramPool, plan_of
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
 from dgbev_warp.ops.validate import refuse_trace
 from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
@@ -269,11 +269,7 @@ class _Program:
     @property
     def plan(self) -> FrustumPlan:
         """The plan this program was recorded for (held weakly, as ``bev_pool``'s programs hold theirs)."""
-        plan = self._plan()
-        if plan is None:
-            raise RuntimeError("a pooling program was used after its plan was freed: keep the plan while its "
-                               "programs are in use")
-        return plan
+        return plan_of(self._plan)
 
     def forward(self, depth, feat):
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
