@@ -257,3 +257,34 @@ def test_pooling_rows_floor_counts_what_each_pass_must_move(monkeypatch):
                        ("NVIDIA A100-SXM4-80GB", 2039.0), ("Tesla T4", None)):
         monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None, n=name: n)
         assert bp.hbm_gbps(torch.device("cuda", 0)) == want, name
+
+
+def test_train_throughput_reports_the_median_window_of_each_backend(tmp_path, capsys):
+    """The training-throughput bench on the CPU, tiny: each backend's samples/s is its median window, the speed-up the
+    ratio of the two, and the windows' range brackets it; a window count below 1 is refused."""
+    import json
+
+    import pytest
+
+    from dgbev_warp.bench.train_throughput import main
+
+    sets = [f"data.synth_dir={tmp_path / 'synth'}", "data.synth_scenes=1", "data.synth_val_scenes=1",
+            "data.synth_samples_per_scene=2", "data.input_scale=0.25", "train.batch_size=1"]
+    args = ["--cfg", "cpu_smoke", "--device", "cpu", "--steps", "1", "--warmup", "0", "--windows", "3",
+            "--out", str(tmp_path / "runs"), "--json", str(tmp_path / "t.json")]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 0
+    rep = json.loads((tmp_path / "t.json").read_text())
+    for row in rep["rows"]:
+        per = sorted(row["windows_samples_per_s"])
+        assert len(per) == 3 and row["samples_per_s"] == pytest.approx(per[1])
+    warp_row, torch_row = rep["rows"]
+    assert (warp_row["backend"], torch_row["backend"]) == ("warp", "torch")
+    assert rep["speedup"] == pytest.approx(warp_row["samples_per_s"] / torch_row["samples_per_s"])
+    lo, hi = rep["speedup_range"]
+    assert lo <= rep["speedup"] <= hi
+    assert "median of 3 windows" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--windows", "0"])
+    assert "--windows must be >= 1, got 0" in capsys.readouterr().err

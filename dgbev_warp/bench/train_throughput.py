@@ -1,10 +1,12 @@
 """End-to-end training throughput: the detector on the Warp ops vs the same model on the pure-torch reference ops
 (``model.ops_backend``: frustum, pooling and the batch builder's image warp).
 
-    python -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 [--set k=v ...]
+    python -m dgbev_warp.bench.train_throughput --cfg lyft2nus --device cuda --steps 30 --warmup 5 [--windows 3]
+        [--set k=v ...]
 
 Both backends train the same preset on the same (synthetic or given) data in one process, one after the other, from
-the same seed; each reports samples/s over ``--steps`` timed steps after ``--warmup`` untimed ones (the whole step:
+the same seed; each reports samples/s of the median of ``--windows`` windows of ``--steps`` timed steps (and the
+windows' range) after ``--warmup`` untimed ones (the whole step:
 batch building with the image warp and depth targets, forward, loss, backward, optimizer), after every training
 item has been read and decoded into the dataset's cache (the steady state after a run's first epoch). Prints a table and writes
 JSON with the device and versions.
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -69,7 +72,7 @@ def sync_census(trainer, steps: int = 2) -> dict[str, float]:
     return sync_sites(trainer.train_step, trainer.device, steps)
 
 
-def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None) -> dict:
+def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None = None, windows: int = 1) -> dict:
     from ..training.trainer import Trainer
 
     trainer = Trainer(cfg, out_dir, log=lambda *a, **k: None, progress=False)
@@ -85,12 +88,15 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
     if trainer.device.type == "cuda":
         torch.cuda.synchronize(trainer.device)
         torch.cuda.reset_peak_memory_stats(trainer.device)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        trainer.train_step()
-    if trainer.device.type == "cuda":
-        torch.cuda.synchronize(trainer.device)
-    dt = time.perf_counter() - t0
+    window_s = []
+    for _ in range(windows):  # each window: steps back to back, then a sync
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step()
+        if trainer.device.type == "cuda":
+            torch.cuda.synchronize(trainer.device)
+        window_s.append(time.perf_counter() - t0)
+    dt = statistics.median(window_s)
     peak = torch.cuda.max_memory_allocated(trainer.device) / 2**30 if trainer.device.type == "cuda" else None
     syncs = sync_census(trainer)
     if profile_to is not None:
@@ -103,6 +109,7 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
     return {"backend": cfg.model.ops_backend, "pool_plan": plan_kind(cfg.model.ops_backend, torch.device(trainer.device)),
             "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
+            "windows_samples_per_s": [steps * cfg.train.batch_size / w for w in window_s],
             "cache_fill_s": t_cache, "dataset_samples": len(ds),
             "host_syncs_per_step": sum(syncs.values()) if syncs else None}
 
@@ -115,11 +122,17 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--windows", type=int, default=3, help="timed windows of --steps steps; the median is reported")
     p.add_argument("--out", default="runs/train_throughput")
     p.add_argument("--json")
     p.add_argument("--profile", help="after timing, profile 5 steps of each backend; tables appended to this file")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     args = p.parse_args(argv)
+    for name in ("steps", "windows"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.warmup < 0:
+        p.error(f"--warmup must be >= 0, got {args.warmup}")
     rows = []
     for backend in ("warp", "torch"):
         cfg = get_preset(args.cfg)
@@ -128,18 +141,23 @@ def main(argv=None) -> int:
             apply_override(cfg, o)
         cfg.model.ops_backend = backend
         prof = Path(args.profile) if args.profile else None
-        rows.append(measure(cfg.validate(), Path(args.out) / backend, args.steps, args.warmup, prof))
+        rows.append(measure(cfg.validate(), Path(args.out) / backend, args.steps, args.warmup, prof, args.windows))
+        per = rows[-1]["windows_samples_per_s"]
         print(f"{backend:>5}: {rows[-1]['samples_per_s']:.2f} samples/s "
-              f"({rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s"
+              f"(median of {len(per)} windows, {min(per):.2f}–{max(per):.2f}; "
+              f"{rows[-1]['steps']} steps x {rows[-1]['batch_size']} in {rows[-1]['seconds']:.1f} s"
               + (f"; {rows[-1]['host_syncs_per_step']:g} host syncs a step" if rows[-1]["host_syncs_per_step"] is not None
                  else "") + ")", flush=True)
     speedup = rows[0]["samples_per_s"] / rows[1]["samples_per_s"]
+    lo = min(rows[0]["windows_samples_per_s"]) / max(rows[1]["windows_samples_per_s"])
+    hi = max(rows[0]["windows_samples_per_s"]) / min(rows[1]["windows_samples_per_s"])
     dev = device_name(torch.device("cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"))
-    print(f"warp / torch-reference end-to-end training speed-up: {speedup:.2f}x on {dev}")
+    print(f"warp / torch-reference end-to-end training speed-up: {speedup:.2f}x on {dev} (windows: {lo:.2f}–{hi:.2f}x)")
     if args.json:
         import warp
 
-        Path(args.json).write_text(json.dumps({"rows": rows, "speedup": speedup, "device": dev,
+        Path(args.json).write_text(json.dumps({"rows": rows, "speedup": speedup, "speedup_range": [lo, hi],
+                                               "device": dev,
                                                "torch": torch.__version__, "warp": warp.__version__,
                                                "command": " ".join(sys.argv)}, indent=2))
     return 0
