@@ -83,6 +83,8 @@ MODULES = {
     "cam_convs": "dgbev_warp/model/cam_convs.py",
     "center_head": "dgbev_warp/model/center_head.py",
     "detector": "dgbev_warp/model/detector.py",
+    "synth_world": "dgbev_warp/data/synth/world.py",
+    "synth_meshes": "dgbev_warp/data/synth/meshes.py",
 }
 # the Table 1 functions that aggregate finished cells into the tables (the runner's training loop is measured by its
 # own end-to-end tests, too slow to run per mutant)
@@ -116,6 +118,7 @@ TESTS = [
     "tests/test_augment.py", "tests/test_augment_heading.py", "tests/test_hostile_rig_files.py",
     "tests/test_model_cam_convs.py", "tests/test_model_modules.py", "tests/test_model_heading_frame.py",
     "tests/test_model_resnet.py", "tests/test_pipeline_overfit.py",
+    "tests/test_synth_world.py", "tests/test_synth_meshes.py", "tests/test_synth_render.py",
 ]
 
 
