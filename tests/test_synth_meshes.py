@@ -70,3 +70,32 @@ def test_front_and_rear_views_differ_at_30_m(cat):
             assert len(px) > 50, (cat, variant, name, "object not in view")
             reds[name] = int(((px[:, 0] > 60) & (px[:, 0] > 2 * px[:, 1]) & (px[:, 0] > 2 * px[:, 2])).sum())
         assert reds["rear"] >= 2 and reds["front"] == 0, (cat, variant, reds)
+
+
+def test_each_template_is_modelled_at_its_nominal_size(monkeypatch):
+    """A template's parts are built in metres at the builder's nominal length, width and height, then normalised to
+    the unit box (the annotation box). The parts must span that nominal box (93–106 % of it on each axis: a walking
+    pedestrian's stride reaches 6 % past its length) and stand on the ground, or normalising would squash the
+    object: a part sticking out would shrink everything else."""
+    import inspect
+
+    spans = []
+    assemble = M._assemble
+
+    def capture(pieces, normalise=True):
+        v = np.concatenate([np.asarray(m.vertices, np.float64) for m, _ in pieces])
+        spans.append((v.min(0), v.max(0)))
+        return assemble(pieces, normalise)
+
+    monkeypatch.setattr(M, "_assemble", capture)
+    for cat, builders in M._TEMPLATES.items():
+        for build in builders:
+            spans.clear()
+            build()
+            (lo, hi), = spans
+            f = getattr(build, "func", build)
+            nominal = np.array([inspect.signature(f).parameters[k].default for k in ("L", "W", "H")], np.float64)
+            ratio = (hi - lo) / nominal
+            assert np.all((ratio >= 0.93) & (ratio <= 1.06)), (cat, getattr(build, "keywords", {}), ratio)
+            assert -0.01 <= lo[2] <= 0.04, (cat, "stands on the ground", lo[2])
+            np.testing.assert_allclose((lo[:2] + hi[:2]) / 2, 0.0, atol=0.2 * nominal[:2].max(), err_msg=cat)

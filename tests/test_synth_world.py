@@ -146,3 +146,45 @@ def test_world_identical_across_rigs():
             assert np.array_equal(s.boxes.num_lidar_pts, r.boxes.num_lidar_pts)
             if rig != "nuscenes":
                 assert s.token != r.token
+
+
+def test_surface_colours_and_the_sky_are_reflectances_in_range_clear_and_overcast():
+    """Every face's colour is a reflectance in [0, 1] (a surface reflects no more light than it gets) and the sky's
+    zenith and horizon are RGB colours in [0, 1], over scenes that include overcast ones (a grey sky) and clear ones."""
+    overcast = clear = 0
+    for i in range(10):
+        s = build_scene(0, i)
+        for name in ("s_colors", "d_colors"):
+            c = getattr(s, name)
+            assert c.ndim == 2 and c.shape[1] == 3 and np.isfinite(c).all(), name
+            assert c.min() >= 0.0 and c.max() <= 1.0, (name, i, float(c.min()), float(c.max()))
+        for name in ("sky_zenith", "sky_horizon"):
+            c = np.asarray(getattr(s, name), np.float64)
+            assert c.shape == (3,) and np.isfinite(c).all() and 0.0 <= c.min() and c.max() <= 1.0, (name, i, c)
+        grey = np.ptp(s.sky_zenith) < 0.1
+        overcast, clear = overcast + grey, clear + (not grey)
+    assert overcast >= 1 and clear >= 1, (overcast, clear)
+
+
+def test_the_road_has_one_or_two_lanes_each_way_in_every_combination():
+    counts = {(build_scene(0, i).layout["lanes_right"], build_scene(0, i).layout["lanes_left"]) for i in range(12)}
+    assert counts == {(1, 1), (1, 2), (2, 1), (2, 2)}, counts
+
+
+def test_rotated_scenery_boxes_are_rigid_rotations_of_their_axis_boxes():
+    """The static scene's boxes (``_MeshBuilder.boxes``): each box's corners are its axis-aligned box of that size,
+    turned by its yaw about z and moved to its centre (a rotation matrix applied here)."""
+    from dgbev_warp.data.synth import meshes as M
+    from dgbev_warp.data.synth.world import _MeshBuilder
+
+    rng = np.random.default_rng(3)
+    centers, sizes = rng.uniform(-20, 20, (4, 3)), rng.uniform(0.5, 6, (4, 3))
+    yaws = np.array([0.0, 0.4, -1.3, 2.9])
+    mb = _MeshBuilder()
+    mb.boxes(centers, sizes, yaws, np.full((4, 3), 0.5), 0)
+    v = mb.v[0].reshape(4, 8, 3)
+    for k in range(4):
+        c, s = math.cos(yaws[k]), math.sin(yaws[k])
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        want = (M.unit_box().vertices * sizes[k]) @ R.T + centers[k]
+        np.testing.assert_allclose(v[k], want, atol=1e-9)

@@ -40,13 +40,11 @@ class Template:
     parts: np.ndarray  # [F] int32
 
 
-def _box(extents, center, part, yaw: float = 0.0, pitch: float = 0.0):
+def _box(extents, center, part, pitch: float = 0.0):
     m = trimesh.creation.box(extents=extents)
     T = np.eye(4)
     if pitch:
         T = trimesh.transformations.rotation_matrix(pitch, [0, 1, 0]) @ T
-    if yaw:
-        T = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1]) @ T
     T[:3, 3] = center
     m.apply_transform(T)
     return m, part
