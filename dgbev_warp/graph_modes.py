@@ -7,7 +7,7 @@ import warnings
 
 import torch
 
-__all__ = ["traced", "jit_trace_paused", "alert_not_deterministic"]
+__all__ = ["traced", "exporting", "jit_trace_paused", "alert_not_deterministic"]
 
 
 def traced() -> bool:
@@ -16,6 +16,13 @@ def traced() -> bool:
     there is not in the graph: the graph would replay its trace-time result as a constant. The ops then go through
     their ``torch.library`` custom ops, which the graph records."""
     return torch.compiler.is_compiling() or torch.jit.is_tracing()
+
+
+def exporting() -> bool:
+    """True while a non-strict ``torch.export`` runs the call's Python (under fake tensors, outside dynamo). Not asked
+    inside dynamo (``torch.compile`` or a strict export, where the ops' Python is a graph break): before torch 2.14
+    dynamo answers ``torch.compiler.is_exporting()`` with True under ``torch.compile`` too (pytorch/pytorch#176347)."""
+    return torch.compiler.is_exporting() and not torch.compiler.is_dynamo_compiling()
 
 
 @contextlib.contextmanager

@@ -58,6 +58,22 @@ def pool(depth, feat, grad, plan, backward: bool):
     return (out.detach(), *torch.autograd.grad(out, (depth, feat), grad))
 
 
+def captured(device, depth, feat, grad, plan, backward: bool):
+    """``(graph, static outputs)``: :func:`pool` on these static tensors captured into a CUDA graph, after three
+    warm-up calls on the capture stream (they build the plan's cached arrays, load the Warp modules and register the
+    stream)."""
+    stream = torch.cuda.Stream(device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        for _ in range(3):
+            pool(depth, feat, grad, plan, backward)
+    torch.cuda.current_stream(device).wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=stream):
+        out = pool(depth, feat, grad, plan, backward)
+    return graph, out
+
+
 @pytest.mark.parametrize("backward", [False, True], ids=["fwd", "fwd+bwd"])
 @pytest.mark.parametrize("max_chunk", [0, 4])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16], ids=str)
@@ -73,16 +89,7 @@ def test_graph_replay_matches_eager(dev, dtype, max_chunk, backward):
     static_feat = f0.clone().requires_grad_(backward)
     static_grad = g0.clone()
 
-    # warm-up on the capture stream: builds the plan's cached arrays, loads the Warp modules, registers the stream
-    stream = torch.cuda.Stream(device)
-    stream.wait_stream(torch.cuda.current_stream(device))
-    with torch.cuda.stream(stream):
-        for _ in range(3):
-            pool(static_depth, static_feat, static_grad, plan, backward)
-    torch.cuda.current_stream(device).wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, stream=stream):
-        static_out = pool(static_depth, static_feat, static_grad, plan, backward)
+    graph, static_out = captured(device, static_depth, static_feat, static_grad, plan, backward)
 
     previous = None
     for _ in range(3):
@@ -137,15 +144,7 @@ def test_graph_replay_of_a_one_level_grid_matches_eager(dev, dtype, grad_layout)
 
     d0, f0, g0 = draw()
     static_depth, static_feat, static_grad = d0.requires_grad_(True), f0.requires_grad_(True), g0
-    stream = torch.cuda.Stream(device)
-    stream.wait_stream(torch.cuda.current_stream(device))
-    with torch.cuda.stream(stream):
-        for _ in range(3):
-            pool(static_depth, static_feat, static_grad, plan, True)
-    torch.cuda.current_stream(device).wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, stream=stream):
-        static_out = pool(static_depth, static_feat, static_grad, plan, True)
+    graph, static_out = captured(device, static_depth, static_feat, static_grad, plan, True)
     depth, feat, grad = draw()
     with torch.no_grad():
         static_depth.copy_(depth)

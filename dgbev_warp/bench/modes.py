@@ -15,6 +15,8 @@ when its work is done, so latency and throughput are the same measurement there.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import statistics
 import time
 import typing
@@ -147,23 +149,20 @@ def capture(fn: Callable[[], object], device: torch.device, warmup: int = 3,
     return Captured(graph, out, peak.mb)
 
 
-class _GcOff:
+@contextlib.contextmanager
+def _gc_off():
     """Python's cycle collector off inside the block (a collection during a capture can free objects whose CUDA
     resources are released by capture-unsafe calls)."""
-
-    def __enter__(self):
-        import gc
-        self.was = gc.isenabled()
-        gc.disable()
-
-    def __exit__(self, *exc):
-        import gc
-        if self.was:
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
             gc.enable()
-        return False
 
 
-CAPTURE_TRIES = (("global", None), ("relaxed", None), ("global, gc off", _GcOff))
+CAPTURE_TRIES = (("global", None), ("relaxed", None), ("global, gc off", _gc_off))
 
 
 def raise_site(e: BaseException, frames: int = 3) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 
+from dgbev_warp.graph_modes import exporting
 from dgbev_warp.ops.pool_plan import PoolPlan
 
 
@@ -38,10 +39,7 @@ def prepare_outside_trace(plan: PoolPlan, depth, feat) -> None:
     backward = _needs_backward(depth, feat)
     missing = plan.unprepared(backward=backward)
     if missing:
-        # (non-strict export runs this Python under fake tensors, through torch.compiler.disable; inside dynamo --
-        # torch.compile or a strict export -- the disable below is a graph break, and before torch 2.14 dynamo
-        # answers is_exporting() with True under torch.compile too, so it is not asked there)
-        if torch.compiler.is_exporting() and not torch.compiler.is_dynamo_compiling():
+        if exporting():  # (export traces through the torch.compiler.disable below)
             raise RuntimeError(f"plan: bev_pool is being exported by torch.export, but the plan still needs "
                                f"{', '.join(missing)} (host reads, which an exported graph "
                                f"cannot hold): call plan.prepare(backward={backward}) before torch.export.export (the "

@@ -19,6 +19,8 @@ from typing import Iterable, Sequence
 
 import torch
 
+from dgbev_warp.graph_modes import exporting
+
 _INT32_MAX = 2**31 - 1
 POOL_FLOATS = (torch.float16, torch.bfloat16, torch.float32, torch.float64)  # what the pooling ops take
 
@@ -189,10 +191,7 @@ def refuse_trace(builder: str) -> None:
     ``torch.export``: refused. A plan's sizes and order come from the values of its inputs, which a trace would fix
     at the traced call's, so a replay with other cameras would pool with the trace-time plan without a word (and
     ``torch.export`` cannot hold the sizes at all)."""
-    # (inside dynamo, torch.compile's tracer, is_exporting() is not asked: before torch 2.14 dynamo answers it with
-    # True under torch.compile too; a non-strict torch.export runs this Python outside dynamo)
-    exporting = torch.compiler.is_exporting() and not torch.compiler.is_dynamo_compiling()
-    recorder = "torch.jit.trace" if torch.jit.is_tracing() else "torch.export" if exporting else None
+    recorder = "torch.jit.trace" if torch.jit.is_tracing() else "torch.export" if exporting() else None
     if recorder is not None:
         raise RuntimeError(
             f"{builder} cannot be recorded by {recorder}: the plan's sizes and order depend on the values of its "
