@@ -123,32 +123,59 @@ def test_plan_passed_in(device):
         vt(depth[:1], ctx[:1], K[:1], E[:1], A[:1], bev_aug[:1], plan=plan)
 
 
-def test_plan_kind_by_device_and_override(monkeypatch):
+def test_plan_kind_by_reuse_and_override(monkeypatch):
     from dgbev_warp.model.view_transform import plan_kind
     from dgbev_warp.ops.frustum_plan import FrustumPlan
     from dgbev_warp.ops.pool_plan import PoolPlan
 
     monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
-    assert plan_kind("warp", torch.device("cuda")) == "sorted" == plan_kind("warp", torch.device("cpu"))
-    assert plan_kind("torch", torch.device("cuda")) == "sorted"
+    assert plan_kind("warp") == "frustum" and plan_kind("warp", reused=True) == "sorted"
+    assert plan_kind("torch") == "sorted" == plan_kind("torch", reused=True)
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "frustum")
-    assert plan_kind("warp", torch.device("cpu")) == "frustum" and plan_kind("torch", torch.device("cpu")) == "sorted"
+    assert plan_kind("warp") == "frustum" == plan_kind("warp", reused=True) and plan_kind("torch") == "sorted"
     vt = ViewTransform(GRID, BINS)
     K, E, A, bev_aug = rig()
     assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), FrustumPlan)
+    assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), FrustumPlan) and vt.plan_upgrades == 0
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "sorted")
+    assert plan_kind("warp") == "sorted" == plan_kind("warp", reused=True)
     vt.clear_cache()
     assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), PoolPlan)
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "fast")
     with pytest.raises(ValueError, match="DGBEV_WARP_POOL_PLAN must be one of"):
-        plan_kind("warp", torch.device("cpu"))
+        plan_kind("warp")
+
+
+def test_auto_plans_new_cameras_by_frustum_and_repeated_cameras_by_sorting(device, monkeypatch):
+    """``auto``: a frustum plan for cameras seen once (a training step's), replaced by a sorted plan when the same
+    cameras come back (by value, or promised with ``fixed_cameras``), which is then kept; new cameras start over.
+    Each plan pools as the torch reference does."""
+    from dgbev_warp.ops.frustum_plan import FrustumPlan
+    from dgbev_warp.ops.pool_plan import PoolPlan
+
+    monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
+    K, E, A, bev_aug = rig(device=device)
+    vt = ViewTransform(GRID, BINS, backend="warp").to(device)
+    ref = ViewTransform(GRID, BINS, backend="torch").to(device)
+    g = torch.Generator(device="cpu").manual_seed(3)
+    depth = torch.rand(2, 2, 16, 4, 11, generator=g).softmax(2).to(device)
+    ctx = torch.randn(2, 2, 4, 11, 4, generator=g).to(device)
+    kinds = []
+    for cams, fixed in (((K, E, A, bev_aug), False), ((K.clone(), E, A, bev_aug), False),
+                        ((K, E, A, bev_aug), True), ((K * 1.1, E, A, bev_aug), False), ((K * 1.1, E, A, bev_aug), True)):
+        plan = vt.plan(*cams, (4, 11), fixed_cameras=fixed)
+        kinds.append(type(plan))
+        torch.testing.assert_close(vt(depth, ctx, *cams, plan=plan), ref(depth, ctx, *cams), rtol=1e-5, atol=1e-5)
+    assert kinds == [FrustumPlan, PoolPlan, PoolPlan, FrustumPlan, PoolPlan]
+    assert vt.plan(K * 1.1, E, A, bev_aug, (4, 11)).unprepared(backward=True) == []  # prepared when it replaced
+    assert (vt.plan_builds, vt.plan_upgrades) == (2, 2)
 
 
 def test_a_new_plan_is_prepared_before_the_pooling(device, monkeypatch):
     """The view transform builds a new Warp plan's derived arrays (the host reads of a first pooling call) where it
     builds the plan, before the detector queues its backbone: the pooling that follows reads nothing back. Under
     no_grad the backward's arrays are left out."""
-    monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
+    monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "sorted")  # (a sorted plan: the kind with derived arrays)
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="warp").to(device)
     plan = vt.plan(K, E, A, bev_aug, (4, 11))

@@ -7,7 +7,8 @@ Convention:
     the augmented ego frame (after ``bev_aug``) and are pooled into ``grid``. Depth is ``[B, N, D, fH, fW]`` (already
     softmaxed), context ``[B, N, fH, fW, C]``, BEV ``[B, C, Y, X]``.
 
-Plans: see :func:`plan_kind` (a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` unless ``DGBEV_WARP_POOL_PLAN=frustum``).
+Plans: see :func:`plan_kind` (on the Warp backend a :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for new cameras,
+replaced by a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` once the cameras repeat).
 
 Plan caching: building the pooling plan (sorting voxel indices) is the camera-only part. The plan of the
 last call is reused when the camera tensors (intrinsics, sensor2ego, img_aug, bev_aug, depth_scale) hold the same
@@ -35,9 +36,8 @@ def _ops():
     from dgbev_warp.ops.frustum_plan import build_frustum_plan
     from dgbev_warp.ops.pool_plan import build_pool_plan
 
-    def build(geometry, grid, backend):
-        return (build_frustum_plan if plan_kind(backend, geometry.device) == "frustum" else build_pool_plan)(
-            geometry, grid)
+    def build(geometry, grid, backend, reused=False):
+        return (build_frustum_plan if plan_kind(backend, reused) == "frustum" else build_pool_plan)(geometry, grid)
 
     return frustum_points, build, bev_pool
 
@@ -45,19 +45,25 @@ def _ops():
 PLAN_KINDS = ("auto", "sorted", "frustum")
 
 
-def plan_kind(backend: str, device: torch.device) -> str:
-    """Which plan the view transform builds: ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`) by default,
-    on every device: its run kernels are faster than the frustum plan's, while a frustum plan is built without a host
-    read and with far fewer launches; which makes lyft2nus training faster depends on the plan build's host time
-    (``docs/benchmarks.md``, "Training throughput"). ``DGBEV_WARP_POOL_PLAN=frustum``
-    selects :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for the Warp backend (``sorted`` / ``auto``: the
-    default); the benchmarks compare the two with it."""
+def plan_kind(backend: str, reused: bool = False) -> str:
+    """Which plan the view transform builds: ``"frustum"`` (:class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`) or
+    ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`); ``reused``: for cameras whose plan is being used a
+    second time (the cache hit).
+
+    On the Warp backend ``DGBEV_WARP_POOL_PLAN`` decides: ``auto`` (the default) builds a frustum plan for new
+    cameras — a training step's augmented cameras, whose plan serves one forward and backward: it is built without a
+    host read in a fraction of a sorted plan's time, which outweighs its slower kernels (``docs/benchmarks.md``,
+    "BEV pooling") — and a sorted plan once the cameras repeat (evaluation of a fixed rig, ``fixed_cameras=True``):
+    its kernels are about twice as fast and its build is paid once. ``frustum`` / ``sorted`` force one kind. The
+    torch backend always builds a sorted plan (its reference pooling)."""
     if backend != "warp":
         return "sorted"
     forced = os.environ.get("DGBEV_WARP_POOL_PLAN", "auto")
     if forced not in PLAN_KINDS:
         raise ValueError(f"DGBEV_WARP_POOL_PLAN must be one of {PLAN_KINDS}, got {forced!r}")
-    return "frustum" if forced == "frustum" else "sorted"
+    if forced == "auto":
+        return "sorted" if reused else "frustum"
+    return forced
 
 
 def depth_bin_values(depth_bins: tuple[float, float, float]) -> torch.Tensor:
@@ -80,14 +86,16 @@ class ViewTransform(nn.Module):
         self._cache_key = None  # (feat_size, device, backend)
         self._cache_cams = None  # tuple of detached clones of the camera tensors
         self._cache_plan = None
-        self.plan_builds = 0  # number of plans built (observable cache behaviour)
+        self._cache_kind = None  # plan_kind of the cached plan
+        self.plan_builds = 0  # number of plans built for new cameras (observable cache behaviour)
+        self.plan_upgrades = 0  # cached frustum plans replaced by a sorted plan when their cameras came back
 
     @property
     def num_bins(self) -> int:
         return int(self.depth_values.numel())
 
     def clear_cache(self) -> None:
-        self._cache_key = self._cache_cams = self._cache_plan = None
+        self._cache_key = self._cache_cams = self._cache_plan = self._cache_kind = None
 
     def geometry(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None) -> torch.Tensor:
         """Frustum points ``[B, N, D, fH, fW, 3]`` in the augmented ego frame."""
@@ -107,17 +115,27 @@ class ViewTransform(nn.Module):
             None if depth_scale is None else depth_scale.detach(),)
         if self._cache_plan is not None and self._cache_key == key:
             if fixed_cameras or self._same_cameras(cams):
+                if self._cache_kind != plan_kind(self.backend, reused=True):  # the cameras repeat: the plan for reuse
+                    self._cache_plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size,
+                                                   depth_scale, reused=True)
+                    self.plan_upgrades += 1
                 return self._cache_plan
-        geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
-        backward = torch.is_grad_enabled()  # (a training forward: the pooling's backward arrays too)
-        with torch.no_grad():
-            plan = build_plan(geom, self.grid, self.backend)
-            prepare = getattr(plan, "prepare", None)  # a PoolPlan: the arrays its first pooling call would build
-            if prepare is not None and self.backend == "warp":  # with host reads, built here, before the caller
-                prepare(backward=backward)  # queues its image backbone, so that those reads do not wait for it
+        plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
         self.plan_builds += 1
         self._cache_key, self._cache_plan = key, plan
         self._cache_cams = tuple(None if t is None else t.clone() for t in cams)
+        return plan
+
+    def _build(self, build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, reused=False):
+        """A new plan of these cameras (see :func:`plan_kind`); its kind is kept in ``_cache_kind``."""
+        geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
+        backward = torch.is_grad_enabled()  # (a training forward: the pooling's backward arrays too)
+        with torch.no_grad():
+            plan = build_plan(geom, self.grid, self.backend, reused)
+            prepare = getattr(plan, "prepare", None)  # a PoolPlan: the arrays its first pooling call would build
+            if prepare is not None and self.backend == "warp":  # with host reads, built here, before the caller
+                prepare(backward=backward)  # queues its image backbone, so that those reads do not wait for it
+        self._cache_kind = plan_kind(self.backend, reused)
         return plan
 
     def _same_cameras(self, cams) -> bool:
