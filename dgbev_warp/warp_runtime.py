@@ -405,8 +405,10 @@ class FlatLaunch:
 
     ``template`` is an argument list as for :func:`launch` with the types the calls will pass (tensors of the right
     dtype, ``Typed`` for vector elements, any size; Python numbers for scalars); a call passes ``(dim, *args)`` in the
-    same order, the tensors contiguous and of the template's dtypes. Use from one thread (the callers keep one per
-    thread)."""
+    same order, the tensors contiguous and of the template's dtypes. A scalar that is not a plain ctypes number (a
+    Warp vector or a typed Warp scalar such as ``wp.vec4f()``) keeps its template value: a call's value in that place
+    is not read, so whatever selects such a value must be part of the launch's key (:func:`flat_launch`). Use from one
+    thread (the callers keep one per thread)."""
 
     __slots__ = ("cmd", "per", "device", "cuda", "_fallback", "cpu", "arrays", "scalars")
 
@@ -429,13 +431,12 @@ class FlatLaunch:
             self._fallback = (kernel, list(template))
             return
         self.cmd = _record(kernel, 1, list(template), warp_device(device))
-        if any(p == 0 and not plain for p, plain in zip(self.per, self.cmd._dgbev_plain)):
-            raise TypeError(f"FlatLaunch: {kernel.key}'s scalar arguments must be plain ctypes numbers")
         self.cpu = cpu_call(self.cmd)
         # per tensor argument: (index, its array struct, written in place per call, elements per kernel element)
         self.arrays = tuple((i,) + _in_place_array(self.cmd, self.cpu, i, p, template[i])
                             for i, p in enumerate(self.per) if p)
-        self.scalars = tuple(i for i, p in enumerate(self.per) if not p)
+        # the scalars written per call: the plain ctypes numbers (the others keep their recorded template values)
+        self.scalars = tuple(i for i, p in enumerate(self.per) if not p and self.cmd._dgbev_plain[i])
 
     def __call__(self, dim: int, *args) -> None:
         if dim <= 0:

@@ -70,6 +70,13 @@ def _dot(a: wp.vec4f, b: wp.vec4f):
     return wp.dot(a, b)
 
 
+@wp.func
+def _depth_at(p: int, ray: int, D: int, HW: int):
+    # the depth entry of point p (bin p - ray*D of ray's pixel): depth[(b*N + n) * D + d, hw]
+    bn = ray // HW
+    return (bn * D + (p - ray * D)) * HW + (ray - bn * HW)
+
+
 @wp.kernel
 def frustum_fwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
@@ -83,25 +90,74 @@ def frustum_fwd_kernel(
     zero: Any,
     out: wp.array(dtype=Any),  # [n_cells * per], every element written
 ):
-    # one thread per (cell, row element): the cell's runs in order, each run's depths summed, times its feature row
+    # one thread per (cell, row element): the cell's runs in order, each run's depths summed, times its feature row.
+    # Four points per trip: their depths and feature rows are loaded before any is used (eight loads in flight
+    # instead of a chain of dependent ones), then added in point order as one point per trip would.
     tid = wp.tid()
     c = tid // per
     q = tid - c * per
     acc = zero
     w = wzero
+    f = zero  # the feature row of the run being summed
     prev = int(-1)
-    for o in range(cell_start[c], cell_start[c + 1]):
+    o = cell_start[c]
+    end = cell_start[c + 1]
+    while o + 4 <= end:
+        p0 = order[o]
+        p1 = order[o + 1]
+        p2 = order[o + 2]
+        p3 = order[o + 3]
+        r0 = p0 // D
+        r1 = p1 // D
+        r2 = p2 // D
+        r3 = p3 // D
+        v0 = type(wzero)(depth[_depth_at(p0, r0, D, HW)])
+        v1 = type(wzero)(depth[_depth_at(p1, r1, D, HW)])
+        v2 = type(wzero)(depth[_depth_at(p2, r2, D, HW)])
+        v3 = type(wzero)(depth[_depth_at(p3, r3, D, HW)])
+        f0 = type(zero)(feat[r0 * per + q])
+        f1 = type(zero)(feat[r1 * per + q])
+        f2 = type(zero)(feat[r2 * per + q])
+        f3 = type(zero)(feat[r3 * per + q])
+        if r0 != prev:
+            if prev >= 0:
+                acc += f * w
+            w = wzero
+            prev = r0
+            f = f0
+        w += v0
+        if r1 != prev:
+            acc += f * w
+            w = wzero
+            prev = r1
+            f = f1
+        w += v1
+        if r2 != prev:
+            acc += f * w
+            w = wzero
+            prev = r2
+            f = f2
+        w += v2
+        if r3 != prev:
+            acc += f * w
+            w = wzero
+            prev = r3
+            f = f3
+        w += v3
+        o += 4
+    while o < end:
         p = order[o]
         ray = p // D
         if ray != prev:
             if prev >= 0:
-                acc += type(zero)(feat[prev * per + q]) * w
+                acc += f * w
             w = wzero
             prev = ray
-        bn = ray // HW
-        w += type(wzero)(depth[(bn * D + (p - ray * D)) * HW + (ray - bn * HW)])
+            f = type(zero)(feat[ray * per + q])
+        w += type(wzero)(depth[_depth_at(p, ray, D, HW)])
+        o += 1
     if prev >= 0:
-        acc += type(zero)(feat[prev * per + q]) * w
+        acc += f * w
     out[tid] = out.dtype(acc)
 
 

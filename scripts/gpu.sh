@@ -16,7 +16,8 @@
 #   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the op's cell orders
 #                                                 # (pool_sweep --orders, B = 8, 1), the drop-in's kernels
 #                                                 # (pool_sweep --dropin), then train-throughput (again with
-#                                                 # train.prefetch=off, and with DGBEV_WARP_POOL_PLAN=frustum):
+#                                                 # train.prefetch=off, and with DGBEV_WARP_POOL_PLAN=sorted;
+#                                                 # MEASURE_SWEEPS=0 / MEASURE_PREFETCH_OFF=0 leave stages out):
 #                                                 # one call (about 8 min with its builds) -> measure.tar.gz, packed
 #                                                 # again after each stage (a call stopped by its limit keeps them)
 #   bash scripts/gpu.sh table1 [ARGS]             # python train/run.py --table1 --scale gpu      -> table1.txt
@@ -172,21 +173,24 @@ measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, 
     (cd "$dir" && tar czf "$(cd "$out" && pwd)/measure.tar.gz" ./*) && echo "packed $out/measure.tar.gz: $(ls "$dir" | tr '\n' ' ')"
   }
   pack
-  for b in 8 1; do  # the op's schedules in plan order and in its locality order, kernel only
-    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --orders 2>&1 | tee -a "$dir/order_sweep.txt"
-  done
-  pack
-  for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
-    timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
-  done
-  pack
+  if [ "${MEASURE_SWEEPS:-1}" = 1 ]; then  # (MEASURE_SWEEPS=0: leave the kernel sweeps out)
+    for b in 8 1; do  # the op's schedules in plan order and in its locality order, kernel only
+      timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --orders 2>&1 | tee -a "$dir/order_sweep.txt"
+    done
+    pack
+    for b in 8 1; do  # the drop-in's forward kernels against BEVDet's, kernel only
+      timeout 60 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --dropin 2>&1 | tee -a "$dir/dropin_sweep.txt"
+    done
+    pack
+  fi
   OUT=$dir T_TRAIN=${T_TRAIN:-200} bash "$0" train-throughput
   pack
-  # the same without the prefetch thread: what the thread's placement in the step is worth
-  OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_prefetch_off bash "$0" train-throughput --set train.prefetch=off
-  pack
-  # and with the frustum plan (no host read in the pooling's plan), against the default PoolPlan above
-  DGBEV_WARP_POOL_PLAN=frustum OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_frustum bash "$0" train-throughput
+  if [ "${MEASURE_PREFETCH_OFF:-1}" = 1 ]; then  # without the prefetch thread: what its placement in the step is worth
+    OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_prefetch_off bash "$0" train-throughput --set train.prefetch=off
+    pack
+  fi
+  # and with a sorted plan (PoolPlan) for every step's new cameras, against the default above (a FrustumPlan)
+  DGBEV_WARP_POOL_PLAN=sorted OUT=$dir T_TRAIN=${T_TRAIN:-200} NAME=train_throughput_sorted bash "$0" train-throughput
   grep -A14 "^host syncs" "$dir/train_profile.txt" 2>/dev/null | head -40
   pack
   ;;

@@ -123,37 +123,45 @@ def test_plan_passed_in(device):
         vt(depth[:1], ctx[:1], K[:1], E[:1], A[:1], bev_aug[:1], plan=plan)
 
 
-def test_plan_kind_by_reuse_and_override(monkeypatch):
+def test_plan_kind_by_device_reuse_and_override(monkeypatch):
     from dgbev_warp.model.view_transform import plan_kind
     from dgbev_warp.ops.frustum_plan import FrustumPlan
     from dgbev_warp.ops.pool_plan import PoolPlan
 
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
     monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
-    assert plan_kind("warp") == "frustum" and plan_kind("warp", reused=True) == "sorted"
-    assert plan_kind("torch") == "sorted" == plan_kind("torch", reused=True)
+    assert plan_kind("warp", cuda) == "frustum" and plan_kind("warp", cuda, reused=True) == "sorted"
+    assert plan_kind("warp", cpu) == "sorted" == plan_kind("warp", cpu, reused=True)
+    assert plan_kind("torch", cuda) == "sorted" == plan_kind("torch", cuda, reused=True)
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "frustum")
-    assert plan_kind("warp") == "frustum" == plan_kind("warp", reused=True) and plan_kind("torch") == "sorted"
+    assert plan_kind("warp", cpu) == "frustum" == plan_kind("warp", cuda, reused=True)
+    assert plan_kind("torch", cpu) == "sorted"
     vt = ViewTransform(GRID, BINS)
     K, E, A, bev_aug = rig()
     assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), FrustumPlan)
     assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), FrustumPlan) and vt.plan_upgrades == 0
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "sorted")
-    assert plan_kind("warp") == "sorted" == plan_kind("warp", reused=True)
+    assert plan_kind("warp", cuda) == "sorted" == plan_kind("warp", cuda, reused=True)
     vt.clear_cache()
     assert isinstance(vt.plan(K, E, A, bev_aug, (4, 11)), PoolPlan)
     monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "fast")
     with pytest.raises(ValueError, match="DGBEV_WARP_POOL_PLAN must be one of"):
-        plan_kind("warp")
+        plan_kind("warp", cpu)
 
 
 def test_auto_plans_new_cameras_by_frustum_and_repeated_cameras_by_sorting(device, monkeypatch):
-    """``auto``: a frustum plan for cameras seen once (a training step's), replaced by a sorted plan when the same
+    """``auto`` on CUDA: a frustum plan for cameras seen once (a training step's), replaced by a sorted plan when the same
     cameras come back (by value, or promised with ``fixed_cameras``), which is then kept; new cameras start over.
     Each plan pools as the torch reference does."""
     from dgbev_warp.ops.frustum_plan import FrustumPlan
     from dgbev_warp.ops.pool_plan import PoolPlan
 
+    import dgbev_warp.model.view_transform as vt_module
+
     monkeypatch.delenv("DGBEV_WARP_POOL_PLAN", raising=False)
+    if device.type != "cuda":  # (auto's CUDA choice, made on this device: the rule itself is the test above)
+        real = vt_module.plan_kind
+        monkeypatch.setattr(vt_module, "plan_kind", lambda b, d, reused=False: real(b, torch.device("cuda"), reused))
     K, E, A, bev_aug = rig(device=device)
     vt = ViewTransform(GRID, BINS, backend="warp").to(device)
     ref = ViewTransform(GRID, BINS, backend="torch").to(device)

@@ -155,7 +155,7 @@ def test_plan_builders_inside_a_trace_are_refused(device):
 
 def test_a_traced_detector_is_refused_at_its_plan_build():
     """What a user who traces the whole model meets: the view transform builds its plan from the cameras each call,
-    so the trace is refused there, naming the builder (on every device the model's default plan is a PoolPlan)."""
+    so the trace is refused there, naming the builder (on the CPU the model builds PoolPlans)."""
     from test_model_detector import batch, tiny
 
     from dgbev_warp.model.detector import BEVDepthDetector

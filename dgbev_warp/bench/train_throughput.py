@@ -106,7 +106,7 @@ def measure(cfg, out_dir: Path, steps: int, warmup: int, profile_to: Path | None
                     + "".join(f"  {n:g}  {site}\n" for site, n in syncs.items()) + "\n")
     from ..model.view_transform import plan_kind
 
-    return {"backend": cfg.model.ops_backend, "pool_plan": plan_kind(cfg.model.ops_backend),
+    return {"backend": cfg.model.ops_backend, "pool_plan": plan_kind(cfg.model.ops_backend, torch.device(trainer.device)),
             "steps": steps, "batch_size": cfg.train.batch_size,
             "seconds": dt, "samples_per_s": steps * cfg.train.batch_size / dt, "peak_gib": peak,
             "windows_samples_per_s": [steps * cfg.train.batch_size / w for w in window_s],

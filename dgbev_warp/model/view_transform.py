@@ -7,8 +7,8 @@ Convention:
     the augmented ego frame (after ``bev_aug``) and are pooled into ``grid``. Depth is ``[B, N, D, fH, fW]`` (already
     softmaxed), context ``[B, N, fH, fW, C]``, BEV ``[B, C, Y, X]``.
 
-Plans: see :func:`plan_kind` (on the Warp backend a :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for new cameras,
-replaced by a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` once the cameras repeat).
+Plans: see :func:`plan_kind` (on the Warp backend on CUDA a :class:`~dgbev_warp.ops.frustum_plan.FrustumPlan` for new
+cameras, replaced by a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` once the cameras repeat; on the CPU a ``PoolPlan``).
 
 Plan caching: building the pooling plan (sorting voxel indices) is the camera-only part. The plan of the
 last call is reused when the camera tensors (intrinsics, sensor2ego, img_aug, bev_aug, depth_scale) hold the same
@@ -37,7 +37,8 @@ def _ops():
     from dgbev_warp.ops.pool_plan import build_pool_plan
 
     def build(geometry, grid, backend, reused=False):
-        return (build_frustum_plan if plan_kind(backend, reused) == "frustum" else build_pool_plan)(geometry, grid)
+        kind = plan_kind(backend, geometry.device, reused)
+        return (build_frustum_plan if kind == "frustum" else build_pool_plan)(geometry, grid)
 
     return frustum_points, build, bev_pool
 
@@ -45,16 +46,18 @@ def _ops():
 PLAN_KINDS = ("auto", "sorted", "frustum")
 
 
-def plan_kind(backend: str, reused: bool = False) -> str:
-    """Which plan the view transform builds: ``"frustum"`` (:class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`) or
-    ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`); ``reused``: for cameras whose plan is being used a
-    second time (the cache hit).
+def plan_kind(backend: str, device: torch.device, reused: bool = False) -> str:
+    """Which plan the view transform builds on ``device``: ``"frustum"``
+    (:class:`~dgbev_warp.ops.frustum_plan.FrustumPlan`) or ``"sorted"`` (:class:`~dgbev_warp.ops.pool_plan.PoolPlan`);
+    ``reused``: for cameras whose plan is being used a second time (the cache hit).
 
-    On the Warp backend ``DGBEV_WARP_POOL_PLAN`` decides: ``auto`` (the default) builds a frustum plan for new
-    cameras — a training step's augmented cameras, whose plan serves one forward and backward: it is built without a
-    host read in a fraction of a sorted plan's time, which outweighs its slower kernels (``docs/benchmarks.md``,
-    "BEV pooling") — and a sorted plan once the cameras repeat (evaluation of a fixed rig, ``fixed_cameras=True``):
-    its kernels are about twice as fast and its build is paid once. ``frustum`` / ``sorted`` force one kind. The
+    On the Warp backend ``DGBEV_WARP_POOL_PLAN`` decides: ``auto`` (the default) builds, on CUDA, a frustum plan for
+    new cameras — a training step's augmented cameras, whose plan serves one forward and backward: it is built
+    without a host read in a fraction of a sorted plan's time, which outweighs its slower kernels
+    (``docs/benchmarks.md``, "BEV pooling") — and a sorted plan once the cameras repeat (evaluation of a fixed rig,
+    ``fixed_cameras=True``): its kernels are about twice as fast and its build is paid once. On the CPU ``auto``
+    builds sorted plans (a frustum plan's gain there is within the noise of the CPU training measurement, and the
+    CPU-scale tables were trained with sorted plans). ``frustum`` / ``sorted`` force one kind on every device. The
     torch backend always builds a sorted plan (its reference pooling)."""
     if backend != "warp":
         return "sorted"
@@ -62,7 +65,7 @@ def plan_kind(backend: str, reused: bool = False) -> str:
     if forced not in PLAN_KINDS:
         raise ValueError(f"DGBEV_WARP_POOL_PLAN must be one of {PLAN_KINDS}, got {forced!r}")
     if forced == "auto":
-        return "sorted" if reused else "frustum"
+        return "sorted" if reused or torch.device(device).type != "cuda" else "frustum"
     return forced
 
 
@@ -115,7 +118,7 @@ class ViewTransform(nn.Module):
             None if depth_scale is None else depth_scale.detach(),)
         if self._cache_plan is not None and self._cache_key == key:
             if fixed_cameras or self._same_cameras(cams):
-                if self._cache_kind != plan_kind(self.backend, reused=True):  # the cameras repeat: the plan for reuse
+                if self._cache_kind != plan_kind(self.backend, intrinsics.device, reused=True):  # the cameras repeat: the plan for reuse
                     self._cache_plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size,
                                                    depth_scale, reused=True)
                     self.plan_upgrades += 1
@@ -135,7 +138,7 @@ class ViewTransform(nn.Module):
             prepare = getattr(plan, "prepare", None)  # a PoolPlan: the arrays its first pooling call would build
             if prepare is not None and self.backend == "warp":  # with host reads, built here, before the caller
                 prepare(backward=backward)  # queues its image backbone, so that those reads do not wait for it
-        self._cache_kind = plan_kind(self.backend, reused)
+        self._cache_kind = plan_kind(self.backend, intrinsics.device, reused)
         return plan
 
     def _same_cameras(self, cams) -> bool:

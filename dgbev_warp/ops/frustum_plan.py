@@ -37,7 +37,7 @@ from dgbev_warp.kernels.bev_pool import vec4_type
 from dgbev_warp.ops.eager_pool import EagerProgramPool, plan_of
 from dgbev_warp.ops.pool_plan import _tracked_tensors, arange_int32, check_geometry
 from dgbev_warp.ops.validate import refuse_trace
-from dgbev_warp.warp_runtime import BoundLaunch, Typed, aligned, direct_call_ok, init, launch
+from dgbev_warp.warp_runtime import Typed, aligned, direct_call_ok, flat_launch, init, launch
 
 __all__ = ["FrustumPlan", "build_frustum_plan"]
 
@@ -247,7 +247,10 @@ _frustum_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
 
 
 class _Program:
-    """The plan's launches for one (dtype, C, device, thread), recorded once (see ``bev_pool``'s ``_Program``)."""
+    """The plan's eager calls for one (dtype, C, device, thread): each a :class:`~dgbev_warp.warp_runtime.FlatLaunch`
+    shared by all plans of that dtype and layout, given the plan's arrays per call. Unlike a ``PoolPlan``'s programs,
+    which bind their plan's arrays once (``BoundLaunch``), nothing is recorded per plan: a frustum plan is the plan of
+    cameras that change every step, used for one forward and backward."""
 
     def __init__(self, plan: FrustumPlan, dtype: torch.dtype, C: int, device: torch.device):
         init()
@@ -256,15 +259,24 @@ class _Program:
         B, N, D, fH, fW = plan.input_shape
         self.n_cells, self.D, self.HW = plan.num_cells, D, fH * fW
         self.per, self.v4, self.zero, self.wzero = _layout(dtype, C)
-        self._bwd = None
         self.empty = C == 0
         if self.empty:
             return
-        stub = torch.empty(0, dtype=dtype, device=device)
-        rows = 4 if self.v4 is not None else 1
-        self.fwd = BoundLaunch(K.frustum_fwd_kernel, self.n_cells * self.per,
-                               [stub, _rows(stub, self.v4), plan._order, plan._cell_start, D, self.HW, self.per,
-                                self.wzero, self.zero, _rows(stub, self.v4)], device, {0: 1, 1: rows, 9: rows})
+        self.key = (dtype, self.v4 is not None)  # (what fixes the launches' signatures and their zeros)
+
+    def _template(self, kernel):
+        """The argument list of ``kernel``'s shared :class:`FlatLaunch` (empty tensors of this program's types)."""
+        stub = torch.empty(0, dtype=self.dtype, device=self.device)
+        idx = torch.empty(0, dtype=torch.int32, device=self.device)
+        if kernel is K.frustum_fwd_kernel:
+            return [stub, _rows(stub, self.v4), idx, idx, 0, 0, 0, self.wzero, self.zero, _rows(stub, self.v4)]
+        return [_rows(stub, self.v4), stub, _rows(stub, self.v4), idx, 0, 0, 0, 0, 0, self.wzero, self.zero, stub,
+                _rows(stub, self.v4)]
+
+    def _launch(self, kernel):
+        """``kernel``'s launch, shared by every plan of this dtype and layout on this device and thread (a plan's
+        arrays are passed per call: a new plan each training step records nothing)."""
+        return flat_launch(kernel, lambda: self._template(kernel), self.device, self.key)
 
     @property
     def plan(self) -> FrustumPlan:
@@ -274,7 +286,10 @@ class _Program:
     def forward(self, depth, feat):
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         if not self.empty:
-            self.fwd(depth, aligned(feat), out)
+            plan = self.plan
+            self._launch(K.frustum_fwd_kernel)(
+                self.n_cells * self.per, depth, aligned(feat), plan._order, plan._cell_start, self.D,
+                self.HW, self.per, None, None, out)
         return out
 
     def backward_of(self, grad, depth, feat, need_depth: bool, need_feat: bool):
@@ -287,18 +302,14 @@ class _Program:
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
             return _bwd_impl(grad_out, depth, feat, self.plan._keys, need_depth, need_feat)
-        if self._bwd is None:
-            stub = torch.empty(0, dtype=self.dtype, device=self.device)
-            rows = 4 if self.v4 is not None else 1
-            P = self.plan._keys.shape[0]
-            nf = (self.plan.input_shape[0] * self.plan.input_shape[1] * self.HW) * self.per
-            self._bwd = BoundLaunch(K.frustum_bwd_kernel, P + nf,
-                                    [_rows(stub, self.v4), stub, _rows(stub, self.v4), self.plan._keys, self.D,
-                                     self.HW, self.per, self.n_cells, P, self.wzero, self.zero, stub,
-                                     _rows(stub, self.v4)], self.device, {0: rows, 1: 1, 2: rows, 11: 1, 12: rows})
+        plan = self.plan
         grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
-        self._bwd(grad_out, depth, feat, grad_depth, grad_feat)
+        P = plan._keys.shape[0]
+        nf = (plan.input_shape[0] * plan.input_shape[1] * self.HW) * self.per
+        self._launch(K.frustum_bwd_kernel)(
+            P + nf, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per,
+            self.n_cells, P, None, None, grad_depth, grad_feat)
         return grad_depth, grad_feat
 
 
