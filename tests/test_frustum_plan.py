@@ -54,6 +54,37 @@ def test_matches_the_geometry_reference(device, C, dtype, grid):
     assert err(bev_pool(depth, feat, plan, backend="torch"), ref) < TOL[dtype]
 
 
+@pytest.mark.parametrize("C,dtype", [(8, torch.float64), (4, torch.float32), (3, torch.float64)],
+                         ids=["vec4-fp64", "vec4-fp32", "scalar-fp64"])
+@pytest.mark.parametrize("seed", range(3))
+def test_crowded_cells_of_rays_match_the_geometry_reference(device, C, dtype, seed):
+    """Rays through a 2 x 2 grid of large cells: tens of points per cell, in runs of every length (the forward kernel
+    takes four points a trip, so a run may start at any place of a trip and span several), some rays leaving the grid
+    mid-way. Forward and both gradients against the geometry reference."""
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    grid = BEVGrid((-2.0, 2.0, 2.0), (-2.0, 2.0, 2.0), (-1.0, 1.0, 2.0))
+    B, N, D, fH, fW = 2, 2, 13, 3, 5
+    ang = torch.rand(B, N, 1, fH, fW, generator=g) * 6.2832
+    steps = torch.rand(B, N, D, fH, fW, generator=g) * 0.4 + 0.05  # uneven bins: runs of uneven length
+    t = steps.cumsum(2) - 0.2  # [B, N, D, fH, fW], along each ray (a few bins behind the origin)
+    start = (torch.rand(B, N, 1, fH, fW, 2, generator=g) - 0.5) * 1.5
+    xy = start + t[..., None] * torch.stack([ang.cos(), ang.sin()], -1)
+    geom = torch.cat([xy, torch.zeros_like(t)[..., None]], -1).to(device)  # [B, N, D, fH, fW, 3]
+    plan = build_frustum_plan(geom, grid)
+    counts = plan._cell_start.diff()
+    assert int(counts.max()) >= 12 and int((counts >= 5).sum()) >= 6  # (crowded: the four-point trips are taken)
+    depth = torch.rand(B, N, D, fH, fW, generator=g).to(device, dtype).requires_grad_(True)
+    feat = torch.randn(B, N, fH, fW, C, generator=g).to(device, dtype).requires_grad_(True)
+    out = bev_pool(depth, feat, plan)
+    d64, f64 = depth.detach().double().requires_grad_(True), feat.detach().double().requires_grad_(True)
+    ref = bev_pool_reference(d64, f64, geom.double(), grid)
+    assert err(out, ref) < TOL[dtype]
+    up = torch.randn(ref.shape, generator=g).to(device, torch.float64)
+    gd, gf = torch.autograd.grad(out, (depth, feat), up.to(dtype))
+    rgd, rgf = torch.autograd.grad(ref, (d64, f64), up)
+    assert err(gd, rgd) < TOL[dtype] * 4 and err(gf, rgf) < TOL[dtype] * 4
+
+
 def test_points_outside_get_zero_gradient_and_empty_cells_zero(device):
     depth, feat, geom = inputs(device, 8, torch.float32)
     geom[:, :, 3:] = 100.0  # bins 3.. of every ray far outside the grid
