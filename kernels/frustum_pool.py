@@ -193,8 +193,26 @@ def frustum_bwd_kernel(
             if keys[p - 1] == key:
                 return
         dot = wzero
-        for q in range(per):
-            dot += _dot(type(zero)(grad_out[key * per + q]), type(zero)(feat[ray * per + q]))
+        go = key * per
+        fo = ray * per
+        q = int(0)
+        while q + 4 <= per:  # four row elements a trip, their eight loads first, added in order
+            a0 = type(zero)(grad_out[go + q])
+            a1 = type(zero)(grad_out[go + q + 1])
+            a2 = type(zero)(grad_out[go + q + 2])
+            a3 = type(zero)(grad_out[go + q + 3])
+            b0 = type(zero)(feat[fo + q])
+            b1 = type(zero)(feat[fo + q + 1])
+            b2 = type(zero)(feat[fo + q + 2])
+            b3 = type(zero)(feat[fo + q + 3])
+            dot += _dot(a0, b0)
+            dot += _dot(a1, b1)
+            dot += _dot(a2, b2)
+            dot += _dot(a3, b3)
+            q += 4
+        while q < per:
+            dot += _dot(type(zero)(grad_out[go + q]), type(zero)(feat[fo + q]))
+            q += 1
         value = grad_depth.dtype(dot)
         dd = d
         while dd < D:
@@ -209,18 +227,73 @@ def frustum_bwd_kernel(
     q = t - ray * per
     bn = ray // HW
     hw = ray - bn * HW
+    # four bins a trip: their keys, depths and gradient rows loaded first (a bin outside the grid loads row 0 and
+    # adds nothing), then summed in bin order as one bin per trip would
     acc = zero
     w = wzero
+    r = zero  # the gradient row of the run being summed
     prev = int(-1)
-    for d in range(D):
-        key = keys[ray * D + d]
+    base = ray * D
+    dbase = bn * D * HW + hw
+    d = int(0)
+    while d + 4 <= D:
+        k0 = keys[base + d]
+        k1 = keys[base + d + 1]
+        k2 = keys[base + d + 2]
+        k3 = keys[base + d + 3]
+        v0 = type(wzero)(depth[dbase + d * HW])
+        v1 = type(wzero)(depth[dbase + (d + 1) * HW])
+        v2 = type(wzero)(depth[dbase + (d + 2) * HW])
+        v3 = type(wzero)(depth[dbase + (d + 3) * HW])
+        g0 = type(zero)(grad_out[wp.where(k0 < n_cells, k0, 0) * per + q])
+        g1 = type(zero)(grad_out[wp.where(k1 < n_cells, k1, 0) * per + q])
+        g2 = type(zero)(grad_out[wp.where(k2 < n_cells, k2, 0) * per + q])
+        g3 = type(zero)(grad_out[wp.where(k3 < n_cells, k3, 0) * per + q])
+        if k0 != prev:
+            if prev >= 0 and prev < n_cells:
+                acc += r * w
+            w = wzero
+            prev = k0
+            r = g0
+        if k0 < n_cells:
+            w += v0
+        if k1 != prev:
+            if prev < n_cells:
+                acc += r * w
+            w = wzero
+            prev = k1
+            r = g1
+        if k1 < n_cells:
+            w += v1
+        if k2 != prev:
+            if prev < n_cells:
+                acc += r * w
+            w = wzero
+            prev = k2
+            r = g2
+        if k2 < n_cells:
+            w += v2
+        if k3 != prev:
+            if prev < n_cells:
+                acc += r * w
+            w = wzero
+            prev = k3
+            r = g3
+        if k3 < n_cells:
+            w += v3
+        d += 4
+    while d < D:
+        key = keys[base + d]
         if key != prev:
             if prev >= 0 and prev < n_cells:
-                acc += type(zero)(grad_out[prev * per + q]) * w
+                acc += r * w
             w = wzero
             prev = key
+            if key < n_cells:
+                r = type(zero)(grad_out[key * per + q])
         if key < n_cells:
-            w += type(wzero)(depth[(bn * D + d) * HW + hw])
+            w += type(wzero)(depth[dbase + d * HW])
+        d += 1
     if prev >= 0 and prev < n_cells:
-        acc += type(zero)(grad_out[prev * per + q]) * w
+        acc += r * w
     grad_feat[t] = grad_feat.dtype(acc)
