@@ -175,8 +175,15 @@ def test_auto_plans_new_cameras_by_frustum_and_repeated_cameras_by_sorting(devic
         kinds.append(type(plan))
         torch.testing.assert_close(vt(depth, ctx, *cams, plan=plan), ref(depth, ctx, *cams), rtol=1e-5, atol=1e-5)
     assert kinds == [FrustumPlan, PoolPlan, PoolPlan, FrustumPlan, PoolPlan]
-    assert vt.plan(K * 1.1, E, A, bev_aug, (4, 11)).unprepared(backward=True) == []  # prepared when it replaced
-    assert (vt.plan_builds, vt.plan_upgrades) == (2, 2)
+    # a promise of fixed cameras keeps the cached plan's cameras, also when it is replaced
+    vt.clear_cache()
+    vt.plan(K, E, A, bev_aug, (4, 11))
+    plan = vt.plan(K * 1.1, E, A, bev_aug, (4, 11), fixed_cameras=True)
+    assert isinstance(plan, PoolPlan)
+    torch.testing.assert_close(vt(depth, ctx, K, E, A, bev_aug, plan=plan), ref(depth, ctx, K, E, A, bev_aug),
+                               rtol=1e-5, atol=1e-5)
+    assert vt.plan(K, E, A, bev_aug, (4, 11)) is plan and plan.unprepared(backward=True) == []  # prepared as built
+    assert (vt.plan_builds, vt.plan_upgrades) == (3, 3)
 
 
 def test_a_new_plan_is_prepared_before_the_pooling(device, monkeypatch):

@@ -118,9 +118,11 @@ class ViewTransform(nn.Module):
             None if depth_scale is None else depth_scale.detach(),)
         if self._cache_plan is not None and self._cache_key == key:
             if fixed_cameras or self._same_cameras(cams):
-                if self._cache_kind != plan_kind(self.backend, intrinsics.device, reused=True):  # the cameras repeat: the plan for reuse
-                    self._cache_plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size,
-                                                   depth_scale, reused=True)
+                if self._cache_kind != plan_kind(self.backend, intrinsics.device, reused=True):
+                    # the cameras repeat: the cached plan's cameras get the plan for reuse (with fixed_cameras those
+                    # are the cached ones, whatever was passed)
+                    K0, E0, A0, aug0, scale0 = self._cache_cams
+                    self._cache_plan = self._build(build_plan, K0, E0, A0, aug0, feat_size, scale0, reused=True)
                     self.plan_upgrades += 1
                 return self._cache_plan
         plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
