@@ -77,6 +77,25 @@ def _depth_at(p: int, ray: int, D: int, HW: int):
     return (bn * D + (p - ray * D)) * HW + (ray - bn * HW)
 
 
+_NO_LIMIT = wp.constant(2147483647)  # (every key of the forward's runs counts)
+
+
+@wp.func
+def _run_step(key: int, prev: int, limit: int, v: Any, row: Any, acc: Any, w: Any, r: Any, wzero: Any):
+    # one point of a run sum, in order: a key other than the run's closes the run (its summed depths w times its row r
+    # into acc, when its key is in [0, limit)) and starts the next one, with row `row`; v joins the run when its key is
+    # below limit. Returns (acc, w, r, prev).
+    if key != prev:
+        if prev >= 0 and prev < limit:
+            acc += r * w
+        w = wzero
+        prev = key
+        r = row
+    if key < limit:
+        w += v
+    return acc, w, r, prev
+
+
 @wp.kernel
 def frustum_fwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
@@ -119,42 +138,16 @@ def frustum_fwd_kernel(
         f1 = type(zero)(feat[r1 * per + q])
         f2 = type(zero)(feat[r2 * per + q])
         f3 = type(zero)(feat[r3 * per + q])
-        if r0 != prev:
-            if prev >= 0:
-                acc += f * w
-            w = wzero
-            prev = r0
-            f = f0
-        w += v0
-        if r1 != prev:
-            acc += f * w
-            w = wzero
-            prev = r1
-            f = f1
-        w += v1
-        if r2 != prev:
-            acc += f * w
-            w = wzero
-            prev = r2
-            f = f2
-        w += v2
-        if r3 != prev:
-            acc += f * w
-            w = wzero
-            prev = r3
-            f = f3
-        w += v3
+        acc, w, f, prev = _run_step(r0, prev, _NO_LIMIT, v0, f0, acc, w, f, wzero)
+        acc, w, f, prev = _run_step(r1, prev, _NO_LIMIT, v1, f1, acc, w, f, wzero)
+        acc, w, f, prev = _run_step(r2, prev, _NO_LIMIT, v2, f2, acc, w, f, wzero)
+        acc, w, f, prev = _run_step(r3, prev, _NO_LIMIT, v3, f3, acc, w, f, wzero)
         o += 4
     while o < end:
         p = order[o]
         ray = p // D
-        if ray != prev:
-            if prev >= 0:
-                acc += f * w
-            w = wzero
-            prev = ray
-            f = type(zero)(feat[ray * per + q])
-        w += type(wzero)(depth[_depth_at(p, ray, D, HW)])
+        acc, w, f, prev = _run_step(ray, prev, _NO_LIMIT, type(wzero)(depth[_depth_at(p, ray, D, HW)]),
+                                    type(zero)(feat[ray * per + q]), acc, w, f, wzero)
         o += 1
     if prev >= 0:
         acc += f * w
@@ -249,50 +242,15 @@ def frustum_bwd_kernel(
         g1 = type(zero)(grad_out[wp.where(k1 < n_cells, k1, 0) * per + q])
         g2 = type(zero)(grad_out[wp.where(k2 < n_cells, k2, 0) * per + q])
         g3 = type(zero)(grad_out[wp.where(k3 < n_cells, k3, 0) * per + q])
-        if k0 != prev:
-            if prev >= 0 and prev < n_cells:
-                acc += r * w
-            w = wzero
-            prev = k0
-            r = g0
-        if k0 < n_cells:
-            w += v0
-        if k1 != prev:
-            if prev < n_cells:
-                acc += r * w
-            w = wzero
-            prev = k1
-            r = g1
-        if k1 < n_cells:
-            w += v1
-        if k2 != prev:
-            if prev < n_cells:
-                acc += r * w
-            w = wzero
-            prev = k2
-            r = g2
-        if k2 < n_cells:
-            w += v2
-        if k3 != prev:
-            if prev < n_cells:
-                acc += r * w
-            w = wzero
-            prev = k3
-            r = g3
-        if k3 < n_cells:
-            w += v3
+        acc, w, r, prev = _run_step(k0, prev, n_cells, v0, g0, acc, w, r, wzero)
+        acc, w, r, prev = _run_step(k1, prev, n_cells, v1, g1, acc, w, r, wzero)
+        acc, w, r, prev = _run_step(k2, prev, n_cells, v2, g2, acc, w, r, wzero)
+        acc, w, r, prev = _run_step(k3, prev, n_cells, v3, g3, acc, w, r, wzero)
         d += 4
     while d < D:
         key = keys[base + d]
-        if key != prev:
-            if prev >= 0 and prev < n_cells:
-                acc += r * w
-            w = wzero
-            prev = key
-            if key < n_cells:
-                r = type(zero)(grad_out[key * per + q])
-        if key < n_cells:
-            w += type(wzero)(depth[dbase + d * HW])
+        acc, w, r, prev = _run_step(key, prev, n_cells, type(wzero)(depth[dbase + d * HW]),
+                                    type(zero)(grad_out[wp.where(key < n_cells, key, 0) * per + q]), acc, w, r, wzero)
         d += 1
     if prev >= 0 and prev < n_cells:
         acc += r * w

@@ -36,8 +36,7 @@ def _ops():
     from dgbev_warp.ops.frustum_plan import build_frustum_plan
     from dgbev_warp.ops.pool_plan import build_pool_plan
 
-    def build(geometry, grid, backend, reused=False):
-        kind = plan_kind(backend, geometry.device, reused)
+    def build(geometry, grid, kind: str):
         return (build_frustum_plan if kind == "frustum" else build_pool_plan)(geometry, grid)
 
     return frustum_points, build, bev_pool
@@ -118,29 +117,31 @@ class ViewTransform(nn.Module):
             None if depth_scale is None else depth_scale.detach(),)
         if self._cache_plan is not None and self._cache_key == key:
             if fixed_cameras or self._same_cameras(cams):
-                if self._cache_kind != plan_kind(self.backend, intrinsics.device, reused=True):
+                kind = plan_kind(self.backend, intrinsics.device, reused=True)
+                if self._cache_kind != kind:
                     # the cameras repeat: the cached plan's cameras get the plan for reuse (with fixed_cameras those
                     # are the cached ones, whatever was passed)
                     K0, E0, A0, aug0, scale0 = self._cache_cams
-                    self._cache_plan = self._build(build_plan, K0, E0, A0, aug0, feat_size, scale0, reused=True)
+                    self._cache_plan = self._build(build_plan, kind, K0, E0, A0, aug0, feat_size, scale0)
+                    self._cache_kind = kind
                     self.plan_upgrades += 1
                 return self._cache_plan
-        plan = self._build(build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
+        kind = plan_kind(self.backend, intrinsics.device)
+        plan = self._build(build_plan, kind, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
         self.plan_builds += 1
-        self._cache_key, self._cache_plan = key, plan
+        self._cache_key, self._cache_plan, self._cache_kind = key, plan, kind
         self._cache_cams = tuple(None if t is None else t.clone() for t in cams)
         return plan
 
-    def _build(self, build_plan, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, reused=False):
-        """A new plan of these cameras (see :func:`plan_kind`); its kind is kept in ``_cache_kind``."""
+    def _build(self, build_plan, kind: str, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale):
+        """A new plan of ``kind`` (:func:`plan_kind`) for these cameras."""
         geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
         backward = torch.is_grad_enabled()  # (a training forward: the pooling's backward arrays too)
         with torch.no_grad():
-            plan = build_plan(geom, self.grid, self.backend, reused)
+            plan = build_plan(geom, self.grid, kind)
             prepare = getattr(plan, "prepare", None)  # a PoolPlan: the arrays its first pooling call would build
             if prepare is not None and self.backend == "warp":  # with host reads, built here, before the caller
                 prepare(backward=backward)  # queues its image backbone, so that those reads do not wait for it
-        self._cache_kind = plan_kind(self.backend, intrinsics.device, reused)
         return plan
 
     def _same_cameras(self, cams) -> bool:

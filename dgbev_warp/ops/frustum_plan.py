@@ -262,7 +262,11 @@ class _Program:
         self.empty = C == 0
         if self.empty:
             return
-        self.key = (dtype, self.v4 is not None)  # (what fixes the launches' signatures and their zeros)
+        # each kernel's launch, shared by every plan of this dtype and layout on this device and thread (the plan's
+        # arrays are passed per call: a new plan each training step records nothing)
+        key = (dtype, self.v4 is not None)  # (what fixes the launches' signatures and their zeros)
+        self.fwd, self.bwd = (flat_launch(k, lambda k=k: self._template(k), device, key)
+                              for k in (K.frustum_fwd_kernel, K.frustum_bwd_kernel))
 
     def _template(self, kernel):
         """The argument list of ``kernel``'s shared :class:`FlatLaunch` (empty tensors of this program's types)."""
@@ -273,11 +277,6 @@ class _Program:
         return [_rows(stub, self.v4), stub, _rows(stub, self.v4), idx, 0, 0, 0, 0, 0, self.wzero, self.zero, stub,
                 _rows(stub, self.v4)]
 
-    def _launch(self, kernel):
-        """``kernel``'s launch, shared by every plan of this dtype and layout on this device and thread (a plan's
-        arrays are passed per call: a new plan each training step records nothing)."""
-        return flat_launch(kernel, lambda: self._template(kernel), self.device, self.key)
-
     @property
     def plan(self) -> FrustumPlan:
         """The plan this program was recorded for (held weakly, as ``bev_pool``'s programs hold theirs)."""
@@ -287,9 +286,8 @@ class _Program:
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         if not self.empty:
             plan = self.plan
-            self._launch(K.frustum_fwd_kernel)(
-                self.n_cells * self.per, depth, aligned(feat), plan._order, plan._cell_start, self.D,
-                self.HW, self.per, None, None, out)
+            self.fwd(self.n_cells * self.per, depth, aligned(feat), plan._order, plan._cell_start, self.D, self.HW,
+                     self.per, None, None, out)
         return out
 
     def backward_of(self, grad, depth, feat, need_depth: bool, need_feat: bool):
@@ -307,9 +305,8 @@ class _Program:
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
         P = plan._keys.shape[0]
         nf = (plan.input_shape[0] * plan.input_shape[1] * self.HW) * self.per
-        self._launch(K.frustum_bwd_kernel)(
-            P + nf, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per,
-            self.n_cells, P, None, None, grad_depth, grad_feat)
+        self.bwd(P + nf, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per, self.n_cells, P, None, None,
+                 grad_depth, grad_feat)
         return grad_depth, grad_feat
 
 
