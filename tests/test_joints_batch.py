@@ -195,3 +195,53 @@ def test_a_camera_that_is_not_finite_is_named_before_anything_is_uploaded(setup,
         builder.finish(dataclasses.replace(host, **{field: bad}), 16)
     builder.finish(host, 16)  # the unchanged batch still goes through
 
+
+
+def test_the_batch_warps_each_camera_from_its_own_image_whatever_the_others_sizes(setup):
+    """The batch warps every camera in one call over images packed to a common size (``pack_images``). Oracle: the
+    same warp of each camera's own, unpadded image alone, normalised as the batch is; the packed host tensor holds
+    each image at the top left and zero elsewhere. The items' images are cropped to sizes that differ in height, in
+    width and in both, so every padding branch runs."""
+    from dgbev_warp.ops.warp_perspective import warp_perspective
+    from dgbev_warp.pipeline.batch import IMAGENET_MEAN, IMAGENET_STD
+
+    cfg, dom, hooks, builder, items, _ = setup
+    cropped = []
+    for b, it in enumerate(items):
+        imgs = []
+        for n, img in enumerate(it["images"]):
+            k = b * len(it["images"]) + n
+            imgs.append(img[:, : img.shape[1] - (k % 3) * 5, : img.shape[2] - (k % 2) * 7].contiguous())
+        cropped.append({**it, "images": imgs})
+    imgs = [img for it in cropped for img in it["images"]]
+    assert len({tuple(i.shape[1:]) for i in imgs}) == 6  # heights and widths both vary
+    h_in, w_in = builder.input_hw
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255.0
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255.0
+    for seed in SEEDS[:2]:
+        host = builder.prepare(cropped, [np.random.default_rng([seed, i]) for i in range(len(cropped))])
+        batch = builder.finish(host, 16)
+        assert host.images.dtype == torch.uint8 and not host.images.is_pinned()  # (pinned only for CUDA batches)
+        for k, img in enumerate(imgs):
+            h, w = img.shape[1:]
+            assert torch.equal(host.images[k, :, :h, :w], img)
+            assert not host.images[k, :, h:].any() and not host.images[k, :, :, w:].any()
+            hom = torch.from_numpy(host.warp_mat.reshape(-1, 3, 3)[k]).float()[None]
+            alone = warp_perspective(img[None], hom, (h_in, w_in), padding="zeros")[0]
+            b, n = divmod(k, len(cropped[0]["images"]))
+            torch.testing.assert_close(batch.images[b, n], (alone - mean) / std, rtol=0, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_cuda_batch_uploads_pinned_images_and_warps_them_as_the_cpu_batch_does(setup):
+    """For a CUDA batch ``prepare`` packs the images into pinned host memory (one asynchronous upload in ``finish``);
+    the images the network gets are the CPU batch's, up to the two devices' float rounding."""
+    cfg, dom, hooks, builder, items, batches = setup
+    cuda = torch.device("cuda")
+    gpu_builder = BatchBuilder(cfg, get_rig(SOURCE), cuda, DGHooks(cfg, get_rig(SOURCE), cuda))
+    for seed, (host_cpu, batch_cpu) in zip(SEEDS[:2], batches):
+        host = gpu_builder.prepare(items, [np.random.default_rng([seed, i]) for i in range(len(items))])
+        assert host.images.is_pinned() and torch.equal(host.images, host_cpu.images)
+        batch = gpu_builder.finish(host, 16)
+        assert batch.images.device.type == "cuda"
+        torch.testing.assert_close(batch.images.cpu(), batch_cpu.images, rtol=0, atol=1e-4)

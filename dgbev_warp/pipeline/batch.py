@@ -66,6 +66,26 @@ class HostBatch:
     bev_aug: np.ndarray  # [B, 4, 4]
     gts: list[dict]
     metas: list[dict]
+    # [B * N, 3, Hmax, Wmax] uint8: every camera's stored image at the top left of a common size, zero elsewhere;
+    # in pinned memory when the batch goes to CUDA, so ``finish`` uploads it in one copy that does not hold the host
+    images: torch.Tensor | None = None
+
+
+def pack_images(images: list[torch.Tensor], pin: bool) -> torch.Tensor:
+    """``[len(images), 3, Hmax, Wmax]`` uint8: each ``[3, H, W]`` image at the top left, zero elsewhere (the warp never
+    samples there inside an image's valid region, and outside it zero is what ``padding="zeros"`` returns anyway);
+    in pinned (page-locked) host memory when ``pin``."""
+    hmax = max(i.shape[1] for i in images)
+    wmax = max(i.shape[2] for i in images)
+    out = torch.empty((len(images), 3, hmax, wmax), dtype=torch.uint8, pin_memory=pin)
+    for k, img in enumerate(images):
+        h, w = img.shape[1], img.shape[2]
+        out[k, :, :h, :w] = img
+        if w < wmax:
+            out[k, :, :h, w:] = 0
+        if h < hmax:
+            out[k, :, h:] = 0
+    return out
 
 
 class BatchBuilder:
@@ -129,7 +149,9 @@ class BatchBuilder:
             warp_mat, s2e = self.dg.perspective(K, s2e, img_aug, items, dpa_deltas)
         else:
             warp_mat = img_aug  # (read only below: finish copies both to tensors)
-        return HostBatch(items, train, img_aug, warp_mat, s2e, K, bev_aug, gts, metas)
+        # the images in one host tensor, built here (in the prefetch thread when the trainer runs one): one upload
+        images = pack_images([img for it in items for img in it["images"]], pin=self.device.type == "cuda")
+        return HostBatch(items, train, img_aug, warp_mat, s2e, K, bev_aug, gts, metas, images)
 
     def finish(self, host: HostBatch, stride: int, with_depth_targets: bool = True) -> ModelBatch:
         """The device part: the images warped in one call, the camera tensors, depth targets and DIFL labels."""
@@ -138,14 +160,10 @@ class BatchBuilder:
         items = host.items
         B, N = len(items), len(items[0]["images"])
         h_in, w_in = self.input_hw
-        # One warp over all cameras of the batch: pad to a common source size (padding is never sampled inside
-        # the valid region; outside it is zero, which is what "zeros" padding returns anyway).
-        imgs = [img for it in items for img in it["images"]]
-        hmax = max(i.shape[1] for i in imgs)
-        wmax = max(i.shape[2] for i in imgs)
-        src = torch.zeros((B * N, 3, hmax, wmax), dtype=torch.uint8, device=self.device)
-        for k, img in enumerate(imgs):
-            src[k, :, : img.shape[1], : img.shape[2]] = img.to(self.device, non_blocking=True)
+        # One warp over all cameras of the batch, from the images packed to a common size by prepare (pack_images)
+        packed = host.images if host.images is not None else pack_images(
+            [img for it in items for img in it["images"]], pin=False)
+        src = packed.to(self.device, non_blocking=True)  # [B*N, 3, Hmax, Wmax] uint8 (pinned on CUDA: asynchronous)
         t_img_aug = to_device(host.img_aug, self.device, torch.float32)  # (pinned staging on CUDA: no stream sync)
         t_warp = torch.from_numpy(host.warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
         warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
