@@ -6,7 +6,8 @@ Intrinsics stay those of the original image; ``img_aug`` carries the augmentatio
 perspective augmentation, ``bev_aug`` carries the BEV augmentation (also applied to the boxes).
 
 Two halves: :meth:`BatchBuilder.prepare` (host only: augmentation parameters from the per-item generators, DPA, the
-boxes) and :meth:`BatchBuilder.finish` (the device work: copies, the warp, depth targets). The trainer runs the next
+boxes, the images packed into one tensor, pinned for CUDA) and :meth:`BatchBuilder.finish` (the device work: one
+upload, the warp, depth targets). The trainer runs the next
 step's ``prepare`` in a background thread while the GPU works on the current step (``train.prefetch``).
 """
 from __future__ import annotations
