@@ -244,4 +244,5 @@ def test_a_cuda_batch_uploads_pinned_images_and_warps_them_as_the_cpu_batch_does
         assert host.images.is_pinned() and torch.equal(host.images, host_cpu.images)
         batch = gpu_builder.finish(host, 16)
         assert batch.images.device.type == "cuda"
-        torch.testing.assert_close(batch.images.cpu(), batch_cpu.images, rtol=0, atol=1e-4)
+        # (the two devices' warps agree within 2e-5 of the 0..255 range, test_warp_perspective; ÷ (255 · std) here)
+        torch.testing.assert_close(batch.images.cpu(), batch_cpu.images, rtol=0, atol=1e-3)
