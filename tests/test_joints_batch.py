@@ -222,6 +222,8 @@ def test_the_batch_warps_each_camera_from_its_own_image_whatever_the_others_size
         host = builder.prepare(cropped, [np.random.default_rng([seed, i]) for i in range(len(cropped))])
         batch = builder.finish(host, 16)
         assert host.images.dtype == torch.uint8 and not host.images.is_pinned()  # (pinned only for CUDA batches)
+        hmax, wmax = max(i.shape[1] for i in imgs), max(i.shape[2] for i in imgs)
+        assert host.images.shape == (len(imgs), 3, hmax, wmax)  # the common size is the largest height and width
         for k, img in enumerate(imgs):
             h, w = img.shape[1:]
             assert torch.equal(host.images[k, :, :h, :w], img)
