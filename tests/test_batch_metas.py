@@ -47,3 +47,52 @@ def test_metas_keep_each_items_token_cameras_and_ego_pose(tmp_path):
     preds = [{"centers": np.zeros((0, 3)), "sizes": np.zeros((0, 3)), "yaws": np.zeros(0), "scores": np.zeros(0),
               "labels": np.zeros(0, np.int64), "velocities": np.zeros((0, 2))} for _ in items]
     assert write_nuscenes_submission(tmp_path / "sub.json", preds, host.metas, ["car"]) is not None
+
+
+def _bad_images(items, case):
+    """``items`` with one hostile change to their images (the case's name)."""
+    items = [dict(it) for it in items]
+    imgs = list(items[1]["images"])
+    if case == "float image":
+        imgs[0] = imgs[0].float() / 255
+    elif case == "gray image":
+        imgs[0] = imgs[0][:1]
+    elif case == "HWC image":
+        imgs[0] = imgs[0].permute(1, 2, 0)
+    elif case == "empty image":
+        imgs[0] = imgs[0][:, :0]
+    elif case == "numpy image":
+        imgs[0] = imgs[0].numpy()
+    elif case == "a camera missing":
+        imgs = imgs[:-1]
+    elif case == "no images":
+        imgs = []
+    items[1]["images"] = imgs
+    return items
+
+
+def test_hostile_images_are_named_by_item_and_camera():
+    """A float, gray, HWC, empty or numpy image, an item with a camera missing or with no images: ``prepare`` refuses
+    each with a ValueError naming the item (and the camera), before anything is drawn or packed; the same items
+    unchanged pass."""
+    import pytest
+
+    cfg = apply_method(get_preset("lyft2nus"), "dgbev")
+    cfg.data.input_scale = 0.25
+    rig = get_rig("nuscenes").scaled(0.25)
+    dev = torch.device("cpu")
+    builder = BatchBuilder(cfg, rig, dev, DGHooks(cfg, rig, dev))
+    items = [_item(rig, k, np.eye(4)) for k in range(2)]
+    rngs = lambda: [np.random.default_rng([3, k]) for k in range(2)]  # noqa: E731
+    assert builder.prepare(items, rngs()).images.shape[0] == 2 * len(rig.cameras)
+    for case, match in [("float image", r"items\[1\]\['images'\]\[0\] must be a \[3, H, W\] uint8 tensor, got .*float32"),
+                        ("gray image", r"items\[1\]\['images'\]\[0\] .*got \[1, "),
+                        ("HWC image", r"items\[1\]\['images'\]\[0\] .*got \["),
+                        ("empty image", r"items\[1\]\['images'\]\[0\] .*got \[3, 0, "),
+                        ("numpy image", r"items\[1\]\['images'\]\[0\] .*got ndarray"),
+                        ("a camera missing", r"items\[1\] has 5 images, items\[0\] has 6"),
+                        ("no images", r"items\[1\]\['images'\] must be a non-empty list")]:
+        with pytest.raises(ValueError, match=match):
+            builder.prepare(_bad_images(items, case), rngs())
+    with pytest.raises(ValueError, match="at least one item"):
+        builder.prepare([], [])

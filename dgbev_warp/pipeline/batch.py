@@ -72,6 +72,29 @@ class HostBatch:
     images: torch.Tensor | None = None
 
 
+def check_item_images(items: list[dict]) -> None:
+    """``ValueError`` naming the item and camera unless every item holds the same number (≥ 1) of ``[3, H, W]``
+    uint8 image tensors (the dataset's layout; a float image would be cut to uint8 by the upload)."""
+    if not items:
+        raise ValueError("a batch needs at least one item, got none")
+    n = None
+    for b, it in enumerate(items):
+        imgs = it.get("images") if isinstance(it, dict) else None
+        if not isinstance(imgs, (list, tuple)) or not imgs:
+            raise ValueError(f"items[{b}]['images'] must be a non-empty list of [3, H, W] uint8 tensors (one per "
+                             f"camera), got {type(imgs).__name__}")
+        if n is None:
+            n = len(imgs)
+        elif len(imgs) != n:
+            raise ValueError(f"items[{b}] has {len(imgs)} images, items[0] has {n}: every item of a batch needs one "
+                             "image per camera of the rig")
+        for c, img in enumerate(imgs):
+            if (not isinstance(img, torch.Tensor) or img.dim() != 3 or img.shape[0] != 3 or img.dtype != torch.uint8
+                    or min(img.shape[1:]) < 1):
+                got = (f"{list(img.shape)} {img.dtype}" if isinstance(img, torch.Tensor) else type(img).__name__)
+                raise ValueError(f"items[{b}]['images'][{c}] must be a [3, H, W] uint8 tensor, got {got}")
+
+
 def pack_images(images: list[torch.Tensor], pin: bool) -> torch.Tensor:
     """``[len(images), 3, Hmax, Wmax]`` uint8: each ``[3, H, W]`` image at the top left, zero elsewhere (the warp never
     samples there inside an image's valid region, and outside it zero is what ``padding="zeros"`` returns anyway);
@@ -115,6 +138,7 @@ class BatchBuilder:
         """The host part of a batch: augmentation parameters (numpy, from the given generators only), DPA, BEV
         augmentation of the boxes. No device work, no global RNG: the trainer runs it for the next step in a
         background thread while the GPU works on the current one, with the same result."""
+        check_item_images(items)
         d = self.cfg.data
         B, N = len(items), len(items[0]["images"])
         rngs = list(rng) if isinstance(rng, (list, tuple)) else [rng] * B
