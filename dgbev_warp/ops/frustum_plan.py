@@ -267,6 +267,9 @@ class _Program:
         key = (dtype, self.v4 is not None)  # (what fixes the launches' signatures and their zeros)
         self.fwd, self.bwd = (flat_launch(k, lambda k=k: self._template(k), device, key)
                               for k in (K.frustum_fwd_kernel, K.frustum_bwd_kernel))
+        # the backward's threads: one per point (depth gradient), then one per (feature row, channel group)
+        self.P = plan._keys.shape[0]
+        self.bwd_dim = self.P + B * N * self.HW * self.per
 
     def _template(self, kernel):
         """The argument list of ``kernel``'s shared :class:`FlatLaunch` (empty tensors of this program's types)."""
@@ -303,10 +306,8 @@ class _Program:
         plan = self.plan
         grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
-        P = plan._keys.shape[0]
-        nf = (plan.input_shape[0] * plan.input_shape[1] * self.HW) * self.per
-        self.bwd(P + nf, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per, self.n_cells, P, None, None,
-                 grad_depth, grad_feat)
+        self.bwd(self.bwd_dim, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per, self.n_cells, self.P,
+                 None, None, grad_depth, grad_feat)
         return grad_depth, grad_feat
 
 

@@ -69,7 +69,7 @@ class HostBatch:
     metas: list[dict]
     # [B * N, 3, Hmax, Wmax] uint8: every camera's stored image at the top left of a common size, zero elsewhere;
     # in pinned memory when the batch goes to CUDA, so ``finish`` uploads it in one copy that does not hold the host
-    images: torch.Tensor | None = None
+    images: torch.Tensor
 
 
 def check_item_images(items: list[dict]) -> None:
@@ -186,9 +186,7 @@ class BatchBuilder:
         B, N = len(items), len(items[0]["images"])
         h_in, w_in = self.input_hw
         # One warp over all cameras of the batch, from the images packed to a common size by prepare (pack_images)
-        packed = host.images if host.images is not None else pack_images(
-            [img for it in items for img in it["images"]], pin=False)
-        src = packed.to(self.device, non_blocking=True)  # [B*N, 3, Hmax, Wmax] uint8 (pinned on CUDA: asynchronous)
+        src = host.images.to(self.device, non_blocking=True)  # [B*N, 3, Hmax, Wmax] uint8 (pinned on CUDA: asynchronous)
         t_img_aug = to_device(host.img_aug, self.device, torch.float32)  # (pinned staging on CUDA: no stream sync)
         t_warp = torch.from_numpy(host.warp_mat).float().reshape(B * N, 3, 3)  # float32 as before; stays on the host (no sync)
         warped = warp_perspective(src, t_warp, (h_in, w_in), padding="zeros",
