@@ -6,8 +6,10 @@ Convention:
     The frustum's points are enumerated ray by ray: ``p = ray * D + d`` with ``ray = (b*N + n) * HW + hw`` (the
     feature pixel, i.e. the row of ``feat [B*N*HW, C]``) and ``d`` the depth bin; its depth entry is
     ``depth[(b*N + n) * D + d, hw]`` of ``depth [B*N*D*HW]``. ``keys[p]`` is the point's flat BEV cell
-    ``((b*nz + iz)*ny + iy)*nx + ix``, or ``n_cells`` when it lies outside the grid. ``order`` holds the points sorted
-    by key (stable: within a cell by ray, then bin); cell ``c``'s points are ``order[cell_start[c] : cell_start[c+1]]``.
+    ``((b*nz + iz)*ny + iy)*nx + ix``, or ``n_cells`` when it lies outside the grid. ``order [2, P]`` holds the points
+    sorted by key (stable: within a cell by ray, then bin) as their ray (row 0) and their depth entry (row 1), so that
+    the forward reads them instead of dividing the point index by D and HW in every thread; cell ``c``'s points are
+    columns ``cell_start[c] : cell_start[c+1]`` of ``order``.
     A *run* is a ray's consecutive points in one cell: their depths are summed first and multiply the feature row
     once. Rows are ``per`` elements (C scalars, or C/4 four-vectors): the kernels' ``zero`` argument is the
     accumulator element (a float, or ``vec4f``), ``wzero`` the scalar accumulator (float32, or float64).
@@ -97,13 +99,26 @@ def _run_step(key: int, prev: int, limit: int, v: Any, row: Any, acc: Any, w: An
 
 
 @wp.kernel
+def frustum_order_kernel(
+    sorted_points: wp.array(dtype=wp.int64),  # [P] the point indices sorted by key (torch.sort's indices)
+    D: wp.int32,
+    HW: wp.int32,
+    order: wp.array2d(dtype=wp.int32),  # [2, P]: each sorted point's ray and depth entry
+):
+    o = wp.tid()
+    p = wp.int32(sorted_points[o])
+    ray = p // D
+    order[0, o] = ray
+    order[1, o] = _depth_at(p, ray, D, HW)
+
+
+@wp.kernel
 def frustum_fwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
     feat: wp.array(dtype=Any),  # [B*N*HW * per] rows of T or of 4-vectors of T
-    order: wp.array(dtype=wp.int32),  # [P] points sorted by cell
+    order_ray: wp.array(dtype=wp.int32),  # [P] the points sorted by cell: their rays (order[0])
+    order_depth: wp.array(dtype=wp.int32),  # [P] and their depth entries (order[1])
     cell_start: wp.array(dtype=wp.int32),  # [n_cells + 1]
-    D: wp.int32,
-    HW: wp.int32,
     per: wp.int32,
     wzero: Any,
     zero: Any,
@@ -122,18 +137,14 @@ def frustum_fwd_kernel(
     o = cell_start[c]
     end = cell_start[c + 1]
     while o + 4 <= end:
-        p0 = order[o]
-        p1 = order[o + 1]
-        p2 = order[o + 2]
-        p3 = order[o + 3]
-        r0 = p0 // D
-        r1 = p1 // D
-        r2 = p2 // D
-        r3 = p3 // D
-        v0 = type(wzero)(depth[_depth_at(p0, r0, D, HW)])
-        v1 = type(wzero)(depth[_depth_at(p1, r1, D, HW)])
-        v2 = type(wzero)(depth[_depth_at(p2, r2, D, HW)])
-        v3 = type(wzero)(depth[_depth_at(p3, r3, D, HW)])
+        r0 = order_ray[o]
+        r1 = order_ray[o + 1]
+        r2 = order_ray[o + 2]
+        r3 = order_ray[o + 3]
+        v0 = type(wzero)(depth[order_depth[o]])
+        v1 = type(wzero)(depth[order_depth[o + 1]])
+        v2 = type(wzero)(depth[order_depth[o + 2]])
+        v3 = type(wzero)(depth[order_depth[o + 3]])
         f0 = type(zero)(feat[r0 * per + q])
         f1 = type(zero)(feat[r1 * per + q])
         f2 = type(zero)(feat[r2 * per + q])
@@ -144,9 +155,8 @@ def frustum_fwd_kernel(
         acc, w, f, prev = _run_step(r3, prev, _NO_LIMIT, v3, f3, acc, w, f, wzero)
         o += 4
     while o < end:
-        p = order[o]
-        ray = p // D
-        acc, w, f, prev = _run_step(ray, prev, _NO_LIMIT, type(wzero)(depth[_depth_at(p, ray, D, HW)]),
+        ray = order_ray[o]
+        acc, w, f, prev = _run_step(ray, prev, _NO_LIMIT, type(wzero)(depth[order_depth[o]]),
                                     type(zero)(feat[ray * per + q]), acc, w, f, wzero)
         o += 1
     if prev >= 0:

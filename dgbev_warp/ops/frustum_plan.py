@@ -5,12 +5,14 @@ Convention:
     :mod:`~dgbev_warp.ops.pool_plan` (``ix = floor((x - xmin) / dx)``, a point is kept iff ``min <= p < max`` on all
     axes, NaN is outside). Points are enumerated ray by ray (``p = ray * D + d``, ``ray`` the feature pixel
     ``(b*N + n)*fH*fW + h*fW + w``); ``keys [P]`` holds each point's flat cell ``((b*nz + iz)*ny + iy)*nx + ix`` or
-    ``B*nz*ny*nx`` outside the grid, ``order [P]`` the points sorted by key (stable), ``cell_start [B*nz*ny*nx + 1]``
-    where each cell's points begin in ``order``.
+    ``B*nz*ny*nx`` outside the grid, ``order [2, P]`` the points sorted by key (stable) as their ray (row 0) and their
+    depth entry ``((b*N + n)*D + d)*fH*fW + h*fW + w`` (row 1), ``cell_start [B*nz*ny*nx + 1]`` where each cell's points
+    begin in ``order``.
 
 Unlike :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, which keeps only the points inside the grid (its size, and that
 of its runs and schedule, are read back to the host), this plan keeps every point of the frustum at a fixed size:
-building it is one Warp launch, one stable sort and one ``searchsorted`` on the device, and a call's outputs are
+building it is one Warp launch, one stable sort, one ``searchsorted`` and one Warp launch for ``order`` on the
+device, and a call's outputs are
 written in full by the kernels (no zero fill): the forward is one launch, the backward one launch for both
 gradients, and the backward of ``feat`` walks each ray in its natural order (no pixel sort). For cameras that move
 every step (training with augmentation) this is the plan to build; :func:`~dgbev_warp.ops.bev_pool.bev_pool` takes
@@ -53,7 +55,7 @@ class FrustumPlan:
     input_shape: tuple[int, int, int, int, int]  # (B, N, D, fH, fW) of the depth it was built for
     bev_shape: tuple[int, int, int, int]  # (B, nz, ny, nx)
     _keys: torch.Tensor = field(repr=False)  # [P] int32, ray order
-    _order: torch.Tensor = field(repr=False)  # [P] int32, points sorted by cell
+    _order: torch.Tensor = field(repr=False)  # [2, P] int32, points sorted by cell: ray, depth entry
     _cell_start: torch.Tensor = field(repr=False)  # [n_cells + 1] int32
     # the mark of the plans made here: not an __init__ argument, so that neither a hand-made plan nor a
     # dataclasses.replace copy (whose arrays may be anything) carries it
@@ -82,7 +84,8 @@ class FrustumPlan:
 
 def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     """The :class:`FrustumPlan` of ``geometry [B, N, D, fH, fW, 3]`` (float32 or float64, augmented-ego-frame points)
-    on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``; no host read."""
+    on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``, one Warp launch for the sorted
+    points' rays and depth entries; no host read."""
     refuse_trace("build_frustum_plan")
     check_geometry(geometry, grid, dtypes=(torch.float32, torch.float64))
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
@@ -108,14 +111,16 @@ def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
 
 
 def _plan_of_keys(input_shape, bev_shape, keys: torch.Tensor) -> FrustumPlan:
-    """The plan of in-range ``keys [P]`` (int32, each point's cell or ``n_cells`` outside): one stable sort and one
-    ``searchsorted``."""
+    """The plan of in-range ``keys [P]`` (int32, each point's cell or ``n_cells`` outside): one stable sort, one
+    ``searchsorted`` and the sorted points' rays and depth entries (one launch)."""
     b, nz, ny, nx = bev_shape
+    _, _, D, fH, fW = input_shape
     n_cells = b * nz * ny * nx
     with _tracked_tensors():
-        sorted_keys, order = torch.sort(keys, stable=True)
-        order = order.to(torch.int32)
+        sorted_keys, points = torch.sort(keys, stable=True)
         cell_start = torch.searchsorted(sorted_keys, arange_int32(n_cells + 1, keys.device), out_int32=True)
+        order = torch.empty(2, keys.shape[0], dtype=torch.int32, device=keys.device)
+        launch(K.frustum_order_kernel, keys.shape[0], [points, D, fH * fW, order], keys.device)
     plan = FrustumPlan(input_shape=input_shape, bev_shape=bev_shape, _keys=keys, _order=order, _cell_start=cell_start)
     object.__setattr__(plan, "_token", _TOKEN)
     return plan
@@ -173,8 +178,8 @@ def _fwd_impl(depth, feat, keys, order, cell_start, n_cells: int) -> torch.Tenso
     if C == 0 or n_cells == 0:
         return out
     per, v4, zero, wzero = _layout(feat.dtype, C)
-    launch(K.frustum_fwd_kernel, n_cells * per, [depth.view(-1), _rows(feat, v4), order, cell_start, D, HW, per, wzero,
-                                                 zero, _rows(out, v4)], feat.device)
+    launch(K.frustum_fwd_kernel, n_cells * per, [depth.view(-1), _rows(feat, v4), order[0], order[1], cell_start, per,
+                                                 wzero, zero, _rows(out, v4)], feat.device)
     return out
 
 
@@ -276,7 +281,7 @@ class _Program:
         stub = torch.empty(0, dtype=self.dtype, device=self.device)
         idx = torch.empty(0, dtype=torch.int32, device=self.device)
         if kernel is K.frustum_fwd_kernel:
-            return [stub, _rows(stub, self.v4), idx, idx, 0, 0, 0, self.wzero, self.zero, _rows(stub, self.v4)]
+            return [stub, _rows(stub, self.v4), idx, idx, idx, 0, self.wzero, self.zero, _rows(stub, self.v4)]
         return [_rows(stub, self.v4), stub, _rows(stub, self.v4), idx, 0, 0, 0, 0, 0, self.wzero, self.zero, stub,
                 _rows(stub, self.v4)]
 
@@ -289,7 +294,7 @@ class _Program:
         out = torch.empty(self.n_cells, self.C, dtype=self.dtype, device=self.device)
         if not self.empty:
             plan = self.plan
-            self.fwd(self.n_cells * self.per, depth, aligned(feat), plan._order, plan._cell_start, self.D, self.HW,
+            self.fwd(self.n_cells * self.per, depth, aligned(feat), plan._order[0], plan._order[1], plan._cell_start,
                      self.per, None, None, out)
         return out
 
