@@ -54,6 +54,25 @@ def test_matches_the_geometry_reference(device, C, dtype, grid):
     assert err(bev_pool(depth, feat, plan, backend="torch"), ref) < TOL[dtype]
 
 
+@pytest.mark.parametrize("shape", [(2, 2, 6, 3, 4), (1, 3, 7, 2, 5)], ids=["B2N2D6", "B1N3D7"])
+def test_the_sorted_points_rays_and_depth_entries_are_their_indices_in_the_input_layouts(device, shape):
+    """``_order [2, P]``: for the points sorted by cell (stable), each one's ray (its row of ``feat`` viewed
+    ``[B*N*fH*fW, C]``) and its flat index into ``depth [B, N, D, fH, fW]``. The oracle enumerates the frustum with
+    ``torch.meshgrid`` in ``depth``'s own layout and sorts by the plan's keys with torch."""
+    B, N, D, fH, fW = shape
+    _, _, geom = inputs(device, 4, torch.float32, shape=shape)
+    plan = build_frustum_plan(geom, GRID)
+    b, n, d, h, w = torch.meshgrid(*(torch.arange(s, device=device) for s in shape), indexing="ij")  # depth's layout
+    depth_entry = torch.arange(B * N * D * fH * fW, device=device).view(shape)
+    ray = ((b * N + n) * fH + h) * fW + w  # [B, N, D, fH, fW]
+    # the plan's points are in ray order (p = ray * D + d): the same points, enumerated that way
+    ray_order = lambda t: t.permute(0, 1, 3, 4, 2).reshape(-1)  # noqa: E731
+    _, idx = torch.sort(plan._keys, stable=True)
+    expected = torch.stack([ray_order(ray)[idx], ray_order(depth_entry)[idx]]).to(torch.int32)
+    assert plan._order.shape == (2, B * N * D * fH * fW) and plan._order.dtype == torch.int32
+    assert torch.equal(plan._order, expected)
+
+
 @pytest.mark.parametrize("C,dtype", [(8, torch.float64), (4, torch.float32), (3, torch.float64)],
                          ids=["vec4-fp64", "vec4-fp32", "scalar-fp64"])
 @pytest.mark.parametrize("seed", range(3))
