@@ -8,6 +8,7 @@ import json
 import math
 import re
 
+import pytest
 import torch
 
 from dgbev_warp.bench.__main__ import main
@@ -245,6 +246,47 @@ def test_pool_sweep_order_rows_run_and_match_the_op_bit_for_bit(capsys):
         m = re.search(r"\s([0-9.]+)\s+max\|diff\| ([0-9.e+-]+|nan)\s*$", ln)
         assert m and math.isfinite(float(m.group(1))) and float(m.group(1)) > 0, ln
         assert float(m.group(2)) == 0.0, ln
+
+
+def _sweep_rows(out: str, needle: str):
+    rows = []
+    for ln in out.splitlines():
+        if needle in ln:
+            m = re.search(r"\s([0-9.]+)\s+max\|diff\| ([0-9.e+-]+|nan)\s*$", ln)
+            assert m and math.isfinite(float(m.group(1))) and float(m.group(1)) > 0, ln
+            rows.append((ln, float(m.group(2))))
+    return rows
+
+
+def test_pool_sweep_frustum_and_register_cap_rows_run_and_match_the_op(capsys):
+    """``pool_sweep --frustum --max-registers 32`` and ``--max-registers 32`` (rows a GPU call compares): the frustum
+    plan's kernels as the op launches them, uncapped and capped, give the op's outputs bit for bit (on the CPU the op
+    runs these very kernels); the plan path's capped forward sums agree with the op's and its capped first backward
+    launch equals it. B = 1, CPU (which ignores the cap: the point here is that the rows run and check)."""
+    from dgbev_warp.bench.pool_sweep import main as sweep
+
+    assert sweep(["--device", "cpu", "--batch", "1", "--frustum", "--max-registers", "32"]) == 0
+    out = capsys.readouterr().out
+    rows = sorted(_sweep_rows(out, "frustum fwd") + _sweep_rows(out, "frustum bwd"), key=lambda r: out.index(r[0]))
+    assert [("cap 32" in ln, "fwd" in ln) for ln, _ in rows] == [(False, True), (False, False), (True, True),
+                                                                  (True, False)], rows
+    assert all(d == 0.0 for _, d in rows), rows
+    assert sweep(["--device", "cpu", "--batch", "1", "--max-registers", "32"]) == 0
+    out = capsys.readouterr().out
+    rows = _sweep_rows(out, "uncapped") + _sweep_rows(out, "cap 32")
+    assert [("cap 32" in ln, "fwd sums" in ln) for ln, _ in rows] == [(False, True), (False, False), (True, True),
+                                                                       (True, False)], rows
+    for ln, d in rows:  # (the CPU op sums 16 channels a thread in another order: the forward agrees, not bit for bit)
+        assert d < 1e-5 if "fwd sums" in ln else d == 0.0, ln
+
+
+def test_pool_sweep_refuses_a_register_cap_out_of_range():
+    from dgbev_warp.bench.pool_sweep_caps import parse_caps
+
+    assert parse_caps("32,40") == [32, 40] and parse_caps("") == []
+    for bad in ("8", "256", "32,x", "-40"):
+        with pytest.raises(ValueError, match="--max-registers"):
+            parse_caps(bad)
 
 
 def test_pooling_rows_floor_counts_what_each_pass_must_move(monkeypatch):

@@ -28,6 +28,8 @@ per launch (no op layer, no validation, no host work besides the launches). Rows
   op runs them after a passed point check and as it runs them for arrays that failed it (every point checked as it
   is summed); beside them BEVDet's own forward kernel (the baseline's, built with nvcc; CUDA only) on the same
   arrays. ``--dropin`` times these rows only.
+* ``--frustum`` (the frustum plan's kernels) and ``--max-registers`` (kernels compiled with register caps): see
+  :mod:`dgbev_warp.bench.pool_sweep_caps`.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed.
 """
@@ -41,6 +43,7 @@ import torch
 import warp as wp
 
 from dgbev_warp.bench import bench_pool
+from dgbev_warp.bench.pool_sweep_caps import frustum_rows, parse_caps, plan_cap_rows
 from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
@@ -85,14 +88,21 @@ def main(argv=None) -> int:
     ap.add_argument("--dropin", action="store_true", help="only the drop-in forward rows")
     ap.add_argument("--orders", action="store_true",
                     help="only the rows that time the op's schedules in plan order and in locality order")
+    ap.add_argument("--frustum", action="store_true", help="only the frustum plan's forward and backward kernels")
+    ap.add_argument("--max-registers", default="", metavar="N[,N...]",
+                    help="also time the kernels compiled with these register caps (cuda_max_registers): the "
+                         "frustum rows with --frustum, else the plan path's forward sums and first backward launch "
+                         "only")
     a = ap.parse_args(argv)
+    caps = parse_caps(a.max_registers)
     dev, B = torch.device(a.device), a.batch
     iters, reps = (ITERS, REPS) if dev.type == "cuda" else (2, 3)
     init()
     wdev, stream = warp_device(dev), (warp_stream(dev) if dev.type == "cuda" else None)
     t = timer(dev, iters, reps)
     torch.manual_seed(0)
-    plan = build_pool_plan(bench_pool.geometry(B, dev), BEVGrid())
+    geom = bench_pool.geometry(B, dev)
+    plan = build_pool_plan(geom, BEVGrid())
     _, nz, ny, nx = plan.bev_shape
     n_cells, C = B * nz * ny * nx, 80
     quads = C // 4
@@ -127,6 +137,9 @@ def main(argv=None) -> int:
     if a.dropin:
         dropin_rows(dev, plan, depth, feat, ref, n_cells, C, rec, t, show, diff_of)
         return 0
+    if a.frustum:
+        frustum_rows(dev, geom, BEVGrid(), depth, feat, grad_out, rec, t, show, diff_of, caps)
+        return 0
     show("memset (torch.zeros of the output)", t(lambda: out.zero_()))
 
     w = torch.empty(R, device=dev)
@@ -151,6 +164,9 @@ def main(argv=None) -> int:
                             [v4(part), to_warp(long[0]), to_warp(long[1]), to_warp(long[2]), quads, v4(dst, dst_t)]))
         return cmds
 
+    if caps:
+        plan_cap_rows(dev, plan, depth, feat, grad_out, ref, gd_ref, w, rec, t, show, diff_of, sum_cmds, caps)
+        return 0
     op_kernel = (K.run_sum_vec4x4_kernel, 16) if dev.type == "cpu" else (K.run_sum_vec4_kernel, 4)
     if a.orders:
         order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C, rec, t, show, diff_of, sum_cmds,

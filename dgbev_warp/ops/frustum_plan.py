@@ -173,7 +173,6 @@ def _fwd_impl(depth, feat, keys, order, cell_start, n_cells: int) -> torch.Tenso
     init()
     C = feat.shape[-1]
     feat = aligned(feat)
-    D, HW = depth.shape[2], depth.shape[3] * depth.shape[4]
     out = torch.empty(n_cells, C, dtype=feat.dtype, device=feat.device)
     if C == 0 or n_cells == 0:
         return out
