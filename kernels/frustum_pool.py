@@ -113,6 +113,30 @@ def frustum_order_kernel(
 
 
 @wp.kernel
+def frustum_ray_range_kernel(
+    keys: wp.array(dtype=wp.int32),  # [P] in ray order
+    D: wp.int32,
+    n_cells: wp.int32,
+    ray_lo: wp.array(dtype=wp.int32),  # [B*N*HW]: the ray's first bin inside the grid (0 when none is)
+    ray_hi: wp.array(dtype=wp.int32),  # [B*N*HW]: one past its last bin inside the grid (0 when none is)
+):
+    # the stretch of bins the feature gradient walks: outside it every bin is outside the grid and adds nothing
+    ray = wp.tid()
+    base = ray * D
+    lo = int(0)
+    hi = int(0)
+    found = int(0)
+    for d in range(D):
+        if keys[base + d] < n_cells:
+            if found == 0:
+                lo = d
+                found = 1
+            hi = d + 1
+    ray_lo[ray] = lo
+    ray_hi[ray] = hi
+
+
+@wp.kernel
 def frustum_fwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
     feat: wp.array(dtype=Any),  # [B*N*HW * per] rows of T or of 4-vectors of T
@@ -170,6 +194,8 @@ def frustum_bwd_kernel(
     depth: wp.array(dtype=Any),  # [B*N*D*HW] of T
     feat: wp.array(dtype=Any),  # [B*N*HW * per]
     keys: wp.array(dtype=wp.int32),  # [P] in ray order
+    ray_lo: wp.array(dtype=wp.int32),  # [B*N*HW] first bin of each ray inside the grid (frustum_ray_range_kernel)
+    ray_hi: wp.array(dtype=wp.int32),  # [B*N*HW] one past its last
     D: wp.int32,
     HW: wp.int32,
     per: wp.int32,
@@ -224,7 +250,9 @@ def frustum_bwd_kernel(
             grad_depth[(bn * D + dd) * HW + hw] = value
             dd += 1
         return
-    # one thread per (ray, row element): the ray's runs along d, each run's depths summed, times grad_out[cell]
+    # one thread per (ray, row element): the ray's runs along d, each run's depths summed, times grad_out[cell];
+    # only the bins from the ray's first inside the grid to its last (the others add nothing and only close a run,
+    # which the end of the walk does too)
     t = tid - n_depth_threads
     ray = t // per
     q = t - ray * per
@@ -238,8 +266,9 @@ def frustum_bwd_kernel(
     prev = int(-1)
     base = ray * D
     dbase = bn * D * HW + hw
-    d = int(0)
-    while d + 4 <= D:
+    d = ray_lo[ray]
+    end = ray_hi[ray]
+    while d + 4 <= end:
         k0 = keys[base + d]
         k1 = keys[base + d + 1]
         k2 = keys[base + d + 2]
@@ -257,7 +286,7 @@ def frustum_bwd_kernel(
         acc, w, r, prev = _run_step(k2, prev, n_cells, v2, g2, acc, w, r, wzero)
         acc, w, r, prev = _run_step(k3, prev, n_cells, v3, g3, acc, w, r, wzero)
         d += 4
-    while d < D:
+    while d < end:
         key = keys[base + d]
         acc, w, r, prev = _run_step(key, prev, n_cells, type(wzero)(depth[dbase + d * HW]),
                                     type(zero)(grad_out[wp.where(key < n_cells, key, 0) * per + q]), acc, w, r, wzero)

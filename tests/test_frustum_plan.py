@@ -73,6 +73,25 @@ def test_the_sorted_points_rays_and_depth_entries_are_their_indices_in_the_input
     assert torch.equal(plan._order, expected)
 
 
+def test_each_rays_range_spans_its_bins_inside_the_grid(device):
+    """``_ray_range [2, rays]``: a ray's first bin inside the grid and one past its last, (0, 0) for a ray wholly
+    outside; the oracle is the points' own in-grid test, bin by bin (the random geometry puts gaps inside rays too)."""
+    B, N, D, fH, fW = shape = (2, 2, 6, 3, 4)
+    _, _, geom = inputs(device, 4, torch.float32, shape=shape)
+    geom[1, 0, :, 2, 3] = float("nan")  # one ray wholly outside
+    plan = build_frustum_plan(geom, GRID)
+    lo = torch.tensor([GRID.xbound[0], GRID.ybound[0], GRID.zbound[0]], device=device)
+    hi = torch.tensor([GRID.xbound[1], GRID.ybound[1], GRID.zbound[1]], device=device)
+    inside = ((geom >= lo) & (geom < hi)).all(-1).permute(0, 1, 3, 4, 2).reshape(-1, D)  # [rays, D], ray order
+    assert bool(inside.any(1).all()) is False and bool((~inside[:, 1:-1]).any())  # (a ray outside; gaps)
+    want = []
+    for row in inside.tolist():
+        bins = [d for d, v in enumerate(row) if v]
+        want.append((bins[0], bins[-1] + 1) if bins else (0, 0))
+    assert plan._ray_range.dtype == torch.int32
+    assert plan._ray_range.t().tolist() == [list(w) for w in want]
+
+
 @pytest.mark.parametrize("C,dtype", [(8, torch.float64), (4, torch.float32), (3, torch.float64)],
                          ids=["vec4-fp64", "vec4-fp32", "scalar-fp64"])
 @pytest.mark.parametrize("seed", range(3))
@@ -128,11 +147,11 @@ def test_opcheck_and_compile(device):
     depth, feat, geom = inputs(device, 8, torch.float32, shape=(1, 2, 3, 2, 3))
     plan = build_frustum_plan(geom, GRID)
     args = (depth.requires_grad_(True), feat.requires_grad_(True), plan._keys, plan._order, plan._cell_start,
-            plan.num_cells)
+            plan._ray_range, plan.num_cells)
     torch.library.opcheck(torch.ops.dgbev_warp.frustum_pool_fwd.default, args)
     grad = torch.randn(plan.num_cells, 8, device=device)
     torch.library.opcheck(torch.ops.dgbev_warp.frustum_pool_bwd.default,
-                          (grad, depth.detach(), feat.detach(), plan._keys, True, True))
+                          (grad, depth.detach(), feat.detach(), plan._keys, plan._ray_range, True, True))
     compiled = torch.compile(lambda a, b: bev_pool(a, b, plan), backend="aot_eager")
     d, f = depth.detach().clone().requires_grad_(True), feat.detach().clone().requires_grad_(True)
     out_c = compiled(d, f)
@@ -170,7 +189,7 @@ def test_backward_op_writes_zeros_for_the_gradient_not_asked_for(device, C):
     rgd, rgf = torch.autograd.grad(ref, (d, f), g)
     rows = g.permute(0, 2, 3, 1).reshape(-1, C).contiguous()  # [B*ny*nx, C] the cells' rows (nz = 1)
     for need_depth, need_feat in ((True, False), (False, True)):
-        gd, gf = _frustum_pool_bwd(rows, depth, feat, plan._keys, need_depth, need_feat)
+        gd, gf = _frustum_pool_bwd(rows, depth, feat, plan._keys, plan._ray_range, need_depth, need_feat)
         wanted, other, ref_wanted = (gd, gf, rgd) if need_depth else (gf, gd, rgf)
         assert err(wanted, ref_wanted) < 1e-5, (need_depth, need_feat)
         assert torch.count_nonzero(other) == 0, (need_depth, need_feat)
@@ -179,7 +198,7 @@ def test_backward_op_writes_zeros_for_the_gradient_not_asked_for(device, C):
 def test_refuses_what_it_cannot_check(device):
     depth, feat, geom = inputs(device, 8, torch.float32)
     plan = build_frustum_plan(geom, GRID)
-    forged = FrustumPlan(plan.input_shape, plan.bev_shape, plan._keys, plan._order, plan._cell_start)
+    forged = FrustumPlan(plan.input_shape, plan.bev_shape, plan._keys, plan._order, plan._cell_start, plan._ray_range)
     with pytest.raises(TypeError, match="must come from build_frustum_plan"):
         bev_pool(depth, feat, forged)
     # a dataclasses.replace copy, whatever it replaces, is not a plan build_frustum_plan made (arrays out of range

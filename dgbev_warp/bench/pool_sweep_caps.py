@@ -81,7 +81,8 @@ def frustum_rows(dev, geom, grid, depth, feat, grad_out, rec, t, show, diff_of, 
              diff_of(out, ref))
         gd, gf = torch.full_like(depth, float("nan")), torch.full_like(feat, float("nan"))
         cmd = rec(capped(KF.frustum_bwd_kernel, cap), P + B * N * fH * fW * per,
-                  [v4(grad_out), to_warp(depth.view(-1)), v4(feat), to_warp(plan._keys), D, fH * fW, per, n, P,
+                  [v4(grad_out), to_warp(depth.view(-1)), v4(feat), to_warp(plan._keys), to_warp(plan._ray_range[0]),
+                   to_warp(plan._ray_range[1]), D, fH * fW, per, n, P,
                    wp.float32(0.0), wp.vec4f(), to_warp(gd.view(-1)), v4(gf)])
         cmd.launch(stream=stream)
         show(f"frustum bwd (point; ray x quad){label}", t(lambda: cmd.launch(stream=stream)),

@@ -7,12 +7,13 @@ Convention:
     ``(b*N + n)*fH*fW + h*fW + w``); ``keys [P]`` holds each point's flat cell ``((b*nz + iz)*ny + iy)*nx + ix`` or
     ``B*nz*ny*nx`` outside the grid, ``order [2, P]`` the points sorted by key (stable) as their ray (row 0) and their
     depth entry ``((b*N + n)*D + d)*fH*fW + h*fW + w`` (row 1), ``cell_start [B*nz*ny*nx + 1]`` where each cell's points
-    begin in ``order``.
+    begin in ``order``, and ``ray_range [2, B*N*fH*fW]`` each ray's first bin inside the grid and one past its last
+    (0 and 0 when none is).
 
 Unlike :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, which keeps only the points inside the grid (its size, and that
 of its runs and schedule, are read back to the host), this plan keeps every point of the frustum at a fixed size:
-building it is one Warp launch, one stable sort, one ``searchsorted`` and one Warp launch for ``order`` on the
-device, and a call's outputs are
+building it is one Warp launch, one stable sort, one ``searchsorted`` and two Warp launches (``order``, the rays'
+ranges) on the device, and a call's outputs are
 written in full by the kernels (no zero fill): the forward is one launch, the backward one launch for both
 gradients, and the backward of ``feat`` walks each ray in its natural order (no pixel sort). For cameras that move
 every step (training with augmentation) this is the plan to build; :func:`~dgbev_warp.ops.bev_pool.bev_pool` takes
@@ -57,6 +58,7 @@ class FrustumPlan:
     _keys: torch.Tensor = field(repr=False)  # [P] int32, ray order
     _order: torch.Tensor = field(repr=False)  # [2, P] int32, points sorted by cell: ray, depth entry
     _cell_start: torch.Tensor = field(repr=False)  # [n_cells + 1] int32
+    _ray_range: torch.Tensor = field(repr=False)  # [2, B*N*fH*fW] int32: each ray's first bin in the grid, last + 1
     # the mark of the plans made here: not an __init__ argument, so that neither a hand-made plan nor a
     # dataclasses.replace copy (whose arrays may be anything) carries it
     _token: object = field(default=None, init=False, repr=False, compare=False)
@@ -112,7 +114,8 @@ def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
 
 def _plan_of_keys(input_shape, bev_shape, keys: torch.Tensor) -> FrustumPlan:
     """The plan of in-range ``keys [P]`` (int32, each point's cell or ``n_cells`` outside): one stable sort, one
-    ``searchsorted`` and the sorted points' rays and depth entries (one launch)."""
+    ``searchsorted``, the sorted points' rays and depth entries (one launch) and the rays' ranges of bins inside the
+    grid (one launch)."""
     b, nz, ny, nx = bev_shape
     _, _, D, fH, fW = input_shape
     n_cells = b * nz * ny * nx
@@ -121,7 +124,11 @@ def _plan_of_keys(input_shape, bev_shape, keys: torch.Tensor) -> FrustumPlan:
         cell_start = torch.searchsorted(sorted_keys, arange_int32(n_cells + 1, keys.device), out_int32=True)
         order = torch.empty(2, keys.shape[0], dtype=torch.int32, device=keys.device)
         launch(K.frustum_order_kernel, keys.shape[0], [points, D, fH * fW, order], keys.device)
-    plan = FrustumPlan(input_shape=input_shape, bev_shape=bev_shape, _keys=keys, _order=order, _cell_start=cell_start)
+        n_rays = keys.shape[0] // D
+        ray_range = torch.empty(2, n_rays, dtype=torch.int32, device=keys.device)
+        launch(K.frustum_ray_range_kernel, n_rays, [keys, D, n_cells, ray_range[0], ray_range[1]], keys.device)
+    plan = FrustumPlan(input_shape=input_shape, bev_shape=bev_shape, _keys=keys, _order=order, _cell_start=cell_start,
+                       _ray_range=ray_range)
     object.__setattr__(plan, "_token", _TOKEN)
     return plan
 
@@ -182,7 +189,7 @@ def _fwd_impl(depth, feat, keys, order, cell_start, n_cells: int) -> torch.Tenso
     return out
 
 
-def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
+def _bwd_impl(grad_out, depth, feat, keys, ray_range, need_depth: bool, need_feat: bool):
     """``(grad_depth, grad_feat)``: one launch, every element of a wanted gradient written (zeros otherwise)."""
     init()
     C = feat.shape[-1]
@@ -198,7 +205,8 @@ def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
     per, v4, zero, wzero = _layout(feat.dtype, C)
     nd = keys.shape[0] if need_depth else 0
     nf = (feat.numel() // C) * per if need_feat else 0
-    launch(K.frustum_bwd_kernel, nd + nf, [_rows(grad_out, v4), depth.view(-1), _rows(feat, v4), keys, D, HW, per,
+    launch(K.frustum_bwd_kernel, nd + nf, [_rows(grad_out, v4), depth.view(-1), _rows(feat, v4), keys, ray_range[0],
+                                           ray_range[1], D, HW, per,
                                            n_cells, nd, wzero, zero, grad_depth.view(-1), _rows(grad_feat, v4)],
            feat.device)
     return grad_depth, grad_feat
@@ -206,7 +214,7 @@ def _bwd_impl(grad_out, depth, feat, keys, need_depth: bool, need_feat: bool):
 
 @torch.library.custom_op("dgbev_warp::frustum_pool_fwd", mutates_args=())
 def _frustum_pool_fwd(depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tensor, order: torch.Tensor,
-                      cell_start: torch.Tensor, n_cells: int) -> torch.Tensor:
+                      cell_start: torch.Tensor, ray_range: torch.Tensor, n_cells: int) -> torch.Tensor:
     """:func:`_fwd_impl` as a custom op (autograd, ``torch.compile``, ``opcheck``), after a check of the inputs'
     shapes against the plan's keys (host metadata only: a graph recorded by ``torch.jit.trace`` replays the op without
     :func:`~dgbev_warp.ops.bev_pool.bev_pool`'s checks)."""
@@ -219,32 +227,33 @@ def _frustum_pool_fwd(depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tenso
 
 
 @_frustum_pool_fwd.register_fake
-def _(depth, feat, keys, order, cell_start, n_cells):
+def _(depth, feat, keys, order, cell_start, ray_range, n_cells):
     return feat.new_empty((n_cells, feat.shape[-1]))
 
 
 @torch.library.custom_op("dgbev_warp::frustum_pool_bwd", mutates_args=())
 def _frustum_pool_bwd(grad_out: torch.Tensor, depth: torch.Tensor, feat: torch.Tensor, keys: torch.Tensor,
+                      ray_range: torch.Tensor,
                       need_depth: bool, need_feat: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`_bwd_impl` as a custom op."""
-    return _bwd_impl(grad_out, depth, feat, keys, need_depth, need_feat)
+    return _bwd_impl(grad_out, depth, feat, keys, ray_range, need_depth, need_feat)
 
 
 @_frustum_pool_bwd.register_fake
-def _(grad_out, depth, feat, keys, need_depth, need_feat):
+def _(grad_out, depth, feat, keys, ray_range, need_depth, need_feat):
     return torch.empty_like(depth), torch.empty_like(feat)
 
 
 def _setup_context(ctx, inputs, output):
     depth, feat, keys = inputs[:3]
-    ctx.save_for_backward(depth, feat, keys)
+    ctx.save_for_backward(depth, feat, keys, inputs[5])
 
 
 def _backward(ctx, grad):
-    depth, feat, keys = ctx.saved_tensors
+    depth, feat, keys, ray_range = ctx.saved_tensors
     nd, nf = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-    gd, gf = _frustum_pool_bwd(grad.contiguous(), depth, feat, keys, nd, nf)
-    return (gd if nd else None, gf if nf else None) + (None,) * 4
+    gd, gf = _frustum_pool_bwd(grad.contiguous(), depth, feat, keys, ray_range, nd, nf)
+    return (gd if nd else None, gf if nf else None) + (None,) * 5
 
 
 _frustum_pool_fwd.register_autograd(_backward, setup_context=_setup_context)
@@ -281,8 +290,8 @@ class _Program:
         idx = torch.empty(0, dtype=torch.int32, device=self.device)
         if kernel is K.frustum_fwd_kernel:
             return [stub, _rows(stub, self.v4), idx, idx, idx, 0, self.wzero, self.zero, _rows(stub, self.v4)]
-        return [_rows(stub, self.v4), stub, _rows(stub, self.v4), idx, 0, 0, 0, 0, 0, self.wzero, self.zero, stub,
-                _rows(stub, self.v4)]
+        return [_rows(stub, self.v4), stub, _rows(stub, self.v4), idx, idx, idx, 0, 0, 0, 0, 0, self.wzero, self.zero,
+                stub, _rows(stub, self.v4)]
 
     @property
     def plan(self) -> FrustumPlan:
@@ -302,15 +311,17 @@ class _Program:
         tensor, the custom op otherwise."""
         if direct_call_ok(grad, depth, feat):
             return self.backward(grad.contiguous(), depth, feat, need_depth, need_feat)
-        return _frustum_pool_bwd(grad.contiguous(), depth, feat, self.plan._keys, need_depth, need_feat)
+        plan = self.plan
+        return _frustum_pool_bwd(grad.contiguous(), depth, feat, plan._keys, plan._ray_range, need_depth, need_feat)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
         if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
-            return _bwd_impl(grad_out, depth, feat, self.plan._keys, need_depth, need_feat)
+            return _bwd_impl(grad_out, depth, feat, self.plan._keys, self.plan._ray_range, need_depth, need_feat)
         plan = self.plan
         grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
-        self.bwd(self.bwd_dim, grad_out, depth, feat, plan._keys, self.D, self.HW, self.per, self.n_cells, self.P,
+        self.bwd(self.bwd_dim, grad_out, depth, feat, plan._keys, plan._ray_range[0], plan._ray_range[1], self.D,
+                 self.HW, self.per, self.n_cells, self.P,
                  None, None, grad_depth, grad_feat)
         return grad_depth, grad_feat
 
@@ -328,7 +339,7 @@ def pool_cells(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumPlan, needs
     if direct_call_ok(depth, feat):
         prog = _program(plan, depth.dtype, int(feat.shape[-1]), depth.device)
         return EagerProgramPool.apply(depth, feat, prog) if needs_grad else prog.forward(depth, feat)
-    return _frustum_pool_fwd(depth, feat, plan._keys, plan._order, plan._cell_start, plan.num_cells)
+    return _frustum_pool_fwd(depth, feat, plan._keys, plan._order, plan._cell_start, plan._ray_range, plan.num_cells)
 
 
 def pool_cells_reference(depth: torch.Tensor, feat: torch.Tensor, plan: FrustumPlan) -> torch.Tensor:
