@@ -13,16 +13,16 @@ Convention:
 Unlike :class:`~dgbev_warp.ops.pool_plan.PoolPlan`, which keeps only the points inside the grid (its size, and that
 of its runs and schedule, are read back to the host), this plan keeps every point of the frustum at a fixed size:
 building it is one Warp launch, one stable sort, one ``searchsorted`` and two Warp launches (``order``, the rays'
-ranges) on the device, and a call's outputs are
-written in full by the kernels (no zero fill): the forward is one launch, the backward one launch for both
-gradients, and the backward of ``feat`` walks each ray in its natural order (no pixel sort). For cameras that move
+ranges) on the device, and a call's outputs are written in full by the kernels (no zero fill): the forward is one
+launch, the backward one launch for both gradients, and the backward of ``feat`` walks each ray's bins inside the
+grid in their natural order (no pixel sort). For cameras that move
 every step (training with augmentation) this is the plan to build; :func:`~dgbev_warp.ops.bev_pool.bev_pool` takes
 either.
 
 Trust: the kernels read the plan's arrays unchecked, so a plan comes only from :func:`build_frustum_plan` (a
 hand-made one or a ``dataclasses.replace`` copy is refused by ``bev_pool``); its arrays are private (``_keys``,
-``_order``, ``_cell_start``) and in range by construction. A pickled, copied or ``torch.save``-d plan keeps its
-shapes and cells only; loading checks the cells' range and sorts them again.
+``_order``, ``_cell_start``, ``_ray_range``) and in range by construction. A pickled, copied or ``torch.save``-d plan
+keeps its shapes and cells only; loading checks the cells' range and builds the rest again.
 """
 from __future__ import annotations
 
