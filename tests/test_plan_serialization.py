@@ -78,6 +78,7 @@ def test_a_loaded_frustum_plan_with_bad_cells_or_shapes_is_refused_naming_them(d
         load(input_shape, (1,) + bev_shape[1:], keys)
     ok = load(input_shape, bev_shape, keys.clone())  # in range (every outside point at n_cells): accepted
     assert torch.equal(ok._order, plan._order) and torch.equal(ok._cell_start, plan._cell_start)
+    assert torch.equal(ok._ray_range, plan._ray_range)
 
 
 def test_a_loaded_pool_plan_is_validated_on_first_use(device):
