@@ -9,7 +9,8 @@ Convention:
     ``((b*nz + iz)*ny + iy)*nx + ix``, or ``n_cells`` when it lies outside the grid. ``order [2, P]`` holds the points
     sorted by key (stable: within a cell by ray, then bin) as their ray (row 0) and their depth entry (row 1), so that
     the forward reads them instead of dividing the point index by D and HW in every thread; cell ``c``'s points are
-    columns ``cell_start[c] : cell_start[c+1]`` of ``order``.
+    columns ``cell_start[c] : cell_start[c+1]`` of ``order``. ``ray_lo`` / ``ray_hi`` (``frustum_ray_range_kernel``)
+    hold each ray's first bin inside the grid and one past its last: the feature gradient walks only those bins.
     A *run* is a ray's consecutive points in one cell: their depths are summed first and multiply the feature row
     once. Rows are ``per`` elements (C scalars, or C/4 four-vectors): the kernels' ``zero`` argument is the
     accumulator element (a float, or ``vec4f``), ``wzero`` the scalar accumulator (float32, or float64).
