@@ -319,7 +319,7 @@ def main(argv=None) -> int:
     import torch
 
     from ..eval.metrics import format_table
-    from .distributed import broadcast_object, cleanup, init_distributed
+    from .distributed import barrier, broadcast_object, cleanup, init_distributed
     from .exports import strict_json
     from .trainer import NonFiniteLossError, Trainer
 
@@ -419,6 +419,9 @@ def main(argv=None) -> int:
         (out / "results.txt").write_text(text)
         print(text)
         print(f"run folder: {out}")
+    # every rank past its last collective and rank 0 done writing before any rank tears its process group down (a
+    # rank that exits while another still holds the group can abort in gloo's teardown)
+    barrier(info)
     _release(lock, out, created, held)
     cleanup(info)
     return 0
