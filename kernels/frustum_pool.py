@@ -125,13 +125,11 @@ def frustum_ray_range_kernel(
     ray = wp.tid()
     base = ray * D
     lo = int(0)
-    hi = int(0)
-    found = int(0)
+    hi = int(0)  # 0 until the first bin inside the grid
     for d in range(D):
         if keys[base + d] < n_cells:
-            if found == 0:
+            if hi == 0:
                 lo = d
-                found = 1
             hi = d + 1
     ray_lo[ray] = lo
     ray_hi[ray] = hi

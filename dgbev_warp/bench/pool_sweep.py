@@ -43,7 +43,7 @@ import torch
 import warp as wp
 
 from dgbev_warp.bench import bench_pool
-from dgbev_warp.bench.pool_sweep_caps import frustum_rows, parse_caps, plan_cap_rows
+from dgbev_warp.bench.pool_sweep_caps import first_bwd_launch, frustum_rows, parse_caps, plan_cap_rows
 from dgbev_warp.bench.timing import device_name
 from dgbev_warp.grid import BEVGrid
 from dgbev_warp.kernels import bev_pool as K
@@ -218,9 +218,8 @@ def order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C
                op_kernel, launch_all, stream) -> None:
     """The op's schedules (every cell or pixel, no memset) with the cells, pixels and runs in plan order and in the
     op's locality order, and the backward's first launch as the op launches it."""
-    v4 = lambda x, vt=wp.vec4f: to_warp(x.view(-1, 4), vt)  # noqa: E731
     runs = plan.runs()
-    R, quads = runs.shape[1], C // 4
+    R = runs.shape[1]
     out = torch.empty(n_cells, C, device=dev)
     ranks_depth = to_warp(plan.ranks_depth)
     # the op's schedule: every cell (no memset), the cells in plan (row-major) order or in locality order
@@ -251,14 +250,11 @@ def order_rows(dev, plan, depth, feat, grad_out, ref, gf_ref, gd_ref, n_cells, C
         show(f"bwd feat sums, every pixel, {label}", t(lambda: launch_all(cmds)), diff_of(gf, gf_ref))
     # the op's first backward launch: depth gradient (runs in plan order or cell by cell in locality order), the
     # pixel-order run weights, zeros where no run reads
-    covered = plan._covered()
     for label, run_order in (("plan order", torch.arange(R, dtype=torch.int32, device=dev)),
                              ("locality order (op)", runs_in_cell_order(cells, starts, lengths, order, R))):
         gd = torch.full_like(depth, float("nan"))
-        cmd = rec(K.run_grad_depth_weight_vec4_kernel, 2 * R + covered.shape[0],
-                  [v4(grad_out), v4(feat), to_warp(depth.view(-1)), ranks_depth, to_warp(runs), to_warp(run_order),
-                   to_warp(feat_runs[0]), to_warp(feat_runs[1]), to_warp(covered), quads, R, 0, to_warp(gd.view(-1)),
-                   to_warp(w_f)])
+        cmd = first_bwd_launch(rec, K.run_grad_depth_weight_vec4_kernel, plan, grad_out, feat, depth, run_order, gd,
+                               w_f)
         cmd.launch(stream=stream)
         show(f"bwd launch 1 (depth grad, weights, zeros), {label}", t(lambda: cmd.launch(stream=stream)),
              diff_of(gd, gd_ref))

@@ -89,17 +89,28 @@ def frustum_rows(dev, geom, grid, depth, feat, grad_out, rec, t, show, diff_of, 
              max(diff_of(gd, gd_ref), diff_of(gf, gf_ref)))
 
 
+def first_bwd_launch(rec, kernel, plan, grad_out, feat, depth, run_order, grad_depth, w_f):
+    """The plan path's first backward launch (``run_grad_depth_weight_vec4_kernel`` or a capped copy) as the op
+    records it: the depth gradient of the runs in ``run_order``, the pixel-order run weights into ``w_f [R]``, zeros
+    where no run reads, into ``grad_depth``."""
+    runs = plan.runs()
+    feat_runs, _ = plan.feat_runs()
+    covered = plan._covered()
+    R, quads = runs.shape[1], feat.shape[-1] // 4
+    v4 = lambda x: to_warp(x.reshape(-1, 4), wp.vec4f)  # noqa: E731
+    return rec(kernel, 2 * R + covered.shape[0],
+               [v4(grad_out), v4(feat), to_warp(depth.view(-1)), to_warp(plan.ranks_depth), to_warp(runs),
+                to_warp(run_order), to_warp(feat_runs[0]), to_warp(feat_runs[1]), to_warp(covered), quads, R, 0,
+                to_warp(grad_depth.view(-1)), to_warp(w_f)])
+
+
 def plan_cap_rows(dev, plan, depth, feat, grad_out, ref, gd_ref, w, rec, t, show, diff_of, sum_cmds, caps) -> None:
     """The plan path's forward sums (the op's schedule and kernel) and its backward's first launch, at each cap;
     ``w [R]`` the forward's run weights."""
     runs = plan.runs()
     R, C = runs.shape[1], feat.shape[-1]
-    quads = C // 4
     n_cells = ref.shape[0]
-    v4 = lambda x: to_warp(x.reshape(-1, 4), wp.vec4f)  # noqa: E731
     stream = warp_stream(dev) if dev.type == "cuda" else None
-    feat_runs, _ = plan.feat_runs()
-    covered = plan._covered()
     w_f = torch.empty(R, device=dev)
     run_order = torch.arange(R, dtype=torch.int32, device=dev)
     sched = cell_schedule(runs, MAX_CHUNK)
@@ -113,10 +124,8 @@ def plan_cap_rows(dev, plan, depth, feat, grad_out, ref, gd_ref, w, rec, t, show
         show(f"fwd sums, 4 ch/thread, max_chunk {MAX_CHUNK}, {label}",
              t(lambda: [c.launch(stream=stream) for c in cmds]), diff_of(out, ref))
         gd = torch.full_like(depth, float("nan"))
-        cmd = rec(capped(K.run_grad_depth_weight_vec4_kernel, cap), 2 * R + covered.shape[0],
-                  [v4(grad_out), v4(feat), to_warp(depth.view(-1)), to_warp(plan.ranks_depth), to_warp(runs),
-                   to_warp(run_order), to_warp(feat_runs[0]), to_warp(feat_runs[1]), to_warp(covered), quads, R, 0,
-                   to_warp(gd.view(-1)), to_warp(w_f)])
+        cmd = first_bwd_launch(rec, capped(K.run_grad_depth_weight_vec4_kernel, cap), plan, grad_out, feat, depth,
+                               run_order, gd, w_f)
         cmd.launch(stream=stream)
         show(f"bwd launch 1 (depth grad, weights, zeros), {label}", t(lambda: cmd.launch(stream=stream)),
              diff_of(gd, gd_ref))

@@ -86,8 +86,8 @@ class FrustumPlan:
 
 def build_frustum_plan(geometry: torch.Tensor, grid: BEVGrid) -> FrustumPlan:
     """The :class:`FrustumPlan` of ``geometry [B, N, D, fH, fW, 3]`` (float32 or float64, augmented-ego-frame points)
-    on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``, one Warp launch for the sorted
-    points' rays and depth entries; no host read."""
+    on ``grid``: one Warp launch for the cells, one stable sort, one ``searchsorted``, two Warp launches for the
+    sorted points' rays and depth entries and for the rays' ranges inside the grid; no host read."""
     refuse_trace("build_frustum_plan")
     check_geometry(geometry, grid, dtypes=(torch.float32, torch.float64))
     B, N, D, fH, fW, _ = (int(s) for s in geometry.shape)
@@ -206,9 +206,8 @@ def _bwd_impl(grad_out, depth, feat, keys, ray_range, need_depth: bool, need_fea
     nd = keys.shape[0] if need_depth else 0
     nf = (feat.numel() // C) * per if need_feat else 0
     launch(K.frustum_bwd_kernel, nd + nf, [_rows(grad_out, v4), depth.view(-1), _rows(feat, v4), keys, ray_range[0],
-                                           ray_range[1], D, HW, per,
-                                           n_cells, nd, wzero, zero, grad_depth.view(-1), _rows(grad_feat, v4)],
-           feat.device)
+                                           ray_range[1], D, HW, per, n_cells, nd, wzero, zero, grad_depth.view(-1),
+                                           _rows(grad_feat, v4)], feat.device)
     return grad_depth, grad_feat
 
 
@@ -245,8 +244,8 @@ def _(grad_out, depth, feat, keys, ray_range, need_depth, need_feat):
 
 
 def _setup_context(ctx, inputs, output):
-    depth, feat, keys = inputs[:3]
-    ctx.save_for_backward(depth, feat, keys, inputs[5])
+    depth, feat, keys, _order, _cell_start, ray_range = inputs[:6]
+    ctx.save_for_backward(depth, feat, keys, ray_range)
 
 
 def _backward(ctx, grad):
@@ -315,14 +314,14 @@ class _Program:
         return _frustum_pool_bwd(grad.contiguous(), depth, feat, plan._keys, plan._ray_range, need_depth, need_feat)
 
     def backward(self, grad_out, depth, feat, need_depth: bool, need_feat: bool):
-        if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
-            return _bwd_impl(grad_out, depth, feat, self.plan._keys, self.plan._ray_range, need_depth, need_feat)
         plan = self.plan
+        if self.empty or not (need_depth and need_feat):  # (the rare cases: the custom op's body)
+            return _bwd_impl(grad_out, depth, feat, plan._keys, plan._ray_range, need_depth, need_feat)
         grad_out, feat = aligned(grad_out), aligned(feat)
         grad_depth, grad_feat = torch.empty_like(depth), torch.empty_like(feat)
-        self.bwd(self.bwd_dim, grad_out, depth, feat, plan._keys, plan._ray_range[0], plan._ray_range[1], self.D,
-                 self.HW, self.per, self.n_cells, self.P,
-                 None, None, grad_depth, grad_feat)
+        lo, hi = plan._ray_range
+        self.bwd(self.bwd_dim, grad_out, depth, feat, plan._keys, lo, hi, self.D, self.HW, self.per, self.n_cells,
+                 self.P, None, None, grad_depth, grad_feat)
         return grad_depth, grad_feat
 
 
