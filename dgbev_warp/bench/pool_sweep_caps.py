@@ -1,7 +1,7 @@
 """Kernel-only rows of :mod:`dgbev_warp.bench.pool_sweep` for the frustum plan's kernels and for register caps.
 
-    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --frustum [--max-registers 32,40,48]
-    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --max-registers 32,40,48
+    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --frustum [--max-registers 32,40,lean,lean40]
+    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --max-registers 32,40,lean,lean40
 
 * ``frustum fwd``: the frustum plan's forward (one thread per cell and channel quad over the cell's points sorted by
   cell, runs summed on the way), as ``bev_pool`` launches it on that plan.
@@ -11,6 +11,9 @@
   threads fit an SM; ``--max-registers`` without ``--frustum`` times the plan path's forward sums (the op's schedule)
   and its backward's first launch (depth gradient, run weights, zeros) that way. The CPU ignores the cap: there the
   rows repeat the uncapped ones.
+* ``lean`` / ``lean N``: the same kernel compiled with ``grid_stride=False`` (Warp's lean launch path: one item per
+  thread and no grid-stride loop over 64-bit indices, so fewer registers and instructions a thread), uncapped or at
+  cap N. Every launch of these kernels covers its items with one thread each, so the loop never takes a second trip.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed; a cap changes no arithmetic, so
 the capped rows must match bit for bit.
@@ -30,27 +33,44 @@ from dgbev_warp.warp_runtime import to_warp, warp_stream
 _CAPPED: dict = {}
 
 
-def capped(kernel, cap: int | None):
-    """``kernel`` itself (``cap`` None), else the same Python function compiled with ``cuda_max_registers=cap`` in a
-    module of its own (made once per kernel and cap)."""
-    if cap is None:
+Variant = tuple  # (cap: int | None, lean: bool)
+
+
+def capped(kernel, cap: int | None, lean: bool = False):
+    """``kernel`` itself (``cap`` None, not ``lean``), else the same Python function compiled with
+    ``cuda_max_registers=cap`` and, if ``lean``, ``grid_stride=False``, in a module of its own (made once per kernel
+    and variant)."""
+    if cap is None and not lean:
         return kernel
-    key = (kernel.key, cap)
+    key = (kernel.key, cap, lean)
     if key not in _CAPPED:
-        _CAPPED[key] = wp.kernel(kernel.func, module="unique", cuda_max_registers=cap)
+        opts = {"cuda_max_registers": cap} if cap is not None else {}
+        if lean:
+            opts["grid_stride"] = False
+        _CAPPED[key] = wp.kernel(kernel.func, module="unique", **opts)
     return _CAPPED[key]
 
 
-def parse_caps(text: str | None) -> list[int]:
-    """``"32,40"`` → ``[32, 40]``; each a register count in [16, 255] (what ``__maxnreg__`` accepts)."""
+def variant_label(variant: Variant) -> str:
+    cap, lean = variant
+    return ("lean" if lean else "") + ("" if cap is None else (" " if lean else "") + f"cap {cap}")
+
+
+def parse_caps(text: str | None) -> list[Variant]:
+    """``"32,lean,lean40"`` → ``[(32, False), (None, True), (40, True)]``: register counts in [16, 255] (what
+    ``__maxnreg__`` accepts), each optionally after ``lean`` (the lean launch path)."""
     if not text:
         return []
-    caps = []
+    out = []
     for part in text.split(","):
-        if not part.strip().isdigit() or not 16 <= int(part) <= 255:
-            raise ValueError(f"--max-registers must be comma-separated register counts in [16, 255], got {text!r}")
-        caps.append(int(part))
-    return caps
+        part = part.strip()
+        lean = part.startswith("lean")
+        digits = part[4:] if lean else part
+        if digits and (not digits.isdigit() or not 16 <= int(digits) <= 255) or not (digits or lean):
+            raise ValueError("--max-registers must be comma-separated register counts in [16, 255], each optionally "
+                             f"prefixed by 'lean' (or 'lean' alone), got {text!r}")
+        out.append((int(digits) if digits else None, lean))
+    return out
 
 
 def frustum_rows(dev, geom, grid, depth, feat, grad_out, rec, t, show, diff_of, caps) -> None:
@@ -70,17 +90,17 @@ def frustum_rows(dev, geom, grid, depth, feat, grad_out, rec, t, show, diff_of, 
     print(f"  frustum plan: {P} points ({int(plan._cell_start[-1])} in the grid), {n} cells", flush=True)
     depth, feat = depth.detach(), feat.detach()
     stream = warp_stream(dev) if dev.type == "cuda" else None
-    for cap in [None, *caps]:
-        label = "" if cap is None else f", cap {cap}"
+    for variant in [(None, False), *caps]:
+        label = "" if variant == (None, False) else ", " + variant_label(variant)
         out = torch.full((n, C), float("nan"), device=dev)
-        cmd = rec(capped(KF.frustum_fwd_kernel, cap), n * per,
+        cmd = rec(capped(KF.frustum_fwd_kernel, *variant), n * per,
                   [to_warp(depth.view(-1)), v4(feat), to_warp(plan._order[0]), to_warp(plan._order[1]),
                    to_warp(plan._cell_start), per, wp.float32(0.0), wp.vec4f(), v4(out)])
         cmd.launch(stream=stream)
         show(f"frustum fwd (cell x quad over its points){label}", t(lambda: cmd.launch(stream=stream)),
              diff_of(out, ref))
         gd, gf = torch.full_like(depth, float("nan")), torch.full_like(feat, float("nan"))
-        cmd = rec(capped(KF.frustum_bwd_kernel, cap), P + B * N * fH * fW * per,
+        cmd = rec(capped(KF.frustum_bwd_kernel, *variant), P + B * N * fH * fW * per,
                   [v4(grad_out), to_warp(depth.view(-1)), v4(feat), to_warp(plan._keys), to_warp(plan._ray_range[0]),
                    to_warp(plan._ray_range[1]), D, fH * fW, per, n, P,
                    wp.float32(0.0), wp.vec4f(), to_warp(gd.view(-1)), v4(gf)])
@@ -114,17 +134,17 @@ def plan_cap_rows(dev, plan, depth, feat, grad_out, ref, gd_ref, w, rec, t, show
     w_f = torch.empty(R, device=dev)
     run_order = torch.arange(R, dtype=torch.int32, device=dev)
     sched = cell_schedule(runs, MAX_CHUNK)
-    for cap in [None, *caps]:
-        label = "uncapped" if cap is None else f"cap {cap}"
+    for variant in [(None, False), *caps]:
+        label = "uncapped" if variant == (None, False) else variant_label(variant)
         out = torch.zeros(n_cells, C, device=dev)
-        cmds = sum_cmds(capped(K.run_sum_vec4_kernel, cap), 4, feat, wp.vec4f, runs[3], sched, out, wp.vec4f,
+        cmds = sum_cmds(capped(K.run_sum_vec4_kernel, *variant), 4, feat, wp.vec4f, runs[3], sched, out, wp.vec4f,
                         weights=w)
         for c in cmds:
             c.launch(stream=stream)
         show(f"fwd sums, 4 ch/thread, max_chunk {MAX_CHUNK}, {label}",
              t(lambda: [c.launch(stream=stream) for c in cmds]), diff_of(out, ref))
         gd = torch.full_like(depth, float("nan"))
-        cmd = first_bwd_launch(rec, capped(K.run_grad_depth_weight_vec4_kernel, cap), plan, grad_out, feat, depth,
+        cmd = first_bwd_launch(rec, capped(K.run_grad_depth_weight_vec4_kernel, *variant), plan, grad_out, feat, depth,
                                run_order, gd, w_f)
         cmd.launch(stream=stream)
         show(f"bwd launch 1 (depth grad, weights, zeros), {label}", t(lambda: cmd.launch(stream=stream)),
