@@ -15,7 +15,8 @@ from typing import Any
 import warp as wp
 
 # hand-written backward kernels below: no Warp adjoints (halves the compile time)
-wp.set_module_options({"enable_backward": False})
+# one thread per launched item, no grid-stride loop (Warp's lean launch: fewer registers and instructions a thread)
+wp.set_module_options({"enable_backward": False, "default_grid_stride": False})
 
 
 @wp.kernel

@@ -22,6 +22,9 @@ from typing import Any
 
 import warp as wp
 
+# one thread per launched item, no grid-stride loop (Warp's lean launch: fewer registers and instructions a thread)
+wp.set_module_options({"default_grid_stride": False})
+
 
 @wp.kernel
 def frustum_keys_kernel(

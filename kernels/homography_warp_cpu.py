@@ -26,7 +26,8 @@ validates its inputs: ``dgbev_warp.ops.warp_perspective`` does (offsets are int3
 """
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
+# one thread per launched item, no grid-stride loop (Warp's lean launch: fewer registers and instructions a thread)
+wp.set_module_options({"enable_backward": False, "default_grid_stride": False})
 
 ROW_BLOCK = wp.constant(8)  # rows per block dealt to the concurrent launches
 

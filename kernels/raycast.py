@@ -12,6 +12,9 @@ Convention:
 """
 import warp as wp
 
+# one thread per launched item, no grid-stride loop (Warp's lean launch: fewer registers and instructions a thread)
+wp.set_module_options({"default_grid_stride": False})
+
 MAT_ASPHALT = wp.constant(1)
 MAT_SIDEWALK = wp.constant(3)
 MAT_GRASS = wp.constant(4)

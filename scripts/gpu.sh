@@ -16,7 +16,7 @@
 #   bash scripts/gpu.sh measure                   # bench pool (B = 1, 8, no sweep or renderer), the op's cell orders
 #                                                 # (pool_sweep --orders, B = 8, 1), the drop-in's kernels
 #                                                 # (pool_sweep --dropin), the kernels with register caps
-#                                                 # (pool_sweep [--frustum] --max-registers, with lean launches), then train-throughput (again with
+#                                                 # (pool_sweep [--frustum] --max-registers, and with grid-stride loops), then train-throughput (again with
 #                                                 # train.prefetch=off, and with DGBEV_WARP_POOL_PLAN=sorted;
 #                                                 # MEASURE_SWEEPS=0 / MEASURE_PREFETCH_OFF=0 leave stages out):
 #                                                 # one call (about 8 min with its builds) -> measure.tar.gz, packed
@@ -184,8 +184,8 @@ measure)  # bench pool (B = 1, 8; no sweep, no renderer) then train-throughput, 
     done
     pack
     for b in 8 1; do  # the frustum plan's kernels and the plan path's, uncapped and with register caps, kernel only
-      timeout 90 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --frustum --max-registers 40,48,lean,lean40,lean48 2>&1 | tee -a "$dir/caps_sweep.txt"
-      timeout 90 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --max-registers 40,48,lean,lean40,lean48 2>&1 | tee -a "$dir/caps_sweep.txt"
+      timeout 90 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --frustum --max-registers 40,48,stride,stride40 2>&1 | tee -a "$dir/caps_sweep.txt"
+      timeout 90 python3 -m dgbev_warp.bench.pool_sweep --device cuda --batch $b --max-registers 40,48,stride,stride40 2>&1 | tee -a "$dir/caps_sweep.txt"
     done
     pack
   fi

@@ -265,17 +265,17 @@ def test_pool_sweep_frustum_and_register_cap_rows_run_and_match_the_op(capsys):
     launch equals it. B = 1, CPU (which ignores the cap: the point here is that the rows run and check)."""
     from dgbev_warp.bench.pool_sweep import main as sweep
 
-    assert sweep(["--device", "cpu", "--batch", "1", "--frustum", "--max-registers", "32,lean"]) == 0
+    assert sweep(["--device", "cpu", "--batch", "1", "--frustum", "--max-registers", "32,stride"]) == 0
     out = capsys.readouterr().out
     rows = sorted(_sweep_rows(out, "frustum fwd") + _sweep_rows(out, "frustum bwd"), key=lambda r: out.index(r[0]))
-    kind = lambda ln: "cap 32" if "cap 32" in ln else "lean" if "lean" in ln else "plain"  # noqa: E731
+    kind = lambda ln: "cap 32" if "cap 32" in ln else "stride" if "stride" in ln else "plain"  # noqa: E731
     assert [(kind(ln), "fwd" in ln) for ln, _ in rows] == [("plain", True), ("plain", False), ("cap 32", True),
-                                                           ("cap 32", False), ("lean", True), ("lean", False)], rows
+                                                           ("cap 32", False), ("stride", True), ("stride", False)], rows
     assert all(d == 0.0 for _, d in rows), rows
-    assert sweep(["--device", "cpu", "--batch", "1", "--max-registers", "lean32"]) == 0
+    assert sweep(["--device", "cpu", "--batch", "1", "--max-registers", "stride32"]) == 0
     out = capsys.readouterr().out
-    rows = _sweep_rows(out, "uncapped") + _sweep_rows(out, "lean cap 32")
-    assert [("lean cap 32" in ln, "fwd sums" in ln) for ln, _ in rows] == [(False, True), (False, False),
+    rows = _sweep_rows(out, "uncapped") + _sweep_rows(out, "stride cap 32")
+    assert [("stride cap 32" in ln, "fwd sums" in ln) for ln, _ in rows] == [(False, True), (False, False),
                                                                             (True, True), (True, False)], rows
     for ln, d in rows:  # (the CPU op sums 16 channels a thread in another order: the forward agrees, not bit for bit)
         assert d < 1e-5 if "fwd sums" in ln else d == 0.0, ln
@@ -285,8 +285,8 @@ def test_pool_sweep_refuses_a_register_cap_out_of_range():
     from dgbev_warp.bench.pool_sweep_caps import parse_caps
 
     assert parse_caps("32,40") == [(32, False), (40, False)] and parse_caps("") == []
-    assert parse_caps("lean, lean48") == [(None, True), (48, True)]
-    for bad in ("8", "256", "32,x", "-40", "lean8", "leanx", "lea"):
+    assert parse_caps("stride, stride48") == [(None, True), (48, True)]
+    for bad in ("8", "256", "32,x", "-40", "stride8", "stridex", "strid"):
         with pytest.raises(ValueError, match="--max-registers"):
             parse_caps(bad)
 

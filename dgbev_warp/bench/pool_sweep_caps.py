@@ -1,7 +1,7 @@
 """Kernel-only rows of :mod:`dgbev_warp.bench.pool_sweep` for the frustum plan's kernels and for register caps.
 
-    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --frustum [--max-registers 32,40,lean,lean40]
-    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --max-registers 32,40,lean,lean40
+    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --frustum [--max-registers 40,48,stride,stride40]
+    python -m dgbev_warp.bench.pool_sweep [--device cuda] [--batch 8] --max-registers 40,48,stride,stride40
 
 * ``frustum fwd``: the frustum plan's forward (one thread per cell and channel quad over the cell's points sorted by
   cell, runs summed on the way), as ``bev_pool`` launches it on that plan.
@@ -11,9 +11,10 @@
   threads fit an SM; ``--max-registers`` without ``--frustum`` times the plan path's forward sums (the op's schedule)
   and its backward's first launch (depth gradient, run weights, zeros) that way. The CPU ignores the cap: there the
   rows repeat the uncapped ones.
-* ``lean`` / ``lean N``: the same kernel compiled with ``grid_stride=False`` (Warp's lean launch path: one item per
-  thread and no grid-stride loop over 64-bit indices, so fewer registers and instructions a thread), uncapped or at
-  cap N. Every launch of these kernels covers its items with one thread each, so the loop never takes a second trip.
+* ``stride`` / ``stride N``: the same kernel compiled with ``grid_stride=True`` (a grid-stride loop over 64-bit
+  indices, Warp's default), uncapped or at cap N, against the op's own lean launches (``kernels/``: one thread per
+  item, no loop). Every launch of these kernels covers its items with one thread each, so the loop never takes a
+  second trip: the two differ only in registers and instructions a thread.
 
 Every row's output is checked against the op's (``max|diff|``) before it is timed; a cap changes no arithmetic, so
 the capped rows must match bit for bit.
@@ -33,43 +34,41 @@ from dgbev_warp.warp_runtime import to_warp, warp_stream
 _CAPPED: dict = {}
 
 
-Variant = tuple  # (cap: int | None, lean: bool)
+Variant = tuple  # (cap: int | None, stride: bool)
 
 
-def capped(kernel, cap: int | None, lean: bool = False):
-    """``kernel`` itself (``cap`` None, not ``lean``), else the same Python function compiled with
-    ``cuda_max_registers=cap`` and, if ``lean``, ``grid_stride=False``, in a module of its own (made once per kernel
-    and variant)."""
-    if cap is None and not lean:
+def capped(kernel, cap: int | None, stride: bool = False):
+    """``kernel`` itself (``cap`` None, not ``stride``), else the same Python function compiled with
+    ``cuda_max_registers=cap`` and with (``stride``) or without the grid-stride loop, in a module of its own (made
+    once per kernel and variant)."""
+    if cap is None and not stride:
         return kernel
-    key = (kernel.key, cap, lean)
+    key = (kernel.key, cap, stride)
     if key not in _CAPPED:
         opts = {"cuda_max_registers": cap} if cap is not None else {}
-        if lean:
-            opts["grid_stride"] = False
-        _CAPPED[key] = wp.kernel(kernel.func, module="unique", **opts)
+        _CAPPED[key] = wp.kernel(kernel.func, module="unique", grid_stride=stride, **opts)
     return _CAPPED[key]
 
 
 def variant_label(variant: Variant) -> str:
-    cap, lean = variant
-    return ("lean" if lean else "") + ("" if cap is None else (" " if lean else "") + f"cap {cap}")
+    cap, stride = variant
+    return ("stride" if stride else "") + ("" if cap is None else (" " if stride else "") + f"cap {cap}")
 
 
 def parse_caps(text: str | None) -> list[Variant]:
-    """``"32,lean,lean40"`` → ``[(32, False), (None, True), (40, True)]``: register counts in [16, 255] (what
-    ``__maxnreg__`` accepts), each optionally after ``lean`` (the lean launch path)."""
+    """``"32,stride,stride40"`` → ``[(32, False), (None, True), (40, True)]``: register counts in [16, 255] (what
+    ``__maxnreg__`` accepts), each optionally after ``stride`` (a grid-stride loop)."""
     if not text:
         return []
     out = []
     for part in text.split(","):
         part = part.strip()
-        lean = part.startswith("lean")
-        digits = part[4:] if lean else part
-        if digits and (not digits.isdigit() or not 16 <= int(digits) <= 255) or not (digits or lean):
+        stride = part.startswith("stride")
+        digits = part[6:] if stride else part
+        if digits and (not digits.isdigit() or not 16 <= int(digits) <= 255) or not (digits or stride):
             raise ValueError("--max-registers must be comma-separated register counts in [16, 255], each optionally "
-                             f"prefixed by 'lean' (or 'lean' alone), got {text!r}")
-        out.append((int(digits) if digits else None, lean))
+                             f"prefixed by 'stride' (or 'stride' alone), got {text!r}")
+        out.append((int(digits) if digits else None, stride))
     return out
 
 
