@@ -143,7 +143,7 @@ class Inference:
                                  f"got {T[i].tolist()}")
         batch = self._preprocessor(rig)([Item.from_cameras(imgs, K, T)], self.model.stride)
         out = self.model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
-                         depth_scale=batch.depth_scale)
+                         depth_scale=batch.depth_scale, camera_digest=batch.camera_digest)
         thr = self.cfg.train.eval_score_threshold if score_threshold is None else float(score_threshold)
         det = self.model.decode(out, score_threshold=thr, max_per_sample=max_boxes)[0]
         a = {k: v.float().cpu().numpy() for k, v in det.items()}

@@ -150,6 +150,30 @@ def test_dpa_camera_given_to_the_network_sees_the_objects_where_the_warped_image
     assert applied >= 4 and moved >= 4 and checked >= 20, (applied, moved, checked)
 
 
+def test_the_batch_vouches_for_its_cameras_so_the_detector_plans_without_reading_back(setup, monkeypatch):
+    """What the preset feeds the network: every batch carries a host digest of its cameras (all augmentation on:
+    its img_aug is affine), one per draw, and the detector's forward plans with it without a single host read
+    (counted on the CPU; on CUDA each would be a sync before the image backbone is queued), into the same plan the
+    device's comparison and check would have built."""
+    from test_pool_plan_host_reads import counted
+
+    cfg, dom, hooks, _, _, batches = setup
+    digests = [b.camera_digest for _, b in batches]
+    assert all(isinstance(d, bytes) for d in digests) and len(set(digests)) == len(digests)
+    model = hooks.build_model(dom, cfg)
+    batch = batches[0][1]
+    fhw = (batch.images.shape[-2] // 16, batch.images.shape[-1] // 16)
+    cams = (batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug, fhw, batch.depth_scale)
+    monkeypatch.setenv("DGBEV_WARP_POOL_PLAN", "frustum")  # (the CUDA default for new cameras; no read of its own)
+    with pytest.MonkeyPatch.context() as mp, counted(mp) as reads:
+        plan = model.view_transform.plan(*cams, camera_digest=batch.camera_digest)
+    assert reads.ops == []
+    with pytest.MonkeyPatch.context() as mp, counted(mp) as reads:
+        ref = type(model.view_transform)(model.view_transform.grid, hooks.depth_bins).plan(*cams)
+    assert reads.ops.count("aten._local_scalar_dense.default") == 1  # without the digest: the device check
+    assert torch.equal(plan._keys, ref._keys) and torch.equal(plan._cell_start, ref._cell_start)
+
+
 def test_view_transform_receives_a_softmax_over_depth_bins(setup):
     cfg, dom, hooks, _, _, batches = setup
     torch.manual_seed(0)

@@ -92,14 +92,16 @@ class BEVDepthDetector(nn.Module):
             check_tensor("depth_scale", depth_scale, ("B", "N"), dtypes=FLOATS, device=dev, contiguous=False, dims=dims)
         return dims["B"], dims["N"]
 
-    def forward(self, images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale=None, fixed_cameras: bool = False) -> dict:
+    def forward(self, images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale=None, fixed_cameras: bool = False,
+                camera_digest: bytes | None = None) -> dict:
         B, N = self._check_inputs(images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale)
         H, W = images.shape[-2:]  # any multiple of 16 (a target domain is evaluated at its own input geometry)
         fH, fW = H // STRIDE, W // STRIDE
         # the pooling plan first: its host reads (camera comparison, singularity check, plan sizes) then wait only for
         # the batch's image warp on the GPU, not for the image backbone queued after it
         with record_function("detector/plan"):
-            plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras)
+            plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras,
+                                            camera_digest)
         with record_function("detector/backbone+neck"):
             feats = self.backbone(images.reshape(B * N, 3, H, W))
             img_feats = self.neck(feats, input_hw=(H, W))  # [B*N, C_img, fH, fW]

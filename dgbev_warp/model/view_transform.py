@@ -13,7 +13,10 @@ cameras, replaced by a :class:`~dgbev_warp.ops.pool_plan.PoolPlan` once the came
 Plan caching: building the pooling plan (sorting voxel indices) is the camera-only part. The plan of the
 last call is reused when the camera tensors (intrinsics, sensor2ego, img_aug, bev_aug, depth_scale) hold the same
 values as then, or unconditionally when ``fixed_cameras=True`` is passed (the caller promises they did not change;
-no comparison, no device sync).
+no comparison, no device sync). A caller that holds the cameras on the host passes their ``camera_digest``
+(:func:`~dgbev_warp.pipeline.camera_digest.camera_digest`, which also checks their values there): the cache then
+compares digests and the frustum's value check is skipped, so planning new cameras reads nothing back from the
+device (on CUDA: no sync before the image backbone is queued).
 """
 from __future__ import annotations
 
@@ -89,6 +92,7 @@ class ViewTransform(nn.Module):
         self._cache_cams = None  # tuple of detached clones of the camera tensors
         self._cache_plan = None
         self._cache_kind = None  # plan_kind of the cached plan
+        self._cache_digest = None  # the cached cameras' host digest (camera_digest), None: compared on the device
         self.plan_builds = 0  # number of plans built for new cameras (observable cache behaviour)
         self.plan_upgrades = 0  # cached frustum plans replaced by a sorted plan when their cameras came back
 
@@ -97,9 +101,10 @@ class ViewTransform(nn.Module):
         return int(self.depth_values.numel())
 
     def clear_cache(self) -> None:
-        self._cache_key = self._cache_cams = self._cache_plan = self._cache_kind = None
+        self._cache_key = self._cache_cams = self._cache_plan = self._cache_kind = self._cache_digest = None
 
-    def geometry(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None) -> torch.Tensor:
+    def geometry(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None,
+                 check_values: bool = True) -> torch.Tensor:
         """Frustum points ``[B, N, D, fH, fW, 3]`` in the augmented ego frame."""
         frustum_points, _, _ = _ops()
         # autocast off: matmuls inside the op would otherwise hand bf16 rays to the float32 kernel
@@ -107,35 +112,47 @@ class ViewTransform(nn.Module):
             return frustum_points(intrinsics.float().contiguous(), sensor2ego.float().contiguous(), img_aug.float().contiguous(),
                                   bev_aug.float().contiguous(), feat_size=tuple(feat_size), stride=self.stride,
                                   depth_bins=self.depth_values, depth_scale=None if depth_scale is None else depth_scale.float().contiguous(),
-                                  backend=self.backend)
+                                  backend=self.backend, check_values=check_values)
 
-    def plan(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None, fixed_cameras: bool = False):
-        """The pooling plan for these cameras, from the cache when valid (see module docstring)."""
+    def plan(self, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale=None, fixed_cameras: bool = False,
+             camera_digest: bytes | None = None):
+        """The pooling plan for these cameras, from the cache when valid (see module docstring); ``camera_digest``:
+        the cameras' host digest, or None (compare and check on the device)."""
         _, build_plan, _ = _ops()
         key = (tuple(feat_size), intrinsics.device, self.backend, tuple(intrinsics.shape[:2]))
         cams = tuple(t.detach() for t in (intrinsics, sensor2ego, img_aug, bev_aug)) + (
             None if depth_scale is None else depth_scale.detach(),)
         if self._cache_plan is not None and self._cache_key == key:
-            if fixed_cameras or self._same_cameras(cams):
+            if fixed_cameras:
+                same = True
+            elif camera_digest is not None:  # (a digest also vouches for the values: no device read at all)
+                same = camera_digest == self._cache_digest
+            else:
+                same = self._same_cameras(cams)
+            if same:
                 kind = plan_kind(self.backend, intrinsics.device, reused=True)
                 if self._cache_kind != kind:
                     # the cameras repeat: the cached plan's cameras get the plan for reuse (with fixed_cameras those
                     # are the cached ones, whatever was passed)
                     K0, E0, A0, aug0, scale0 = self._cache_cams
-                    self._cache_plan = self._build(build_plan, kind, K0, E0, A0, aug0, feat_size, scale0)
+                    self._cache_plan = self._build(build_plan, kind, K0, E0, A0, aug0, feat_size, scale0,
+                                                   check_values=self._cache_digest is None)
                     self._cache_kind = kind
                     self.plan_upgrades += 1
                 return self._cache_plan
         kind = plan_kind(self.backend, intrinsics.device)
-        plan = self._build(build_plan, kind, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
+        plan = self._build(build_plan, kind, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale,
+                           check_values=camera_digest is None)
         self.plan_builds += 1
         self._cache_key, self._cache_plan, self._cache_kind = key, plan, kind
+        self._cache_digest = camera_digest
         self._cache_cams = tuple(None if t is None else t.clone() for t in cams)
         return plan
 
-    def _build(self, build_plan, kind: str, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale):
+    def _build(self, build_plan, kind: str, intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale,
+               check_values: bool = True):
         """A new plan of ``kind`` (:func:`plan_kind`) for these cameras."""
-        geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale)
+        geom = self.geometry(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, check_values)
         backward = torch.is_grad_enabled()  # (a training forward: the pooling's backward arrays too)
         with torch.no_grad():
             plan = build_plan(geom, self.grid, kind)
@@ -156,7 +173,7 @@ class ViewTransform(nn.Module):
         return not differ or not bool(torch.stack(differ).any())  # one host read for all the cameras
 
     def forward(self, depth: torch.Tensor, context: torch.Tensor, intrinsics, sensor2ego, img_aug, bev_aug,
-                depth_scale=None, fixed_cameras: bool = False, plan=None) -> torch.Tensor:
+                depth_scale=None, fixed_cameras: bool = False, plan=None, camera_digest: bytes | None = None) -> torch.Tensor:
         """``depth [B, N, D, fH, fW]`` (softmaxed), ``context [B, N, fH, fW, C]`` → BEV ``[B, C, Y, X]`` (float32).
 
         ``plan``: the pooling plan of these cameras from :meth:`plan` (called earlier by the detector, before its
@@ -169,7 +186,8 @@ class ViewTransform(nn.Module):
         _, _, bev_pool = _ops()
         feat_size = tuple(depth.shape[3:5])
         if plan is None:
-            plan = self.plan(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, fixed_cameras)
+            plan = self.plan(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, depth_scale, fixed_cameras,
+                             camera_digest)
         elif tuple(plan.input_shape) != tuple(depth.shape):
             raise ValueError(f"plan was built for depth {tuple(plan.input_shape)}, got depth {tuple(depth.shape)}")
         with torch.autocast(device_type=depth.device.type, enabled=False):

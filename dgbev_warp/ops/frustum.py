@@ -176,6 +176,7 @@ def frustum_points(
     depth_bins: torch.Tensor,  # [D]
     depth_scale: torch.Tensor | None = None,  # [B, N]
     backend: str = "warp",
+    check_values: bool = True,
 ) -> torch.Tensor:
     """Augmented-ego 3-D point of every camera, depth bin and feature cell: ``[B, N, D, fH, fW, 3]``.
 
@@ -195,20 +196,25 @@ def frustum_points(
     size or stride, an unknown backend, a NaN or inf in a tensor input, a singular ``intrinsics``/``img_aug``, an
     ``img_aug`` whose inverse sends a feature-cell centre to infinity, finite inputs whose geometry overflows the
     dtype). The value checks cost one host read (on CUDA one sync; ``backend="torch"``: two, one before the reference
-    and one for its result); they are skipped while ``torch.compile`` or ``torch.jit.trace`` records the call.
+    and one for its result); they are skipped while ``torch.compile`` or ``torch.jit.trace`` records the call, and
+    with ``check_values=False``, for a caller that has checked the same values on the host (the detector, given a
+    :func:`~dgbev_warp.pipeline.camera_digest.camera_digest` of its batch): then non-finite or singular inputs give
+    non-finite points instead of an error. The shape, dtype and device checks always run.
     """
     if torch.jit.is_tracing():  # every check on the trace-time inputs, unrecorded; the graph records the lift
         with jit_trace_paused(), torch.no_grad():
             feat_size, stride = traced_sizes(feat_size), traced_sizes(stride)  # (sizes read off traced shapes)
             frustum_points(intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale,
-                           backend)
+                           backend, check_values)
     else:
         feat_size, stride = _check_inputs(
             intrinsics, sensor2ego, img_aug, bev_aug, feat_size, stride, depth_bins, depth_scale, backend
         )
     k_inv, k_det = inverse_3x3(intrinsics)  # [B, N, 3, 3], [B, N]: closed form, differentiable
     a_inv, a_det = inverse_3x3(img_aug)
-    checking = not traced() and intrinsics.numel() > 0
+    if not isinstance(check_values, bool):
+        raise TypeError(f"check_values must be a bool, got {type(check_values).__name__}")
+    checking = check_values and not traced() and intrinsics.numel() > 0
     named = [(name, t) for name, t in (("intrinsics", intrinsics), ("sensor2ego", sensor2ego), ("img_aug", img_aug),
                                        ("bev_aug", bev_aug), ("depth_bins", depth_bins), ("depth_scale", depth_scale))
              if t is not None]

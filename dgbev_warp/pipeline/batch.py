@@ -20,6 +20,7 @@ import torch
 from ..config import ExperimentConfig
 from ..rigs import Rig
 from ..transfer import to_device
+from .camera_digest import camera_digest
 from .augment import sample_bev_aug, sample_image_aug
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -41,6 +42,9 @@ class ModelBatch:
     meta: list[dict]  # per sample: sample_token, cameras (original calibrations, image paths), raw ego-frame GT
     # [B * N] int64 on the host: every training batch's focal-length pseudo-domains (any method; the run's histogram)
     pseudo_domains: torch.Tensor | None = None
+    # the cameras' host digest (pipeline.camera_digest: values checked on the host), for the detector's
+    # ``camera_digest``; None where the host could not vouch for them (the detector then checks on the device)
+    camera_digest: bytes | None = None
 
 
 def _check_cameras_on_host(host: "HostBatch") -> None:
@@ -201,7 +205,7 @@ class BatchBuilder:
         h_K, h_img_aug = torch.from_numpy(host.K).float(), torch.from_numpy(host.img_aug).float()
         _check_cameras_on_host(host)  # the value checks of what follows, on the host's copies: none on the device
         # None without IDD; positive and finite (idd checks the cameras it is computed from)
-        depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)
+        depth_scale = h_depth_scale = self.dg.depth_scale(h_K, h_img_aug, w_in)
         if depth_scale is not None:
             depth_scale = to_device(depth_scale, self.device)
         depth_targets = None
@@ -211,4 +215,5 @@ class BatchBuilder:
         pseudo = self.dg.pseudo_domains(h_K, h_img_aug, w_in) if host.train else None  # [B * N], on the host
         domain_labels = to_device(pseudo, self.device) if pseudo is not None and self.dg.cfg.difl.enabled else None
         return ModelBatch(images, t_K, t_s2e, t_img_aug, t_bev, depth_scale, depth_targets, domain_labels, host.gts,
-                          [it["token"] for it in items], host.metas, pseudo)
+                          [it["token"] for it in items], host.metas, pseudo,
+                          camera_digest(host.K, host.s2e, host.img_aug, host.bev_aug, h_depth_scale))

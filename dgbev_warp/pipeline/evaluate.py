@@ -49,7 +49,7 @@ def predict(model: torch.nn.Module, hooks, cfg: ExperimentConfig, domain: Domain
         batch = pre(items, model.stride, with_depth_targets=True)
         with autocast():
             out = model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
-                        depth_scale=batch.depth_scale)
+                        depth_scale=batch.depth_scale, camera_digest=batch.camera_digest)
         depth_err.add(out["depth_logits"], batch.depth_targets, hooks.bin_values(), batch.depth_scale)
         dets = model.decode(out, score_threshold=cfg.train.eval_score_threshold)
         if cfg.data.camera_visible_gt:  # predictions no camera sees count neither way (docs/evaluation.md)

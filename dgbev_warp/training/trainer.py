@@ -257,7 +257,7 @@ class Trainer:
         with self._autocast(), record_function("step/forward+loss"):
             # the DIFL head runs inside the (DDP) forward, so DDP sees and averages its gradients
             out = self.ddp_model(batch.images, batch.intrinsics, batch.sensor2ego, batch.img_aug, batch.bev_aug,
-                                 depth_scale=batch.depth_scale,
+                                 depth_scale=batch.depth_scale, camera_digest=batch.camera_digest,
                                  extra=lambda m, o: self.dg.extra_losses(m, o, batch, self.step))
             # (the pipeline's depth targets are in range by construction: their range is not read back)
             losses = self.model.loss(out, batch.gt, batch.depth_targets, check_depth_targets=False)
