@@ -147,6 +147,13 @@ def test_planning_new_cameras_with_a_digest_reads_nothing_back(monkeypatch):
     assert again.count("aten._local_scalar_dense.default") == 1, again  # the device comparison (a hit: no build)
 
 
+def test_a_camera_digest_must_be_bytes():
+    c = cams()
+    K, E, A, bev, s = (torch.from_numpy(a) for a in c)
+    with pytest.raises(TypeError, match="camera_digest must be bytes"):
+        ViewTransform(GRID, BINS).plan(K, E, A, bev, (4, 11), s, camera_digest=camera_digest(*c).hex())
+
+
 def test_check_values_must_be_a_bool():
     c = cams()
     K, E, A, bev, s = (torch.from_numpy(a) for a in c)

@@ -94,6 +94,11 @@ class BEVDepthDetector(nn.Module):
 
     def forward(self, images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale=None, fixed_cameras: bool = False,
                 camera_digest: bytes | None = None) -> dict:
+        """Heads, depth logits, image features and BEV features of a batch. ``fixed_cameras``: the caller promises
+        the cameras are those of the previous call (the cached plan is reused unchecked); ``camera_digest``: the
+        batch's host digest of these cameras (``ModelBatch.camera_digest``, values checked on the host), with which
+        the view transform plans them without reading anything back from the device; None: compared with the cached
+        plan's and checked on the device."""
         B, N = self._check_inputs(images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale)
         H, W = images.shape[-2:]  # any multiple of 16 (a target domain is evaluated at its own input geometry)
         fH, fW = H // STRIDE, W // STRIDE

@@ -118,6 +118,9 @@ class ViewTransform(nn.Module):
              camera_digest: bytes | None = None):
         """The pooling plan for these cameras, from the cache when valid (see module docstring); ``camera_digest``:
         the cameras' host digest, or None (compare and check on the device)."""
+        if camera_digest is not None and not isinstance(camera_digest, bytes):
+            raise TypeError("camera_digest must be bytes (pipeline.camera_digest of these cameras) or None, got "
+                            f"{type(camera_digest).__name__}")
         _, build_plan, _ = _ops()
         key = (tuple(feat_size), intrinsics.device, self.backend, tuple(intrinsics.shape[:2]))
         cams = tuple(t.detach() for t in (intrinsics, sensor2ego, img_aug, bev_aug)) + (
