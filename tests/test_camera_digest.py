@@ -8,7 +8,6 @@ nothing back from the device while planning (counted on the CPU as in ``test_poo
 """
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -18,7 +17,6 @@ from dgbev_warp.model.view_transform import ViewTransform
 from dgbev_warp.ops.frustum import frustum_points
 from dgbev_warp.pipeline.camera_digest import MAX_MAGNITUDE, camera_digest
 from test_model_view_transform import BINS, GRID, rig
-from test_pool_plan_host_reads import _Reads
 
 
 def cams(B=2):
@@ -134,7 +132,8 @@ def test_planning_new_cameras_with_a_digest_reads_nothing_back(monkeypatch):
     c = cams()
     args = [torch.from_numpy(a) for a in c[:4]] + [(4, 11), torch.from_numpy(c[4])]
     without = _reads_while_planning(ViewTransform(GRID, BINS), args, None, monkeypatch)
-    assert without.count("aten._local_scalar_dense.default") == 1, without  # the device check (nothing cached yet: no comparison)
+    # the device check (nothing cached yet: no comparison)
+    assert without.count("aten._local_scalar_dense.default") == 1, without
     vt = ViewTransform(GRID, BINS)
     assert _reads_while_planning(vt, args, camera_digest(*c), monkeypatch) == []
     args[2] = args[2].clone()

@@ -102,8 +102,9 @@ class BEVDepthDetector(nn.Module):
         B, N = self._check_inputs(images, intrinsics, sensor2ego, img_aug, bev_aug, depth_scale)
         H, W = images.shape[-2:]  # any multiple of 16 (a target domain is evaluated at its own input geometry)
         fH, fW = H // STRIDE, W // STRIDE
-        # the pooling plan first: its host reads (camera comparison, singularity check, plan sizes) then wait only for
-        # the batch's image warp on the GPU, not for the image backbone queued after it
+        # the pooling plan first: its host reads, if any (without a camera digest the camera comparison and the
+        # singularity check; a PoolPlan's sizes), then wait only for the batch's image warp on the GPU, not for the
+        # image backbone queued after it
         with record_function("detector/plan"):
             plan = self.view_transform.plan(intrinsics, sensor2ego, img_aug, bev_aug, (fH, fW), depth_scale, fixed_cameras,
                                             camera_digest)

@@ -176,7 +176,8 @@ class ViewTransform(nn.Module):
         return not differ or not bool(torch.stack(differ).any())  # one host read for all the cameras
 
     def forward(self, depth: torch.Tensor, context: torch.Tensor, intrinsics, sensor2ego, img_aug, bev_aug,
-                depth_scale=None, fixed_cameras: bool = False, plan=None, camera_digest: bytes | None = None) -> torch.Tensor:
+                depth_scale=None, fixed_cameras: bool = False, plan=None,
+                camera_digest: bytes | None = None) -> torch.Tensor:
         """``depth [B, N, D, fH, fW]`` (softmaxed), ``context [B, N, fH, fW, C]`` → BEV ``[B, C, Y, X]`` (float32).
 
         ``plan``: the pooling plan of these cameras from :meth:`plan` (called earlier by the detector, before its

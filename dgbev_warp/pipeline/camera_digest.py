@@ -28,8 +28,9 @@ def camera_digest(K, sensor2ego, img_aug, bev_aug, depth_scale=None) -> bytes | 
     """A digest of the cameras' float32 values, or None where the host cannot vouch for them: any entry not finite,
     ``K`` or ``img_aug`` singular in float32 (an inverse that is not finite), any entry or inverse entry larger than
     :data:`MAX_MAGNITUDE`, an ``img_aug`` that is not affine (last row other than ``[0, 0, 1]``: a homography that
-    may send a feature cell to infinity, which only the lift can tell), or a ``depth_scale`` that is not positive. With None the view transform checks and compares
-    on the device, as for cameras from any other caller (so its errors still name the bad argument)."""
+    may send a feature cell to infinity, which only the lift can tell), or a ``depth_scale`` that is not positive.
+    With None the view transform checks and compares on the device, as for cameras from any other caller (so its
+    errors still name the bad argument)."""
     arrays = [np.ascontiguousarray(np.asarray(a, dtype=np.float32)) for a in (K, sensor2ego, img_aug, bev_aug)]
     exact = list(arrays)  # what is hashed: the uploaded values (the cameras go up as float32, depth_scale as given)
     if depth_scale is not None:
